@@ -1,0 +1,1 @@
+"""formations: formation geometry, slot assignment, ruckig trajectories, setpoint streaming."""

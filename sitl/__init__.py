@@ -1,0 +1,1 @@
+"""sitl: simulated DWM1001 radios, an emulated gatttool, mock MAVLink vehicles, scenarios."""

@@ -1,0 +1,47 @@
+"""True node layouts for simulations, in the relative frame (node 0 at the origin,
+node 1 on +x, node 2 at y > 0), metres."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from uwb2mav.errors import ConfigError
+
+
+def layout(name: str, n_nodes: int, size_m: float = 3.0, seed: int = 0) -> np.ndarray:
+    """(n_nodes, 2) positions. Names: square, rectangle, quadrilateral (the paper's three,
+    four nodes), circle and random (any count)."""
+    s = size_m
+    if name in ("square", "rectangle", "quadrilateral") and n_nodes != 4:
+        name = "circle" if n_nodes > 4 else name
+    if name == "square" and n_nodes == 4:
+        return np.array([[0, 0], [s, 0], [0, s], [s, s]], dtype=float)
+    if name == "rectangle" and n_nodes == 4:
+        return np.array([[0, 0], [1.5 * s, 0], [0, s], [1.5 * s, s]], dtype=float)
+    if name == "quadrilateral" and n_nodes == 4:
+        return np.array([[0, 0], [s, 0], [0.3 * s, 0.9 * s], [1.25 * s, 1.15 * s]], dtype=float)
+    if name == "circle":
+        ang = np.linspace(0, 2 * np.pi, n_nodes, endpoint=False) - np.pi / 2
+        pts = np.c_[np.cos(ang), np.sin(ang)] * s
+        return to_gauge(pts, 0, 1, 2 if n_nodes > 2 else 1)
+    if name == "random":
+        rng = np.random.default_rng(seed)
+        while True:
+            pts = rng.uniform(0, s, size=(n_nodes, 2))
+            d = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(n_nodes) * 1e9
+            if d.min() > 0.15 * s:
+                return to_gauge(pts, 0, 1, 2 if n_nodes > 2 else 1)
+    raise ConfigError("<layout>", "layout", f"square, rectangle, quadrilateral, circle or random, got {name!r}")
+
+
+def to_gauge(points: np.ndarray, origin: int, x_axis: int, positive_y: int) -> np.ndarray:
+    """Move, rotate and if needed mirror ``points`` into the relative frame."""
+    p = np.asarray(points, dtype=float)[:, :2] - np.asarray(points, dtype=float)[origin, :2]
+    ang = np.arctan2(p[x_axis, 1], p[x_axis, 0])
+    c, s = np.cos(-ang), np.sin(-ang)
+    p = p @ np.array([[c, s], [-s, c]])
+    if p[positive_y, 1] < 0:
+        p[:, 1] *= -1
+    p[origin] = 0.0
+    p[x_axis, 1] = 0.0
+    return p

@@ -1,0 +1,62 @@
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sitl.gatttool_emulator import SCENARIO_ENV, Scenario, install_shim
+from uwb2mav.network import Network, load_network, load_network_dict
+
+ROOT = Path(__file__).resolve().parent.parent
+EXAMPLES = ROOT / "examples"
+
+
+@pytest.fixture
+def paper_network() -> Network:
+    return load_network(EXAMPLES / "paper-square.toml")
+
+
+def two_tag_network() -> Network:
+    """Anchors on nodes 0 and 1, tags on nodes 2 and 3."""
+    return load_network_dict({
+        "format": "uwb2mav-network", "version": 1, "name": "two tags",
+        "nodes": [
+            {"id": 0, "devices": [{"role": "anchor", "uwb_address": "0x0a00"}]},
+            {"id": 1, "devices": [{"role": "anchor", "uwb_address": "0x0a01"}]},
+            {"id": 2, "devices": [{"role": "tag", "uwb_address": "0x0b02", "ble_address": "D0:00:00:00:00:02"}]},
+            {"id": 3, "devices": [{"role": "tag", "uwb_address": "0x0b03", "ble_address": "D0:00:00:00:00:03"}]},
+        ],
+    })
+
+
+class EmulatedBle:
+    """PATH and scenario set so that pygatt spawns the emulated gatttool."""
+
+    def __init__(self, tmp: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.tmp = tmp
+        self.monkeypatch = monkeypatch
+        self.bin = install_shim(tmp / "bin")
+        monkeypatch.setenv("PATH", f"{self.bin}{os.pathsep}{os.environ['PATH']}")
+        monkeypatch.setenv("PYTHONPATH", f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+
+    def scenario(self, network: Network, positions: np.ndarray | list, **kwargs: object) -> Scenario:
+        sc = Scenario(network=network.to_dict(), positions=np.asarray(positions, float).tolist(), **kwargs)
+        path = sc.save(self.tmp / "scenario.json")
+        self.monkeypatch.setenv(SCENARIO_ENV, str(path))
+        return sc
+
+    @property
+    def env(self) -> dict[str, str]:
+        return dict(os.environ)
+
+
+@pytest.fixture
+def emulated_ble(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> EmulatedBle:
+    return EmulatedBle(tmp_path, monkeypatch)
+
+
+def uwb2mav_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "uwb2mav.cli", *args]

@@ -1,0 +1,63 @@
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+
+from uwb2mav.errors import ConfigError
+from uwb2mav.network import load_network, load_network_dict
+
+from .conftest import EXAMPLES
+
+
+def test_paper_network(paper_network) -> None:
+    net = paper_network
+    assert net.n_nodes == 4
+    assert len(net.tags) == 3 and len(net.anchors) == 2
+    assert [d.role for d in net.nodes[0].devices] == ["anchor", "tag"]
+    assert net.measurable_edges() == [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3)]
+    assert net.edge(0x1A01, 0x1B00) == (0, 1)
+    assert net.edge(0x1A01, 0x1A00) is None  # co-located anchor and tag
+    assert net.nodes[2].mavlink_system_id == 3
+    assert load_network_dict(net.to_dict()) .measurable_edges() == net.measurable_edges()
+
+
+def _base() -> dict:
+    return load_network(EXAMPLES / "paper-square.toml").to_dict()
+
+
+@pytest.mark.parametrize(
+    "mutate, key, fragment",
+    [
+        (lambda d: d["nodes"][1]["devices"][0].update(uwb_address="0x1a00"), "nodes[1].devices[0].uwb_address",
+         "unique UWB address"),
+        (lambda d: d["nodes"][2]["devices"][0].pop("ble_address"), "nodes[2].devices[0].ble_address", "BLE address"),
+        (lambda d: d["gauge"].update(positive_y=9), "gauge.positive_y", "0..3"),
+        (lambda d: d["nodes"][3].update(id=2), "nodes[3].id", "unique node id"),
+        (lambda d: d["nodes"][0]["devices"][0].update(role="relay"), "nodes[0].devices[0].role", "anchor, tag"),
+        (lambda d: d["nodes"][0]["devices"][0].update(uwb_address="0x1ffff"), "nodes[0].devices[0].uwb_address",
+         "16-bit"),
+        (lambda d: d["nodes"][0].update(colour="red"), "nodes[0].colour", "unknown key"),
+        (lambda d: d["nodes"][1].update(mavlink_system_id=1), "nodes[1].mavlink_system_id", "unique system id"),
+        (lambda d: d.update(version=7), "version", "version this software reads"),
+        (lambda d: d["gauge"].update(x_axis=0), "gauge", "distinct"),
+    ],
+)
+def test_validation_names_key(mutate, key: str, fragment: str) -> None:
+    data = copy.deepcopy(_base())
+    mutate(data)
+    with pytest.raises(ConfigError) as info:
+        load_network_dict(data, "net.toml")
+    msg = str(info.value)
+    assert msg.startswith("net.toml: ")
+    assert key in msg and fragment in msg
+
+
+def test_file_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="existing TOML file"):
+        load_network(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("nodes = [")
+    with pytest.raises(ConfigError, match="valid TOML"):
+        load_network(bad)

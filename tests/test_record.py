@@ -1,0 +1,153 @@
+"""``uwb2mav record`` and ``inspect`` against emulated gatttool tags, through real pygatt."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uwb2mav.commands.inspect import decode_recording, recording_network
+from uwb2mav.recording import RecordingReader
+
+from .conftest import two_tag_network, uwb2mav_cmd
+
+TRUTH = np.array([[0.0, 0.0], [4.0, 0.0], [1.0, 3.0], [3.5, 2.5]])
+
+
+def _write_network(tmp: Path) -> Path:
+    net = two_tag_network()
+    lines = ['format = "uwb2mav-network"', "version = 1", 'name = "two tags"']
+    for n in net.nodes:
+        lines += ["[[nodes]]", f"id = {n.id}"]
+        for d in n.devices:
+            lines += ["[[nodes.devices]]", f'role = "{d.role}"', f'uwb_address = "{d.label}"']
+            if d.ble_address:
+                lines.append(f'ble_address = "{d.ble_address}"')
+    path = tmp / "net.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _record(tmp: Path, env: dict[str, str], duration: float, *extra: str) -> subprocess.CompletedProcess:
+    out = tmp / "session.jsonl"
+    return subprocess.run(
+        uwb2mav_cmd("record", "--network", str(_write_network(tmp)), "--out", str(out),
+                    "--duration", str(duration), "--stall-timeout", "0.5", *extra),
+        env=env, capture_output=True, text=True, timeout=120,
+    )
+
+
+def _pair_means(path: Path) -> tuple[dict, dict]:
+    reader = RecordingReader(path)
+    net = recording_network(reader, None)
+    decoder, ranges = decode_recording(reader, net)
+    by_pair: dict[tuple[int, int], list[float]] = defaultdict(list)
+    for r in ranges:
+        by_pair[net.edge(r.tag, r.anchor)].append(r.distance_m)
+    return decoder.stats, {k: np.asarray(v) for k, v in by_pair.items()}
+
+
+def test_record_two_tags_matches_truth(tmp_path: Path, emulated_ble) -> None:
+    emulated_ble.scenario(two_tag_network(), TRUTH, seed=7, errors={"sigma_m": 0.03})
+    proc = _record(tmp_path, emulated_ble.env, 4.0)
+    assert proc.returncode == 0, proc.stderr
+    stats, by_pair = _pair_means(tmp_path / "session.jsonl")
+    assert set(by_pair) == {(0, 2), (1, 2), (0, 3), (1, 3)}
+    for (i, j), values in by_pair.items():
+        true = np.linalg.norm(TRUTH[i] - TRUTH[j])
+        assert values.size >= 15
+        # mean within 4 standard errors of the 3 cm noise (plus half a 4.69 mm step); spread near sigma
+        assert abs(values.mean() - true) < 4 * 0.03 / np.sqrt(values.size) + 0.0025
+        assert 0.015 < values.std() < 0.05
+    for s in stats.values():
+        assert s.decode_errors == 0
+        assert 9.0 < s.rate_hz < 11.0
+
+
+def test_dropped_connection_is_reconnected_and_gap_shows(tmp_path: Path, emulated_ble) -> None:
+    emulated_ble.scenario(two_tag_network(), TRUTH, seed=2,
+                          faults={"D0:00:00:00:00:03": {"drop_after_s": 1.0}})
+    proc = _record(tmp_path, emulated_ble.env, 9.0)
+    assert proc.returncode == 0, proc.stderr
+    assert "1 reconnects" in proc.stdout
+    stats, _ = _pair_means(tmp_path / "session.jsonl")
+    dropped, steady = stats["D0:00:00:00:00:03"], stats["D0:00:00:00:00:02"]
+    assert len(dropped.gaps) == 1 and dropped.gaps[0][1] > 0.5
+    assert dropped.last_t - dropped.gaps[0][0] - dropped.gaps[0][1] > 0.5  # streaming again after the gap
+    assert steady.gaps == []
+    shown = subprocess.run(uwb2mav_cmd("inspect", str(tmp_path / "session.jsonl")),
+                           capture_output=True, text=True, env=emulated_ble.env, timeout=60)
+    assert shown.returncode == 0, shown.stderr
+    row = next(line for line in shown.stdout.splitlines() if line.startswith("D0:00:00:00:00:03"))
+    assert row.split()[4] == "1"  # gaps column
+
+
+def test_stalled_stream_is_resubscribed(tmp_path: Path, emulated_ble) -> None:
+    emulated_ble.scenario(two_tag_network(), TRUTH, seed=4, faults={"D0:00:00:00:00:02": {"stall_after_s": 1.0}})
+    proc = _record(tmp_path, emulated_ble.env, 5.0)
+    assert proc.returncode == 0, proc.stderr
+    stats, _ = _pair_means(tmp_path / "session.jsonl")
+    stalled = stats["D0:00:00:00:00:02"]
+    assert len(stalled.gaps) == 1 and 0.4 < stalled.gaps[0][1] < 1.5
+    assert "0 reconnects" in next(line for line in proc.stdout.splitlines() if "D0:00:00:00:00:02" in line)
+
+
+def test_sigkill_leaves_a_readable_recording(tmp_path: Path, emulated_ble) -> None:
+    emulated_ble.scenario(two_tag_network(), TRUTH, seed=5)
+    out = tmp_path / "session.jsonl"
+    proc = subprocess.Popen(uwb2mav_cmd("record", "--network", str(_write_network(tmp_path)), "--out", str(out),
+                                        "--quiet"), env=emulated_ble.env, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (not out.exists() or out.read_text().count("\n") < 25):
+            time.sleep(0.1)
+        lines_before = out.read_text().count("\n")
+        assert lines_before >= 25
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    reader = RecordingReader(out)
+    notes = list(reader)
+    assert len(notes) >= lines_before - 1
+    assert reader.bad_lines == 0
+
+
+def test_sigterm_stops_cleanly(tmp_path: Path, emulated_ble) -> None:
+    emulated_ble.scenario(two_tag_network(), TRUTH, seed=6)
+    out = tmp_path / "session.jsonl"
+    proc = subprocess.Popen(uwb2mav_cmd("record", "--network", str(_write_network(tmp_path)), "--out", str(out),
+                                        "--quiet"), env=emulated_ble.env, stdout=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and (not out.exists() or out.read_text().count("\n") < 10):
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    stdout, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0
+    assert "recorded" in stdout
+    reader = RecordingReader(out)
+    assert len(list(reader)) >= 9 and not reader.torn_tail
+
+
+@pytest.mark.parametrize("cmd", ["scan", "record", "inspect", "demo"])
+def test_help_shows_an_example(cmd: str) -> None:
+    proc = subprocess.run(uwb2mav_cmd(cmd, "--help"), capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 0
+    assert "example:\n  uwb2mav " + cmd in proc.stdout
+
+
+def test_scan_reads_known_devices(tmp_path: Path, emulated_ble) -> None:
+    emulated_ble.scenario(two_tag_network(), TRUTH)
+    proc = subprocess.run(uwb2mav_cmd("scan", "--network", str(_write_network(tmp_path)), "--timeout", "3"),
+                          capture_output=True, text=True, env=emulated_ble.env, timeout=90)
+    assert "D0:00:00:00:00:02" in proc.stdout
+    assert "tag, UWB active, location engine on" in proc.stdout
+    assert "distances" in proc.stdout and "10.0 Hz moving" in proc.stdout
+    assert "0x0b03" in proc.stdout

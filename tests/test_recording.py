@@ -1,0 +1,97 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from uwb2mav.errors import RecordingError
+from uwb2mav.ranges import Notification, Range
+from uwb2mav.recording import RecordingReader, RecordingWriter
+from uwb2mav.sources import CsvRangeSource, open_source, write_range_log
+
+
+def _notes(n: int) -> list[Notification]:
+    return [Notification(100.0 + i / 10, 1.7e9 + i / 10, "C4:0B:3A:1D:00:01",
+                         bytes.fromhex("0101001bb80b000064")) for i in range(n)]
+
+
+def test_round_trip(tmp_path: Path, paper_network) -> None:
+    path = tmp_path / "s.jsonl"
+    with RecordingWriter(path, paper_network) as w:
+        for note in _notes(20):
+            w.write(note)
+    reader = RecordingReader(path)
+    assert reader.header["format"] == "uwb2mav-recording"
+    assert reader.network_dict["nodes"][0]["name"] == "origin"
+    assert list(reader) == _notes(20)
+
+
+def test_torn_last_line_is_skipped(tmp_path: Path, paper_network) -> None:
+    path = tmp_path / "s.jsonl"
+    with RecordingWriter(path, paper_network) as w:
+        for note in _notes(5):
+            w.write(note)
+    with path.open("a") as fh:
+        fh.write('{"t_wall": 1.0, "t_mono": 2.0, "tag": "C4:0B')
+    reader = RecordingReader(path)
+    assert len(list(reader)) == 5
+    assert reader.torn_tail
+
+
+def test_malformed_middle_line(tmp_path: Path, paper_network) -> None:
+    path = tmp_path / "s.jsonl"
+    with RecordingWriter(path, paper_network) as w:
+        w.write(_notes(1)[0])
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text(lines[0] + '{"t_wall": 1}\n' + lines[1])
+    with pytest.raises(RecordingError, match=r"s\.jsonl:2: expected a notification line"):
+        list(RecordingReader(path))
+    tolerant = RecordingReader(path, strict=False)
+    assert len(list(tolerant)) == 1 and tolerant.bad_lines == 1
+
+
+def test_unknown_version_refused(tmp_path: Path) -> None:
+    path = tmp_path / "s.jsonl"
+    path.write_text(json.dumps({"format": "uwb2mav-recording", "version": 99}) + "\n")
+    with pytest.raises(RecordingError, match="version 99 is not one this software"):
+        RecordingReader(path)
+    path.write_text("hello\n")
+    with pytest.raises(RecordingError, match=":1: expected a JSON header"):
+        RecordingReader(path)
+
+
+@given(st.lists(st.builds(Range, st.floats(0, 1e5).map(lambda t: round(t, 6)), st.integers(0, 0xFFFF),
+                          st.integers(0, 0xFFFF), st.integers(0, 10**6).map(lambda v: v / 1000),
+                          st.integers(0, 255)), max_size=30))
+def test_range_log_round_trip(tmp_path_factory: pytest.TempPathFactory, ranges: list[Range]) -> None:
+    path = tmp_path_factory.mktemp("csv") / "r.csv"
+    write_range_log(path, ranges)
+    assert path.read_text().splitlines()[0] == "t,tag,anchor,distance_m,quality"
+    from uwb2mav.network import load_network
+
+    from .conftest import EXAMPLES
+
+    src = CsvRangeSource(path, load_network(EXAMPLES / "paper-square.toml"))
+    back = [r for batch in src for r in batch]
+    assert back == ranges
+
+
+def test_range_log_bad_line(tmp_path: Path, paper_network) -> None:
+    path = tmp_path / "r.csv"
+    path.write_text("t,tag,anchor,distance_m,quality\n0.1,0x1a01,0x1b00,3.0,100\n0.2,0x1a01,zz,3.0,100\n")
+    with pytest.raises(RecordingError, match=r"r\.csv:3: expected a UWB address"):
+        list(CsvRangeSource(path, paper_network))
+
+
+def test_replay_source_decodes(tmp_path: Path, paper_network) -> None:
+    path = tmp_path / "s.jsonl"
+    with RecordingWriter(path, paper_network) as w:
+        for note in _notes(10):
+            w.write(note)
+    with open_source(f"replay://{path}?speed=max", paper_network) as src:
+        ranges = [r for batch in src for r in batch]
+    assert len(ranges) == 10
+    assert ranges[0] == Range(100.0, 0x1A01, 0x1B00, 3.0, 100)

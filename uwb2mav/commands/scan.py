@@ -1,0 +1,85 @@
+"""``uwb2mav scan``: find DWM1001 devices and show their role, mode and update rate."""
+
+from __future__ import annotations
+
+import argparse
+
+from .. import dwm1001 as dwm
+from ..cli import example_parser
+from ..errors import CodecError, TransportError
+from ..network import load_network
+from ..transports import available_backends, open_adapter
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = example_parser(sub, "scan", "find DWM1001 devices and show role, location-data mode and rate",
+                       "uwb2mav scan --network examples/paper-square.toml")
+    p.add_argument("--network", help="read the devices of this network file instead of scanning")
+    p.add_argument("--backend", default="gatttool", choices=available_backends())
+    p.add_argument("--hci", default="hci0", help="HCI device of the gatttool backend")
+    p.add_argument("--port", help="serial port of the bgapi backend")
+    p.add_argument("--timeout", type=float, default=5.0, help="scan and connect timeout, seconds")
+    return p
+
+
+def describe(transport: object) -> dict[str, str]:
+    """Read the network-node characteristics of a connected device."""
+    info: dict[str, str] = {}
+    readers = [
+        ("role", dwm.OPERATION_MODE_UUID, lambda v: _opmode(dwm.decode_operation_mode(v))),
+        ("location data mode", dwm.LOCATION_DATA_MODE_UUID,
+         lambda v: dwm.decode_location_data_mode(v).name.lower().replace("_", " ")),
+        ("update rate", dwm.UPDATE_RATE_UUID, lambda v: _rate(dwm.decode_update_rate(v))),
+        ("uwb address", dwm.DEVICE_INFO_UUID, lambda v: f"0x{dwm.decode_device_info(v).uwb_address:04x}"),
+    ]
+    for label, uuid, fmt in readers:
+        try:
+            info[label] = fmt(transport.read(uuid))  # type: ignore[attr-defined]
+        except (TransportError, CodecError) as exc:
+            info[label] = f"? ({exc})"
+    return info
+
+
+def _opmode(m: dwm.OperationMode) -> str:
+    extra = []
+    if m.role == "anchor" and m.initiator:
+        extra.append("initiator")
+    if m.role == "tag":
+        extra.append("location engine " + ("on" if m.location_engine else "off"))
+    return f"{m.role}, UWB {m.uwb_mode}" + (f", {', '.join(extra)}" if extra else "")
+
+
+def _rate(r: dwm.UpdateRate) -> str:
+    return f"{1000 / r.normal_ms:.1f} Hz moving, {1000 / r.stationary_ms:.1f} Hz stationary"
+
+
+def run(args: argparse.Namespace) -> int:
+    options = {"hci_device": args.hci} if args.backend == "gatttool" else {}
+    if args.backend == "bgapi":
+        options = {"serial_port": args.port}
+    adapter = open_adapter(args.backend, **options)
+    if args.network:
+        net = load_network(args.network)
+        targets = [(d.ble_address, f"node {d.node} {d.role} {d.label}") for d in net.devices if d.ble_address]
+    else:
+        targets = [(a, n or "") for a, n in adapter.scan(args.timeout) if n and n.startswith("DW")]
+        if not targets:
+            print("no DWM1001 device (name starting with DW) found")
+            return 1
+    failures = 0
+    for address, label in targets:
+        transport = adapter.transport(address)
+        try:
+            transport.connect(args.timeout)
+            info = describe(transport)
+        except TransportError as exc:
+            print(f"{address}  {label}: {exc}")
+            failures += 1
+            continue
+        finally:
+            transport.close()
+        print(f"{address}  {label}")
+        for k, v in info.items():
+            print(f"    {k:<20} {v}")
+    adapter.close()
+    return 1 if failures == len(targets) else 0

@@ -1,0 +1,62 @@
+"""Notifications to ranges: the codec applied to a stream, with counting and warnings."""
+
+from __future__ import annotations
+
+import logging
+
+from .dwm1001 import decode_location_data
+from .errors import CodecError, TruncatedNotification
+from .network import Network
+from .ranges import Notification, Range
+from .stats import DEFAULT_GAP_S, TagStats
+
+log = logging.getLogger(__name__)
+
+
+class NotificationDecoder:
+    """Decodes Location Data notifications of known tags into ranges.
+
+    Bad values are logged, counted per tag and dropped; a truncated value warns once per
+    tag with the fix. Notifications from BLE addresses not in the network are counted in
+    ``unknown_tags``.
+    """
+
+    def __init__(self, network: Network, gap_threshold_s: float = DEFAULT_GAP_S) -> None:
+        self.network = network
+        self.stats: dict[str, TagStats] = {
+            t.ble_address: TagStats(t.ble_address, gap_threshold_s)  # type: ignore[misc]
+            for t in network.tags
+        }
+        self._tag_uwb = {t.ble_address: t.uwb_address for t in network.tags}
+        self._warned_truncation: set[str] = set()
+        self.unknown_tags: dict[str, int] = {}
+
+    def decode(self, note: Notification) -> list[Range]:
+        tag_uwb = self._tag_uwb.get(note.tag_ble)
+        if tag_uwb is None:
+            self.unknown_tags[note.tag_ble] = self.unknown_tags.get(note.tag_ble, 0) + 1
+            return []
+        stats = self.stats[note.tag_ble]
+        gap = stats.arrival(note.t_mono)
+        if gap is not None:
+            log.info("tag %s: %.2f s gap in notifications", note.tag_ble, gap)
+        try:
+            data = decode_location_data(note.payload)
+        except TruncatedNotification as exc:
+            stats.truncated += 1
+            stats.decode_errors += 1
+            if note.tag_ble not in self._warned_truncation:
+                self._warned_truncation.add(note.tag_ble)
+                log.warning("tag %s: %s", note.tag_ble, exc)
+            return []
+        except CodecError as exc:
+            stats.decode_errors += 1
+            log.warning("tag %s: bad notification %s: %s", note.tag_ble, note.payload.hex(), exc)
+            return []
+        if not data.addresses:
+            if data.addresses is None and data.position is None:
+                stats.empty += 1
+            return []
+        t = note.t_mono
+        columns = zip(data.addresses, data.distances_m, data.qualities, strict=True)  # type: ignore[arg-type]
+        return [Range(t, tag_uwb, a, d, q) for a, d, q in columns]

@@ -1,0 +1,47 @@
+"""Exception hierarchy of uwb2mav: one root, split by the phase that failed."""
+
+from __future__ import annotations
+
+
+class Uwb2MavError(Exception):
+    """Root of every error uwb2mav raises on purpose."""
+
+
+class ConfigError(Uwb2MavError):
+    """A configuration file (network, calibration, bridge, reference) is invalid.
+
+    The message names the file, the key and what was expected.
+    """
+
+    def __init__(self, source: str, key: str, expected: str) -> None:
+        self.source = source
+        self.key = key
+        self.expected = expected
+        super().__init__(f"{source}: {key}: {expected}")
+
+
+class CodecError(Uwb2MavError):
+    """A DWM1001 characteristic value does not follow its layout."""
+
+
+class TruncatedNotification(CodecError):
+    """A Location Data value is shorter than its own count byte promises."""
+
+
+class RecordingError(Uwb2MavError):
+    """A recording or range log cannot be read or written.
+
+    The message names the file and line.
+    """
+
+
+class TransportError(Uwb2MavError):
+    """A BLE transport failed to connect, subscribe or talk to a device."""
+
+
+class CalibrationError(Uwb2MavError):
+    """Calibration data cannot support the requested fit."""
+
+
+class LocalizationError(Uwb2MavError):
+    """Inputs to the localizer are unusable (unknown nodes, bad gauge, ...)."""

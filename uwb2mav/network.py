@@ -1,0 +1,244 @@
+"""The network file: nodes, their DWM1001 devices, MAVLink system ids and the gauge.
+
+Example (TOML)::
+
+    format = "uwb2mav-network"
+    version = 1
+    [gauge]
+    origin = 0
+    x_axis = 1
+    positive_y = 2
+    [[nodes]]
+    id = 0
+    name = "lead"
+    mavlink_system_id = 1
+    [[nodes.devices]]
+    role = "tag"
+    ble_address = "C4:0B:3A:1D:00:01"
+    uwb_address = "0x1a01"
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .tomlcheck import Table, check_format, load_toml
+
+NETWORK_FORMAT = "uwb2mav-network"
+NETWORK_VERSIONS = (1,)
+_BLE_ADDRESS = re.compile(r"^[0-9A-Fa-f]{2}(:[0-9A-Fa-f]{2}){5}$")
+
+Pair = tuple[int, int]
+"""An unordered node pair, always stored as (smaller id, larger id)."""
+
+
+def pair(i: int, j: int) -> Pair:
+    return (i, j) if i < j else (j, i)
+
+
+@dataclass(frozen=True)
+class Device:
+    """One DWM1001 module."""
+
+    node: int
+    role: str
+    """'anchor' or 'tag'."""
+    uwb_address: int
+    """16-bit UWB address (low 16 bits of the module's node id)."""
+    ble_address: str | None = None
+    """BLE address, upper case; required for tags (the bridge connects to them)."""
+
+    @property
+    def label(self) -> str:
+        return f"0x{self.uwb_address:04x}"
+
+
+@dataclass(frozen=True)
+class Node:
+    id: int
+    name: str
+    devices: tuple[Device, ...]
+    mavlink_system_id: int | None = None
+
+
+@dataclass(frozen=True)
+class Gauge:
+    """The node ids that fix the relative frame."""
+
+    origin: int = 0
+    x_axis: int = 1
+    positive_y: int = 2
+
+
+@dataclass(frozen=True)
+class Network:
+    nodes: tuple[Node, ...]
+    gauge: Gauge = field(default_factory=Gauge)
+    name: str = ""
+    source: str = "<memory>"
+
+    def __post_init__(self) -> None:
+        by_uwb: dict[int, Device] = {}
+        by_ble: dict[str, Device] = {}
+        for node in self.nodes:
+            for dev in node.devices:
+                by_uwb[dev.uwb_address] = dev
+                if dev.ble_address:
+                    by_ble[dev.ble_address] = dev
+        object.__setattr__(self, "_by_uwb", by_uwb)
+        object.__setattr__(self, "_by_ble", by_ble)
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.nodes)
+
+    @property
+    def devices(self) -> list[Device]:
+        return [d for n in self.nodes for d in n.devices]
+
+    @property
+    def tags(self) -> list[Device]:
+        return [d for d in self.devices if d.role == "tag"]
+
+    @property
+    def anchors(self) -> list[Device]:
+        return [d for d in self.devices if d.role == "anchor"]
+
+    def device_by_uwb(self, address: int) -> Device | None:
+        return self._by_uwb.get(address)  # type: ignore[attr-defined]
+
+    def device_by_ble(self, address: str) -> Device | None:
+        return self._by_ble.get(address.upper())  # type: ignore[attr-defined]
+
+    def edge(self, tag_uwb: int, anchor_uwb: int) -> Pair | None:
+        """The node pair a tag-anchor range measures, or None when unknown or co-located."""
+        tag = self._by_uwb.get(tag_uwb)  # type: ignore[attr-defined]
+        anchor = self._by_uwb.get(anchor_uwb)  # type: ignore[attr-defined]
+        if tag is None or anchor is None or tag.node == anchor.node:
+            return None
+        return pair(tag.node, anchor.node)
+
+    def measurable_edges(self) -> list[Pair]:
+        """Every node pair some tag-anchor combination of this network can range."""
+        edges = {
+            pair(t.node, a.node) for t in self.tags for a in self.anchors if t.node != a.node
+        }
+        return sorted(edges)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data for recording headers; load_network_dict reads it back."""
+        return {
+            "format": NETWORK_FORMAT,
+            "version": NETWORK_VERSIONS[-1],
+            "name": self.name,
+            "gauge": {
+                "origin": self.gauge.origin,
+                "x_axis": self.gauge.x_axis,
+                "positive_y": self.gauge.positive_y,
+            },
+            "nodes": [
+                {
+                    "id": n.id,
+                    "name": n.name,
+                    **({"mavlink_system_id": n.mavlink_system_id} if n.mavlink_system_id else {}),
+                    "devices": [
+                        {
+                            "role": d.role,
+                            "uwb_address": d.label,
+                            **({"ble_address": d.ble_address} if d.ble_address else {}),
+                        }
+                        for d in n.devices
+                    ],
+                }
+                for n in self.nodes
+            ],
+        }
+
+
+def _uwb_address(table: Table, name: str) -> int:
+    value = table.raw(name)
+    if isinstance(value, str):
+        try:
+            value = int(value, 16 if value.lower().startswith("0x") else 10)
+        except ValueError:
+            raise table.error(name, f"a 16-bit address like '0x1a2b', got {value!r}") from None
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 0xFFFF:
+        raise table.error(name, f"a 16-bit address (0x0000..0xffff), got {value!r}")
+    return value
+
+
+def load_network(path: str | Path) -> Network:
+    """Read and validate a network file."""
+    return load_network_dict(load_toml(path), str(path))
+
+
+def load_network_dict(data: dict[str, Any], source: str = "<network>") -> Network:
+    root = Table(data, source)
+    check_format(root, NETWORK_FORMAT, NETWORK_VERSIONS)
+    name = root.str("name", "")
+    node_tables = root.tables("nodes")
+    if len(node_tables) < 2:
+        raise root.error("nodes", "at least two [[nodes]]")
+    nodes: list[Node] = []
+    ids: set[int] = set()
+    uwb_seen: dict[int, str] = {}
+    ble_seen: dict[str, str] = {}
+    sysids: dict[int, str] = {}
+    for nt in node_tables:
+        node_id = nt.int("id", lo=0, hi=len(node_tables) - 1)
+        if node_id in ids:
+            raise nt.error("id", f"a unique node id; {node_id} appears twice")
+        ids.add(node_id)
+        node_name = nt.str("name", f"node{node_id}")
+        sysid = nt.int("mavlink_system_id", None, lo=1, hi=255)
+        if sysid is not None:
+            if sysid in sysids:
+                raise nt.error("mavlink_system_id", f"a unique system id; {sysid} is also {sysids[sysid]}")
+            sysids[sysid] = nt.key("mavlink_system_id")
+        devices: list[Device] = []
+        dev_tables = nt.tables("devices")
+        if not dev_tables:
+            raise nt.error("devices", "at least one [[nodes.devices]]")
+        for dt in dev_tables:
+            role = dt.str("role", choices=("anchor", "tag"))
+            uwb = _uwb_address(dt, "uwb_address")
+            if uwb in uwb_seen:
+                raise dt.error("uwb_address", f"a unique UWB address; 0x{uwb:04x} is also {uwb_seen[uwb]}")
+            uwb_seen[uwb] = dt.key("uwb_address")
+            ble = dt.str("ble_address", None)
+            if ble is not None:
+                if not _BLE_ADDRESS.match(ble):
+                    raise dt.error("ble_address", f"an address like 'C4:0B:3A:1D:00:01', got {ble!r}")
+                ble = ble.upper()
+                if ble in ble_seen:
+                    raise dt.error("ble_address", f"a unique BLE address; {ble} is also {ble_seen[ble]}")
+                ble_seen[ble] = dt.key("ble_address")
+            elif role == "tag":
+                raise dt.error("ble_address", "a BLE address (a tag is read over BLE)")
+            dt.reject_unknown()
+            devices.append(Device(node_id, role, uwb, ble))
+        nt.reject_unknown()
+        nodes.append(Node(node_id, node_name, tuple(devices), sysid))
+    nodes.sort(key=lambda n: n.id)
+    gt = root.table("gauge", optional=True)
+    n = len(nodes)
+    gauge = Gauge(
+        origin=gt.int("origin", 0, lo=0, hi=n - 1),
+        x_axis=gt.int("x_axis", 1, lo=0, hi=n - 1),
+        positive_y=gt.int("positive_y", 2 if n > 2 else 1, lo=0, hi=n - 1),
+    )
+    gt.reject_unknown()
+    if n > 2 and len({gauge.origin, gauge.x_axis, gauge.positive_y}) != 3:
+        raise gt.error("positive_y", "three distinct nodes for origin, x_axis and positive_y")
+    if gauge.origin == gauge.x_axis:
+        raise gt.error("x_axis", "a node other than the origin")
+    root.reject_unknown()
+    network = Network(tuple(nodes), gauge, name, source)
+    if not network.tags:
+        raise root.error("nodes", "at least one device with role 'tag'")
+    if not network.anchors:
+        raise root.error("nodes", "at least one device with role 'anchor'")
+    return network

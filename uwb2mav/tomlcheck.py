@@ -1,0 +1,128 @@
+"""Small helpers to read validated values out of parsed TOML tables.
+
+Every failure raises ConfigError naming the file, the dotted key and what was expected.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+
+def load_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file; a missing file or a syntax error becomes a ConfigError."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(str(path), "<file>", "an existing TOML file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), "<syntax>", f"valid TOML ({exc})") from None
+
+
+class Table:
+    """A TOML table with its file and dotted path, handing out checked values."""
+
+    def __init__(self, data: dict[str, Any], source: str, path: str = "") -> None:
+        if not isinstance(data, dict):
+            raise ConfigError(source, path or "<root>", "a table")
+        self.data = data
+        self.source = source
+        self.path = path
+        self._seen: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def error(self, name: str, expected: str) -> ConfigError:
+        return ConfigError(self.source, self.key(name), expected)
+
+    def has(self, name: str) -> bool:
+        return name in self.data
+
+    def raw(self, name: str, default: Any = ...) -> Any:
+        self._seen.add(name)
+        if name not in self.data:
+            if default is ...:
+                raise self.error(name, "a value (missing)")
+            return default
+        return self.data[name]
+
+    def int(self, name: str, default: Any = ..., lo: int | None = None, hi: int | None = None) -> Any:
+        value = self.raw(name, default)
+        if value is default and default is not ...:
+            return value
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(name, f"an integer, got {value!r}")
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise self.error(name, f"an integer in {lo}..{hi}, got {value}")
+        return value
+
+    def float(self, name: str, default: Any = ..., lo: float | None = None, hi: float | None = None) -> Any:
+        value = self.raw(name, default)
+        if value is default and default is not ...:
+            return value
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise self.error(name, f"a finite number, got {value!r}")
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise self.error(name, f"a number in [{lo}, {hi}], got {value}")
+        return float(value)
+
+    def str(self, name: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> Any:
+        value = self.raw(name, default)
+        if value is default and default is not ...:
+            return value
+        if not isinstance(value, str):
+            raise self.error(name, f"a string, got {value!r}")
+        if choices is not None and value not in choices:
+            raise self.error(name, f"one of {', '.join(choices)}, got {value!r}")
+        return value
+
+    def bool(self, name: str, default: Any = ...) -> Any:
+        value = self.raw(name, default)
+        if not isinstance(value, bool):
+            raise self.error(name, f"true or false, got {value!r}")
+        return value
+
+    def table(self, name: str, optional: bool = False) -> Table:
+        """The sub-table ``name``; an empty table when missing and ``optional``."""
+        if optional and name not in self.data:
+            self._seen.add(name)
+            return Table({}, self.source, self.key(name))
+        value = self.raw(name)
+        if not isinstance(value, dict):
+            raise self.error(name, "a table")
+        return Table(value, self.source, self.key(name))
+
+    def tables(self, name: str, optional: bool = False) -> list[Table]:
+        """The array of tables ``name``; empty when missing and ``optional``."""
+        if optional and name not in self.data:
+            self._seen.add(name)
+            return []
+        value = self.raw(name)
+        if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+            raise self.error(name, "an array of tables ([[...]])")
+        return [Table(v, self.source, f"{self.key(name)}[{i}]") for i, v in enumerate(value)]
+
+    def reject_unknown(self) -> None:
+        unknown = sorted(set(self.data) - self._seen)
+        if unknown:
+            raise self.error(unknown[0], "no such key (unknown key; check spelling)")
+
+
+def check_format(table: Table, fmt: str, versions: tuple[int, ...]) -> int:
+    """Check the ``format`` and ``version`` keys of a versioned file; return the version."""
+    found = table.str("format", fmt)
+    if found != fmt:
+        raise table.error("format", f"{fmt!r}, got {found!r}")
+    version = table.int("version", versions[-1])
+    if version not in versions:
+        raise table.error(
+            "version", f"a version this software reads ({', '.join(map(str, versions))}), got {version}"
+        )
+    return version
