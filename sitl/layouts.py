@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from uwb2mav.errors import ConfigError
+from uwb2mav.geometry import to_gauge
 
 
 def layout(name: str, n_nodes: int, size_m: float = 3.0, seed: int = 0) -> np.ndarray:
@@ -25,23 +26,13 @@ def layout(name: str, n_nodes: int, size_m: float = 3.0, seed: int = 0) -> np.nd
         pts = np.c_[np.cos(ang), np.sin(ang)] * s
         return to_gauge(pts, 0, 1, 2 if n_nodes > 2 else 1)
     if name == "random":
+        # dart throwing: uniform points no closer than min_gap, which leaves room for n of them
         rng = np.random.default_rng(seed)
-        while True:
-            pts = rng.uniform(0, s, size=(n_nodes, 2))
-            d = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(n_nodes) * 1e9
-            if d.min() > 0.15 * s:
-                return to_gauge(pts, 0, 1, 2 if n_nodes > 2 else 1)
+        min_gap = 0.5 * s / np.sqrt(n_nodes)
+        pts: list[np.ndarray] = []
+        while len(pts) < n_nodes:
+            p = rng.uniform(0, s, 2)
+            if all(np.hypot(*(p - q)) >= min_gap for q in pts):
+                pts.append(p)
+        return to_gauge(np.array(pts), 0, 1, 2 if n_nodes > 2 else 1)
     raise ConfigError("<layout>", "layout", f"square, rectangle, quadrilateral, circle or random, got {name!r}")
-
-
-def to_gauge(points: np.ndarray, origin: int, x_axis: int, positive_y: int) -> np.ndarray:
-    """Move, rotate and if needed mirror ``points`` into the relative frame."""
-    p = np.asarray(points, dtype=float)[:, :2] - np.asarray(points, dtype=float)[origin, :2]
-    ang = np.arctan2(p[x_axis, 1], p[x_axis, 0])
-    c, s = np.cos(-ang), np.sin(-ang)
-    p = p @ np.array([[c, s], [-s, c]])
-    if p[positive_y, 1] < 0:
-        p[:, 1] *= -1
-    p[origin] = 0.0
-    p[x_axis, 1] = 0.0
-    return p

@@ -114,10 +114,11 @@ class Network:
         return self._by_ble.get(address.upper())  # type: ignore[attr-defined]
 
     def edge(self, tag_uwb: int, anchor_uwb: int) -> Pair | None:
-        """The node pair a tag-anchor range measures, or None when unknown or co-located."""
+        """The node pair a tag-anchor range measures; None when either device is unknown, has
+        the other role, or both sit on one node."""
         tag = self._by_uwb.get(tag_uwb)  # type: ignore[attr-defined]
         anchor = self._by_uwb.get(anchor_uwb)  # type: ignore[attr-defined]
-        if tag is None or anchor is None or tag.node == anchor.node:
+        if tag is None or anchor is None or tag.node == anchor.node or tag.role != "tag" or anchor.role != "anchor":
             return None
         return pair(tag.node, anchor.node)
 

@@ -1,0 +1,106 @@
+"""Frames from asynchronous ranges: the latest range per tag-anchor pair, one frame per period.
+
+Tags report at their own times; a frame at time t holds, for every tag-anchor pair, the
+latest range received in (t - staleness, t]. Frames come every ``period_s`` on the range
+clock, driven by the ranges themselves (replay) or by ``advance`` (live loops).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from .network import Network, Pair
+from .ranges import Range
+
+DevicePair = tuple[int, int]
+"""(tag UWB address, anchor UWB address)."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """Ranges valid at time ``t`` (seconds, range clock)."""
+
+    t: float
+    index: int
+    ranges: dict[DevicePair, float]
+    """Latest uncalibrated distance per tag-anchor pair, metres."""
+    ages: dict[DevicePair, float]
+    """Age of each of those ranges at ``t``, seconds."""
+
+
+class FrameAssembler:
+    """Turns a time-ordered range stream into frames."""
+
+    def __init__(self, network: Network, period_s: float = 0.1, staleness_s: float = 0.15) -> None:
+        if period_s <= 0 or staleness_s <= 0:
+            raise ValueError("period_s and staleness_s must be positive")
+        self.network = network
+        self.period_s = period_s
+        self.staleness_s = staleness_s
+        self._latest: dict[DevicePair, tuple[float, float]] = {}
+        self._next_t: float | None = None
+        self._index = 0
+        self._pairs: dict[DevicePair, Pair | None] = {}
+        self.unknown_pairs = 0
+        self.late_ranges = 0
+
+    def edge(self, pair: DevicePair) -> Pair | None:
+        """Node pair of a tag-anchor pair (None: unknown device or co-located)."""
+        if pair not in self._pairs:
+            self._pairs[pair] = self.network.edge(*pair)
+        return self._pairs[pair]
+
+    def push(self, r: Range) -> list[Frame]:
+        """Add one range; return the frames that closed before it."""
+        frames = self.advance(r.t) if self._next_t is not None and r.t > self._next_t else []
+        key = (r.tag, r.anchor)
+        if self.edge(key) is None:
+            self.unknown_pairs += 1
+            return frames
+        previous = self._latest.get(key)
+        if previous is not None and r.t < previous[0]:
+            self.late_ranges += 1
+            return frames
+        self._latest[key] = (r.t, r.distance_m)
+        if self._next_t is None:
+            self._next_t = r.t + self.period_s
+        return frames
+
+    def advance(self, t: float) -> list[Frame]:
+        """Close every frame due at or before ``t`` (frames strictly before the last range)."""
+        frames: list[Frame] = []
+        if self._next_t is None:
+            return frames
+        if t - self._next_t > 100 * self.period_s:
+            # a long silence: skip ahead rather than emit thousands of empty frames
+            skipped = math.floor((t - self._next_t) / self.period_s) - 1
+            self._next_t += skipped * self.period_s
+            self._index += skipped
+        while self._next_t <= t:
+            ft = self._next_t
+            ranges, ages = {}, {}
+            for key, (rt, d) in self._latest.items():
+                age = ft - rt
+                if 0 <= age < self.staleness_s:
+                    ranges[key] = d
+                    ages[key] = age
+            frames.append(Frame(ft, self._index, ranges, ages))
+            self._index += 1
+            self._next_t = ft + self.period_s
+        return frames
+
+    def node_ranges(self, frame: Frame, correct: Callable[[int, int, float], float] | None = None) -> dict[Pair, float]:
+        """Node-pair distances of a frame, each device pair corrected by ``correct``
+        (tag, anchor, metres) -> metres; several device pairs on one node pair are averaged."""
+        sums: dict[Pair, list[float]] = {}
+        for (tag, anchor), d in frame.ranges.items():
+            edge = self.edge((tag, anchor))
+            if edge is None:
+                continue
+            value = correct(tag, anchor, d) if correct is not None else d
+            acc = sums.setdefault(edge, [0.0, 0])
+            acc[0] += value
+            acc[1] += 1
+        return {edge: total / n for edge, (total, n) in sums.items()}

@@ -1,0 +1,56 @@
+"""Recordings to frames to positions, without a live loop (calibration, replay analysis, reports)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .assembler import FrameAssembler
+from .batch import BatchSolution, solve_batch
+from .calibration import Calibration
+from .decoding import NotificationDecoder
+from .network import Network, Pair
+from .ranges import Range
+from .recording import RecordingReader
+
+
+def recording_ranges(path: str | Path, network: Network) -> tuple[list[Range], NotificationDecoder]:
+    """Every range of a recording, decoded (bad notifications counted in the decoder)."""
+    decoder = NotificationDecoder(network)
+    ranges: list[Range] = []
+    for note in RecordingReader(path, strict=False):
+        ranges.extend(decoder.decode(note))
+    return ranges, decoder
+
+
+def assemble(ranges: Iterable[Range], network: Network, calibration: Calibration | None = None,
+             period_s: float = 0.1, staleness_s: float = 0.15) -> tuple[np.ndarray, list[dict[Pair, float]]]:
+    """Frame times (s) and the calibrated node-pair distances of every frame."""
+    assembler = FrameAssembler(network, period_s, staleness_s)
+    correct = calibration.correct if calibration is not None else None
+    times, frames = [], []
+    for r in ranges:
+        for frame in assembler.push(r):
+            times.append(frame.t)
+            frames.append(assembler.node_ranges(frame, correct))
+    return np.asarray(times), frames
+
+
+@dataclass(frozen=True)
+class Track:
+    """Positions of every frame of a run."""
+
+    t: np.ndarray
+    """(F,) frame times, seconds on the recording's clock."""
+    solution: BatchSolution
+
+
+def solve_recording(path: str | Path, network: Network, calibration: Calibration | None = None,
+                    loss: str = "linear", sigma: float = 0.03) -> Track:
+    ranges, _ = recording_ranges(path, network)
+    times, frames = assemble(ranges, network, calibration)
+    g = network.gauge
+    return Track(times, solve_batch(frames, network.n_nodes, g.origin, g.x_axis, g.positive_y, loss, sigma))
