@@ -57,7 +57,7 @@ class ErrorModel:
 
     @staticmethod
     def biased(network: Network, seed: int, offset_range_m: tuple[float, float] = (0.05, 0.15),
-               slope_range: tuple[float, float] = (0.995, 1.015), **kwargs: float) -> ErrorModel:
+               slope_range: tuple[float, float] = (0.998, 1.006), **kwargs: float) -> ErrorModel:
         """Random per-node offsets and per-pair slopes, as uncalibrated modules show."""
         rng = np.random.default_rng([seed, 0xB1A5])
         offsets = {n.id: float(rng.uniform(*offset_range_m)) for n in network.nodes}
@@ -82,7 +82,10 @@ class SimulatedTag:
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng([self.seed, self.device.uwb_address])
-        self.anchors = [a for a in self.network.anchors if a.node != self.device.node][:4]
+        # PANS ranges a tag to at most four anchors: take the next four nodes round the ring
+        others = [a for a in self.network.anchors if a.node != self.device.node]
+        others.sort(key=lambda a: (a.node - self.device.node) % self.network.n_nodes)
+        self.anchors = others[:4]
         self.next_t = self.t0 + float(self.rng.uniform(0, 1.0 / self.rate_hz))
         self._nlos_until: dict[int, float] = {}
         self._gap_until = -math.inf

@@ -1,8 +1,11 @@
 """``sim://`` range source: a SimulatedNetwork behind the project's RangeSource contract.
 
-Spec: ``sim://LAYOUT?size=3&seed=1&sigma=0.03&speed=1&duration=20&biased=1&mtu=247``
+Spec:
+``sim://LAYOUT?size=3&seed=1&sigma=0.03&speed=1&duration=20&bias_seed=3&mtu=247``
 (LAYOUT: square, rectangle, quadrilateral, circle, random). speed=max runs without
-sleeping. Registered under the ``uwb2mav.sources`` entry-point group.
+sleeping. ``bias_seed`` adds the per-node offsets and per-pair slopes of
+``ErrorModel.biased(network, bias_seed)`` (examples/paper-calibration.toml corrects seed 3).
+Registered under the ``uwb2mav.sources`` entry-point group.
 """
 
 from __future__ import annotations
@@ -85,8 +88,8 @@ def open_sim_source(spec: str, network: Network, tap: Callable[[Notification], N
         xy = layout(parts.netloc or "square", network.n_nodes, _num(query, "size", 3.0), seed)
         positions = static_positions(xy)
     sigma = _num(query, "sigma", 0.03)
-    if query.get("biased", "0") in ("1", "true", "yes"):
-        errors = ErrorModel.biased(network, seed, sigma_m=sigma)
+    if "bias_seed" in query:
+        errors = ErrorModel.biased(network, int(_num(query, "bias_seed", 0)), sigma_m=sigma)
     else:
         errors = ErrorModel(sigma_m=sigma)
     sim = SimulatedNetwork(network, positions, errors, seed=seed, mtu=int(_num(query, "mtu", 247)))

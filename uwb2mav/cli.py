@@ -10,7 +10,7 @@ import sys
 from . import __version__
 from .errors import Uwb2MavError
 
-COMMANDS = ("scan", "record", "inspect", "calibrate", "demo")
+COMMANDS = ("scan", "record", "inspect", "calibrate", "run", "replay", "monitor", "demo")
 """Subcommand names; each is ``uwb2mav.commands.<name>`` with ``add_parser`` and ``run``."""
 
 

@@ -1,25 +1,34 @@
-"""``uwb2mav demo``: the pipeline on the built-in simulation, no hardware."""
+"""``uwb2mav demo``: the whole pipeline on the built-in simulation, no hardware.
+
+Mock ArduPilot vehicles on loopback UDP, a simulated DWM1001 network ranging between
+their true positions, and the bridge in between: notification bytes in, MAVLink out.
+"""
 
 from __future__ import annotations
 
 import argparse
-from collections import defaultdict
+import sys
+import time
 from importlib.resources import files
 
 import numpy as np
 
+from ..bridge import Bridge
 from ..cli import example_parser
+from ..geometry import to_gauge
+from ..localization import crlb
 from ..network import load_network
+from ..sources import DecodedSource
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = example_parser(sub, "demo", "run acquisition on the built-in simulation and summarise it",
-                       "uwb2mav demo --duration 10 --layout square")
-    p.add_argument("--network", help="network file (default: the paper's four-node layout)")
-    p.add_argument("--layout", default="square", help="square, rectangle, quadrilateral, circle, random")
-    p.add_argument("--duration", type=float, default=10.0, help="simulated seconds")
-    p.add_argument("--speed", default="max", help="1 for real time, or max")
+    p = example_parser(sub, "demo", "run the bridge against mock vehicles and a simulated UWB network",
+                       "uwb2mav demo --vehicles 4 --duration 15")
+    p.add_argument("--vehicles", type=int, default=4, help="number of vehicles (4: the paper's layout)")
+    p.add_argument("--flavour", choices=("ardupilot", "px4"), default="ardupilot")
+    p.add_argument("--duration", type=float, default=12.0, help="seconds of simulated flight (real time)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--quiet", action="store_true", help="no live table")
     return p
 
 
@@ -27,26 +36,72 @@ def default_network_path() -> str:
     return str(files("uwb2mav").joinpath("data/paper-square.toml"))
 
 
-def run(args: argparse.Namespace) -> int:
-    from sitl.source import open_sim_source, true_positions
+def live_table(bridge: Bridge, truth: np.ndarray) -> str:
+    sol = bridge.last_solution
+    lines = [f"{'node':>4} {'x m':>7} {'y m':>7} {'err cm':>7} {'sd cm':>6} {'flags':>5} {'sent':>5}"]
+    if sol is None:
+        return "waiting for the first frame"
+    for k in range(sol.positions.shape[0]):
+        x, y = sol.positions[k]
+        err = np.linalg.norm(sol.positions[k] - truth[k]) * 100
+        sd = np.sqrt(np.trace(sol.covariances[k])) * 100
+        lines.append(f"{k:>4} {x:7.3f} {y:7.3f} {err:7.1f} {sd:6.1f} {int(sol.flags[k]):>5} "
+                     f"{bridge.stats.sent.get(k, 0):>5}")
+    return "\n".join(lines)
 
-    network = load_network(args.network or default_network_path())
-    spec = f"sim://{args.layout}?seed={args.seed}&speed={args.speed}&duration={args.duration}"
-    truth = true_positions(spec, network)
-    by_pair: dict[tuple[int, int], list[float]] = defaultdict(list)
-    with open_sim_source(spec, network) as source:
-        for batch in source:
-            for r in batch:
-                edge = network.edge(r.tag, r.anchor)
-                if edge:
-                    by_pair[edge].append(r.distance_m)
-        stats = source.tag_stats
-    print(f"simulated {args.duration:.0f} s of the '{network.name}' network, layout {args.layout}")
-    for addr, s in stats.items():
-        print(f"  tag {addr}: {s.count} notifications, {s.rate_hz:.2f} Hz, {s.decode_errors} decode errors")
-    print(f"\n{'pair':<6} {'n':>5} {'true m':>8} {'mean m':>8} {'std m':>7}")
-    for (i, j), v in sorted(by_pair.items()):
-        a = np.asarray(v)
-        true = float(np.linalg.norm(truth[i] - truth[j]))
-        print(f"{i}-{j:<4} {a.size:>5} {true:>8.3f} {a.mean():>8.3f} {a.std():>7.3f}")
+
+def run(args: argparse.Namespace) -> int:
+    from sitl.closed_loop import build_world
+    from sitl.layouts import layout
+    from sitl.networks import compound_network
+
+    if args.vehicles < 3:
+        print("demo: at least 3 vehicles", file=sys.stderr)
+        return 2
+    network = load_network(default_network_path()) if args.vehicles == 4 else compound_network(args.vehicles)
+    xy = layout("square" if args.vehicles == 4 else "circle", args.vehicles, 3.0)
+    world = build_world(network, xy, args.flavour)
+    g = network.gauge
+    truth = to_gauge(xy, g.origin, g.x_axis, g.positive_y)
+    errors: list[np.ndarray] = []
+    with world.fleet:
+        config = world.bridge_config(profile=args.flavour)
+        notes = world.simulated_notifications(seed=args.seed, speed=1.0, duration_s=args.duration)
+        source = DecodedSource(notes, network)
+        bridge = Bridge(config, source).start()
+
+        def score(frame, sol) -> None:  # noqa: ANN001
+            if frame.index >= 10:
+                errors.append(np.where(sol.good_mask[:, None], sol.positions - truth, np.nan))
+
+        bridge.listeners.append(score)
+        next_print = time.monotonic() + 1.0
+        tty = sys.stdout.isatty() and not args.quiet
+
+        def should_stop() -> bool:
+            nonlocal next_print
+            if not args.quiet and time.monotonic() >= next_print:
+                next_print += 1.0
+                table = live_table(bridge, truth)
+                if tty:
+                    sys.stdout.write("\x1b[H\x1b[J")
+                print(f"t = {notes.sim_time:5.1f} s\n{table}", flush=True)
+            return False
+
+        stats = bridge.run(should_stop)
+        time.sleep(0.2)
+        bridge.close()
+    err = np.array(errors)
+    rmse = np.sqrt(np.nanmean((err**2).sum(-1), axis=0))
+    bound = crlb(truth, network.measurable_edges(), 0.03)
+    print(f"\nsummary: {args.vehicles} {args.flavour} vehicles, {args.duration:.0f} s, {stats.frames} frames, "
+          f"{stats.solved} solved")
+    print(f"{'node':>4} {'RMSE cm':>8} {'CRLB cm':>8} {'poses sent':>10} {'fused':>6} {'fused err cm':>12}")
+    for k in range(network.n_nodes):
+        v = world.vehicle(k)
+        fused_err = np.linalg.norm(v.estimate[:2] - v.true_pos[:2]) * 100
+        print(f"{k:>4} {rmse[k] * 100:8.2f} {bound[k] * 100:8.2f} {stats.sent.get(k, 0):>10} "
+              f"{v.counters.odometry_fused:>6} {fused_err:12.2f}")
+    for addr, s in source.tag_stats.items():
+        print(f"tag {addr}: {s.rate_hz:.2f} Hz, {len(s.gaps)} gaps, {s.decode_errors} decode errors")
     return 0

@@ -1,0 +1,69 @@
+"""A closed-loop world: mock vehicles, the simulated DWM1001 network flying with them, and
+a bridge config wired to them.
+
+The world frame is the relative frame of the starting layout (node 0 at the origin, node
+1 on +x, z up); a vehicle's local NED is that frame with heading 0 (north = x, east = -y).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from uwb2mav.bridge_config import BridgeConfig, GroundStation, VehicleLink
+from uwb2mav.calibration import Calibration
+from uwb2mav.ned import ned_to_relative
+from uwb2mav.network import Network
+
+from .dwm_network import ErrorModel, SimulatedNetwork
+from .source import SimulatedNotifications
+from .vehicle import Faults, Fleet, MockVehicle, free_udp_ports
+
+
+@dataclass
+class World:
+    network: Network
+    fleet: Fleet
+    node_of_vehicle: dict[int, int]
+    """system id -> node"""
+    fixed_xyz: np.ndarray
+    """(N, 3) positions of nodes that are not vehicles (world frame, z up)."""
+
+    def true_positions(self, _t: float = 0.0) -> np.ndarray:
+        """(N, 3) true positions in the world frame, z up."""
+        out = self.fixed_xyz.copy()
+        for v in self.fleet.vehicles:
+            out[self.node_of_vehicle[v.system_id]] = ned_to_relative(*v.true_pos, 0.0)
+        return out
+
+    def vehicle(self, node: int) -> MockVehicle:
+        sysid = next(s for s, n in self.node_of_vehicle.items() if n == node)
+        return self.fleet.by_sysid(sysid)
+
+    def simulated_notifications(self, errors: ErrorModel | None = None, seed: int = 0, speed: float | None = 1.0,
+                                duration_s: float | None = None) -> SimulatedNotifications:
+        sim = SimulatedNetwork(self.network, self.true_positions, errors or ErrorModel(), seed=seed)
+        return SimulatedNotifications(sim, speed=speed, duration_s=duration_s)
+
+    def bridge_config(self, source: str = "sim://", profile: str = "ardupilot", calibration: Calibration | None = None,
+                      ground_stations: tuple[GroundStation, ...] = (), **kwargs: object) -> BridgeConfig:
+        vehicles = tuple(
+            VehicleLink(self.node_of_vehicle[v.system_id], f"udpout:127.0.0.1:{v.port}", v.system_id, profile,
+                        "odometry")
+            for v in self.fleet.vehicles)
+        return BridgeConfig(self.network, calibration, source, vehicles, ground_stations, **kwargs)  # type: ignore[arg-type]
+
+
+def build_world(network: Network, layout_xy: np.ndarray, flavour: str = "ardupilot", altitude_m: float = 0.0,
+                faults: dict[int, Faults] | None = None, rate_hz: float = 100.0) -> World:
+    """A mock vehicle for every node with a MAVLink system id, at its layout position."""
+    nodes = [n for n in network.nodes if n.mavlink_system_id is not None]
+    ports = free_udp_ports(len(nodes))
+    fixed = np.c_[np.asarray(layout_xy, dtype=float), np.zeros(network.n_nodes)]
+    vehicles = []
+    for node, port in zip(nodes, ports, strict=True):
+        x, y = layout_xy[node.id]
+        vehicles.append(MockVehicle(node.mavlink_system_id, port, flavour, (float(x), float(-y), -altitude_m),  # type: ignore[arg-type]
+                                    faults=(faults or {}).get(node.id)))
+    return World(network, Fleet(vehicles, rate_hz), {n.mavlink_system_id: n.id for n in nodes}, fixed)  # type: ignore[misc]

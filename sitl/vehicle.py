@@ -1,0 +1,469 @@
+"""Mock MAVLink vehicles that follow ArduPilot or PX4 rules, over real UDP on loopback.
+
+Each vehicle listens on ``udpin:127.0.0.1:<port>`` as system id N, component 1, and answers
+whoever talks to it. Its true state (NED, metres) is kept apart from its estimate, which
+comes from the external-navigation messages it fuses while they are fresh: a wrong pose
+from the bridge really moves it wrongly. Between messages the estimate follows the true
+motion (the IMU); without them it drifts.
+
+Rules modelled (each has a test):
+ArduPilot: SET_POSITION_TARGET_LOCAL_NED only in GUIDED; frames 1, 7, 8, 9, any other stops
+the vehicle; type_mask position / +velocity / +acceleration, position+acceleration
+without velocity rejected; velocity and acceleration lapse 3 s after the last setpoint;
+ODOMETRY only with frame_id 20 and child_frame_id 12; external navigation unhealthy
+300 ms after the last message; arming refused when the external yaw differs from its own by
+more than 10 degrees (or external navigation is unhealthy).
+PX4: frames 1 and 8; OFFBOARD refused unless setpoints already stream above 2 Hz; OFFBOARD
+left 1 s after the last setpoint; vision fusion starts only after gaps below 200 ms and
+stops after 400 ms; ODOMETRY with estimator_type MOCAP ignored.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from uwb2mav.mav import mavlink, mavutil
+from uwb2mav.ned import quaternion_to_euler
+
+COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
+PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
+
+POS_IGNORE, VEL_IGNORE, ACC_IGNORE = 0x007, 0x038, 0x1C0
+ARDUPILOT_FRAMES = {1, 7, 8, 9}
+PX4_FRAMES = {1, 8}
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+@dataclass
+class Faults:
+    """Per-vehicle link faults."""
+
+    loss_percent: float = 0.0
+    latency_s: float = 0.0
+    down_from_s: float | None = None
+    """Link down (nothing in or out) from this vehicle time..."""
+    down_until_s: float | None = None
+
+
+@dataclass
+class Limits:
+    max_speed_ms: float = 3.0
+    max_accel_ms2: float = 3.0
+    kp: float = 1.5
+    kd: float = 2.2
+
+
+@dataclass
+class Counters:
+    odometry_fused: int = 0
+    odometry_ignored: int = 0
+    setpoints_accepted: int = 0
+    setpoints_rejected: int = 0
+    stops: int = 0
+    received: dict[str, int] = field(default_factory=dict)
+
+
+class MockVehicle:
+    """One simulated autopilot; call ``step`` regularly (a Fleet does)."""
+
+    def __init__(self, system_id: int, port: int, flavour: str = "ardupilot",
+                 position_ned: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw_rad: float = 0.0,
+                 rates_hz: dict[str, float] | None = None, limits: Limits | None = None,
+                 faults: Faults | None = None, seed: int = 0) -> None:
+        if flavour not in ("ardupilot", "px4"):
+            raise ValueError("flavour: 'ardupilot' or 'px4'")
+        self.system_id = system_id
+        self.port = port
+        self.flavour = flavour
+        self.limits = limits or Limits()
+        self.faults = faults or Faults()
+        self.rng = random.Random(seed * 1000 + system_id)
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=system_id,
+                                               source_component=1)
+        self.mav = self.conn.mav
+        self.rates = {"LOCAL_POSITION_NED": 10.0, "ATTITUDE": 10.0, "SYS_STATUS": 1.0, "HEARTBEAT": 1.0}
+        self.rates.update(rates_hz or {})
+        self._next_send = dict.fromkeys(self.rates, 0.0)
+        self.t = 0.0
+        self.true_pos = np.array(position_ned, dtype=float)
+        self.true_vel = np.zeros(3)
+        self.yaw = yaw_rad
+        self.accel = np.zeros(3)
+        self.offset = np.zeros(3)
+        """estimate minus truth"""
+        self.armed = False
+        self.mode = COPTER_MODES["LOITER"] if flavour == "ardupilot" else px4_custom_mode(PX4_MAIN["POSCTL"])
+        self.target_pos: np.ndarray | None = None
+        self.target_vel = np.zeros(3)
+        self.target_acc = np.zeros(3)
+        self.last_setpoint_t = -math.inf
+        self.setpoint_times: deque[float] = deque(maxlen=20)
+        self.ev_times: deque[float] = deque(maxlen=10)
+        self.ev_last_t = -math.inf
+        self.ev_yaw: float | None = None
+        self.ev_fusing = False
+        self.counters = Counters()
+        self._inbox: deque[tuple[float, Any]] = deque()
+        self._outbox: deque[tuple[float, Any]] = deque()
+        self.lock = threading.Lock()
+
+    # --- modes and health -------------------------------------------------------------
+    @property
+    def mode_name(self) -> str:
+        if self.flavour == "ardupilot":
+            return next((k for k, v in COPTER_MODES.items() if v == self.mode), str(self.mode))
+        main = (self.mode >> 16) & 0xFF
+        return next((k for k, v in PX4_MAIN.items() if v == main), str(main))
+
+    @property
+    def estimate(self) -> np.ndarray:
+        return self.true_pos + self.offset
+
+    def ev_healthy(self) -> bool:
+        if self.flavour == "ardupilot":
+            return self.t - self.ev_last_t < 0.3
+        return self.ev_fusing
+
+    def _link_down(self) -> bool:
+        f = self.faults
+        return f.down_from_s is not None and f.down_from_s <= self.t < (f.down_until_s or math.inf)
+
+    # --- messages in --------------------------------------------------------------------
+    def _receive(self) -> None:
+        while True:
+            try:
+                msg = self.conn.recv_msg()
+            except (OSError, ValueError):
+                break
+            if msg is None:
+                break
+            if msg.get_type() == "BAD_DATA" or self._link_down():
+                continue
+            if self.rng.random() * 100 < self.faults.loss_percent:
+                continue
+            self._inbox.append((self.t + self.faults.latency_s, msg))
+        while self._inbox and self._inbox[0][0] <= self.t:
+            self.handle(self._inbox.popleft()[1])
+
+    def handle(self, msg: Any) -> None:
+        kind = msg.get_type()
+        c = self.counters
+        c.received[kind] = c.received.get(kind, 0) + 1
+        if kind == "ODOMETRY":
+            self._on_odometry(msg)
+        elif kind == "VISION_POSITION_ESTIMATE":
+            if self.flavour == "ardupilot":
+                self._fuse(np.array([msg.x, msg.y, msg.z]), float(msg.yaw))
+            else:
+                c.odometry_ignored += 1
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._on_setpoint(msg)
+        elif kind == "COMMAND_LONG":
+            self._on_command(msg.command, [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5,
+                                           msg.param6, msg.param7])
+        elif kind == "COMMAND_INT":
+            self._on_command(msg.command, [msg.param1, msg.param2, msg.param3, msg.param4, msg.x / 1e7,
+                                           msg.y / 1e7, msg.z])
+        elif kind == "SET_MODE":
+            if msg.target_system == self.system_id:
+                self._set_mode(int(msg.custom_mode))
+
+    def _on_odometry(self, msg: Any) -> None:
+        c = self.counters
+        if self.flavour == "ardupilot":
+            if msg.frame_id != mavlink.MAV_FRAME_LOCAL_FRD or msg.child_frame_id != mavlink.MAV_FRAME_BODY_FRD:
+                c.odometry_ignored += 1
+                return
+        elif msg.estimator_type == mavlink.MAV_ESTIMATOR_TYPE_MOCAP:
+            c.odometry_ignored += 1
+            return
+        q = list(msg.q)
+        yaw = quaternion_to_euler(q)[2] if all(math.isfinite(v) for v in q) else None
+        self._fuse(np.array([msg.x, msg.y, msg.z]), yaw)
+
+    def _fuse(self, ned: np.ndarray, yaw: float | None) -> None:
+        gap = self.t - self.ev_last_t
+        self.ev_last_t = self.t
+        self.ev_times.append(self.t)
+        self.ev_yaw = yaw
+        if self.flavour == "px4" and not self.ev_fusing:
+            times = list(self.ev_times)
+            if len(times) >= 4 and max(np.diff(times[-4:])) < 0.2:
+                self.ev_fusing = True
+            else:
+                self.counters.odometry_ignored += 1
+                return
+        if self.flavour == "px4" and gap > 0.4:
+            self.counters.odometry_ignored += 1
+            return
+        # horizontal only: ArduPilot (EK3_SRC1_POSZ=1) and PX4 (EKF2_EV_CTRL=1) take height from the baro
+        self.offset[:2] = ned[:2] - self.true_pos[:2]
+        self.counters.odometry_fused += 1
+
+    def _on_setpoint(self, msg: Any) -> None:
+        c = self.counters
+        if msg.target_system not in (0, self.system_id):
+            return
+        frame, mask = int(msg.coordinate_frame), int(msg.type_mask)
+        use_pos = (mask & POS_IGNORE) != POS_IGNORE
+        use_vel = (mask & VEL_IGNORE) != VEL_IGNORE
+        use_acc = (mask & ACC_IGNORE) != ACC_IGNORE
+        if self.flavour == "ardupilot":
+            if self.mode != COPTER_MODES["GUIDED"]:
+                c.setpoints_rejected += 1
+                return
+            if frame not in ARDUPILOT_FRAMES:
+                c.setpoints_rejected += 1
+                c.stops += 1
+                self._hold()
+                return
+            if use_pos and use_acc and not use_vel:
+                c.setpoints_rejected += 1
+                return
+        elif frame not in PX4_FRAMES:
+            c.setpoints_rejected += 1
+            return
+        pos, vel, acc = (np.array(v, dtype=float) for v in
+                         ([msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz], [msg.afx, msg.afy, msg.afz]))
+        if frame in (8, 9):  # body frames: rotate by heading; positions relative to the vehicle
+            cy, sy = math.cos(self.yaw), math.sin(self.yaw)
+            rot = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+            pos, vel, acc = rot @ pos, rot @ vel, rot @ acc
+        if frame in (7, 8, 9):
+            pos = pos + self.estimate
+        self.target_pos = pos if use_pos else None
+        self.target_vel = vel if use_vel else np.zeros(3)
+        self.target_acc = acc if use_acc else np.zeros(3)
+        if not use_pos:
+            self.target_pos = None
+        self.last_setpoint_t = self.t
+        self.setpoint_times.append(self.t)
+        c.setpoints_accepted += 1
+
+    def setpoint_rate(self) -> float:
+        recent = [t for t in self.setpoint_times if self.t - t <= 1.0]
+        return float(len(recent))
+
+    def _hold(self) -> None:
+        self.target_pos = self.estimate.copy()
+        self.target_vel = np.zeros(3)
+        self.target_acc = np.zeros(3)
+
+    def _ack(self, command: int, result: int) -> None:
+        self._send(self.mav.command_ack_encode(command, result))
+
+    def _set_mode(self, custom_mode: int) -> int:
+        if self.flavour == "px4" and ((custom_mode >> 16) & 0xFF) == PX4_MAIN["OFFBOARD"]:
+            if self.setpoint_rate() <= 2.0:
+                return mavlink.MAV_RESULT_DENIED
+        if self.flavour == "ardupilot" and custom_mode not in COPTER_MODES.values():
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        self.mode = custom_mode
+        if self.flavour == "ardupilot" and custom_mode == COPTER_MODES["GUIDED"] and self.target_pos is None:
+            self._hold()
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _on_command(self, command: int, p: list[float]) -> None:
+        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            self._ack(command, self._arm(p[0] >= 0.5))
+        elif command == mavlink.MAV_CMD_DO_SET_MODE:
+            custom = int(p[1]) if self.flavour == "ardupilot" else px4_custom_mode(int(p[1]), int(p[2]))
+            self._ack(command, self._set_mode(custom))
+        elif command == mavlink.MAV_CMD_NAV_TAKEOFF:
+            ok = self.armed and (self.flavour == "px4" or self.mode == COPTER_MODES["GUIDED"])
+            if ok:
+                est = self.estimate
+                self.target_pos = np.array([est[0], est[1], -abs(p[6])])
+                self.target_vel = np.zeros(3)
+                self.target_acc = np.zeros(3)
+                self.last_setpoint_t = self.t
+            self._ack(command, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED)
+        elif command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            name = mavlink.mavlink_map[int(p[0])].msgname if int(p[0]) in mavlink.mavlink_map else None
+            if name is None:
+                self._ack(command, mavlink.MAV_RESULT_DENIED)
+                return
+            self.rates[name] = 0.0 if p[1] < 0 else (1e6 / p[1] if p[1] > 0 else self.rates.get(name, 1.0))
+            self._next_send.setdefault(name, 0.0)
+            self._ack(command, mavlink.MAV_RESULT_ACCEPTED)
+        else:
+            self._ack(command, mavlink.MAV_RESULT_UNSUPPORTED)
+
+    def _arm(self, arm: bool) -> int:
+        if not arm:
+            self.armed = False
+            return mavlink.MAV_RESULT_ACCEPTED
+        if not self.ev_healthy():
+            return mavlink.MAV_RESULT_FAILED
+        if self.flavour == "ardupilot" and self.ev_yaw is not None:
+            diff = (self.ev_yaw - self.yaw + math.pi) % (2 * math.pi) - math.pi
+            if abs(diff) > math.radians(10):
+                return mavlink.MAV_RESULT_FAILED
+        self.armed = True
+        if self.target_pos is None:
+            self._hold()
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    # --- dynamics and telemetry -----------------------------------------------------------
+    def step(self, dt: float) -> None:
+        with self.lock:
+            self.t += dt
+            self._receive()
+            self._rules()
+            self._dynamics(dt)
+            self._telemetry()
+            self._flush()
+
+    def _rules(self) -> None:
+        since = self.t - self.last_setpoint_t
+        if self.flavour == "ardupilot" and since > 3.0 and (self.target_vel.any() or self.target_acc.any()):
+            self.target_vel = np.zeros(3)
+            self.target_acc = np.zeros(3)
+            self.target_pos = self.estimate.copy()
+        if self.flavour == "px4":
+            if ((self.mode >> 16) & 0xFF) == PX4_MAIN["OFFBOARD"] and since > 1.0:
+                self.mode = px4_custom_mode(PX4_MAIN["POSCTL"])
+                self._hold()
+            if self.ev_fusing and self.t - self.ev_last_t > 0.4:
+                self.ev_fusing = False
+        if not self.ev_healthy():
+            self.offset = self.offset + self.rng.gauss(0, 0.002) * np.array([1.0, 1.0, 0.0])
+
+    def _dynamics(self, dt: float) -> None:
+        lim = self.limits
+        if not self.armed or self.target_pos is None and not self.target_vel.any():
+            if self.true_pos[2] < 0:  # disarmed in the air: fall to the ground
+                self.true_vel = np.array([0.0, 0.0, min(self.true_vel[2] + 9.81 * dt, 5.0)])
+            else:
+                self.true_vel = np.zeros(3)
+        else:
+            est = self.estimate
+            err = (self.target_pos - est) if self.target_pos is not None else np.zeros(3)
+            acc = self.target_acc + lim.kp * err + lim.kd * (self.target_vel - self.true_vel)
+            norm = np.linalg.norm(acc)
+            if norm > lim.max_accel_ms2:
+                acc *= lim.max_accel_ms2 / norm
+            self.accel = acc
+            self.true_vel = self.true_vel + acc * dt
+            speed = np.linalg.norm(self.true_vel[:2])
+            if speed > lim.max_speed_ms:
+                self.true_vel[:2] *= lim.max_speed_ms / speed
+        self.true_pos = self.true_pos + self.true_vel * dt
+        if self.true_pos[2] > 0:
+            self.true_pos[2] = 0.0
+            self.true_vel[2] = min(self.true_vel[2], 0.0)
+
+    def _due(self, name: str) -> bool:
+        rate = self.rates.get(name, 0.0)
+        if rate <= 0 or self.t < self._next_send[name]:
+            return False
+        self._next_send[name] = self.t + 1.0 / rate
+        return True
+
+    def heartbeat(self) -> Any:
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        autopilot = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA if self.flavour == "ardupilot" else mavlink.MAV_AUTOPILOT_PX4
+        state = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
+        return self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, autopilot, base, self.mode, state)
+
+    def _telemetry(self) -> None:
+        boot_ms = int(self.t * 1000)
+        if self._due("HEARTBEAT"):
+            self._send(self.heartbeat())
+        if self._due("LOCAL_POSITION_NED"):
+            e = self.estimate
+            v = self.true_vel
+            self._send(self.mav.local_position_ned_encode(boot_ms, e[0], e[1], e[2], v[0], v[1], v[2]))
+        if self._due("ATTITUDE"):
+            roll = math.atan2(self.accel[1], 9.81)
+            pitch = -math.atan2(self.accel[0], 9.81)
+            self._send(self.mav.attitude_encode(boot_ms, roll, pitch, self.yaw, 0.0, 0.0, 0.0))
+        if self._due("SYS_STATUS"):
+            self._send(self.mav.sys_status_encode(0, 0, 0, 500, 12600, -1, -1, 0, 0, 0, 0, 0, 0))
+
+    def _send(self, msg: Any) -> None:
+        self._outbox.append((self.t + self.faults.latency_s, msg))
+
+    def _flush(self) -> None:
+        while self._outbox and self._outbox[0][0] <= self.t:
+            msg = self._outbox.popleft()[1]
+            if self._link_down() or self.rng.random() * 100 < self.faults.loss_percent:
+                continue
+            try:
+                self.conn.mav.send(msg)
+            except OSError:
+                pass  # no peer has spoken yet (udpin), or it went away
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+class Fleet:
+    """Steps several mock vehicles from one thread at ``rate_hz``, in real time."""
+
+    def __init__(self, vehicles: list[MockVehicle], rate_hz: float = 100.0) -> None:
+        self.vehicles = vehicles
+        self.dt = 1.0 / rate_hz
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="fleet", daemon=True)
+
+    def by_sysid(self, sysid: int) -> MockVehicle:
+        return next(v for v in self.vehicles if v.system_id == sysid)
+
+    def start(self) -> Fleet:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            for v in self.vehicles:
+                v.step(self.dt)
+            next_t += self.dt
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.5:
+                next_t = time.monotonic()
+
+    def true_positions_ned(self) -> np.ndarray:
+        return np.array([v.true_pos.copy() for v in self.vehicles])
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+        for v in self.vehicles:
+            v.close()
+
+    def __enter__(self) -> Fleet:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def free_udp_ports(count: int) -> list[int]:
+    """``count`` distinct loopback UDP ports free right now."""
+    import socket
+
+    socks, ports = [], []
+    for _ in range(count):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+        ports.append(s.getsockname()[1])
+    for s in socks:
+        s.close()
+    return ports

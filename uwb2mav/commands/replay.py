@@ -1,0 +1,61 @@
+"""``uwb2mav replay``: the bridge loop fed from a recording."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+
+from ..bridge import Bridge
+from ..bridge_config import load_bridge_config
+from ..cli import example_parser
+from ..signals import StopFlag
+from ..sources import open_source
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = example_parser(sub, "replay", "run the bridge from a recording, at real time or as fast as possible",
+                       "uwb2mav replay examples/demo-session.jsonl --config examples/bridge-demo.toml "
+                       "--speed max --vehicles sitl")
+    p.add_argument("recording")
+    p.add_argument("--config", required=True)
+    p.add_argument("--speed", default="1", help="1 = real time, N = N times faster, max = no waiting")
+    p.add_argument("--positions-out", help="write every solved frame as CSV")
+    p.add_argument("--vehicles", choices=("config", "sitl"), default="config",
+                   help="sitl: start mock vehicles for the config's [[vehicles]] and send to them instead")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    config = load_bridge_config(args.config)
+    fleet = None
+    if args.vehicles == "sitl":
+        from sitl.vehicle import Fleet, MockVehicle, free_udp_ports
+
+        ports = free_udp_ports(len(config.vehicles))
+        mocks = [MockVehicle(v.system_id, port, v.profile) for v, port in zip(config.vehicles, ports, strict=True)]
+        fleet = Fleet(mocks).start()
+        config = dataclasses.replace(config, vehicles=tuple(
+            dataclasses.replace(v, link=f"udpout:127.0.0.1:{port}") for v, port in zip(config.vehicles, ports,
+                                                                                       strict=True)))
+    source = open_source(f"replay://{args.recording}?speed={args.speed}", config.network)
+    bridge = Bridge(config, source, args.positions_out).start()
+    try:
+        with StopFlag() as stop:
+            stats = bridge.run(stop.is_set)
+        time.sleep(0.3)  # let the last datagrams land
+    finally:
+        bridge.close()
+        if fleet is not None:
+            fleet.stop()
+    print(f"replayed {args.recording}: {stats.frames} frames, {stats.solved} solved, {stats.dropped} dropped")
+    for v in config.vehicles:
+        line = f"  vehicle node {v.node} (system {v.system_id}): {stats.sent.get(v.node, 0)} poses sent, " \
+               f"{stats.withheld.get(v.node, 0)} withheld"
+        if fleet is not None:
+            c = fleet.by_sysid(v.system_id).counters
+            line += f"; received {sum(c.received.values())} messages, fused {c.odometry_fused} poses"
+        print(line)
+    if args.positions_out:
+        print(f"wrote {args.positions_out}")
+    return 0

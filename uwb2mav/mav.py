@@ -1,0 +1,170 @@
+"""MAVLink 2 links: one pymavlink connection, a reader thread, serialised sends, heartbeat.
+
+MAVLINK20 is set before pymavlink is first imported, so every connection of the process
+speaks MAVLink 2 with the ardupilotmega dialect (which includes common). pymavlink is not
+thread-safe: one thread reads each connection and a lock serialises everything written.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+os.environ["MAVLINK20"] = "1"
+os.environ.setdefault("MAVLINK_DIALECT", "ardupilotmega")
+
+from pymavlink import mavutil  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+from .errors import ConfigError, TransportError  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+BRIDGE_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+MessageHandler = Callable[[Any], None]
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """A 32-byte MAVLink 2 signing key: a raw 32-byte file, or 64 hex digits as text."""
+    raw = Path(path).read_bytes()
+    text = raw.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    if len(raw) == 32:
+        return raw
+    raise ConfigError(str(path), "signing_key", "a file of 32 raw bytes or 64 hex digits")
+
+
+@dataclass
+class LinkStats:
+    sent: int = 0
+    send_errors: int = 0
+    received: int = 0
+    rejected: int = 0
+    """Messages from system ids outside the allow-list, or failing the signature check."""
+    last_rx: float = 0.0
+    by_type: dict[str, int] = field(default_factory=dict)
+
+
+class MavLink:
+    """One point-to-point MAVLink connection.
+
+    ``url`` is a pymavlink connection string (udpout:host:port, udpin:host:port, tcp:host:port,
+    /dev/ttyUSB0,57600 ...). Messages from system ids not in ``allow_sysids`` (when given) are
+    dropped and counted. With ``signing_key``, outgoing messages are signed and unsigned or
+    badly signed incoming ones are rejected.
+    """
+
+    def __init__(self, url: str, source_system: int, source_component: int = BRIDGE_COMPONENT,
+                 signing_key: bytes | None = None, allow_sysids: set[int] | None = None,
+                 name: str = "") -> None:
+        self.url = url
+        self.name = name or url
+        self.source_system = source_system
+        self.source_component = source_component
+        self.allow_sysids = allow_sysids
+        self.stats = LinkStats()
+        self._lock = threading.Lock()
+        self._handlers: list[MessageHandler] = []
+        self._latest: dict[tuple[int, str], Any] = {}
+        self._stop = threading.Event()
+        try:
+            self.conn = mavutil.mavlink_connection(url, source_system=source_system,
+                                                   source_component=source_component, autoreconnect=True)
+        except Exception as exc:  # pymavlink raises OSError, SerialException, ValueError...
+            raise TransportError(f"MAVLink link {url}: cannot open ({exc})") from None
+        if signing_key is not None:
+            self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+        self._reader = threading.Thread(target=self._read_loop, name=f"mav-{self.name}", daemon=True)
+        self._heartbeat: threading.Thread | None = None
+
+    @property
+    def mav(self) -> Any:
+        return self.conn.mav
+
+    def start(self, heartbeat_hz: float = 1.0, heartbeat: Callable[[], None] | None = None) -> MavLink:
+        self._reader.start()
+        if heartbeat_hz > 0:
+            beat = heartbeat or self.send_heartbeat
+            self._heartbeat = threading.Thread(target=self._beat, args=(beat, 1.0 / heartbeat_hz),
+                                               name=f"hb-{self.name}", daemon=True)
+            self._heartbeat.start()
+        return self
+
+    def on_message(self, handler: MessageHandler) -> None:
+        self._handlers.append(handler)
+
+    def latest(self, sysid: int, msg_type: str) -> Any:
+        """The last message of ``msg_type`` received from ``sysid`` (None before any)."""
+        return self._latest.get((sysid, msg_type))
+
+    def send(self, msg: Any) -> bool:
+        """Send one message; a dead peer is counted, never raised."""
+        with self._lock:
+            try:
+                self.conn.mav.send(msg)
+            except OSError as exc:
+                self.stats.send_errors += 1
+                log.debug("%s: send failed: %s", self.name, exc)
+                return False
+        self.stats.sent += 1
+        return True
+
+    def send_heartbeat(self) -> None:
+        self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                            0, 0, mavlink.MAV_STATE_ACTIVE))
+
+    def _beat(self, beat: Callable[[], None], period: float) -> None:
+        while not self._stop.is_set():
+            beat()
+            self._stop.wait(period)
+
+    def _read_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.2)
+            except (OSError, ValueError) as exc:
+                log.debug("%s: receive failed: %s", self.name, exc)
+                time.sleep(0.05)
+                continue
+            if msg is None:
+                continue
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self.stats.rejected += 1
+                continue
+            sysid = msg.get_srcSystem()
+            if self.allow_sysids is not None and sysid not in self.allow_sysids:
+                self.stats.rejected += 1
+                continue
+            self.stats.received += 1
+            self.stats.last_rx = time.monotonic()
+            self.stats.by_type[kind] = self.stats.by_type.get(kind, 0) + 1
+            self._latest[(sysid, kind)] = msg
+            for handler in self._handlers:
+                handler(msg)
+
+    @property
+    def badsig_count(self) -> int:
+        return int(self.conn.mav.signing.badsig_count)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._reader.is_alive():
+            self._reader.join(timeout=1.0)
+        if self._heartbeat is not None and self._heartbeat.is_alive():
+            self._heartbeat.join(timeout=1.5)
+        with self._lock:
+            try:
+                self.conn.close()
+            except OSError:
+                pass
