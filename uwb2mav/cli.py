@@ -7,6 +7,8 @@ import importlib
 import logging
 import sys
 
+from formations.errors import FormationError
+
 from . import __version__
 from .errors import Uwb2MavError
 
@@ -48,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger("pygatt").setLevel(logging.WARNING)
     try:
         return int(args._run(args) or 0)
-    except Uwb2MavError as exc:
+    except (Uwb2MavError, FormationError) as exc:
         print(f"uwb2mav {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

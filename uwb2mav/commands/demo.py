@@ -22,11 +22,13 @@ from ..sources import DecodedSource
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = example_parser(sub, "demo", "run the bridge against mock vehicles and a simulated UWB network",
-                       "uwb2mav demo --vehicles 4 --duration 15")
+    p = example_parser(sub, "demo", "fly mock vehicles on the bridge and a simulated UWB network: square, "
+                       "rectangle, square", "uwb2mav demo --vehicles 4")
     p.add_argument("--vehicles", type=int, default=4, help="number of vehicles (4: the paper's layout)")
     p.add_argument("--flavour", choices=("ardupilot", "px4"), default="ardupilot")
-    p.add_argument("--duration", type=float, default=12.0, help="seconds of simulated flight (real time)")
+    p.add_argument("--duration", type=float, default=45.0, help="at most this many seconds (real time)")
+    p.add_argument("--hover", action="store_true", help="no mission: the vehicles stay where they are")
+    p.add_argument("--mission", help="mission file (default: square, rectangle, square; 4 vehicles)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--quiet", action="store_true", help="no live table")
     return p
@@ -34,6 +36,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def default_network_path() -> str:
     return str(files("uwb2mav").joinpath("data/paper-square.toml"))
+
+
+def default_mission_path() -> str:
+    return str(files("uwb2mav").joinpath("data/demo-mission.toml"))
 
 
 def live_table(bridge: Bridge, truth: np.ndarray) -> str:
@@ -64,6 +70,9 @@ def run(args: argparse.Namespace) -> int:
     g = network.gauge
     truth = to_gauge(xy, g.origin, g.x_axis, g.positive_y)
     errors: list[np.ndarray] = []
+    if not args.hover and args.vehicles != 4 and args.mission is None:
+        print("demo: the built-in mission flies four vehicles; pass --hover or --mission", file=sys.stderr)
+        return 2
     with world.fleet:
         config = world.bridge_config(profile=args.flavour)
         notes = world.simulated_notifications(seed=args.seed, speed=1.0, duration_s=args.duration)
@@ -74,7 +83,13 @@ def run(args: argparse.Namespace) -> int:
             if frame.index >= 10:
                 errors.append(np.where(sol.good_mask[:, None], sol.positions - truth, np.nan))
 
-        bridge.listeners.append(score)
+        flight = None
+        if not args.hover:
+            from ..flight import FormationFlight, load_mission
+
+            flight = FormationFlight(bridge, load_mission(args.mission or default_mission_path())).start()
+        else:
+            bridge.listeners.append(score)
         next_print = time.monotonic() + 1.0
         tty = sys.stdout.isatty() and not args.quiet
 
@@ -82,19 +97,26 @@ def run(args: argparse.Namespace) -> int:
             nonlocal next_print
             if not args.quiet and time.monotonic() >= next_print:
                 next_print += 1.0
-                table = live_table(bridge, truth)
+                table = live_table(bridge, world_truth(world, g))
                 if tty:
                     sys.stdout.write("\x1b[H\x1b[J")
-                print(f"t = {notes.sim_time:5.1f} s\n{table}", flush=True)
-            return False
+                phase = f", flight: {flight.state}" if flight is not None else ""
+                print(f"t = {notes.sim_time:5.1f} s{phase}\n{table}", flush=True)
+            return flight is not None and flight.done.is_set()
 
+        if flight is not None:
+            bridge.listeners.append(lambda frame, sol: errors.append(
+                np.where(sol.good_mask[:, None], sol.positions - world_truth(world, g), np.nan)))
         stats = bridge.run(should_stop)
+        if flight is not None:
+            flight.stop()
         time.sleep(0.2)
         bridge.close()
     err = np.array(errors)
     rmse = np.sqrt(np.nanmean((err**2).sum(-1), axis=0))
     bound = crlb(truth, network.measurable_edges(), 0.03)
-    print(f"\nsummary: {args.vehicles} {args.flavour} vehicles, {args.duration:.0f} s, {stats.frames} frames, "
+    elapsed = time.monotonic() - stats.started
+    print(f"\nsummary: {args.vehicles} {args.flavour} vehicles, {elapsed:.0f} s, {stats.frames} frames, "
           f"{stats.solved} solved")
     print(f"{'node':>4} {'RMSE cm':>8} {'CRLB cm':>8} {'poses sent':>10} {'fused':>6} {'fused err cm':>12}")
     for k in range(network.n_nodes):
@@ -104,4 +126,15 @@ def run(args: argparse.Namespace) -> int:
               f"{v.counters.odometry_fused:>6} {fused_err:12.2f}")
     for addr, s in source.tag_stats.items():
         print(f"tag {addr}: {s.rate_hz:.2f} Hz, {len(s.gaps)} gaps, {s.decode_errors} decode errors")
+    if flight is not None:
+        print(f"\nflight: {flight.state}, {flight.log.setpoints_sent} setpoints sent, {flight.log.pauses} pauses")
+        for when, what in flight.log.events:
+            print(f"  {when - stats.started:6.1f} s  {what}")
+        if flight.state != "done":
+            return 1
     return 0
+
+
+def world_truth(world, gauge) -> np.ndarray:  # noqa: ANN001
+    """True node positions in the relative frame the bridge solves in."""
+    return to_gauge(world.true_positions()[:, :2], gauge.origin, gauge.x_axis, gauge.positive_y)

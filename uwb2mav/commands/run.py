@@ -22,6 +22,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--record", help="also record raw notifications to this .jsonl")
     p.add_argument("--positions-out", help="write every solved frame: t,node,x,y,cov_xx,cov_xy,cov_yy,flags")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--mission", help="fly this mission (TOML: formations with hold times and limits)")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -39,6 +40,11 @@ def run(args: argparse.Namespace) -> int:
     source = open_source(config.source, config.network, tap=writer.write if writer else None)
     live = config.source.startswith("ble:")
     bridge = Bridge(config, source, args.positions_out, live_clock=live).start()
+    flight = None
+    if args.mission:
+        from ..flight import FormationFlight, load_mission
+
+        flight = FormationFlight(bridge, load_mission(args.mission)).start()
     start = time.monotonic()
     next_report = start + 1.0
     try:
@@ -53,8 +59,12 @@ def run(args: argparse.Namespace) -> int:
 
             bridge.run(should_stop, args.duration)
     finally:
+        if flight is not None:
+            flight.stop()
         bridge.close()
         if writer is not None:
             writer.close()
     print(status_line(bridge))
+    if flight is not None:
+        print(f"flight: {flight.state}" + (f" ({flight.error})" if flight.error else ""))
     return 0

@@ -1,0 +1,90 @@
+"""Four mock vehicles fed only by the simulated UWB network fly square -> rectangle -> square."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from sitl.closed_loop import build_world
+from sitl.layouts import layout
+from uwb2mav.bridge import Bridge
+from uwb2mav.flight import FormationFlight, load_mission
+from uwb2mav.geometry import to_gauge
+from uwb2mav.sources import DecodedSource
+
+from .conftest import EXAMPLES
+
+
+@pytest.fixture(scope="module", params=["ardupilot", "px4"])
+def flown(request: pytest.FixtureRequest) -> dict:
+    from uwb2mav.network import load_network
+
+    net = load_network(EXAMPLES / "paper-square.toml")
+    world = build_world(net, layout("square", 4), request.param)
+    mission = load_mission(EXAMPLES / "demo-mission.toml")
+    samples: list[tuple[float, np.ndarray]] = []
+    with world.fleet:
+        source = DecodedSource(world.simulated_notifications(seed=7, duration_s=90.0), net)
+        bridge = Bridge(world.bridge_config(profile=request.param), source).start()
+        flight = FormationFlight(bridge, mission).start()
+
+        def sample() -> None:
+            while not flight.done.is_set():
+                samples.append((time.monotonic(), world.true_positions()))
+                time.sleep(0.02)
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        try:
+            bridge.run(flight.done.is_set)
+        finally:
+            bridge.close()
+            sampler.join(1.0)
+    return {"flight": flight, "mission": mission, "t": np.array([t for t, _ in samples]),
+            "truth": np.array([p for _, p in samples])}
+
+
+def test_mission_completes_with_phase_synchronised_moves(flown: dict) -> None:
+    flight = flown["flight"]
+    assert flight.state == "done", flight.log.events
+    moves = [p for _, p in flight.log.plans]
+    assert len(moves) >= 3 and all(p.synchronisation == "phase" for p in moves[-3:])
+
+
+def test_all_arrive_within_a_fifth_of_a_second(flown: dict) -> None:
+    t, truth = flown["t"], flown["truth"]
+    rel = np.array([to_gauge(p[:, :2]) for p in truth])
+    for start_t, p in flown["flight"].log.plans[-3:]:
+        moving = np.flatnonzero(np.linalg.norm(p.goal[:, :2] - p.start[:, :2], axis=1) > 0.5)
+        if len(moving) < 2:
+            continue
+        arrivals = []
+        for k in moving:
+            dist = np.linalg.norm(rel[:, k] - p.goal[k, :2], axis=1)
+            length = np.linalg.norm(p.goal[k, :2] - p.start[k, :2])
+            after = (t > start_t) & (dist < 0.25 * length)  # three quarters of the way there
+            arrivals.append(t[np.argmax(after)])
+        assert max(arrivals) - min(arrivals) <= 0.2, arrivals
+
+
+def test_separation_floor_never_broken(flown: dict) -> None:
+    truth = flown["truth"][:, :, :2]
+    d = np.linalg.norm(truth[:, :, None] - truth[:, None], axis=-1) + np.eye(4) * 1e9
+    assert d.min() >= flown["mission"].separation_floor_m
+
+
+def test_steady_state_error_at_most_ten_centimetres(flown: dict) -> None:
+    t, truth = flown["t"], flown["truth"]
+    flight = flown["flight"]
+    holds = [(when, what) for when, what in flight.log.events if what.startswith("holding")]
+    assert len(holds) == 3
+    for (when, _), (_, p) in zip(holds, flight.log.plans[-3:], strict=True):
+        window = (t > when + 1.0) & (t < when + 2.8)
+        rel = np.array([to_gauge(q[:, :2]) for q in truth[window]])
+        err = np.linalg.norm(rel - p.goal[None, :, :2], axis=-1).mean(axis=0)
+        assert np.all(err <= 0.10), err
+        alt = truth[window][:, :, 2].mean(axis=0)
+        assert np.allclose(alt, flight.mission.altitude_m, atol=0.1)
