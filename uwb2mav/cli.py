@@ -12,7 +12,7 @@ from formations.errors import FormationError
 from . import __version__
 from .errors import Uwb2MavError
 
-COMMANDS = ("scan", "record", "inspect", "calibrate", "run", "replay", "monitor", "demo")
+COMMANDS = ("scan", "record", "inspect", "calibrate", "run", "replay", "monitor", "report", "demo")
 """Subcommand names; each is ``uwb2mav.commands.<name>`` with ``add_parser`` and ``run``."""
 
 

@@ -1,0 +1,329 @@
+"""Evaluation reports: the paper's RMSE table and figures from any set of runs.
+
+A run is a recording (solved here, with and without the calibration) or a positions file
+written by ``run``/``replay``. The truth file gives every node's true position per run::
+
+    format = "uwb2mav-truth"
+    version = 1
+    [[runs]]
+    run = "square.jsonl"        # matched by file name, else by stem (square.csv)
+    name = "Square"             # the table's row label (default: the file name)
+    frame = "relative"          # or "raw": any coordinates, brought into the gauge here
+    positions = { "0" = [0.0, 0.0], "1" = [3.0, 0.0], "2" = [0.0, 3.0], "3" = [3.0, 3.0] }
+"""
+
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .batch import solve_batch
+from .calibration import Calibration
+from .errors import ConfigError, RecordingError
+from .geometry import to_gauge
+from .localization import crlb
+from .network import Network
+from .offline import assemble, recording_ranges
+from .tomlcheck import Table, check_format, load_toml
+
+TRUTH_FORMAT = "uwb2mav-truth"
+
+
+@dataclass(frozen=True)
+class TruthRun:
+    name: str
+    positions: np.ndarray
+    """(N, 2) in the relative frame."""
+
+
+def load_truth(path: str | Path, network: Network) -> dict[str, TruthRun]:
+    root = Table(load_toml(path), str(path))
+    check_format(root, TRUTH_FORMAT, (1,))
+    g = network.gauge
+    out = {}
+    for rt in root.tables("runs"):
+        run = Path(rt.str("run")).name
+        frame = rt.str("frame", "relative", choices=("relative", "raw"))
+        pos_t = rt.table("positions")
+        xy = np.full((network.n_nodes, 2), np.nan)
+        for key, value in pos_t.data.items():
+            pos_t.raw(key)
+            if not key.isdigit() or int(key) >= network.n_nodes:
+                raise pos_t.error(key, f"a node id of the network (0..{network.n_nodes - 1})")
+            if not (isinstance(value, list) and len(value) in (2, 3)):
+                raise pos_t.error(key, "[x, y] in metres")
+            xy[int(key)] = value[:2]
+        missing = [k for k in range(network.n_nodes) if np.isnan(xy[k]).any()]
+        if missing:
+            raise pos_t.error(str(missing[0]), f"a true position for every node (missing: {missing})")
+        if frame == "raw":
+            xy = to_gauge(xy, g.origin, g.x_axis, g.positive_y)
+        out[run] = TruthRun(rt.str("name", run), xy)
+        rt.reject_unknown()
+    root.reject_unknown()
+    return out
+
+
+@dataclass
+class RunResult:
+    """Estimates of one run under one treatment (calibrated, uncalibrated, or as recorded)."""
+
+    name: str
+    variant: str
+    t: np.ndarray
+    positions: np.ndarray
+    """(F, N, 2); NaN where not located or flagged."""
+    truth: np.ndarray
+    errors: list[np.ndarray] = field(default_factory=list)
+    """Per node: Euclidean errors of its good frames, metres."""
+    rmse: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    bound: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def label(self) -> str:
+        return f"{self.name} ({self.variant})" if self.variant else self.name
+
+    def score(self, bound: np.ndarray) -> None:
+        diff = np.linalg.norm(self.positions - self.truth[None], axis=-1)
+        self.errors = [diff[np.isfinite(diff[:, k]), k] for k in range(self.truth.shape[0])]
+        self.rmse = np.array([np.sqrt(np.mean(e**2)) if e.size else np.nan for e in self.errors])
+        self.bound = bound
+
+
+class Progress:
+    """A one-line progress bar on stderr (only on a terminal)."""
+
+    def __init__(self, label: str, total: int) -> None:
+        self.label, self.total, self.done = label, max(total, 1), 0
+        self.tty = sys.stderr.isatty()
+
+    def advance(self, n: int = 1) -> None:
+        self.done += n
+        if self.tty and (self.done % 200 == 0 or self.done >= self.total):
+            width = 30
+            filled = int(width * min(self.done / self.total, 1.0))
+            sys.stderr.write(f"\r{self.label:<24} [{'#' * filled}{'.' * (width - filled)}] "
+                             f"{100 * self.done / self.total:5.1f} %")
+            if self.done >= self.total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _good_positions(positions: np.ndarray, flags: np.ndarray) -> np.ndarray:
+    out = positions.copy()
+    out[flags != 0] = np.nan
+    return out
+
+
+def solve_run(path: Path, network: Network, calibration: Calibration | None,
+              sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Frame times and good positions of a recording."""
+    ranges, _ = recording_ranges(path, network)
+    times, frames = assemble(ranges, network, calibration)
+    if not frames:
+        raise RecordingError(f"{path}: no frames (no ranges of this network's tag-anchor pairs)")
+    g = network.gauge
+    progress = Progress(f"solving {path.name}", len(frames))
+    chunks = []
+    step = 500
+    previous = None
+    for lo in range(0, len(frames), step):
+        part = solve_batch(frames[lo:lo + step], network.n_nodes, g.origin, g.x_axis, g.positive_y, sigma=sigma,
+                           initial=previous)
+        previous = part.positions[-1]
+        chunks.append(_good_positions(part.positions, part.flags))
+        progress.advance(len(frames[lo:lo + step]))
+    return times, np.concatenate(chunks)
+
+
+def read_positions(path: Path, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """A positions file: frame times and good positions (F, N, 2)."""
+    rows: dict[float, np.ndarray] = {}
+    with path.open(newline="") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None or header[:4] != ["t", "node", "x", "y"]:
+            raise RecordingError(f"{path}:1: expected the header t,node,x,y,cov_xx,cov_xy,cov_yy,flags")
+        for row in reader:
+            try:
+                t, node, x, y, flags = float(row[0]), int(row[1]), float(row[2]), float(row[3]), int(row[7])
+            except (ValueError, IndexError):
+                raise RecordingError(
+                    f"{path}:{reader.line_num}: expected t,node,x,y,cov_xx,cov_xy,cov_yy,flags") from None
+            if not 0 <= node < n_nodes:
+                raise RecordingError(f"{path}:{reader.line_num}: node {node} is not in the network (0..{n_nodes - 1})")
+            frame = rows.setdefault(t, np.full((n_nodes, 2), np.nan))
+            if flags == 0:
+                frame[node] = (x, y)
+    if not rows:
+        raise RecordingError(f"{path}: no frames")
+    times = np.array(sorted(rows))
+    return times, np.array([rows[t] for t in times])
+
+
+def evaluate(runs: list[Path], network: Network, truth: dict[str, TruthRun], calibration: Calibration | None,
+             sigma: float = 0.03) -> list[RunResult]:
+    edges = network.measurable_edges()
+    results = []
+    for path in runs:
+        # by file name, else by stem: square.csv, the positions of a replay of square.jsonl
+        entry = truth.get(path.name) or next((v for k, v in truth.items() if Path(k).stem == path.stem), None)
+        if entry is None:
+            raise ConfigError("<truth>", "runs", f"an entry with run = {path.name!r} (or the same stem)")
+        bound = crlb(entry.positions, edges, sigma, network.gauge.origin, network.gauge.x_axis)
+        if path.suffix == ".csv":
+            variants = [("", *read_positions(path, network.n_nodes))]
+        else:
+            variants = [("uncalibrated" if calibration else "", *solve_run(path, network, None, sigma))]
+            if calibration is not None:
+                variants.insert(0, ("calibrated", *solve_run(path, network, calibration, sigma)))
+        for variant, t, pos in variants:
+            result = RunResult(entry.name, variant, t, pos, entry.positions)
+            result.score(bound)
+            results.append(result)
+    return results
+
+
+def table_rows(results: list[RunResult]) -> tuple[list[str], list[list[str]]]:
+    n = results[0].truth.shape[0]
+    header = ["Configuration", *[f"Node {k}" for k in range(n)], "Node mean"]
+    rows = []
+    for r in results:
+        cells = [f"{r.rmse[k]:.3f} ({r.bound[k]:.3f})" for k in range(n)]
+        rows.append([r.label, *cells, f"{np.nanmean(r.rmse):.3f} ({np.mean(r.bound):.3f})"])
+    for variant in dict.fromkeys(r.variant for r in results):
+        group = [r for r in results if r.variant == variant]
+        mean = np.nanmean([r.rmse for r in group], axis=0)
+        mean_bound = np.mean([r.bound for r in group], axis=0)
+        rows.append([f"Configuration mean{f' ({variant})' if variant else ''}",
+                     *[f"{mean[k]:.3f} ({mean_bound[k]:.3f})" for k in range(n)],
+                     f"{np.nanmean(mean):.3f} ({np.mean(mean_bound):.3f})"])
+    return header, rows
+
+
+def markdown_table(results: list[RunResult]) -> str:
+    header, rows = table_rows(results)
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "RMSE in metres per node, with the Cramer-Rao bound of the layout in brackets.\n\n" + "\n".join(lines) + "\n"
+
+
+def write_tables(results: list[RunResult], out: Path) -> None:
+    (out / "rmse.md").write_text(markdown_table(results))
+    header, _ = table_rows(results)
+    n = results[0].truth.shape[0]
+    with (out / "rmse.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["configuration", "variant", *[f"node{k}_rmse_m" for k in range(n)],
+                    *[f"node{k}_crlb_m" for k in range(n)], "node_mean_rmse_m", "frames"])
+        for r in results:
+            w.writerow([r.name, r.variant, *[f"{v:.6f}" for v in r.rmse], *[f"{v:.6f}" for v in r.bound],
+                        f"{np.nanmean(r.rmse):.6f}", len(r.t)])
+    summary = {
+        "runs": [{"name": r.name, "variant": r.variant, "frames": int(len(r.t)),
+                  "rmse_m": [None if np.isnan(v) else float(v) for v in r.rmse],
+                  "crlb_m": [float(v) for v in r.bound],
+                  "p95_m": [float(np.percentile(e, 95)) if e.size else None for e in r.errors],
+                  "max_m": [float(e.max()) if e.size else None for e in r.errors]} for r in results],
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")
+
+
+def draw_figures(results: list[RunResult], out: Path) -> dict[str, list[Path]]:
+    """PNG figures per run (configuration): scatter, box plot, CDF, x over time."""
+    from .plots import pyplot
+
+    plt = pyplot()
+    figures: dict[str, list[Path]] = {}
+    by_name: dict[str, list[RunResult]] = {}
+    for r in results:
+        by_name.setdefault(r.name, []).append(r)
+    for name, group in by_name.items():
+        main = group[0]
+        slug = _slug(name)
+        paths = []
+        fig, ax = plt.subplots(figsize=(5, 5))
+        ax.plot(main.positions[..., 0].ravel(), main.positions[..., 1].ravel(), ".", ms=2, color="tab:blue",
+                label="estimates")
+        ax.plot(main.truth[:, 0], main.truth[:, 1], "o", mfc="none", mec="red", ms=12, label="reference")
+        for k, (x, y) in enumerate(main.truth):
+            ax.annotate(f"node {k}", (x, y), textcoords="offset points", xytext=(8, 8))
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title(f"{main.label}: estimated positions")
+        ax.legend(loc="best")
+        paths.append(_save(fig, out / f"{slug}-positions.png", plt))
+        fig, ax = plt.subplots(figsize=(5, 4))
+        ax.boxplot([e * 100 for e in main.errors], tick_labels=[f"node {k}" for k in range(len(main.errors))])
+        ax.set_ylabel("Euclidean error (cm)")
+        ax.set_title(f"{main.label}: error per node")
+        paths.append(_save(fig, out / f"{slug}-boxplot.png", plt))
+        fig, ax = plt.subplots(figsize=(5, 4))
+        for r in group:
+            for k, e in enumerate(r.errors):
+                if e.size and k != 0:
+                    xs = np.sort(e) * 100
+                    ax.step(xs, np.arange(1, xs.size + 1) / xs.size, where="post",
+                            ls="-" if r.variant != "uncalibrated" else "--",
+                            label=f"node {k}{f' ({r.variant})' if r.variant else ''}")
+        ax.set_xlabel("Euclidean error (cm)")
+        ax.set_ylabel("empirical CDF")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7)
+        ax.set_title(f"{name}: error CDF")
+        paths.append(_save(fig, out / f"{slug}-cdf.png", plt))
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        t = main.t - main.t[0]
+        for k in range(main.truth.shape[0]):
+            ax.plot(t, main.positions[:, k, 0], lw=0.8, label=f"node {k}")
+            ax.axhline(main.truth[k, 0], color="grey", lw=0.5, ls=":")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("x (m)")
+        ax.set_title(f"{main.label}: x estimates")
+        ax.legend(fontsize=7, ncol=4)
+        paths.append(_save(fig, out / f"{slug}-x.png", plt))
+        figures[name] = paths
+    return figures
+
+
+def _save(fig: Any, path: Path, plt: Any) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_html(results: list[RunResult], figures: dict[str, list[Path]], out: Path) -> Path:
+    header, rows = table_rows(results)
+    parts = ["<!doctype html><html><head><meta charset='utf-8'><title>uwb2mav report</title>",
+             "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
+             "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}td:first-child{text-align:left}"
+             "img{max-width:48%;margin:1%}</style></head><body>",
+             "<h1>uwb2mav evaluation report</h1>",
+             "<p>RMSE in metres per node, with the Cramer-Rao bound of the layout in brackets.</p><table><tr>",
+             "".join(f"<th>{html.escape(h)}</th>" for h in header), "</tr>"]
+    for row in rows:
+        parts.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>")
+    parts.append("</table>")
+    for name, paths in figures.items():
+        parts.append(f"<h2>{html.escape(name)}</h2>")
+        for p in paths:
+            data = base64.b64encode(p.read_bytes()).decode()
+            parts.append(f"<img alt='{html.escape(p.stem)}' src='data:image/png;base64,{data}'>")
+    parts.append("</body></html>")
+    path = out / "report.html"
+    path.write_text("\n".join(parts))
+    return path
