@@ -80,7 +80,8 @@ def _num(query: dict[str, str], key: str, default: float) -> float:
 
 
 def open_sim_source(spec: str, network: Network, tap: Callable[[Notification], None] | None = None,
-                    positions: PositionsFn | None = None) -> DecodedSource:
+                    policy: object = None, positions: PositionsFn | None = None) -> DecodedSource:
+    """``policy`` (the live watchdog's) is accepted for the plug-in signature and unused."""
     parts = urlsplit(spec)
     query = {k: v[-1] for k, v in parse_qs(parts.query).items()}
     seed = int(_num(query, "seed", 0))

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from uwb2mav.commands.inspect import decode_recording, recording_network
+from uwb2mav.network import save_network
 from uwb2mav.recording import RecordingReader
 
 from .conftest import two_tag_network, uwb2mav_cmd
@@ -21,17 +22,7 @@ TRUTH = np.array([[0.0, 0.0], [4.0, 0.0], [1.0, 3.0], [3.5, 2.5]])
 
 
 def _write_network(tmp: Path) -> Path:
-    net = two_tag_network()
-    lines = ['format = "uwb2mav-network"', "version = 1", 'name = "two tags"']
-    for n in net.nodes:
-        lines += ["[[nodes]]", f"id = {n.id}"]
-        for d in n.devices:
-            lines += ["[[nodes.devices]]", f'role = "{d.role}"', f'uwb_address = "{d.label}"']
-            if d.ble_address:
-                lines.append(f'ble_address = "{d.ble_address}"')
-    path = tmp / "net.toml"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return save_network(two_tag_network(), tmp / "net.toml")
 
 
 def _record(tmp: Path, env: dict[str, str], duration: float, *extra: str) -> subprocess.CompletedProcess:

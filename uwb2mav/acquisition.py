@@ -112,6 +112,9 @@ class TagSupervisor:
         timeout = self.policy.stall_timeout_s
         resubscribed = False
         while not self._stop.wait(min(0.05, timeout / 4)):
+            if not self.transport.connected:
+                log.warning("tag %s: link lost; reconnecting", self.address)
+                return
             silent = self._silent_for()
             if silent < timeout:
                 resubscribed = False

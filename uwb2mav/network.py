@@ -243,3 +243,25 @@ def load_network_dict(data: dict[str, Any], source: str = "<network>") -> Networ
     if not network.anchors:
         raise root.error("nodes", "at least one device with role 'anchor'")
     return network
+
+
+def save_network(network: Network, path: str | Path) -> Path:
+    """Write ``network`` as a network file (TOML) that load_network reads back."""
+    g = network.gauge
+    lines = [f'format = "{NETWORK_FORMAT}"', f"version = {NETWORK_VERSIONS[-1]}", f"name = {_quote(network.name)}",
+             "", "[gauge]", f"origin = {g.origin}", f"x_axis = {g.x_axis}", f"positive_y = {g.positive_y}"]
+    for n in network.nodes:
+        lines += ["", "[[nodes]]", f"id = {n.id}", f"name = {_quote(n.name)}"]
+        if n.mavlink_system_id is not None:
+            lines.append(f"mavlink_system_id = {n.mavlink_system_id}")
+        for d in n.devices:
+            lines += ["  [[nodes.devices]]", f'  role = "{d.role}"', f'  uwb_address = "{d.label}"']
+            if d.ble_address:
+                lines.append(f'  ble_address = "{d.ble_address}"')
+    path = Path(path)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _quote(text: str) -> str:
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'

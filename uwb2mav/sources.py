@@ -32,7 +32,7 @@ from .network import Network
 from .ranges import Notification, Range
 from .recording import RecordingReader
 from .stats import TagStats
-from .transports import Transport, open_adapter
+from .transports import Adapter, Transport, open_adapter
 
 RANGE_LOG_HEADER = ("t", "tag", "anchor", "distance_m", "quality")
 
@@ -129,9 +129,9 @@ class LiveNotifications(NotificationSource):
 
     def __init__(self, network: Network, backend: str = "gatttool", policy: WatchdogPolicy | None = None,
                  stats: dict[str, TagStats] | None = None, set_mode: LocationDataMode | None = None,
-                 **adapter_options: Any) -> None:
+                 adapter: Adapter | None = None, **adapter_options: Any) -> None:
         self._queue: queue.SimpleQueue[Notification] = queue.SimpleQueue()
-        self._adapter = open_adapter(backend, **adapter_options)
+        self._adapter = adapter if adapter is not None else open_adapter(backend, **adapter_options)
         addresses = [t.ble_address for t in network.tags if t.ble_address]
         on_connect = None
         if set_mode is not None:
@@ -285,6 +285,8 @@ def open_source(
             options["reset_adapter"] = query.get("reset", "0") in ("1", "true", "yes")
         elif backend == "bgapi":
             options["serial_port"] = query.get("port")
+        elif backend == "bumble":
+            options["transport"] = query.get("transport", "usb:0")
         decoder = NotificationDecoder(network)
         notes = LiveNotifications(network, backend, policy, decoder.stats, set_mode, **options)
         return DecodedSource(notes, network, tap, decoder)
@@ -295,6 +297,6 @@ def open_source(
         return CsvRangeSource(parts.netloc + parts.path, network, _speed(query.get("speed", "max")))
     for ep in entry_points(group="uwb2mav.sources"):
         if ep.name == scheme:
-            return ep.load()(spec, network, tap)  # type: ignore[no-any-return]
+            return ep.load()(spec, network, tap, policy)  # type: ignore[no-any-return]
     raise ConfigError("<source>", "source",
                       f"a spec starting ble://, replay://, csv:// or a plug-in scheme, got {spec!r}")

@@ -1,7 +1,8 @@
 """BLE transports: one public contract, backends imported lazily by name.
 
 ``open_adapter("gatttool")`` (BlueZ gatttool through pygatt, one process per tag),
-``open_adapter("bgapi", serial_port=...)`` (pygatt BGAPI, several tags on one dongle).
+``open_adapter("bgapi", serial_port=...)`` (pygatt BGAPI, several tags on one dongle),
+``open_adapter("bumble", transport="usb:0")`` (bumble's own BLE stack; the ``bumble`` extra).
 Third-party backends register under the ``uwb2mav.transports`` entry-point group.
 """
 
@@ -17,6 +18,7 @@ from .base import Adapter, NotificationCallback, Transport
 _BUILTIN = {
     "gatttool": "uwb2mav.transports.gatttool:GattToolAdapter",
     "bgapi": "uwb2mav.transports.bgapi:BgapiAdapter",
+    "bumble": "uwb2mav.transports.bumble:BumbleAdapter",
 }
 
 

@@ -1,0 +1,47 @@
+"""``uwb2mav record`` through the bumble transport against simulated peripherals on a LocalLink."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+from pathlib import Path
+
+from sitl.networks import compound_network
+from uwb2mav.commands.inspect import decode_recording
+from uwb2mav.network import save_network
+from uwb2mav.recording import RecordingReader, RecordingWriter
+from uwb2mav.sources import open_source
+
+from .conftest import uwb2mav_cmd
+
+
+def test_record_four_tags_ten_seconds(tmp_path: Path) -> None:
+    net = save_network(compound_network(4), tmp_path / "net.toml")
+    out = tmp_path / "s.jsonl"
+    proc = subprocess.run(uwb2mav_cmd("record", "--network", str(net), "--out", str(out), "--duration", "10",
+                                      "--source", "simble://square?seed=2", "--quiet"),
+                          capture_output=True, text=True, timeout=90)
+    assert proc.returncode == 0, proc.stderr
+    reader = RecordingReader(out)
+    decoder, ranges = decode_recording(reader, compound_network(4))
+    assert len(decoder.stats) == 4
+    for s in decoder.stats.values():
+        assert abs(s.rate_hz - 10.0) <= 0.5, s.rate_hz
+        assert s.decode_errors == 0 and s.count >= 80  # 10 s, less the connection set-up
+
+
+def test_recording_replays_to_the_same_ranges(tmp_path: Path) -> None:
+    net = compound_network(4)
+    out = tmp_path / "s.jsonl"
+    live = []
+    with RecordingWriter(out, net) as writer:
+        source = open_source("simble://square?seed=3", net, tap=writer.write)
+        try:
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline:
+                live.extend(source.recv(0.1))
+        finally:
+            source.close()
+    with open_source(f"replay://{out}?speed=max", net) as replay:
+        replayed = [r for batch in replay for r in batch]
+    assert len(live) > 200 and replayed == live

@@ -1,0 +1,213 @@
+"""A Transport on bumble, a complete BLE stack in Python.
+
+One controller serves several tags at once: a USB HCI dongle opened by bumble's transport
+name (``usb:0``, ``serial:/dev/ttyUSB0``, ...), or, in tests and simulations, a controller
+on an in-process ``LocalLink`` shared with simulated peripherals. bumble runs on an asyncio
+loop in a thread of its own; the Transport methods block on it.
+
+Choose it over pygatt for several tags on one adapter (GATTTool runs one process per
+tag), without BlueZ, and with explicit MTU control. A USB dongle must be detached from the
+kernel's Bluetooth driver and readable by the user: a udev rule such as
+``SUBSYSTEM=="usb", ATTR{idVendor}=="0a12", ATTR{idProduct}=="0001", MODE="0666"`` and
+``hciconfig hci0 down`` (or ``rmmod btusb``) before starting.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections.abc import Coroutine
+from typing import Any, TypeVar
+
+from ..errors import TransportError
+from .base import Adapter, NotificationCallback, Transport
+
+T = TypeVar("T")
+
+
+class BumbleAdapter(Adapter):
+    name = "bumble"
+
+    def __init__(self, transport: str | None = None, link: Any = None, address: str = "F0:F0:F0:F0:F0:F0",
+                 timeout_s: float = 10.0) -> None:
+        if (transport is None) == (link is None):
+            raise TransportError("bumble transport: give a transport name (usb:0) or a LocalLink, not both")
+        self.timeout_s = timeout_s
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="bumble", daemon=True)
+        self._thread.start()
+        self._hci: Any = None
+        self.device = self.run(self._open(transport, link, address))
+        self.connect_lock = self.run(self._lock())
+
+    @staticmethod
+    async def _lock() -> asyncio.Lock:
+        """A controller makes one LE connection at a time: connects queue on this."""
+        return asyncio.Lock()
+
+    async def _open(self, transport: str | None, link: Any, address: str) -> Any:
+        from bumble.controller import Controller
+        from bumble.device import Device
+        from bumble.hci import Address
+        from bumble.host import Host
+        from bumble.transport import open_transport_or_link
+        from bumble.transport.common import AsyncPipeSink
+
+        if link is not None:
+            controller = Controller("uwb2mav", link=link, public_address=address)
+            device = Device(address=Address(address), host=Host(controller, AsyncPipeSink(controller)))
+        else:
+            try:
+                self._hci = await open_transport_or_link(transport)  # type: ignore[arg-type]
+            except Exception as exc:  # bumble raises many kinds for a missing or busy dongle
+                raise TransportError(f"bumble: cannot open {transport}: {exc}") from None
+            device = Device.with_hci("uwb2mav", Address(address), self._hci.source, self._hci.sink)
+        await device.power_on()
+        return device
+
+    def run(self, coro: Coroutine[Any, Any, T], timeout_s: float | None = None) -> T:
+        """Run ``coro`` on the bumble loop and wait for it."""
+        future = asyncio.run_coroutine_threadsafe(coro, self.loop)
+        try:
+            return future.result(timeout_s or self.timeout_s)
+        except TimeoutError:
+            future.cancel()
+            raise TransportError("bumble: operation timed out") from None
+
+    def transport(self, address: str) -> BumbleTransport:
+        return BumbleTransport(address, self)
+
+    @property
+    def closed(self) -> bool:
+        return not self.loop.is_running()
+
+    def close(self) -> None:
+        if self.closed:
+            return
+
+        async def shutdown() -> None:
+            try:
+                await asyncio.wait_for(self.device.power_off(), 2.0)
+            except Exception:  # already gone
+                pass
+            if self._hci is not None:
+                await self._hci.close()
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+        try:
+            self.run(shutdown(), 5.0)
+        finally:
+            self.loop.call_soon_threadsafe(self.loop.stop)
+            self._thread.join(timeout=3.0)
+
+
+class BumbleTransport(Transport):
+    def __init__(self, address: str, adapter: BumbleAdapter) -> None:
+        super().__init__(address)
+        self.adapter = adapter
+        self._connection: Any = None
+        self._peer: Any = None
+        self._chars: dict[str, Any] = {}
+        self._callbacks: dict[str, Any] = {}
+
+    @property
+    def connected(self) -> bool:
+        return self._connection is not None
+
+    def _forget(self, *_args: Any) -> None:
+        self._connection = None
+        self._peer = None
+
+    def connect(self, timeout_s: float = 10.0) -> None:
+        async def go() -> None:
+            from bumble.core import UUID
+            from bumble.device import Peer
+            from bumble.hci import Address
+
+            async with self.adapter.connect_lock:
+                connection = await self.adapter.device.connect(Address(self.address), timeout=timeout_s)
+            connection.on("disconnection", self._forget)
+            peer = Peer(connection)
+            await peer.discover_services()
+            await peer.discover_characteristics()
+            self._chars = {}
+            for uuid in self._known_uuids():
+                found = peer.get_characteristics_by_uuid(UUID(uuid))
+                if found:
+                    self._chars[uuid] = found[0]
+            self._connection, self._peer = connection, peer
+
+        try:
+            self.adapter.run(go(), 2 * timeout_s + 5)
+        except TransportError:
+            raise
+        except Exception as exc:  # bumble's connection and ATT errors
+            raise TransportError(f"{self.address}: connect failed: {exc.__class__.__name__}: {exc}") from None
+
+    @staticmethod
+    def _known_uuids() -> list[str]:
+        from .. import dwm1001 as dwm
+
+        return [dwm.LOCATION_DATA_UUID, dwm.LOCATION_DATA_MODE_UUID, dwm.OPERATION_MODE_UUID, dwm.UPDATE_RATE_UUID,
+                dwm.DEVICE_INFO_UUID, dwm.NETWORK_ID_UUID]
+
+    def _char(self, uuid: str) -> Any:
+        if self._peer is None:
+            raise TransportError(f"{self.address}: not connected")
+        char = self._chars.get(uuid)
+        if char is None:
+            raise TransportError(f"{self.address}: no characteristic {uuid}")
+        return char
+
+    def _call(self, what: str, coro: Coroutine[Any, Any, T]) -> T:
+        try:
+            return self.adapter.run(coro)
+        except TransportError:
+            raise
+        except Exception as exc:  # ATT errors, disconnection mid-request
+            raise TransportError(f"{self.address}: {what} failed: {exc.__class__.__name__}: {exc}") from None
+
+    def request_mtu(self, mtu: int) -> int | None:
+        if self._peer is None:
+            raise TransportError(f"{self.address}: not connected")
+        return int(self._call("MTU exchange", self._peer.request_mtu(mtu)))
+
+    def subscribe(self, uuid: str, callback: NotificationCallback) -> None:
+        char = self._char(uuid)
+
+        def on_value(value: bytes) -> None:
+            callback(bytes(value), time.monotonic(), time.time())
+
+        self._callbacks[uuid] = on_value
+        self._call(f"subscribe to {uuid}", self._peer.subscribe(char, on_value))
+
+    def resubscribe(self, uuid: str) -> None:
+        char = self._char(uuid)
+        on_value = self._callbacks.get(uuid)
+
+        async def again() -> None:
+            await self._peer.unsubscribe(char, on_value)
+            await self._peer.subscribe(char, on_value)
+
+        self._call(f"resubscribe to {uuid}", again())
+
+    def read(self, uuid: str) -> bytes:
+        char = self._char(uuid)
+        return bytes(self._call(f"read {uuid}", self._peer.read_value(char)))
+
+    def write(self, uuid: str, value: bytes) -> None:
+        char = self._char(uuid)
+        self._call(f"write {uuid}", self._peer.write_value(char, value, with_response=True))
+
+    def disconnect(self) -> None:
+        connection, self._connection, self._peer = self._connection, None, None
+        if connection is None:
+            return
+        try:
+            self.adapter.run(connection.disconnect(), 3.0)
+        except Exception:  # the link may already be gone
+            pass
