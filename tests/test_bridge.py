@@ -366,3 +366,27 @@ def test_record_simulation_round_trip(tmp_path: Path, paper_network) -> None:
     path = record_simulation(tmp_path / "s.jsonl", paper_network, TRUTH, ErrorModel(), seed=1, duration_s=2.0)
     proc = subprocess.run(uwb2mav_cmd("inspect", str(path)), capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0 and "C4:0B:3A:1D:00:02" in proc.stdout
+
+
+def test_run_command_records_writes_positions_and_stops_on_sigterm(tmp_path: Path) -> None:
+    import signal
+
+    rec, pos = tmp_path / "s.jsonl", tmp_path / "p.csv"
+    proc = subprocess.Popen(uwb2mav_cmd("run", "--config", str(EXAMPLES / "bridge-demo.toml"), "--record", str(rec),
+                                        "--positions-out", str(pos), "--quiet"), stdout=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and (not pos.exists() or pos.read_text().count("\n") < 40):
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0 and "frames" in out
+    from uwb2mav.recording import RecordingReader
+
+    reader = RecordingReader(rec)
+    assert len(list(reader)) > 20 and not reader.torn_tail
+    rows = pos.read_text().splitlines()
+    assert rows[0] == "t,node,x,y,cov_xx,cov_xy,cov_yy,flags" and len(rows) > 40
+    # the example calibration corrects the example biases: node 3 lands on its true corner
+    last = [r.split(",") for r in rows[-4:]]
+    node3 = next(r for r in last if r[1] == "3")
+    assert math.hypot(float(node3[2]) - 3.0, float(node3[3]) - 3.0) < 0.25

@@ -88,3 +88,31 @@ def test_steady_state_error_at_most_ten_centimetres(flown: dict) -> None:
         assert np.all(err <= 0.10), err
         alt = truth[window][:, :, 2].mean(axis=0)
         assert np.allclose(alt, flight.mission.altitude_m, atol=0.1)
+
+
+def test_bad_plans_are_refused_before_any_setpoint(tmp_path) -> None:  # noqa: ANN001
+    from uwb2mav.flight import FormationStep, Mission
+    from uwb2mav.network import load_network
+
+    net = load_network(EXAMPLES / "paper-square.toml")
+    world = build_world(net, layout("square", 4))
+    with world.fleet:
+        source = DecodedSource(world.simulated_notifications(seed=8, duration_s=1.5), net)
+        bridge = Bridge(world.bridge_config(), source).start()
+        try:
+            bridge.run(lambda: False)
+            flight = FormationFlight(bridge, Mission((), geofence_radius_m=5.0))
+            flight._on_solution(None, bridge.last_solution)
+            far = FormationStep("square", {"side_m": 3.0, "centre": (20.0, 0.0), "heading_rad": 0.0}, 1.0)
+            with pytest.raises(Exception, match="outside the 5.0 m geofence"):
+                flight.fly(far)
+            tight = FormationStep("square", {"side_m": 0.5, "centre": (0.0, 0.0), "heading_rad": 0.0}, 1.0)
+            with pytest.raises(Exception, match="below the minimum separation"):
+                flight.fly(tight)
+            moving = FormationStep("moving", {"side_m": 3.0, "speed_ms": 0.5, "centre": (0.0, 0.0),
+                                              "heading_rad": 0.0, "waypoints": [[0, 0], [5, 0]]}, 1.0)
+            with pytest.raises(Exception, match="fixed by static nodes"):
+                flight.fly(moving)
+            assert flight.log.setpoints_sent == 0
+        finally:
+            bridge.close()

@@ -127,3 +127,26 @@ def test_sixteen_vehicles() -> None:
     t0 = time.perf_counter()
     assign(start, goal, 0.8)
     assert time.perf_counter() - t0 < 1.0  # sanity, not a benchmark
+
+
+def test_moving_formation_rigid_and_within_limits() -> None:
+    from formations.moving import MovingFormation
+
+    slots = shapes.square(4, 3.0)
+    limits = Limits(max_speed_ms=1.5, max_accel_ms2=1.0, max_jerk_ms3=2.0)
+    mf = MovingFormation(slots, [[0, 0], [10, 0], [10, 10]], speed_ms=0.8, limits=limits)
+    assert mf.max_yaw_rate == pytest.approx((1.5 - 0.8) / (1.5 * math.sqrt(2)))
+    dt = 0.02
+    prev = mf.at(0.0)
+    ref = np.linalg.norm(prev[:, None, :2] - prev[None, :, :2], axis=-1)
+    worst = 0.0
+    for t in np.arange(dt, mf.duration_s, dt):
+        now = mf.at(float(t))
+        d = np.linalg.norm(now[:, None, :2] - now[None, :, :2], axis=-1)
+        assert np.allclose(d, ref, atol=1e-9)  # rigid
+        worst = max(worst, float(np.linalg.norm(now[:, :2] - prev[:, :2], axis=1).max() / dt))
+        prev = now
+    assert worst <= 1.5 * 1.02  # the turn at the corner never pushes a vehicle past the limit
+    assert np.allclose(mf.at(mf.duration_s)[:, :2].mean(axis=0), [10, 10], atol=1e-6)
+    with pytest.raises(FormationError, match="no margin to turn"):
+        MovingFormation(slots, [[0, 0], [5, 0]], speed_ms=1.5, limits=limits)

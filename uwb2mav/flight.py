@@ -66,7 +66,7 @@ class Mission:
 
 
 SHAPES = {"square": ("side_m",), "rectangle": ("length_m", "width_m"), "line": ("spacing_m",),
-          "polygon": ("radius_m",), "grid": ("spacing_m",), "file": ("file",)}
+          "polygon": ("radius_m",), "grid": ("spacing_m",), "file": ("file",), "moving": ("side_m", "speed_ms")}
 
 
 def load_mission(path: str | Path) -> Mission:
@@ -102,6 +102,12 @@ def load_mission(path: str | Path) -> Mission:
         if not (isinstance(centre, list) and len(centre) == 2 and all(isinstance(c, (int, float)) for c in centre)):
             raise ft.error("centre", "[x, y] in metres")
         params["centre"] = (float(centre[0]), float(centre[1]))
+        if shape == "moving":
+            waypoints = ft.raw("waypoints")
+            if not (isinstance(waypoints, list) and len(waypoints) >= 2
+                    and all(isinstance(w, list) and len(w) == 2 for w in waypoints)):
+                raise ft.error("waypoints", "a list of at least two [x, y] points in metres")
+            params["waypoints"] = waypoints
         params["heading_rad"] = math.radians(ft.float("heading_deg", 0.0))
         steps.append(FormationStep(shape, params, ft.float("hold_s", 3.0, lo=0.0)))
         ft.reject_unknown()
@@ -316,6 +322,9 @@ class FormationFlight:
             self.log.add("vehicles still moving; the next move starts from their velocities")
 
     def fly(self, step: FormationStep) -> None:
+        if step.shape == "moving":
+            self.fly_moving(step)
+            return
         slots = formation_slots(step, len(self.nodes), self.mission.altitude_m, self.mission.separation_floor_m)
         if np.linalg.norm(slots[:, :2], axis=1).max() > self.mission.geofence_radius_m:
             raise FormationError(f"{step.shape}: a slot lies outside the {self.mission.geofence_radius_m} m geofence")
@@ -329,6 +338,43 @@ class FormationFlight:
         self.state = "hold"
         self.log.add(f"holding {step.shape} for {step.hold_s:.1f} s")
         self._stream_final(result.goals, step.hold_s)
+
+    def fly_moving(self, step: FormationStep) -> None:
+        """A square of ``side_m`` whose centre follows ``waypoints`` at ``speed_ms``.
+
+        The relative frame is fixed by the origin and x-axis nodes, so they must be static
+        (anchors on the ground, not vehicles): a formation cannot carry its own frame along.
+        """
+        from formations.moving import MovingFormation
+
+        gauge_vehicles = {self.gauge.origin, self.gauge.x_axis} & set(self.nodes)
+        if gauge_vehicles:
+            raise FormationError(f"a moving formation needs a frame fixed by static nodes; node(s) "
+                                 f"{sorted(gauge_vehicles)} fix the frame and are vehicles")
+        p = step.params
+        local = shapes.square(len(self.nodes), p["side_m"], altitude_m=self.mission.altitude_m,
+                              min_separation_m=self.mission.separation_floor_m)
+        moving = MovingFormation(local, np.asarray(p["waypoints"], dtype=float), p["speed_ms"], self.mission.limits,
+                                 self.mission.altitude_m)
+        start = moving.at(0.0)
+        first = assign(self.current_positions(), start, self.mission.separation_floor_m)
+        self._move(first.goals, "the moving formation's start")
+        order = first.slot_of
+        period = 1.0 / self.mission.stream_hz
+        self.state = "move"
+        self.log.add(f"moving formation: {moving.length_m:.1f} m in {moving.duration_s:.1f} s")
+        t0 = time.monotonic()
+        while (t := time.monotonic() - t0) <= moving.duration_s:
+            if not self.healthy():
+                self._pause()
+                t0 = time.monotonic() - t
+            now, ahead = moving.at(t)[order], moving.at(t + period)[order]
+            vel = (ahead - now) / period
+            for k, node in enumerate(self.nodes):
+                self.send_setpoint(node, now[k], vel[k], np.zeros(3))
+            if not self._sleep(period):
+                raise FormationError("stopped")
+        self._stream_final(moving.at(moving.duration_s)[order], step.hold_s)
 
     def _move(self, goals: np.ndarray, what: str) -> None:
         period = 1.0 / self.mission.stream_hz
