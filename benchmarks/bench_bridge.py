@@ -55,7 +55,8 @@ def latency() -> None:
     notes = sim.step(120.0)
     decoder = NotificationDecoder(network)
     bridge = Bridge(_config(network, free_udp_ports(4)), QueueSource(network, decoder))
-    bridge.start(); time.sleep(0.05)  # noqa: E702
+    bridge.start()
+    time.sleep(0.05)
     samples = []
     for when, addr, value in notes:
         t0 = time.perf_counter()

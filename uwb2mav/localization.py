@@ -118,7 +118,9 @@ class _Layout:
 
     def incidence_sum(self, values: np.ndarray) -> np.ndarray:
         """Sum (F, Q, 2E) per-incidence quantities into (Q, F, N) per-node totals."""
-        return np.moveaxis(values @ self.incidence, 1, 0)
+        frames, quantities, width = values.shape
+        flat = values.reshape(frames * quantities, width) @ self.incidence  # one 2-D product: no gufunc loop
+        return flat.reshape(frames, quantities, -1).transpose(1, 0, 2)
 
     def unpack(self, x: np.ndarray) -> np.ndarray:
         full = np.zeros(2 * self.n_nodes)
@@ -470,7 +472,7 @@ def _geometry_flags(positions: np.ndarray, layout: _Layout, fitted: np.ndarray, 
         [u[..., 0] ** 2, u[..., 0] * u[..., 1], u[..., 1] ** 2, pn[..., 0], pn[..., 1]], axis=1))
     half_trace, rad = (a + c) / 2, np.hypot((a - c) / 2, b)
     degenerate = (half_trace - rad) < DEGENERATE_RATIO * (half_trace + rad)
-    flags[candidates & degenerate] |= NodeFlag.DEGENERATE
+    flags |= np.where(candidates & degenerate, int(NodeFlag.DEGENERATE), 0)
     safe = np.maximum(layout.degree, 1)
     cx, cy = sx / safe, sy / safe
     dx, dy = pn[..., 0] - cx[:, k], pn[..., 1] - cy[:, k]
@@ -490,7 +492,7 @@ def _geometry_flags(positions: np.ndarray, layout: _Layout, fitted: np.ndarray, 
         side = ux * ry - uy * rx
         prior = ux * (initial[..., 1] - cy) - uy * (initial[..., 0] - cx)
         ambiguous &= ~(side * prior > 0)  # stays on the side it was tracked on
-    flags[ambiguous] |= NodeFlag.MIRROR
+    flags |= np.where(ambiguous, int(NodeFlag.MIRROR), 0)
     return flags
 
 
