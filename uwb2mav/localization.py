@@ -331,16 +331,20 @@ def _solve_joint(ranges: dict[Pair, float], n_nodes: int, origin: int, x_axis: i
             start = np.where(np.isnan(start), fresh, start)
     objective = _Objective(layout, measured)
     x0 = layout.pack(start)
+    normal = None
     if initial is not None:
-        x0 = _predict(objective, x0, loss, ROBUST_SCALE[loss] * sigma)
+        x0, normal = _predict(objective, x0, loss, ROBUST_SCALE[loss] * sigma)
     # robust costs flatten near the optimum, where trf's default relative-cost test stops early
     tight = {} if loss == "linear" else {"ftol": 1e-12, "xtol": 1e-12}
     result = least_squares(objective.residuals, x0, jac=objective.jacobian, method="trf", loss=loss,
                            f_scale=ROBUST_SCALE[loss] * sigma, **tight)
     positions = layout.unpack(result.x)
     positions[~usable] = np.nan
-    r_final, u_final = objective.geometry(result.x)
-    cov = _covariances(layout, u_final, irls_weights(r_final, loss, ROBUST_SCALE[loss] * sigma), sigma, usable)
+    if normal is None or not np.array_equal(result.x, x0):
+        r_final, u_final = objective.geometry(result.x)
+        weights = irls_weights(r_final, loss, ROBUST_SCALE[loss] * sigma)
+        normal = _normal_equations(layout, u_final, r_final, weights)[0]
+    cov = _covariances(layout, normal, sigma, usable)
     if usable[positive_y] and positions[positive_y, 1] < 0:
         positions[:, 1] *= -1
         cov[:, 0, 1] *= -1
@@ -387,20 +391,22 @@ def _normal_equations(layout: _Layout, u: np.ndarray, r: np.ndarray, w: np.ndarr
     return normal, grad[:-1]
 
 
-def _predict(objective: _Objective, x: np.ndarray, loss: str, scale: float, steps: int = 20) -> np.ndarray:
+def _predict(objective: _Objective, x: np.ndarray, loss: str, scale: float,
+             steps: int = 20) -> tuple[np.ndarray, np.ndarray | None]:
     """Gauss-Newton steps (reweighted for robust losses) from a warm start on this frame's
     ranges: the predictor.
 
     From the previous frame's solution a few steps bring the gradient below trf's gtol, so
     trf confirms convergence on its first check instead of iterating itself. A step is
     halved until it lowers the cost; four halvings without that end the prediction.
+    Returns the point and, when it converged there, J^T W J at it (the covariance reuses it).
     """
     r, u = objective.geometry(x)
     cost = robust_cost(r, loss, scale)
     for _ in range(steps):
         normal, grad = _normal_equations(objective.layout, u, r, irls_weights(r, loss, scale))
         if np.max(np.abs(grad)) < GTOL / 2:
-            break
+            return x, normal
         _, step, info = dposv(normal, -grad)
         if info != 0:
             break
@@ -414,7 +420,7 @@ def _predict(objective: _Objective, x: np.ndarray, loss: str, scale: float, step
         else:
             break
         x, r, u, cost = trial, r_trial, u_trial, cost_trial
-    return x
+    return x, None
 
 
 def _inverse_spd(info: np.ndarray) -> np.ndarray:
@@ -437,10 +443,9 @@ def _node_blocks(layout: _Layout, param_cov: np.ndarray) -> np.ndarray:
     return padded[..., cols[:, :, None], cols[:, None, :]]
 
 
-def _covariances(layout: _Layout, u: np.ndarray, weights: np.ndarray, sigma: float, usable: np.ndarray) -> np.ndarray:
-    """Per-node position covariance sigma^2 (J^T W J)^-1 at the solution (W: the loss's IRLS
-    weights, all ones for the linear loss), m^2."""
-    normal, _ = _normal_equations(layout, u, np.zeros(len(u)), weights)
+def _covariances(layout: _Layout, normal: np.ndarray, sigma: float, usable: np.ndarray) -> np.ndarray:
+    """Per-node position covariance sigma^2 (J^T W J)^-1 (W: the loss's IRLS weights, all ones
+    for the linear loss), m^2; NaN for nodes not located."""
     cov = _node_blocks(layout, _inverse_spd(normal) * sigma**2)
     cov[~usable] = np.nan
     return cov
@@ -537,8 +542,8 @@ def _solve_seed(ranges: dict[Pair, float], n_nodes: int, origin: int, x_axis: in
     usable = flags == 0
     layout = _layout(n_nodes, edges, origin, x_axis, tuple(int(k) for k in np.flatnonzero(usable)))
     objective = _Objective(layout, np.array([ranges[e] for e in edges]))
-    _, u = objective.geometry(layout.pack(positions))
-    cov = _covariances(layout, u, np.ones(len(edges)), sigma, usable)
+    r, u = objective.geometry(layout.pack(positions))
+    cov = _covariances(layout, _normal_equations(layout, u, r, np.ones(len(edges)))[0], sigma, usable)
     flags |= _geometry_flags(positions[None], layout, fitted[None], np.array([ranges[e] for e in edges])[None],
                              usable, positive_y, sigma, None if initial is None else initial[None])[0]
     return Solution(positions, cov, flags, float(np.sqrt(np.mean(residuals**2))), edges, residuals, True,
