@@ -32,7 +32,6 @@ from formations.errors import FormationError
 from formations.trajectory import Limits, Plan, check_plan, plan
 
 from .bridge import Bridge
-from .errors import ConfigError
 from .mav import mavlink
 from .ned import ned_to_relative, relative_to_ned
 from .tomlcheck import Table, check_format, load_toml
@@ -411,8 +410,8 @@ class FormationFlight:
             for k, node in enumerate(self.nodes):
                 lpn = self._lpn(node)
                 if lpn is not None:
-                    x, y, _ = ned_to_relative(lpn.x - self._offset(node)[0], lpn.y - self._offset(node)[1], lpn.z,
-                                              self.config.heading_rad)
+                    off = self._offset(node)
+                    x, y, _ = ned_to_relative(lpn.x - off[0], lpn.y - off[1], lpn.z, self.config.heading_rad)
                     hold[k, :2] = (x, y) if np.isfinite([x, y]).all() else hold[k, :2]
                 if np.isfinite(hold[k]).all():
                     self.send_setpoint(node, hold[k], np.zeros(3), np.zeros(3))
@@ -432,12 +431,3 @@ class FormationFlight:
                 self.send_setpoint(node, goals[k], np.zeros(3), np.zeros(3))
             if not self._sleep(period):
                 raise FormationError("stopped")
-
-
-def mission_from(path: str | Path | None) -> Mission | None:
-    if path is None:
-        return None
-    try:
-        return load_mission(path)
-    except FormationError as exc:
-        raise ConfigError(str(path), "formations", str(exc)) from None

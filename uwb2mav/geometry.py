@@ -1,4 +1,4 @@
-"""Relative-frame geometry: the gauge, classical MDS, trilateration, reflections.
+"""Relative-frame geometry: the gauge, classical MDS, trilateration.
 
 The relative frame: node ``origin`` at (0, 0), node ``x_axis`` on +x, node ``positive_y``
 at y > 0. Right-handed, metres.
@@ -53,18 +53,6 @@ def circle_intersections(pa: np.ndarray, ra: float, pb: np.ndarray, rb: float) -
     base = pa + a * d_vec / d
     perp = np.array([-d_vec[1], d_vec[0]]) / d
     return base + h * perp, base - h * perp
-
-
-def reflect_across_line(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Mirror image of point(s) ``p`` across the line through ``a`` and ``b``."""
-    direction = b - a
-    norm = np.hypot(*direction)
-    if norm < 1e-12:
-        return p.copy()
-    u = direction / norm
-    rel = p - a
-    along = rel @ u
-    return a + 2 * np.multiply.outer(along, u) - rel if np.ndim(p) > 1 else a + 2 * along * u - rel
 
 
 def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
