@@ -4,9 +4,9 @@ Frames with the same set of measured edges share one problem layout; within it, 
 are taken in chunks of ``chunk`` consecutive frames, every frame of a chunk starting from
 the last solution of the chunk before (the first chunk from a per-frame ``solve``). Each
 chunk is one vectorised damped Gauss-Newton iteration over all its frames (iteratively
-reweighted for robust losses) until every step is below ``tol`` metres: the minimiser
-that trf finds per frame, to about 1e-9 m. A frame that does not converge is solved with
-the per-frame path. Covariances and flags are computed for all frames at once with the
+reweighted for robust losses), each frame until its gradient is below ``gtol``, the test
+that ends trf per frame: the same minimiser, to about 1e-8 m. A frame that does not
+converge is solved with the per-frame path. Covariances and flags are computed for all frames at once with the
 same functions as the per-frame path.
 """
 
@@ -19,16 +19,16 @@ import numpy as np
 
 from .errors import LocalizationError
 from .localization import (
+    GTOL,
     LOSSES,
     ROBUST_SCALE,
     NodeFlag,
     _check_gauge,
     _geometry_flags,
     _Layout,
-    _layout,
-    _located_set,
     _node_blocks,
     _normalise,
+    _problem,
     solve,
 )
 from .losses import irls_weights, robust_cost
@@ -57,60 +57,53 @@ class BatchSolution:
 
 def _evaluate(layout: _Layout, x: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Residuals (F, E), Jacobians (F, E, K) and edge lengths (F, E) for parameters x (F, K)."""
-    frames = x.shape[0]
-    p = np.zeros((frames, 2 * layout.n_nodes))
-    p[:, layout.free] = x
-    p = p.reshape(frames, layout.n_nodes, 2)
-    diff = p[:, layout.ei] - p[:, layout.ej]
+    diff = layout.edge_vectors(x)
     norm = np.sqrt(np.einsum("fij,fij->fi", diff, diff))
-    u = diff / np.maximum(norm, 1e-9)[..., None]
-    jac = np.zeros((frames, len(layout.edges), layout.n_params + 1))
-    rows = np.arange(len(layout.edges))[:, None]
-    jac[:, rows, layout.ci] = u
-    jac[:, rows, layout.cj] = -u
-    return norm - measured, jac[..., : layout.n_params], norm
+    return norm - measured, layout.jacobian(diff / np.maximum(norm, 1e-9)[..., None]), norm
 
 
 def _gauss_newton(layout: _Layout, x: np.ndarray, measured: np.ndarray, loss: str, scale: float,
-                  tol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray]:
-    """Damped Gauss-Newton on every frame at once; returns (x, converged)."""
+                  gtol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray]:
+    """Damped Gauss-Newton on every frame at once, each frame until its gradient J^T W r is below
+    ``gtol`` (trf's own first test); returns (x, converged)."""
     x = x.copy()
     frames, k = x.shape
     damping = np.full(frames, 1e-9)
     r, jac, _ = _evaluate(layout, x, measured)
     cost = robust_cost(r, loss, scale)
     converged = np.zeros(frames, dtype=bool)
+    going = np.ones(frames, dtype=bool)
     eye = np.eye(k)
     for _ in range(max_iter):
-        active = ~converged
-        w = irls_weights(r[active], loss, scale)
-        ja = jac[active]
+        idx = np.flatnonzero(going)
+        w = irls_weights(r[idx], loss, scale)
+        ja = jac[idx]
         jw_t = (ja * w[..., None]).transpose(0, 2, 1)
         normal = jw_t @ ja
-        grad = (jw_t @ r[active][..., None])[..., 0]
-        scaled = normal + (damping[active, None, None] * np.trace(normal, axis1=1, axis2=2)[:, None, None] / k) * eye
+        grad = (jw_t @ r[idx][..., None])[..., 0]
+        done = np.max(np.abs(grad), axis=1) < gtol
+        converged[idx[done]] = True
+        scaled = normal + (damping[idx, None, None] * np.trace(normal, axis1=1, axis2=2)[:, None, None] / k) * eye
         try:
             step = -np.linalg.solve(scaled, grad[..., None])[..., 0]
         except np.linalg.LinAlgError:
             step = -(np.linalg.pinv(scaled) @ grad[..., None])[..., 0]
-        trial = x[active] + step
-        r_t, jac_t, _ = _evaluate(layout, trial, measured[active])
+        trial = x[idx] + step
+        r_t, jac_t, _ = _evaluate(layout, trial, measured[idx])
         cost_t = robust_cost(r_t, loss, scale)
-        better = cost_t <= cost[active]
-        idx = np.flatnonzero(active)
+        better = (cost_t <= cost[idx]) & ~done
         take = idx[better]
         x[take], r[take], jac[take], cost[take] = trial[better], r_t[better], jac_t[better], cost_t[better]
         damping[idx] = np.where(better, np.maximum(damping[idx] / 10, 1e-12), damping[idx] * 10)
-        small = np.max(np.abs(step), axis=1) < tol
-        converged[idx[small & (better | (damping[idx] > 1e3))]] = True
-        if converged.all():
+        going[idx[done | (damping[idx] > 1e3)]] = False  # converged, or stuck: left to the per-frame path
+        if not going.any():
             break
     return x, converged
 
 
 def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: int = 0, x_axis: int = 1,
                 positive_y: int = 2, loss: str = "linear", sigma: float = 0.03, initial: np.ndarray | None = None,
-                chunk: int = 256, tol: float = 1e-10, max_iter: int = 60) -> BatchSolution:
+                chunk: int = 256, gtol: float = GTOL, max_iter: int = 60) -> BatchSolution:
     """Solve every frame of ``frames`` ({(i, j): metres} each) in the gauge of ``solve``."""
     _check_gauge(n_nodes, origin, x_axis, positive_y)
     if loss not in LOSSES:
@@ -126,16 +119,15 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
         groups.setdefault(tuple(sorted(f)), []).append(index)
     scale = ROBUST_SCALE[loss] * sigma
     fallbacks = 0
+    measured_of: dict[tuple[Pair, ...], np.ndarray] = {}
     previous = None if initial is None else np.asarray(initial, dtype=float)
     for edges_all, members in groups.items():
-        usable = _located_set(dict.fromkeys(edges_all, 1.0), n_nodes, origin, x_axis)
-        edges = tuple(e for e in edges_all if usable[e[0]] and usable[e[1]])
-        if not usable[origin] or not usable[x_axis] or not edges:
+        layout, usable, edges = _problem(edges_all, n_nodes, origin, x_axis)
+        if layout is None:
             for index in members:
                 positions[index, origin] = 0.0
             continue
-        layout = _layout(n_nodes, edges, origin, x_axis, tuple(int(k) for k in np.flatnonzero(usable)))
-        measured_all = np.array([[clean[i][e] for e in edges] for i in members])
+        measured_all = measured_of[edges_all] = np.array([[clean[i][e] for e in edges] for i in members])
         first = solve(clean[members[0]], n_nodes, "joint", origin, x_axis, positive_y, previous, loss, sigma)
         start = layout.pack(np.nan_to_num(first.positions))
         prior = first.positions
@@ -143,10 +135,8 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
             rows = np.arange(lo, min(lo + chunk, len(members)))
             measured = measured_all[rows]
             x0 = np.repeat(start[None], len(rows), axis=0)
-            x, converged = _gauss_newton(layout, x0, measured, loss, scale, tol, max_iter)
-            pos = np.zeros((len(rows), 2 * n_nodes))
-            pos[:, layout.free] = x
-            pos = pos.reshape(len(rows), n_nodes, 2)
+            x, converged = _gauss_newton(layout, x0, measured, loss, scale, gtol, max_iter)
+            pos = layout.unpack(x)
             pos[:, ~usable] = np.nan
             r, jac, fitted = _evaluate(layout, x, measured)
             w = irls_weights(r, loss, scale)
@@ -160,7 +150,6 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
             pos[flip, :, 1] *= -1
             cov[flip, :, 0, 1] *= -1
             cov[flip, :, 1, 0] *= -1
-            cov[:, ~usable] = np.nan
             index = np.asarray(members)[rows]
             positions[index], covariances[index] = pos, cov
             rms[index] = np.sqrt(np.mean(r**2, axis=1))
@@ -174,17 +163,15 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
         previous = positions[members[-1]]
     priors = _tracked_priors(positions, initial)
     for edges_all, members in groups.items():
-        usable = _located_set(dict.fromkeys(edges_all, 1.0), n_nodes, origin, x_axis)
-        edges = tuple(e for e in edges_all if usable[e[0]] and usable[e[1]])
-        if not usable[origin] or not usable[x_axis] or not edges:
+        layout, usable, edges = _problem(edges_all, n_nodes, origin, x_axis)
+        if layout is None:
             continue
-        layout = _layout(n_nodes, edges, origin, x_axis, tuple(int(k) for k in np.flatnonzero(usable)))
         idx = np.asarray(members)
-        measured = np.array([[clean[i][e] for e in edges] for i in members])
+        measured = measured_of[edges_all]
         pos = np.nan_to_num(positions[idx])
         fitted = np.linalg.norm(pos[:, layout.ei] - pos[:, layout.ej], axis=-1)
         group_flags = np.where(usable, 0, int(NodeFlag.UNDERDETERMINED))[None].repeat(len(idx), axis=0)
-        group_flags |= _geometry_flags(pos, layout, fitted, measured, usable, positive_y, sigma, priors[idx])
+        group_flags |= _geometry_flags(pos, layout, fitted, measured, positive_y, sigma, priors[idx])
         flags[idx] = group_flags
     return BatchSolution(positions, covariances, flags, rms, fallbacks)
 
@@ -192,10 +179,10 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
 def _tracked_priors(positions: np.ndarray, initial: np.ndarray | None) -> np.ndarray:
     """For every frame, each node's last located position before it (``initial`` before the
     first), as the per-frame Localizer carries it."""
-    priors = np.empty_like(positions)
-    last = np.full(positions.shape[1:], np.nan) if initial is None else np.asarray(initial, dtype=float).copy()
-    for f in range(len(positions)):
-        priors[f] = last
-        located = np.isfinite(positions[f]).all(axis=1)
-        last[located] = positions[f, located]
-    return priors
+    frames, n = positions.shape[:2]
+    start = np.full((n, 2), np.nan) if initial is None else np.asarray(initial, dtype=float)
+    located = np.isfinite(positions).all(axis=-1)
+    last = np.maximum.accumulate(np.where(located, np.arange(frames)[:, None], -1), axis=0)
+    before = np.concatenate([np.full((1, n), -1), last[:-1]])  # last located frame strictly before
+    history = np.concatenate([positions, start[None]])  # index -1: the start
+    return history[before, np.arange(n)[None, :]]

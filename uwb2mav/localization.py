@@ -23,7 +23,7 @@ from functools import lru_cache
 
 import numpy as np
 from scipy.linalg.lapack import dposv, dpotrf, dpotri
-from scipy.optimize import least_squares
+from scipy.optimize import Bounds, least_squares
 
 from .errors import LocalizationError
 from .geometry import classical_mds, to_gauge, trilaterate
@@ -86,7 +86,7 @@ class Solution:
         return (self.flags == 0) & np.isfinite(self.positions).all(axis=1)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class _Layout:
     """Index arrays of one (node count, edge set, gauge) combination; cached."""
 
@@ -104,31 +104,84 @@ class _Layout:
     ci: np.ndarray
     cj: np.ndarray
     inc_node: np.ndarray
-    """Each edge seen from both ends: the node, its neighbour and the edge index."""
+    """Each edge seen from both ends: the node, its neighbour and the edge index; sorted by
+    node, so that a node's incidences are one run."""
     inc_other: np.ndarray
     inc_edge: np.ndarray
     degree: np.ndarray
-    incidence: np.ndarray
-    """(2E, N) 0/1 matrix: incidence row r belongs to node inc_node[r]."""
+    safe_degree: np.ndarray
+    """(N,) degree, at least 1 (a divisor)."""
+    located: np.ndarray
+    """(N,) bool: node is in the problem (the ``active`` nodes)."""
+    missing: bool
+    """Some node is not in the problem."""
+    inc_start: np.ndarray
+    """Where each node's run of incidences begins, for the nodes that have any."""
+    inc_owner: np.ndarray
+    """The nodes that have incidences (the located ones)."""
     normal_index: np.ndarray
     """(E, 4, 4) flat (K+1)^2 positions that edge e's u u^T entries add to in J^T J:
     blocks (i, i), (j, j), (i, j), (j, i)."""
     normal_sign: np.ndarray
     """(4, 1) +1 for the diagonal blocks, -1 for the cross blocks."""
+    edge_map: np.ndarray | None
+    """(K, 2E) for small problems (None above DENSE_LIMIT parameters): the edge vectors
+    p_i - p_j are ``x @ edge_map`` (the fixed gauge coordinates are zero)."""
+    edge_blocks: np.ndarray | None
+    """(E, 2, K) the same map per edge: edge e's Jacobian row is u_e @ edge_blocks[e]."""
+    block_index: np.ndarray
+    """(N, 2, 2) flat index of each node's covariance entries in a (K, K) matrix, read from its
+    upper triangle, then k * k for a zero (fixed gauge coordinate) and k * k + 1 for a NaN
+    (node not located)."""
+    bounds: Bounds
+    """No bounds, as trf takes them, built once."""
+    unit_scale: np.ndarray
+    """(K,) ones: trf's default x_scale, built once."""
 
     def incidence_sum(self, values: np.ndarray) -> np.ndarray:
-        """Sum (F, Q, 2E) per-incidence quantities into (Q, F, N) per-node totals."""
-        frames, quantities, width = values.shape
-        flat = values.reshape(frames * quantities, width) @ self.incidence  # one 2-D product: no gufunc loop
-        return flat.reshape(frames, quantities, -1).transpose(1, 0, 2)
+        """Sum (F, Q, 2E) per-incidence quantities (real or complex) into (Q, F, N) per-node
+        totals; zero for nodes without edges."""
+        runs = np.add.reduceat(values, self.inc_start, axis=-1)
+        if len(self.inc_owner) < self.n_nodes:
+            totals = np.zeros(values.shape[:-1] + (self.n_nodes,), dtype=values.dtype)
+            totals[..., self.inc_owner] = runs
+            runs = totals
+        return runs.transpose(1, 0, 2)
 
     def unpack(self, x: np.ndarray) -> np.ndarray:
-        full = np.zeros(2 * self.n_nodes)
-        full[self.free] = x
-        return full.reshape(self.n_nodes, 2)
+        """(..., N, 2) positions from (..., K) parameters; zero for fixed and unused coordinates."""
+        full = np.zeros(x.shape[:-1] + (2 * self.n_nodes,))
+        full[..., self.free] = x
+        return full.reshape(x.shape[:-1] + (self.n_nodes, 2))
+
+    def edge_vectors(self, x: np.ndarray) -> np.ndarray:
+        """(..., E, 2) p_i - p_j of every edge (i, j) for (..., K) parameters, metres."""
+        if self.edge_map is not None:
+            return (x @ self.edge_map).reshape(x.shape[:-1] + (-1, 2))
+        p = self.unpack(x)
+        return p[..., self.ei, :] - p[..., self.ej, :]
+
+    def jacobian(self, u: np.ndarray) -> np.ndarray:
+        """(..., E, K) derivative of the edge lengths from the edges' (..., E, 2) unit vectors.
+
+        One frame of a small problem: a product with the per-edge maps. Otherwise a scatter
+        (it beats the product over many frames)."""
+        if self.edge_blocks is not None and u.ndim == 2:
+            return (u[:, None, :] @ self.edge_blocks)[:, 0, :]
+        jac = np.zeros(u.shape[:-1] + (self.n_params + 1,))
+        # an edge's two nodes never share a column, except the spare one that collects the
+        # fixed gauge coordinates and is dropped
+        rows = np.arange(len(self.edges))[:, None]
+        jac[..., rows, self.ci] = u
+        jac[..., rows, self.cj] = -u
+        return jac[..., : self.n_params]
 
     def pack(self, positions: np.ndarray) -> np.ndarray:
         return positions.reshape(-1)[self.free]
+
+
+DENSE_LIMIT = 40
+"""Problems with at most this many parameters form J densely: the product beats the scatter."""
 
 
 @lru_cache(maxsize=256)
@@ -150,80 +203,102 @@ def _layout(n_nodes: int, edges: tuple[Pair, ...], origin: int, x_axis: int, act
     ci = np.stack([colmap[2 * ei], colmap[2 * ei + 1]], axis=1) if len(edges) else np.zeros((0, 2), int)
     cj = np.stack([colmap[2 * ej], colmap[2 * ej + 1]], axis=1) if len(edges) else np.zeros((0, 2), int)
     inc_node = np.concatenate([ei, ej])
-    inc_other = np.concatenate([ej, ei])
-    inc_edge = np.concatenate([np.arange(len(edges))] * 2)
+    order = np.argsort(inc_node, kind="stable")
+    inc_node = inc_node[order]
+    inc_other = np.concatenate([ej, ei])[order]
+    inc_edge = np.concatenate([np.arange(len(edges))] * 2)[order]
     degree = np.bincount(inc_node, minlength=n_nodes)
-    incidence = np.zeros((len(inc_node), n_nodes))
-    incidence[np.arange(len(inc_node)), inc_node] = 1.0
+    inc_owner = np.flatnonzero(degree)
+    inc_start = np.searchsorted(inc_node, inc_owner)
     size = k + 1
     blocks = [(ci, ci), (cj, cj), (ci, cj), (cj, ci)]
     normal_index = np.stack([(a[:, :, None] * size + b[:, None, :]).reshape(-1, 4) for a, b in blocks], axis=1)
     normal_sign = np.array([[1.0], [1.0], [-1.0], [-1.0]])
-    return _Layout(n_nodes, edges, origin, x_axis, ei, ej, colmap, k, free, ci, cj, inc_node, inc_other, inc_edge,
-                   degree, incidence, normal_index.reshape(-1), normal_sign)
+    edge_blocks = edge_map = None
+    if k <= DENSE_LIMIT:
+        edge_blocks = np.zeros((len(edges), 2, size))
+        rows = np.arange(len(edges))
+        for axis in range(2):
+            edge_blocks[rows, axis, ci[:, axis]] += 1.0
+            edge_blocks[rows, axis, cj[:, axis]] -= 1.0
+        edge_blocks = np.ascontiguousarray(edge_blocks[:, :, :k])
+        edge_map = np.ascontiguousarray(edge_blocks.reshape(-1, k).T)
+    cols = colmap.reshape(n_nodes, 2)
+    low, high = np.minimum(cols[:, :, None], cols[:, None, :]), np.maximum(cols[:, :, None], cols[:, None, :])
+    block_index = np.where(high < k, low * k + high, k * k)
+    located = np.zeros(n_nodes, dtype=bool)
+    located[list(active)] = True
+    block_index[~located] = k * k + 1
+    return _Layout(
+        n_nodes=n_nodes, edges=edges, origin=origin, x_axis=x_axis, ei=ei, ej=ej, colmap=colmap, n_params=k,
+        free=free, ci=ci, cj=cj, inc_node=inc_node, inc_other=inc_other, inc_edge=inc_edge, degree=degree,
+        safe_degree=np.maximum(degree, 1), located=located, missing=not located.all(), inc_start=inc_start,
+        inc_owner=inc_owner,
+        normal_index=normal_index.reshape(-1), normal_sign=normal_sign, edge_map=edge_map, edge_blocks=edge_blocks,
+        block_index=block_index, bounds=Bounds(_frozen(np.full(k, -np.inf)), _frozen(np.full(k, np.inf))),
+        unit_scale=_frozen(np.ones(k)))
+
+
+def _frozen(values: np.ndarray) -> np.ndarray:
+    values.flags.writeable = False
+    return values
 
 
 class _Objective:
     """Residuals and analytic Jacobian of the joint problem, from one geometry pass.
 
-    trf asks for the residuals and then the Jacobian at the same point; the last
-    evaluation is kept for that.
+    trf asks for the residuals and then the Jacobian at the same point; the last point's
+    geometry is kept for that (the predictor hands over its final one the same way).
     """
 
     def __init__(self, layout: _Layout, measured: np.ndarray) -> None:
         self.layout = layout
         self.measured = measured
-        self._rows = np.arange(len(measured))[:, None]
         self._x: np.ndarray | None = None
-        self._last: tuple[np.ndarray, np.ndarray] = (measured, measured)
+        self._r = self._u = self._jac = measured
 
-    def geometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(residuals, unit vectors from j to i) of every edge at ``x``."""
-        lay = self.layout
-        p = np.zeros(2 * lay.n_nodes)
-        p[lay.free] = x
-        p = p.reshape(lay.n_nodes, 2)
-        diff = p[lay.ei] - p[lay.ej]
-        norm = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        return norm - self.measured, diff / np.maximum(norm, 1e-9)[:, None]
+    def geometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(residuals, unit vectors from j to i, lengths) of every edge at ``x``."""
+        diff = self.layout.edge_vectors(x)
+        norm = np.sqrt(np.einsum("...i,...i->...", diff, diff))
+        return norm - self.measured, diff / np.maximum(norm, 1e-9)[..., None], norm
 
-    def evaluate(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(residuals, Jacobian) at ``x``: fitted minus measured distance, and its derivative."""
-        if self._x is not None and np.array_equal(x, self._x):
-            return self._last
-        lay = self.layout
-        r, u = self.geometry(x)
-        jac = np.zeros((len(self.measured), lay.n_params + 1))
-        # an edge's two nodes never share a column, except the spare one that collects the
-        # fixed gauge coordinates and is dropped
-        jac[self._rows, lay.ci] = u
-        jac[self._rows, lay.cj] = -u
-        self._x = x.copy()
-        self._last = (r, jac[:, : lay.n_params])
-        return self._last
+    def keep(self, x: np.ndarray, r: np.ndarray, u: np.ndarray) -> None:
+        """Remember the geometry at ``x`` (not copied: the caller no longer changes it)."""
+        self._x, self._r, self._u, self._jac = x, r, u, None
+
+    def _at(self, x: np.ndarray) -> None:
+        if self._x is None or not np.array_equal(x, self._x):
+            r, u, _ = self.geometry(x)
+            self.keep(x.copy(), r, u)
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
-        return self.evaluate(x)[0]
+        """Fitted minus measured distance of every edge at ``x``, metres."""
+        self._at(x)
+        return self._r
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
-        return self.evaluate(x)[1]
+        """(E, K) derivative of the residuals at ``x``."""
+        self._at(x)
+        if self._jac is None:
+            self._jac = self.layout.jacobian(self._u)
+        return self._jac
 
 
 def _normalise(ranges: Mapping[Pair, float], n_nodes: int) -> dict[Pair, float]:
     """Keys as (smaller, larger) node ids; self-pairs, negative and non-finite distances dropped."""
     out: dict[Pair, float] = {}
-    for (i, j), d in ranges.items():
-        if i < j:
+    for key, d in ranges.items():
+        i, j = key
+        if i > j:
+            i, j = j, i
             key = (i, j)
-        elif j < i:
-            key = (j, i)
-        else:
+        elif i == j:
             continue
+        if i < 0 or j >= n_nodes:
+            raise LocalizationError(f"range between nodes {i} and {j}: node ids must be in 0..{n_nodes - 1}")
         if 0.0 <= d < math.inf:
             out[key] = float(d)
-    if out and (min(i for i, _ in out) < 0 or max(j for _, j in out) >= n_nodes):
-        bad = next(e for e in out if e[0] < 0 or e[1] >= n_nodes)
-        raise LocalizationError(f"range between nodes {bad[0]} and {bad[1]}: node ids must be in 0..{n_nodes - 1}")
     return out
 
 
@@ -309,49 +384,62 @@ def solve(
     return _solve_joint(clean, n_nodes, origin, x_axis, positive_y, initial, loss, sigma)
 
 
+@lru_cache(maxsize=256)
+def _problem(keys: tuple[Pair, ...], n_nodes: int, origin: int,
+             x_axis: int) -> tuple[_Layout | None, np.ndarray, tuple[Pair, ...]]:
+    """For one set of measured edges: the nodes that can be located (read-only mask), the
+    edges among them (sorted) and their layout; layout None when the gauge nodes cannot be."""
+    usable = _located_set(dict.fromkeys(keys, 0.0), n_nodes, origin, x_axis)
+    usable.flags.writeable = False
+    edges = tuple(sorted(e for e in keys if usable[e[0]] and usable[e[1]]))
+    if not usable[origin] or not usable[x_axis] or not edges:
+        return None, usable, ()
+    return _layout(n_nodes, edges, origin, x_axis, tuple(int(k) for k in np.flatnonzero(usable))), usable, edges
+
+
 def _solve_joint(ranges: dict[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
                  initial: np.ndarray | None, loss: str, sigma: float) -> Solution:
-    usable = _located_set(ranges, n_nodes, origin, x_axis)
-    edges = tuple(sorted(e for e in ranges if usable[e[0]] and usable[e[1]]))
-    flags = np.where(usable, 0, int(NodeFlag.UNDERDETERMINED)).astype(int)
-    active = tuple(int(k) for k in np.flatnonzero(usable))
-    if not usable[origin] or not usable[x_axis] or not edges:
+    layout, usable, edges = _problem(tuple(ranges), n_nodes, origin, x_axis)
+    if layout is None:
         nan = np.full((n_nodes, 2), np.nan)
         nan[origin] = 0.0
         return Solution(nan, np.zeros((n_nodes, 2, 2)), np.full(n_nodes, int(NodeFlag.UNDERDETERMINED)),
                         float("nan"), (), np.zeros(0), False, "gauge nodes not located", 0, "joint")
-    layout = _layout(n_nodes, edges, origin, x_axis, active)
     measured = np.array([ranges[e] for e in edges])
     if initial is None:
         start = _initial_positions(ranges, n_nodes, origin, x_axis, positive_y, usable)
     else:
         start = initial
-        if np.isnan(start[usable]).any():
+        if math.isnan(start.sum()) and np.isnan(start[usable]).any():
             fresh = _initial_positions(ranges, n_nodes, origin, x_axis, positive_y, usable)
             start = np.where(np.isnan(start), fresh, start)
     objective = _Objective(layout, measured)
+    scale = ROBUST_SCALE[loss] * sigma
     x0 = layout.pack(start)
     normal = None
     if initial is not None:
-        x0, normal = _predict(objective, x0, loss, ROBUST_SCALE[loss] * sigma)
+        x0, normal = _predict(objective, x0, loss, scale)
     # robust costs flatten near the optimum, where trf's default relative-cost test stops early
     tight = {} if loss == "linear" else {"ftol": 1e-12, "xtol": 1e-12}
-    result = least_squares(objective.residuals, x0, jac=objective.jacobian, method="trf", loss=loss,
-                           f_scale=ROBUST_SCALE[loss] * sigma, **tight)
+    result = least_squares(objective.residuals, x0, jac=objective.jacobian, bounds=layout.bounds, method="trf",
+                           x_scale=layout.unit_scale, loss=loss, f_scale=scale, **tight)
     positions = layout.unpack(result.x)
-    positions[~usable] = np.nan
+    if layout.missing:
+        positions[~usable] = np.nan
     if normal is None or not np.array_equal(result.x, x0):
-        r_final, u_final = objective.geometry(result.x)
-        weights = irls_weights(r_final, loss, ROBUST_SCALE[loss] * sigma)
-        normal = _normal_equations(layout, u_final, r_final, weights)[0]
-    cov = _covariances(layout, normal, sigma, usable)
+        r_final, u_final, _ = objective.geometry(result.x)
+        normal = _normal_equations(layout, u_final, r_final,
+                                   None if loss == "linear" else irls_weights(r_final, loss, scale))[0]
+    cov = _covariances(layout, normal, sigma)
     if usable[positive_y] and positions[positive_y, 1] < 0:
         positions[:, 1] *= -1
         cov[:, 0, 1] *= -1
         cov[:, 1, 0] *= -1
     residuals = result.fun
-    flags |= _geometry_flags(positions[None], layout, (measured + residuals)[None], measured[None], usable,
-                             positive_y, sigma, None if initial is None else initial[None])[0]
+    flags = _geometry_flags(positions[None], layout, (measured + residuals)[None], measured[None], positive_y,
+                            sigma, None if initial is None else initial[None])[0]
+    if layout.missing:
+        flags[~usable] |= int(NodeFlag.UNDERDETERMINED)
     if result.status <= 0:
         flags |= int(NodeFlag.NOT_CONVERGED)
     return Solution(positions, cov, flags, math.sqrt(residuals @ residuals / len(residuals)), edges, residuals,
@@ -362,26 +450,20 @@ GTOL = 1e-8
 """trf's gradient tolerance: it stops at once where the (weighted) gradient J^T rho' r is below it."""
 
 
-DENSE_LIMIT = 40
-"""Problems with at most this many parameters form J densely: the product beats the scatter."""
-
-
-def _normal_equations(layout: _Layout, u: np.ndarray, r: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """J^T W J and J^T W r from the edges' unit vectors.
+def _normal_equations(layout: _Layout, u: np.ndarray, r: np.ndarray,
+                      w: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """J^T W J and J^T W r from the edges' unit vectors; ``w`` None for unit weights.
 
     Small problems form J and multiply. Large ones assemble without J: each edge adds
     w u u^T to the blocks of its two nodes (minus on the cross blocks), O(edges) where the
     dense product costs O(edges * parameters^2).
     """
-    k = layout.n_params + 1
-    if layout.n_params <= DENSE_LIMIT:
-        jac = np.zeros((len(u), k))
-        rows = np.arange(len(u))[:, None]
-        jac[rows, layout.ci] = u
-        jac[rows, layout.cj] = -u
-        jac = jac[:, :-1]
-        jw = jac.T * w
+    if layout.edge_blocks is not None:
+        jac = layout.jacobian(u)
+        jw = jac.T if w is None else jac.T * w
         return jw @ jac, jw @ r
+    k = layout.n_params + 1
+    w = np.ones_like(r) if w is None else w
     outer = (u[:, :, None] * u[:, None, :] * w[:, None, None]).reshape(-1, 4)
     normal = np.bincount(layout.normal_index, weights=(outer[:, None, :] * layout.normal_sign).reshape(-1),
                          minlength=k * k).reshape(k, k)[:-1, :-1]
@@ -389,6 +471,10 @@ def _normal_equations(layout: _Layout, u: np.ndarray, r: np.ndarray, w: np.ndarr
     grad = np.bincount(layout.ci.reshape(-1), weights=wr.reshape(-1), minlength=k)
     grad -= np.bincount(layout.cj.reshape(-1), weights=wr.reshape(-1), minlength=k)
     return normal, grad[:-1]
+
+
+def _cost(r: np.ndarray, loss: str, scale: float) -> float:
+    return float(r @ r) if loss == "linear" else float(robust_cost(r, loss, scale))
 
 
 def _predict(objective: _Objective, x: np.ndarray, loss: str, scale: float,
@@ -401,19 +487,21 @@ def _predict(objective: _Objective, x: np.ndarray, loss: str, scale: float,
     halved until it lowers the cost; four halvings without that end the prediction.
     Returns the point and, when it converged there, J^T W J at it (the covariance reuses it).
     """
-    r, u = objective.geometry(x)
-    cost = robust_cost(r, loss, scale)
+    r, u, _ = objective.geometry(x)
+    cost = _cost(r, loss, scale)
     for _ in range(steps):
-        normal, grad = _normal_equations(objective.layout, u, r, irls_weights(r, loss, scale))
-        if np.max(np.abs(grad)) < GTOL / 2:
+        normal, grad = _normal_equations(objective.layout, u, r,
+                                         None if loss == "linear" else irls_weights(r, loss, scale))
+        if grad @ grad < (GTOL / 2) ** 2:  # the 2-norm bounds trf's infinity norm
+            objective.keep(x, r, u)
             return x, normal
         _, step, info = dposv(normal, -grad)
         if info != 0:
             break
         for _halving in range(4):
             trial = x + step
-            r_trial, u_trial = objective.geometry(trial)
-            cost_trial = robust_cost(r_trial, loss, scale)
+            r_trial, u_trial, _ = objective.geometry(trial)
+            cost_trial = _cost(r_trial, loss, scale)
             if cost_trial < cost:
                 break
             step = step / 2
@@ -424,81 +512,97 @@ def _predict(objective: _Objective, x: np.ndarray, loss: str, scale: float,
 
 
 def _inverse_spd(info: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric positive-definite matrix; pseudo-inverse when it is singular."""
+    """Inverse of a symmetric positive-definite matrix, valid in its upper triangle (the lower
+    one may hold anything); the pseudo-inverse when the matrix is singular."""
     chol, status = dpotrf(info)
     if status == 0:
         inv, status = dpotri(chol)
         if status == 0:
-            return np.triu(inv) + np.triu(inv, 1).T
+            return inv  # type: ignore[no-any-return]
     return np.linalg.pinv(info)
 
 
 def _node_blocks(layout: _Layout, param_cov: np.ndarray) -> np.ndarray:
-    """(..., N, 2, 2) per-node blocks of (..., K, K) parameter covariances; zero for fixed
-    gauge coordinates."""
+    """(..., N, 2, 2) per-node blocks of (..., K, K) parameter covariances, read from their upper
+    triangles; zero for fixed gauge coordinates, NaN for nodes outside the layout."""
     k = layout.n_params
-    padded = np.zeros(param_cov.shape[:-2] + (k + 1, k + 1))
-    padded[..., :k, :k] = param_cov
-    cols = layout.colmap.reshape(layout.n_nodes, 2)
-    return padded[..., cols[:, :, None], cols[:, None, :]]
+    flat = np.empty(param_cov.shape[:-2] + (k * k + 2,))
+    flat[..., : k * k] = param_cov.reshape(param_cov.shape[:-2] + (k * k,))
+    flat[..., k * k] = 0.0
+    flat[..., k * k + 1] = np.nan
+    return flat[..., layout.block_index]
 
 
-def _covariances(layout: _Layout, normal: np.ndarray, sigma: float, usable: np.ndarray) -> np.ndarray:
+def _covariances(layout: _Layout, normal: np.ndarray, sigma: float) -> np.ndarray:
     """Per-node position covariance sigma^2 (J^T W J)^-1 (W: the loss's IRLS weights, all ones
     for the linear loss), m^2; NaN for nodes not located."""
-    cov = _node_blocks(layout, _inverse_spd(normal) * sigma**2)
-    cov[~usable] = np.nan
-    return cov
+    return _node_blocks(layout, _inverse_spd(normal)) * sigma**2
+
+
+_COMPLEX = np.array([1.0, 1.0j])
+"""(2,) positions @ _COMPLEX: x + iy."""
+
+
+@lru_cache(maxsize=256)
+def _flag_candidates(layout: _Layout, positive_y: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N,) masks of the nodes that can be DEGENERATE (located, not origin or x_axis) and MIRROR
+    (also two or more neighbours, and not the positive_y node when the gauge alone places it),
+    and the size of sum w^2 (see ``_geometry_flags``) above which a node is DEGENERATE."""
+    degenerate = layout.located.copy()
+    degenerate[[layout.origin, layout.x_axis]] = False
+    mirror = degenerate & (layout.degree >= 2)
+    neighbours = layout.inc_other[layout.inc_node == positive_y]
+    if positive_y < layout.n_nodes and set(neighbours.tolist()) <= {layout.origin, layout.x_axis}:
+        mirror[positive_y] = False
+    # (degree - size) < ratio (degree + size), with the degree as the trace
+    threshold = layout.degree * (1 - DEGENERATE_RATIO) / (1 + DEGENERATE_RATIO)
+    return degenerate, mirror, threshold
 
 
 def _geometry_flags(positions: np.ndarray, layout: _Layout, fitted: np.ndarray, measured: np.ndarray,
-                    usable: np.ndarray, positive_y: int, sigma: float, initial: np.ndarray | None) -> np.ndarray:
+                    positive_y: int, sigma: float, initial: np.ndarray | None) -> np.ndarray:
     """MIRROR and DEGENERATE bits per node, from its own edges, for F frames at once.
 
     ``positions`` (F, N, 2); ``fitted`` and ``measured`` (F, E) edge lengths; ``initial``
     (F, N, 2) or None. DEGENERATE: the eigenvalues of the sum of u u^T over a node's edges
     differ by more than 1/DEGENERATE_RATIO. MIRROR: reflecting the node across the line
     that best fits its neighbours raises its cost by less than MIRROR_CHI2 sigma^2, and
-    neither the gauge nor a prior in ``initial`` picks the side. Returns (F, N).
+    neither the gauge nor a prior in ``initial`` picks the side (the prior's side: the one
+    whose point, the node or its reflection, is nearer to it). Returns (F, N).
+
+    Points are complex, z = x + iy: with unit edge vectors w, sum w^2 = (a - c) + 2ib of the
+    information sum [[a, b], [b, c]] (trace: the degree), so its size is the eigenvalue
+    difference; the neighbours' scatter sum (z - c)^2 is e^(2i theta) times their spread
+    along the best-fit line at angle theta, and the reflection across that line is
+    c + e^(2i theta) conj(z - c).
     """
-    n = layout.n_nodes
-    frames = positions.shape[0]
-    flags = np.zeros((frames, n), dtype=int)
+    frames, n = positions.shape[:2]
     k, other, edge = layout.inc_node, layout.inc_other, layout.inc_edge
     if not len(k):
-        return flags
-    pn = positions[:, other]
-    diff = positions[:, k] - pn
-    u = diff / np.maximum(fitted[:, edge], 1e-9)[..., None]
-    candidates = usable.copy()
-    candidates[[layout.origin, layout.x_axis]] = False
-    # one product sums every per-incidence quantity a pass needs into per-node totals
-    a, b, c, sx, sy = layout.incidence_sum(np.stack(
-        [u[..., 0] ** 2, u[..., 0] * u[..., 1], u[..., 1] ** 2, pn[..., 0], pn[..., 1]], axis=1))
-    half_trace, rad = (a + c) / 2, np.hypot((a - c) / 2, b)
-    degenerate = (half_trace - rad) < DEGENERATE_RATIO * (half_trace + rad)
-    flags |= np.where(candidates & degenerate, int(NodeFlag.DEGENERATE), 0)
-    safe = np.maximum(layout.degree, 1)
-    cx, cy = sx / safe, sy / safe
-    dx, dy = pn[..., 0] - cx[:, k], pn[..., 1] - cy[:, k]
-    sxy, sxx, syy = layout.incidence_sum(np.stack([dx * dy, dx * dx, dy * dy], axis=1))
-    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)
-    ux, uy = np.cos(theta), np.sin(theta)
-    rx, ry = positions[..., 0] - cx, positions[..., 1] - cy
-    along = rx * ux + ry * uy
-    mx, my = cx + 2 * along * ux - rx, cy + 2 * along * uy - ry
-    here = fitted[:, edge] - measured[:, edge]
-    there = np.hypot(mx[:, k] - pn[..., 0], my[:, k] - pn[..., 1]) - measured[:, edge]
-    rise = layout.incidence_sum((there**2 - here**2)[:, None])[0]
-    ambiguous = candidates & (layout.degree >= 2) & (rise < MIRROR_CHI2 * sigma**2)
-    if positive_y < n and set(other[k == positive_y].tolist()) <= {layout.origin, layout.x_axis}:
-        ambiguous[:, positive_y] = False  # the gauge's own rule picks its side
+        return np.zeros((frames, n), dtype=int)
+    may_degenerate, may_mirror, threshold = _flag_candidates(layout, positive_y)
+    z = positions @ _COMPLEX
+    zn = z[:, other]
+    sums = np.empty((frames, 3, len(k)), dtype=complex)
+    np.divide(z[:, k] - zn, np.maximum(fitted, 1e-9)[:, edge], out=sums[:, 0])
+    sums[:, 0] **= 2
+    sums[:, 1] = zn
+    np.multiply(zn, zn, out=sums[:, 2])
+    spread, total, moment = layout.incidence_sum(sums)
+    degenerate = may_degenerate & (np.abs(spread) > threshold)
+    centre = total / layout.safe_degree
+    scatter = moment - layout.degree * centre**2
+    length = np.abs(scatter)
+    flat = length == 0  # no best-fit line: reflect across the x direction
+    mirrored = centre + (scatter + flat) / (length + flat) * np.conj(z - centre)
+    here = (fitted - measured)[:, edge]
+    there = np.abs(mirrored[:, k] - zn) - measured[:, edge]
+    rise = layout.incidence_sum((there * there - here * here)[:, None])[0]
+    ambiguous = may_mirror & (rise < MIRROR_CHI2 * sigma**2)
     if initial is not None:
-        side = ux * ry - uy * rx
-        prior = ux * (initial[..., 1] - cy) - uy * (initial[..., 0] - cx)
-        ambiguous &= ~(side * prior > 0)  # stays on the side it was tracked on
-    flags |= np.where(ambiguous, int(NodeFlag.MIRROR), 0)
-    return flags
+        prior = initial @ _COMPLEX
+        ambiguous &= ~(np.abs(prior - z) < np.abs(prior - mirrored))  # stays on the side it was tracked on
+    return np.where(degenerate, int(NodeFlag.DEGENERATE), 0) | np.where(ambiguous, int(NodeFlag.MIRROR), 0)
 
 
 def _seed_node(d0: float, d1: float, x1: float, x0: np.ndarray) -> np.ndarray:
@@ -542,10 +646,10 @@ def _solve_seed(ranges: dict[Pair, float], n_nodes: int, origin: int, x_axis: in
     usable = flags == 0
     layout = _layout(n_nodes, edges, origin, x_axis, tuple(int(k) for k in np.flatnonzero(usable)))
     objective = _Objective(layout, np.array([ranges[e] for e in edges]))
-    r, u = objective.geometry(layout.pack(positions))
-    cov = _covariances(layout, _normal_equations(layout, u, r, np.ones(len(edges)))[0], sigma, usable)
+    r, u, _ = objective.geometry(layout.pack(positions))
+    cov = _covariances(layout, _normal_equations(layout, u, r, None)[0], sigma)
     flags |= _geometry_flags(positions[None], layout, fitted[None], np.array([ranges[e] for e in edges])[None],
-                             usable, positive_y, sigma, None if initial is None else initial[None])[0]
+                             positive_y, sigma, None if initial is None else initial[None])[0]
     return Solution(positions, cov, flags, float(np.sqrt(np.mean(residuals**2))), edges, residuals, True,
                     "seed", 0, "seed")
 
