@@ -120,6 +120,9 @@ def test_flags() -> None:
     assert np.isnan(sol.positions[3]).all()
     np.testing.assert_allclose(sol.positions[:3], truth[:3], atol=1e-6)
     assert sol.good(2) and not sol.good(3)
+    assert np.isnan(sol.covariances[3:]).all() and np.isfinite(sol.covariances[:3]).all()
+    warm = solve(part, 5, initial=truth)  # the warm-started path marks them the same way
+    assert np.isnan(warm.covariances[3:]).all() and warm.flags[3] & NodeFlag.UNDERDETERMINED
 
 
 def test_covariance_matches_crlb_and_gauge() -> None:
@@ -169,3 +172,4 @@ def test_batch_agrees_with_per_frame(loss: str, n: int) -> None:
     np.testing.assert_allclose(batch.positions, np.array([s.positions for s in per]), atol=1e-6)
     np.testing.assert_array_equal(batch.flags, np.array([s.flags for s in per]))
     np.testing.assert_allclose(batch.residual_rms, [s.residual_rms for s in per], atol=1e-6)
+    np.testing.assert_allclose(batch.covariances, np.array([s.covariances for s in per]), rtol=1e-4, atol=1e-12)
