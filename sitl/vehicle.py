@@ -16,6 +16,8 @@ more than 10 degrees (or external navigation is unhealthy).
 PX4: frames 1 and 8; OFFBOARD refused unless setpoints already stream above 2 Hz; OFFBOARD
 left 1 s after the last setpoint; vision fusion starts only after gaps below 200 ms and
 stops after 400 ms; ODOMETRY with estimator_type MOCAP ignored.
+Both, in the air: a yaw setpoint (type_mask without bit 0x400) is slewed to at 60 deg/s
+(ArduPilot's ATC_SLEW_YAW default), a yaw rate alone is followed, neither holds the heading.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from uwb2mav.ned import quaternion_to_euler
 COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
 
-POS_IGNORE, VEL_IGNORE, ACC_IGNORE = 0x007, 0x038, 0x1C0
+POS_IGNORE, VEL_IGNORE, ACC_IGNORE, YAW_IGNORE, YAW_RATE_IGNORE = 0x007, 0x038, 0x1C0, 0x400, 0x800
 ARDUPILOT_FRAMES = {1, 7, 8, 9}
 PX4_FRAMES = {1, 8}
 
@@ -62,6 +64,8 @@ class Limits:
     max_accel_ms2: float = 3.0
     kp: float = 1.5
     kd: float = 2.2
+    max_yaw_rate_rads: float = math.radians(60)
+    """How fast a yaw setpoint is slewed to (ArduPilot's ATC_SLEW_YAW default)."""
 
 
 @dataclass
@@ -107,6 +111,9 @@ class MockVehicle:
         self.target_pos: np.ndarray | None = None
         self.target_vel = np.zeros(3)
         self.target_acc = np.zeros(3)
+        self.target_yaw: float | None = None
+        """NED yaw setpoint, radians; None: hold the heading (or turn at target_yaw_rate)."""
+        self.target_yaw_rate = 0.0
         self.last_setpoint_t = -math.inf
         self.setpoint_times: deque[float] = deque(maxlen=20)
         self.ev_times: deque[float] = deque(maxlen=10)
@@ -247,6 +254,9 @@ class MockVehicle:
         self.target_acc = acc if use_acc else np.zeros(3)
         if not use_pos:
             self.target_pos = None
+        use_yaw, use_yaw_rate = not mask & YAW_IGNORE, not mask & YAW_RATE_IGNORE
+        self.target_yaw = float(msg.yaw) if use_yaw and math.isfinite(msg.yaw) else None
+        self.target_yaw_rate = float(msg.yaw_rate) if use_yaw_rate and not use_yaw else 0.0
         self.last_setpoint_t = self.t
         self.setpoint_times.append(self.t)
         c.setpoints_accepted += 1
@@ -359,6 +369,13 @@ class MockVehicle:
             speed = np.linalg.norm(self.true_vel[:2])
             if speed > lim.max_speed_ms:
                 self.true_vel[:2] *= lim.max_speed_ms / speed
+        if self.armed and self.true_pos[2] < 0:
+            step = self.limits.max_yaw_rate_rads * dt
+            if self.target_yaw is not None:
+                turn = math.remainder(self.target_yaw - self.yaw, 2 * math.pi)
+            else:
+                turn = self.target_yaw_rate * dt
+            self.yaw = math.remainder(self.yaw + max(-step, min(step, turn)), 2 * math.pi)
         self.true_pos = self.true_pos + self.true_vel * dt
         if self.true_pos[2] > 0:
             self.true_pos[2] = 0.0

@@ -13,6 +13,7 @@ from sitl.layouts import layout
 from uwb2mav.bridge import Bridge
 from uwb2mav.flight import FormationFlight, load_mission
 from uwb2mav.geometry import to_gauge
+from uwb2mav.ned import yaw_to_ned
 from uwb2mav.sources import DecodedSource
 
 from .conftest import EXAMPLES
@@ -25,7 +26,7 @@ def flown(request: pytest.FixtureRequest) -> dict:
     net = load_network(EXAMPLES / "paper-square.toml")
     world = build_world(net, layout("square", 4), request.param)
     mission = load_mission(EXAMPLES / "demo-mission.toml")
-    samples: list[tuple[float, np.ndarray]] = []
+    samples: list[tuple[float, np.ndarray, np.ndarray]] = []
     with world.fleet:
         source = DecodedSource(world.simulated_notifications(seed=7, duration_s=90.0), net)
         bridge = Bridge(world.bridge_config(profile=request.param), source).start()
@@ -33,7 +34,8 @@ def flown(request: pytest.FixtureRequest) -> dict:
 
         def sample() -> None:
             while not flight.done.is_set():
-                samples.append((time.monotonic(), world.true_positions()))
+                samples.append((time.monotonic(), world.true_positions(),
+                                np.array([world.vehicle(n).yaw for n in flight.nodes])))
                 time.sleep(0.02)
 
         sampler = threading.Thread(target=sample, daemon=True)
@@ -43,8 +45,8 @@ def flown(request: pytest.FixtureRequest) -> dict:
         finally:
             bridge.close()
             sampler.join(1.0)
-    return {"flight": flight, "mission": mission, "t": np.array([t for t, _ in samples]),
-            "truth": np.array([p for _, p in samples])}
+    return {"flight": flight, "mission": mission, "t": np.array([t for t, _, _ in samples]),
+            "truth": np.array([p for _, p, _ in samples]), "yaw": np.array([y for _, _, y in samples])}
 
 
 def test_mission_completes_with_phase_synchronised_moves(flown: dict) -> None:
@@ -116,3 +118,25 @@ def test_bad_plans_are_refused_before_any_setpoint(tmp_path) -> None:  # noqa: A
             assert flight.log.setpoints_sent == 0
         finally:
             bridge.close()
+
+
+def test_vehicles_turn_to_the_formation_yaw(flown: dict) -> None:
+    # the rectangle asks for +y (NED yaw -90 degrees with the frame's heading 0), the last
+    # square for +x; the first square leaves yaw alone, so the vehicles keep their 0
+    t, yaw, flight = flown["t"], flown["yaw"], flown["flight"]
+    holds = [when for when, what in flight.log.events if what.startswith("holding")]
+    for when, step in zip(holds, flight.mission.steps, strict=True):
+        window = (t > when + 0.5) & (t < when + 2.8)
+        want = 0.0 if step.yaw_rad is None else yaw_to_ned(step.yaw_rad, 0.0)
+        error = np.degrees(np.abs(np.remainder(yaw[window] - want + np.pi, 2 * np.pi) - np.pi))
+        assert error.max() < 2.0, (step.shape, error.max())
+
+
+def test_mission_yaw_is_read_in_degrees_and_checked(tmp_path) -> None:  # noqa: ANN001
+    text = (EXAMPLES / "demo-mission.toml").read_text()
+    mission = load_mission(EXAMPLES / "demo-mission.toml")
+    assert [s.yaw_rad for s in mission.steps] == [None, pytest.approx(np.pi / 2), 0.0]
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("yaw_deg = 90.0", 'yaw_deg = "north"'))
+    with pytest.raises(Exception, match=r"bad\.toml.*yaw_deg.*a finite number"):
+        load_mission(bad)

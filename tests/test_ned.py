@@ -13,6 +13,8 @@ from uwb2mav.ned import (
     ned_to_relative,
     quaternion_to_euler,
     relative_to_ned,
+    yaw_from_ned,
+    yaw_to_ned,
 )
 
 finite = st.floats(-1e3, 1e3)
@@ -51,3 +53,13 @@ def test_quaternion_round_trip(roll: float, pitch: float, yaw: float) -> None:
     q = euler_to_quaternion(roll, pitch, yaw)
     assert sum(v * v for v in q) == pytest.approx(1.0)
     assert quaternion_to_euler(q) == pytest.approx((roll, pitch, yaw), abs=1e-9)
+
+
+@given(st.floats(-7, 7), st.floats(-7, 7))
+def test_yaw_points_along_the_converted_direction(yaw: float, heading: float) -> None:
+    n, e, _ = relative_to_ned(np.array([math.cos(yaw), math.sin(yaw)]), 0.0, heading)
+    psi = yaw_to_ned(yaw, heading)
+    assert -math.pi <= psi <= math.pi
+    assert (math.cos(psi), math.sin(psi)) == pytest.approx((n, e), abs=1e-9)
+    back = yaw_from_ned(psi, heading)
+    assert math.cos(back - yaw) == pytest.approx(1.0)

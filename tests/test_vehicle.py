@@ -15,6 +15,8 @@ from uwb2mav.ned import euler_to_quaternion
 POS_ONLY = 0b110111111000
 POS_VEL = 0b110111000000
 POS_VEL_ACC = 0b110000000000
+POS_VEL_ACC_YAW = 0b100000000000
+POS_VEL_ACC_YAW_RATE = 0b010000000000
 POS_ACC = 0b110000111000
 VEL_ONLY = 0b110111000111
 
@@ -49,9 +51,10 @@ class Harness:
                                                nan, nan, nan, nan, nan, nan, [0.01] * 21, [nan] * 21, 0,
                                                estimator, 100))
 
-    def setpoint(self, x: float, y: float, z: float, mask: int = POS_ONLY, frame: int = 1, vx: float = 0.0) -> None:
+    def setpoint(self, x: float, y: float, z: float, mask: int = POS_ONLY, frame: int = 1, vx: float = 0.0,
+                 yaw: float = 0.0, yaw_rate: float = 0.0) -> None:
         self.send(self.gcs.mav.set_position_target_local_ned_encode(0, 7, 1, frame, mask, x, y, z, vx, 0, 0,
-                                                                    0, 0, 0, 0, 0))
+                                                                    0, 0, 0, yaw, yaw_rate))
 
     def command(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
@@ -149,6 +152,34 @@ def test_ardupilot_velocity_lapses_after_three_seconds(ardupilot: Harness) -> No
     assert not h.v.target_vel.any()
     h.run(2.0, lambda t: h.odometry(*h.v.estimate[:2]))
     assert abs(h.v.true_vel[0]) < 0.2  # it stopped
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_yaw_setpoints_slew_at_sixty_degrees_a_second_and_hold(flavour: str) -> None:
+    h = Harness(flavour, position_ned=(0.0, 0.0, -2.0))
+    try:
+        h.run(0.2, lambda t: h.odometry())
+        if flavour == "ardupilot":
+            _guided(h)
+        h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        h.run(0.1, lambda t: h.odometry())
+        assert h.v.armed
+
+        def hold(mask: int, **kw: float) -> Callable[[float], None]:
+            return lambda t: (h.odometry(*h.v.estimate[:2]), h.setpoint(0, 0, -2, mask, **kw))
+
+        h.run(1.0, hold(POS_VEL_ACC_YAW, yaw=math.radians(90)))
+        assert math.degrees(h.v.yaw) == pytest.approx(60, abs=3)  # still slewing
+        h.run(1.0, hold(POS_VEL_ACC_YAW, yaw=math.radians(90)))
+        assert math.degrees(h.v.yaw) == pytest.approx(90, abs=0.5)
+        h.run(1.0, hold(POS_VEL_ACC))  # yaw ignored: the heading holds
+        assert math.degrees(h.v.yaw) == pytest.approx(90, abs=0.5)
+        h.run(1.0, hold(POS_VEL_ACC_YAW_RATE, yaw_rate=-0.5))
+        assert h.v.yaw == pytest.approx(math.radians(90) - 0.5, abs=0.05)
+        h.run(1.0, hold(POS_VEL_ACC_YAW, yaw=math.radians(-170)))  # the short way round, through 180
+        assert 110 < math.degrees(h.v.yaw) < 130  # 61 + 60 degrees; the long way would read 1
+    finally:
+        h.close()
 
 
 def test_ardupilot_odometry_frames_and_health(ardupilot: Harness) -> None:

@@ -4,8 +4,9 @@ A mission (TOML) is a sequence of formations with hold times and limits. The run
 off (ArduPilot: GUIDED, arm, takeoff; PX4: stream setpoints, OFFBOARD, arm), then for each
 formation assigns vehicles to slots, plans one synchronised ruckig move, streams
 SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED, type_mask 3072: position, velocity and
-acceleration) to each vehicle on its own link, and keeps sending the final setpoint while
-it holds. Setpoints are converted with the bridge's NED conversion and corrected for any
+acceleration; 2048 with yaw when the formation sets ``yaw_deg``, turned on its own ruckig
+instance) to each vehicle on its own link, and keeps sending the final setpoint while it
+holds. Setpoints are converted with the bridge's NED conversion and corrected for any
 offset between the bridge's pose and the vehicle's own LOCAL_POSITION_NED.
 
 Safety: every plan is checked (separation floor along the whole move, speed and
@@ -33,12 +34,13 @@ from formations.trajectory import Limits, Plan, check_plan, plan
 
 from .bridge import Bridge
 from .mav import mavlink
-from .ned import ned_to_relative, relative_to_ned
+from .ned import ned_to_relative, relative_to_ned, yaw_from_ned, yaw_to_ned
 from .tomlcheck import Table, check_format, load_toml
 
 log = logging.getLogger(__name__)
 
 MASK_POS_VEL_ACC = 3072
+MASK_POS_VEL_ACC_YAW = 2048
 HOVER_SPEED_MS = 0.1
 """Telemetry speeds below this are hover jitter: the move starts from rest (Phase synchronisation)."""
 COPTER_GUIDED = 4
@@ -50,6 +52,9 @@ class FormationStep:
     shape: str
     params: dict[str, Any]
     hold_s: float
+    yaw_rad: float | None = None
+    """Heading every vehicle turns to, relative frame (counter-clockwise from +x); None: yaw
+    left to the autopilot."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +87,7 @@ def load_mission(path: str | Path) -> Mission:
         side_m = 3.0
         centre = [1.5, 1.5]
         heading_deg = 0.0
+        yaw_deg = 90.0        # optional: every vehicle faces +y; without it yaw is left alone
         hold_s = 5.0
     """
     path = Path(path)
@@ -108,7 +114,9 @@ def load_mission(path: str | Path) -> Mission:
                 raise ft.error("waypoints", "a list of at least two [x, y] points in metres")
             params["waypoints"] = waypoints
         params["heading_rad"] = math.radians(ft.float("heading_deg", 0.0))
-        steps.append(FormationStep(shape, params, ft.float("hold_s", 3.0, lo=0.0)))
+        yaw_deg = ft.float("yaw_deg", None, lo=-360.0, hi=360.0)
+        steps.append(FormationStep(shape, params, ft.float("hold_s", 3.0, lo=0.0),
+                                   None if yaw_deg is None else math.radians(yaw_deg)))
         ft.reject_unknown()
     mission = Mission(tuple(steps), root.float("altitude_m", 2.0, lo=0.3, hi=100.0),
                       root.float("separation_floor_m", 0.8, lo=0.1), root.float("stream_hz", 20.0, lo=10.0, hi=50.0),
@@ -198,6 +206,17 @@ class FormationFlight:
             out.append([xy[0], xy[1], z])
         return np.array(out)
 
+    def current_yaws(self) -> np.ndarray:
+        """(N,) vehicle headings in the relative frame (radians, counter-clockwise from +x), from
+        their ATTITUDE."""
+        out = []
+        for node in self.nodes:
+            att = self.bridge.vehicle_links[node].latest(self._vehicle(node).system_id, "ATTITUDE")
+            if att is None:
+                raise FormationError(f"node {node}: no ATTITUDE from its vehicle, so no heading to turn from")
+            out.append(yaw_from_ned(float(att.yaw), self.config.heading_rad))
+        return np.array(out)
+
     def current_velocities(self) -> np.ndarray:
         out = []
         for node in self.nodes:
@@ -219,7 +238,10 @@ class FormationFlight:
             return np.zeros(2)
         return np.array([lpn.x, lpn.y]) - pose
 
-    def send_setpoint(self, node: int, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray) -> None:
+    def send_setpoint(self, node: int, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray,
+                      yaw: float | None = None) -> None:
+        """One setpoint in the relative frame (metres, m/s, m/s^2, z up; ``yaw`` radians
+        counter-clockwise from +x, None to leave yaw alone), sent in the vehicle's NED."""
         heading = self.config.heading_rad
         n, e, d = relative_to_ned(pos[:2], pos[2], heading)
         off = self._offset(node)
@@ -228,8 +250,9 @@ class FormationFlight:
         link = self.bridge.vehicle_links[node]
         v = self._vehicle(node)
         msg = link.mav.set_position_target_local_ned_encode(
-            int(time.monotonic() * 1000) & 0xFFFFFFFF, v.system_id, 1, mavlink.MAV_FRAME_LOCAL_NED, MASK_POS_VEL_ACC,
-            n + off[0], e + off[1], d, vn, ve, vd, an, ae, ad, 0.0, 0.0)
+            int(time.monotonic() * 1000) & 0xFFFFFFFF, v.system_id, 1, mavlink.MAV_FRAME_LOCAL_NED,
+            MASK_POS_VEL_ACC if yaw is None else MASK_POS_VEL_ACC_YAW, n + off[0], e + off[1], d, vn, ve, vd,
+            an, ae, ad, 0.0 if yaw is None else yaw_to_ned(yaw, heading), 0.0)
         if link.send(msg):
             self.log.setpoints_sent += 1
 
@@ -333,10 +356,10 @@ class FormationFlight:
         anchored = shapes.anchored(slots, int(first.slot_of[k0]), int(first.slot_of[k1]))
         fixed = {k0: int(first.slot_of[k0]), k1: int(first.slot_of[k1])}
         result = assign(start, anchored, self.mission.separation_floor_m, fixed)
-        self._move(result.goals, step.shape)
+        self._move(result.goals, step.shape, step.yaw_rad)
         self.state = "hold"
         self.log.add(f"holding {step.shape} for {step.hold_s:.1f} s")
-        self._stream_final(result.goals, step.hold_s)
+        self._stream_final(result.goals, step.hold_s, step.yaw_rad)
 
     def fly_moving(self, step: FormationStep) -> None:
         """A square of ``side_m`` whose centre follows ``waypoints`` at ``speed_ms``.
@@ -357,7 +380,7 @@ class FormationFlight:
                                  self.mission.altitude_m)
         start = moving.at(0.0)
         first = assign(self.current_positions(), start, self.mission.separation_floor_m)
-        self._move(first.goals, "the moving formation's start")
+        self._move(first.goals, "the moving formation's start", step.yaw_rad)
         order = first.slot_of
         period = 1.0 / self.mission.stream_hz
         self.state = "move"
@@ -365,26 +388,30 @@ class FormationFlight:
         t0 = time.monotonic()
         while (t := time.monotonic() - t0) <= moving.duration_s:
             if not self.healthy():
-                self._pause()
+                self._pause(step.yaw_rad is not None)
                 t0 = time.monotonic() - t
             now, ahead = moving.at(t)[order], moving.at(t + period)[order]
             vel = (ahead - now) / period
             for k, node in enumerate(self.nodes):
-                self.send_setpoint(node, now[k], vel[k], np.zeros(3))
+                self.send_setpoint(node, now[k], vel[k], np.zeros(3), step.yaw_rad)
             if not self._sleep(period):
                 raise FormationError("stopped")
-        self._stream_final(moving.at(moving.duration_s)[order], step.hold_s)
+        self._stream_final(moving.at(moving.duration_s)[order], step.hold_s, step.yaw_rad)
 
-    def _move(self, goals: np.ndarray, what: str) -> None:
+    def _move(self, goals: np.ndarray, what: str, yaw: float | None = None) -> None:
+        """Fly every vehicle to ``goals`` (N, 3), turning to ``yaw`` (relative frame) unless None."""
         period = 1.0 / self.mission.stream_hz
         while True:
             start = self.current_positions()
-            p = plan(start, goals, self.mission.limits, self.current_velocities())
+            headings = {} if yaw is None else {"start_heading": self.current_yaws(),
+                                               "goal_heading": np.full(len(self.nodes), yaw)}
+            p = plan(start, goals, self.mission.limits, self.current_velocities(), **headings)
             check_plan(p, self.mission.limits, self.mission.separation_floor_m)
             self.log.plans.append((time.monotonic(), p))
             self.state = "move"
+            turn = "" if yaw is None else f", turning to yaw {math.degrees(yaw):.0f} deg"
             self.log.add(f"moving to {what}: {p.duration_s:.1f} s, {p.synchronisation} synchronisation, "
-                         f"closest pass {p.min_separation_m:.2f} m")
+                         f"closest pass {p.min_separation_m:.2f} m{turn}")
             t0 = time.monotonic()
             paused = False
             while (t := time.monotonic() - t0) <= p.duration_s + period:
@@ -392,20 +419,23 @@ class FormationFlight:
                     paused = True
                     break
                 pos, vel, acc = p.at(t)
+                yaws = p.heading_at(t)
                 for k, node in enumerate(self.nodes):
-                    self.send_setpoint(node, pos[k], vel[k], acc[k])
+                    self.send_setpoint(node, pos[k], vel[k], acc[k], None if yaws is None else float(yaws[k]))
                 if not self._sleep(period):
                     raise FormationError("stopped")
             if not paused:
                 return
-            self._pause()
+            self._pause(yaw is not None)
 
-    def _pause(self) -> None:
+    def _pause(self, hold_yaw: bool = False) -> None:
+        """Hold every vehicle where it is (and, with ``hold_yaw``, on its heading) until the inputs recover."""
         self.state = "paused"
         self.log.pauses += 1
         self.log.add("inputs stale or a link down: holding")
         period = 1.0 / self.mission.stream_hz
         hold = self.current_positions()
+        yaws = self.current_yaws() if hold_yaw else None
         while not self.healthy():
             for k, node in enumerate(self.nodes):
                 lpn = self._lpn(node)
@@ -414,20 +444,21 @@ class FormationFlight:
                     x, y, _ = ned_to_relative(lpn.x - off[0], lpn.y - off[1], lpn.z, self.config.heading_rad)
                     hold[k, :2] = (x, y) if np.isfinite([x, y]).all() else hold[k, :2]
                 if np.isfinite(hold[k]).all():
-                    self.send_setpoint(node, hold[k], np.zeros(3), np.zeros(3))
+                    self.send_setpoint(node, hold[k], np.zeros(3), np.zeros(3),
+                                       None if yaws is None else float(yaws[k]))
             if not self._sleep(period):
                 raise FormationError("stopped")
         self.log.add("inputs recovered: resuming")
 
-    def _stream_final(self, goals: np.ndarray, seconds: float) -> None:
+    def _stream_final(self, goals: np.ndarray, seconds: float, yaw: float | None = None) -> None:
         period = 1.0 / self.mission.stream_hz
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             if not self.healthy():
-                self._pause()
-                self._move(goals, "the held formation")
+                self._pause(yaw is not None)
+                self._move(goals, "the held formation", yaw)
                 continue
             for k, node in enumerate(self.nodes):
-                self.send_setpoint(node, goals[k], np.zeros(3), np.zeros(3))
+                self.send_setpoint(node, goals[k], np.zeros(3), np.zeros(3), yaw)
             if not self._sleep(period):
                 raise FormationError("stopped")

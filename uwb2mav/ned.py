@@ -36,6 +36,17 @@ def ned_to_relative(north: float, east: float, down: float, heading_rad: float) 
     return float(x), float(y), -float(down)
 
 
+def yaw_to_ned(yaw_rad: float, heading_rad: float) -> float:
+    """NED yaw (clockwise from north, in (-pi, pi]) of a relative-frame yaw (counter-clockwise
+    from +x, radians): psi - yaw, since y is to the left."""
+    return math.remainder(heading_rad - yaw_rad, 2 * math.pi)
+
+
+def yaw_from_ned(yaw_ned_rad: float, heading_rad: float) -> float:
+    """Inverse of yaw_to_ned: the relative-frame yaw, in (-pi, pi]."""
+    return math.remainder(heading_rad - yaw_ned_rad, 2 * math.pi)
+
+
 def covariance_to_ned(cov_xy: np.ndarray, heading_rad: float) -> np.ndarray:
     """A 2x2 relative-frame covariance as a north-east covariance."""
     rot = ned_rotation(heading_rad)
