@@ -125,6 +125,17 @@ def test_flags() -> None:
     assert np.isnan(warm.covariances[3:]).all() and warm.flags[3] & NodeFlag.UNDERDETERMINED
 
 
+def test_crlb_takes_one_sigma_per_edge() -> None:
+    truth = layout("square", 4)
+    same = crlb(truth, SIX, [SIGMA] * 6)
+    np.testing.assert_allclose(same, crlb(truth, SIX, SIGMA))
+    np.testing.assert_allclose(crlb(truth, SIX, SIGMA / np.sqrt(2)), same / np.sqrt(2))
+    worse = crlb(truth, SIX, [SIGMA] * 5 + [10 * SIGMA])  # a noisy (2, 3) edge: nodes 2 and 3 lose the most
+    assert (worse >= same - 1e-12).all() and worse[3] > same[3] * 1.05
+    with pytest.raises(LocalizationError, match="one per edge"):
+        crlb(truth, SIX, [SIGMA] * 5)
+
+
 def test_covariance_matches_crlb_and_gauge() -> None:
     truth = layout("rectangle", 4)
     exact = {e: float(np.linalg.norm(truth[e[0]] - truth[e[1]])) for e in SIX}

@@ -61,3 +61,14 @@ def test_file_errors(tmp_path: Path) -> None:
     bad.write_text("nodes = [")
     with pytest.raises(ConfigError, match="valid TOML"):
         load_network(bad)
+
+
+def test_edge_counts_and_the_noise_of_averaged_edges(paper_network) -> None:
+    from sitl.networks import compound_network
+
+    assert set(paper_network.edge_counts().values()) == {1}  # every pair ranged by one tag-anchor combination
+    assert paper_network.frame_sigma(0.03) == 0.03
+    compound = compound_network(4)  # a tag and an anchor on every node: each pair is ranged from both ends
+    assert compound.edge_counts() == {e: 2 for e in compound.measurable_edges()}
+    assert compound.frame_sigma(0.03) == pytest.approx(0.03 / 2**0.5)
+    assert compound.edge_sigmas(0.03) == pytest.approx([0.03 / 2**0.5] * 6)

@@ -73,7 +73,7 @@ class Bridge:
         self.assembler = FrameAssembler(self.network, config.period_s, config.staleness_s)
         g = self.network.gauge
         self.localizer = Localizer(self.network.n_nodes, g.origin, g.x_axis, g.positive_y, config.mode,
-                                   config.loss, config.sigma_m)
+                                   config.loss, self.network.frame_sigma(config.sigma_m))
         self.stats = BridgeStats()
         self.live_clock = live_clock
         self.positions = PositionsWriter(positions_out) if positions_out else None

@@ -11,7 +11,7 @@
     [localization]
     mode = "joint"          # or "seed"
     loss = "linear"         # soft_l1, huber, cauchy, arctan
-    sigma_m = 0.03
+    sigma_m = 0.03          # one range's standard deviation, metres (pairs ranged both ways average to less)
     period_s = 0.1          # one frame (and one pose message per vehicle) per period
     staleness_s = 0.15
 

@@ -16,7 +16,7 @@ estimate (NaN when none) but must not be passed on as good.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import IntFlag
 from functools import lru_cache
@@ -654,20 +654,28 @@ def _solve_seed(ranges: dict[Pair, float], n_nodes: int, origin: int, x_axis: in
                     "seed", 0, "seed")
 
 
-def crlb(positions: np.ndarray, edges: list[Pair] | tuple[Pair, ...], sigma: float, origin: int = 0,
-         x_axis: int = 1) -> np.ndarray:
+def crlb(positions: np.ndarray, edges: list[Pair] | tuple[Pair, ...], sigma: float | Sequence[float],
+         origin: int = 0, x_axis: int = 1) -> np.ndarray:
     """Per-node Cramer-Rao bound on position RMSE (metres) in the gauge of ``solve``.
 
-    Fisher information: sum over edges of u u^T / sigma^2 on the pair's coordinates, with
-    the gauge coordinates (origin x, y and x_axis y) removed. Nodes without information get inf.
+    Fisher information: sum over edges of u u^T / sigma_e^2 on the pair's coordinates, with
+    the gauge coordinates (origin x, y and x_axis y) removed. ``sigma`` is one standard
+    deviation for every edge or one per edge (in ``edges`` order), metres. Nodes without
+    information get inf.
     """
     positions = np.asarray(positions, dtype=float)
     n = positions.shape[0]
     edges_t = tuple((min(i, j), max(i, j)) for i, j in edges)
+    try:
+        sigmas = np.broadcast_to(np.asarray(sigma, dtype=float), (len(edges_t),))
+    except ValueError:
+        raise LocalizationError(f"sigma: one value or one per edge ({len(edges_t)}), got {np.size(sigma)}") from None
+    if not (sigmas > 0).all():
+        raise LocalizationError(f"sigma: positive standard deviations in metres, got {sigma}")
     layout = _layout(n, edges_t, origin, x_axis, tuple(range(n)))
     objective = _Objective(layout, np.zeros(len(edges_t)))
-    jac = objective.jacobian(layout.pack(positions))
-    info = jac.T @ jac / sigma**2
+    jac = objective.jacobian(layout.pack(positions)) / sigmas[:, None]
+    info = jac.T @ jac
     if np.linalg.matrix_rank(info) < layout.n_params:
         bound = np.full(n, np.inf)
         bound[origin] = 0.0

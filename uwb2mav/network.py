@@ -20,6 +20,7 @@ Example (TOML)::
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -124,10 +125,30 @@ class Network:
 
     def measurable_edges(self) -> list[Pair]:
         """Every node pair some tag-anchor combination of this network can range."""
-        edges = {
-            pair(t.node, a.node) for t in self.tags for a in self.anchors if t.node != a.node
-        }
-        return sorted(edges)
+        return sorted(self.edge_counts())
+
+    def edge_counts(self) -> dict[Pair, int]:
+        """How many tag-anchor combinations range each node pair (two when both nodes carry a
+        tag and an anchor); a frame averages them, so that edge's noise falls by sqrt(count)."""
+        counts: dict[Pair, int] = {}
+        for t in self.tags:
+            for a in self.anchors:
+                if t.node != a.node:
+                    counts[pair(t.node, a.node)] = counts.get(pair(t.node, a.node), 0) + 1
+        return counts
+
+    def frame_sigma(self, sigma: float) -> float:
+        """The standard deviation (metres) of a frame's averaged edge distance, from one range's
+        ``sigma``: sigma / sqrt(count) when every measurable edge is ranged ``count`` times,
+        else ``sigma`` (conservative for the edges ranged more often)."""
+        counts = set(self.edge_counts().values())
+        return sigma / math.sqrt(counts.pop()) if len(counts) == 1 else sigma
+
+    def edge_sigmas(self, sigma: float) -> list[float]:
+        """Per measurable edge (in ``measurable_edges`` order), the ranging standard deviation of
+        a frame's averaged distance: ``sigma`` (one range, metres) / sqrt(count)."""
+        counts = self.edge_counts()
+        return [sigma / math.sqrt(counts[e]) for e in self.measurable_edges()]
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data for recording headers; load_network_dict reads it back."""

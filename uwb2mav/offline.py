@@ -50,7 +50,9 @@ class Track:
 
 def solve_recording(path: str | Path, network: Network, calibration: Calibration | None = None,
                     loss: str = "linear", sigma: float = 0.03) -> Track:
+    """Every frame of a recording solved; ``sigma`` is one range's standard deviation, metres."""
     ranges, _ = recording_ranges(path, network)
     times, frames = assemble(ranges, network, calibration)
     g = network.gauge
-    return Track(times, solve_batch(frames, network.n_nodes, g.origin, g.x_axis, g.positive_y, loss, sigma))
+    return Track(times, solve_batch(frames, network.n_nodes, g.origin, g.x_axis, g.positive_y, loss,
+                                    network.frame_sigma(sigma)))

@@ -136,8 +136,8 @@ def solve_run(path: Path, network: Network, calibration: Calibration | None,
     step = 500
     previous = None
     for lo in range(0, len(frames), step):
-        part = solve_batch(frames[lo:lo + step], network.n_nodes, g.origin, g.x_axis, g.positive_y, sigma=sigma,
-                           initial=previous)
+        part = solve_batch(frames[lo:lo + step], network.n_nodes, g.origin, g.x_axis, g.positive_y,
+                           sigma=network.frame_sigma(sigma), initial=previous)
         previous = part.positions[-1]
         chunks.append(_good_positions(part.positions, part.flags))
         progress.advance(len(frames[lo:lo + step]))
@@ -178,7 +178,8 @@ def evaluate(runs: list[Path], network: Network, truth: dict[str, TruthRun], cal
         entry = truth.get(path.name) or next((v for k, v in truth.items() if Path(k).stem == path.stem), None)
         if entry is None:
             raise ConfigError("<truth>", "runs", f"an entry with run = {path.name!r} (or the same stem)")
-        bound = crlb(entry.positions, edges, sigma, network.gauge.origin, network.gauge.x_axis)
+        bound = crlb(entry.positions, edges, network.edge_sigmas(sigma), network.gauge.origin,
+                     network.gauge.x_axis)
         if path.suffix == ".csv":
             variants = [("", *read_positions(path, network.n_nodes))]
         else:

@@ -114,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
         bridge.close()
     err = np.array(errors)
     rmse = np.sqrt(np.nanmean((err**2).sum(-1), axis=0))
-    bound = crlb(truth, network.measurable_edges(), 0.03)
+    bound = crlb(truth, network.measurable_edges(), network.edge_sigmas(0.03))
     elapsed = time.monotonic() - stats.started
     print(f"\nsummary: {args.vehicles} {args.flavour} vehicles, {elapsed:.0f} s, {stats.frames} frames, "
           f"{stats.solved} solved")
