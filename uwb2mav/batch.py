@@ -18,21 +18,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import LocalizationError
-from .localization import (
-    GTOL,
-    LOSSES,
-    ROBUST_SCALE,
-    NodeFlag,
-    _check_gauge,
-    _geometry_flags,
-    _Layout,
-    _node_blocks,
-    _normalise,
-    _problem,
-    solve,
-)
+from .flags import NodeFlag, geometry_flags
+from .localization import GTOL, LOSSES, ROBUST_SCALE, solve
 from .losses import irls_weights, robust_cost
 from .network import Pair
+from .problem import Layout, check_gauge, node_blocks, normalise_ranges, problem_for
 
 
 @dataclass(frozen=True)
@@ -55,14 +45,14 @@ class BatchSolution:
         return (self.flags == 0) & np.isfinite(self.positions).all(axis=-1)
 
 
-def _evaluate(layout: _Layout, x: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _evaluate(layout: Layout, x: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Residuals (F, E), Jacobians (F, E, K) and edge lengths (F, E) for parameters x (F, K)."""
     diff = layout.edge_vectors(x)
     norm = np.sqrt(np.einsum("fij,fij->fi", diff, diff))
     return norm - measured, layout.jacobian(diff / np.maximum(norm, 1e-9)[..., None]), norm
 
 
-def _gauss_newton(layout: _Layout, x: np.ndarray, measured: np.ndarray, loss: str, scale: float,
+def _gauss_newton(layout: Layout, x: np.ndarray, measured: np.ndarray, loss: str, scale: float,
                   gtol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray]:
     """Damped Gauss-Newton on every frame at once, each frame until its gradient J^T W r is below
     ``gtol`` (trf's own first test); returns (x, converged)."""
@@ -105,7 +95,7 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
                 positive_y: int = 2, loss: str = "linear", sigma: float = 0.03, initial: np.ndarray | None = None,
                 chunk: int = 256, gtol: float = GTOL, max_iter: int = 60) -> BatchSolution:
     """Solve every frame of ``frames`` ({(i, j): metres} each) in the gauge of ``solve``."""
-    _check_gauge(n_nodes, origin, x_axis, positive_y)
+    check_gauge(n_nodes, origin, x_axis, positive_y)
     if loss not in LOSSES:
         raise LocalizationError(f"loss: one of {', '.join(LOSSES)}, got {loss!r}")
     count = len(frames)
@@ -113,7 +103,7 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
     covariances = np.full((count, n_nodes, 2, 2), np.nan)
     flags = np.full((count, n_nodes), int(NodeFlag.UNDERDETERMINED))
     rms = np.full(count, np.nan)
-    clean = [_normalise(f, n_nodes) for f in frames]
+    clean = [normalise_ranges(f, n_nodes) for f in frames]
     groups: dict[tuple[Pair, ...], list[int]] = {}
     for index, f in enumerate(clean):
         groups.setdefault(tuple(sorted(f)), []).append(index)
@@ -122,7 +112,7 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
     measured_of: dict[tuple[Pair, ...], np.ndarray] = {}
     previous = None if initial is None else np.asarray(initial, dtype=float)
     for edges_all, members in groups.items():
-        layout, usable, edges = _problem(edges_all, n_nodes, origin, x_axis)
+        layout, usable, edges = problem_for(edges_all, n_nodes, origin, x_axis)
         if layout is None:
             for index in members:
                 positions[index, origin] = 0.0
@@ -145,7 +135,7 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
                 param_cov = np.linalg.inv(normal) * sigma**2
             except np.linalg.LinAlgError:
                 param_cov = np.linalg.pinv(normal) * sigma**2
-            cov = _node_blocks(layout, param_cov)
+            cov = node_blocks(layout, param_cov)
             flip = usable[positive_y] & (pos[:, positive_y, 1] < 0)
             pos[flip, :, 1] *= -1
             cov[flip, :, 0, 1] *= -1
@@ -163,7 +153,7 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
         previous = positions[members[-1]]
     priors = _tracked_priors(positions, initial)
     for edges_all, members in groups.items():
-        layout, usable, edges = _problem(edges_all, n_nodes, origin, x_axis)
+        layout, usable, edges = problem_for(edges_all, n_nodes, origin, x_axis)
         if layout is None:
             continue
         idx = np.asarray(members)
@@ -171,7 +161,7 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
         pos = np.nan_to_num(positions[idx])
         fitted = np.linalg.norm(pos[:, layout.ei] - pos[:, layout.ej], axis=-1)
         group_flags = np.where(usable, 0, int(NodeFlag.UNDERDETERMINED))[None].repeat(len(idx), axis=0)
-        group_flags |= _geometry_flags(pos, layout, fitted, measured, positive_y, sigma, priors[idx])
+        group_flags |= geometry_flags(pos, layout, fitted, measured, positive_y, sigma, priors[idx])
         flags[idx] = group_flags
     return BatchSolution(positions, covariances, flags, rms, fallbacks)
 

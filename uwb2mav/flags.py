@@ -1,0 +1,95 @@
+"""Per-node flags: a node that is not located, may be mirrored, or sits in near-collinear
+geometry is marked, never passed on as good."""
+
+from __future__ import annotations
+
+from enum import IntFlag
+from functools import lru_cache
+
+import numpy as np
+
+from .problem import Layout
+
+
+class NodeFlag(IntFlag):
+    NONE = 0
+    UNDERDETERMINED = 1
+    """Fewer than two edges to located nodes (one for the x-axis node): not located."""
+    MIRROR = 2
+    """Its reflection across the line of its neighbours fits nearly as well, and no prior picks the side."""
+    DEGENERATE = 4
+    """Its ranges come from nearly one direction (near-collinear geometry)."""
+    NOT_CONVERGED = 8
+    """The solver stopped without converging."""
+
+
+MIRROR_CHI2 = 9.0
+"""A reflection whose cost rises by less than this many sigma^2 fits 'nearly as well'."""
+
+DEGENERATE_RATIO = 0.02
+"""Smallest/largest eigenvalue of a node's range information below this: near-collinear."""
+
+_COMPLEX = np.array([1.0, 1.0j])
+"""(2,) positions @ _COMPLEX: x + iy."""
+
+
+@lru_cache(maxsize=256)
+def _flag_candidates(layout: Layout, positive_y: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N,) masks of the nodes that can be DEGENERATE (located, not origin or x_axis) and MIRROR
+    (also two or more neighbours, and not the positive_y node when the gauge alone places it),
+    and the size of sum w^2 (see ``geometry_flags``) above which a node is DEGENERATE."""
+    degenerate = layout.located.copy()
+    degenerate[[layout.origin, layout.x_axis]] = False
+    mirror = degenerate & (layout.degree >= 2)
+    neighbours = layout.inc_other[layout.inc_node == positive_y]
+    if positive_y < layout.n_nodes and set(neighbours.tolist()) <= {layout.origin, layout.x_axis}:
+        mirror[positive_y] = False
+    # (degree - size) < ratio (degree + size), with the degree as the trace
+    threshold = layout.degree * (1 - DEGENERATE_RATIO) / (1 + DEGENERATE_RATIO)
+    return degenerate, mirror, threshold
+
+
+def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, measured: np.ndarray,
+                    positive_y: int, sigma: float, initial: np.ndarray | None) -> np.ndarray:
+    """MIRROR and DEGENERATE bits per node, from its own edges, for F frames at once.
+
+    ``positions`` (F, N, 2); ``fitted`` and ``measured`` (F, E) edge lengths; ``initial``
+    (F, N, 2) or None. DEGENERATE: the eigenvalues of the sum of u u^T over a node's edges
+    differ by more than 1/DEGENERATE_RATIO. MIRROR: reflecting the node across the line
+    that best fits its neighbours raises its cost by less than MIRROR_CHI2 sigma^2, and
+    neither the gauge nor a prior in ``initial`` picks the side (the prior's side: the one
+    whose point, the node or its reflection, is nearer to it). Returns (F, N).
+
+    Points are complex, z = x + iy: with unit edge vectors w, sum w^2 = (a - c) + 2ib of the
+    information sum [[a, b], [b, c]] (trace: the degree), so its size is the eigenvalue
+    difference; the neighbours' scatter sum (z - c)^2 is e^(2i theta) times their spread
+    along the best-fit line at angle theta, and the reflection across that line is
+    c + e^(2i theta) conj(z - c).
+    """
+    frames, n = positions.shape[:2]
+    k, other, edge = layout.inc_node, layout.inc_other, layout.inc_edge
+    if not len(k):
+        return np.zeros((frames, n), dtype=int)
+    may_degenerate, may_mirror, threshold = _flag_candidates(layout, positive_y)
+    z = positions @ _COMPLEX
+    zn = z[:, other]
+    sums = np.empty((frames, 3, len(k)), dtype=complex)
+    np.divide(z[:, k] - zn, np.maximum(fitted, 1e-9)[:, edge], out=sums[:, 0])
+    sums[:, 0] **= 2
+    sums[:, 1] = zn
+    np.multiply(zn, zn, out=sums[:, 2])
+    spread, total, moment = layout.incidence_sum(sums)
+    degenerate = may_degenerate & (np.abs(spread) > threshold)
+    centre = total / layout.safe_degree
+    scatter = moment - layout.degree * centre**2
+    length = np.abs(scatter)
+    flat = length == 0  # no best-fit line: reflect across the x direction
+    mirrored = centre + (scatter + flat) / (length + flat) * np.conj(z - centre)
+    here = (fitted - measured)[:, edge]
+    there = np.abs(mirrored[:, k] - zn) - measured[:, edge]
+    rise = layout.incidence_sum((there * there - here * here)[:, None])[0]
+    ambiguous = may_mirror & (rise < MIRROR_CHI2 * sigma**2)
+    if initial is not None:
+        prior = initial @ _COMPLEX
+        ambiguous &= ~(np.abs(prior - z) < np.abs(prior - mirrored))  # stays on the side it was tracked on
+    return np.where(degenerate, int(NodeFlag.DEGENERATE), 0) | np.where(ambiguous, int(NodeFlag.MIRROR), 0)

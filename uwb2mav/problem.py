@@ -1,0 +1,331 @@
+"""The joint problem's structure and algebra: which nodes and edges enter, which coordinates
+are parameters, the edge vectors, Jacobian and normal equations, and covariance blocks.
+
+Parameters: every located node's x and y, except the gauge's fixed ones (the origin's x and
+y, the x-axis node's y), which are zero. A ``Layout`` is built once per (node count, edge
+set, gauge, located nodes) and cached; the per-frame and batch paths share it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.linalg.lapack import dpotrf, dpotri
+from scipy.optimize import Bounds
+
+from .errors import LocalizationError
+from .network import Pair
+
+
+def normalise_ranges(ranges: Mapping[Pair, float], n_nodes: int) -> dict[Pair, float]:
+    """Keys as (smaller, larger) node ids; self-pairs, negative and non-finite distances dropped."""
+    out: dict[Pair, float] = {}
+    for key, d in ranges.items():
+        i, j = key
+        if i > j:
+            i, j = j, i
+            key = (i, j)
+        elif i == j:
+            continue
+        if i < 0 or j >= n_nodes:
+            raise LocalizationError(f"range between nodes {i} and {j}: node ids must be in 0..{n_nodes - 1}")
+        if 0.0 <= d < math.inf:
+            out[key] = float(d)
+    return out
+
+
+def check_gauge(n_nodes: int, origin: int, x_axis: int, positive_y: int) -> None:
+    """Raise LocalizationError unless the gauge names three different nodes of ``n_nodes`` >= 3."""
+    if n_nodes < 3:
+        raise LocalizationError(f"n_nodes: at least 3 nodes, got {n_nodes}")
+    for name, node in (("origin", origin), ("x_axis", x_axis), ("positive_y", positive_y)):
+        if not 0 <= node < n_nodes:
+            raise LocalizationError(f"{name}: a node id in 0..{n_nodes - 1}, got {node}")
+    if len({origin, x_axis, positive_y}) != 3:
+        raise LocalizationError("origin, x_axis and positive_y must be three different nodes")
+
+
+DENSE_LIMIT = 40
+"""Problems with at most this many parameters form J densely: the product beats the scatter."""
+
+
+@dataclass(frozen=True, eq=False)
+class Layout:
+    """Index arrays of one (node count, edge set, gauge) combination; cached."""
+
+    n_nodes: int
+    edges: tuple[Pair, ...]
+    origin: int
+    x_axis: int
+    ei: np.ndarray
+    ej: np.ndarray
+    colmap: np.ndarray
+    """(2N,) parameter column of each coordinate (node*2 + axis), n_params where fixed."""
+    n_params: int
+    free: np.ndarray
+    """(2N,) bool: coordinate is a parameter."""
+    ci: np.ndarray
+    cj: np.ndarray
+    inc_node: np.ndarray
+    """Each edge seen from both ends: the node, its neighbour and the edge index; sorted by
+    node, so that a node's incidences are one run."""
+    inc_other: np.ndarray
+    inc_edge: np.ndarray
+    degree: np.ndarray
+    safe_degree: np.ndarray
+    """(N,) degree, at least 1 (a divisor)."""
+    located: np.ndarray
+    """(N,) bool: node is in the problem (the ``active`` nodes)."""
+    missing: bool
+    """Some node is not in the problem."""
+    inc_start: np.ndarray
+    """Where each node's run of incidences begins, for the nodes that have any."""
+    inc_owner: np.ndarray
+    """The nodes that have incidences (the located ones)."""
+    normal_index: np.ndarray
+    """(E, 4, 4) flat (K+1)^2 positions that edge e's u u^T entries add to in J^T J:
+    blocks (i, i), (j, j), (i, j), (j, i)."""
+    normal_sign: np.ndarray
+    """(4, 1) +1 for the diagonal blocks, -1 for the cross blocks."""
+    edge_map: np.ndarray | None
+    """(K, 2E) for small problems (None above DENSE_LIMIT parameters): the edge vectors
+    p_i - p_j are ``x @ edge_map`` (the fixed gauge coordinates are zero)."""
+    edge_blocks: np.ndarray | None
+    """(E, 2, K) the same map per edge: edge e's Jacobian row is u_e @ edge_blocks[e]."""
+    block_index: np.ndarray
+    """(N, 2, 2) flat index of each node's covariance entries in a (K, K) matrix, read from its
+    upper triangle, then k * k for a zero (fixed gauge coordinate) and k * k + 1 for a NaN
+    (node not located)."""
+    bounds: Bounds
+    """No bounds, as trf takes them, built once."""
+    unit_scale: np.ndarray
+    """(K,) ones: trf's default x_scale, built once."""
+
+    def incidence_sum(self, values: np.ndarray) -> np.ndarray:
+        """Sum (F, Q, 2E) per-incidence quantities (real or complex) into (Q, F, N) per-node
+        totals; zero for nodes without edges."""
+        runs = np.add.reduceat(values, self.inc_start, axis=-1)
+        if len(self.inc_owner) < self.n_nodes:
+            totals = np.zeros(values.shape[:-1] + (self.n_nodes,), dtype=values.dtype)
+            totals[..., self.inc_owner] = runs
+            runs = totals
+        return runs.transpose(1, 0, 2)
+
+    def unpack(self, x: np.ndarray) -> np.ndarray:
+        """(..., N, 2) positions from (..., K) parameters; zero for fixed and unused coordinates."""
+        full = np.zeros(x.shape[:-1] + (2 * self.n_nodes,))
+        full[..., self.free] = x
+        return full.reshape(x.shape[:-1] + (self.n_nodes, 2))
+
+    def edge_vectors(self, x: np.ndarray) -> np.ndarray:
+        """(..., E, 2) p_i - p_j of every edge (i, j) for (..., K) parameters, metres."""
+        if self.edge_map is not None:
+            return (x @ self.edge_map).reshape(x.shape[:-1] + (-1, 2))
+        p = self.unpack(x)
+        return p[..., self.ei, :] - p[..., self.ej, :]
+
+    def jacobian(self, u: np.ndarray) -> np.ndarray:
+        """(..., E, K) derivative of the edge lengths from the edges' (..., E, 2) unit vectors.
+
+        One frame of a small problem: a product with the per-edge maps. Otherwise a scatter
+        (it beats the product over many frames)."""
+        if self.edge_blocks is not None and u.ndim == 2:
+            return (u[:, None, :] @ self.edge_blocks)[:, 0, :]
+        jac = np.zeros(u.shape[:-1] + (self.n_params + 1,))
+        # an edge's two nodes never share a column, except the spare one that collects the
+        # fixed gauge coordinates and is dropped
+        rows = np.arange(len(self.edges))[:, None]
+        jac[..., rows, self.ci] = u
+        jac[..., rows, self.cj] = -u
+        return jac[..., : self.n_params]
+
+    def pack(self, positions: np.ndarray) -> np.ndarray:
+        return positions.reshape(-1)[self.free]
+
+
+@lru_cache(maxsize=256)
+def layout_for(n_nodes: int, edges: tuple[Pair, ...], origin: int, x_axis: int, active: tuple[int, ...]) -> Layout:
+    colmap = np.full(2 * n_nodes, -1)
+    k = 0
+    for node in active:
+        if node == origin:
+            continue
+        colmap[2 * node] = k
+        k += 1
+        if node != x_axis:
+            colmap[2 * node + 1] = k
+            k += 1
+    free = colmap >= 0
+    colmap = np.where(free, colmap, k)
+    ei = np.array([e[0] for e in edges], dtype=int)
+    ej = np.array([e[1] for e in edges], dtype=int)
+    ci = np.stack([colmap[2 * ei], colmap[2 * ei + 1]], axis=1) if len(edges) else np.zeros((0, 2), int)
+    cj = np.stack([colmap[2 * ej], colmap[2 * ej + 1]], axis=1) if len(edges) else np.zeros((0, 2), int)
+    inc_node = np.concatenate([ei, ej])
+    order = np.argsort(inc_node, kind="stable")
+    inc_node = inc_node[order]
+    inc_other = np.concatenate([ej, ei])[order]
+    inc_edge = np.concatenate([np.arange(len(edges))] * 2)[order]
+    degree = np.bincount(inc_node, minlength=n_nodes)
+    inc_owner = np.flatnonzero(degree)
+    inc_start = np.searchsorted(inc_node, inc_owner)
+    size = k + 1
+    blocks = [(ci, ci), (cj, cj), (ci, cj), (cj, ci)]
+    normal_index = np.stack([(a[:, :, None] * size + b[:, None, :]).reshape(-1, 4) for a, b in blocks], axis=1)
+    normal_sign = np.array([[1.0], [1.0], [-1.0], [-1.0]])
+    edge_blocks = edge_map = None
+    if k <= DENSE_LIMIT:
+        edge_blocks = np.zeros((len(edges), 2, size))
+        rows = np.arange(len(edges))
+        for axis in range(2):
+            edge_blocks[rows, axis, ci[:, axis]] += 1.0
+            edge_blocks[rows, axis, cj[:, axis]] -= 1.0
+        edge_blocks = np.ascontiguousarray(edge_blocks[:, :, :k])
+        edge_map = np.ascontiguousarray(edge_blocks.reshape(-1, k).T)
+    cols = colmap.reshape(n_nodes, 2)
+    low, high = np.minimum(cols[:, :, None], cols[:, None, :]), np.maximum(cols[:, :, None], cols[:, None, :])
+    block_index = np.where(high < k, low * k + high, k * k)
+    located = np.zeros(n_nodes, dtype=bool)
+    located[list(active)] = True
+    block_index[~located] = k * k + 1
+    return Layout(
+        n_nodes=n_nodes, edges=edges, origin=origin, x_axis=x_axis, ei=ei, ej=ej, colmap=colmap, n_params=k,
+        free=free, ci=ci, cj=cj, inc_node=inc_node, inc_other=inc_other, inc_edge=inc_edge, degree=degree,
+        safe_degree=np.maximum(degree, 1), located=located, missing=not located.all(), inc_start=inc_start,
+        inc_owner=inc_owner,
+        normal_index=normal_index.reshape(-1), normal_sign=normal_sign, edge_map=edge_map, edge_blocks=edge_blocks,
+        block_index=block_index, bounds=Bounds(_frozen(np.full(k, -np.inf)), _frozen(np.full(k, np.inf))),
+        unit_scale=_frozen(np.ones(k)))
+
+
+def _frozen(values: np.ndarray) -> np.ndarray:
+    values.flags.writeable = False
+    return values
+
+
+class Objective:
+    """Residuals and analytic Jacobian of the joint problem, from one geometry pass.
+
+    trf asks for the residuals and then the Jacobian at the same point; the last point's
+    geometry is kept for that (the predictor hands over its final one the same way).
+    """
+
+    def __init__(self, layout: Layout, measured: np.ndarray) -> None:
+        self.layout = layout
+        self.measured = measured
+        self._x: np.ndarray | None = None
+        self._r = self._u = self._jac = measured
+
+    def geometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(residuals, unit vectors from j to i, lengths) of every edge at ``x``."""
+        diff = self.layout.edge_vectors(x)
+        norm = np.sqrt(np.einsum("...i,...i->...", diff, diff))
+        return norm - self.measured, diff / np.maximum(norm, 1e-9)[..., None], norm
+
+    def keep(self, x: np.ndarray, r: np.ndarray, u: np.ndarray) -> None:
+        """Remember the geometry at ``x`` (not copied: the caller no longer changes it)."""
+        self._x, self._r, self._u, self._jac = x, r, u, None
+
+    def _at(self, x: np.ndarray) -> None:
+        if self._x is None or not np.array_equal(x, self._x):
+            r, u, _ = self.geometry(x)
+            self.keep(x.copy(), r, u)
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        """Fitted minus measured distance of every edge at ``x``, metres."""
+        self._at(x)
+        return self._r
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """(E, K) derivative of the residuals at ``x``."""
+        self._at(x)
+        if self._jac is None:
+            self._jac = self.layout.jacobian(self._u)
+        return self._jac
+
+
+def located_set(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int) -> np.ndarray:
+    """Nodes with enough edges to other such nodes; pruned until stable."""
+    usable = np.ones(n_nodes, dtype=bool)
+    if not ranges:
+        return ~usable
+    ends = np.array(list(ranges), dtype=int)
+    need = np.full(n_nodes, 2)
+    need[[x_axis, origin]] = 1
+    if (np.bincount(ends.reshape(-1), minlength=n_nodes) >= need).all():
+        return usable
+    while True:
+        live = ends[usable[ends[:, 0]] & usable[ends[:, 1]]]
+        count = np.bincount(live.reshape(-1), minlength=n_nodes)
+        drop = usable & (count < need)
+        if not drop.any():
+            return usable
+        usable &= ~drop
+
+
+@lru_cache(maxsize=256)
+def problem_for(keys: tuple[Pair, ...], n_nodes: int, origin: int,
+             x_axis: int) -> tuple[Layout | None, np.ndarray, tuple[Pair, ...]]:
+    """For one set of measured edges: the nodes that can be located (read-only mask), the
+    edges among them (sorted) and their layout; layout None when the gauge nodes cannot be."""
+    usable = located_set(dict.fromkeys(keys, 0.0), n_nodes, origin, x_axis)
+    usable.flags.writeable = False
+    edges = tuple(sorted(e for e in keys if usable[e[0]] and usable[e[1]]))
+    if not usable[origin] or not usable[x_axis] or not edges:
+        return None, usable, ()
+    return layout_for(n_nodes, edges, origin, x_axis, tuple(int(k) for k in np.flatnonzero(usable))), usable, edges
+
+
+def normal_equations(layout: Layout, u: np.ndarray, r: np.ndarray,
+                      w: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """J^T W J and J^T W r from the edges' unit vectors; ``w`` None for unit weights.
+
+    Small problems form J and multiply. Large ones assemble without J: each edge adds
+    w u u^T to the blocks of its two nodes (minus on the cross blocks), O(edges) where the
+    dense product costs O(edges * parameters^2).
+    """
+    if layout.edge_blocks is not None:
+        jac = layout.jacobian(u)
+        jw = jac.T if w is None else jac.T * w
+        return jw @ jac, jw @ r
+    k = layout.n_params + 1
+    w = np.ones_like(r) if w is None else w
+    outer = (u[:, :, None] * u[:, None, :] * w[:, None, None]).reshape(-1, 4)
+    normal = np.bincount(layout.normal_index, weights=(outer[:, None, :] * layout.normal_sign).reshape(-1),
+                         minlength=k * k).reshape(k, k)[:-1, :-1]
+    wr = (w * r)[:, None] * u
+    grad = np.bincount(layout.ci.reshape(-1), weights=wr.reshape(-1), minlength=k)
+    grad -= np.bincount(layout.cj.reshape(-1), weights=wr.reshape(-1), minlength=k)
+    return normal, grad[:-1]
+
+
+def inverse_spd(info: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive-definite matrix, valid in its upper triangle (the lower
+    one may hold anything); the pseudo-inverse when the matrix is singular."""
+    chol, status = dpotrf(info)
+    if status == 0:
+        inv, status = dpotri(chol)
+        if status == 0:
+            return inv  # type: ignore[no-any-return]
+    return np.linalg.pinv(info)
+
+
+def node_blocks(layout: Layout, param_cov: np.ndarray) -> np.ndarray:
+    """(..., N, 2, 2) per-node blocks of (..., K, K) parameter covariances, read from their upper
+    triangles; zero for fixed gauge coordinates, NaN for nodes outside the layout."""
+    k = layout.n_params
+    flat = np.empty(param_cov.shape[:-2] + (k * k + 2,))
+    flat[..., : k * k] = param_cov.reshape(param_cov.shape[:-2] + (k * k,))
+    flat[..., k * k] = 0.0
+    flat[..., k * k + 1] = np.nan
+    return flat[..., layout.block_index]
+
+
+def covariances(layout: Layout, normal: np.ndarray, sigma: float) -> np.ndarray:
+    """Per-node position covariance sigma^2 (J^T W J)^-1 (W: the loss's IRLS weights, all ones
+    for the linear loss), m^2; NaN for nodes not located."""
+    return node_blocks(layout, inverse_spd(normal)) * sigma**2
