@@ -43,8 +43,8 @@ def yaw_to_ned(yaw_rad: float, heading_rad: float) -> float:
 
 
 def yaw_from_ned(yaw_ned_rad: float, heading_rad: float) -> float:
-    """Inverse of yaw_to_ned: the relative-frame yaw, in (-pi, pi]."""
-    return math.remainder(heading_rad - yaw_ned_rad, 2 * math.pi)
+    """Inverse of yaw_to_ned, the relative-frame yaw in (-pi, pi]: psi - yaw is its own inverse."""
+    return yaw_to_ned(yaw_ned_rad, heading_rad)
 
 
 def covariance_to_ned(cov_xy: np.ndarray, heading_rad: float) -> np.ndarray:
