@@ -20,11 +20,11 @@ from sitl.dwm_network import ErrorModel, SimulatedNetwork, static_positions
 from sitl.layouts import layout
 from sitl.networks import compound_network
 from sitl.vehicle import free_udp_ports
+from uwb2mav.ble.decoding import NotificationDecoder
 from uwb2mav.bridge import Bridge
 from uwb2mav.bridge_config import BridgeConfig, VehicleLink
-from uwb2mav.decoding import NotificationDecoder
+from uwb2mav.io.sources import RangeSource
 from uwb2mav.ranges import Notification, Range
-from uwb2mav.sources import RangeSource
 
 
 class QueueSource(RangeSource):

@@ -18,9 +18,9 @@ from sitl.bumble_source import BumbleWorld
 from sitl.dwm_network import static_positions
 from sitl.layouts import layout
 from sitl.networks import compound_network
-from uwb2mav.acquisition import Acquisition, WatchdogPolicy
-from uwb2mav.decoding import NotificationDecoder
-from uwb2mav.dwm1001 import decode_location_data
+from uwb2mav.ble.acquisition import Acquisition, WatchdogPolicy
+from uwb2mav.ble.decoding import NotificationDecoder
+from uwb2mav.ble.dwm1001 import decode_location_data
 
 
 def run(n_tags: int, rate_hz: float, seconds: float) -> tuple[float, float, list[bytes]]:

@@ -10,7 +10,7 @@ import struct
 import numpy as np
 
 from benchmarks.timing import best_of
-from uwb2mav.dwm1001 import Distance, LocationData, decode_location_data, encode_location_data
+from uwb2mav.ble.dwm1001 import Distance, LocationData, decode_location_data, encode_location_data
 
 N = 20_000
 

@@ -15,8 +15,8 @@ import numpy as np
 
 from benchmarks.timing import best_of
 from sitl.layouts import layout
-from uwb2mav.batch import solve_batch
-from uwb2mav.localization import crlb, solve
+from uwb2mav.solver.batch import solve_batch
+from uwb2mav.solver.localization import crlb, solve
 
 SIGMA = 0.03
 

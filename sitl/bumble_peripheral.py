@@ -23,7 +23,7 @@ from bumble.hci import Address
 from bumble.host import Host
 from bumble.transport.common import AsyncPipeSink
 
-from uwb2mav import dwm1001 as dwm
+from uwb2mav.ble import dwm1001 as dwm
 
 from .dwm_network import SimulatedTag
 

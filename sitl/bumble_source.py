@@ -13,13 +13,13 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from uwb2mav.acquisition import WatchdogPolicy
-from uwb2mav.decoding import NotificationDecoder
-from uwb2mav.dwm1001 import LocationDataMode
+from uwb2mav.ble.acquisition import WatchdogPolicy
+from uwb2mav.ble.decoding import NotificationDecoder
+from uwb2mav.ble.dwm1001 import LocationDataMode
+from uwb2mav.ble.transports.bumble import BumbleAdapter
+from uwb2mav.io.sources import DecodedSource, LiveNotifications
 from uwb2mav.network import Network
 from uwb2mav.ranges import Notification
-from uwb2mav.sources import DecodedSource, LiveNotifications
-from uwb2mav.transports.bumble import BumbleAdapter
 
 from .bumble_peripheral import DwmPeripheral
 from .dwm_network import ErrorModel, PositionsFn, SimulatedTag, static_positions

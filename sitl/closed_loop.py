@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from uwb2mav.bridge_config import BridgeConfig, GroundStation, VehicleLink
-from uwb2mav.calibration import Calibration
-from uwb2mav.ned import ned_to_relative
+from uwb2mav.mavlink.ned import ned_to_relative
 from uwb2mav.network import Network
+from uwb2mav.solver.calibration import Calibration
 
 from .dwm_network import ErrorModel, SimulatedNetwork
 from .source import SimulatedNotifications

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from uwb2mav.dwm1001 import (
+from uwb2mav.ble.dwm1001 import (
     DEFAULT_ATT_MTU,
     RANGE_STEP_M,
     Distance,

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from uwb2mav import dwm1001 as dwm
+from uwb2mav.ble import dwm1001 as dwm
 from uwb2mav.network import Network, load_network_dict
 
 from .dwm_network import ErrorModel, SimulatedTag, static_positions

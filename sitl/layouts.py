@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from uwb2mav.errors import ConfigError
-from uwb2mav.geometry import to_gauge
+from uwb2mav.solver.geometry import to_gauge
 
 
 def layout(name: str, n_nodes: int, size_m: float = 3.0, seed: int = 0) -> np.ndarray:

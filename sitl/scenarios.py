@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from uwb2mav.io.recording import RecordingWriter
 from uwb2mav.network import Network
-from uwb2mav.recording import RecordingWriter
 
 from .dwm_network import ErrorModel, PositionsFn, SimulatedNetwork, static_positions
 from .source import SimulatedNotifications

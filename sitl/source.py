@@ -18,9 +18,9 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 
 from uwb2mav.errors import ConfigError
+from uwb2mav.io.sources import DecodedSource, NotificationSource
 from uwb2mav.network import Network
 from uwb2mav.ranges import Notification
-from uwb2mav.sources import DecodedSource, NotificationSource
 
 from .dwm_network import ErrorModel, PositionsFn, SimulatedNetwork, static_positions
 from .layouts import layout

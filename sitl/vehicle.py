@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from uwb2mav.mav import mavlink, mavutil
-from uwb2mav.ned import quaternion_to_euler
+from uwb2mav.mavlink.mav import mavlink, mavutil
+from uwb2mav.mavlink.ned import quaternion_to_euler
 
 COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}

@@ -2,8 +2,8 @@ from __future__ import annotations
 
 import pytest
 
-from uwb2mav.assembler import FrameAssembler
 from uwb2mav.ranges import Range
+from uwb2mav.solver.assembler import FrameAssembler
 
 T0, T2, T3 = 0x1A01, 0x1C01, 0x1D01
 A0, A1 = 0x1A00, 0x1B00

@@ -21,12 +21,12 @@ from sitl.vehicle import free_udp_ports
 from uwb2mav.bridge import Bridge
 from uwb2mav.bridge_config import BridgeConfig, GroundStation, VehicleLink, load_bridge_config
 from uwb2mav.errors import ConfigError
-from uwb2mav.geometry import to_gauge
-from uwb2mav.localization import crlb
-from uwb2mav.mav import MavLink, mavlink, mavutil
-from uwb2mav.ned import relative_to_ned
-from uwb2mav.publisher import decode_ground_station
-from uwb2mav.sources import DecodedSource
+from uwb2mav.io.sources import DecodedSource
+from uwb2mav.mavlink.mav import MavLink, mavlink, mavutil
+from uwb2mav.mavlink.ned import relative_to_ned
+from uwb2mav.mavlink.publisher import decode_ground_station
+from uwb2mav.solver.geometry import to_gauge
+from uwb2mav.solver.localization import crlb
 
 from .conftest import EXAMPLES, uwb2mav_cmd
 
@@ -230,7 +230,7 @@ def test_stale_source_stops_sends_within_two_frames(paper_network) -> None:
     sim = SimulatedNetwork(paper_network, static_positions(TRUTH), ErrorModel(), seed=4)
     bridge = Bridge(cfg, _sim_source(paper_network, 0.1)).start()
     sent_at: dict[int, list[float]] = {k: [] for k in range(4)}
-    from uwb2mav.decoding import NotificationDecoder
+    from uwb2mav.ble.decoding import NotificationDecoder
 
     decoder = NotificationDecoder(paper_network)
     from uwb2mav.ranges import Notification
@@ -380,7 +380,7 @@ def test_run_command_records_writes_positions_and_stops_on_sigterm(tmp_path: Pat
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=30)
     assert proc.returncode == 0 and "frames" in out
-    from uwb2mav.recording import RecordingReader
+    from uwb2mav.io.recording import RecordingReader
 
     reader = RecordingReader(rec)
     assert len(list(reader)) > 20 and not reader.torn_tail

@@ -8,9 +8,9 @@ from pathlib import Path
 
 from sitl.networks import compound_network
 from uwb2mav.commands.inspect import decode_recording
+from uwb2mav.io.recording import RecordingReader, RecordingWriter
+from uwb2mav.io.sources import open_source
 from uwb2mav.network import save_network
-from uwb2mav.recording import RecordingReader, RecordingWriter
-from uwb2mav.sources import open_source
 
 from .conftest import uwb2mav_cmd
 

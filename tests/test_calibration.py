@@ -10,7 +10,10 @@ import pytest
 from sitl.dwm_network import ErrorModel
 from sitl.layouts import layout
 from sitl.scenarios import record_simulation
-from uwb2mav.calibration import (
+from uwb2mav.cli import main
+from uwb2mav.errors import CalibrationError, ConfigError
+from uwb2mav.io.offline import solve_recording
+from uwb2mav.solver.calibration import (
     Calibration,
     PairCalibration,
     collect_samples,
@@ -19,10 +22,7 @@ from uwb2mav.calibration import (
     load_reference,
     save_calibration,
 )
-from uwb2mav.cli import main
-from uwb2mav.errors import CalibrationError, ConfigError
-from uwb2mav.geometry import to_gauge
-from uwb2mav.offline import solve_recording
+from uwb2mav.solver.geometry import to_gauge
 
 OFFSETS = {0: 0.12, 1: 0.07, 2: 0.15, 3: 0.09}
 
@@ -104,8 +104,8 @@ def test_node_model_from_placements(survey: dict, capsys: pytest.CaptureFixture)
 def test_one_surveyed_placement_calibrates_the_node_model(survey: dict) -> None:
     net, tmp = survey["net"], survey["tmp"]
     placements = load_reference(survey["ref"], net)
-    from uwb2mav.calibration import fit_node_model
-    from uwb2mav.offline import recording_ranges
+    from uwb2mav.io.offline import recording_ranges
+    from uwb2mav.solver.calibration import fit_node_model
 
     ranges, _ = recording_ranges(tmp / "cal-3m.jsonl", net)
     samples = collect_samples(placements, net, {"cal-3m.jsonl": [(r.tag, r.anchor, r.distance_m) for r in ranges]})
@@ -133,7 +133,7 @@ def test_reference_pair_without_data(survey: dict, tmp_path: Path) -> None:
 
 
 def test_slope_near_zero_is_refused(survey: dict) -> None:
-    from uwb2mav.calibration import PlacementSamples
+    from uwb2mav.solver.calibration import PlacementSamples
 
     net = survey["net"]
     samples = []

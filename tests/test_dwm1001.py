@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from uwb2mav import dwm1001 as dwm
-from uwb2mav.dwm1001 import Distance, LocationData, LocationDataMode, Position
+from uwb2mav.ble import dwm1001 as dwm
+from uwb2mav.ble.dwm1001 import Distance, LocationData, LocationDataMode, Position
 from uwb2mav.errors import CodecError, TruncatedNotification
 
 

@@ -12,9 +12,9 @@ from sitl.closed_loop import build_world
 from sitl.layouts import layout
 from uwb2mav.bridge import Bridge
 from uwb2mav.flight import FormationFlight, load_mission
-from uwb2mav.geometry import to_gauge
-from uwb2mav.ned import yaw_to_ned
-from uwb2mav.sources import DecodedSource
+from uwb2mav.io.sources import DecodedSource
+from uwb2mav.mavlink.ned import yaw_to_ned
+from uwb2mav.solver.geometry import to_gauge
 
 from .conftest import EXAMPLES
 

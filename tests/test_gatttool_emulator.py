@@ -11,8 +11,8 @@ import pexpect
 import pytest
 
 from sitl.gatttool_emulator import SCENARIO_ENV
-from uwb2mav import dwm1001 as dwm
-from uwb2mav.transports import open_adapter
+from uwb2mav.ble import dwm1001 as dwm
+from uwb2mav.ble.transports import open_adapter
 
 from .conftest import ROOT, two_tag_network
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from sitl.layouts import layout
-from uwb2mav.batch import solve_batch
 from uwb2mav.errors import LocalizationError
-from uwb2mav.geometry import to_gauge
-from uwb2mav.localization import Localizer, NodeFlag, crlb, solve
+from uwb2mav.solver.batch import solve_batch
+from uwb2mav.solver.geometry import to_gauge
+from uwb2mav.solver.localization import Localizer, NodeFlag, crlb, solve
 
 SIGMA = 0.03
 SIX = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from uwb2mav.ned import (
+from uwb2mav.mavlink.ned import (
     covariance_to_ned,
     euler_to_quaternion,
     ned_to_relative,

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from uwb2mav.commands.inspect import decode_recording, recording_network
+from uwb2mav.io.recording import RecordingReader
 from uwb2mav.network import save_network
-from uwb2mav.recording import RecordingReader
 
 from .conftest import two_tag_network, uwb2mav_cmd
 

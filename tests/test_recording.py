@@ -8,9 +8,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from uwb2mav.errors import RecordingError
+from uwb2mav.io.recording import RecordingReader, RecordingWriter
+from uwb2mav.io.sources import CsvRangeSource, open_source, write_range_log
 from uwb2mav.ranges import Notification, Range
-from uwb2mav.recording import RecordingReader, RecordingWriter
-from uwb2mav.sources import CsvRangeSource, open_source, write_range_log
 
 
 def _notes(n: int) -> list[Notification]:

@@ -11,12 +11,12 @@ import pytest
 from sitl.dwm_network import ErrorModel
 from sitl.layouts import layout
 from sitl.scenarios import record_simulation
-from uwb2mav.calibration import Calibration, PairCalibration, save_calibration
 from uwb2mav.cli import main
 from uwb2mav.errors import ConfigError, RecordingError
-from uwb2mav.geometry import to_gauge
+from uwb2mav.io.offline import solve_recording
 from uwb2mav.network import load_network
-from uwb2mav.offline import solve_recording
+from uwb2mav.solver.calibration import Calibration, PairCalibration, save_calibration
+from uwb2mav.solver.geometry import to_gauge
 
 from .conftest import EXAMPLES
 
@@ -68,7 +68,7 @@ def test_table_matches_direct_errors_and_figures_are_valid(sessions: dict, tmp_p
     summary = json.loads((out / "summary.json").read_text())
     by = {(r["name"], r["variant"]): r for r in summary["runs"]}
     net = sessions["net"]
-    from uwb2mav.calibration import load_calibration
+    from uwb2mav.solver.calibration import load_calibration
 
     cal = load_calibration(sessions["cal"], net)
     for k, shape in enumerate(SHAPES):

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from sitl.dwm_network import static_positions
-from uwb2mav.acquisition import Acquisition, WatchdogPolicy
-from uwb2mav.decoding import NotificationDecoder
-from uwb2mav.dwm1001 import LocationDataMode
+from uwb2mav.ble.acquisition import Acquisition, WatchdogPolicy
+from uwb2mav.ble.decoding import NotificationDecoder
+from uwb2mav.ble.dwm1001 import LocationDataMode
+from uwb2mav.ble.transports import open_adapter
 from uwb2mav.ranges import Notification
-from uwb2mav.transports import open_adapter
 
 from .conftest import two_tag_network
 

@@ -9,8 +9,8 @@ from collections.abc import Callable
 import pytest
 
 from sitl.vehicle import COPTER_MODES, PX4_MAIN, Faults, MockVehicle, free_udp_ports, px4_custom_mode
-from uwb2mav.mav import mavlink, mavutil
-from uwb2mav.ned import euler_to_quaternion
+from uwb2mav.mavlink.mav import mavlink, mavutil
+from uwb2mav.mavlink.ned import euler_to_quaternion
 
 POS_ONLY = 0b110111111000
 POS_VEL = 0b110111000000

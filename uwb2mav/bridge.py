@@ -15,13 +15,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
-from .assembler import Frame, FrameAssembler
-from .bridge_config import BridgeConfig
-from .localization import Localizer, Solution
-from .mav import MavLink
-from .publisher import attitude_of, ground_station_messages, pose_message, pose_of
-from .ranges import Range
-from .sources import RangeSource
+from uwb2mav.bridge_config import BridgeConfig
+from uwb2mav.io.sources import RangeSource
+from uwb2mav.mavlink.mav import MavLink
+from uwb2mav.mavlink.publisher import attitude_of, ground_station_messages, pose_message, pose_of
+from uwb2mav.ranges import Range
+from uwb2mav.solver.assembler import Frame, FrameAssembler
+from uwb2mav.solver.localization import Localizer, Solution
 
 log = logging.getLogger(__name__)
 

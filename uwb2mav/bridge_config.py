@@ -43,10 +43,10 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .calibration import Calibration, load_calibration
-from .mav import load_signing_key
-from .network import Network, load_network
-from .tomlcheck import Table, check_format, load_toml
+from uwb2mav.mavlink.mav import load_signing_key
+from uwb2mav.network import Network, load_network
+from uwb2mav.solver.calibration import Calibration, load_calibration
+from uwb2mav.tomlcheck import Table, check_format, load_toml
 
 BRIDGE_FORMAT = "uwb2mav-bridge"
 PROFILES = ("ardupilot", "px4")
@@ -97,6 +97,10 @@ def _path(base: Path, value: str) -> Path:
 
 
 def load_bridge_config(path: str | Path, source_override: str | None = None) -> BridgeConfig:
+    """Read a bridge config file (TOML, ``format = "uwb2mav-bridge"``) with its network and calibration.
+
+    ``source_override`` replaces the file's ``source`` spec. Raises ``ConfigError`` naming the file and key.
+    """
     path = Path(path)
     root = Table(load_toml(path), str(path))
     check_format(root, BRIDGE_FORMAT, (1,))

@@ -8,9 +8,8 @@ import logging
 import sys
 
 from formations.errors import FormationError
-
-from . import __version__
-from .errors import Uwb2MavError
+from uwb2mav import __version__
+from uwb2mav.errors import Uwb2MavError
 
 COMMANDS = ("scan", "record", "inspect", "calibrate", "run", "replay", "monitor", "report", "demo")
 """Subcommand names; each is ``uwb2mav.commands.<name>`` with ``add_parser`` and ``run``."""

@@ -31,11 +31,10 @@ from formations import shapes
 from formations.assignment import assign
 from formations.errors import FormationError
 from formations.trajectory import Limits, Plan, check_plan, plan
-
-from .bridge import Bridge
-from .mav import mavlink
-from .ned import ned_to_relative, relative_to_ned, yaw_from_ned, yaw_to_ned
-from .tomlcheck import Table, check_format, load_toml
+from uwb2mav.bridge import Bridge
+from uwb2mav.mavlink.mav import mavlink
+from uwb2mav.mavlink.ned import ned_to_relative, relative_to_ned, yaw_from_ned, yaw_to_ned
+from uwb2mav.tomlcheck import Table, check_format, load_toml
 
 log = logging.getLogger(__name__)
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .tomlcheck import Table, check_format, load_toml
+from uwb2mav.tomlcheck import Table, check_format, load_toml
 
 NETWORK_FORMAT = "uwb2mav-network"
 NETWORK_VERSIONS = (1,)

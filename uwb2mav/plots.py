@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from .errors import Uwb2MavError
+from uwb2mav.errors import Uwb2MavError
 
 INSTALL_HINT = "plots need matplotlib: pip install 'uwb2mav[plot]'"
 

@@ -25,14 +25,14 @@ from typing import Any
 
 import numpy as np
 
-from .batch import solve_batch
-from .calibration import Calibration
-from .errors import ConfigError, RecordingError
-from .geometry import to_gauge
-from .localization import crlb
-from .network import Network
-from .offline import assemble, recording_ranges
-from .tomlcheck import Table, check_format, load_toml
+from uwb2mav.errors import ConfigError, RecordingError
+from uwb2mav.io.offline import assemble, recording_ranges
+from uwb2mav.network import Network
+from uwb2mav.solver.batch import solve_batch
+from uwb2mav.solver.calibration import Calibration
+from uwb2mav.solver.geometry import to_gauge
+from uwb2mav.solver.localization import crlb
+from uwb2mav.tomlcheck import Table, check_format, load_toml
 
 TRUTH_FORMAT = "uwb2mav-truth"
 
@@ -244,7 +244,7 @@ def _slug(text: str) -> str:
 
 def draw_figures(results: list[RunResult], out: Path) -> dict[str, list[Path]]:
     """PNG figures per run (configuration): scatter, box plot, CDF, x over time."""
-    from .plots import pyplot
+    from uwb2mav.plots import pyplot
 
     plt = pyplot()
     figures: dict[str, list[Path]] = {}

@@ -10,7 +10,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError
+from uwb2mav.errors import ConfigError
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:

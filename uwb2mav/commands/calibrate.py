@@ -6,7 +6,12 @@ import argparse
 
 import numpy as np
 
-from ..calibration import (
+from uwb2mav.ble.decoding import NotificationDecoder
+from uwb2mav.cli import example_parser
+from uwb2mav.io.recording import RecordingReader
+from uwb2mav.network import load_network
+from uwb2mav.plots import PlotUnavailable, calibration_curves
+from uwb2mav.solver.calibration import (
     collect_samples,
     fit,
     load_reference,
@@ -14,11 +19,6 @@ from ..calibration import (
     save_calibration,
     score_models,
 )
-from ..cli import example_parser
-from ..decoding import NotificationDecoder
-from ..network import load_network
-from ..plots import PlotUnavailable, calibration_curves
-from ..recording import RecordingReader
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:

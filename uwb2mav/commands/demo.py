@@ -13,12 +13,12 @@ from importlib.resources import files
 
 import numpy as np
 
-from ..bridge import Bridge
-from ..cli import example_parser
-from ..geometry import to_gauge
-from ..localization import crlb
-from ..network import load_network
-from ..sources import DecodedSource
+from uwb2mav.bridge import Bridge
+from uwb2mav.cli import example_parser
+from uwb2mav.io.sources import DecodedSource
+from uwb2mav.network import load_network
+from uwb2mav.solver.geometry import to_gauge
+from uwb2mav.solver.localization import crlb
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
 
         flight = None
         if not args.hover:
-            from ..flight import FormationFlight, load_mission
+            from uwb2mav.flight import FormationFlight, load_mission
 
             flight = FormationFlight(bridge, load_mission(args.mission or default_mission_path())).start()
         else:

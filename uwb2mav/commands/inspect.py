@@ -7,13 +7,13 @@ from collections import defaultdict
 
 import numpy as np
 
-from ..cli import example_parser
-from ..decoding import NotificationDecoder
-from ..errors import RecordingError
-from ..network import Network, load_network, load_network_dict
-from ..ranges import Range
-from ..recording import RecordingReader
-from ..sources import write_range_log
+from uwb2mav.ble.decoding import NotificationDecoder
+from uwb2mav.cli import example_parser
+from uwb2mav.errors import RecordingError
+from uwb2mav.io.recording import RecordingReader
+from uwb2mav.io.sources import write_range_log
+from uwb2mav.network import Network, load_network, load_network_dict
+from uwb2mav.ranges import Range
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:

@@ -7,9 +7,9 @@ import sys
 import time
 from typing import Any
 
-from ..cli import example_parser
-from ..mav import MavLink
-from ..publisher import decode_ground_station
+from uwb2mav.cli import example_parser
+from uwb2mav.mavlink.mav import MavLink
+from uwb2mav.mavlink.publisher import decode_ground_station
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     link.start(heartbeat_hz=0)
     plot = None
     if args.plot:
-        from ..plots import pyplot
+        from uwb2mav.plots import pyplot
 
         plt = pyplot()
         plt.ion()

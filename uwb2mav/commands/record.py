@@ -6,14 +6,14 @@ import argparse
 import sys
 import time
 
-from ..acquisition import WatchdogPolicy
-from ..cli import example_parser
-from ..dwm1001 import LocationDataMode
-from ..network import load_network
-from ..recording import RecordingWriter
-from ..signals import StopFlag
-from ..sources import open_source
-from ..stats import TagStats
+from uwb2mav.ble.acquisition import WatchdogPolicy
+from uwb2mav.ble.dwm1001 import LocationDataMode
+from uwb2mav.cli import example_parser
+from uwb2mav.io.recording import RecordingWriter
+from uwb2mav.io.sources import open_source
+from uwb2mav.network import load_network
+from uwb2mav.signals import StopFlag
+from uwb2mav.stats import TagStats
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:

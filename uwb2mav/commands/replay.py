@@ -6,11 +6,11 @@ import argparse
 import dataclasses
 import time
 
-from ..bridge import Bridge
-from ..bridge_config import load_bridge_config
-from ..cli import example_parser
-from ..signals import StopFlag
-from ..sources import open_source
+from uwb2mav.bridge import Bridge
+from uwb2mav.bridge_config import load_bridge_config
+from uwb2mav.cli import example_parser
+from uwb2mav.io.sources import open_source
+from uwb2mav.signals import StopFlag
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:

@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..calibration import load_calibration
-from ..cli import example_parser
-from ..network import load_network
-from ..plots import PlotUnavailable
-from ..report import draw_figures, evaluate, load_truth, markdown_table, write_html, write_tables
+from uwb2mav.cli import example_parser
+from uwb2mav.network import load_network
+from uwb2mav.plots import PlotUnavailable
+from uwb2mav.report import draw_figures, evaluate, load_truth, markdown_table, write_html, write_tables
+from uwb2mav.solver.calibration import load_calibration
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:

@@ -6,12 +6,12 @@ import argparse
 import sys
 import time
 
-from ..bridge import Bridge
-from ..bridge_config import load_bridge_config
-from ..cli import example_parser
-from ..recording import RecordingWriter
-from ..signals import StopFlag
-from ..sources import open_source
+from uwb2mav.bridge import Bridge
+from uwb2mav.bridge_config import load_bridge_config
+from uwb2mav.cli import example_parser
+from uwb2mav.io.recording import RecordingWriter
+from uwb2mav.io.sources import open_source
+from uwb2mav.signals import StopFlag
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     bridge = Bridge(config, source, args.positions_out, live_clock=live).start()
     flight = None
     if args.mission:
-        from ..flight import FormationFlight, load_mission
+        from uwb2mav.flight import FormationFlight, load_mission
 
         flight = FormationFlight(bridge, load_mission(args.mission)).start()
     start = time.monotonic()

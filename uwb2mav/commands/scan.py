@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from .. import dwm1001 as dwm
-from ..cli import example_parser
-from ..errors import CodecError, TransportError
-from ..network import load_network
-from ..transports import available_backends, open_adapter
+from uwb2mav.ble import dwm1001 as dwm
+from uwb2mav.ble.transports import available_backends, open_adapter
+from uwb2mav.cli import example_parser
+from uwb2mav.errors import CodecError, TransportError
+from uwb2mav.network import load_network
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from ._pygatt import PygattTransport, translate
-from .base import Adapter
+from uwb2mav.ble.transports._pygatt import PygattTransport, translate
+from uwb2mav.ble.transports.base import Adapter
 
 log = logging.getLogger(__name__)
 

@@ -17,8 +17,8 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf, dpotri
 from scipy.optimize import Bounds
 
-from .errors import LocalizationError
-from .network import Pair
+from uwb2mav.errors import LocalizationError
+from uwb2mav.network import Pair
 
 
 def normalise_ranges(ranges: Mapping[Pair, float], n_nodes: int) -> dict[Pair, float]:

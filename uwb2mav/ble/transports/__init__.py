@@ -12,13 +12,13 @@ import importlib
 from importlib.metadata import entry_points
 from typing import Any
 
-from ..errors import TransportError
-from .base import Adapter, NotificationCallback, Transport
+from uwb2mav.ble.transports.base import Adapter, NotificationCallback, Transport
+from uwb2mav.errors import TransportError
 
 _BUILTIN = {
-    "gatttool": "uwb2mav.transports.gatttool:GattToolAdapter",
-    "bgapi": "uwb2mav.transports.bgapi:BgapiAdapter",
-    "bumble": "uwb2mav.transports.bumble:BumbleAdapter",
+    "gatttool": "uwb2mav.ble.transports.gatttool:GattToolAdapter",
+    "bgapi": "uwb2mav.ble.transports.bgapi:BgapiAdapter",
+    "bumble": "uwb2mav.ble.transports.bumble:BumbleAdapter",
 }
 
 

@@ -20,8 +20,8 @@ import time
 from collections.abc import Coroutine
 from typing import Any, TypeVar
 
-from ..errors import TransportError
-from .base import Adapter, NotificationCallback, Transport
+from uwb2mav.ble.transports.base import Adapter, NotificationCallback, Transport
+from uwb2mav.errors import TransportError
 
 T = TypeVar("T")
 
@@ -150,7 +150,7 @@ class BumbleTransport(Transport):
 
     @staticmethod
     def _known_uuids() -> list[str]:
-        from .. import dwm1001 as dwm
+        from uwb2mav.ble import dwm1001 as dwm
 
         return [dwm.LOCATION_DATA_UUID, dwm.LOCATION_DATA_MODE_UUID, dwm.OPERATION_MODE_UUID, dwm.UPDATE_RATE_UUID,
                 dwm.DEVICE_INFO_UUID, dwm.NETWORK_ID_UUID]

@@ -14,11 +14,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from .dwm1001 import LOCATION_DATA_UUID
-from .errors import TransportError
-from .ranges import Notification
-from .stats import TagStats
-from .transports.base import Adapter, Transport
+from uwb2mav.ble.dwm1001 import LOCATION_DATA_UUID
+from uwb2mav.ble.transports.base import Adapter, Transport
+from uwb2mav.errors import TransportError
+from uwb2mav.ranges import Notification
+from uwb2mav.stats import TagStats
 
 log = logging.getLogger(__name__)
 

@@ -26,6 +26,10 @@ def ned_rotation(heading_rad: float) -> np.ndarray:
 
 
 def relative_to_ned(xy: np.ndarray, z_up: float, heading_rad: float) -> tuple[float, float, float]:
+    """Relative-frame (x, y) in metres and height z up into local NED (north, east, down), in metres.
+
+    ``heading_rad`` is the bearing of the relative frame's +x axis, clockwise from north.
+    """
     north, east = ned_rotation(heading_rad) @ np.asarray(xy, dtype=float)
     return float(north), float(east), -float(z_up)
 

@@ -17,12 +17,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import LocalizationError
-from .flags import NodeFlag, geometry_flags
-from .localization import GTOL, LOSSES, ROBUST_SCALE, solve
-from .losses import irls_weights, robust_cost
-from .network import Pair
-from .problem import Layout, check_gauge, node_blocks, normalise_ranges, problem_for
+from uwb2mav.errors import LocalizationError
+from uwb2mav.network import Pair
+from uwb2mav.solver.flags import NodeFlag, geometry_flags
+from uwb2mav.solver.localization import GTOL, LOSSES, ROBUST_SCALE, solve
+from uwb2mav.solver.losses import irls_weights, robust_cost
+from uwb2mav.solver.problem import Layout, check_gauge, node_blocks, normalise_ranges, problem_for
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,8 @@ import logging
 import time
 from typing import Any
 
-from ..errors import TransportError
-from .base import NotificationCallback, Transport
+from uwb2mav.ble.transports.base import NotificationCallback, Transport
+from uwb2mav.errors import TransportError
 
 log = logging.getLogger(__name__)
 

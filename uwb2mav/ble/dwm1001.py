@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from enum import IntEnum
 from typing import NamedTuple
 
-from .errors import CodecError, TruncatedNotification
+from uwb2mav.errors import CodecError, TruncatedNotification
 
 NETWORK_NODE_SERVICE_UUID = "680c21d9-c946-4c1f-9c11-baa1c21329e7"
 OPERATION_MODE_UUID = "3f0afd88-7770-46b0-b5e7-9fc099598964"

@@ -5,7 +5,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 
-from ..errors import TransportError
+from uwb2mav.errors import TransportError
 
 NotificationCallback = Callable[[bytes, float, float], None]
 """Called with (payload, receive time on the monotonic clock, receive wall time)."""

@@ -11,8 +11,8 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from .network import Network, Pair
-from .ranges import Range
+from uwb2mav.network import Network, Pair
+from uwb2mav.ranges import Range
 
 DevicePair = tuple[int, int]
 """(tag UWB address, anchor UWB address)."""

@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import CalibrationError, ConfigError
-from .network import Network, Pair, pair
-from .tomlcheck import Table, check_format, load_toml
+from uwb2mav.errors import CalibrationError, ConfigError
+from uwb2mav.network import Network, Pair, pair
+from uwb2mav.tomlcheck import Table, check_format, load_toml
 
 CALIBRATION_FORMAT = "uwb2mav-calibration"
 CALIBRATION_VERSIONS = (1,)
@@ -310,6 +310,7 @@ def _hex(address: int) -> str:
 
 
 def save_calibration(cal: Calibration, path: str | Path, note: str = "") -> Path:
+    """Write ``cal`` as a versioned calibration file (TOML, ``format = "uwb2mav-calibration"``); returns the path."""
     lines = [
         f'format = "{CALIBRATION_FORMAT}"',
         f"version = {CALIBRATION_VERSIONS[-1]}",

@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from .localization import Solution
-from .mav import mavlink
-from .ned import covariance_to_ned, euler_to_quaternion, relative_to_ned
+from uwb2mav.mavlink.mav import mavlink
+from uwb2mav.mavlink.ned import covariance_to_ned, euler_to_quaternion, relative_to_ned
+from uwb2mav.solver.localization import Solution
 
 ATTITUDE_VARIANCE = 0.05**2
 """rad^2 reported for roll, pitch and yaw, which come from the vehicle itself."""

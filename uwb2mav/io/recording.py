@@ -23,10 +23,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from . import __version__
-from .errors import RecordingError
-from .network import Network
-from .ranges import Notification
+from uwb2mav import __version__
+from uwb2mav.errors import RecordingError
+from uwb2mav.network import Network
+from uwb2mav.ranges import Notification
 
 RECORDING_FORMAT = "uwb2mav-recording"
 RECORDING_VERSIONS = (1,)

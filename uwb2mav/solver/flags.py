@@ -8,7 +8,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .problem import Layout
+from uwb2mav.solver.problem import Layout
 
 
 class NodeFlag(IntFlag):

@@ -22,7 +22,7 @@ os.environ.setdefault("MAVLINK_DIALECT", "ardupilotmega")
 from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from .errors import ConfigError, TransportError  # noqa: E402
+from uwb2mav.errors import ConfigError, TransportError  # noqa: E402
 
 log = logging.getLogger(__name__)
 

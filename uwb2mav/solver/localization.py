@@ -23,12 +23,12 @@ import numpy as np
 from scipy.linalg.lapack import dposv
 from scipy.optimize import least_squares
 
-from .errors import LocalizationError
-from .flags import NodeFlag, geometry_flags
-from .geometry import classical_mds, to_gauge, trilaterate
-from .losses import irls_weights, robust_cost
-from .network import Pair
-from .problem import (
+from uwb2mav.errors import LocalizationError
+from uwb2mav.network import Pair
+from uwb2mav.solver.flags import NodeFlag, geometry_flags
+from uwb2mav.solver.geometry import classical_mds, to_gauge, trilaterate
+from uwb2mav.solver.losses import irls_weights, robust_cost
+from uwb2mav.solver.problem import (
     Objective,
     check_gauge,
     covariances,

@@ -24,15 +24,15 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
-from .acquisition import Acquisition, WatchdogPolicy
-from .decoding import NotificationDecoder
-from .dwm1001 import LOCATION_DATA_MODE_UUID, LocationDataMode, encode_location_data_mode
-from .errors import ConfigError, RecordingError
-from .network import Network
-from .ranges import Notification, Range
-from .recording import RecordingReader
-from .stats import TagStats
-from .transports import Adapter, Transport, open_adapter
+from uwb2mav.ble.acquisition import Acquisition, WatchdogPolicy
+from uwb2mav.ble.decoding import NotificationDecoder
+from uwb2mav.ble.dwm1001 import LOCATION_DATA_MODE_UUID, LocationDataMode, encode_location_data_mode
+from uwb2mav.ble.transports import Adapter, Transport, open_adapter
+from uwb2mav.errors import ConfigError, RecordingError
+from uwb2mav.io.recording import RecordingReader
+from uwb2mav.network import Network
+from uwb2mav.ranges import Notification, Range
+from uwb2mav.stats import TagStats
 
 RANGE_LOG_HEADER = ("t", "tag", "anchor", "distance_m", "quality")
 

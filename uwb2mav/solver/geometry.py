@@ -10,7 +10,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from .network import Pair
+from uwb2mav.network import Pair
 
 
 def to_gauge(points: np.ndarray, origin: int = 0, x_axis: int = 1, positive_y: int = 2) -> np.ndarray:

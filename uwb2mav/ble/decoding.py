@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import logging
 
-from .dwm1001 import decode_location_data
-from .errors import CodecError, TruncatedNotification
-from .network import Network
-from .ranges import Notification, Range
-from .stats import DEFAULT_GAP_S, TagStats
+from uwb2mav.ble.dwm1001 import decode_location_data
+from uwb2mav.errors import CodecError, TruncatedNotification
+from uwb2mav.network import Network
+from uwb2mav.ranges import Notification, Range
+from uwb2mav.stats import DEFAULT_GAP_S, TagStats
 
 log = logging.getLogger(__name__)
 

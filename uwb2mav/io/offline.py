@@ -8,13 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .assembler import FrameAssembler
-from .batch import BatchSolution, solve_batch
-from .calibration import Calibration
-from .decoding import NotificationDecoder
-from .network import Network, Pair
-from .ranges import Range
-from .recording import RecordingReader
+from uwb2mav.ble.decoding import NotificationDecoder
+from uwb2mav.io.recording import RecordingReader
+from uwb2mav.network import Network, Pair
+from uwb2mav.ranges import Range
+from uwb2mav.solver.assembler import FrameAssembler
+from uwb2mav.solver.batch import BatchSolution, solve_batch
+from uwb2mav.solver.calibration import Calibration
 
 
 def recording_ranges(path: str | Path, network: Network) -> tuple[list[Range], NotificationDecoder]:

@@ -1,0 +1,1 @@
+"""Range sources (live, replay, CSV, plug-ins) and recording files."""
