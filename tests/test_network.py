@@ -72,3 +72,58 @@ def test_edge_counts_and_the_noise_of_averaged_edges(paper_network) -> None:
     assert compound.edge_counts() == {e: 2 for e in compound.measurable_edges()}
     assert compound.frame_sigma(0.03) == pytest.approx(0.03 / 2**0.5)
     assert compound.edge_sigmas(0.03) == pytest.approx([0.03 / 2**0.5] * 6)
+
+
+def _rtls() -> dict:
+    return load_network(EXAMPLES / "rtls-4-anchors.toml").to_dict()
+
+
+def test_rtls_example_loads_with_surveyed_anchors_and_no_gauge() -> None:
+    import tomllib
+
+    assert "gauge" not in tomllib.loads((EXAMPLES / "rtls-4-anchors.toml").read_text())
+    net = load_network(EXAMPLES / "rtls-4-anchors.toml")
+    assert net.fixed_positions() == {0: (0.0, 0.0), 1: (10.0, 0.0), 2: (10.0, 8.0), 3: (0.0, 8.0)}
+    assert net.surveyed_frame
+    assert net.heights() == [2.0, 2.0, 2.0, 2.0, 0.15, 0.15, 0.15]
+    assert net.height_sigmas()[:4] == [0.01] * 4
+    assert all(n.fixed for n in net.nodes[:4]) and not any(n.fixed for n in net.nodes[4:])
+    # PANS anchors never range each other: every measurable edge is a tag-anchor one
+    assert net.measurable_edges() == [(a, t) for a in range(4) for t in range(4, 7)]
+
+
+def test_positions_and_heights_round_trip(tmp_path: Path) -> None:
+    from uwb2mav.network import save_network
+
+    net = load_network(EXAMPLES / "rtls-4-anchors.toml")
+    again = load_network_dict(net.to_dict())
+    assert again.nodes == net.nodes
+    saved = load_network(save_network(net, tmp_path / "net.toml"))
+    assert saved.nodes == net.nodes
+    plain = load_network(EXAMPLES / "paper-square.toml")
+    assert plain.fixed_positions() == {} and not plain.surveyed_frame
+    assert plain.heights() == [0.0] * 4  # nothing configured: every node at 0 m
+
+
+@pytest.mark.parametrize(
+    "mutate, key, fragment",
+    [
+        (lambda d: d["nodes"][0].update(position=[1.0]), "nodes[0].position", "[x, y]"),
+        (lambda d: d["nodes"][0].update(position=[1.0, 2.0, 3.0]), "nodes[0].position", "z = ..."),
+        (lambda d: d["nodes"][0].update(position=[1.0, "a"]), "nodes[0].position", "two finite numbers"),
+        (lambda d: d["nodes"][0].update(position=[1.0, float("nan")]), "nodes[0].position", "finite"),
+        (lambda d: d["nodes"][1].update(position=[0.0, 0.0]), "nodes[1].position", "apart from node 0"),
+        (lambda d: d["nodes"][4].update(z=1.0), "nodes[4].z", "surveyed position"),
+        (lambda d: d["nodes"][0].update(height_m=1.0), "nodes[0].height_m", "not both"),
+        (lambda d: d["nodes"][4].update(height_m="high"), "nodes[4].height_m", "finite number"),
+        (lambda d: d["nodes"][4].update(height_sigma_m=-0.1), "nodes[4].height_sigma_m", "[0.0, 100.0]"),
+        (lambda d: d["nodes"][0].update(z=True), "nodes[0].z", "finite number"),
+    ],
+)
+def test_position_and_height_errors_name_the_key(mutate, key: str, fragment: str) -> None:
+    data = copy.deepcopy(_rtls())
+    mutate(data)
+    with pytest.raises(ConfigError) as info:
+        load_network_dict(data, "rtls.toml")
+    msg = str(info.value)
+    assert msg.startswith("rtls.toml: ") and key in msg and fragment in msg, msg

@@ -16,6 +16,20 @@ Example (TOML)::
     role = "tag"
     ble_address = "C4:0B:3A:1D:00:01"
     uwb_address = "0x1a01"
+
+Node-level keys besides ``id``, ``name`` and ``mavlink_system_id`` (all metres):
+
+- ``position = [x, y]``: a surveyed (fixed) node, in a frame of the user's choosing; the
+  solver holds it there. With two or more fixed nodes they define the frame (the output is in
+  the surveyed frame) and ``[gauge]`` is optional.
+- ``z``: a fixed node's surveyed height, in the same frame (z up).
+- ``height_m``: the height of a node that is not surveyed (a module on a tripod, a vehicle's
+  parked height); a node has ``z`` or ``height_m``, not both. Without either it is at 0.
+- ``height_sigma_m``: the standard deviation of that height (default ``HEIGHT_SIGMA_M``).
+
+Ranges are 3-D slant distances; heights turn them into horizontal ones before the 2-D solve
+(``uwb2mav.solver.heights``). Vehicles' heights can come live from the vehicle instead
+(bridge config, ``[[vehicles]] height_source``).
 """
 
 from __future__ import annotations
@@ -30,6 +44,8 @@ from uwb2mav.tomlcheck import Table, check_format, load_toml
 
 NETWORK_FORMAT = "uwb2mav-network"
 NETWORK_VERSIONS = (1,)
+HEIGHT_SIGMA_M = 0.02
+"""Default standard deviation of a configured or surveyed node height, metres."""
 _BLE_ADDRESS = re.compile(r"^[0-9A-Fa-f]{2}(:[0-9A-Fa-f]{2}){5}$")
 
 Pair = tuple[int, int]
@@ -63,6 +79,25 @@ class Node:
     name: str
     devices: tuple[Device, ...]
     mavlink_system_id: int | None = None
+    position: tuple[float, float] | None = None
+    """Surveyed (x, y) in metres, in the user's frame; None for a free node."""
+    z: float | None = None
+    """Surveyed height of a fixed node, metres (z up)."""
+    height_m: float | None = None
+    """Configured height of a node that is not surveyed, metres (z up)."""
+    height_sigma_m: float = HEIGHT_SIGMA_M
+    """Standard deviation of ``z`` or ``height_m``, metres."""
+
+    @property
+    def fixed(self) -> bool:
+        return self.position is not None
+
+    @property
+    def height(self) -> float:
+        """The node's height from the network file (``z``, else ``height_m``, else 0), metres."""
+        if self.z is not None:
+            return self.z
+        return self.height_m if self.height_m is not None else 0.0
 
 
 @dataclass(frozen=True)
@@ -107,6 +142,23 @@ class Network:
     @property
     def anchors(self) -> list[Device]:
         return [d for d in self.devices if d.role == "anchor"]
+
+    def fixed_positions(self) -> dict[int, tuple[float, float]]:
+        """Surveyed nodes: node id -> (x, y) in metres, in the user's frame."""
+        return {n.id: n.position for n in self.nodes if n.position is not None}
+
+    @property
+    def surveyed_frame(self) -> bool:
+        """True when two or more fixed nodes define the frame (the gauge is then unused)."""
+        return len(self.fixed_positions()) >= 2
+
+    def heights(self) -> list[float]:
+        """Per node (by id), its height from the network file (``Node.height``), metres."""
+        return [n.height for n in self.nodes]
+
+    def height_sigmas(self) -> list[float]:
+        """Per node (by id), the standard deviation of its network-file height, metres."""
+        return [n.height_sigma_m for n in self.nodes]
 
     def device_by_uwb(self, address: int) -> Device | None:
         return self._by_uwb.get(address)  # type: ignore[attr-defined]
@@ -166,6 +218,7 @@ class Network:
                     "id": n.id,
                     "name": n.name,
                     **({"mavlink_system_id": n.mavlink_system_id} if n.mavlink_system_id else {}),
+                    **_node_geometry(n),
                     "devices": [
                         {
                             "role": d.role,
@@ -178,6 +231,43 @@ class Network:
                 for n in self.nodes
             ],
         }
+
+
+def _node_geometry(node: Node) -> dict[str, Any]:
+    """The optional position and height keys of a node, as the network file spells them."""
+    out: dict[str, Any] = {}
+    if node.position is not None:
+        out["position"] = list(node.position)
+    if node.z is not None:
+        out["z"] = node.z
+    if node.height_m is not None:
+        out["height_m"] = node.height_m
+    if node.height_sigma_m != HEIGHT_SIGMA_M:
+        out["height_sigma_m"] = node.height_sigma_m
+    return out
+
+
+def _position(table: Table, name: str) -> tuple[float, float] | None:
+    value = table.raw(name, None)
+    if value is None:
+        return None
+    if (not isinstance(value, list) or len(value) != 2
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)):
+        hint = " (give the height as z = ...)" if isinstance(value, list) and len(value) == 3 else ""
+        raise table.error(name, f"[x, y]: two finite numbers in metres{hint}, got {value!r}")
+    return (float(value[0]), float(value[1]))
+
+
+def _node_heights(nt: Table, position: tuple[float, float] | None) -> tuple[float | None, float | None, float]:
+    z = nt.float("z", None, lo=-1000.0, hi=10000.0)
+    if z is not None and position is None:
+        raise nt.error("z", "a surveyed position = [x, y] with it (z is a fixed node's height; "
+                            "give a free node's height as height_m)")
+    height = nt.float("height_m", None, lo=-1000.0, hi=10000.0)
+    if height is not None and z is not None:
+        raise nt.error("height_m", "either z (surveyed) or height_m, not both")
+    sigma = nt.float("height_sigma_m", HEIGHT_SIGMA_M, lo=0.0, hi=100.0)
+    return z, height, sigma
 
 
 def _uwb_address(table: Table, name: str) -> int:
@@ -209,11 +299,13 @@ def load_network_dict(data: dict[str, Any], source: str = "<network>") -> Networ
     uwb_seen: dict[int, str] = {}
     ble_seen: dict[str, str] = {}
     sysids: dict[int, str] = {}
+    table_of: dict[int, Table] = {}
     for nt in node_tables:
         node_id = nt.int("id", lo=0, hi=len(node_tables) - 1)
         if node_id in ids:
             raise nt.error("id", f"a unique node id; {node_id} appears twice")
         ids.add(node_id)
+        table_of[node_id] = nt
         node_name = nt.str("name", f"node{node_id}")
         sysid = nt.int("mavlink_system_id", None, lo=1, hi=255)
         if sysid is not None:
@@ -242,9 +334,18 @@ def load_network_dict(data: dict[str, Any], source: str = "<network>") -> Networ
                 raise dt.error("ble_address", "a BLE address (a tag is read over BLE)")
             dt.reject_unknown()
             devices.append(Device(node_id, role, uwb, ble))
+        position = _position(nt, "position")
+        z, height, height_sigma = _node_heights(nt, position)
         nt.reject_unknown()
-        nodes.append(Node(node_id, node_name, tuple(devices), sysid))
+        nodes.append(Node(node_id, node_name, tuple(devices), sysid, position, z, height, height_sigma))
     nodes.sort(key=lambda n: n.id)
+    fixed = [n for n in nodes if n.position is not None]
+    for k, a in enumerate(fixed):
+        for b in fixed[k + 1:]:
+            if math.dist(a.position, b.position) < 1e-3:  # type: ignore[arg-type]
+                raise table_of[b.id].error(
+                    "position", f"a surveyed position apart from node {a.id}'s (both at {list(a.position)})")  # type: ignore[arg-type]
+    # with two or more surveyed nodes the survey fixes the frame: the gauge keys are optional
     gt = root.table("gauge", optional=True)
     n = len(nodes)
     gauge = Gauge(
@@ -275,6 +376,8 @@ def save_network(network: Network, path: str | Path) -> Path:
         lines += ["", "[[nodes]]", f"id = {n.id}", f"name = {_quote(n.name)}"]
         if n.mavlink_system_id is not None:
             lines.append(f"mavlink_system_id = {n.mavlink_system_id}")
+        for key, value in _node_geometry(n).items():
+            lines.append(f"{key} = {[float(v) for v in value] if isinstance(value, list) else float(value)!r}")
         for d in n.devices:
             lines += ["  [[nodes.devices]]", f'  role = "{d.role}"', f'  uwb_address = "{d.label}"']
             if d.ble_address:

@@ -1,0 +1,86 @@
+"""Slant ranges to horizontal distances with each node's height, before the 2-D solve.
+
+A UWB range is the 3-D slant distance s between two antennas. With node heights z_i, z_j
+(metres, z up, one vertical datum for all nodes) and dz = z_i - z_j, the horizontal distance
+is h = sqrt(s^2 - dz^2). Its standard deviation, to first order in the range noise sigma
+and the heights' standard deviations s_i, s_j (independent)::
+
+    dh/ds = s / h,   dh/d(dz) = -dz / h
+    sigma_h^2 = (s^2 sigma^2 + dz^2 (s_i^2 + s_j^2)) / h^2
+
+so an edge between nodes at one height keeps its sigma (h = s), and an edge far steeper than
+it is long gets little weight. The first-order form diverges as h -> 0, where h^2 = s^2 - dz^2
+is known to about 2 sqrt(v) with v = s^2 sigma^2 + dz^2 (s_i^2 + s_j^2): the denominator h^2
+is floored at sqrt(v) (so sigma_h never exceeds v^(1/4)), which is where the linearisation
+stops holding.
+
+A slant range shorter than |dz| has no horizontal distance: it is an inconsistent edge (the
+range or a height is wrong), dropped from the frame and reported, never turned into a NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+from uwb2mav.errors import LocalizationError
+from uwb2mav.network import Pair
+
+__all__ = ["HorizontalRanges", "horizontal_ranges", "horizontal_sigma"]
+
+
+@dataclass(frozen=True)
+class HorizontalRanges:
+    """One frame's ranges reduced to the horizontal plane."""
+
+    ranges: dict[Pair, float]
+    """{(i, j): horizontal distance, metres}, without the inconsistent edges."""
+    sigmas: dict[Pair, float]
+    """{(i, j): standard deviation of that horizontal distance, metres}."""
+    inconsistent: tuple[Pair, ...]
+    """Edges whose slant range was shorter than the pair's height difference (dropped)."""
+
+    def sigma_array(self) -> list[float]:
+        """The sigmas aligned with ``sorted(self.ranges)`` (the solver's edge order), metres."""
+        return [self.sigmas[e] for e in sorted(self.ranges)]
+
+
+def horizontal_sigma(slant_m: float, dz_m: float, sigma_m: float, height_var_m2: float) -> float:
+    """Standard deviation (metres) of sqrt(slant^2 - dz^2) for a range of standard deviation
+    ``sigma_m`` and a height difference of variance ``height_var_m2`` (s_i^2 + s_j^2), to first
+    order; see the module docstring for the floor near h = 0. Requires slant >= |dz|."""
+    h2 = slant_m * slant_m - dz_m * dz_m
+    v = slant_m * slant_m * sigma_m * sigma_m + dz_m * dz_m * height_var_m2
+    return math.sqrt(v / max(h2, math.sqrt(v)))
+
+
+def horizontal_ranges(ranges: Mapping[Pair, float], heights: Sequence[float], height_sigmas: Sequence[float],
+                      sigma: float | Mapping[Pair, float]) -> HorizontalRanges:
+    """Reduce slant ``ranges`` {(i, j): metres} with per-node ``heights`` (metres, z up) and
+    their standard deviations ``height_sigmas`` (metres).
+
+    ``sigma`` is the slant ranges' standard deviation (metres): one value, or one per pair
+    (pairs ranged from both ends average to less). Returns the horizontal distances, their
+    per-edge standard deviations, and the edges dropped as inconsistent.
+    """
+    n = len(heights)
+    if len(height_sigmas) != n:
+        raise LocalizationError(f"height_sigmas: one per node ({n}), got {len(height_sigmas)}")
+    out: dict[Pair, float] = {}
+    sigmas: dict[Pair, float] = {}
+    bad: list[Pair] = []
+    for (i, j), slant in ranges.items():
+        if not (0 <= i < n and 0 <= j < n):
+            raise LocalizationError(f"ranges: pair ({i}, {j}) names a node outside 0..{n - 1}")
+        s_e = sigma[(i, j)] if isinstance(sigma, Mapping) else sigma
+        dz = heights[i] - heights[j]
+        if dz == 0.0 and height_sigmas[i] == 0.0 and height_sigmas[j] == 0.0:
+            out[(i, j)], sigmas[(i, j)] = slant, s_e
+            continue
+        if not slant >= abs(dz):  # also refuses NaN
+            bad.append((i, j))
+            continue
+        out[(i, j)] = math.sqrt(slant * slant - dz * dz)
+        sigmas[(i, j)] = horizontal_sigma(slant, dz, s_e, height_sigmas[i] ** 2 + height_sigmas[j] ** 2)
+    return HorizontalRanges(out, sigmas, tuple(sorted(bad)))
