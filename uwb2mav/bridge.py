@@ -4,11 +4,17 @@ The same loop serves live BLE, replays and simulations; only the RangeSource dif
 Each vehicle gets its own pose on its own link, once per solved frame, and only while its
 node is located and unflagged (never old data dressed as new). Ground stations get every
 node and the health figures at their own rate.
+
+Each frame's slant ranges are reduced to horizontal distances with every node's height (the
+network file's, or a vehicle's live LOCAL_POSITION_NED; see ``bridge_config``) before the
+2-D solve, each edge with its own sigma; nodes with surveyed positions are held there.
 """
 
 from __future__ import annotations
 
+import inspect
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -16,12 +22,17 @@ from pathlib import Path
 from typing import IO
 
 from uwb2mav.bridge_config import BridgeConfig
+from uwb2mav.io.offline import SOLVER_TAKES_FIXED, FlagCounts
 from uwb2mav.io.sources import RangeSource
 from uwb2mav.mavlink.mav import MavLink
 from uwb2mav.mavlink.publisher import attitude_of, ground_station_messages, pose_message, pose_of
+from uwb2mav.network import Pair
 from uwb2mav.ranges import Range
 from uwb2mav.solver.assembler import Frame, FrameAssembler
+from uwb2mav.solver.heights import HorizontalRanges, horizontal_ranges
 from uwb2mav.solver.localization import Localizer, Solution
+
+_SOLVE_TAKES_SIGMA = "sigma" in inspect.signature(Localizer.solve).parameters
 
 log = logging.getLogger(__name__)
 
@@ -38,6 +49,13 @@ class BridgeStats:
     """Pose messages sent per vehicle node."""
     withheld: dict[int, int] = field(default_factory=dict)
     """Frames in which a vehicle's node was flagged or unlocated, so nothing was sent."""
+    flags: FlagCounts | None = None
+    """Per node: frames withheld and why (flag names; ``NO_LOCAL_POSITION`` for a vehicle
+    without the telemetry its published z needs)."""
+    inconsistent: dict[Pair, int] = field(default_factory=dict)
+    """Per node pair: frames that dropped its range as shorter than the pair's height difference."""
+    live_heights: dict[int, int] = field(default_factory=dict)
+    """Per vehicle node: frames solved with its live height (the rest used its take-off height)."""
     started: float = field(default_factory=time.monotonic)
 
 
@@ -72,9 +90,13 @@ class Bridge:
         self.network = config.network
         self.assembler = FrameAssembler(self.network, config.period_s, config.staleness_s)
         g = self.network.gauge
+        fixed = self.network.fixed_positions()
+        self.frame_sigma = self.network.frame_sigma(config.sigma_m)
         self.localizer = Localizer(self.network.n_nodes, g.origin, g.x_axis, g.positive_y, config.mode,
-                                   config.loss, self.network.frame_sigma(config.sigma_m))
-        self.stats = BridgeStats()
+                                   config.loss, self.frame_sigma,
+                                   **({"fixed": fixed} if fixed and SOLVER_TAKES_FIXED else {}))
+        self.pair_sigma = {e: config.sigma_m / math.sqrt(c) for e, c in self.network.edge_counts().items()}
+        self.stats = BridgeStats(flags=FlagCounts(self.network.n_nodes))
         self.live_clock = live_clock
         self.positions = PositionsWriter(positions_out) if positions_out else None
         self.correct = config.calibration.correct if config.calibration is not None else None
@@ -110,10 +132,48 @@ class Bridge:
         """Close frames due by ``now`` on the range clock (live sources, when ranges pause)."""
         return [(f, self.handle_frame(f)) for f in self.assembler.advance(now - self.config.staleness_s)]
 
+    def node_heights(self) -> tuple[list[float], list[float]]:
+        """Every node's height and its standard deviation now, metres (z up): the network
+        file's, or for a vehicle with ``height_source = "vehicle"`` its take-off height minus its
+        latest LOCAL_POSITION_NED z (its take-off height until one arrives)."""
+        heights, sigmas = self.network.heights(), self.network.height_sigmas()
+        for v in self.config.vehicles:
+            if v.height_source != "vehicle":
+                continue
+            base = v.takeoff_height_m if v.takeoff_height_m is not None else heights[v.node]
+            lpn = self.vehicle_links[v.node].latest(v.system_id, "LOCAL_POSITION_NED")
+            z = float(lpn.z) if lpn is not None else 0.0
+            if lpn is not None and math.isfinite(z):
+                self.stats.live_heights[v.node] = self.stats.live_heights.get(v.node, 0) + 1
+            else:
+                z = 0.0
+            heights[v.node], sigmas[v.node] = base - z, v.height_sigma_m
+        return heights, sigmas
+
+    def horizontal(self, edges: dict[Pair, float]) -> HorizontalRanges:
+        """A frame's slant ranges reduced to horizontal with the nodes' heights now."""
+        heights, sigmas = self.node_heights()
+        flat = horizontal_ranges(edges, heights, sigmas, {e: self.pair_sigma.get(e, self.config.sigma_m)
+                                                          for e in edges})
+        for e in flat.inconsistent:
+            self.stats.inconsistent[e] = self.stats.inconsistent.get(e, 0) + 1
+        return flat
+
+    def _solve(self, flat: HorizontalRanges) -> Solution:
+        if _SOLVE_TAKES_SIGMA:
+            return self.localizer.solve(flat.ranges, sigma=flat.sigmas)  # type: ignore[call-arg]
+        if SOLVER_TAKES_FIXED:
+            self.localizer.sigma = flat.sigmas  # type: ignore[assignment]
+        else:  # one sigma per frame: the largest edge's, so covariances stay on the safe side
+            self.localizer.sigma = max(self.frame_sigma, max(flat.sigmas.values(), default=self.frame_sigma))
+        return self.localizer.solve(flat.ranges)
+
     def handle_frame(self, frame: Frame) -> Solution:
         self.stats.frames += 1
         edges = self.assembler.node_ranges(frame, self.correct)
-        solution = self.localizer.solve(edges)
+        solution = self._solve(self.horizontal(edges))
+        if self.stats.flags is not None:
+            self.stats.flags.add(solution.flags, solution.positions)
         if solution.success:
             self.stats.solved += 1
             self._solved_times.append(frame.t)
@@ -143,6 +203,8 @@ class Bridge:
                 lpn = link.latest(v.system_id, "LOCAL_POSITION_NED")
                 if lpn is None:
                     self.stats.withheld[v.node] = self.stats.withheld.get(v.node, 0) + 1
+                    if self.stats.flags is not None:
+                        self.stats.flags.withhold(v.node, "NO_LOCAL_POSITION")
                     continue
                 z_up = -float(lpn.z)
             pose = pose_of(solution, v.node, cfg.heading_rad, z_up, cfg.z_variance_m2, attitude, reset)

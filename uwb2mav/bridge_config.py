@@ -31,10 +31,21 @@
     node = 1
     link = "udpout:127.0.0.1:14551"
     system_id = 2           # default: the node's mavlink_system_id in the network file
+    height_source = "vehicle"  # or "network": the node's height_m/z from the network file
+    takeoff_height_m = 0.15 # the tag's height when the vehicle stands at its take-off point
+                            # (default: the node's height in the network file, else 0)
+    height_sigma_m = 0.1    # standard deviation of the live height, metres
 
     [[ground_stations]]
     link = "udpout:127.0.0.1:14560"
     rate_hz = 2.0
+
+Heights (metres, z up, the datum of the network file's heights): with ``height_source =
+"vehicle"`` a vehicle's node is at ``takeoff_height_m - LOCAL_POSITION_NED.z`` (the autopilot's
+z is relative to where its height was zeroed, its take-off point, and points down), from
+the latest LOCAL_POSITION_NED on its link; until one arrives it is taken to stand at its
+take-off point. Every other node's height is the network file's. Slant ranges are reduced to
+horizontal with these heights before the 2-D solve (``uwb2mav.solver.heights``).
 """
 
 from __future__ import annotations
@@ -51,6 +62,7 @@ from uwb2mav.tomlcheck import Table, check_format, load_toml
 BRIDGE_FORMAT = "uwb2mav-bridge"
 PROFILES = ("ardupilot", "px4")
 MESSAGES = ("odometry", "vision_position_estimate")
+HEIGHT_SOURCES = ("vehicle", "network")
 
 
 @dataclass(frozen=True)
@@ -60,6 +72,13 @@ class VehicleLink:
     system_id: int
     profile: str
     message: str
+    height_source: str = "vehicle"
+    """'vehicle' (live, from LOCAL_POSITION_NED) or 'network' (the network file's height)."""
+    takeoff_height_m: float | None = None
+    """Height of the node when the vehicle stands at its take-off point, metres; None: the
+    node's height in the network file."""
+    height_sigma_m: float = 0.1
+    """Standard deviation of the live height, metres."""
 
 
 @dataclass(frozen=True)
@@ -148,7 +167,14 @@ def load_bridge_config(path: str | Path, source_override: str | None = None) -> 
         v_message = vt.str("message", message, choices=MESSAGES)
         if v_profile == "px4" and v_message != "odometry":
             raise vt.error("message", "'odometry' for PX4 (it ignores VISION_POSITION_ESTIMATE in this set-up)")
-        vehicles.append(VehicleLink(node, vt.str("link"), sysid, v_profile, v_message))
+        height_source = vt.str("height_source", "vehicle", choices=HEIGHT_SOURCES)
+        takeoff = vt.float("takeoff_height_m", None, lo=-1000.0, hi=10000.0)
+        height_sigma = vt.float("height_sigma_m", 0.1, lo=0.0, hi=100.0)
+        if height_source == "network" and (takeoff is not None or vt.has("height_sigma_m")):
+            raise vt.error("takeoff_height_m" if takeoff is not None else "height_sigma_m",
+                           "no live-height key with height_source = 'network' (the network file gives the height)")
+        vehicles.append(VehicleLink(node, vt.str("link"), sysid, v_profile, v_message, height_source, takeoff,
+                                    height_sigma))
         vt.reject_unknown()
     stations = []
     for gt in root.tables("ground_stations", optional=True):

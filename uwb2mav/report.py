@@ -10,6 +10,10 @@ written by ``run``/``replay``. The truth file gives every node's true position p
     name = "Square"             # the table's row label (default: the file name)
     frame = "relative"          # or "raw": any coordinates, brought into the gauge here
     positions = { "0" = [0.0, 0.0], "1" = [3.0, 0.0], "2" = [0.0, 3.0], "3" = [3.0, 3.0] }
+
+With two or more surveyed nodes in the network the output is in the surveyed frame, so
+``raw`` positions are taken as they are. Scores cover published frames only: a node's frame
+that is flagged or unlocated is withheld, counted by reason (``FlagCounts``), never scored.
 """
 
 from __future__ import annotations
@@ -26,11 +30,19 @@ from typing import Any
 import numpy as np
 
 from uwb2mav.errors import ConfigError, RecordingError
-from uwb2mav.io.offline import assemble, recording_ranges
+from uwb2mav.io.offline import (
+    SOLVER_TAKES_FIXED,
+    FlagCounts,
+    assemble,
+    horizontal_frames,
+    recording_ranges,
+    solver_options,
+)
 from uwb2mav.network import Network
 from uwb2mav.solver.batch import solve_batch
 from uwb2mav.solver.calibration import Calibration
 from uwb2mav.solver.geometry import to_gauge
+from uwb2mav.solver.heights import horizontal_sigma
 from uwb2mav.solver.localization import crlb
 from uwb2mav.tomlcheck import Table, check_format, load_toml
 
@@ -64,7 +76,7 @@ def load_truth(path: str | Path, network: Network) -> dict[str, TruthRun]:
         missing = [k for k in range(network.n_nodes) if np.isnan(xy[k]).any()]
         if missing:
             raise pos_t.error(str(missing[0]), f"a true position for every node (missing: {missing})")
-        if frame == "raw":
+        if frame == "raw" and not network.surveyed_frame:
             xy = to_gauge(xy, g.origin, g.x_axis, g.positive_y)
         out[run] = TruthRun(rt.str("name", run), xy)
         rt.reject_unknown()
@@ -86,6 +98,8 @@ class RunResult:
     """Per node: Euclidean errors of its good frames, metres."""
     rmse: np.ndarray = field(default_factory=lambda: np.zeros(0))
     bound: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    flags: FlagCounts | None = None
+    """Per node: frames withheld from the scores, and why."""
 
     @property
     def label(self) -> str:
@@ -124,29 +138,36 @@ def _good_positions(positions: np.ndarray, flags: np.ndarray) -> np.ndarray:
 
 
 def solve_run(path: Path, network: Network, calibration: Calibration | None,
-              sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """Frame times and good positions of a recording."""
+              sigma: float) -> tuple[np.ndarray, np.ndarray, FlagCounts]:
+    """Frame times, good positions of a recording (slant ranges reduced with the network's
+    heights), and the frames withheld per node."""
     ranges, _ = recording_ranges(path, network)
-    times, frames = assemble(ranges, network, calibration)
-    if not frames:
+    times, slant = assemble(ranges, network, calibration)
+    if not slant:
         raise RecordingError(f"{path}: no frames (no ranges of this network's tag-anchor pairs)")
+    flat = horizontal_frames(slant, network, sigma)
+    frames = flat.frames
+    options = solver_options(network, flat.sigmas, network.frame_sigma(sigma))
     g = network.gauge
     progress = Progress(f"solving {path.name}", len(frames))
+    counts = FlagCounts(network.n_nodes)
     chunks = []
     step = 500
     previous = None
     for lo in range(0, len(frames), step):
         part = solve_batch(frames[lo:lo + step], network.n_nodes, g.origin, g.x_axis, g.positive_y,
-                           sigma=network.frame_sigma(sigma), initial=previous)
+                           initial=previous, **options)
         previous = part.positions[-1]
+        counts.add_frames(part.flags, part.positions)
         chunks.append(_good_positions(part.positions, part.flags))
         progress.advance(len(frames[lo:lo + step]))
-    return times, np.concatenate(chunks)
+    return times, np.concatenate(chunks), counts
 
 
-def read_positions(path: Path, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
-    """A positions file: frame times and good positions (F, N, 2)."""
+def read_positions(path: Path, n_nodes: int) -> tuple[np.ndarray, np.ndarray, FlagCounts]:
+    """A positions file: frame times, good positions (F, N, 2), and the frames withheld per node."""
     rows: dict[float, np.ndarray] = {}
+    bits: dict[float, np.ndarray] = {}
     with path.open(newline="") as fh:
         reader = csv.reader(fh)
         header = next(reader, None)
@@ -161,33 +182,51 @@ def read_positions(path: Path, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
             if not 0 <= node < n_nodes:
                 raise RecordingError(f"{path}:{reader.line_num}: node {node} is not in the network (0..{n_nodes - 1})")
             frame = rows.setdefault(t, np.full((n_nodes, 2), np.nan))
+            bits.setdefault(t, np.zeros(n_nodes, dtype=np.int64))[node] = flags
             if flags == 0:
                 frame[node] = (x, y)
     if not rows:
         raise RecordingError(f"{path}: no frames")
     times = np.array(sorted(rows))
-    return times, np.array([rows[t] for t in times])
+    positions = np.array([rows[t] for t in times])
+    counts = FlagCounts(n_nodes)
+    counts.add_frames(np.array([bits[t] for t in times]), positions)
+    return times, positions, counts
+
+
+def layout_bound(network: Network, truth_xy: np.ndarray, sigma: float) -> np.ndarray:
+    """Per node, the CRLB (metres) of the horizontal solve at the true layout: each edge's
+    sigma is one range's ``sigma`` over sqrt(its count), reduced to horizontal with the
+    network's heights (``horizontal_sigma``); surveyed nodes are held when the solver can."""
+    heights, height_sigmas = network.heights(), network.height_sigmas()
+    edges = network.measurable_edges()
+    sigmas = []
+    for (i, j), s in zip(edges, network.edge_sigmas(sigma), strict=True):
+        dz = heights[i] - heights[j]
+        slant = float(np.hypot(np.linalg.norm(truth_xy[i] - truth_xy[j]), dz))
+        sigmas.append(horizontal_sigma(slant, dz, s, height_sigmas[i] ** 2 + height_sigmas[j] ** 2) if dz else s)
+    fixed = network.fixed_positions()
+    extra = {"fixed": fixed} if fixed and SOLVER_TAKES_FIXED else {}
+    return crlb(truth_xy, edges, sigmas, network.gauge.origin, network.gauge.x_axis, **extra)
 
 
 def evaluate(runs: list[Path], network: Network, truth: dict[str, TruthRun], calibration: Calibration | None,
              sigma: float = 0.03) -> list[RunResult]:
-    edges = network.measurable_edges()
     results = []
     for path in runs:
         # by file name, else by stem: square.csv, the positions of a replay of square.jsonl
         entry = truth.get(path.name) or next((v for k, v in truth.items() if Path(k).stem == path.stem), None)
         if entry is None:
             raise ConfigError("<truth>", "runs", f"an entry with run = {path.name!r} (or the same stem)")
-        bound = crlb(entry.positions, edges, network.edge_sigmas(sigma), network.gauge.origin,
-                     network.gauge.x_axis)
+        bound = layout_bound(network, entry.positions, sigma)
         if path.suffix == ".csv":
             variants = [("", *read_positions(path, network.n_nodes))]
         else:
             variants = [("uncalibrated" if calibration else "", *solve_run(path, network, None, sigma))]
             if calibration is not None:
                 variants.insert(0, ("calibrated", *solve_run(path, network, calibration, sigma)))
-        for variant, t, pos in variants:
-            result = RunResult(entry.name, variant, t, pos, entry.positions)
+        for variant, t, pos, counts in variants:
+            result = RunResult(entry.name, variant, t, pos, entry.positions, flags=counts)
             result.score(bound)
             results.append(result)
     return results
@@ -210,11 +249,39 @@ def table_rows(results: list[RunResult]) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+TABLE_CAPTION = ("RMSE in metres per node over published frames only (a node's frame that is flagged or "
+                 "unlocated is withheld and not scored; see the withheld frames below), with the Cramer-Rao "
+                 "bound of the layout in brackets.")
+
+
+def withheld_rows(results: list[RunResult]) -> tuple[list[str], list[list[str]]]:
+    """Per run and node: withheld frames of all frames, and the reasons (flag counts)."""
+    n = results[0].truth.shape[0]
+    header = ["Configuration", *[f"Node {k}" for k in range(n)]]
+    rows = []
+    for r in results:
+        if r.flags is None:
+            continue
+        cells = []
+        for k in range(n):
+            why = ", ".join(f"{name} {c}" for name, c in sorted(r.flags.reasons[k].items(), key=lambda x: -x[1]))
+            cells.append(f"{r.flags.withheld[k]} / {r.flags.frames}" + (f" ({why})" if why else ""))
+        rows.append([r.label, *cells])
+    return header, rows
+
+
 def markdown_table(results: list[RunResult]) -> str:
     header, rows = table_rows(results)
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "RMSE in metres per node, with the Cramer-Rao bound of the layout in brackets.\n\n" + "\n".join(lines) + "\n"
+    text = TABLE_CAPTION + "\n\n" + "\n".join(lines) + "\n"
+    w_header, w_rows = withheld_rows(results)
+    if w_rows:
+        text += ("\nFrames withheld per node (not published, not scored) of all frames, with the reasons "
+                 "(flag counts; a frame can carry several):\n\n")
+        text += "\n".join(["| " + " | ".join(w_header) + " |", "|" + "---|" * len(w_header),
+                            *["| " + " | ".join(r) + " |" for r in w_rows]]) + "\n"
+    return text
 
 
 def write_tables(results: list[RunResult], out: Path) -> None:
@@ -233,7 +300,9 @@ def write_tables(results: list[RunResult], out: Path) -> None:
                   "rmse_m": [None if np.isnan(v) else float(v) for v in r.rmse],
                   "crlb_m": [float(v) for v in r.bound],
                   "p95_m": [float(np.percentile(e, 95)) if e.size else None for e in r.errors],
-                  "max_m": [float(e.max()) if e.size else None for e in r.errors]} for r in results],
+                  "max_m": [float(e.max()) if e.size else None for e in r.errors],
+                  "withheld": r.flags.as_dict() if r.flags is not None else None} for r in results],
+        "scored": "published frames only: a node's frame that is flagged or unlocated is withheld",
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
 
@@ -314,11 +383,17 @@ def write_html(results: list[RunResult], figures: dict[str, list[Path]], out: Pa
              "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}td:first-child{text-align:left}"
              "img{max-width:48%;margin:1%}</style></head><body>",
              "<h1>uwb2mav evaluation report</h1>",
-             "<p>RMSE in metres per node, with the Cramer-Rao bound of the layout in brackets.</p><table><tr>",
+             f"<p>{html.escape(TABLE_CAPTION)}</p><table><tr>",
              "".join(f"<th>{html.escape(h)}</th>" for h in header), "</tr>"]
     for row in rows:
         parts.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>")
     parts.append("</table>")
+    w_header, w_rows = withheld_rows(results)
+    if w_rows:
+        parts.append("<p>Frames withheld per node (not published, not scored), with the reasons:</p><table><tr>"
+                     + "".join(f"<th>{html.escape(h)}</th>" for h in w_header) + "</tr>")
+        parts += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in w_rows]
+        parts.append("</table>")
     for name, paths in figures.items():
         parts.append(f"<h2>{html.escape(name)}</h2>")
         for p in paths:

@@ -56,6 +56,13 @@ def run(args: argparse.Namespace) -> int:
             c = fleet.by_sysid(v.system_id).counters
             line += f"; received {sum(c.received.values())} messages, fused {c.odometry_fused} poses"
         print(line)
+    if stats.flags is not None:
+        print("frames withheld per node, and why (flag counts):")
+        names = {n.id: n.name for n in config.network.nodes}
+        for text in stats.flags.lines(names):
+            print(f"  {text}")
+    for (i, j), count in sorted(stats.inconsistent.items()):
+        print(f"  pair {i}-{j}: {count} ranges shorter than the height difference, dropped")
     if args.positions_out:
         print(f"wrote {args.positions_out}")
     return 0
