@@ -139,3 +139,45 @@ def _load(path: Path, sessions: dict) -> None:
     from uwb2mav.report import load_truth
 
     load_truth(path, sessions["net"])
+
+
+def _late_tag_recording(src: Path, dst: Path, tag_ble: str, late_s: float) -> Path:
+    """``src`` with every notification of ``tag_ble`` in its first ``late_s`` seconds removed:
+    that tag connects late, as tags on real adapters do."""
+    lines = src.read_text().splitlines()
+    t0 = json.loads(lines[1])["t_mono"]
+    kept = [lines[0]] + [ln for ln in lines[1:]
+                         if not (json.loads(ln)["tag"] == tag_ble and json.loads(ln)["t_mono"] - t0 < late_s)]
+    dst.write_text("\n".join(kept) + "\n")
+    return dst
+
+
+def _withheld_from_csv(path: Path, node: int) -> tuple[int, int]:
+    """(frames in which ``node`` is flagged or has no position, frames) read from a positions file."""
+    rows = [r.split(",") for r in path.read_text().splitlines()[1:]]
+    mine = [r for r in rows if int(r[1]) == node]
+    return sum(1 for r in mine if int(r[7]) != 0 or r[2] == "nan"), len(mine)
+
+
+def test_replay_and_report_show_withheld_frames_per_node_by_flag(sessions: dict, tmp_path: Path, capsys) -> None:
+    late = _late_tag_recording(sessions["runs"][0], tmp_path / "square.jsonl", "C4:0B:3A:1D:00:03", 2.0)
+    positions = tmp_path / "square.csv"
+    assert main(["replay", str(late), "--config", str(EXAMPLES / "bridge-demo.toml"), "--speed", "max",
+                 "--positions-out", str(positions)]) == 0
+    printed = capsys.readouterr().out
+    line = next(ln for ln in printed.splitlines() if ln.strip().startswith("node 3 (right):"))
+    withheld, frames = _withheld_from_csv(positions, 3)
+    assert f"node 3 (right): {withheld} of {frames} frames withheld" in line
+    # node 3's only tag is silent for 2 s (20 frames at 10 Hz): it has no ranges, so it is not located
+    under = int(line.split("UNDERDETERMINED ")[1].split(")")[0].split(",")[0])
+    assert 15 <= under <= withheld
+    assert "frames withheld per node, and why" in printed
+    out = tmp_path / "r"
+    assert main(["report", str(positions), "--network", str(EXAMPLES / "paper-square.toml"), "--truth",
+                 str(sessions["truth"]), "--out", str(out)]) == 0
+    table = (out / "rmse.md").read_text()
+    assert "published frames only" in table and "Frames withheld per node" in table
+    run = json.loads((out / "summary.json").read_text())["runs"][0]
+    assert run["withheld"][3]["withheld"] == withheld and run["withheld"][3]["frames"] == frames
+    assert run["withheld"][3]["reasons"]["UNDERDETERMINED"] == under
+    assert "published frames only" in (out / "report.html").read_text()
