@@ -4,7 +4,11 @@ Error model of one tag-anchor range between nodes i and j at true distance d (me
 
     d_m = slope_ij * d + b_i + b_j + N(0, sigma^2) [+ NLOS burst] [+ gross outlier]
 
-quantised to the DW1000's 4.69 mm step, encoded with the project's encoder, and cut to
+where d is the 3-D slant distance between the two antennas whenever the positions carry a
+height (``PositionsFn`` returning (N, 3), z up: static heights with ``static_positions(xy,
+heights)``, vehicles climbing with ``climbing``, or a closed-loop world's vehicles), since
+two-way ranging measures the time of flight along the line of sight (DW1000 User Manual,
+two-way ranging); quantised to the DW1000's 4.69 mm step, encoded with the project's encoder, and cut to
 ATT MTU - 3 bytes, as a real notification is. Every tag draws from its own generator
 seeded from (seed, tag UWB address), so a tag's stream is the same whether it is produced
 alone (behind an emulated gatttool) or with the others.
@@ -153,9 +157,28 @@ class SimulatedTag:
         return out
 
 
-def static_positions(xy: np.ndarray | list[list[float]]) -> PositionsFn:
+def static_positions(xy: np.ndarray | list[list[float]],
+                     heights: np.ndarray | list[float] | None = None) -> PositionsFn:
+    """Nodes standing still at ``xy`` (N, 2) metres, at ``heights`` (N,) metres (z up) when given."""
     arr = np.asarray(xy, dtype=float)
+    if heights is not None:
+        arr = np.c_[arr[:, :2], np.asarray(heights, dtype=float)]
     return lambda _t: arr
+
+
+def climbing(xy: np.ndarray | list[list[float]], heights: np.ndarray | list[float],
+             climb_ms: dict[int, float], top_m: float = 5.0, start_s: float = 0.0) -> PositionsFn:
+    """Nodes at ``xy`` (N, 2) and ``heights`` (N,), metres; each node in ``climb_ms`` climbs at that
+    rate (m/s, up positive) from ``start_s`` until it reaches ``top_m`` metres, then holds there."""
+    base = np.c_[np.asarray(xy, dtype=float)[:, :2], np.asarray(heights, dtype=float)]
+
+    def at(t: float) -> np.ndarray:
+        out = base.copy()
+        for k, rate in climb_ms.items():
+            out[k, 2] = min(base[k, 2] + rate * max(t - start_s, 0.0), top_m)
+        return out
+
+    return at
 
 
 @dataclass
