@@ -68,3 +68,95 @@ def test_bad_inputs_raise_project_errors() -> None:
         horizontal_ranges({(0, 1): 2.0}, [0.0, 1.0], [0.1], 0.03)
     with pytest.raises(LocalizationError, match="outside 0..1"):
         horizontal_ranges({(0, 2): 2.0}, [0.0, 1.0], [0.1, 0.1], 0.03)
+
+
+# --- closed loop: ground modules at 0 m, vehicles hovering and climbing --------------------------
+
+GROUND_AND_VEHICLES_XY = np.array([[0.0, 0.0], [7.0, 0.0], [1.0, 6.0], [5.5, 4.5], [3.0, 2.0]])
+"""Nodes 0-2 ground modules (the gauge), 3 and 4 vehicles; metres, relative frame."""
+HOVER_M = 4.0
+HEIGHT_SIGMA_M = {3: 0.005, 4: 0.03}
+"""Live-height standard deviations, metres. The mock autopilot reports its true height, so the
+hovering vehicle's is exact; the climber's is off by the time between its latest
+LOCAL_POSITION_NED (10 Hz) and the frame's ranges (up to 0.15 s old), about +-0.05 s, at 1 m/s."""
+
+
+def _bound(xyz: np.ndarray, network, sigma: float, height_sigmas: list[float]) -> np.ndarray:
+    """The CRLB of the horizontal solve at the true 3-D layout, each edge's sigma reduced to
+    horizontal with the true height difference and the heights' standard deviations."""
+    from uwb2mav.solver.localization import crlb
+
+    edges = network.measurable_edges()
+    sigmas = []
+    for (i, j), s in zip(edges, network.edge_sigmas(sigma), strict=True):
+        dz = xyz[i, 2] - xyz[j, 2]
+        sigmas.append(horizontal_sigma(float(np.linalg.norm(xyz[i] - xyz[j])), dz, s,
+                                       height_sigmas[i] ** 2 + height_sigmas[j] ** 2))
+    return crlb(xyz[:, :2], edges, sigmas)
+
+
+def test_closed_loop_heights_from_local_position_ned() -> None:
+    """Vehicle 3 hovers at 4 m, vehicle 4 climbs from the ground at 1 m/s to 5 m; the bridge takes
+    their heights from LOCAL_POSITION_NED. Horizontal errors against the CRLB, and no gross
+    error unflagged; the same slant ranges solved as if horizontal are far off."""
+    import dataclasses
+
+    from sitl.closed_loop import build_world
+    from sitl.networks import compound_network
+    from uwb2mav.bridge import Bridge
+    from uwb2mav.io.sources import DecodedSource
+    from uwb2mav.network import load_network_dict
+    from uwb2mav.solver.localization import solve
+
+    data = compound_network(5, vehicles={3, 4}).to_dict()
+    for node in data["nodes"][:3]:
+        node.update(height_m=0.0, height_sigma_m=0.0)  # ground modules, exactly at 0 m in the simulation
+    net = load_network_dict(data)
+    world = build_world(net, GROUND_AND_VEHICLES_XY, flavour="px4")
+    hover, climber = world.vehicle(3), world.vehicle(4)
+    with hover.lock:
+        hover.true_pos[2] = -HOVER_M
+        hover.armed, hover.target_pos = True, hover.true_pos.copy()
+    with climber.lock:
+        climber.armed, climber.target_vel = True, np.array([0.0, 0.0, -1.0])
+    config = world.bridge_config(profile="px4")
+    config = dataclasses.replace(config, vehicles=tuple(dataclasses.replace(v, height_sigma_m=HEIGHT_SIGMA_M[v.node])
+                                                        for v in config.vehicles))
+    height_sigmas = [*net.height_sigmas()[:3], HEIGHT_SIGMA_M[3], HEIGHT_SIGMA_M[4]]
+    rows = []
+    with world.fleet:
+        bridge = Bridge(config, DecodedSource(world.simulated_notifications(seed=5, duration_s=10.0), net)).start()
+
+        def sample(frame, sol) -> None:  # noqa: ANN001
+            truth = world.true_positions()
+            with climber.lock:
+                if climber.true_pos[2] <= -5.0 and climber.target_pos is None:
+                    climber.target_vel = np.zeros(3)
+                    climber.target_pos = climber.true_pos.copy()
+            if frame.index < 5:
+                return
+            flat = solve(bridge.assembler.node_ranges(frame, None), net.n_nodes)  # heights ignored
+            rows.append((truth, sol.positions.copy(), sol.flags.copy(), flat.positions,
+                         _bound(truth, net, config.sigma_m, height_sigmas)))
+
+        bridge.listeners.append(sample)
+        try:
+            bridge.run(lambda: False)
+        finally:
+            bridge.close()
+    heights = np.array([r[0][:, 2] for r in rows])
+    assert heights[:, 3].min() > HOVER_M - 0.05 and heights[:, 4].max() > 4.5 and heights[:, 4].min() < 1.5
+    assert bridge.stats.live_heights[3] >= bridge.stats.frames - 5
+    err = np.array([np.linalg.norm(r[1] - r[0][:, :2], axis=1) for r in rows])
+    flags = np.array([r[2] for r in rows])
+    bound = np.array([r[4] for r in rows])
+    good = flags == 0
+    assert good[:, 1:].mean() > 0.9, "most frames published"
+    gross = good & (err > np.maximum(0.3, 6 * bound))
+    assert not gross.any(), err[gross]
+    ratio = np.sqrt(np.sum(np.where(good, err, 0.0)[:, 1:] ** 2) / np.sum(np.where(good, bound, 0.0)[:, 1:] ** 2))
+    print(f"heights closed loop: horizontal RMSE/CRLB {ratio:.3f} over {good[:, 1:].sum()} node-frames")
+    assert ratio <= 1.1
+    flat_err = np.array([np.linalg.norm(r[3] - r[0][:, :2], axis=1) for r in rows])
+    flat_ratio = np.sqrt(np.nanmean(flat_err[:, 1:] ** 2) / np.mean(bound[:, 1:] ** 2))
+    assert flat_ratio > 3.0, flat_ratio  # the test can tell heights from none
