@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -9,6 +10,8 @@ import pytest
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.solver.heights import horizontal_ranges, horizontal_sigma
+
+from .conftest import EXAMPLES
 
 
 def _slants(xyz: np.ndarray) -> dict[tuple[int, int], float]:
@@ -99,8 +102,6 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     """Vehicle 3 hovers at 4 m, vehicle 4 climbs from the ground at 1 m/s to 5 m; the bridge takes
     their heights from LOCAL_POSITION_NED. Horizontal errors against the CRLB, and no gross
     error unflagged; the same slant ranges solved as if horizontal are far off."""
-    import dataclasses
-
     from sitl.closed_loop import build_world
     from sitl.networks import compound_network
     from uwb2mav.bridge import Bridge
@@ -137,7 +138,7 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
                 return
             flat = solve(bridge.assembler.node_ranges(frame, None), net.n_nodes)  # heights ignored
             rows.append((truth, sol.positions.copy(), sol.flags.copy(), flat.positions,
-                         _bound(truth, net, config.sigma_m, height_sigmas)))
+                         _bound(truth, net, config.sigma_m, height_sigmas), bridge.node_heights()[0]))
 
         bridge.listeners.append(sample)
         try:
@@ -147,6 +148,9 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     heights = np.array([r[0][:, 2] for r in rows])
     assert heights[:, 3].min() > HOVER_M - 0.05 and heights[:, 4].max() > 4.5 and heights[:, 4].min() < 1.5
     assert bridge.stats.live_heights[3] >= bridge.stats.frames - 5
+    used = np.array([r[5] for r in rows])
+    assert np.allclose(used[:, :3], 0.0) and np.allclose(used[:, 3], heights[:, 3], atol=0.01)
+    assert np.abs(used[:, 4] - heights[:, 4]).max() < 0.3  # the climber's telemetry lags a little
     err = np.array([np.linalg.norm(r[1] - r[0][:, :2], axis=1) for r in rows])
     flags = np.array([r[2] for r in rows])
     bound = np.array([r[4] for r in rows])
@@ -160,3 +164,65 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     flat_err = np.array([np.linalg.norm(r[3] - r[0][:, :2], axis=1) for r in rows])
     flat_ratio = np.sqrt(np.nanmean(flat_err[:, 1:] ** 2) / np.mean(bound[:, 1:] ** 2))
     assert flat_ratio > 3.0, flat_ratio  # the test can tell heights from none
+
+
+def _bridge_config_text(vehicle_keys: str) -> str:
+    return (f'format = "uwb2mav-bridge"\nversion = 1\nnetwork = "{EXAMPLES}/rtls-4-anchors.toml"\n'
+            f'[[vehicles]]\nnode = 4\nlink = "udpout:127.0.0.1:14551"\n{vehicle_keys}\n'
+            '[[vehicles]]\nnode = 5\nlink = "udpout:127.0.0.1:14552"\n')
+
+
+def test_bridge_config_height_keys(tmp_path) -> None:  # noqa: ANN001
+    from uwb2mav.bridge_config import load_bridge_config
+    from uwb2mav.errors import ConfigError
+
+    path = tmp_path / "b.toml"
+    path.write_text(_bridge_config_text('takeoff_height_m = 0.4\nheight_sigma_m = 0.05'))
+    cfg = load_bridge_config(path)
+    v4, v5 = cfg.vehicles
+    assert (v4.height_source, v4.takeoff_height_m, v4.height_sigma_m) == ("vehicle", 0.4, 0.05)
+    assert (v5.height_source, v5.takeoff_height_m, v5.height_sigma_m) == ("vehicle", None, 0.1)
+    for keys, key, fragment in [('height_source = "baro"', "vehicles[0].height_source", "vehicle, network"),
+                                ('height_source = "network"\ntakeoff_height_m = 1.0', "vehicles[0].takeoff_height_m",
+                                 "height_source = 'network'"),
+                                ("height_sigma_m = -1.0", "vehicles[0].height_sigma_m", "[0.0, 100.0]"),
+                                ('takeoff_height_m = "low"', "vehicles[0].takeoff_height_m", "finite number")]:
+        path.write_text(_bridge_config_text(keys))
+        with pytest.raises(ConfigError) as info:
+            load_bridge_config(path)
+        assert str(info.value).startswith(str(path)) and key in str(info.value) and fragment in str(info.value)
+
+
+def test_bridge_heights_live_from_local_position_ned_plus_takeoff_height(tmp_path) -> None:  # noqa: ANN001
+    """A vehicle at LOCAL_POSITION_NED z = -2.5 (2.5 m above where it took off, on a 0.4 m
+    stand): its node is at 2.9 m; the other vehicle, silent, stands at its network height."""
+    import time
+
+    from sitl.vehicle import free_udp_ports
+    from uwb2mav.bridge import Bridge
+    from uwb2mav.bridge_config import load_bridge_config
+    from uwb2mav.io.sources import open_source
+    from uwb2mav.mavlink.mav import mavutil
+
+    path = tmp_path / "b.toml"
+    port, other = free_udp_ports(2)
+    path.write_text(_bridge_config_text('takeoff_height_m = 0.4\nheight_sigma_m = 0.05')
+                    .replace("14551", str(port)).replace("14552", str(other)))
+    cfg = load_bridge_config(path)
+    fc = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=5, source_component=1)
+    cfg = dataclasses.replace(cfg, vehicles=tuple(dataclasses.replace(v, system_id=5 if v.node == 4 else 6)
+                                                  for v in cfg.vehicles))
+    bridge = Bridge(cfg, open_source("csv:///dev/null", cfg.network)).start()
+    try:
+        deadline = time.monotonic() + 10.0
+        live: set[int] = set()
+        while time.monotonic() < deadline and 4 not in live:
+            fc.recv_match(blocking=True, timeout=0.1)  # learns the bridge's address from its heartbeat
+            fc.mav.local_position_ned_send(0, 1.0, 2.0, -2.5, 0.0, 0.0, 0.0)
+            heights, sigmas, live = bridge.node_heights()
+        assert live == {4}
+        assert heights[4] == pytest.approx(2.9) and sigmas[4] == 0.05
+        assert heights[5] == pytest.approx(0.15) and heights[:4] == [2.0] * 4
+    finally:
+        bridge.close()
+        fc.close()

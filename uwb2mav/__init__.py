@@ -27,6 +27,8 @@ _API: dict[str, str] = {
     "Solution": "uwb2mav.solver.localization",
     "NodeFlag": "uwb2mav.solver.flags",
     "solve_batch": "uwb2mav.solver.batch",
+    "horizontal_ranges": "uwb2mav.solver.heights",
+    "HorizontalRanges": "uwb2mav.solver.heights",
     "FrameAssembler": "uwb2mav.solver.assembler",
     "Frame": "uwb2mav.solver.assembler",
     # calibration
@@ -77,6 +79,8 @@ __all__ = [
     "Solution",
     "NodeFlag",
     "solve_batch",
+    "horizontal_ranges",
+    "HorizontalRanges",
     "FrameAssembler",
     "Frame",
     "Calibration",

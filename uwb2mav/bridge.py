@@ -132,27 +132,29 @@ class Bridge:
         """Close frames due by ``now`` on the range clock (live sources, when ranges pause)."""
         return [(f, self.handle_frame(f)) for f in self.assembler.advance(now - self.config.staleness_s)]
 
-    def node_heights(self) -> tuple[list[float], list[float]]:
-        """Every node's height and its standard deviation now, metres (z up): the network
-        file's, or for a vehicle with ``height_source = "vehicle"`` its take-off height minus its
-        latest LOCAL_POSITION_NED z (its take-off height until one arrives)."""
+    def node_heights(self) -> tuple[list[float], list[float], set[int]]:
+        """Every node's height and its standard deviation now, metres (z up), and the vehicle
+        nodes whose height is live: the network file's height, or for a vehicle with
+        ``height_source = "vehicle"`` its take-off height minus its latest LOCAL_POSITION_NED z
+        (its take-off height until one arrives)."""
         heights, sigmas = self.network.heights(), self.network.height_sigmas()
+        live = set()
         for v in self.config.vehicles:
             if v.height_source != "vehicle":
                 continue
             base = v.takeoff_height_m if v.takeoff_height_m is not None else heights[v.node]
             lpn = self.vehicle_links[v.node].latest(v.system_id, "LOCAL_POSITION_NED")
-            z = float(lpn.z) if lpn is not None else 0.0
-            if lpn is not None and math.isfinite(z):
-                self.stats.live_heights[v.node] = self.stats.live_heights.get(v.node, 0) + 1
-            else:
-                z = 0.0
-            heights[v.node], sigmas[v.node] = base - z, v.height_sigma_m
-        return heights, sigmas
+            z = float(lpn.z) if lpn is not None else math.nan
+            if math.isfinite(z):
+                live.add(v.node)
+            heights[v.node], sigmas[v.node] = base - (z if math.isfinite(z) else 0.0), v.height_sigma_m
+        return heights, sigmas, live
 
     def horizontal(self, edges: dict[Pair, float]) -> HorizontalRanges:
         """A frame's slant ranges reduced to horizontal with the nodes' heights now."""
-        heights, sigmas = self.node_heights()
+        heights, sigmas, live = self.node_heights()
+        for node in live:
+            self.stats.live_heights[node] = self.stats.live_heights.get(node, 0) + 1
         flat = horizontal_ranges(edges, heights, sigmas, {e: self.pair_sigma.get(e, self.config.sigma_m)
                                                           for e in edges})
         for e in flat.inconsistent:
