@@ -195,11 +195,12 @@ def test_bridge_config_height_keys(tmp_path) -> None:  # noqa: ANN001
 
 def test_bridge_heights_live_from_local_position_ned_plus_takeoff_height(tmp_path) -> None:  # noqa: ANN001
     """A vehicle at LOCAL_POSITION_NED z = -2.5 (2.5 m above where it took off, on a 0.4 m
-    stand): its node is at 2.9 m; the other vehicle, silent, stands at its network height."""
+    stand): its node is at 2.9 m; the other vehicle, silent, stands at its network height;
+    when the first one's telemetry goes stale its height is unknown."""
     import time
 
     from sitl.vehicle import free_udp_ports
-    from uwb2mav.bridge import Bridge
+    from uwb2mav.bridge import LIVE_HEIGHT_TIMEOUT_S, Bridge
     from uwb2mav.bridge_config import load_bridge_config
     from uwb2mav.io.sources import open_source
     from uwb2mav.mavlink.mav import mavutil
@@ -223,6 +224,13 @@ def test_bridge_heights_live_from_local_position_ned_plus_takeoff_height(tmp_pat
         assert live == {4}
         assert heights[4] == pytest.approx(2.9) and sigmas[4] == 0.05
         assert heights[5] == pytest.approx(0.15) and heights[:4] == [2.0] * 4
+        # telemetry stops: once it is older than the timeout the height is unknown, and the
+        # vehicle's ranges leave the frame (it is not located, so its pose is withheld)
+        time.sleep(LIVE_HEIGHT_TIMEOUT_S + 0.2)
+        heights, _, live = bridge.node_heights()
+        assert live == set() and math.isnan(heights[4]) and heights[5] == pytest.approx(0.15)
+        flat = bridge.horizontal({(0, 4): 3.0, (1, 4): 4.0, (0, 5): 3.5})
+        assert set(flat.ranges) == {(0, 5)} and bridge.stats.stale_heights == {4: 1}
     finally:
         bridge.close()
         fc.close()

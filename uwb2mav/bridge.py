@@ -34,6 +34,10 @@ from uwb2mav.solver.localization import Localizer, Solution
 
 _SOLVE_TAKES_SIGMA = "sigma" in inspect.signature(Localizer.solve).parameters
 
+LIVE_HEIGHT_TIMEOUT_S = 1.0
+"""A vehicle whose last LOCAL_POSITION_NED is older than this (seconds) has no known height:
+its ranges are left out of the frame (so its pose is withheld) until telemetry returns."""
+
 log = logging.getLogger(__name__)
 
 POSITIONS_HEADER = "t,node,x,y,cov_xx,cov_xy,cov_yy,flags"
@@ -56,6 +60,8 @@ class BridgeStats:
     """Per node pair: frames that dropped its range as shorter than the pair's height difference."""
     live_heights: dict[int, int] = field(default_factory=dict)
     """Per vehicle node: frames solved with its live height (the rest used its take-off height)."""
+    stale_heights: dict[int, int] = field(default_factory=dict)
+    """Per vehicle node: frames without it, its LOCAL_POSITION_NED older than LIVE_HEIGHT_TIMEOUT_S."""
     started: float = field(default_factory=time.monotonic)
 
 
@@ -113,6 +119,7 @@ class Bridge:
         self.last_solution: Solution | None = None
         self.last_frame: Frame | None = None
         self._solved_times: list[float] = []
+        self._unknown_heights: set[int] = set()
 
     def start(self) -> Bridge:
         for link in [*self.vehicle_links.values(), *self.gcs_links]:
@@ -136,29 +143,44 @@ class Bridge:
         """Every node's height and its standard deviation now, metres (z up), and the vehicle
         nodes whose height is live: the network file's height, or for a vehicle with
         ``height_source = "vehicle"`` its take-off height minus its latest LOCAL_POSITION_NED z
-        (its take-off height until one arrives)."""
+        (its take-off height until the first one arrives; NaN when the latest is older than
+        ``LIVE_HEIGHT_TIMEOUT_S``)."""
         heights, sigmas = self.network.heights(), self.network.height_sigmas()
         live = set()
+        now = time.time()
         for v in self.config.vehicles:
             if v.height_source != "vehicle":
                 continue
             base = v.takeoff_height_m if v.takeoff_height_m is not None else heights[v.node]
+            sigmas[v.node] = v.height_sigma_m
             lpn = self.vehicle_links[v.node].latest(v.system_id, "LOCAL_POSITION_NED")
-            z = float(lpn.z) if lpn is not None else math.nan
-            if math.isfinite(z):
+            if lpn is None:
+                heights[v.node] = base
+                continue
+            z = float(lpn.z)
+            fresh = now - float(getattr(lpn, "_timestamp", now)) <= LIVE_HEIGHT_TIMEOUT_S
+            heights[v.node] = base - z if fresh and math.isfinite(z) else math.nan
+            if math.isfinite(heights[v.node]):
                 live.add(v.node)
-            heights[v.node], sigmas[v.node] = base - (z if math.isfinite(z) else 0.0), v.height_sigma_m
         return heights, sigmas, live
 
     def horizontal(self, edges: dict[Pair, float]) -> HorizontalRanges:
-        """A frame's slant ranges reduced to horizontal with the nodes' heights now."""
+        """A frame's slant ranges reduced to horizontal with the nodes' heights now; the ranges
+        of a vehicle whose height is unknown (stale telemetry) are left out."""
         heights, sigmas, live = self.node_heights()
         for node in live:
             self.stats.live_heights[node] = self.stats.live_heights.get(node, 0) + 1
+        unknown = {k for k, h in enumerate(heights) if not math.isfinite(h)}
+        for node in unknown:
+            self.stats.stale_heights[node] = self.stats.stale_heights.get(node, 0) + 1
+        if unknown:
+            edges = {e: d for e, d in edges.items() if e[0] not in unknown and e[1] not in unknown}
+            heights = [0.0 if k in unknown else h for k, h in enumerate(heights)]
         flat = horizontal_ranges(edges, heights, sigmas, {e: self.pair_sigma.get(e, self.config.sigma_m)
                                                           for e in edges})
         for e in flat.inconsistent:
             self.stats.inconsistent[e] = self.stats.inconsistent.get(e, 0) + 1
+        self._unknown_heights = unknown
         return flat
 
     def _solve(self, flat: HorizontalRanges) -> Solution:
@@ -176,6 +198,8 @@ class Bridge:
         solution = self._solve(self.horizontal(edges))
         if self.stats.flags is not None:
             self.stats.flags.add(solution.flags, solution.positions)
+            for node in self._unknown_heights:
+                self.stats.flags.count(node, "HEIGHT_STALE")
         if solution.success:
             self.stats.solved += 1
             self._solved_times.append(frame.t)
