@@ -115,3 +115,13 @@ def test_bridge_publishes_tags_in_the_surveyed_frame() -> None:
     assert len(late) > 0.9 * len(solutions[10:])
     est = np.mean([s.positions[4:] for s in late], axis=0)
     assert np.allclose(est, TAGS_XY, atol=0.03)
+
+
+def test_rtls_bridge_example_loads() -> None:
+    from uwb2mav.bridge_config import load_bridge_config
+
+    cfg = load_bridge_config(EXAMPLES / "bridge-rtls.toml")
+    assert cfg.network.surveyed_frame and [v.node for v in cfg.vehicles] == [4, 5, 6]
+    assert [v.system_id for v in cfg.vehicles] == [1, 2, 3]  # from the network file
+    assert [(v.height_source, v.takeoff_height_m) for v in cfg.vehicles] == [("vehicle", 0.15), ("vehicle", 0.15),
+                                                                             ("network", None)]
