@@ -175,7 +175,10 @@ def test_fixed_anchors_calibrated_and_uncalibrated_tag_rmse(data: dict) -> None:
     rmse, published = {}, {}
     for name, calibration in (("calibrated", _calibration(data)), ("uncalibrated", None)):
         frames, sigmas, truth = _frames(data, calibration)
-        edge_sigma = {e: max(s[e] for s in sigmas) for e in sigmas[0]}
+        edge_sigma: dict[tuple[int, int], float] = {}
+        for frame_sigmas in sigmas:  # one epoch lacks a range: take every frame's edges
+            for e, s in frame_sigmas.items():
+                edge_sigma[e] = max(edge_sigma.get(e, 0.0), s)
         sol = solve_batch(frames, net.n_nodes, g.origin, g.x_axis, g.positive_y, sigma=edge_sigma,  # type: ignore[call-arg]
                           fixed=fixed)
         np.testing.assert_allclose(sol.positions[:, :8], np.array([fixed[a] for a in range(8)])[None].repeat(
