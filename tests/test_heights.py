@@ -234,3 +234,56 @@ def test_bridge_heights_live_from_local_position_ned_plus_takeoff_height(tmp_pat
     finally:
         bridge.close()
         fc.close()
+
+
+def test_simulated_ranges_are_slants_of_static_and_climbing_heights() -> None:
+    from sitl.dwm_network import ErrorModel, SimulatedNetwork, climbing
+    from sitl.networks import compound_network
+    from uwb2mav.ble.decoding import NotificationDecoder
+    from uwb2mav.ranges import Notification
+
+    net = compound_network(3)
+    xy = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 3.0]])
+    fn = climbing(xy, [0.0, 1.0, 0.0], {2: 1.0}, top_m=5.0, start_s=1.0)
+    assert fn(0.5)[2, 2] == 0.0 and fn(3.0)[2, 2] == pytest.approx(2.0) and fn(9.0)[2, 2] == 5.0
+    sim = SimulatedNetwork(net, fn, ErrorModel(sigma_m=0.0, quantise=False))
+    decoder = NotificationDecoder(net)
+    checked = 0
+    for t, tag, value in sim.step(8.0):
+        truth = fn(t)
+        for r in decoder.decode(Notification(t, t, tag, value)):
+            i, j = net.edge(r.tag, r.anchor)
+            assert r.distance_m == pytest.approx(float(np.linalg.norm(truth[i] - truth[j])), abs=1e-3)
+            checked += 1
+    assert checked > 200
+
+
+def test_offline_path_reduces_with_the_network_heights(tmp_path) -> None:  # noqa: ANN001
+    """A recording of ground modules at 0 m and modules on masts at 2.1 m and 5 m, solved offline
+    with the heights of the network file: horizontal RMSE at the CRLB; without the heights, far off."""
+    from sitl.dwm_network import ErrorModel, static_positions
+    from sitl.networks import compound_network
+    from sitl.scenarios import record_simulation
+    from uwb2mav.io.offline import solve_recording
+    from uwb2mav.network import load_network_dict
+
+    data = compound_network(5).to_dict()
+    heights = [0.0, 0.0, 0.0, 2.1, 5.0]
+    for node, h in zip(data["nodes"], heights, strict=True):
+        node.update(height_m=h, height_sigma_m=0.0)
+    net = load_network_dict(data)
+    xyz = np.c_[GROUND_AND_VEHICLES_XY, heights]
+    path = record_simulation(tmp_path / "masts.jsonl", net, static_positions(xyz[:, :2], heights),
+                             ErrorModel(sigma_m=0.03, quantise=False), seed=12, duration_s=40.0)
+    bound = _bound(xyz, net, 0.03, [0.0] * 5)[1:]
+    for network, at_bound in ((net, True), (compound_network(5), False)):
+        sol = solve_recording(path, network, sigma=0.03).solution
+        good = sol.flags == 0
+        err = np.linalg.norm(sol.positions - xyz[None, :, :2], axis=-1)
+        rmse = np.sqrt(np.array([np.mean(err[good[:, k], k] ** 2) for k in range(1, 5)]))
+        if at_bound:
+            assert good[:, 1:].mean() > 0.95
+            assert np.all(rmse / bound <= 1.1), (rmse, bound)
+            assert not (good & (err > 0.3)).any()
+        else:
+            assert np.max(rmse / bound) > 3.0, (rmse, bound)
