@@ -157,6 +157,7 @@ def test_data_conversion_with_a_plain_solver(data: dict) -> None:
                 est[t] = _gauss_newton(np.array([fixed[a] for a in anchors]), np.array([f[(a, t)] for a in anchors]))
             estimates.append(est)
         rmse[name] = _pooled_rmse(estimates, truth)
+    print(f"lias-planar, plain solver, anchors fixed: tag RMSE {rmse} over {3 * len(frames)} tag-epochs")
     assert rmse["calibrated"] <= CALIBRATED_MAX_M, rmse
     assert rmse["uncalibrated"] <= UNCALIBRATED_MAX_M, rmse
     assert rmse["calibrated"] < 0.5 * rmse["uncalibrated"]
