@@ -161,6 +161,8 @@ class Bridge:
             if s is not None:
                 out[f"t{i}_hz"] = s.rate_hz
                 out[f"t{i}_gaps"] = float(len(s.gaps))
+                out[f"t{i}_empty"] = float(s.empty)
+                out[f"t{i}_pos"] = float(s.position_only)
         return out
 
     def publish_ground(self, frame: Frame, solution: Solution) -> None:

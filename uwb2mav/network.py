@@ -16,6 +16,7 @@ Example (TOML)::
     role = "tag"
     ble_address = "C4:0B:3A:1D:00:01"
     uwb_address = "0x1a01"
+    address_type = "random"   # optional, tags only: "random" (default) or "public"
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ class Device:
     """16-bit UWB address (low 16 bits of the module's node id)."""
     ble_address: str | None = None
     """BLE address, upper case; required for tags (the bridge connects to them)."""
+    address_type: str | None = None
+    """BLE address type of a tag, "random" or "public"; None when the file does not say
+    (connect as random, the DWM1001's random static address, and fall back to public once)."""
 
     @property
     def label(self) -> str:
@@ -171,6 +175,7 @@ class Network:
                             "role": d.role,
                             "uwb_address": d.label,
                             **({"ble_address": d.ble_address} if d.ble_address else {}),
+                            **({"address_type": d.address_type} if d.address_type else {}),
                         }
                         for d in n.devices
                     ],
@@ -240,8 +245,11 @@ def load_network_dict(data: dict[str, Any], source: str = "<network>") -> Networ
                 ble_seen[ble] = dt.key("ble_address")
             elif role == "tag":
                 raise dt.error("ble_address", "a BLE address (a tag is read over BLE)")
+            address_type = dt.str("address_type", None, choices=("random", "public"))
+            if address_type is not None and role != "tag":
+                raise dt.error("address_type", "no address_type on an anchor (only tags are connected to)")
             dt.reject_unknown()
-            devices.append(Device(node_id, role, uwb, ble))
+            devices.append(Device(node_id, role, uwb, ble, address_type))
         nt.reject_unknown()
         nodes.append(Node(node_id, node_name, tuple(devices), sysid))
     nodes.sort(key=lambda n: n.id)
@@ -279,6 +287,8 @@ def save_network(network: Network, path: str | Path) -> Path:
             lines += ["  [[nodes.devices]]", f'  role = "{d.role}"', f'  uwb_address = "{d.label}"']
             if d.ble_address:
                 lines.append(f'  ble_address = "{d.ble_address}"')
+            if d.address_type:
+                lines.append(f'  address_type = "{d.address_type}"')
     path = Path(path)
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 DEFAULT_GAP_S = 0.25
@@ -18,11 +19,25 @@ class TagStats:
     decode_errors: int = 0
     truncated: int = 0
     empty: int = 0
+    """Empty Location Data values (the tag has no data yet)."""
+    position_only: int = 0
+    """Values without distances: the tag is in Location Data Mode 0 (position)."""
     reconnects: int = 0
+    resubscribes: int = 0
     first_t: float | None = None
     last_t: float | None = None
     gaps: list[tuple[float, float]] = field(default_factory=list)
     """(start time, duration) of every gap."""
+    events: list[tuple[float, str]] = field(default_factory=list)
+    """(monotonic time, what) of the acquisition's actions: streaming, resubscribe, reconnect."""
+
+    MAX_EVENTS = 1000
+
+    def event(self, what: str, t: float | None = None) -> None:
+        """Note an acquisition action at monotonic time ``t`` (default now); the last MAX_EVENTS are kept."""
+        self.events.append((time.monotonic() if t is None else t, what))
+        if len(self.events) > self.MAX_EVENTS:
+            del self.events[: len(self.events) - self.MAX_EVENTS]
 
     def arrival(self, t: float) -> float | None:
         """Count a notification received at ``t``; return the gap duration if it closes one."""

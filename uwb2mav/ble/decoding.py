@@ -17,9 +17,14 @@ class NotificationDecoder:
     """Decodes Location Data notifications of known tags into ranges.
 
     Bad values are logged, counted per tag and dropped; a truncated value warns once per
-    tag with the fix. Notifications from BLE addresses not in the network are counted in
-    ``unknown_tags``.
+    tag with the fix. Values with no distances (the tag in position mode, Location Data
+    Mode 0) and empty values (no data yet) are counted and warn once per tag with the fix:
+    empty ones after ``EMPTY_WARN_AFTER`` in a row, since a tag starts with a few.
+    Notifications from BLE addresses not in the network are counted in ``unknown_tags``.
     """
+
+    EMPTY_WARN_AFTER = 20
+
 
     def __init__(self, network: Network, gap_threshold_s: float = DEFAULT_GAP_S) -> None:
         self.network = network
@@ -29,6 +34,9 @@ class NotificationDecoder:
         }
         self._tag_uwb = {t.ble_address: t.uwb_address for t in network.tags}
         self._warned_truncation: set[str] = set()
+        self._warned_position: set[str] = set()
+        self._warned_empty: set[str] = set()
+        self._empty_run: dict[str, int] = {}
         self.unknown_tags: dict[str, int] = {}
 
     def decode(self, note: Notification) -> list[Range]:
@@ -56,7 +64,22 @@ class NotificationDecoder:
         if not data.addresses:
             if data.addresses is None and data.position is None:
                 stats.empty += 1
+                run = self._empty_run[note.tag_ble] = self._empty_run.get(note.tag_ble, 0) + 1
+                if run >= self.EMPTY_WARN_AFTER and note.tag_ble not in self._warned_empty:
+                    self._warned_empty.add(note.tag_ble)
+                    log.warning("tag %s: %d empty Location Data values in a row: the tag ranges to no anchor "
+                                "(check that its UWB is active, that an anchor is an initiator and that all share "
+                                "one network id)", note.tag_ble, run)
+                return []
+            self._empty_run[note.tag_ble] = 0
+            if data.addresses is None:
+                stats.position_only += 1
+                if note.tag_ble not in self._warned_position:
+                    self._warned_position.add(note.tag_ble)
+                    log.warning("tag %s: Location Data holds a position and no distances (Location Data Mode 0, "
+                                "position): no ranges from this tag; run with --set-mode distances", note.tag_ble)
             return []
+        self._empty_run[note.tag_ble] = 0
         t = note.t_mono
         columns = zip(data.addresses, data.distances_m, data.qualities, strict=True)  # type: ignore[arg-type]
         return [Range(t, tag_uwb, a, d, q) for a, d, q in columns]

@@ -54,12 +54,16 @@ def run(args: argparse.Namespace) -> int:
     for addr, n in decoder.unknown_tags.items():
         print(f"  {addr}: {n} notifications from a tag not in the network")
     print(f"\n{'tag':<18} {'node':>4} {'count':>6} {'rate Hz':>8} {'gaps':>5} {'longest s':>9} "
-          f"{'decode err':>10} {'truncated':>9}")
+          f"{'decode err':>10} {'truncated':>9} {'empty':>6} {'pos-only':>8}")
     for addr, s in decoder.stats.items():
         dev = network.device_by_ble(addr)
         node = dev.node if dev else -1
         print(f"{addr:<18} {node:>4} {s.count:>6} {s.rate_hz:>8.2f} {len(s.gaps):>5} {s.longest_gap_s:>9.2f} "
-              f"{s.decode_errors:>10} {s.truncated:>9}")
+              f"{s.decode_errors:>10} {s.truncated:>9} {s.empty:>6} {s.position_only:>8}")
+    for addr, s in decoder.stats.items():
+        if s.position_only:
+            print(f"  {addr}: {s.position_only} values in position mode (no distances): "
+                  "record with --set-mode distances")
     by_pair: dict[tuple[int, int, int, int], list[float]] = defaultdict(list)
     for r in ranges:
         edge = network.edge(r.tag, r.anchor)

@@ -23,7 +23,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="recording to write (.jsonl)")
     p.add_argument("--duration", type=float, help="seconds to record (default: until Ctrl-C)")
     p.add_argument("--source", default="ble://gatttool",
-                   help="range source spec: ble://gatttool?hci=hci0, ble://bgapi?port=/dev/ttyACM0, sim://square")
+                   help="range source spec: ble://gatttool?hci=hci0, ble://bgapi?port=/dev/ttyACM0, "
+                        "ble://bumble?transport=usb:0, sim://square")
     p.add_argument("--set-mode", choices=[m.name.lower() for m in LocationDataMode],
                    help="write this Location Data Mode to every tag after connecting")
     p.add_argument("--stall-timeout", type=float, default=1.0, help="resubscribe after this many silent seconds")
@@ -35,7 +36,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def progress_line(elapsed: float, stats: dict[str, TagStats]) -> str:
     parts = [f"{elapsed:6.1f}s"]
     for addr, s in stats.items():
-        parts.append(f"{addr[-5:]} {s.count:5d} {s.rate_hz:4.1f}Hz gaps {len(s.gaps)} err {s.decode_errors}")
+        part = f"{addr[-5:]} {s.count:5d} {s.rate_hz:4.1f}Hz gaps {len(s.gaps)} err {s.decode_errors}"
+        if s.empty or s.position_only:
+            part += f" empty {s.empty} pos-only {s.position_only}"
+        parts.append(part)
     return " | ".join(parts)
 
 
@@ -65,5 +69,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"recorded {writer.count} notifications to {args.out}")
     for addr, s in stats.items():
         print(f"  {addr}: {s.count} notifications, {s.rate_hz:.2f} Hz, {len(s.gaps)} gaps, "
-              f"{s.reconnects} reconnects, {s.decode_errors} decode errors")
+              f"{s.reconnects} reconnects, {s.decode_errors} decode errors, {s.empty} empty, "
+              f"{s.position_only} position-only")
+        if s.position_only:
+            print(f"  {addr}: in position mode (no distances): run with --set-mode distances")
     return 0

@@ -5,19 +5,22 @@ from __future__ import annotations
 import argparse
 
 from uwb2mav.ble import dwm1001 as dwm
-from uwb2mav.ble.transports import available_backends, open_adapter
+from uwb2mav.ble.transports import Adapter, Transport, available_backends, open_adapter
+from uwb2mav.ble.transports.base import ConnectFailed
 from uwb2mav.cli import example_parser
 from uwb2mav.errors import CodecError, TransportError
-from uwb2mav.network import load_network
+from uwb2mav.network import Network, load_network
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = example_parser(sub, "scan", "find DWM1001 devices and show role, location-data mode and rate",
                        "uwb2mav scan --network examples/paper-square.toml")
     p.add_argument("--network", help="read the devices of this network file instead of scanning")
-    p.add_argument("--backend", default="gatttool", choices=available_backends())
+    p.add_argument("--backend", default="gatttool", choices=available_backends(),
+                   help="gatttool (BlueZ; scanning needs hcitool), bgapi (BLED112 dongle), bumble (USB HCI dongle)")
     p.add_argument("--hci", default="hci0", help="HCI device of the gatttool backend")
-    p.add_argument("--port", help="serial port of the bgapi backend")
+    p.add_argument("--port", help="serial port of the bgapi backend (default: the first BLED112 found)")
+    p.add_argument("--transport", default="usb:0", help="bumble transport of the bumble backend (usb:0, serial:...)")
     p.add_argument("--timeout", type=float, default=5.0, help="scan and connect timeout, seconds")
     return p
 
@@ -53,24 +56,32 @@ def _rate(r: dwm.UpdateRate) -> str:
     return f"{1000 / r.normal_ms:.1f} Hz moving, {1000 / r.stationary_ms:.1f} Hz stationary"
 
 
-def run(args: argparse.Namespace) -> int:
-    options = {"hci_device": args.hci} if args.backend == "gatttool" else {}
+def backend_options(args: argparse.Namespace) -> dict[str, object]:
+    """The open_adapter options of ``--backend`` from the command line."""
+    if args.backend == "gatttool":
+        return {"hci_device": args.hci}
     if args.backend == "bgapi":
-        options = {"serial_port": args.port}
-    adapter = open_adapter(args.backend, **options)
-    if args.network:
-        net = load_network(args.network)
-        targets = [(d.ble_address, f"node {d.node} {d.role} {d.label}") for d in net.devices if d.ble_address]
+        return {"serial_port": args.port}
+    if args.backend == "bumble":
+        return {"transport": args.transport}
+    return {}
+
+
+def scan_devices(adapter: Adapter, network: Network | None, timeout_s: float) -> int:
+    """Describe the devices of ``network`` (or the DWM1001s advertising nearby); return the exit status."""
+    if network is not None:
+        targets = [(d.ble_address, f"node {d.node} {d.role} {d.label}", d.address_type)
+                   for d in network.devices if d.ble_address]
     else:
-        targets = [(a, n or "") for a, n in adapter.scan(args.timeout) if n and n.startswith("DW")]
+        targets = [(a, n or "", None) for a, n in adapter.scan(timeout_s) if n and n.startswith("DW")]
         if not targets:
             print("no DWM1001 device (name starting with DW) found")
             return 1
     failures = 0
-    for address, label in targets:
+    for address, label, address_type in targets:
         transport = adapter.transport(address)
         try:
-            transport.connect(args.timeout)
+            connect_either(transport, timeout_s, address_type)
             info = describe(transport)
         except TransportError as exc:
             print(f"{address}  {label}: {exc}")
@@ -81,5 +92,24 @@ def run(args: argparse.Namespace) -> int:
         print(f"{address}  {label}")
         for k, v in info.items():
             print(f"    {k:<20} {v}")
-    adapter.close()
     return 1 if failures == len(targets) else 0
+
+
+def connect_either(transport: Transport, timeout_s: float, address_type: str | None) -> None:
+    """Connect with ``address_type``, or when unset as random and, if refused, as public."""
+    try:
+        transport.connect(timeout_s, address_type or "random")
+    except ConnectFailed as exc:
+        if address_type is not None or not exc.refused:
+            raise
+        transport.connect(timeout_s, "public")
+        print(f'{transport.address}: connected as a public address; set address_type = "public" in the network file')
+
+
+def run(args: argparse.Namespace) -> int:
+    network = load_network(args.network) if args.network else None
+    adapter = open_adapter(args.backend, **backend_options(args))
+    try:
+        return scan_devices(adapter, network, args.timeout)
+    finally:
+        adapter.close()

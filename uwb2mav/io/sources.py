@@ -4,6 +4,7 @@ A source is opened from a spec, pyserial-style::
 
     ble://gatttool?hci=hci0&reset=1     live tags through pygatt's GATTTool backend
     ble://bgapi?port=/dev/ttyACM0       live tags through a BGAPI dongle
+    ble://bumble?transport=usb:0        live tags through bumble's own stack on a USB dongle
     replay://session.jsonl?speed=max    a recording (speed: 1 = real time, N, or max)
     csv://ranges.csv                    a range log (t,tag,anchor,distance_m,quality)
     sim://...                           registered by the sitl package (entry point)
@@ -125,7 +126,12 @@ class DecodedSource(RangeSource):
 
 
 class LiveNotifications(NotificationSource):
-    """Notifications of every tag of ``network``, through an Acquisition on one adapter."""
+    """Notifications of every tag of ``network``, through an Acquisition on one adapter.
+
+    Each tag is connected with the ``address_type`` its network file names (default random,
+    with one fallback to public). ``recv`` raises the acquisition's fatal error (a missing
+    program or dongle) instead of waiting for notifications that cannot come.
+    """
 
     def __init__(self, network: Network, backend: str = "gatttool", policy: WatchdogPolicy | None = None,
                  stats: dict[str, TagStats] | None = None, set_mode: LocationDataMode | None = None,
@@ -133,6 +139,7 @@ class LiveNotifications(NotificationSource):
         self._queue: queue.SimpleQueue[Notification] = queue.SimpleQueue()
         self._adapter = adapter if adapter is not None else open_adapter(backend, **adapter_options)
         addresses = [t.ble_address for t in network.tags if t.ble_address]
+        types = {t.ble_address: t.address_type for t in network.tags if t.ble_address and t.address_type}
         on_connect = None
         if set_mode is not None:
             value = encode_location_data_mode(set_mode)
@@ -140,16 +147,22 @@ class LiveNotifications(NotificationSource):
             def on_connect(transport: Transport) -> None:
                 transport.write(LOCATION_DATA_MODE_UUID, value)
 
-        self.acquisition = Acquisition(self._adapter, addresses, self._queue.put, policy, stats, on_connect)
+        self.acquisition = Acquisition(self._adapter, addresses, self._queue.put, policy, stats, on_connect, types)
 
     def start(self) -> None:
         self.acquisition.start()
 
     def recv(self, timeout_s: float | None) -> Notification | bool:
-        try:
-            return self._queue.get(timeout=timeout_s)
-        except queue.Empty:
-            return False
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            if self.acquisition.fatal is not None and self._queue.empty():
+                raise self.acquisition.fatal
+            wait = 0.2 if deadline is None else min(0.2, max(0.0, deadline - time.monotonic()))
+            try:
+                return self._queue.get(timeout=wait)
+            except queue.Empty:
+                if deadline is not None and time.monotonic() >= deadline:
+                    return False
 
     def close(self) -> None:
         self.acquisition.stop()

@@ -12,7 +12,7 @@ import importlib
 from importlib.metadata import entry_points
 from typing import Any
 
-from uwb2mav.ble.transports.base import Adapter, NotificationCallback, Transport
+from uwb2mav.ble.transports.base import Adapter, AdapterUnavailable, ConnectFailed, NotificationCallback, Transport
 from uwb2mav.errors import TransportError
 
 _BUILTIN = {
@@ -43,4 +43,5 @@ def open_adapter(kind: str, **options: Any) -> Adapter:
     return cls(**options)
 
 
-__all__ = ["Adapter", "NotificationCallback", "Transport", "available_backends", "open_adapter"]
+__all__ = ["Adapter", "AdapterUnavailable", "ConnectFailed", "NotificationCallback", "Transport",
+           "available_backends", "open_adapter"]

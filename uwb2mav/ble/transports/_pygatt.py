@@ -6,7 +6,7 @@ import logging
 import time
 from typing import Any
 
-from uwb2mav.ble.transports.base import NotificationCallback, Transport
+from uwb2mav.ble.transports.base import ADDRESS_TYPES, NotificationCallback, Transport
 from uwb2mav.errors import TransportError
 
 log = logging.getLogger(__name__)
@@ -14,6 +14,15 @@ log = logging.getLogger(__name__)
 
 def translate(exc: Exception, address: str, action: str) -> TransportError:
     return TransportError(f"{address}: {action} failed: {exc.__class__.__name__}: {exc}")
+
+
+def address_type_enum(address_type: str) -> Any:
+    """pygatt's BLEAddressType member for "random" or "public"."""
+    from pygatt.backends import BLEAddressType
+
+    if address_type not in ADDRESS_TYPES:
+        raise TransportError(f"address type {address_type!r}: expected one of {', '.join(ADDRESS_TYPES)}")
+    return BLEAddressType[address_type]
 
 
 class PygattTransport(Transport):
@@ -33,14 +42,14 @@ class PygattTransport(Transport):
     def connected(self) -> bool:
         return self._device is not None and getattr(self._device, "_connected", True)
 
-    def _connect_device(self, timeout_s: float) -> Any:
+    def _connect_device(self, timeout_s: float, address_type: str) -> Any:
         raise NotImplementedError
 
-    def connect(self, timeout_s: float = 10.0) -> None:
+    def connect(self, timeout_s: float = 10.0, address_type: str = "random") -> None:
         import pygatt
 
         try:
-            self._device = self._connect_device(timeout_s)
+            self._device = self._connect_device(timeout_s, address_type)
             if self._handles is not None:
                 # Handles of a device's GATT table do not change between connections;
                 # reusing them skips pygatt's discovery pass.
@@ -48,8 +57,14 @@ class PygattTransport(Transport):
             else:
                 self._handles = dict(self._device.discover_characteristics())
         except (pygatt.exceptions.BLEError, OSError) as exc:
-            self._device = None
+            self._drop_device()
             raise translate(exc, self.address, "connect") from None
+        except TransportError:
+            self._drop_device()
+            raise
+
+    def _drop_device(self) -> None:
+        self._device = None
 
     def _require(self) -> Any:
         if self._device is None:
@@ -69,6 +84,12 @@ class PygattTransport(Transport):
             return None
 
     def subscribe(self, uuid: str, callback: NotificationCallback) -> None:
+        """Register the callback, then write the CCCD.
+
+        pygatt's own ``subscribe`` holds the device lock while it waits for the write's answer,
+        and its notification dispatch takes the same lock: a notification printed before the
+        answer would stall the receiver until the write times out. Registering directly avoids that.
+        """
         import pygatt
 
         dev = self._require()
@@ -78,7 +99,9 @@ class PygattTransport(Transport):
             callback(bytes(value), time.monotonic(), time.time())
 
         try:
-            dev.subscribe(uuid, callback=on_value, wait_for_response=True)
+            handle = dev.get_handle(uuid)
+            dev._callbacks[handle].add(on_value)
+            dev.char_write_handle(handle + 1, bytearray(b"\x01\x00"), wait_for_response=True, **self.write_timeout)
         except pygatt.exceptions.BLEError as exc:
             raise translate(exc, self.address, f"subscribe to {uuid}") from None
 

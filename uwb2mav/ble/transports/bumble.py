@@ -20,7 +20,7 @@ import time
 from collections.abc import Coroutine
 from typing import Any, TypeVar
 
-from uwb2mav.ble.transports.base import Adapter, NotificationCallback, Transport
+from uwb2mav.ble.transports.base import ADDRESS_TYPES, Adapter, AdapterUnavailable, NotificationCallback, Transport
 from uwb2mav.errors import TransportError
 
 T = TypeVar("T")
@@ -39,7 +39,7 @@ class BumbleAdapter(Adapter):
         self._thread.start()
         self._hci: Any = None
         self.device = self.run(self._open(transport, link, address))
-        self.connect_lock = self.run(self._lock())
+        self._aconnect = self.run(self._lock())
 
     @staticmethod
     async def _lock() -> asyncio.Lock:
@@ -61,7 +61,10 @@ class BumbleAdapter(Adapter):
             try:
                 self._hci = await open_transport_or_link(transport)  # type: ignore[arg-type]
             except Exception as exc:  # bumble raises many kinds for a missing or busy dongle
-                raise TransportError(f"bumble: cannot open {transport}: {exc}") from None
+                raise AdapterUnavailable(
+                    f"bumble: cannot open {transport} ({exc.__class__.__name__}: {exc}): plug in a USB HCI dongle "
+                    "free of the kernel's driver (sudo hciconfig hci0 down) and readable by your user, name it "
+                    "(usb:0, usb:VID:PID, serial:/dev/ttyUSB0), or use ble://gatttool (BlueZ)") from None
             device = Device.with_hci("uwb2mav", Address(address), self._hci.source, self._hci.sink)
         await device.power_on()
         return device
@@ -77,6 +80,35 @@ class BumbleAdapter(Adapter):
 
     def transport(self, address: str) -> BumbleTransport:
         return BumbleTransport(address, self)
+
+    def scan(self, timeout_s: float = 5.0) -> list[tuple[str, str | None]]:
+        """Active LE scan for ``timeout_s``: (address, complete local name or None) per advertiser."""
+        from bumble.core import AdvertisingData
+
+        found: dict[str, str | None] = {}
+
+        def on_advertisement(adv: Any) -> None:
+            name = adv.data.get(AdvertisingData.COMPLETE_LOCAL_NAME)
+            address = str(adv.address).split("/")[0].upper()
+            if name is not None or address not in found:
+                found[address] = name.decode(errors="replace") if isinstance(name, bytes) else name
+
+        async def go() -> None:
+            self.device.on("advertisement", on_advertisement)
+            try:
+                await self.device.start_scanning(filter_duplicates=False)
+                await asyncio.sleep(timeout_s)
+                await self.device.stop_scanning()
+            finally:
+                self.device.remove_listener("advertisement", on_advertisement)
+
+        try:
+            self.run(go(), timeout_s + 5.0)
+        except TransportError:
+            raise
+        except Exception as exc:  # HCI errors of the controller
+            raise TransportError(f"bumble: scan failed: {exc.__class__.__name__}: {exc}") from None
+        return sorted(found.items())
 
     @property
     def closed(self) -> bool:
@@ -122,14 +154,18 @@ class BumbleTransport(Transport):
         self._connection = None
         self._peer = None
 
-    def connect(self, timeout_s: float = 10.0) -> None:
+    def connect(self, timeout_s: float = 10.0, address_type: str = "random") -> None:
+        if address_type not in ADDRESS_TYPES:
+            raise TransportError(f"address type {address_type!r}: expected one of {', '.join(ADDRESS_TYPES)}")
+
         async def go() -> None:
             from bumble.core import UUID
             from bumble.device import Peer
             from bumble.hci import Address
 
-            async with self.adapter.connect_lock:
-                connection = await self.adapter.device.connect(Address(self.address), timeout=timeout_s)
+            kind = Address.RANDOM_DEVICE_ADDRESS if address_type == "random" else Address.PUBLIC_DEVICE_ADDRESS
+            async with self.adapter._aconnect:
+                connection = await self.adapter.device.connect(Address(self.address, kind), timeout=timeout_s)
             connection.on("disconnection", self._forget)
             peer = Peer(connection)
             await peer.discover_services()
