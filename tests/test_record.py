@@ -62,14 +62,15 @@ def test_record_two_tags_matches_truth(tmp_path: Path, emulated_ble) -> None:
 
 
 def test_dropped_connection_is_reconnected_and_gap_shows(tmp_path: Path, emulated_ble) -> None:
-    emulated_ble.scenario(two_tag_network(), TRUTH, seed=2,
+    emulated_ble.scenario(two_tag_network(), TRUTH, seed=2, connect_delay_s=0.3,
                           faults={"D0:00:00:00:00:03": {"drop_after_s": 1.0}})
-    proc = _record(tmp_path, emulated_ble.env, 9.0)
+    proc = _record(tmp_path, emulated_ble.env, 6.0)
     assert proc.returncode == 0, proc.stderr
     assert "1 reconnects" in proc.stdout
     stats, _ = _pair_means(tmp_path / "session.jsonl")
     dropped, steady = stats["D0:00:00:00:00:03"], stats["D0:00:00:00:00:02"]
-    assert len(dropped.gaps) == 1 and dropped.gaps[0][1] > 0.5
+    # the drop is seen at once (GLib's warning), so the gap is one period plus a 0.3 s connect, not a watchdog wait
+    assert len(dropped.gaps) == 1 and 0.3 < dropped.gaps[0][1] < 3.0
     assert dropped.last_t - dropped.gaps[0][0] - dropped.gaps[0][1] > 0.5  # streaming again after the gap
     assert steady.gaps == []
     shown = subprocess.run(uwb2mav_cmd("inspect", str(tmp_path / "session.jsonl")),
