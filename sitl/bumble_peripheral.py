@@ -5,7 +5,10 @@ its real UUIDs and value layouts (Location Data read and notify, Location Data M
 Operation Mode, Update Rate, Device Info), advertising as ``DW<uwb address>``, and
 notifying Location Data from a SimulatedTag at its update rate. Writing Location Data Mode
 changes what it sends, as the firmware does. Faults on demand: ``disconnect``,
-``stall`` (stop notifying until re-subscribed), ``reboot`` into another mode,
+``stall`` (stop notifying until re-subscribed), ``hang`` (stop notifying for a time while
+the link stays up and CCCD writes are still answered, as when the application hangs but
+the nRF52's SoftDevice keeps serving ATT: a resubscribe does not cure it; with
+``survives_reconnect=False`` a new connection does), ``reboot`` into another mode,
 ``refuse_mtu`` (stay at 23).
 
 Every coroutine runs on the loop of the BumbleAdapter that shares the link.
@@ -17,6 +20,7 @@ import asyncio
 from typing import Any
 
 from bumble.controller import Controller
+from bumble.core import AdvertisingData
 from bumble.device import Device
 from bumble.gatt import Characteristic, CharacteristicValue, Service
 from bumble.hci import Address
@@ -40,6 +44,10 @@ class DwmPeripheral:
         self.controller = Controller(f"dwm-{self.address}", link=link, public_address=self.address)
         self.device = Device(address=Address(self.address), host=Host(self.controller, AsyncPipeSink(self.controller)))
         self.device.name = f"DW{tag.device.uwb_address:04X}"
+        self.device.advertising_data = bytes(AdvertisingData([
+            (AdvertisingData.FLAGS, bytes([0x06])),
+            (AdvertisingData.COMPLETE_LOCAL_NAME, self.device.name.encode()),
+        ]))
         self.location = Characteristic(dwm.LOCATION_DATA_UUID, R | N, Characteristic.READABLE, b"")
         self.mode_char = Characteristic(dwm.LOCATION_DATA_MODE_UUID, R | W, RW,
                                         CharacteristicValue(read=lambda _c: dwm.encode_location_data_mode(
@@ -55,6 +63,8 @@ class DwmPeripheral:
             Characteristic(dwm.DEVICE_INFO_UUID, R, Characteristic.READABLE, info),
         ]))
         self.stalled = False
+        self.hung_until = 0.0
+        self._hang_ends_on_disconnect = False
         self.notified = 0
         self._task: asyncio.Task | None = None
         self.t0 = 0.0
@@ -67,6 +77,8 @@ class DwmPeripheral:
         connection.on("disconnection", self._readvertise)
 
     def _readvertise(self, *_args: Any) -> None:
+        if self._hang_ends_on_disconnect:
+            self.hung_until = 0.0
         self._advertising = asyncio.get_running_loop().create_task(self.device.start_advertising())
 
     async def start(self) -> None:
@@ -82,7 +94,7 @@ class DwmPeripheral:
             await asyncio.sleep(max(0.0, self.tag.next_t - (loop.time() - self.t0)))
             for _t, value in self.tag.step(loop.time() - self.t0):
                 self.location.value = value
-                if self.stalled:
+                if self.stalled or loop.time() < self.hung_until:
                     continue
                 if self.device.connections:
                     await self.device.notify_subscribers(self.location, value)
@@ -101,6 +113,11 @@ class DwmPeripheral:
             self.stalled = False
 
         self.device.gatt_server.once("characteristic_subscription", resume)
+
+    def hang(self, duration_s: float, survives_reconnect: bool = True) -> None:
+        """Notify nothing for ``duration_s`` (or until the link ends, without ``survives_reconnect``)."""
+        self.hung_until = asyncio.get_running_loop().time() + duration_s
+        self._hang_ends_on_disconnect = not survives_reconnect
 
     def reboot(self, mode: dwm.LocationDataMode) -> None:
         self.tag.mode = mode

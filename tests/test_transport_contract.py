@@ -4,7 +4,7 @@ and bumble on a LocalLink against simulated DWM1001 peripherals."""
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
@@ -15,6 +15,7 @@ from uwb2mav.ble.decoding import NotificationDecoder
 from uwb2mav.ble.dwm1001 import LocationDataMode
 from uwb2mav.ble.transports import open_adapter
 from uwb2mav.ranges import Notification
+from uwb2mav.stats import TagStats
 
 from .conftest import two_tag_network
 
@@ -40,8 +41,13 @@ class GatttoolBench(Bench):
         self.ble = emulated_ble
 
     def adapter(self, faults: dict[str, dict], mode: LocationDataMode):  # noqa: ANN201
-        mapped = {addr: {"drop_after_s": f.get("drop"), "stall_after_s": f.get("stall"),
-                         "mtu_max": 23 if f.get("refuse_mtu") else 247} for addr, f in faults.items()}
+        mapped = {}
+        for addr, f in faults.items():
+            m = {"drop_after_s": f.get("drop"), "stall_after_s": f.get("stall"),
+                 "mtu_max": 23 if f.get("refuse_mtu") else 247}
+            if f.get("hang") is not None:
+                m.update(hang_after_s=f["hang"][0], hang_for_s=f["hang"][1], hang_survives_reconnect=f["hang"][2])
+            mapped[addr] = m
         self.ble.scenario(two_tag_network(), TRUTH, seed=3, mode=int(mode), faults=mapped)
         return open_adapter("gatttool")
 
@@ -63,6 +69,9 @@ class BumbleBench(Bench):
                 self.world.later(f["drop"] + 0.3, lambda p: p.disconnect(), addr)
             if f.get("stall") is not None:
                 self.world.later(f["stall"] + 0.3, lambda p: p.stall(), addr)
+            if f.get("hang") is not None:
+                after, duration, survives = f["hang"]
+                self.world.later(after + 0.3, lambda p, d=duration, s=survives: p.hang(d, s), addr)
         return self.world.adapter
 
     def close(self) -> None:
@@ -77,8 +86,10 @@ def bench(request: pytest.FixtureRequest, emulated_ble) -> Iterator[Bench]:  # n
     b.close()
 
 
-def stream(bench: Bench, seconds: float, faults: dict | None = None,
-           mode: LocationDataMode = LocationDataMode.DISTANCES, mtu: int = 247) -> tuple[NotificationDecoder, list]:
+def stream(bench: Bench, done: Callable[[dict[str, TagStats]], bool], faults: dict | None = None,
+           mode: LocationDataMode = LocationDataMode.DISTANCES, mtu: int = 247,
+           deadline_s: float = 30.0) -> tuple[NotificationDecoder, list]:
+    """Stream both tags until ``done(stats)`` holds; fail if that takes longer than ``deadline_s``."""
     net = two_tag_network()
     decoder = NotificationDecoder(net)
     ranges: list = []
@@ -90,40 +101,78 @@ def stream(bench: Bench, seconds: float, faults: dict | None = None,
     acq = Acquisition(bench.adapter(faults or {}, mode), [TAG2, TAG3], sink, policy, decoder.stats)
     acq.start()
     try:
-        time.sleep(seconds)
+        end = time.monotonic() + deadline_s
+        while not done(decoder.stats):
+            assert time.monotonic() < end, f"not done within {deadline_s} s: {decoder.stats}"
+            time.sleep(0.05)
     finally:
         acq.stop()
     return decoder, ranges
 
 
+def streaming_after_gap(s: TagStats, gaps: int, seconds: float) -> bool:
+    """``s`` shows ``gaps`` gaps and has streamed ``seconds`` since the last one closed."""
+    return len(s.gaps) >= gaps and s.last_t is not None and s.last_t - sum(s.gaps[-1]) > seconds
+
+
 def test_connect_subscribe_decode(bench: Bench) -> None:
-    decoder, ranges = stream(bench, 3.5)
+    decoder, ranges = stream(bench, lambda st: st[TAG2].count >= 12 and st[TAG3].count >= 12)
     net = two_tag_network()
     for addr in (TAG2, TAG3):
-        assert decoder.stats[addr].count >= 12 and decoder.stats[addr].decode_errors == 0
+        assert decoder.stats[addr].decode_errors == 0
     for r in ranges[-20:]:
         i, j = net.edge(r.tag, r.anchor)
         assert r.distance_m == pytest.approx(np.linalg.norm(TRUTH[i] - TRUTH[j]), abs=0.15)
 
 
 def test_watchdog_resubscribes_a_stalled_stream(bench: Bench) -> None:
-    decoder, _ = stream(bench, 6.0, {TAG2: {"stall": 1.0}})
+    decoder, _ = stream(bench, lambda st: streaming_after_gap(st[TAG2], 1, 1.0) and st[TAG3].count >= 30,
+                        {TAG2: {"stall": 1.0}})
     s = decoder.stats[TAG2]
-    assert len(s.gaps) == 1 and s.reconnects == 0
-    assert s.last_t - (s.gaps[0][0] + s.gaps[0][1]) > 1.0  # streaming again
+    assert len(s.gaps) == 1 and s.reconnects == 0 and s.resubscribes == 1
     assert decoder.stats[TAG3].gaps == []
 
 
 def test_reconnects_a_dropped_link(bench: Bench) -> None:
-    decoder, _ = stream(bench, 8.0, {TAG3: {"drop": 1.0}})
+    decoder, _ = stream(bench, lambda st: st[TAG3].reconnects >= 1 and streaming_after_gap(st[TAG3], 1, 0.5)
+                        and st[TAG2].count >= 30, {TAG3: {"drop": 1.0}})
     s = decoder.stats[TAG3]
     assert s.reconnects >= 1 and len(s.gaps) >= 1
-    assert s.last_t - (s.gaps[-1][0] + s.gaps[-1][1]) > 0.5
     assert decoder.stats[TAG2].gaps == []
+
+
+def _first_after(events: list[tuple[float, str]], what: str, t: float) -> float:
+    return next(te for te, w in events if w == what and te > t)
+
+
+def test_watchdog_reconnects_a_hung_link(bench: Bench) -> None:
+    """A 6 s hang: resubscribe at ~1 s, reconnect at ~2 s, streaming again within 3 s of the hang's end."""
+    stall = 0.5  # the stream()'s stall timeout
+    decoder, _ = stream(bench, lambda st: streaming_after_gap(st[TAG2], 1, 1.0),
+                        {TAG2: {"hang": (1.0, 6.0, True)}}, deadline_s=40.0)
+    s = decoder.stats[TAG2]
+    assert len(s.gaps) == 1
+    start, duration = s.gaps[0]
+    # the hang starts within one 10 Hz period after the last notification before the gap
+    assert 6.0 - 0.05 < duration < 6.0 + 0.1 + 3.0
+    assert _first_after(s.events, "resubscribe", start) - start == pytest.approx(stall, abs=0.25)
+    assert _first_after(s.events, "reconnect", start) - start == pytest.approx(2 * stall, abs=0.4)
+    assert s.reconnects >= 1 and s.resubscribes >= 2
+    assert decoder.stats[TAG3].gaps == []
+
+
+def test_a_hung_connection_is_cured_by_the_reconnect(bench: Bench) -> None:
+    decoder, _ = stream(bench, lambda st: streaming_after_gap(st[TAG2], 1, 1.0),
+                        {TAG2: {"hang": (1.0, 20.0, False)}})
+    s = decoder.stats[TAG2]
+    start, duration = s.gaps[0]
+    assert s.reconnects == 1 and s.resubscribes == 1
+    assert 2 * 0.5 < duration < 2 * 0.5 + 2.0  # two stall timeouts, then one reconnect
 
 
 def test_truncation_at_default_mtu_and_not_after_exchange(bench: Bench) -> None:
     both = LocationDataMode.POSITION_AND_DISTANCES  # 29 bytes with two anchors
-    decoder, _ = stream(bench, 3.0, {TAG2: {"refuse_mtu": True}}, mode=both)
-    assert decoder.stats[TAG2].truncated >= 10 and decoder.stats[TAG2].truncated == decoder.stats[TAG2].count
-    assert decoder.stats[TAG3].truncated == 0 and decoder.stats[TAG3].count >= 10
+    decoder, _ = stream(bench, lambda st: st[TAG2].truncated >= 10 and st[TAG3].count >= 10,
+                        {TAG2: {"refuse_mtu": True}}, mode=both)
+    assert decoder.stats[TAG2].truncated == decoder.stats[TAG2].count
+    assert decoder.stats[TAG3].truncated == 0
