@@ -534,6 +534,9 @@ class Emulator:
                     drop = self._drop_text()
                 together = bool(texts) and bool(drop) and (
                     self.faults.interleave_drop or self.rng.random() < self.faults.interleave_p)
+                if drop and self.print_log is not None:
+                    self.print_log.write("- drop with a notification\n" if together else "- drop\n")
+                    self.print_log.flush()
                 if together:
                     texts[-1] += drop
                     drop = ""

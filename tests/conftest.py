@@ -32,6 +32,27 @@ def two_tag_network() -> Network:
     })
 
 
+def tag_network(n_tags: int, address_types: dict[int, str] | None = None) -> Network:
+    """Anchors on nodes 0 and 1, ``n_tags`` tags on nodes 2.. at D0:00:00:00:01:<k>.
+
+    ``address_types`` sets the ``address_type`` key of tag k (0-based).
+    """
+    types = address_types or {}
+    nodes = [{"id": 0, "devices": [{"role": "anchor", "uwb_address": "0x0a00"}]},
+             {"id": 1, "devices": [{"role": "anchor", "uwb_address": "0x0a01"}]}]
+    for k in range(n_tags):
+        dev = {"role": "tag", "uwb_address": f"0x0b{k:02x}", "ble_address": f"D0:00:00:00:01:{k:02X}"}
+        if k in types:
+            dev["address_type"] = types[k]
+        nodes.append({"id": 2 + k, "devices": [dev]})
+    return load_network_dict({"format": "uwb2mav-network", "version": 1, "name": f"{n_tags} tags", "nodes": nodes})
+
+
+def tag_positions(n_tags: int) -> list[list[float]]:
+    """Anchors 4 m apart, tags on a row 2.5 m off their axis."""
+    return [[0.0, 0.0], [4.0, 0.0]] + [[0.5 + 3.0 * k / max(1, n_tags - 1), 2.5] for k in range(n_tags)]
+
+
 class EmulatedBle:
     """PATH and scenario set so that pygatt spawns the emulated gatttool."""
 

@@ -135,6 +135,9 @@ def _backend_class() -> Any:
             except pexpect.ExceptionPexpect as exc:
                 self._running.clear()
                 raise AdapterUnavailable(f"cannot run gatttool ({exc}): {INSTALL_HINT}") from None
+            # pexpect sleeps 50 ms before every send by default (for password prompts that echo);
+            # gatttool needs no such pause, and a reconnect sends several lines.
+            con.delaybeforesend = None
             self._con = con
             try:
                 con.expect(r"\[LE\]>", timeout=initialization_timeout)
