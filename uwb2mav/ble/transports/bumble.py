@@ -51,7 +51,7 @@ class BumbleAdapter(Adapter):
         from bumble.device import Device
         from bumble.hci import Address
         from bumble.host import Host
-        from bumble.transport import open_transport_or_link
+        from bumble.transport import open_transport
         from bumble.transport.common import AsyncPipeSink
 
         if link is not None:
@@ -59,7 +59,7 @@ class BumbleAdapter(Adapter):
             device = Device(address=Address(address), host=Host(controller, AsyncPipeSink(controller)))
         else:
             try:
-                self._hci = await open_transport_or_link(transport)  # type: ignore[arg-type]
+                self._hci = await open_transport(transport)  # type: ignore[arg-type]
             except Exception as exc:  # bumble raises many kinds for a missing or busy dongle
                 raise AdapterUnavailable(
                     f"bumble: cannot open {transport} ({exc.__class__.__name__}: {exc}): plug in a USB HCI dongle "
