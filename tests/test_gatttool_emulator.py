@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import sys
 import time
@@ -10,7 +11,6 @@ import numpy as np
 import pexpect
 import pytest
 
-from sitl.gatttool_emulator import SCENARIO_ENV
 from uwb2mav.ble import dwm1001 as dwm
 from uwb2mav.ble.transports import open_adapter
 
@@ -90,4 +90,63 @@ def test_default_mtu_truncates_position_and_distances(emulated_ble) -> None:
             dwm.decode_location_data(got[0])
     finally:
         transport.close()
-    assert SCENARIO_ENV
+
+
+def _emulator(emulated_ble, *args: str) -> pexpect.spawn:  # noqa: ANN001
+    child = pexpect.spawn(sys.executable, ["-m", "sitl.gatttool_emulator", *args, "-I"],
+                          env={**emulated_ble.env, "PYTHONPATH": str(ROOT)}, timeout=5)
+    child.expect(rb"\[LE\]> ")
+    return child
+
+
+def test_address_type_default_public_and_the_peer_refuses_it(emulated_ble) -> None:  # noqa: ANN001
+    """interactive.c: ``connect <addr>`` means public; a random-static tag refuses that, accepts random."""
+    emulated_ble.scenario(two_tag_network(), [[0, 0], [4, 0], [1, 3], [3, 2]])
+    child = _emulator(emulated_ble)
+    child.sendline("connect D0:00:00:00:00:02")
+    child.expect(rb"Attempting to connect to D0:00:00:00:00:02\r\n")
+    child.expect(rb"\x1b\[0;91mError: \x1b\[0mconnect error: Connection refused \(111\)\r\n")
+    child.sendline("connect D0:00:00:00:00:02 random")
+    child.expect(rb"Connection successful\r\n\x1b\[0;94m\[D0:00:00:00:00:02\]\x1b\[0m\[LE\]> ")
+    child.sendline("exit")
+    child.expect(pexpect.EOF)
+    child = _emulator(emulated_ble, "-b", "D0:00:00:00:00:03", "-t", "random")
+    child.sendline("connect")
+    child.expect(rb"Connection successful")
+    child.sendline("exit")
+    child.expect(pexpect.EOF)
+
+
+def test_a_second_le_connect_on_the_adapter_is_busy(emulated_ble) -> None:  # noqa: ANN001
+    emulated_ble.scenario(two_tag_network(), [[0, 0], [4, 0], [1, 3], [3, 2]], connect_delay_s=2.0)
+    first, second = _emulator(emulated_ble), _emulator(emulated_ble)
+    first.sendline("connect D0:00:00:00:00:02 random")
+    first.expect(rb"Attempting to connect")
+    time.sleep(0.2)
+    t0 = time.monotonic()
+    second.sendline("connect D0:00:00:00:00:03 random")
+    second.expect(rb"\x1b\[0;91mError: \x1b\[0mconnect: Device or resource busy \(16\)\r\n")
+    assert time.monotonic() - t0 < 1.0
+    first.expect(rb"Connection successful", timeout=5)
+    second.sendline("connect D0:00:00:00:00:03 random")  # the slot is free again
+    second.expect(rb"Connection successful", timeout=5)
+    for child in (first, second):
+        child.sendline("exit")
+        child.expect(pexpect.EOF)
+
+
+def test_a_peer_drop_prints_glib_s_warning_after_the_last_notification(emulated_ble) -> None:  # noqa: ANN001
+    emulated_ble.scenario(two_tag_network(), [[0, 0], [4, 0], [1, 3], [3, 2]],
+                          faults={"D0:00:00:00:00:02": {"drop_after_s": 0.35, "interleave_drop": True}})
+    child = _emulator(emulated_ble)
+    child.sendline("connect D0:00:00:00:00:02 random")
+    child.expect(rb"Connection successful")
+    child.sendline("char-write-req 0x0018 0100")
+    child.expect(rb"Invalid file descriptor\.")
+    seen = child.before
+    assert seen.count(b"Notification handle = 0x0017 value: ") >= 3
+    tail = seen[seen.rindex(b"Notification handle"):]
+    assert re.search(rb" \r\n.*\r\n\(gatttool:\d+\): GLib-\x1b\[1;33mWARNING\x1b\[0m \*\*: "
+                     rb"\x1b\[34m\d\d:\d\d:\d\d\.\d{3}\x1b\[0m: $", tail, re.DOTALL)
+    child.sendline("exit")
+    child.expect(pexpect.EOF)

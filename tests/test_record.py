@@ -139,7 +139,24 @@ def test_scan_reads_known_devices(tmp_path: Path, emulated_ble) -> None:
     emulated_ble.scenario(two_tag_network(), TRUTH)
     proc = subprocess.run(uwb2mav_cmd("scan", "--network", str(_write_network(tmp_path)), "--timeout", "3"),
                           capture_output=True, text=True, env=emulated_ble.env, timeout=90)
+    assert proc.returncode == 0, proc.stderr
     assert "D0:00:00:00:00:02" in proc.stdout
     assert "tag, UWB active, location engine on" in proc.stdout
     assert "distances" in proc.stdout and "10.0 Hz moving" in proc.stdout
     assert "0x0b03" in proc.stdout
+
+
+def test_position_mode_shows_in_record_and_inspect(tmp_path: Path, emulated_ble) -> None:
+    emulated_ble.scenario(two_tag_network(), TRUTH, seed=8, mode=0)
+    proc = _record(tmp_path, emulated_ble.env, 2.5)
+    assert proc.returncode == 0, proc.stderr
+    assert "--set-mode distances" in proc.stderr  # the acquisition's warning, once per tag
+    assert proc.stderr.count("Location Data Mode 0") == 2
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("  D0:00:00:00:00:02: "))
+    assert int(line.split(" empty, ")[1].split()[0]) >= 10  # the position-only count
+    assert "run with --set-mode distances" in proc.stdout
+    shown = subprocess.run(uwb2mav_cmd("inspect", str(tmp_path / "session.jsonl")),
+                           capture_output=True, text=True, env=emulated_ble.env, timeout=60)
+    row = next(x for x in shown.stdout.splitlines() if x.startswith("D0:00:00:00:00:03"))
+    assert int(row.split()[-1]) >= 10 and int(row.split()[-2]) == 0  # pos-only, empty
+    assert "record with --set-mode distances" in shown.stdout
