@@ -270,6 +270,7 @@ class Emulator:
         return attempt == self.attempt and self.state == "connecting"
 
     def _fail_connect(self, attempt: int, text: str) -> None:
+        self.slot.release()  # the kernel frees the slot before the socket reports the error
         with self.lock:
             if attempt != self.attempt or self.state != "connecting":
                 return
@@ -293,6 +294,7 @@ class Emulator:
             if refused or self.dst_type != accepts:
                 self._fail_connect(attempt, "connect error: Connection refused (111)")
                 return
+            self.slot.release()  # the LE connection is up before the socket reports it
             with self.lock:
                 if attempt != self.attempt or self.state != "connecting":
                     return

@@ -60,6 +60,7 @@ def test_all_tags_stream_soon(emulated_ble, kernel: str, n_tags: int, within_s: 
     emulated_ble.scenario(net, tag_positions(n_tags), kernel=kernel)
     start, stats = bring_up(net, within_s)
     firsts = sorted(s.first_t - start for s in stats.values())
+    print(f"{n_tags} tags, {kernel}: all streaming {firsts[-1]:.2f} s after start")
     assert firsts[-1] < within_s
     assert all(s.reconnects == 0 for s in stats.values()), "a connect failed (EBUSY reached a tag?)"
 
@@ -70,27 +71,31 @@ def test_an_absent_tag_does_not_hold_up_the_others(emulated_ble, kernel: str) ->
     emulated_ble.scenario(net, tag_positions(4), kernel=kernel)
     # the absent tag asks first; its attempt holds the adapter for one connect slot (3 s) at most
     start, stats = bring_up(net, 8.0, extra=[ABSENT])
-    assert max(s.first_t for a, s in stats.items() if a != ABSENT) - start < 3.0 + 3.0
+    last = max(s.first_t for a, s in stats.items() if a != ABSENT) - start
+    print(f"4 tags and an absent one, {kernel}: all present streaming {last:.2f} s after start")
+    assert last < 3.0 + 3.0
     assert stats[ABSENT].count == 0
 
 
 def test_ebusy_is_recognised_at_once(emulated_ble, tmp_path: Path) -> None:  # noqa: ANN001
-    """Another process's LE connect holds the adapter: the answer is EBUSY, not a 10 s timeout."""
+    """Another process's LE connect holds the adapter: EBUSY is an answer, not a 10 s timeout."""
     net = tag_network(1)
     emulated_ble.scenario(net, tag_positions(1), kernel="ebusy")
-    adapter = open_adapter("gatttool")
-    transport = adapter.transport(net.tags[0].ble_address)
+    transport = open_adapter("gatttool").transport(net.tags[0].ble_address)
     fd = os.open(tmp_path / "hci0.le-connect.lock", os.O_CREAT | os.O_RDWR)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
+        transport.backend.start(reset_on_start=False)
         t0 = time.monotonic()
         with pytest.raises(ConnectFailed) as err:
-            transport.connect(10.0)
+            transport.backend.connect(transport.address, timeout=10.0)
         assert err.value.busy and "Device or resource busy (16)" in str(err.value)
-        assert time.monotonic() - t0 < 3.0  # gatttool's start included; the connect timeout was 10 s
-        fcntl.flock(fd, fcntl.LOCK_UN)
+        assert time.monotonic() - t0 < 1.0
+        # the transport asks again every 50 ms within its attempt: connected soon after the other connect ends
+        threading.Timer(1.0, fcntl.flock, (fd, fcntl.LOCK_UN)).start()
+        t0 = time.monotonic()
         transport.connect(10.0)
-        assert transport.connected
+        assert transport.connected and 0.9 < time.monotonic() - t0 < 3.0
     finally:
         os.close(fd)
         transport.close()

@@ -48,6 +48,9 @@ CONNECT_ERROR_PATTERNS = [
 ]
 """The three forms in which BlueZ's gatttool prints a failed connect (see the module docstring)."""
 
+BUSY_RETRY_S = 0.05
+"""Pause before asking again after EBUSY within one connect attempt."""
+
 _PR_SET_PDEATHSIG = 1
 try:
     _PRCTL: Any = ctypes.CDLL(None, use_errno=True).prctl
@@ -278,7 +281,17 @@ class GattToolTransport(PygattTransport):
                 raise translate(exc, self.address, "start gatttool") from None
             self._reset = False
         with self._adapter.connect_lock:
-            return self.backend.connect(self.address, timeout=timeout_s, address_type=kind)
+            deadline = time.monotonic() + timeout_s
+            while True:
+                try:
+                    return self.backend.connect(self.address, timeout=max(0.1, deadline - time.monotonic()),
+                                                address_type=kind)
+                except ConnectFailed as exc:
+                    # EBUSY while this process holds the slot: another program's connect, or the
+                    # kernel still cancelling the last attempt; it clears within milliseconds.
+                    if not exc.busy or time.monotonic() + BUSY_RETRY_S >= deadline:
+                        raise
+                    time.sleep(BUSY_RETRY_S)
 
     def close(self) -> None:
         self.disconnect()
