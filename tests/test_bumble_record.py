@@ -6,6 +6,8 @@ import subprocess
 import time
 from pathlib import Path
 
+import pytest
+
 from sitl.networks import compound_network
 from uwb2mav.commands.inspect import decode_recording
 from uwb2mav.io.recording import RecordingReader, RecordingWriter
@@ -27,7 +29,8 @@ def test_record_four_tags_ten_seconds(tmp_path: Path) -> None:
     assert len(decoder.stats) == 4
     for s in decoder.stats.values():
         assert abs(s.rate_hz - 10.0) <= 0.5, s.rate_hz
-        assert s.decode_errors == 0 and s.count >= 80  # 10 s, less the connection set-up
+        assert s.decode_errors == 0 and s.gaps == []
+        assert s.count >= 20 and s.count == pytest.approx(10.0 * s.span_s + 1, abs=2)  # none lost while streaming
 
 
 def test_recording_replays_to_the_same_ranges(tmp_path: Path) -> None:
@@ -37,8 +40,9 @@ def test_recording_replays_to_the_same_ranges(tmp_path: Path) -> None:
     with RecordingWriter(out, net) as writer:
         source = open_source("simble://square?seed=3", net, tap=writer.write)
         try:
-            deadline = time.monotonic() + 3.0
-            while time.monotonic() < deadline:
+            deadline = time.monotonic() + 30.0
+            while len(live) <= 200:
+                assert time.monotonic() < deadline
                 live.extend(source.recv(0.1))
         finally:
             source.close()

@@ -66,8 +66,10 @@ def test_pygatt_reads_characteristics_and_streams(emulated_ble) -> None:
         assert by[0x0A00] == pytest.approx(np.hypot(1, 3), abs=0.15)
         assert by[0x0A01] == pytest.approx(np.hypot(3, 3), abs=0.15)
         transport.write(dwm.LOCATION_DATA_MODE_UUID, dwm.encode_location_data_mode(dwm.LocationDataMode.POSITION))
-        time.sleep(0.5)
-        assert dwm.decode_location_data(got[-1]).mode == dwm.LocationDataMode.POSITION
+        deadline = time.monotonic() + 5
+        while dwm.decode_location_data(got[-1]).mode != dwm.LocationDataMode.POSITION:
+            assert time.monotonic() < deadline, "the tag did not switch to position mode"
+            time.sleep(0.05)
     finally:
         transport.close()
         adapter.close()
@@ -84,8 +86,11 @@ def test_default_mtu_truncates_position_and_distances(emulated_ble) -> None:
         assert transport.request_mtu(247) == 23
         got: list[bytes] = []
         transport.subscribe(dwm.LOCATION_DATA_UUID, lambda v, t, w: got.append(v))
-        time.sleep(0.6)
-        assert got and all(len(v) == 20 for v in got)
+        deadline = time.monotonic() + 5
+        while len(got) < 3:
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert all(len(v) == 20 for v in got)
         with pytest.raises(dwm.TruncatedNotification):
             dwm.decode_location_data(got[0])
     finally:

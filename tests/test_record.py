@@ -25,13 +25,25 @@ def _write_network(tmp: Path) -> Path:
     return save_network(two_tag_network(), tmp / "net.toml")
 
 
-def _record(tmp: Path, env: dict[str, str], duration: float, *extra: str) -> subprocess.CompletedProcess:
+def _record(tmp: Path, env: dict[str, str], notifications: int, *extra: str) -> subprocess.CompletedProcess:
+    """Run ``record`` until the recording holds ``notifications`` (60 s deadline), then stop it with SIGTERM."""
     out = tmp / "session.jsonl"
-    return subprocess.run(
+    proc = subprocess.Popen(
         uwb2mav_cmd("record", "--network", str(_write_network(tmp)), "--out", str(out),
-                    "--duration", str(duration), "--stall-timeout", "0.5", *extra),
-        env=env, capture_output=True, text=True, timeout=120,
+                    "--stall-timeout", "0.5", *extra),
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
+    try:
+        deadline = time.monotonic() + 60
+        while not out.exists() or out.read_text().count("\n") < notifications + 1:
+            assert time.monotonic() < deadline and proc.poll() is None, f"recorded too few: {proc.poll()}"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
 
 
 def _pair_means(path: Path) -> tuple[dict, dict]:
@@ -46,7 +58,7 @@ def _pair_means(path: Path) -> tuple[dict, dict]:
 
 def test_record_two_tags_matches_truth(tmp_path: Path, emulated_ble) -> None:
     emulated_ble.scenario(two_tag_network(), TRUTH, seed=7, errors={"sigma_m": 0.03})
-    proc = _record(tmp_path, emulated_ble.env, 4.0)
+    proc = _record(tmp_path, emulated_ble.env, 2 * 25)
     assert proc.returncode == 0, proc.stderr
     stats, by_pair = _pair_means(tmp_path / "session.jsonl")
     assert set(by_pair) == {(0, 2), (1, 2), (0, 3), (1, 3)}
@@ -64,7 +76,7 @@ def test_record_two_tags_matches_truth(tmp_path: Path, emulated_ble) -> None:
 def test_dropped_connection_is_reconnected_and_gap_shows(tmp_path: Path, emulated_ble) -> None:
     emulated_ble.scenario(two_tag_network(), TRUTH, seed=2, connect_delay_s=0.3,
                           faults={"D0:00:00:00:00:03": {"drop_after_s": 1.0}})
-    proc = _record(tmp_path, emulated_ble.env, 6.0)
+    proc = _record(tmp_path, emulated_ble.env, 2 * 45)
     assert proc.returncode == 0, proc.stderr
     assert "1 reconnects" in proc.stdout
     stats, _ = _pair_means(tmp_path / "session.jsonl")
@@ -82,7 +94,7 @@ def test_dropped_connection_is_reconnected_and_gap_shows(tmp_path: Path, emulate
 
 def test_stalled_stream_is_resubscribed(tmp_path: Path, emulated_ble) -> None:
     emulated_ble.scenario(two_tag_network(), TRUTH, seed=4, faults={"D0:00:00:00:00:02": {"stall_after_s": 1.0}})
-    proc = _record(tmp_path, emulated_ble.env, 5.0)
+    proc = _record(tmp_path, emulated_ble.env, 2 * 40)
     assert proc.returncode == 0, proc.stderr
     stats, _ = _pair_means(tmp_path / "session.jsonl")
     stalled = stats["D0:00:00:00:00:02"]
@@ -148,7 +160,7 @@ def test_scan_reads_known_devices(tmp_path: Path, emulated_ble) -> None:
 
 def test_position_mode_shows_in_record_and_inspect(tmp_path: Path, emulated_ble) -> None:
     emulated_ble.scenario(two_tag_network(), TRUTH, seed=8, mode=0)
-    proc = _record(tmp_path, emulated_ble.env, 2.5)
+    proc = _record(tmp_path, emulated_ble.env, 2 * 12)
     assert proc.returncode == 0, proc.stderr
     assert "--set-mode distances" in proc.stderr  # the acquisition's warning, once per tag
     assert proc.stderr.count("Location Data Mode 0") == 2
