@@ -195,3 +195,20 @@ def test_position_mode_warns_counts_and_set_mode_restores_ranges(emulated_ble, c
             ranges.extend(source.recv(0.2) or [])
         assert source.tag_stats[addr].position_only == 0
     assert {r.anchor for r in ranges} == {0x0A00, 0x0A01}
+
+
+def test_gatttool_gone_after_start_stops_the_source(emulated_ble, monkeypatch: pytest.MonkeyPatch,  # noqa: ANN001
+                                                   tmp_path: Path) -> None:
+    net = tag_network(2)
+    emulated_ble.scenario(net, tag_positions(2))
+    source = open_source("ble://gatttool", net)  # gatttool is on PATH here
+    (tmp_path / "empty-bin").mkdir()
+    monkeypatch.setenv("PATH", str(tmp_path / "empty-bin"))
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(AdapterUnavailable, match="apt-get install bluez"):
+            while time.monotonic() - t0 < 10:
+                source.recv(0.1)
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        source.close()
