@@ -133,11 +133,18 @@ def test_watchdog_resubscribes_a_stalled_stream(bench: Bench) -> None:
     assert decoder.stats[TAG3].gaps == []
 
 
+def streaming_after_reconnect(s: TagStats, seconds: float) -> bool:
+    reconnects = [t for t, what in s.events if what == "reconnect"]
+    return bool(reconnects) and s.last_t is not None and s.last_t - reconnects[-1] > seconds
+
+
 def test_reconnects_a_dropped_link(bench: Bench) -> None:
-    decoder, _ = stream(bench, lambda st: st[TAG3].reconnects >= 1 and streaming_after_gap(st[TAG3], 1, 0.5)
-                        and st[TAG2].count >= 30, {TAG3: {"drop": 1.0}})
+    # the drop is seen at once (gatttool prints it; bumble signals it), so the gap may be under the 0.25 s threshold
+    decoder, _ = stream(bench, lambda st: streaming_after_reconnect(st[TAG3], 0.5) and st[TAG2].count >= 30,
+                        {TAG3: {"drop": 1.0}})
     s = decoder.stats[TAG3]
-    assert s.reconnects >= 1 and len(s.gaps) >= 1
+    assert s.reconnects == 1 and s.resubscribes == 0
+    assert all(duration < 2.0 for _, duration in s.gaps)
     assert decoder.stats[TAG2].gaps == []
 
 
