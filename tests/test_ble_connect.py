@@ -172,3 +172,49 @@ def test_no_printed_notification_is_lost_across_200_drops(emulated_ble, tmp_path
 def test_no_printed_notification_is_lost_across_3000_drops(emulated_ble, tmp_path: Path) -> None:  # noqa: ANN001
     got, printed, together = _drops(emulated_ble, tmp_path, 3000, 0.3)
     assert together >= 300 and got == printed
+
+
+def test_connect_slot_serves_in_arrival_order() -> None:
+    from uwb2mav.ble.transports.base import ConnectSlot
+
+    slot, order, inside = ConnectSlot(), [], []
+
+    def take(k: int) -> None:
+        with slot:
+            inside.append(k)
+            assert len(inside) == 1  # one connect in flight
+            order.append(k)
+            time.sleep(0.01)
+            inside.remove(k)
+
+    with slot:  # hold it while five more queue up, one after another
+        threads = []
+        for k in range(5):
+            threads.append(threading.Thread(target=take, args=(k,)))
+            threads[-1].start()
+            deadline = time.monotonic() + 5
+            while slot.waiting < k + 1:
+                assert time.monotonic() < deadline
+                time.sleep(0.001)
+    for t in threads:
+        t.join(5)
+    assert order == [0, 1, 2, 3, 4]
+
+
+def test_backoff_waits_are_jittered_within_half_either_side() -> None:
+    from uwb2mav.ble.acquisition import TagSupervisor
+
+    policy = WatchdogPolicy()
+    from bumble.link import LocalLink
+
+    adapter = open_adapter("bumble", link=LocalLink())
+    try:
+        a, b = (TagSupervisor(adapter.transport(addr), lambda n: None, policy, TagStats(addr), seed=seed)
+                for addr, seed in (("D0:00:00:00:01:00", 1), ("D0:00:00:00:01:01", 2)))
+        waits_a = [a._wait(2.0) for _ in range(200)]
+        waits_b = [b._wait(2.0) for _ in range(200)]
+    finally:
+        adapter.close()
+    assert all(1.0 <= w <= 3.0 for w in waits_a + waits_b)
+    assert min(waits_a) < 1.2 and max(waits_a) > 2.8  # spread over the whole band
+    assert sum(abs(x - y) > 0.1 for x, y in zip(waits_a, waits_b, strict=True)) > 150  # tags do not retry together

@@ -212,3 +212,25 @@ def test_gatttool_gone_after_start_stops_the_source(emulated_ble, monkeypatch: p
         assert time.monotonic() - t0 < 2.0
     finally:
         source.close()
+
+
+def test_position_only_and_empty_counts_reach_the_ground_station_figures() -> None:
+    from uwb2mav.ble.dwm1001 import LocationData, Position, encode_location_data
+    from uwb2mav.bridge import Bridge
+    from uwb2mav.bridge_config import load_bridge_config
+    from uwb2mav.ranges import Notification
+
+    config = load_bridge_config(ROOT / "examples" / "bridge-demo.toml")
+    source = open_source(f"replay://{ROOT / 'examples' / 'demo-session.jsonl'}", config.network)
+    bridge = Bridge(config, source)
+    try:
+        tag = config.network.tags[1]
+        position = encode_location_data(LocationData.of(Position(1.0, 2.0, 0.0, 90)))
+        for t, payload in [(1.0, position), (1.1, position), (1.2, b"")]:
+            source.decoder.decode(Notification(t, t, tag.ble_address, payload))  # type: ignore[attr-defined]
+        health = bridge.health()
+        assert health["t1_pos"] == 2.0 and health["t1_empty"] == 1.0
+        assert health["t0_pos"] == 0.0 and health["t0_empty"] == 0.0
+    finally:
+        bridge.close()
+        source.close()
