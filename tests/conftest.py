@@ -6,9 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 from sitl.gatttool_emulator import SCENARIO_ENV, Scenario, install_shim
 from uwb2mav.network import Network, load_network, load_network_dict
+
+# Hypothesis's per-example deadline (200 ms) is a wall-clock limit: a busy machine fails it.
+settings.register_profile("uwb2mav", deadline=None)
+settings.load_profile("uwb2mav")
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"

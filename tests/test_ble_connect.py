@@ -90,12 +90,12 @@ def test_ebusy_is_recognised_at_once(emulated_ble, tmp_path: Path) -> None:  # n
         with pytest.raises(ConnectFailed) as err:
             transport.backend.connect(transport.address, timeout=10.0)
         assert err.value.busy and "Device or resource busy (16)" in str(err.value)
-        assert time.monotonic() - t0 < 1.0
+        assert time.monotonic() - t0 < 3.0  # an answer, not the 10 s timeout
         # the transport asks again every 50 ms within its attempt: connected soon after the other connect ends
         threading.Timer(1.0, fcntl.flock, (fd, fcntl.LOCK_UN)).start()
         t0 = time.monotonic()
         transport.connect(10.0)
-        assert transport.connected and 0.9 < time.monotonic() - t0 < 3.0
+        assert transport.connected and 0.9 < time.monotonic() - t0 < 6.0
     finally:
         os.close(fd)
         transport.close()

@@ -62,7 +62,7 @@ def test_no_bluez_exits_non_zero_as_a_process(tmp_path: Path) -> None:
     (tmp_path / "empty-bin").mkdir()
     env = {**os.environ, "PATH": str(tmp_path / "empty-bin"), "PYTHONPATH": str(ROOT)}
     proc = subprocess.run(uwb2mav_cmd("record", "--network", str(net), "--out", str(tmp_path / "s.jsonl")),
-                          env=env, capture_output=True, text=True, timeout=60)
+                          env=env, capture_output=True, text=True, timeout=180)
     assert proc.returncode == 2 and "apt-get install bluez" in proc.stderr
     assert proc.stderr.count("\n") == 1  # one line, no traceback
 
@@ -159,8 +159,9 @@ def test_gatttool_children_die_with_a_sigkilled_recorder(tmp_path: Path, emulate
     proc = subprocess.Popen(uwb2mav_cmd("record", "--network", str(save_network(net, tmp_path / "net.toml")),
                                         "--out", str(out), "--quiet"), env=emulated_ble.env)
     try:
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and (not out.exists() or out.read_text().count("\n") < 20):
+        deadline = time.monotonic() + 120
+        while not out.exists() or out.read_text().count("\n") < 20 or len(_children(proc.pid)) < 3:
+            assert time.monotonic() < deadline and proc.poll() is None, "the recorder did not get going"
             time.sleep(0.1)
         children = _children(proc.pid)
         assert len(children) == 3

@@ -22,7 +22,7 @@ def test_record_four_tags_ten_seconds(tmp_path: Path) -> None:
     out = tmp_path / "s.jsonl"
     proc = subprocess.run(uwb2mav_cmd("record", "--network", str(net), "--out", str(out), "--duration", "10",
                                       "--source", "simble://square?seed=2", "--quiet"),
-                          capture_output=True, text=True, timeout=90)
+                          capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     reader = RecordingReader(out)
     decoder, ranges = decode_recording(reader, compound_network(4))

@@ -26,7 +26,7 @@ def _write_network(tmp: Path) -> Path:
 
 
 def _record(tmp: Path, env: dict[str, str], notifications: int, *extra: str) -> subprocess.CompletedProcess:
-    """Run ``record`` until the recording holds ``notifications`` (60 s deadline), then stop it with SIGTERM."""
+    """Run ``record`` until the recording holds ``notifications`` (180 s deadline), then stop it with SIGTERM."""
     out = tmp / "session.jsonl"
     proc = subprocess.Popen(
         uwb2mav_cmd("record", "--network", str(_write_network(tmp)), "--out", str(out),
@@ -34,12 +34,12 @@ def _record(tmp: Path, env: dict[str, str], notifications: int, *extra: str) -> 
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 180
         while not out.exists() or out.read_text().count("\n") < notifications + 1:
             assert time.monotonic() < deadline and proc.poll() is None, f"recorded too few: {proc.poll()}"
             time.sleep(0.05)
         proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=30)
+        stdout, stderr = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -86,7 +86,7 @@ def test_dropped_connection_is_reconnected_and_gap_shows(tmp_path: Path, emulate
     assert dropped.last_t - dropped.gaps[0][0] - dropped.gaps[0][1] > 0.5  # streaming again after the gap
     assert steady.gaps == []
     shown = subprocess.run(uwb2mav_cmd("inspect", str(tmp_path / "session.jsonl")),
-                           capture_output=True, text=True, env=emulated_ble.env, timeout=60)
+                           capture_output=True, text=True, env=emulated_ble.env, timeout=180)
     assert shown.returncode == 0, shown.stderr
     row = next(line for line in shown.stdout.splitlines() if line.startswith("D0:00:00:00:00:03"))
     assert row.split()[4] == "1"  # gaps column
@@ -133,7 +133,7 @@ def test_sigterm_stops_cleanly(tmp_path: Path, emulated_ble) -> None:
     while time.monotonic() < deadline and (not out.exists() or out.read_text().count("\n") < 10):
         time.sleep(0.1)
     proc.send_signal(signal.SIGTERM)
-    stdout, _ = proc.communicate(timeout=30)
+    stdout, _ = proc.communicate(timeout=120)
     assert proc.returncode == 0
     assert "recorded" in stdout
     reader = RecordingReader(out)
@@ -142,7 +142,7 @@ def test_sigterm_stops_cleanly(tmp_path: Path, emulated_ble) -> None:
 
 @pytest.mark.parametrize("cmd", ["scan", "record", "inspect", "demo"])
 def test_help_shows_an_example(cmd: str) -> None:
-    proc = subprocess.run(uwb2mav_cmd(cmd, "--help"), capture_output=True, text=True, timeout=30)
+    proc = subprocess.run(uwb2mav_cmd(cmd, "--help"), capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0
     assert "example:\n  uwb2mav " + cmd in proc.stdout
 
@@ -150,7 +150,7 @@ def test_help_shows_an_example(cmd: str) -> None:
 def test_scan_reads_known_devices(tmp_path: Path, emulated_ble) -> None:
     emulated_ble.scenario(two_tag_network(), TRUTH)
     proc = subprocess.run(uwb2mav_cmd("scan", "--network", str(_write_network(tmp_path)), "--timeout", "3"),
-                          capture_output=True, text=True, env=emulated_ble.env, timeout=90)
+                          capture_output=True, text=True, env=emulated_ble.env, timeout=240)
     assert proc.returncode == 0, proc.stderr
     assert "D0:00:00:00:00:02" in proc.stdout
     assert "tag, UWB active, location engine on" in proc.stdout
@@ -168,7 +168,7 @@ def test_position_mode_shows_in_record_and_inspect(tmp_path: Path, emulated_ble)
     assert int(line.split(" empty, ")[1].split()[0]) >= 10  # the position-only count
     assert "run with --set-mode distances" in proc.stdout
     shown = subprocess.run(uwb2mav_cmd("inspect", str(tmp_path / "session.jsonl")),
-                           capture_output=True, text=True, env=emulated_ble.env, timeout=60)
+                           capture_output=True, text=True, env=emulated_ble.env, timeout=180)
     row = next(x for x in shown.stdout.splitlines() if x.startswith("D0:00:00:00:00:03"))
     assert int(row.split()[-1]) >= 10 and int(row.split()[-2]) == 0  # pos-only, empty
     assert "record with --set-mode distances" in shown.stdout

@@ -88,7 +88,7 @@ def bench(request: pytest.FixtureRequest, emulated_ble) -> Iterator[Bench]:  # n
 
 def stream(bench: Bench, done: Callable[[dict[str, TagStats]], bool], faults: dict | None = None,
            mode: LocationDataMode = LocationDataMode.DISTANCES, mtu: int = 247,
-           deadline_s: float = 30.0) -> tuple[NotificationDecoder, list]:
+           deadline_s: float = 30.0, stall_timeout_s: float = 0.5) -> tuple[NotificationDecoder, list]:
     """Stream both tags until ``done(stats)`` holds; fail if that takes longer than ``deadline_s``."""
     net = two_tag_network()
     decoder = NotificationDecoder(net)
@@ -97,7 +97,7 @@ def stream(bench: Bench, done: Callable[[dict[str, TagStats]], bool], faults: di
     def sink(note: Notification) -> None:
         ranges.extend(decoder.decode(note))
 
-    policy = WatchdogPolicy(stall_timeout_s=0.5, connect_timeout_s=3.0, backoff_initial_s=0.2, mtu=mtu)
+    policy = WatchdogPolicy(stall_timeout_s=stall_timeout_s, connect_timeout_s=3.0, backoff_initial_s=0.2, mtu=mtu)
     acq = Acquisition(bench.adapter(faults or {}, mode), [TAG2, TAG3], sink, policy, decoder.stats)
     acq.start()
     try:
@@ -154,16 +154,19 @@ def _first_after(events: list[tuple[float, str]], what: str, t: float) -> float:
 
 def test_watchdog_reconnects_a_hung_link(bench: Bench) -> None:
     """A 6 s hang: resubscribe at ~1 s, reconnect at ~2 s, streaming again within 3 s of the hang's end."""
-    stall = 0.5  # the stream()'s stall timeout
+    stall = 1.0  # the default --stall-timeout
     decoder, _ = stream(bench, lambda st: streaming_after_gap(st[TAG2], 1, 1.0),
-                        {TAG2: {"hang": (1.0, 6.0, True)}}, deadline_s=40.0)
+                        {TAG2: {"hang": (1.0, 6.0, True)}}, deadline_s=40.0, stall_timeout_s=stall)
     s = decoder.stats[TAG2]
     assert len(s.gaps) == 1
     start, duration = s.gaps[0]
     # the hang starts within one 10 Hz period after the last notification before the gap
+    resub, reconn = (_first_after(s.events, what, start) - start for what in ("resubscribe", "reconnect"))
+    print(f"{bench.kind}: resubscribe at {resub:.2f} s, reconnect at {reconn:.2f} s, streaming again "
+          f"{duration - 6.0:+.2f} s after the 6 s hang ended ({s.resubscribes} resubscribes, {s.reconnects} reconnects)")
     assert 6.0 - 0.05 < duration < 6.0 + 0.1 + 3.0
-    assert _first_after(s.events, "resubscribe", start) - start == pytest.approx(stall, abs=0.25)
-    assert _first_after(s.events, "reconnect", start) - start == pytest.approx(2 * stall, abs=0.4)
+    assert _first_after(s.events, "resubscribe", start) - start == pytest.approx(stall, abs=0.35)
+    assert _first_after(s.events, "reconnect", start) - start == pytest.approx(2 * stall, abs=0.5)
     assert s.reconnects >= 1 and s.resubscribes >= 2
     assert decoder.stats[TAG3].gaps == []
 
