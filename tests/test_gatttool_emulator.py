@@ -123,7 +123,7 @@ def test_address_type_default_public_and_the_peer_refuses_it(emulated_ble) -> No
 
 
 def test_a_second_le_connect_on_the_adapter_is_busy(emulated_ble) -> None:  # noqa: ANN001
-    emulated_ble.scenario(two_tag_network(), [[0, 0], [4, 0], [1, 3], [3, 2]], connect_delay_s=5.0)
+    emulated_ble.scenario(two_tag_network(), [[0, 0], [4, 0], [1, 3], [3, 2]], connect_delay_s=3.0)
     first, second = _emulator(emulated_ble), _emulator(emulated_ble)
     first.sendline("connect D0:00:00:00:00:02 random")
     first.expect(rb"Attempting to connect")
@@ -131,7 +131,7 @@ def test_a_second_le_connect_on_the_adapter_is_busy(emulated_ble) -> None:  # no
     t0 = time.monotonic()
     second.sendline("connect D0:00:00:00:00:03 random")
     second.expect(rb"\x1b\[0;91mError: \x1b\[0mconnect: Device or resource busy \(16\)\r\n")
-    assert time.monotonic() - t0 < 3.0  # at once, while the first is still connecting
+    assert time.monotonic() - t0 < 2.5  # at once, while the first is still connecting
     first.expect(rb"Connection successful", timeout=10)
     second.sendline("connect D0:00:00:00:00:03 random")  # the slot is free again
     second.expect(rb"Connection successful", timeout=10)
