@@ -163,7 +163,8 @@ def test_watchdog_reconnects_a_hung_link(bench: Bench) -> None:
     # the hang starts within one 10 Hz period after the last notification before the gap
     resub, reconn = (_first_after(s.events, what, start) - start for what in ("resubscribe", "reconnect"))
     print(f"{bench.kind}: resubscribe at {resub:.2f} s, reconnect at {reconn:.2f} s, streaming again "
-          f"{duration - 6.0:+.2f} s after the 6 s hang ended ({s.resubscribes} resubscribes, {s.reconnects} reconnects)")
+          f"{duration - 6.0:+.2f} s after the 6 s hang ended "
+          f"({s.resubscribes} resubscribes, {s.reconnects} reconnects)")
     assert 6.0 - 0.05 < duration < 6.0 + 0.1 + 3.0
     assert _first_after(s.events, "resubscribe", start) - start == pytest.approx(stall, abs=0.35)
     assert _first_after(s.events, "reconnect", start) - start == pytest.approx(2 * stall, abs=0.5)
