@@ -18,6 +18,52 @@ left 1 s after the last setpoint; vision fusion starts only after gaps below 200
 stops after 400 ms; ODOMETRY with estimator_type MOCAP ignored.
 Both, in the air: a yaw setpoint (type_mask without bit 0x400) is slewed to at 60 deg/s
 (ArduPilot's ATC_SLEW_YAW default), a yaw rate alone is followed, neither holds the heading.
+
+Commands, modes and the estimator's start (the rules the flight sequencing must meet):
+
+- The EKF reports a horizontal position only ``ekf_start_s`` after external navigation
+  became healthy (EKF3 waits for the IMU, the yaw alignment and a run of good ExtNav
+  samples before it leaves constant-position mode). ArduPilot tells it in
+  EKF_STATUS_REPORT (flags POS_HORIZ_REL/ABS and PRED_POS_HORIZ_REL/ABS set,
+  CONST_POS_MODE clear) and in SYS_STATUS's MAV_SYS_STATUS_PREARM_CHECK health bit.
+- ArduPilot DO_SET_MODE (ArduCopter/mode.cpp ``Copter::set_mode``): while disarmed any
+  mode is accepted (``ignore_checks = !motors->armed()``, the arming checks guard the
+  rest); armed, a mode that ``requires_GPS()`` (GUIDED, LOITER, AUTO, RTL) without
+  ``position_ok()`` is refused with STATUSTEXT "Mode change to GUIDED failed: requires
+  position". A refusal is acked MAV_RESULT_FAILED (GCS_MAVLink/GCS_Common.cpp
+  ``_set_mode_common``); param1 without MAV_MODE_FLAG_CUSTOM_MODE_ENABLED is UNSUPPORTED.
+  ``Copter::set_mode`` sends a HEARTBEAT at once after a change.
+- ArduPilot arming (AP_Arming_Copter, GCS_Common ``handle_command_component_arm_disarm``):
+  refused, acked MAV_RESULT_FAILED, with "Arm: Need Position Estimate" when the mode
+  requires a position and the EKF has none, "Arm: ..." for the other checks. Disarming
+  while flying is refused (FAILED) unless param2 is the force value 21196.
+- ArduPilot NAV_TAKEOFF (ArduCopter/takeoff.cpp ``Mode::do_user_takeoff``): only armed,
+  landed, in a mode with user takeoff (GUIDED here) and upwards, else MAV_RESULT_FAILED.
+  In GUIDED a landed vehicle ignores position setpoints until a takeoff (mode_guided.cpp
+  runs ``make_safe_ground_handling`` while ``is_disarmed_or_landed``).
+- ArduPilot LAND (custom mode 9) descends at LAND_SPEED 0.5 m/s and disarms on touchdown;
+  10 s armed on the ground without a takeoff auto-disarms (DISARM_DELAY).
+- PX4 DO_SET_MODE (commander/Commander.cpp ``handle_command`` VEHICLE_CMD_DO_SET_MODE):
+  param2 main mode, param3 sub mode; a refused transition is acked
+  VEHICLE_CMD_RESULT_TEMPORARILY_REJECTED. OFFBOARD needs the offboard signal (setpoints
+  above 2 Hz for the last second: "PX4 requires ... a continuous 2Hz proof of life ...
+  valid after more than one second", PX4 user guide, flight_modes/offboard) and a local
+  position. Arming: denied (VEHICLE_CMD_RESULT_DENIED, "Arming denied! Not landed" /
+  "Disarming denied! Not landed") in the air without the 21196 force value; failed
+  preflight checks (no local position) TEMPORARILY_REJECTED. NAV_LAND switches to
+  AUTO_LAND ("Landing at current position"), descent at MPC_LAND_SPEED 0.7 m/s, disarm
+  COM_DISARM_LAND 2 s after touchdown.
+- Both: EXTENDED_SYS_STATE landed_state (ON_GROUND, TAKEOFF, IN_AIR, LANDING); a reboot
+  (``reboot()`` or MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN when disarmed) comes back disarmed in
+  the boot mode with the estimator restarted, boot time from 0 and message intervals set
+  by SET_MESSAGE_INTERVAL forgotten. With ``stream_on_request`` only HEARTBEAT goes out
+  until asked (ArduPilot's SRn_* / MAVn_* rates default to 0 on a port that is not the
+  first telemetry port).
+
+Every command is recorded (``commands``) with the vehicle's state when it arrived and the
+result it was answered with, so tests can check that no command came before its
+precondition. ``max_pose_gap_armed_s`` is the longest time the vehicle was armed without
+an external-navigation message.
 """
 
 from __future__ import annotations
@@ -36,11 +82,21 @@ from uwb2mav.mavlink.mav import mavlink, mavutil
 from uwb2mav.mavlink.ned import quaternion_to_euler
 
 COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
+COPTER_NEEDS_POSITION = {3, 4, 5, 6}
 PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
+PX4_AUTO_LAND = 6
+FORCE_MAGIC = 21196
 
 POS_IGNORE, VEL_IGNORE, ACC_IGNORE, YAW_IGNORE, YAW_RATE_IGNORE = 0x007, 0x038, 0x1C0, 0x400, 0x800
 ARDUPILOT_FRAMES = {1, 7, 8, 9}
 PX4_FRAMES = {1, 8}
+EKF_POSITION_FLAGS = (mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_VELOCITY_VERT
+                      | mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS | mavlink.EKF_POS_VERT_ABS
+                      | mavlink.EKF_PRED_POS_HORIZ_REL | mavlink.EKF_PRED_POS_HORIZ_ABS)
+EKF_NO_POSITION_FLAGS = mavlink.EKF_ATTITUDE | mavlink.EKF_POS_VERT_ABS | mavlink.EKF_CONST_POS_MODE
+PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+DEFAULT_RATES = {"LOCAL_POSITION_NED": 10.0, "ATTITUDE": 10.0, "SYS_STATUS": 1.0, "HEARTBEAT": 1.0,
+                 "EKF_STATUS_REPORT": 2.0, "EXTENDED_SYS_STATE": 2.0}
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -66,6 +122,8 @@ class Limits:
     kd: float = 2.2
     max_yaw_rate_rads: float = math.radians(60)
     """How fast a yaw setpoint is slewed to (ArduPilot's ATC_SLEW_YAW default)."""
+    land_speed_ms: float | None = None
+    """Descent speed in LAND / AUTO_LAND; None: LAND_SPEED 0.5 (ArduPilot), MPC_LAND_SPEED 0.7 (PX4)."""
 
 
 @dataclass
@@ -78,13 +136,30 @@ class Counters:
     received: dict[str, int] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class CommandRecord:
+    """One command as the vehicle saw it (``t`` vehicle seconds, ``wall`` time.monotonic())."""
+
+    t: float
+    wall: float
+    name: str
+    params: tuple[float, ...]
+    result: int
+    mode: str
+    armed: bool
+    position_ok: bool
+    landed: bool
+    setpoint_rate_hz: float
+
+
 class MockVehicle:
     """One simulated autopilot; call ``step`` regularly (a Fleet does)."""
 
     def __init__(self, system_id: int, port: int, flavour: str = "ardupilot",
                  position_ned: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw_rad: float = 0.0,
                  rates_hz: dict[str, float] | None = None, limits: Limits | None = None,
-                 faults: Faults | None = None, seed: int = 0) -> None:
+                 faults: Faults | None = None, seed: int = 0, ekf_start_s: float = 3.0,
+                 stream_on_request: bool = False) -> None:
         if flavour not in ("ardupilot", "px4"):
             raise ValueError("flavour: 'ardupilot' or 'px4'")
         self.system_id = system_id
@@ -92,22 +167,39 @@ class MockVehicle:
         self.flavour = flavour
         self.limits = limits or Limits()
         self.faults = faults or Faults()
+        self.ekf_start_s = ekf_start_s
+        self.stream_on_request = stream_on_request
         self.rng = random.Random(seed * 1000 + system_id)
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=system_id,
                                                source_component=1)
         self.mav = self.conn.mav
-        self.rates = {"LOCAL_POSITION_NED": 10.0, "ATTITUDE": 10.0, "SYS_STATUS": 1.0, "HEARTBEAT": 1.0}
-        self.rates.update(rates_hz or {})
-        self._next_send = dict.fromkeys(self.rates, 0.0)
+        self._rates_override = dict(rates_hz or {})
         self.t = 0.0
+        self.boot_t = 0.0
+        self.reboots = 0
         self.true_pos = np.array(position_ned, dtype=float)
         self.true_vel = np.zeros(3)
         self.yaw = yaw_rad
         self.accel = np.zeros(3)
+        self.counters = Counters()
+        self.commands: list[CommandRecord] = []
+        self.statustexts: list[str] = []
+        self.max_pose_gap_armed_s = 0.0
+        self._inbox: deque[tuple[float, Any]] = deque()
+        self._outbox: deque[tuple[float, Any]] = deque()
+        self.lock = threading.Lock()
+        self._boot()
+
+    def _boot(self) -> None:
+        """Power-on state: disarmed in the boot mode, estimator restarting, default streams."""
+        self.boot_t = self.t
+        self.rates = {"HEARTBEAT": 1.0} if self.stream_on_request else dict(DEFAULT_RATES)
+        self.rates.update(self._rates_override)
+        self._next_send = dict.fromkeys(self.rates, self.t)
         self.offset = np.zeros(3)
         """estimate minus truth"""
         self.armed = False
-        self.mode = COPTER_MODES["LOITER"] if flavour == "ardupilot" else px4_custom_mode(PX4_MAIN["POSCTL"])
+        self.mode = COPTER_MODES["LOITER"] if self.flavour == "ardupilot" else px4_custom_mode(PX4_MAIN["POSCTL"])
         self.target_pos: np.ndarray | None = None
         self.target_vel = np.zeros(3)
         self.target_acc = np.zeros(3)
@@ -115,15 +207,22 @@ class MockVehicle:
         """NED yaw setpoint, radians; None: hold the heading (or turn at target_yaw_rate)."""
         self.target_yaw_rate = 0.0
         self.last_setpoint_t = -math.inf
-        self.setpoint_times: deque[float] = deque(maxlen=20)
+        self.setpoint_times: deque[float] = deque(maxlen=200)
         self.ev_times: deque[float] = deque(maxlen=10)
         self.ev_last_t = -math.inf
         self.ev_yaw: float | None = None
         self.ev_fusing = False
-        self.counters = Counters()
-        self._inbox: deque[tuple[float, Any]] = deque()
-        self._outbox: deque[tuple[float, Any]] = deque()
-        self.lock = threading.Lock()
+        self.ev_healthy_since: float | None = None
+        self.taking_off = False
+        self.landed_since: float | None = self.t if self.true_pos[2] >= -0.02 else None
+        self.armed_at = -math.inf
+        self.land_hold: np.ndarray | None = None
+
+    def reboot(self) -> None:
+        """Power-cycle the autopilot now (in the air it falls)."""
+        with self.lock:
+            self.reboots += 1
+            self._boot()
 
     # --- modes and health -------------------------------------------------------------
     @property
@@ -131,16 +230,28 @@ class MockVehicle:
         if self.flavour == "ardupilot":
             return next((k for k, v in COPTER_MODES.items() if v == self.mode), str(self.mode))
         main = (self.mode >> 16) & 0xFF
+        if main == PX4_MAIN["AUTO"] and (self.mode >> 24) == PX4_AUTO_LAND:
+            return "AUTO_LAND"
         return next((k for k, v in PX4_MAIN.items() if v == main), str(main))
 
     @property
     def estimate(self) -> np.ndarray:
         return self.true_pos + self.offset
 
+    @property
+    def landed(self) -> bool:
+        """The landing detector: on the ground and still for at least 0.5 s."""
+        return self.landed_since is not None and self.t - self.landed_since >= 0.5
+
     def ev_healthy(self) -> bool:
         if self.flavour == "ardupilot":
             return self.t - self.ev_last_t < 0.3
         return self.ev_fusing
+
+    def position_ok(self) -> bool:
+        """The EKF has a horizontal position: external navigation healthy for ``ekf_start_s``."""
+        return (self.ev_healthy() and self.ev_healthy_since is not None
+                and self.t - self.ev_healthy_since >= self.ekf_start_s)
 
     def _link_down(self) -> bool:
         f = self.faults
@@ -177,14 +288,17 @@ class MockVehicle:
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._on_setpoint(msg)
         elif kind == "COMMAND_LONG":
-            self._on_command(msg.command, [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5,
-                                           msg.param6, msg.param7])
+            if msg.target_system in (0, self.system_id):
+                self._on_command(msg.command, [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5,
+                                               msg.param6, msg.param7])
         elif kind == "COMMAND_INT":
-            self._on_command(msg.command, [msg.param1, msg.param2, msg.param3, msg.param4, msg.x / 1e7,
-                                           msg.y / 1e7, msg.z])
+            if msg.target_system in (0, self.system_id):
+                self._on_command(msg.command, [msg.param1, msg.param2, msg.param3, msg.param4, msg.x / 1e7,
+                                               msg.y / 1e7, msg.z])
         elif kind == "SET_MODE":
             if msg.target_system == self.system_id:
-                self._set_mode(int(msg.custom_mode))
+                result = self._set_mode(int(msg.custom_mode), int(msg.base_mode))
+                self._ack(mavlink.MAVLINK_MSG_ID_SET_MODE, result)
 
     def _on_odometry(self, msg: Any) -> None:
         c = self.counters
@@ -226,6 +340,7 @@ class MockVehicle:
         use_pos = (mask & POS_IGNORE) != POS_IGNORE
         use_vel = (mask & VEL_IGNORE) != VEL_IGNORE
         use_acc = (mask & ACC_IGNORE) != ACC_IGNORE
+        self.setpoint_times.append(self.t)  # PX4's offboard signal counts any setpoint, in any mode
         if self.flavour == "ardupilot":
             if self.mode != COPTER_MODES["GUIDED"]:
                 c.setpoints_rejected += 1
@@ -241,6 +356,10 @@ class MockVehicle:
         elif frame not in PX4_FRAMES:
             c.setpoints_rejected += 1
             return
+        elif ((self.mode >> 16) & 0xFF) != PX4_MAIN["OFFBOARD"]:
+            self.last_setpoint_t = self.t
+            c.setpoints_rejected += 1  # kept as proof of life, not flown outside OFFBOARD
+            return
         pos, vel, acc = (np.array(v, dtype=float) for v in
                          ([msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz], [msg.afx, msg.afy, msg.afz]))
         if frame in (8, 9):  # body frames: rotate by heading; positions relative to the vehicle
@@ -252,18 +371,21 @@ class MockVehicle:
         self.target_pos = pos if use_pos else None
         self.target_vel = vel if use_vel else np.zeros(3)
         self.target_acc = acc if use_acc else np.zeros(3)
-        if not use_pos:
-            self.target_pos = None
         use_yaw, use_yaw_rate = not mask & YAW_IGNORE, not mask & YAW_RATE_IGNORE
         self.target_yaw = float(msg.yaw) if use_yaw and math.isfinite(msg.yaw) else None
         self.target_yaw_rate = float(msg.yaw_rate) if use_yaw_rate and not use_yaw else 0.0
         self.last_setpoint_t = self.t
-        self.setpoint_times.append(self.t)
         c.setpoints_accepted += 1
 
     def setpoint_rate(self) -> float:
+        """Setpoints received in the last second (Hz)."""
         recent = [t for t in self.setpoint_times if self.t - t <= 1.0]
         return float(len(recent))
+
+    def _offboard_signal(self) -> bool:
+        """Setpoints above 2 Hz for the last second (PX4's offboard proof of life)."""
+        times = [t for t in self.setpoint_times if self.t - t <= 1.05]
+        return len(times) > 2 and times[0] <= self.t - 0.9 and float(np.diff([*times, self.t]).max()) < 0.5
 
     def _hold(self) -> None:
         self.target_pos = self.estimate.copy()
@@ -273,57 +395,147 @@ class MockVehicle:
     def _ack(self, command: int, result: int) -> None:
         self._send(self.mav.command_ack_encode(command, result))
 
-    def _set_mode(self, custom_mode: int) -> int:
-        if self.flavour == "px4" and ((custom_mode >> 16) & 0xFF) == PX4_MAIN["OFFBOARD"]:
-            if self.setpoint_rate() <= 2.0:
-                return mavlink.MAV_RESULT_DENIED
-        if self.flavour == "ardupilot" and custom_mode not in COPTER_MODES.values():
+    def text(self, severity: int, text: str) -> None:
+        """A STATUSTEXT, as the autopilot words it."""
+        self.statustexts.append(text)
+        self._send(self.mav.statustext_encode(severity, text.encode()[:50]))
+
+    def _flying(self) -> bool:
+        return self.armed and not self.landed
+
+    def _set_mode(self, custom_mode: int, base_mode: int = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED) -> int:
+        if not base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return mavlink.MAV_RESULT_UNSUPPORTED
+        if self.flavour == "ardupilot":
+            name = next((k for k, v in COPTER_MODES.items() if v == custom_mode), None)
+            if name is None:
+                self.text(mavlink.MAV_SEVERITY_WARNING, f"No such mode {custom_mode}")
+                return mavlink.MAV_RESULT_FAILED
+            if self.armed and custom_mode in COPTER_NEEDS_POSITION and not self.position_ok():
+                self.text(mavlink.MAV_SEVERITY_WARNING, f"Mode change to {name} failed: requires position")
+                return mavlink.MAV_RESULT_FAILED
+            if custom_mode == COPTER_MODES["LAND"]:
+                self.land_hold = self.estimate[:2].copy()
+            elif custom_mode == COPTER_MODES["GUIDED"] and self.target_pos is None:
+                self._hold()
+        else:
+            main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+            if main not in PX4_MAIN.values():
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            if main == PX4_MAIN["OFFBOARD"] and not (self._offboard_signal() and self.position_ok()):
+                self.text(mavlink.MAV_SEVERITY_CRITICAL, "Switching to Offboard is currently not available")
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+            if main == PX4_MAIN["AUTO"] and sub == PX4_AUTO_LAND:
+                self.land_hold = self.estimate[:2].copy()
+        changed = custom_mode != self.mode
         self.mode = custom_mode
-        if self.flavour == "ardupilot" and custom_mode == COPTER_MODES["GUIDED"] and self.target_pos is None:
-            self._hold()
+        if changed:
+            self._send(self.heartbeat())
         return mavlink.MAV_RESULT_ACCEPTED
 
     def _on_command(self, command: int, p: list[float]) -> None:
+        before = (self.mode_name, self.armed, self.position_ok(), self.landed, self.setpoint_rate())
+        result = self._command(command, p)
+        entry = mavlink.enums["MAV_CMD"].get(command)
+        name = entry.name if entry is not None else str(command)
+        self.commands.append(CommandRecord(self.t, time.monotonic(), name, tuple(p), result, *before))
+        if result is not None:
+            self._ack(command, result)
+
+    def _command(self, command: int, p: list[float]) -> int | None:
         if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-            self._ack(command, self._arm(p[0] >= 0.5))
-        elif command == mavlink.MAV_CMD_DO_SET_MODE:
+            return self._arm(p[0] >= 0.5, int(round(p[1])) == FORCE_MAGIC)
+        if command == mavlink.MAV_CMD_DO_SET_MODE:
             custom = int(p[1]) if self.flavour == "ardupilot" else px4_custom_mode(int(p[1]), int(p[2]))
-            self._ack(command, self._set_mode(custom))
-        elif command == mavlink.MAV_CMD_NAV_TAKEOFF:
-            ok = self.armed and (self.flavour == "px4" or self.mode == COPTER_MODES["GUIDED"])
-            if ok:
-                est = self.estimate
-                self.target_pos = np.array([est[0], est[1], -abs(p[6])])
-                self.target_vel = np.zeros(3)
-                self.target_acc = np.zeros(3)
-                self.last_setpoint_t = self.t
-            self._ack(command, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED)
-        elif command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._set_mode(custom, int(p[0]))
+        if command == mavlink.MAV_CMD_NAV_TAKEOFF:
+            return self._takeoff(abs(p[6]))
+        if command == mavlink.MAV_CMD_NAV_LAND:
+            if self.flavour == "ardupilot":
+                return mavlink.MAV_RESULT_UNSUPPORTED  # Copter lands by mode (LAND), not by this command
+            result = self._set_mode(px4_custom_mode(PX4_MAIN["AUTO"], PX4_AUTO_LAND))
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                self.text(mavlink.MAV_SEVERITY_INFO, "Landing at current position")
+            return result
+        if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             name = mavlink.mavlink_map[int(p[0])].msgname if int(p[0]) in mavlink.mavlink_map else None
             if name is None:
-                self._ack(command, mavlink.MAV_RESULT_DENIED)
-                return
-            self.rates[name] = 0.0 if p[1] < 0 else (1e6 / p[1] if p[1] > 0 else self.rates.get(name, 1.0))
-            self._next_send.setdefault(name, 0.0)
-            self._ack(command, mavlink.MAV_RESULT_ACCEPTED)
-        else:
-            self._ack(command, mavlink.MAV_RESULT_UNSUPPORTED)
-
-    def _arm(self, arm: bool) -> int:
-        if not arm:
-            self.armed = False
+                return mavlink.MAV_RESULT_DENIED
+            self.rates[name] = 0.0 if p[1] < 0 else (1e6 / p[1] if p[1] > 0 else DEFAULT_RATES.get(name, 1.0))
+            self._next_send.setdefault(name, self.t)
             return mavlink.MAV_RESULT_ACCEPTED
-        if not self.ev_healthy():
-            return mavlink.MAV_RESULT_FAILED
-        if self.flavour == "ardupilot" and self.ev_yaw is not None:
-            diff = (self.ev_yaw - self.yaw + math.pi) % (2 * math.pi) - math.pi
-            if abs(diff) > math.radians(10):
+        if command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
+            if self.armed:
                 return mavlink.MAV_RESULT_FAILED
+            if int(p[0]) == 1:
+                self._ack(command, mavlink.MAV_RESULT_ACCEPTED)
+                self._flush(force=True)
+                self.reboots += 1
+                self._boot()
+                return None
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        return mavlink.MAV_RESULT_UNSUPPORTED
+
+    def _takeoff(self, alt: float) -> int:
+        if self.flavour == "px4":
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # the flight climbs PX4 in OFFBOARD
+        if not self.armed or not self.landed or self.mode != COPTER_MODES["GUIDED"] or alt <= -self.estimate[2]:
+            return mavlink.MAV_RESULT_FAILED
+        est = self.estimate
+        self.target_pos = np.array([est[0], est[1], -alt])
+        self.target_vel = np.zeros(3)
+        self.target_acc = np.zeros(3)
+        self.last_setpoint_t = self.t
+        self.taking_off = True
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _arm(self, arm: bool, force: bool = False) -> int:
+        if not arm:
+            if not self.armed:
+                return mavlink.MAV_RESULT_ACCEPTED
+            if self._flying() and not force:
+                if self.flavour == "px4":
+                    self.text(mavlink.MAV_SEVERITY_CRITICAL, "Disarming denied! Not landed")
+                    return mavlink.MAV_RESULT_DENIED
+                return mavlink.MAV_RESULT_FAILED
+            self._disarm()
+            return mavlink.MAV_RESULT_ACCEPTED
+        if self.armed:
+            return mavlink.MAV_RESULT_ACCEPTED
+        if self.flavour == "px4":
+            if not self.landed:
+                self.text(mavlink.MAV_SEVERITY_CRITICAL, "Arming denied! Not landed")
+                return mavlink.MAV_RESULT_DENIED
+            if not self.position_ok():
+                self.text(mavlink.MAV_SEVERITY_CRITICAL, "Arming denied! Preflight checks have failed")
+                return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+        else:
+            if not self.ev_healthy():
+                self.text(mavlink.MAV_SEVERITY_CRITICAL, "Arm: VisOdom: not healthy")
+                return mavlink.MAV_RESULT_FAILED
+            if self.mode in COPTER_NEEDS_POSITION and not self.position_ok():
+                self.text(mavlink.MAV_SEVERITY_CRITICAL, "Arm: Need Position Estimate")
+                return mavlink.MAV_RESULT_FAILED
+            if self.ev_yaw is not None:
+                diff = (self.ev_yaw - self.yaw + math.pi) % (2 * math.pi) - math.pi
+                if abs(diff) > math.radians(10):
+                    self.text(mavlink.MAV_SEVERITY_CRITICAL, "Arm: VisOdom: yaw differs from AHRS")
+                    return mavlink.MAV_RESULT_FAILED
         self.armed = True
+        self.armed_at = self.t
+        self.taking_off = False
+        self._send(self.heartbeat())
         if self.target_pos is None:
             self._hold()
         return mavlink.MAV_RESULT_ACCEPTED
+
+    def _disarm(self) -> None:
+        self.armed = False
+        self.taking_off = False
+        self.target_pos = None
+        self.target_vel = np.zeros(3)
+        self.target_acc = np.zeros(3)
+        self._send(self.heartbeat())
 
     # --- dynamics and telemetry -----------------------------------------------------------
     def step(self, dt: float) -> None:
@@ -335,8 +547,28 @@ class MockVehicle:
             self._telemetry()
             self._flush()
 
+    def _landing(self) -> bool:
+        if self.flavour == "ardupilot":
+            return self.mode == COPTER_MODES["LAND"]
+        return self.mode == px4_custom_mode(PX4_MAIN["AUTO"], PX4_AUTO_LAND)
+
     def _rules(self) -> None:
         since = self.t - self.last_setpoint_t
+        if self.ev_healthy():
+            if self.ev_healthy_since is None:
+                self.ev_healthy_since = self.t
+        else:
+            self.ev_healthy_since = None
+        if self.armed:
+            self.max_pose_gap_armed_s = max(self.max_pose_gap_armed_s, self.t - max(self.ev_last_t, self.armed_at))
+        on_ground = self.true_pos[2] >= -0.02 and abs(self.true_vel[2]) < 0.05
+        if on_ground:
+            if self.landed_since is None:
+                self.landed_since = self.t
+        else:
+            self.landed_since = None
+        if self.taking_off and self.true_pos[2] < -0.3:
+            self.taking_off = False
         if self.flavour == "ardupilot" and since > 3.0 and (self.target_vel.any() or self.target_acc.any()):
             self.target_vel = np.zeros(3)
             self.target_acc = np.zeros(3)
@@ -347,12 +579,29 @@ class MockVehicle:
                 self._hold()
             if self.ev_fusing and self.t - self.ev_last_t > 0.4:
                 self.ev_fusing = False
+        if self._landing() and self.armed:
+            speed = self.limits.land_speed_ms or (0.5 if self.flavour == "ardupilot" else 0.7)
+            hold = self.land_hold if self.land_hold is not None else self.estimate[:2]
+            self.target_pos = np.array([hold[0], hold[1], self.estimate[2] + speed * 0.5])
+            self.target_vel = np.array([0.0, 0.0, speed])
+            self.target_acc = np.zeros(3)
+            if self.landed and self.t - self.landed_since >= (0.5 if self.flavour == "ardupilot" else 2.0):
+                self._disarm()
+        elif (self.armed and self.landed and not self.taking_off
+              and self.t - max(self.armed_at, self.landed_since or self.t) > 10.0):
+            self._disarm()  # DISARM_DELAY / COM_DISARM_PRFLT: armed on the ground without taking off
         if not self.ev_healthy():
             self.offset = self.offset + self.rng.gauss(0, 0.002) * np.array([1.0, 1.0, 0.0])
 
+    def _grounded(self) -> bool:
+        """ArduPilot on the ground in GUIDED waits for a takeoff command; PX4 climbs on setpoints."""
+        return (self.flavour == "ardupilot" and self.landed_since is not None and not self.taking_off
+                and not self._landing())
+
     def _dynamics(self, dt: float) -> None:
         lim = self.limits
-        if not self.armed or self.target_pos is None and not self.target_vel.any():
+        if (not self.armed or self.target_pos is None and not self.target_vel.any()) or (
+                self._grounded() and self.true_pos[2] >= -0.02):
             if self.true_pos[2] < 0:  # disarmed in the air: fall to the ground
                 self.true_vel = np.array([0.0, 0.0, min(self.true_vel[2] + 9.81 * dt, 5.0)])
             else:
@@ -383,7 +632,7 @@ class MockVehicle:
 
     def _due(self, name: str) -> bool:
         rate = self.rates.get(name, 0.0)
-        if rate <= 0 or self.t < self._next_send[name]:
+        if rate <= 0 or self.t < self._next_send.get(name, self.t):
             return False
         self._next_send[name] = self.t + 1.0 / rate
         return True
@@ -394,8 +643,17 @@ class MockVehicle:
         state = mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
         return self.mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, autopilot, base, self.mode, state)
 
+    def landed_state(self) -> int:
+        if not self.armed or self.landed:
+            return mavlink.MAV_LANDED_STATE_ON_GROUND
+        if self._landing():
+            return mavlink.MAV_LANDED_STATE_LANDING
+        if self.taking_off:
+            return mavlink.MAV_LANDED_STATE_TAKEOFF
+        return mavlink.MAV_LANDED_STATE_IN_AIR
+
     def _telemetry(self) -> None:
-        boot_ms = int(self.t * 1000)
+        boot_ms = int((self.t - self.boot_t) * 1000)
         if self._due("HEARTBEAT"):
             self._send(self.heartbeat())
         if self._due("LOCAL_POSITION_NED"):
@@ -407,13 +665,19 @@ class MockVehicle:
             pitch = -math.atan2(self.accel[0], 9.81)
             self._send(self.mav.attitude_encode(boot_ms, roll, pitch, self.yaw, 0.0, 0.0, 0.0))
         if self._due("SYS_STATUS"):
-            self._send(self.mav.sys_status_encode(0, 0, 0, 500, 12600, -1, -1, 0, 0, 0, 0, 0, 0))
+            health = PREARM if self.position_ok() and (self.flavour == "px4" or self.ev_healthy()) else 0
+            self._send(self.mav.sys_status_encode(PREARM, PREARM, health, 500, 12600, -1, -1, 0, 0, 0, 0, 0, 0))
+        if self._due("EKF_STATUS_REPORT") and self.flavour == "ardupilot":
+            flags = EKF_POSITION_FLAGS if self.position_ok() else EKF_NO_POSITION_FLAGS
+            self._send(self.mav.ekf_status_report_encode(flags, 0.1, 0.1, 0.1, 0.1, 0.0))
+        if self._due("EXTENDED_SYS_STATE"):
+            self._send(self.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state()))
 
     def _send(self, msg: Any) -> None:
         self._outbox.append((self.t + self.faults.latency_s, msg))
 
-    def _flush(self) -> None:
-        while self._outbox and self._outbox[0][0] <= self.t:
+    def _flush(self, force: bool = False) -> None:
+        while self._outbox and (force or self._outbox[0][0] <= self.t):
             msg = self._outbox.popleft()[1]
             if self._link_down() or self.rng.random() * 100 < self.faults.loss_percent:
                 continue

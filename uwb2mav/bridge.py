@@ -18,13 +18,16 @@ from typing import IO
 from uwb2mav.bridge_config import BridgeConfig
 from uwb2mav.io.sources import RangeSource
 from uwb2mav.mavlink.mav import MavLink
-from uwb2mav.mavlink.publisher import attitude_of, ground_station_messages, pose_message, pose_of
+from uwb2mav.mavlink.publisher import ground_station_messages, pose_message, pose_of
+from uwb2mav.mavlink.telemetry import StreamKeeper, VehicleState, streams_for
 from uwb2mav.ranges import Range
 from uwb2mav.solver.assembler import Frame, FrameAssembler
 from uwb2mav.solver.localization import Localizer, Solution
 
 log = logging.getLogger(__name__)
 
+ATTITUDE_MAX_AGE_S = 0.5
+"""A pose goes out only with the vehicle's own ATTITUDE at most this old (seconds)."""
 POSITIONS_HEADER = "t,node,x,y,cov_xx,cov_xy,cov_yy,flags"
 
 
@@ -38,6 +41,8 @@ class BridgeStats:
     """Pose messages sent per vehicle node."""
     withheld: dict[int, int] = field(default_factory=dict)
     """Frames in which a vehicle's node was flagged or unlocated, so nothing was sent."""
+    withheld_why: dict[str, int] = field(default_factory=dict)
+    """Withheld poses by reason ("no ATTITUDE", "unlocated or flagged", ...)."""
     started: float = field(default_factory=time.monotonic)
 
 
@@ -84,6 +89,11 @@ class Bridge:
                             name=f"vehicle{v.node}")
             for v in config.vehicles
         }
+        self.vehicle_states: dict[int, VehicleState] = {
+            v.node: VehicleState(self.vehicle_links[v.node], v.system_id, f"{v.node} (system {v.system_id})")
+            for v in config.vehicles
+        }
+        self.streams = StreamKeeper(self.vehicle_states, {v.node: streams_for(v.profile) for v in config.vehicles})
         self.gcs_links = [MavLink(g.link, config.system_id, signing_key=config.signing_key, allow_sysids=allow,
                                   name=f"gcs{i}") for i, g in enumerate(config.ground_stations)]
         self._gcs_next = [0.0] * len(self.gcs_links)
@@ -91,10 +101,12 @@ class Bridge:
         self.last_solution: Solution | None = None
         self.last_frame: Frame | None = None
         self._solved_times: list[float] = []
+        self._withheld_said: set[tuple[int, str]] = set()
 
     def start(self) -> Bridge:
         for link in [*self.vehicle_links.values(), *self.gcs_links]:
             link.start(self.config.heartbeat_hz)
+        self.streams.start()
         return self
 
     # --- the loop ----------------------------------------------------------------------
@@ -135,19 +147,30 @@ class Bridge:
         for v in cfg.vehicles:
             link = self.vehicle_links[v.node]
             if not solution.success or not solution.good(v.node):
-                self.stats.withheld[v.node] = self.stats.withheld.get(v.node, 0) + 1
+                self._withhold(v.node, "unlocated or flagged")
                 continue
-            attitude = attitude_of(link.latest(v.system_id, "ATTITUDE")) or (0.0, 0.0, 0.0)
+            attitude = self.vehicle_states[v.node].attitude_rpy(ATTITUDE_MAX_AGE_S)
+            if attitude is None:  # never a made-up attitude: the EKF would take its yaw
+                self._withhold(v.node, "no ATTITUDE")
+                continue
             z_up = cfg.z_m
             if cfg.z_source == "vehicle":
                 lpn = link.latest(v.system_id, "LOCAL_POSITION_NED")
                 if lpn is None:
-                    self.stats.withheld[v.node] = self.stats.withheld.get(v.node, 0) + 1
+                    self._withhold(v.node, "no LOCAL_POSITION_NED")
                     continue
                 z_up = -float(lpn.z)
             pose = pose_of(solution, v.node, cfg.heading_rad, z_up, cfg.z_variance_m2, attitude, reset)
             if link.send(pose_message(link.mav, pose, v.profile, v.message)):
                 self.stats.sent[v.node] = self.stats.sent.get(v.node, 0) + 1
+
+    def _withhold(self, node: int, why: str) -> None:
+        self.stats.withheld[node] = self.stats.withheld.get(node, 0) + 1
+        self.stats.withheld_why[why] = self.stats.withheld_why.get(why, 0) + 1
+        if (node, why) not in self._withheld_said and why != "unlocated or flagged":
+            self._withheld_said.add((node, why))
+            log.warning("vehicle %d: pose withheld: %s (none received, or none for %.1f s)", node, why,
+                        ATTITUDE_MAX_AGE_S)
 
     def health(self) -> dict[str, float]:
         sol = self.last_solution
@@ -192,7 +215,9 @@ class Bridge:
         return self.stats
 
     def close(self) -> None:
-        self.source.close()
+        self.streams.stop()
+        if self.source is not None:
+            self.source.close()
         for link in [*self.vehicle_links.values(), *self.gcs_links]:
             link.close()
         if self.positions is not None:

@@ -45,3 +45,21 @@ class CalibrationError(Uwb2MavError):
 
 class LocalizationError(Uwb2MavError):
     """Inputs to the localizer are unusable (unknown nodes, bad gauge, ...)."""
+
+
+class MissionError(Uwb2MavError):
+    """A mission failed or was aborted while running: ``uwb2mav run`` exits 4.
+
+    The message names the vehicle (node and system id) and the step that failed.
+    """
+
+    def __init__(self, message: str, node: int | None = None, step: str = "") -> None:
+        self.node = node
+        self.step = step
+        where = (f"vehicle {node}" if node is not None else "") + (f", step {step!r}" if step else "")
+        super().__init__(f"{where}: {message}" if where else message)
+
+
+class MissionPlanError(Uwb2MavError):
+    """A mission cannot be flown with these vehicles where they are (slots, separation,
+    geofence, limits, vehicle count, files); found before any command is sent."""

@@ -1,18 +1,29 @@
-"""Formation flight on top of the bridge: missions, the autopilot sequences, setpoint streaming.
+"""Formation flight on top of the bridge: a per-vehicle sequence driven by what each vehicle says.
 
-A mission (TOML) is a sequence of formations with hold times and limits. The runner takes
-off (ArduPilot: GUIDED, arm, takeoff; PX4: stream setpoints, OFFBOARD, arm), then for each
-formation assigns vehicles to slots, plans one synchronised ruckig move, streams
-SET_POSITION_TARGET_LOCAL_NED (frame LOCAL_NED, type_mask 3072: position, velocity and
-acceleration; 2048 with yaw when the formation sets ``yaw_deg``, turned on its own ruckig
-instance) to each vehicle on its own link, and keeps sending the final setpoint while it
-holds. Setpoints are converted with the bridge's NED conversion and corrected for any
-offset between the bridge's pose and the vehicle's own LOCAL_POSITION_NED.
+Order of a mission (each step confirmed by the vehicle before the next; every vehicle
+finishes a step before any starts the next, so nobody takes off alone):
 
-Safety: every plan is checked (separation floor along the whole move, speed and
-acceleration limits, geofence) before anything is sent. When a vehicle's localization goes
-stale or its link drops, every vehicle holds (setpoint at its current position, zero
-velocity) and the mission pauses; it re-plans from where the vehicles are once all recover.
+1. ready: every vehicle located by the bridge, its HEARTBEAT, LOCAL_POSITION_NED and the
+   requested streams arriving;
+2. check: the whole mission planned from where the vehicles are (``check_mission``),
+   before any command;
+3. start (rules per autopilot in ``uwb2mav.mavlink.autopilots``): the estimator reports a
+   horizontal position; PX4 gets setpoints for over a second; the flight mode (GUIDED /
+   OFFBOARD) accepted in COMMAND_ACK and seen in HEARTBEAT; armed, seen in HEARTBEAT;
+   climb (ArduPilot NAV_TAKEOFF, PX4 setpoints) seen in LOCAL_POSITION_NED;
+4. the formations, streamed on a deadline clock (``uwb2mav.flight_setpoints``);
+5. the ending: LAND / AUTO_LAND, landed in EXTENDED_SYS_STATE, disarmed in HEARTBEAT.
+
+Every command waits for its ACK (re-sent without one; a refusal is logged with the vehicle
+and the command name and retried until the step's timeout). A failed step, an abort
+(``abort``: a signal) or a vehicle lost in flight lands every vehicle that is armed;
+``error`` then holds a MissionError naming the vehicle and step.
+
+During the formations every flying vehicle is watched on each setpoint tick: one that
+leaves the flight mode, disarms, reboots, goes silent, or whose pose goes stale makes
+every vehicle hold on that tick. A stale pose or link that comes back resumes the
+mission; a vehicle that needs a new start is restarted (``on_vehicle_loss = "resume"``)
+or makes all land (``"land"``); nothing comes back within ``recover_timeout_s``: all land.
 """
 
 from __future__ import annotations
@@ -21,20 +32,38 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from formations import shapes
 from formations.assignment import assign
 from formations.errors import FormationError
-from formations.trajectory import Limits, Plan, check_plan, plan
+from formations.trajectory import Plan, check_plan, plan
 from uwb2mav.bridge import Bridge
-from uwb2mav.mavlink.mav import mavlink
+from uwb2mav.errors import MissionError, MissionPlanError
+from uwb2mav.flight_setpoints import Setpoint, SetpointStreamer, constant
+from uwb2mav.mavlink.autopilots import Autopilot, autopilot_for
+from uwb2mav.mavlink.mav import mavlink, result_name
 from uwb2mav.mavlink.ned import ned_to_relative, relative_to_ned, yaw_from_ned, yaw_to_ned
-from uwb2mav.tomlcheck import Table, check_format, load_toml
+from uwb2mav.mavlink.telemetry import VehicleState
+from uwb2mav.mission import (
+    SHAPES,
+    CheckedStep,
+    FormationStep,
+    Mission,
+    Timeouts,
+    check_mission,
+    formation_slots,
+    load_mission,
+    moving_formation,
+    step_goals,
+)
+
+__all__ = ["SHAPES", "FlightLog", "FormationFlight", "FormationStep", "Mission", "Timeouts", "formation_slots",
+           "load_mission"]
 
 log = logging.getLogger(__name__)
 
@@ -42,97 +71,12 @@ MASK_POS_VEL_ACC = 3072
 MASK_POS_VEL_ACC_YAW = 2048
 HOVER_SPEED_MS = 0.1
 """Telemetry speeds below this are hover jitter: the move starts from rest (Phase synchronisation)."""
-COPTER_GUIDED = 4
-PX4_OFFBOARD = 6
+CLIMB_TOLERANCE_M = 0.2
+LANDED = mavlink.MAV_LANDED_STATE_ON_GROUND
 
 
-@dataclass(frozen=True)
-class FormationStep:
-    shape: str
-    params: dict[str, Any]
-    hold_s: float
-    yaw_rad: float | None = None
-    """Heading every vehicle turns to, relative frame (counter-clockwise from +x); None: yaw
-    left to the autopilot."""
-
-
-@dataclass(frozen=True)
-class Mission:
-    steps: tuple[FormationStep, ...]
-    altitude_m: float = 2.0
-    separation_floor_m: float = 0.8
-    stream_hz: float = 20.0
-    geofence_radius_m: float = 30.0
-    limits: Limits = field(default_factory=Limits)
-    stale_s: float = 0.35
-    link_timeout_s: float = 1.5
-
-
-SHAPES = {"square": ("side_m",), "rectangle": ("length_m", "width_m"), "line": ("spacing_m",),
-          "polygon": ("radius_m",), "grid": ("spacing_m",), "file": ("file",), "moving": ("side_m", "speed_ms")}
-
-
-def load_mission(path: str | Path) -> Mission:
-    """Read a mission file::
-
-        format = "uwb2mav-mission"
-        version = 1
-        altitude_m = 2.0
-        separation_floor_m = 0.8
-        [limits]
-        max_speed_ms = 1.0
-        [[formations]]
-        shape = "square"      # rectangle (length_m, width_m), line/grid (spacing_m), polygon (radius_m), file
-        side_m = 3.0
-        centre = [1.5, 1.5]
-        heading_deg = 0.0
-        yaw_deg = 90.0        # optional: every vehicle faces +y; without it yaw is left alone
-        hold_s = 5.0
-    """
-    path = Path(path)
-    root = Table(load_toml(path), str(path))
-    check_format(root, "uwb2mav-mission", (1,))
-    lt = root.table("limits", optional=True)
-    defaults = Limits()
-    limits = Limits(**{name: lt.float(name, getattr(defaults, name), lo=1e-6) for name in vars(defaults)})
-    lt.reject_unknown()
-    steps = []
-    for ft in root.tables("formations"):
-        shape = ft.str("shape", choices=tuple(SHAPES))
-        params: dict[str, Any] = {}
-        for key in SHAPES[shape]:
-            params[key] = str(path.parent / ft.str(key)) if key == "file" else ft.float(key, lo=0.0)
-        centre = ft.raw("centre", [0.0, 0.0])
-        if not (isinstance(centre, list) and len(centre) == 2 and all(isinstance(c, (int, float)) for c in centre)):
-            raise ft.error("centre", "[x, y] in metres")
-        params["centre"] = (float(centre[0]), float(centre[1]))
-        if shape == "moving":
-            waypoints = ft.raw("waypoints")
-            if not (isinstance(waypoints, list) and len(waypoints) >= 2
-                    and all(isinstance(w, list) and len(w) == 2 for w in waypoints)):
-                raise ft.error("waypoints", "a list of at least two [x, y] points in metres")
-            params["waypoints"] = waypoints
-        params["heading_rad"] = math.radians(ft.float("heading_deg", 0.0))
-        yaw_deg = ft.float("yaw_deg", None, lo=-360.0, hi=360.0)
-        steps.append(FormationStep(shape, params, ft.float("hold_s", 3.0, lo=0.0),
-                                   None if yaw_deg is None else math.radians(yaw_deg)))
-        ft.reject_unknown()
-    mission = Mission(tuple(steps), root.float("altitude_m", 2.0, lo=0.3, hi=100.0),
-                      root.float("separation_floor_m", 0.8, lo=0.1), root.float("stream_hz", 20.0, lo=10.0, hi=50.0),
-                      root.float("geofence_radius_m", 30.0, lo=1.0), limits)
-    root.reject_unknown()
-    if not steps:
-        raise root.error("formations", "at least one [[formations]] entry")
-    return mission
-
-
-def formation_slots(step: FormationStep, n: int, altitude_m: float, min_separation_m: float) -> np.ndarray:
-    p = dict(step.params)
-    common = {"centre": p.pop("centre"), "heading_rad": p.pop("heading_rad"), "altitude_m": altitude_m,
-              "min_separation_m": min_separation_m}
-    if step.shape == "file":
-        return shapes.slots_from_file(p["file"], n, min_separation_m)
-    return getattr(shapes, step.shape)(n, *p.values(), **common)  # type: ignore[no-any-return]
+class Stopped(Exception):
+    """The flight thread was told to stop at once (second signal)."""
 
 
 @dataclass
@@ -143,9 +87,14 @@ class FlightLog:
     plans: list[tuple[float, Plan]] = field(default_factory=list)
     setpoints_sent: int = 0
     pauses: int = 0
+    confirmed: dict[int, dict[str, float]] = field(default_factory=dict)
+    """node -> step name -> when the vehicle confirmed it (mode, armed, airborne, landed, disarmed)."""
+    vehicle_events: dict[int, list[str]] = field(default_factory=dict)
 
-    def add(self, what: str) -> None:
+    def add(self, what: str, node: int | None = None) -> None:
         self.events.append((time.monotonic(), what))
+        if node is not None:
+            self.vehicle_events.setdefault(node, []).append(what)
         log.info("flight: %s", what)
 
 
@@ -159,10 +108,20 @@ class FormationFlight:
         self.nodes = [v.node for v in self.config.vehicles]
         self.gauge = self.config.network.gauge
         self.log = FlightLog()
-        self._stop = threading.Event()
+        self.autopilots: dict[int, Autopilot] = {v.node: autopilot_for(v.profile) for v in self.config.vehicles}
+        self.states: dict[int, VehicleState] = bridge.vehicle_states
+        self.streamer = SetpointStreamer(mission.stream_hz, self._send, self._check_setpoint, self.measured_position,
+                                         self._watch_problem)
+        self._kill = threading.Event()
+        self._abort = threading.Event()
+        self.abort_reason = ""
         self._thread = threading.Thread(target=self._run, name="flight", daemon=True)
         self._last_good: dict[int, float] = {}
         self._last_pose_ned: dict[int, np.ndarray] = {}
+        self.flying: set[int] = set()
+        """Vehicles that completed their start and are not landing: the ones watched."""
+        self._reboots: dict[int, int] = {}
+        self.checked: list[CheckedStep] = []
         self.state = "idle"
         self.done = threading.Event()
         self.error: Exception | None = None
@@ -181,18 +140,14 @@ class FormationFlight:
         return next(v for v in self.config.vehicles if v.node == node)
 
     def _lpn(self, node: int) -> Any:
-        v = self._vehicle(node)
-        return self.bridge.vehicle_links[node].latest(v.system_id, "LOCAL_POSITION_NED")
+        return self.states[node].lpn
+
+    def pose_age(self, node: int) -> float:
+        return time.monotonic() - self._last_good.get(node, -math.inf)
 
     def healthy(self) -> bool:
-        now = time.monotonic()
-        for node in self.nodes:
-            link = self.bridge.vehicle_links[node]
-            if now - self._last_good.get(node, -math.inf) > self.mission.stale_s:
-                return False
-            if now - link.stats.last_rx > self.mission.link_timeout_s:
-                return False
-        return True
+        return all(self.pose_age(n) <= self.mission.stale_s and self.states[n].age("HEARTBEAT")
+                   <= self.mission.link_timeout_s for n in self.nodes)
 
     def current_positions(self) -> np.ndarray:
         """(N, 3) vehicles in the relative frame (x, y from localization, z from the vehicle)."""
@@ -205,12 +160,21 @@ class FormationFlight:
             out.append([xy[0], xy[1], z])
         return np.array(out)
 
+    def measured_position(self, node: int) -> np.ndarray | None:
+        """Where ``node`` is now (relative frame): its LOCAL_POSITION_NED moved by the pose offset."""
+        lpn = self._lpn(node)
+        if lpn is None:
+            return None
+        off = self._offset(node)
+        x, y, z = ned_to_relative(lpn.x - off[0], lpn.y - off[1], lpn.z, self.config.heading_rad)
+        return np.array([x, y, z], dtype=float)
+
     def current_yaws(self) -> np.ndarray:
         """(N,) vehicle headings in the relative frame (radians, counter-clockwise from +x), from
         their ATTITUDE."""
         out = []
         for node in self.nodes:
-            att = self.bridge.vehicle_links[node].latest(self._vehicle(node).system_id, "ATTITUDE")
+            att = self.states[node].attitude
             if att is None:
                 raise FormationError(f"node {node}: no ATTITUDE from its vehicle, so no heading to turn from")
             out.append(yaw_from_ned(float(att.yaw), self.config.heading_rad))
@@ -237,6 +201,25 @@ class FormationFlight:
             return np.zeros(2)
         return np.array([lpn.x, lpn.y]) - pose
 
+    def _check_setpoint(self, node: int, sp: Setpoint) -> str | None:
+        m = self.mission
+        if not np.isfinite(sp.pos).all():
+            return f"vehicle {node}: setpoint is not finite"
+        r = float(np.hypot(sp.pos[0], sp.pos[1]))
+        if r > m.geofence_radius_m:
+            return f"vehicle {node}: setpoint {r:.1f} m out, outside the {m.geofence_radius_m} m geofence"
+        if sp.pos[2] > m.ceiling:
+            return f"vehicle {node}: setpoint at {sp.pos[2]:.1f} m, above the {m.ceiling:.1f} m ceiling"
+        off = float(np.linalg.norm(self._offset(node)))
+        if off > m.max_offset_m:
+            return (f"vehicle {node}: its LOCAL_POSITION_NED is {off:.2f} m from its pose, more than "
+                    f"max_offset_m = {m.max_offset_m}")
+        return None
+
+    def _send(self, node: int, sp: Setpoint) -> bool:
+        self.send_setpoint(node, sp.pos, sp.vel, sp.acc, sp.yaw)
+        return True
+
     def send_setpoint(self, node: int, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray,
                       yaw: float | None = None) -> None:
         """One setpoint in the relative frame (metres, m/s, m/s^2, z up; ``yaw`` radians
@@ -255,110 +238,340 @@ class FormationFlight:
         if link.send(msg):
             self.log.setpoints_sent += 1
 
-    def command(self, node: int, command: int, *params: float) -> None:
-        v = self._vehicle(node)
-        p = list(params) + [0.0] * (7 - len(params))
-        link = self.bridge.vehicle_links[node]
-        link.send(link.mav.command_long_encode(v.system_id, 1, command, 0, *p))
-
-    def hold_all(self) -> None:
-        for k, node in enumerate(self.nodes):
-            pos = self.current_positions()[k]
-            if np.isfinite(pos).all():
-                self.send_setpoint(node, pos, np.zeros(3), np.zeros(3))
-
-    # --- the sequence ------------------------------------------------------------------------
+    # --- control -----------------------------------------------------------------------------
     def start(self) -> FormationFlight:
         self._thread.start()
         return self
 
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=3.0)
+    def abort(self, reason: str = "aborted") -> None:
+        """Stop the mission and land every armed vehicle (a first SIGINT/SIGTERM)."""
+        if not self._abort.is_set():
+            self.abort_reason = reason
+            self._abort.set()
+            self.log.add(f"abort: {reason}: landing every vehicle")
 
-    def _sleep(self, seconds: float) -> bool:
-        return not self._stop.wait(seconds)
+    def stop(self, timeout_s: float = 3.0) -> None:
+        """Stop at once, landing or not (a second signal, or the end of a run)."""
+        self._kill.set()
+        self._abort.set()
+        self._thread.join(timeout=timeout_s)
+        self.streamer.stop()
 
-    def _wait(self, condition: Any, timeout_s: float, what: str) -> None:
+    def airborne(self) -> list[int]:
+        """Vehicles that are armed now (as their HEARTBEAT says)."""
+        return [n for n in self.nodes if self.states[n].armed]
+
+    def _sleep(self, seconds: float, abortable: bool = True) -> None:
+        if self._kill.wait(seconds):
+            raise Stopped
+        if abortable and self._abort.is_set():
+            raise MissionError(self.abort_reason or "aborted", step=self.state)
+
+    def _wait(self, condition: Callable[[], bool], timeout_s: float, node: int | None, step: str,
+              why: Callable[[], str] | None = None, abortable: bool = True) -> None:
         deadline = time.monotonic() + timeout_s
         while not condition():
             if time.monotonic() > deadline:
-                raise FormationError(f"timed out waiting for {what}")
-            if not self._sleep(0.05):
-                raise FormationError("stopped")
+                detail = f": {why()}" if why is not None else ""
+                raise MissionError(f"timed out after {timeout_s:.0f} s{detail}", node, step)
+            self._sleep(0.05, abortable)
 
+    def _parallel(self, nodes: list[int], fn: Callable[[int], None]) -> None:
+        """``fn(node)`` for every node at once; the first MissionError is raised after all end."""
+        if len(nodes) <= 1:
+            for node in nodes:
+                fn(node)
+            return
+        with ThreadPoolExecutor(max_workers=len(nodes)) as pool:
+            futures = [pool.submit(fn, node) for node in nodes]
+        errors = [f.exception() for f in futures if f.exception() is not None]
+        if errors:
+            raise errors[0]  # type: ignore[misc]
+
+    def _command(self, node: int, step: str, command: tuple[int, tuple[float, ...]], confirm: Callable[[], bool],
+                 timeout_s: float, abortable: bool = True) -> None:
+        """Send ``command`` until ACCEPTED and ``confirm()`` holds (HEARTBEAT), within ``timeout_s``."""
+        state = self.states[node]
+        link = self.bridge.vehicle_links[node]
+        deadline = time.monotonic() + timeout_s
+        while True:
+            sent_at = time.monotonic()
+            result = link.command(state.system_id, command[0], command[1], timeout_s=self.mission.timeouts.command_s)
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                try:
+                    self._wait(confirm, 3.0, node, step, abortable=abortable)
+                    self.log.confirmed.setdefault(node, {})[step] = time.monotonic()
+                    self.log.add(f"vehicle {node}: {step} confirmed", node)
+                    return
+                except MissionError:
+                    self.log.add(f"vehicle {node}: {step} accepted but not seen in HEARTBEAT", node)
+            else:
+                text = state.last_text(sent_at - 0.2)
+                self.log.add(f"vehicle {node}: {step}: {result_name(result)}" + (f" ({text})" if text else ""), node)
+            if time.monotonic() > deadline:
+                text = state.last_text(sent_at - 0.2)
+                raise MissionError(f"{result_name(result)}" + (f", vehicle said {text!r}" if text else ""), node, step)
+            self._sleep(1.0, abortable)
+
+    # --- the sequence ------------------------------------------------------------------------
     def _run(self) -> None:
+        self.streamer.start()
         try:
-            self._wait(self.healthy, 15.0, "localization and telemetry from every vehicle")
-            self.takeoff()
-            for step in self.mission.steps:
+            self.wait_ready()
+            self.checked = self.check()
+            self.start_vehicles(self.nodes)
+            for i, step in enumerate(self.mission.steps, 1):
+                self.state = f"formation {i} ({step.shape})"
                 self.fly(step)
+            if self.mission.end == "hold" and self.mission.end_hold_s > 0:
+                self.log.add(f"end: holding for {self.mission.end_hold_s:.1f} s")
+                self._hold_for(self.mission.end_hold_s)
+            self.land_all("mission complete")
             self.state = "done"
-            self.log.add("mission complete")
-        except FormationError as exc:
-            self.error = exc
-            self.state = "failed"
-            self.log.add(f"mission stopped: {exc}")
-            self.hold_all()
+            self.log.add("mission complete: every vehicle landed and disarmed")
+        except (MissionError, MissionPlanError, FormationError) as exc:
+            self.error = exc if not isinstance(exc, FormationError) else MissionError(str(exc), step=self.state)
+            step = self.state
+            self.state = "aborted" if self._abort.is_set() else "failed"
+            self.log.add(f"mission stopped in {step}: {self.error}")
+            self._land_after_failure()
+        except Stopped:
+            self.state = "stopped"
+            self.error = self.error or MissionError("stopped at once (second signal)", step=self.state)
         finally:
+            self.streamer.stop()
             self.done.set()
 
-    def takeoff(self) -> None:
-        self.state = "takeoff"
-        alt = self.mission.altitude_m
-        period = 1.0 / self.mission.stream_hz
-        profiles = {self._vehicle(n).profile for n in self.nodes}
-        if profiles == {"px4"}:
-            start = self.current_positions()
-            target = start.copy()
-            target[:, 2] = alt
-            for _ in range(int(self.mission.stream_hz)):  # > 2 Hz for a second before OFFBOARD
-                for k, node in enumerate(self.nodes):
-                    self.send_setpoint(node, start[k], np.zeros(3), np.zeros(3))
-                self._sleep(period)
-            for node in self.nodes:
-                self.command(node, mavlink.MAV_CMD_DO_SET_MODE, 1, PX4_OFFBOARD)
-                self.command(node, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-            self.log.add("PX4: OFFBOARD and armed")
-            self._move(target, "takeoff")
-            self._settle()
+    def _land_after_failure(self) -> None:
+        if not self.airborne():
             return
+        try:
+            self.land_all("after the failure")
+        except MissionError as exc:
+            self.log.add(f"landing after the failure: {exc}")
+        except Stopped:
+            pass
+
+    def wait_ready(self) -> None:
+        self.state = "ready"
+        t = self.mission.timeouts
+
+        def missing() -> list[str]:
+            out = []
+            for node in self.nodes:
+                s = self.states[node]
+                what = [name for name, ok in (
+                    ("localization", self.pose_age(node) <= self.mission.stale_s),
+                    ("HEARTBEAT", s.age("HEARTBEAT") <= self.mission.link_timeout_s),
+                    ("LOCAL_POSITION_NED", s.age("LOCAL_POSITION_NED") <= 1.0),
+                    ("ATTITUDE", s.age("ATTITUDE") <= 1.0)) if not ok]
+                what += [m for m in self.bridge.streams.missing(node) if m not in what]
+                if what:
+                    out.append(f"vehicle {node} (system {s.system_id}): no {', '.join(what)}")
+            return out
+
+        self._wait(lambda: not missing(), t.ready_s, None, "ready", lambda: "; ".join(missing()))
         for node in self.nodes:
-            self.command(node, mavlink.MAV_CMD_DO_SET_MODE, 1, COPTER_GUIDED)
-        self._sleep(0.2)
-        for node in self.nodes:
-            self.command(node, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        self._sleep(0.2)
-        for node in self.nodes:
-            self.command(node, mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt)
-        self.log.add("ArduPilot: GUIDED, armed, takeoff")
-        self._wait(lambda: np.all(np.abs(self.current_positions()[:, 2] - alt) < 0.15), 20.0, "takeoff altitude")
+            self._reboots[node] = self.states[node].reboots
+        self.log.add("every vehicle located and reporting")
+
+    def check(self) -> list[CheckedStep]:
+        """Plan and check the whole mission from where the vehicles are now (no command sent)."""
+        checked = check_mission(self.mission, self.nodes, self.gauge, self.current_positions()[:, :2])
+        self.log.add(f"mission checked: {len(checked)} formations for {len(self.nodes)} vehicles")
+        return checked
+
+    def start_vehicles(self, nodes: list[int]) -> None:
+        """Take ``nodes`` from the ground to the mission altitude, every step confirmed."""
+        t = self.mission.timeouts
+        alt = self.mission.altitude_m
+        self.state = "start: position"
+
+        def position_ok(node: int) -> Callable[[], bool]:
+            return lambda: self.autopilots[node].position_ok(self.states[node])[0]
+
+        self._parallel(nodes, lambda n: self._wait(position_ok(n), t.position_s, n, "estimator position",
+                                                   lambda: self.autopilots[n].position_ok(self.states[n])[1]))
+        for n in nodes:
+            self.log.add(f"vehicle {n}: estimator has a position", n)
+        ground = {n: self.measured_position(n) for n in nodes}
+        pre = [n for n in nodes if self.autopilots[n].setpoints_before_mode]
+        if pre:
+            self.state = "start: setpoint stream"
+            for n in pre:
+                self.streamer.set(n, constant(ground[n]))
+            self._wait(lambda: all(self.streamer.streaming_for(n) >= 1.2 and self.streamer.rate_hz(n, 1.0) > 2.0
+                                   for n in pre), 5.0, pre[0], "setpoint stream")
+        self.state = "start: mode"
+
+        def mode(n: int) -> None:
+            ap = self.autopilots[n]
+            self._command(n, ap.flight_mode_name, ap.mode_command(),
+                          lambda: self.states[n].custom_mode == ap.flight_mode(), t.mode_s)
+
+        self._parallel(nodes, mode)
+        self.state = "start: arm"
+        self._parallel(nodes, lambda n: self._command(n, "arm", Autopilot.arm_command(True),
+                                                      lambda: self.states[n].armed, t.arm_s))
+        self.state = "start: takeoff"
+        climbing = []
+        for n in nodes:
+            cmd = self.autopilots[n].takeoff_command(alt)
+            if cmd is None:
+                climbing.append(n)
+        if climbing:
+            start = np.array([ground[n] for n in climbing])
+            goal = start.copy()
+            goal[:, 2] = alt
+            p = plan(start, goal, self.mission.limits)
+            t0 = time.monotonic()
+            for k, n in enumerate(climbing):
+                self.streamer.set(n, self._plan_source(p, k, t0))
+
+        def takeoff(n: int) -> None:
+            cmd = self.autopilots[n].takeoff_command(alt)
+            if cmd is not None:
+                self._command(n, "takeoff", cmd, lambda: True, t.takeoff_s)
+
+        self._parallel(nodes, takeoff)
+
+        def climbed(n: int) -> bool:
+            lpn = self.states[n].lpn
+            return lpn is not None and -float(lpn.z) >= alt - CLIMB_TOLERANCE_M and self.states[n].armed
+
+        self._parallel(nodes, lambda n: self._wait(lambda: climbed(n), t.takeoff_s, n, "climb",
+                                                   lambda: f"at {self._height(n):.2f} m of {alt} m"))
+        for n in nodes:
+            pos = self.measured_position(n)
+            assert pos is not None
+            pos[2] = alt
+            self.streamer.set(n, constant(pos))
+            self.log.confirmed.setdefault(n, {})["airborne"] = time.monotonic()
+            self.log.add(f"vehicle {n}: airborne at {alt:.1f} m", n)
+            self._reboots[n] = self.states[n].reboots
+            self.flying.add(n)
         self._settle()
+
+    def _height(self, node: int) -> float:
+        lpn = self.states[node].lpn
+        return math.nan if lpn is None else -float(lpn.z)
+
+    def _plan_source(self, p: Plan, k: int, t0: float, yaw: bool = False) -> Callable[[float], Setpoint]:
+        def source(now: float) -> Setpoint:
+            t = min(now - t0, p.duration_s)
+            pos, vel, acc = p.at(t)
+            yaws = p.heading_at(t) if yaw else None
+            return Setpoint(pos[k], vel[k], acc[k], None if yaws is None else float(yaws[k]))
+        return source
 
     def _settle(self) -> None:
         """Wait (up to 5 s) until every vehicle hovers, so the next move starts from rest."""
-        try:
-            self._wait(lambda: not self.current_velocities().any(), 5.0, "vehicles to settle")
-        except FormationError:
-            self.log.add("vehicles still moving; the next move starts from their velocities")
+        deadline = time.monotonic() + 5.0
+        while self.current_velocities().any():
+            if time.monotonic() > deadline:
+                self.log.add("vehicles still moving; the next move starts from their velocities")
+                return
+            self._sleep(0.05)
 
+    # --- watching ----------------------------------------------------------------------------
+    def problems(self) -> dict[int, str]:
+        """node -> what is wrong with each flying vehicle now."""
+        out = {}
+        for node in sorted(self.flying):
+            s = self.states[node]
+            ap = self.autopilots[node]
+            if s.reboots != self._reboots.get(node, s.reboots):
+                out[node] = "rebooted"
+            elif s.age("HEARTBEAT") > self.mission.link_timeout_s:
+                out[node] = f"link lost ({s.age('HEARTBEAT'):.1f} s without HEARTBEAT)"
+            elif not s.armed:
+                out[node] = "disarmed"
+            elif s.custom_mode != ap.flight_mode():
+                out[node] = f"left {ap.flight_mode_name} (now {ap.mode_name(s.custom_mode)})"
+            elif self.pose_age(node) > self.mission.stale_s:
+                out[node] = f"pose stale ({self.pose_age(node):.2f} s)"
+        return out
+
+    @staticmethod
+    def _needs_restart(reason: str) -> bool:
+        return reason in ("rebooted", "disarmed") or reason.startswith("left ")
+
+    def _watch_problem(self) -> str | None:
+        probs = self.problems()
+        if not probs:
+            return None
+        node, reason = next(iter(probs.items()))
+        return f"vehicle {node}: {reason}"
+
+    def _checkpoint(self) -> bool:
+        """Called while a formation runs: True when the flight had to pause (and has recovered)."""
+        if self.streamer.fault is not None:
+            raise MissionError(self.streamer.fault, step=self.state)
+        if self.streamer.holding_since is None and not self.problems():
+            return False
+        self._recover()
+        return True
+
+    def _recover(self) -> None:
+        if self.streamer.holding_since is None:
+            self.streamer.hold("; ".join(f"vehicle {n}: {r}" for n, r in self.problems().items()))
+        self.log.pauses += 1
+        was = self.state
+        self.state = "paused"
+        first = self.problems()
+        for node, reason in first.items():
+            self.log.add(f"vehicle {node}: {reason}: every vehicle holds", node)
+        deadline = time.monotonic() + self.mission.recover_timeout_s
+        while True:
+            if self.streamer.fault is not None:
+                raise MissionError(self.streamer.fault, step=was)
+            probs = self.problems()
+            if not probs:
+                break
+            for node, reason in probs.items():
+                if not self._needs_restart(reason):
+                    continue
+                if self.mission.on_vehicle_loss == "land":
+                    raise MissionError(f"{reason} in flight; on_vehicle_loss = 'land'", node, was)
+                self._restart(node, reason)
+            if time.monotonic() > deadline:
+                node, reason = next(iter(probs.items()))
+                raise MissionError(f"{reason}, not recovered in {self.mission.recover_timeout_s:.0f} s", node, was)
+            self._sleep(0.1)
+        self.log.add("every vehicle back: resuming")
+        self.streamer.holding_since = None
+        self.state = was
+
+    def _restart(self, node: int, reason: str) -> None:
+        s = self.states[node]
+        on_ground = not s.armed and (s.lpn is None or -float(s.lpn.z) < 0.15)
+        if not on_ground:
+            return
+        self.log.add(f"vehicle {node}: {reason}, on the ground: running its start again", node)
+        self.flying.discard(node)
+        self.streamer.set(node, None)
+        self.start_vehicles([node])
+
+    # --- formations --------------------------------------------------------------------------
     def fly(self, step: FormationStep) -> None:
         if step.shape == "moving":
             self.fly_moving(step)
             return
-        slots = formation_slots(step, len(self.nodes), self.mission.altitude_m, self.mission.separation_floor_m)
-        if np.linalg.norm(slots[:, :2], axis=1).max() > self.mission.geofence_radius_m:
-            raise FormationError(f"{step.shape}: a slot lies outside the {self.mission.geofence_radius_m} m geofence")
-        start = self.current_positions()
-        first = assign(start, slots, self.mission.separation_floor_m)
-        k0, k1 = self.nodes.index(self.gauge.origin), self.nodes.index(self.gauge.x_axis)
-        anchored = shapes.anchored(slots, int(first.slot_of[k0]), int(first.slot_of[k1]))
-        fixed = {k0: int(first.slot_of[k0]), k1: int(first.slot_of[k1])}
-        result = assign(start, anchored, self.mission.separation_floor_m, fixed)
-        self._move(result.goals, step.shape, step.yaw_rad)
-        self.state = "hold"
+        goals = step_goals(step, self.current_positions(), self.nodes, self.gauge, self.mission)
+        self._move(goals, step.shape, step.yaw_rad)
         self.log.add(f"holding {step.shape} for {step.hold_s:.1f} s")
-        self._stream_final(result.goals, step.hold_s, step.yaw_rad)
+        self._hold_for(step.hold_s, goals, step.yaw_rad, step.shape)
+
+    def _hold_for(self, seconds: float, goals: np.ndarray | None = None, yaw: float | None = None,
+                  what: str = "the formation") -> None:
+        if goals is not None:
+            self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            if self._checkpoint() and goals is not None:
+                self._move(goals, f"the held {what}", yaw)
+                self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
+            self._sleep(0.05)
 
     def fly_moving(self, step: FormationStep) -> None:
         """A square of ``side_m`` whose centre follows ``waypoints`` at ``speed_ms``.
@@ -366,40 +579,33 @@ class FormationFlight:
         The relative frame is fixed by the origin and x-axis nodes, so they must be static
         (anchors on the ground, not vehicles): a formation cannot carry its own frame along.
         """
-        from formations.moving import MovingFormation
-
-        gauge_vehicles = {self.gauge.origin, self.gauge.x_axis} & set(self.nodes)
-        if gauge_vehicles:
-            raise FormationError(f"a moving formation needs a frame fixed by static nodes; node(s) "
-                                 f"{sorted(gauge_vehicles)} fix the frame and are vehicles")
-        p = step.params
-        local = shapes.square(len(self.nodes), p["side_m"], altitude_m=self.mission.altitude_m,
-                              min_separation_m=self.mission.separation_floor_m)
-        moving = MovingFormation(local, np.asarray(p["waypoints"], dtype=float), p["speed_ms"], self.mission.limits,
-                                 self.mission.altitude_m)
-        start = moving.at(0.0)
-        first = assign(self.current_positions(), start, self.mission.separation_floor_m)
+        moving = moving_formation(step, self.nodes, self.gauge, self.mission)
+        first = assign(self.current_positions(), moving.at(0.0), self.mission.separation_floor_m)
         self._move(first.goals, "the moving formation's start", step.yaw_rad)
         order = first.slot_of
         period = 1.0 / self.mission.stream_hz
-        self.state = "move"
         self.log.add(f"moving formation: {moving.length_m:.1f} m in {moving.duration_s:.1f} s")
         t0 = time.monotonic()
+
+        def source(k: int, base: float) -> Callable[[float], Setpoint]:
+            def at(now: float) -> Setpoint:
+                t = min(now - base, moving.duration_s)
+                here, ahead = moving.at(t)[order], moving.at(t + period)[order]
+                return Setpoint(here[k], (ahead[k] - here[k]) / period, np.zeros(3), step.yaw_rad)
+            return at
+
+        self.streamer.set_all({n: source(k, t0) for k, n in enumerate(self.nodes)})
         while (t := time.monotonic() - t0) <= moving.duration_s:
-            if not self.healthy():
-                self._pause(step.yaw_rad is not None)
+            if self._checkpoint():
+                self._move(moving.at(t)[order], "the moving formation", step.yaw_rad)
                 t0 = time.monotonic() - t
-            now, ahead = moving.at(t)[order], moving.at(t + period)[order]
-            vel = (ahead - now) / period
-            for k, node in enumerate(self.nodes):
-                self.send_setpoint(node, now[k], vel[k], np.zeros(3), step.yaw_rad)
-            if not self._sleep(period):
-                raise FormationError("stopped")
-        self._stream_final(moving.at(moving.duration_s)[order], step.hold_s, step.yaw_rad)
+                self.streamer.set_all({n: source(k, t0) for k, n in enumerate(self.nodes)})
+            self._sleep(0.05)
+        final = moving.at(moving.duration_s)[order]
+        self._hold_for(step.hold_s, final, step.yaw_rad, "moving formation")
 
     def _move(self, goals: np.ndarray, what: str, yaw: float | None = None) -> None:
         """Fly every vehicle to ``goals`` (N, 3), turning to ``yaw`` (relative frame) unless None."""
-        period = 1.0 / self.mission.stream_hz
         while True:
             start = self.current_positions()
             headings = {} if yaw is None else {"start_heading": self.current_yaws(),
@@ -407,57 +613,67 @@ class FormationFlight:
             p = plan(start, goals, self.mission.limits, self.current_velocities(), **headings)
             check_plan(p, self.mission.limits, self.mission.separation_floor_m)
             self.log.plans.append((time.monotonic(), p))
-            self.state = "move"
             turn = "" if yaw is None else f", turning to yaw {math.degrees(yaw):.0f} deg"
             self.log.add(f"moving to {what}: {p.duration_s:.1f} s, {p.synchronisation} synchronisation, "
                          f"closest pass {p.min_separation_m:.2f} m{turn}")
             t0 = time.monotonic()
+            self.streamer.set_all({n: self._plan_source(p, k, t0, yaw is not None) for k, n in enumerate(self.nodes)})
             paused = False
-            while (t := time.monotonic() - t0) <= p.duration_s + period:
-                if not self.healthy():
+            while time.monotonic() - t0 <= p.duration_s + 1.0 / self.mission.stream_hz:
+                if self._checkpoint():
                     paused = True
                     break
-                pos, vel, acc = p.at(t)
-                yaws = p.heading_at(t)
-                for k, node in enumerate(self.nodes):
-                    self.send_setpoint(node, pos[k], vel[k], acc[k], None if yaws is None else float(yaws[k]))
-                if not self._sleep(period):
-                    raise FormationError("stopped")
+                self._sleep(0.02)
             if not paused:
                 return
-            self._pause(yaw is not None)
 
-    def _pause(self, hold_yaw: bool = False) -> None:
-        """Hold every vehicle where it is (and, with ``hold_yaw``, on its heading) until the inputs recover."""
-        self.state = "paused"
-        self.log.pauses += 1
-        self.log.add("inputs stale or a link down: holding")
-        period = 1.0 / self.mission.stream_hz
-        hold = self.current_positions()
-        yaws = self.current_yaws() if hold_yaw else None
-        while not self.healthy():
-            for k, node in enumerate(self.nodes):
-                lpn = self._lpn(node)
-                if lpn is not None:
-                    off = self._offset(node)
-                    x, y, _ = ned_to_relative(lpn.x - off[0], lpn.y - off[1], lpn.z, self.config.heading_rad)
-                    hold[k, :2] = (x, y) if np.isfinite([x, y]).all() else hold[k, :2]
-                if np.isfinite(hold[k]).all():
-                    self.send_setpoint(node, hold[k], np.zeros(3), np.zeros(3),
-                                       None if yaws is None else float(yaws[k]))
-            if not self._sleep(period):
-                raise FormationError("stopped")
-        self.log.add("inputs recovered: resuming")
+    # --- the ending --------------------------------------------------------------------------
+    def land_all(self, why: str) -> None:
+        """Land every armed vehicle, wait for the landed state, disarm; poses keep flowing meanwhile."""
+        self.state = "landing"
+        t = self.mission.timeouts
+        nodes = self.airborne()
+        self.log.add(f"landing {len(nodes)} vehicles ({why})")
+        self.flying.clear()
 
-    def _stream_final(self, goals: np.ndarray, seconds: float, yaw: float | None = None) -> None:
-        period = 1.0 / self.mission.stream_hz
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            if not self.healthy():
-                self._pause(yaw is not None)
-                self._move(goals, "the held formation", yaw)
-                continue
-            for k, node in enumerate(self.nodes):
-                self.send_setpoint(node, goals[k], np.zeros(3), np.zeros(3), yaw)
-            if not self._sleep(period):
-                raise FormationError("stopped")
+        def on_ground(n: int) -> bool:
+            s = self.states[n]
+            return s.landed_state == LANDED if s.landed_state is not None else (
+                s.lpn is not None and -float(s.lpn.z) < 0.1)
+
+        def land(n: int) -> None:
+            ap = self.autopilots[n]
+            s = self.states[n]
+            if not on_ground(n):
+                self._command(n, ap.land_mode_name, ap.land_command(), lambda: ap.in_land_mode(s.custom_mode),
+                              t.mode_s, abortable=False)
+                self.streamer.set(n, None)
+                self._wait(lambda: on_ground(n) or not s.armed, t.land_s, n, "landing",
+                           lambda: f"still at {self._height(n):.2f} m", abortable=False)
+                self.log.confirmed.setdefault(n, {})["landed"] = time.monotonic()
+                self.log.add(f"vehicle {n}: landed", n)
+            self.streamer.set(n, None)
+            if s.armed:
+                self._command(n, "disarm", Autopilot.arm_command(False), lambda: not s.armed, t.arm_s,
+                              abortable=False)
+            self.log.confirmed.setdefault(n, {})["disarmed"] = time.monotonic()
+            self.log.add(f"vehicle {n}: disarmed", n)
+
+        self._parallel(nodes, land)
+        for n in self.nodes:
+            self.streamer.set(n, None)
+
+    # --- the report --------------------------------------------------------------------------
+    def report(self) -> list[str]:
+        """One line per vehicle: its final state and what happened to it."""
+        lines = []
+        for node in self.nodes:
+            s = self.states[node]
+            ap = self.autopilots[node]
+            done = ", ".join(self.log.confirmed.get(node, {}))
+            said = "; ".join(self.log.vehicle_events.get(node, [])[-3:])
+            lines.append(f"vehicle {node} (system {s.system_id}, {ap.name}): {'armed' if s.armed else 'disarmed'}, "
+                         f"{ap.mode_name(s.custom_mode)}, {self.streamer.sent_total.get(node, 0)} setpoints; "
+                         f"confirmed: {done or 'nothing'}" + (f"; last: {said}" if said else ""))
+        return lines
+

@@ -44,6 +44,20 @@ def load_signing_key(path: str | Path) -> bytes:
     raise ConfigError(str(path), "signing_key", "a file of 32 raw bytes or 64 hex digits")
 
 
+def command_name(command: int) -> str:
+    """MAV_CMD_... name of a command id (the number when unknown)."""
+    entry = mavlink.enums["MAV_CMD"].get(int(command))
+    return entry.name if entry is not None else str(command)
+
+
+def result_name(result: int | None) -> str:
+    """MAV_RESULT_... name of an ACK result; "no ACK" for None."""
+    if result is None:
+        return "no ACK"
+    entry = mavlink.enums["MAV_RESULT"].get(int(result))
+    return entry.name if entry is not None else str(result)
+
+
 @dataclass
 class LinkStats:
     sent: int = 0
@@ -76,6 +90,8 @@ class MavLink:
         self._lock = threading.Lock()
         self._handlers: list[MessageHandler] = []
         self._latest: dict[tuple[int, str], Any] = {}
+        self._acks: dict[tuple[int, int], Any] = {}
+        self._ack_cond = threading.Condition()
         self._stop = threading.Event()
         try:
             self.conn = mavutil.mavlink_connection(url, source_system=source_system,
@@ -119,6 +135,49 @@ class MavLink:
         self.stats.sent += 1
         return True
 
+    def command(self, target_system: int, command: int, params: list[float] | tuple[float, ...] = (),
+                target_component: int = 1, timeout_s: float = 1.0, attempts: int = 3) -> int | None:
+        """Send COMMAND_LONG ``command`` and wait for its COMMAND_ACK; return the MAV_RESULT.
+
+        Re-sent (with ``confirmation`` counting up, as the MAVLink command protocol asks) when
+        no ACK arrives within ``timeout_s``; MAV_RESULT_IN_PROGRESS extends the wait. None when
+        no ACK came after ``attempts`` sends. A result other than ACCEPTED is logged with the
+        link name and the command's name.
+        """
+        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+        key = (target_system, int(command))
+        for attempt in range(attempts):
+            with self._ack_cond:
+                self._acks.pop(key, None)
+            self.send(self.mav.command_long_encode(target_system, target_component, command, attempt, *p))
+            deadline = time.monotonic() + timeout_s
+            with self._ack_cond:
+                while True:
+                    ack = self._acks.pop(key, None)
+                    if ack is not None and int(ack.result) == mavlink.MAV_RESULT_IN_PROGRESS:
+                        deadline = time.monotonic() + timeout_s
+                        ack = None
+                    if ack is not None:
+                        result = int(ack.result)
+                        if result != mavlink.MAV_RESULT_ACCEPTED:
+                            log.warning("%s: system %d refused %s: %s", self.name, target_system,
+                                        command_name(command), result_name(result))
+                        return result
+                    left = deadline - time.monotonic()
+                    if left <= 0 or self._stop.is_set():
+                        break
+                    self._ack_cond.wait(left)
+        log.warning("%s: system %d: no COMMAND_ACK for %s after %d tries", self.name, target_system,
+                    command_name(command), attempts)
+        return None
+
+    def request_interval(self, target_system: int, message_id: int, rate_hz: float,
+                         timeout_s: float = 1.0) -> int | None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: ask ``target_system`` for ``message_id`` at ``rate_hz``."""
+        interval_us = 1e6 / rate_hz if rate_hz > 0 else -1.0
+        return self.command(target_system, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (message_id, interval_us),
+                            timeout_s=timeout_s)
+
     def send_heartbeat(self) -> None:
         self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
                                             0, 0, mavlink.MAV_STATE_ACTIVE))
@@ -150,6 +209,10 @@ class MavLink:
             self.stats.last_rx = time.monotonic()
             self.stats.by_type[kind] = self.stats.by_type.get(kind, 0) + 1
             self._latest[(sysid, kind)] = msg
+            if kind == "COMMAND_ACK":
+                with self._ack_cond:
+                    self._acks[(sysid, int(msg.command))] = msg
+                    self._ack_cond.notify_all()
             for handler in self._handlers:
                 handler(msg)
 
