@@ -56,8 +56,10 @@ class World:
 
 
 def build_world(network: Network, layout_xy: np.ndarray, flavour: str = "ardupilot", altitude_m: float = 0.0,
-                faults: dict[int, Faults] | None = None, rate_hz: float = 100.0) -> World:
-    """A mock vehicle for every node with a MAVLink system id, at its layout position."""
+                faults: dict[int, Faults] | None = None, rate_hz: float = 100.0, ekf_start_s: float = 3.0,
+                stream_on_request: bool = False) -> World:
+    """A mock vehicle for every node with a MAVLink system id, at its layout position; its
+    EKF has a position ``ekf_start_s`` after the poses start."""
     nodes = [n for n in network.nodes if n.mavlink_system_id is not None]
     ports = free_udp_ports(len(nodes))
     fixed = np.c_[np.asarray(layout_xy, dtype=float), np.zeros(network.n_nodes)]
@@ -65,5 +67,6 @@ def build_world(network: Network, layout_xy: np.ndarray, flavour: str = "ardupil
     for node, port in zip(nodes, ports, strict=True):
         x, y = layout_xy[node.id]
         vehicles.append(MockVehicle(node.mavlink_system_id, port, flavour, (float(x), float(-y), -altitude_m),  # type: ignore[arg-type]
-                                    faults=(faults or {}).get(node.id)))
+                                    faults=(faults or {}).get(node.id), ekf_start_s=ekf_start_s,
+                                    stream_on_request=stream_on_request))
     return World(network, Fleet(vehicles, rate_hz), {n.mavlink_system_id: n.id for n in nodes}, fixed)  # type: ignore[misc]

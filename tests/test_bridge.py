@@ -48,10 +48,15 @@ class Endpoint:
         self._thread.start()
 
     def _read(self) -> None:
+        next_attitude = 0.0
         while not self._stop.is_set():
-            msg = self.conn.recv_match(blocking=True, timeout=0.1)
+            msg = self.conn.recv_match(blocking=True, timeout=0.02)
             if msg is not None and msg.get_type() != "BAD_DATA":
                 self.messages.append(msg)
+            if self.messages and time.monotonic() >= next_attitude:  # the bridge sends no pose without it
+                next_attitude = time.monotonic() + 0.05
+                self.conn.mav.send(self.conn.mav.attitude_encode(int(time.monotonic() * 1e3) & 0xFFFFFFFF,
+                                                                 0, 0, 0, 0, 0, 0))
 
     def of(self, kind: str) -> list:
         return [m for m in self.messages if m.get_type() == kind]
@@ -115,16 +120,23 @@ def test_heartbeat_and_mavlink2_framing_on_the_wire(paper_network) -> None:
     cfg = BridgeConfig(paper_network, None, "sim://", (VehicleLink(1, f"udpout:127.0.0.1:{port}", 11, "px4",
                                                                    "odometry"),), system_id=77)
     bridge = Bridge(cfg, _sim_source(paper_network, 1.5)).start()
+    packets: list[bytes] = []
+
+    def answer() -> None:  # with the ATTITUDE without which no pose goes out
+        fc = mavlink.MAVLink(None, srcSystem=11, srcComponent=1)
+        while len(packets) <= 40:
+            try:
+                data, peer = raw.recvfrom(1024)
+            except (TimeoutError, OSError):
+                break
+            packets.append(data)
+            raw.sendto(fc.attitude_encode(len(packets), 0, 0, 0, 0, 0, 0).pack(fc), peer)
+
+    responder = threading.Thread(target=answer, daemon=True)
+    responder.start()
     try:
         bridge.run(lambda: False)
-        packets = []
-        while True:
-            try:
-                packets.append(raw.recv(1024))
-            except TimeoutError:
-                break
-            if len(packets) > 40:
-                break
+        responder.join(5.0)
     finally:
         bridge.close()
         raw.close()
@@ -170,7 +182,8 @@ def test_signing(paper_network, tmp_path: Path) -> None:
         right_ep.close()
         wrong_ep.close()
     assert len(right_ep.of("ODOMETRY")) > 10  # the bridge's signed messages pass the right key
-    assert wrong_ep.of("ODOMETRY") == [] and wrong_ep.conn.mav.signing.badsig_count > 10
+    # the wrong key rejects the bridge's heartbeats (and the bridge its ATTITUDE, so no pose goes out)
+    assert wrong_ep.of("ODOMETRY") == [] and wrong_ep.conn.mav.signing.badsig_count >= 2
     assert bridge.vehicle_links[0].latest(10, "HEARTBEAT") is not None
     assert bridge.vehicle_links[1].latest(11, "HEARTBEAT") is None  # wrong key: rejected
     assert bridge.vehicle_links[1].stats.rejected > 0 or bridge.vehicle_links[1].badsig_count > 0

@@ -25,6 +25,7 @@ class Harness:
     """A vehicle stepped by hand and a ground-side pymavlink connection talking to it."""
 
     def __init__(self, flavour: str, **kwargs: object) -> None:
+        kwargs.setdefault("ekf_start_s", 0.0)
         port = free_udp_ports(1)[0]
         self.v = MockVehicle(7, port, flavour, **kwargs)  # type: ignore[arg-type]
         self.gcs = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=245, source_component=191)
@@ -98,6 +99,8 @@ def test_heartbeat_telemetry_and_message_interval(ardupilot: Harness) -> None:
     assert beats[0].get_srcSystem() == 7 and beats[0].get_srcComponent() == 1
     assert beats[0].custom_mode == COPTER_MODES["LOITER"] and not beats[0].base_mode & 128
     assert 10 <= sum(m.get_type() == "LOCAL_POSITION_NED" for m in h.received) <= 14
+    kinds = {m.get_type() for m in h.received}
+    assert {"EKF_STATUS_REPORT", "EXTENDED_SYS_STATE", "SYS_STATUS"} <= kinds
     h.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 32, 20_000)  # LOCAL_POSITION_NED at 50 Hz
     h.received.clear()
     h.run(1.0)
@@ -140,11 +143,26 @@ def test_ardupilot_type_masks(ardupilot: Harness) -> None:
     assert list(h.v.target_pos) == [1, 2, -1]
 
 
+def _airborne(h: Harness) -> None:
+    """Take off to 2 m by the autopilot's rules (landed, GUIDED ignores setpoints; PX4 wants OFFBOARD)."""
+    h.run(0.6, lambda t: (h.odometry(), h.setpoint(0, 0, 0)))
+    if h.v.flavour == "ardupilot":
+        _guided(h)
+        h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        h.run(0.1, lambda t: h.odometry())
+        h.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0)
+        h.run(4.0, lambda t: h.odometry(*h.v.estimate[:2]))
+    else:
+        h.run(0.6, lambda t: (h.odometry(), h.setpoint(0, 0, 0)))
+        h.command(mavlink.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN["OFFBOARD"])
+        h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        h.run(4.0, lambda t: (h.odometry(*h.v.estimate[:2]), h.setpoint(0, 0, -2)))
+    assert h.v.armed and h.v.true_pos[2] == pytest.approx(-2.0, abs=0.15)
+
+
 def test_ardupilot_velocity_lapses_after_three_seconds(ardupilot: Harness) -> None:
     h = ardupilot
-    h.run(0.2, lambda t: h.odometry())
-    _guided(h)
-    h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    _airborne(h)
     h.setpoint(0, 0, 0, VEL_ONLY, vx=1.0)
     h.run(2.5, lambda t: h.odometry(*h.v.estimate[:2]))
     assert h.v.target_vel[0] == 1.0 and h.v.true_vel[0] > 0.5
@@ -156,14 +174,9 @@ def test_ardupilot_velocity_lapses_after_three_seconds(ardupilot: Harness) -> No
 
 @pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
 def test_yaw_setpoints_slew_at_sixty_degrees_a_second_and_hold(flavour: str) -> None:
-    h = Harness(flavour, position_ned=(0.0, 0.0, -2.0))
+    h = Harness(flavour)
     try:
-        h.run(0.2, lambda t: h.odometry())
-        if flavour == "ardupilot":
-            _guided(h)
-        h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        h.run(0.1, lambda t: h.odometry())
-        assert h.v.armed
+        _airborne(h)
 
         def hold(mask: int, **kw: float) -> Callable[[float], None]:
             return lambda t: (h.odometry(*h.v.estimate[:2]), h.setpoint(0, 0, -2, mask, **kw))
@@ -213,28 +226,34 @@ def test_ardupilot_arming_needs_matching_external_yaw(ardupilot: Harness) -> Non
 
 def test_px4_frames(px4: Harness) -> None:
     h = px4
+    h.run(1.2, lambda t: (h.odometry(), h.setpoint(0, 0, 0)))
+    h.command(mavlink.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN["OFFBOARD"])
+    h.run(0.1, lambda t: (h.odometry(), h.setpoint(0, 0, 0)))
+    assert h.v.mode_name == "OFFBOARD"
+    before = h.v.counters.setpoints_accepted, h.v.counters.setpoints_rejected
     h.setpoint(1, 1, -1, frame=mavlink.MAV_FRAME_LOCAL_OFFSET_NED)
     h.setpoint(1, 1, -1, frame=mavlink.MAV_FRAME_LOCAL_NED)
     h.setpoint(0, 0, 0, VEL_ONLY, frame=mavlink.MAV_FRAME_BODY_NED, vx=0.5)
-    h.run(0.1)
-    assert h.v.counters.setpoints_rejected == 1 and h.v.counters.setpoints_accepted == 2
+    h.run(0.04)
+    assert h.v.counters.setpoints_rejected - before[1] == 1 and h.v.counters.setpoints_accepted - before[0] == 2
 
 
 def test_px4_offboard_needs_a_setpoint_stream_and_drops_without_it(px4: Harness) -> None:
     h = px4
     h.setpoint(0, 0, -1)
-    h.run(0.5, lambda t: h.setpoint(0, 0, -1) if int(t * 50) % 25 == 0 else None)  # 2 Hz
+    h.run(1.5, lambda t: (h.odometry(), h.setpoint(0, 0, -1) if int(round(t * 50)) % 25 == 0 else None))  # 2 Hz
     h.command(mavlink.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN["OFFBOARD"])
-    h.run(0.1)
-    assert h.acks(mavlink.MAV_CMD_DO_SET_MODE) == [mavlink.MAV_RESULT_DENIED]
-    h.run(1.2, lambda t: h.setpoint(0, 0, -1))  # 50 Hz
+    h.run(0.1, lambda t: h.odometry())
+    assert h.acks(mavlink.MAV_CMD_DO_SET_MODE) == [mavlink.MAV_RESULT_TEMPORARILY_REJECTED]
+    assert h.v.mode_name == "POSCTL"
+    h.run(1.2, lambda t: (h.odometry(), h.setpoint(0, 0, -1)))  # 50 Hz
     h.command(mavlink.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN["OFFBOARD"])
-    h.run(0.1, lambda t: h.setpoint(0, 0, -1))
+    h.run(0.1, lambda t: (h.odometry(), h.setpoint(0, 0, -1)))
     assert h.acks(mavlink.MAV_CMD_DO_SET_MODE)[-1] == mavlink.MAV_RESULT_ACCEPTED
     assert h.v.mode == px4_custom_mode(PX4_MAIN["OFFBOARD"])
-    h.run(0.9)
+    h.run(0.9, lambda t: h.odometry())
     assert h.v.mode_name == "OFFBOARD"
-    h.run(0.3)
+    h.run(0.3, lambda t: h.odometry())
     assert h.v.mode_name == "POSCTL"  # 1 s without setpoints
     beats = [m for m in h.received if m.get_type() == "HEARTBEAT"]
     assert beats[-1].autopilot == mavlink.MAV_AUTOPILOT_PX4
@@ -280,3 +299,119 @@ def test_fault_injection() -> None:
         assert len(beat_times) == 1  # t = 0 only; the one due at 1.0 s fell in the outage
     finally:
         down.close()
+
+
+def _texts(h: Harness) -> list[str]:
+    return [m.text for m in h.received if m.get_type() == "STATUSTEXT"]
+
+
+def _last(h: Harness, kind: str) -> object:
+    return [m for m in h.received if m.get_type() == kind][-1]
+
+
+def test_ardupilot_ekf_start_gates_arming_takeoff_and_guided() -> None:
+    h = Harness("ardupilot", ekf_start_s=2.0)
+    try:
+        h.send(h.gcs.mav.heartbeat_encode(18, 8, 0, 0, 4))
+        h.command(mavlink.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES["GUIDED"])  # disarmed: any mode (no checks)
+        h.run(1.0, lambda t: h.odometry())
+        assert h.v.mode_name == "GUIDED" and not h.v.position_ok()
+        assert _last(h, "EKF_STATUS_REPORT").flags & mavlink.EKF_CONST_POS_MODE
+        assert not _last(h, "SYS_STATUS").onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        h.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0)  # not armed
+        h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        h.run(0.1, lambda t: h.odometry())
+        assert h.acks(mavlink.MAV_CMD_NAV_TAKEOFF) == [mavlink.MAV_RESULT_FAILED]
+        assert h.acks(mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == [mavlink.MAV_RESULT_FAILED] and not h.v.armed
+        assert "Arm: Need Position Estimate" in _texts(h)
+        h.run(1.2, lambda t: h.odometry())  # 2 s of external navigation: a position
+        assert _last(h, "EKF_STATUS_REPORT").flags & mavlink.EKF_PRED_POS_HORIZ_REL
+        assert _last(h, "SYS_STATUS").onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        h.run(0.1, lambda t: h.odometry())
+        assert h.acks(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)[-1] == mavlink.MAV_RESULT_ACCEPTED and h.v.armed
+        h.setpoint(0, 0, -2, POS_ONLY)  # landed in GUIDED: setpoints do not lift it
+        h.run(1.0, lambda t: h.odometry(*h.v.estimate[:2]))
+        assert h.v.true_pos[2] == 0.0
+        h.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 2.0)
+        h.run(0.2, lambda t: h.odometry(*h.v.estimate[:2]))
+        assert h.acks(mavlink.MAV_CMD_NAV_TAKEOFF)[-1] == mavlink.MAV_RESULT_ACCEPTED
+        assert _last(h, "EXTENDED_SYS_STATE").landed_state == mavlink.MAV_LANDED_STATE_TAKEOFF
+        h.run(4.0, lambda t: h.odometry(*h.v.estimate[:2]))
+        assert h.v.true_pos[2] == pytest.approx(-2.0, abs=0.15)
+        assert _last(h, "EXTENDED_SYS_STATE").landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
+        h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)  # in the air: refused without the force value
+        h.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3.0)  # not landed: no second takeoff
+        h.run(0.1, lambda t: h.odometry(*h.v.estimate[:2]))
+        assert h.acks(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)[-1] == mavlink.MAV_RESULT_FAILED and h.v.armed
+        assert h.acks(mavlink.MAV_CMD_NAV_TAKEOFF)[-1] == mavlink.MAV_RESULT_FAILED
+        h.run(0.5)  # poses stop: no position, so GUIDED is refused while armed
+        h.command(mavlink.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES["LOITER"])
+        h.run(0.1)
+        assert h.acks(mavlink.MAV_CMD_DO_SET_MODE)[-1] == mavlink.MAV_RESULT_FAILED
+        assert "Mode change to LOITER failed: requires position" in _texts(h)
+        h.command(mavlink.MAV_CMD_DO_SET_MODE, 1, COPTER_MODES["LAND"])  # LAND needs no position
+        h.run(6.0)
+        assert h.v.mode_name == "LAND" and h.v.true_pos[2] == 0.0 and not h.v.armed  # disarmed on touchdown
+        assert h.v.max_pose_gap_armed_s > 3.0
+        assert [c.name for c in h.v.commands][:3] == ["MAV_CMD_DO_SET_MODE", "MAV_CMD_NAV_TAKEOFF",
+                                                      "MAV_CMD_COMPONENT_ARM_DISARM"]
+        assert not h.v.commands[2].position_ok and h.v.commands[3].position_ok
+    finally:
+        h.close()
+
+
+def test_px4_arming_landing_and_disarm_rules() -> None:
+    h = Harness("px4", ekf_start_s=1.0)
+    try:
+        h.run(0.6)  # the land detector needs a moment on the ground
+        h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        h.run(0.1, lambda t: h.odometry())
+        assert h.acks(mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == [mavlink.MAV_RESULT_TEMPORARILY_REJECTED]
+        assert "Arming denied! Preflight checks have failed" in _texts(h)
+        h.run(1.5, lambda t: (h.odometry(), h.setpoint(0, 0, 0)))
+        h.command(mavlink.MAV_CMD_DO_SET_MODE, 1, PX4_MAIN["OFFBOARD"])
+        h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        h.run(3.0, lambda t: (h.odometry(*h.v.estimate[:2]), h.setpoint(0, 0, -2)))
+        assert h.v.armed and h.v.true_pos[2] == pytest.approx(-2.0, abs=0.2)
+        h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+        h.run(0.1, lambda t: (h.odometry(*h.v.estimate[:2]), h.setpoint(0, 0, -2)))
+        assert h.acks(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)[-1] == mavlink.MAV_RESULT_DENIED and h.v.armed
+        assert "Disarming denied! Not landed" in _texts(h)
+        h.command(mavlink.MAV_CMD_NAV_LAND)
+        h.run(0.1, lambda t: h.odometry(*h.v.estimate[:2]))
+        assert h.acks(mavlink.MAV_CMD_NAV_LAND) == [mavlink.MAV_RESULT_ACCEPTED] and h.v.mode_name == "AUTO_LAND"
+        assert _last(h, "HEARTBEAT").custom_mode == px4_custom_mode(PX4_MAIN["AUTO"], 6)
+        h.run(4.0, lambda t: h.odometry(*h.v.estimate[:2]))
+        assert h.v.true_pos[2] == 0.0 and h.v.armed  # on the ground; COM_DISARM_LAND is 2 s
+        h.run(1.5, lambda t: h.odometry(*h.v.estimate[:2]))
+        assert not h.v.armed
+    finally:
+        h.close()
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_reboot_comes_back_disarmed_in_its_boot_mode_with_default_streams(flavour: str) -> None:
+    h = Harness(flavour, ekf_start_s=0.5, stream_on_request=True)
+    try:
+        h.send(h.gcs.mav.heartbeat_encode(18, 8, 0, 0, 4))
+        h.run(1.0, lambda t: h.odometry())
+        assert {m.get_type() for m in h.received} == {"HEARTBEAT"}  # nothing streams until asked
+        h.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 50_000)
+        h.run(0.5, lambda t: h.odometry())
+        assert sum(m.get_type() == "ATTITUDE" for m in h.received) >= 8
+        boot_mode = h.v.mode
+        if flavour == "ardupilot":
+            _guided(h)
+        h.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        h.run(0.1, lambda t: (h.odometry(), h.setpoint(0, 0, 0)))
+        assert h.v.armed
+        before = len(h.received)
+        h.v.reboot()
+        h.run(0.5)
+        after = h.received[before:]
+        assert not h.v.armed and h.v.mode == boot_mode and not h.v.position_ok()
+        assert {m.get_type() for m in after} == {"HEARTBEAT"}  # requested intervals forgotten
+        assert after[-1].custom_mode == boot_mode and not after[-1].base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+    finally:
+        h.close()

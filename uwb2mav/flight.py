@@ -122,6 +122,7 @@ class FormationFlight:
         """Vehicles that completed their start and are not landing: the ones watched."""
         self._reboots: dict[int, int] = {}
         self.checked: list[CheckedStep] = []
+        self._check_only = False
         self.state = "idle"
         self.done = threading.Event()
         self.error: Exception | None = None
@@ -239,7 +240,9 @@ class FormationFlight:
             self.log.setpoints_sent += 1
 
     # --- control -----------------------------------------------------------------------------
-    def start(self) -> FormationFlight:
+    def start(self, check_only: bool = False) -> FormationFlight:
+        """Run the mission on its own thread; ``check_only``: wait for the vehicles, check, stop."""
+        self._check_only = check_only
         self._thread.start()
         return self
 
@@ -319,6 +322,9 @@ class FormationFlight:
         try:
             self.wait_ready()
             self.checked = self.check()
+            if self._check_only:
+                self.state = "checked"
+                return
             self.start_vehicles(self.nodes)
             for i, step in enumerate(self.mission.steps, 1):
                 self.state = f"formation {i} ({step.shape})"

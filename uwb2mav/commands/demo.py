@@ -2,6 +2,8 @@
 
 Mock ArduPilot vehicles on loopback UDP, a simulated DWM1001 network ranging between
 their true positions, and the bridge in between: notification bytes in, MAVLink out.
+The mission ends with every vehicle landed and disarmed; signals and exit codes as for
+``uwb2mav run --mission`` (0 flown, 3 cannot be flown, 4 failed or aborted).
 """
 
 from __future__ import annotations
@@ -30,6 +32,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--hover", action="store_true", help="no mission: the vehicles stay where they are")
     p.add_argument("--mission", help="mission file (default: square, rectangle, square; 4 vehicles)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--check", action="store_true", help="only check the mission against the vehicles; send nothing")
+    p.add_argument("--ekf-start", type=float, default=3.0,
+                   help="seconds the mock autopilots' EKF needs external navigation before it has a position")
     p.add_argument("--quiet", action="store_true", help="no live table")
     return p
 
@@ -66,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     network = load_network(default_network_path()) if args.vehicles == 4 else compound_network(args.vehicles)
     xy = layout("square" if args.vehicles == 4 else "circle", args.vehicles, 3.0)
-    world = build_world(network, xy, args.flavour)
+    world = build_world(network, xy, args.flavour, ekf_start_s=args.ekf_start)
     g = network.gauge
     truth = to_gauge(xy, g.origin, g.x_axis, g.positive_y)
     errors: list[np.ndarray] = []
@@ -75,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     with world.fleet:
         config = world.bridge_config(profile=args.flavour)
-        notes = world.simulated_notifications(seed=args.seed, speed=1.0, duration_s=args.duration)
+        margin = 0.0 if args.hover else 120.0  # the mission's landing outlasts --duration
+        notes = world.simulated_notifications(seed=args.seed, speed=1.0, duration_s=args.duration + margin)
         source = DecodedSource(notes, network)
         bridge = Bridge(config, source).start()
 
@@ -87,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.hover:
             from uwb2mav.flight import FormationFlight, load_mission
 
-            flight = FormationFlight(bridge, load_mission(args.mission or default_mission_path())).start()
+            flight = FormationFlight(bridge, load_mission(args.mission or default_mission_path()))
         else:
             bridge.listeners.append(score)
         next_print = time.monotonic() + 1.0
@@ -104,12 +110,16 @@ def run(args: argparse.Namespace) -> int:
                 print(f"t = {notes.sim_time:5.1f} s{phase}\n{table}", flush=True)
             return flight is not None and flight.done.is_set()
 
+        code = 0
         if flight is not None:
+            from uwb2mav.commands.run import fly_mission
+
             bridge.listeners.append(lambda frame, sol: errors.append(
                 np.where(sol.good_mask[:, None], sol.positions - world_truth(world, g), np.nan)))
-        stats = bridge.run(should_stop)
-        if flight is not None:
-            flight.stop()
+            code = fly_mission(bridge, flight, args.duration, lambda: should_stop() and None, args.check)
+        else:
+            bridge.run(should_stop)
+        stats = bridge.stats
         time.sleep(0.2)
         bridge.close()
     err = np.array(errors)
@@ -118,21 +128,21 @@ def run(args: argparse.Namespace) -> int:
     elapsed = time.monotonic() - stats.started
     print(f"\nsummary: {args.vehicles} {args.flavour} vehicles, {elapsed:.0f} s, {stats.frames} frames, "
           f"{stats.solved} solved")
-    print(f"{'node':>4} {'RMSE cm':>8} {'CRLB cm':>8} {'poses sent':>10} {'fused':>6} {'fused err cm':>12}")
+    print(f"{'node':>4} {'RMSE cm':>8} {'CRLB cm':>8} {'poses sent':>10} {'fused':>6} {'fused err cm':>12} "
+          f"{'armed':>5} {'alt m':>5} {'pose gap armed s':>16}")
     for k in range(network.n_nodes):
         v = world.vehicle(k)
         fused_err = np.linalg.norm(v.estimate[:2] - v.true_pos[:2]) * 100
         print(f"{k:>4} {rmse[k] * 100:8.2f} {bound[k] * 100:8.2f} {stats.sent.get(k, 0):>10} "
-              f"{v.counters.odometry_fused:>6} {fused_err:12.2f}")
+              f"{v.counters.odometry_fused:>6} {fused_err:12.2f} {'yes' if v.armed else 'no':>5} "
+              f"{-v.true_pos[2]:5.2f} {v.max_pose_gap_armed_s:16.2f}")
     for addr, s in source.tag_stats.items():
         print(f"tag {addr}: {s.rate_hz:.2f} Hz, {len(s.gaps)} gaps, {s.decode_errors} decode errors")
     if flight is not None:
         print(f"\nflight: {flight.state}, {flight.log.setpoints_sent} setpoints sent, {flight.log.pauses} pauses")
         for when, what in flight.log.events:
             print(f"  {when - stats.started:6.1f} s  {what}")
-        if flight.state != "done":
-            return 1
-    return 0
+    return code
 
 
 def world_truth(world, gauge) -> np.ndarray:  # noqa: ANN001
