@@ -1,4 +1,8 @@
-"""Four mock vehicles fed only by the simulated UWB network fly square -> rectangle -> square."""
+"""Four mock vehicles fed only by the simulated UWB network fly square -> rectangle -> square.
+
+The mocks' EKF needs 5 s of external navigation before it has a position, as a real
+ArduPilot / PX4 start does; the flight must wait for it, confirm every step, and land.
+"""
 
 from __future__ import annotations
 
@@ -24,11 +28,11 @@ def flown(request: pytest.FixtureRequest) -> dict:
     from uwb2mav.network import load_network
 
     net = load_network(EXAMPLES / "paper-square.toml")
-    world = build_world(net, layout("square", 4), request.param)
+    world = build_world(net, layout("square", 4), request.param, ekf_start_s=5.0)
     mission = load_mission(EXAMPLES / "demo-mission.toml")
     samples: list[tuple[float, np.ndarray, np.ndarray]] = []
     with world.fleet:
-        source = DecodedSource(world.simulated_notifications(seed=7, duration_s=90.0), net)
+        source = DecodedSource(world.simulated_notifications(seed=7, duration_s=120.0), net)
         bridge = Bridge(world.bridge_config(profile=request.param), source).start()
         flight = FormationFlight(bridge, mission).start()
 
@@ -45,15 +49,45 @@ def flown(request: pytest.FixtureRequest) -> dict:
         finally:
             bridge.close()
             sampler.join(1.0)
-    return {"flight": flight, "mission": mission, "t": np.array([t for t, _, _ in samples]),
+    vehicles = {n: world.vehicle(n) for n in flight.nodes}
+    return {"flight": flight, "mission": mission, "t": np.array([t for t, _, _ in samples]), "vehicles": vehicles,
+            "flavour": request.param,
             "truth": np.array([p for _, p, _ in samples]), "yaw": np.array([y for _, _, y in samples])}
 
 
-def test_mission_completes_with_phase_synchronised_moves(flown: dict) -> None:
+def test_every_step_confirmed_before_the_next_and_no_command_before_its_precondition(flown: dict) -> None:
     flight = flown["flight"]
     assert flight.state == "done", flight.log.events
+    mode = "GUIDED" if flown["flavour"] == "ardupilot" else "OFFBOARD"
+    land = "LAND" if flown["flavour"] == "ardupilot" else "AUTO_LAND"
+    airborne = max(flight.log.confirmed[n]["airborne"] for n in flight.nodes)
+    for node, v in flown["vehicles"].items():
+        done = flight.log.confirmed[node]
+        assert done[mode] < done["arm"] < done["airborne"] < done[land] < done["landed"] <= done["disarmed"]
+        # the next step's command went out only after the vehicle confirmed the previous one (wall clock)
+        by_name = {}
+        for c in v.commands:
+            by_name.setdefault(c.name, []).append(c)
+        arm = [c for c in by_name["MAV_CMD_COMPONENT_ARM_DISARM"] if c.params[0] == 1.0]
+        assert arm and arm[0].wall > done[mode] - 0.05 and arm[0].mode == mode
+        assert all(c.result == 0 for c in v.commands), [(c.name, c.result) for c in v.commands]  # 0: ACCEPTED
+        first_mode = by_name["MAV_CMD_DO_SET_MODE"][0]
+        assert first_mode.position_ok and first_mode.t >= 5.0  # the EKF start delay was waited for
+        if flown["flavour"] == "ardupilot":
+            takeoff = by_name["MAV_CMD_NAV_TAKEOFF"]
+            assert len(takeoff) == 1 and takeoff[0].armed and takeoff[0].mode == "GUIDED"
+            assert takeoff[0].wall > done["arm"] - 0.05
+        else:
+            assert first_mode.setpoint_rate_hz > 2.0  # OFFBOARD only after a setpoint stream
+        assert done["airborne"] <= airborne
     moves = [p for _, p in flight.log.plans]
     assert len(moves) >= 3 and all(p.synchronisation == "phase" for p in moves[-3:])
+
+
+def test_mission_ends_landed_and_disarmed_with_poses_until_the_last_disarm(flown: dict) -> None:
+    for node, v in flown["vehicles"].items():
+        assert not v.armed and v.true_pos[2] == 0.0 and v.landed, node
+        assert v.max_pose_gap_armed_s <= 0.3, (node, v.max_pose_gap_armed_s)
 
 
 def test_all_arrive_within_a_fifth_of_a_second(flown: dict) -> None:
@@ -81,7 +115,7 @@ def test_separation_floor_never_broken(flown: dict) -> None:
 def test_steady_state_error_at_most_ten_centimetres(flown: dict) -> None:
     t, truth = flown["t"], flown["truth"]
     flight = flown["flight"]
-    holds = [(when, what) for when, what in flight.log.events if what.startswith("holding")]
+    holds = [(when, what) for when, what in flight.log.events if what.startswith("holding ")]
     assert len(holds) == 3
     for (when, _), (_, p) in zip(holds, flight.log.plans[-3:], strict=True):
         window = (t > when + 1.0) & (t < when + 2.8)
@@ -105,7 +139,8 @@ def test_bad_plans_are_refused_before_any_setpoint(tmp_path) -> None:  # noqa: A
             bridge.run(lambda: False)
             flight = FormationFlight(bridge, Mission((), geofence_radius_m=5.0))
             flight._on_solution(None, bridge.last_solution)
-            far = FormationStep("square", {"side_m": 3.0, "centre": (20.0, 0.0), "heading_rad": 0.0}, 1.0)
+            # node 0 and node 1 fix the frame, so the square is placed from node 0's slot: 10 m sides reach 14 m
+            far = FormationStep("square", {"side_m": 10.0, "centre": (20.0, 0.0), "heading_rad": 0.0}, 1.0)
             with pytest.raises(Exception, match="outside the 5.0 m geofence"):
                 flight.fly(far)
             tight = FormationStep("square", {"side_m": 0.5, "centre": (0.0, 0.0), "heading_rad": 0.0}, 1.0)
@@ -124,7 +159,7 @@ def test_vehicles_turn_to_the_formation_yaw(flown: dict) -> None:
     # the rectangle asks for +y (NED yaw -90 degrees with the frame's heading 0), the last
     # square for +x; the first square leaves yaw alone, so the vehicles keep their 0
     t, yaw, flight = flown["t"], flown["yaw"], flown["flight"]
-    holds = [when for when, what in flight.log.events if what.startswith("holding")]
+    holds = [when for when, what in flight.log.events if what.startswith("holding ")]
     for when, step in zip(holds, flight.mission.steps, strict=True):
         window = (t > when + 0.5) & (t < when + 2.8)
         want = 0.0 if step.yaw_rad is None else yaw_to_ned(step.yaw_rad, 0.0)
