@@ -338,9 +338,10 @@ class FormationFlight:
         except (MissionError, MissionPlanError, FormationError) as exc:
             self.error = exc if not isinstance(exc, FormationError) else MissionError(str(exc), step=self.state)
             step = self.state
-            self.state = "aborted" if self._abort.is_set() else "failed"
+            final = "aborted" if self._abort.is_set() else "failed"
             self.log.add(f"mission stopped in {step}: {self.error}")
             self._land_after_failure()
+            self.state = final
         except Stopped:
             self.state = "stopped"
             self.error = self.error or MissionError("stopped at once (second signal)", step=self.state)
