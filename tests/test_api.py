@@ -28,7 +28,10 @@ ALLOWED: dict[str, set[str]] = {
     "bridge_config": {"shared", "network", "solver", "mavlink"},
     "report": {"shared", "network", "solver", "io"},
     "bridge": {"shared", "network", "ble", "io", "solver", "mavlink", "bridge_config"},
-    "flight": {"shared", "network", "ble", "io", "solver", "mavlink", "bridge_config", "bridge"},
+    "mission": {"shared", "network"},
+    "flight_setpoints": {"shared"},
+    "flight": {"shared", "network", "ble", "io", "solver", "mavlink", "bridge_config", "bridge", "mission",
+               "flight_setpoints"},
 }
 """Room -> rooms it may import. ``cli`` and ``commands`` may import everything."""
 

@@ -489,8 +489,9 @@ class FormationFlight:
             ap = self.autopilots[node]
             if s.reboots != self._reboots.get(node, s.reboots):
                 out[node] = "rebooted"
-            elif s.age("HEARTBEAT") > self.mission.link_timeout_s:
-                out[node] = f"link lost ({s.age('HEARTBEAT'):.1f} s without HEARTBEAT)"
+            elif (silent := min(s.age(k) for k in ("HEARTBEAT", "LOCAL_POSITION_NED", "ATTITUDE"))) \
+                    > self.mission.link_timeout_s:
+                out[node] = f"link lost ({silent:.1f} s without a message)"
             elif not s.armed:
                 out[node] = "disarmed"
             elif s.custom_mode != ap.flight_mode():
