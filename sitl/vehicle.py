@@ -45,7 +45,9 @@ Commands, modes and the estimator's start (the rules the flight sequencing must 
   10 s armed on the ground without a takeoff auto-disarms (DISARM_DELAY).
 - PX4 DO_SET_MODE (commander/Commander.cpp ``handle_command`` VEHICLE_CMD_DO_SET_MODE):
   param2 main mode, param3 sub mode; a refused transition is acked
-  VEHICLE_CMD_RESULT_TEMPORARILY_REJECTED. OFFBOARD needs the offboard signal (setpoints
+  VEHICLE_CMD_RESULT_TEMPORARILY_REJECTED (the STATUSTEXT PX4 adds, from
+  ``print_reject_mode``, is worded differently by version; the mock's wording is its own and
+  the flight acts on the ACK result only). OFFBOARD needs the offboard signal (setpoints
   above 2 Hz for the last second: "PX4 requires ... a continuous 2Hz proof of life ...
   valid after more than one second", PX4 user guide, flight_modes/offboard) and a local
   position. Arming: denied (VEHICLE_CMD_RESULT_DENIED, "Arming denied! Not landed" /

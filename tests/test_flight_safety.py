@@ -27,6 +27,8 @@ from uwb2mav.network import load_network, load_network_dict
 
 from .conftest import EXAMPLES, ROOT, uwb2mav_cmd
 
+SUMMARY_ROW = r"^\s+(\d)\s+[\d.]+\s+[\d.]+\s+\d+\s+\d+\s+[\d.]+\s+(yes|no)\s+(-?[\d.]+)\s+([\d.]+)$"
+"""The demo's per-node summary: node, ..., armed, true altitude (m), longest pose gap while armed (s)."""
 HEADER = 'format = "uwb2mav-mission"\nversion = 1\naltitude_m = 2.0\nseparation_floor_m = 0.8\n'
 
 
@@ -148,7 +150,9 @@ def test_one_vehicle_with_ground_nodes_takes_off_moves_and_lands(tmp_path: Path)
 def test_vehicle_rebooted_mid_mission(tmp_path: Path, policy: str) -> None:
     net = load_network(EXAMPLES / "paper-square.toml")
     world = build_world(net, layout("square", 4), "ardupilot", ekf_start_s=1.0)
-    text = (EXAMPLES / "demo-mission.toml").read_text().replace("format =", f'on_vehicle_loss = "{policy}"\nformat =')
+    text = (EXAMPLES / "demo-mission.toml").read_text().replace('on_vehicle_loss = "land"',
+                                                                f'on_vehicle_loss = "{policy}"')
+    assert f'on_vehicle_loss = "{policy}"' in text
     mission = load_mission(_mission(tmp_path, "", head=text))
     rebooted: dict[str, float] = {}
 
@@ -185,7 +189,7 @@ def test_vehicle_rebooted_mid_mission(tmp_path: Path, policy: str) -> None:
 
 
 # --- SIGTERM at a random time in flight ------------------------------------------------------
-def _sigterm_run(flavour: str, seed: int) -> None:
+def _demo_in_flight(flavour: str, seed: int) -> tuple[subprocess.Popen, threading.Event, list[str]]:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, "-m", "uwb2mav.cli", "-v", "demo", "--quiet", "--flavour", flavour, "--ekf-start", "1.0",
            "--seed", str(seed)]
@@ -201,6 +205,29 @@ def _sigterm_run(flavour: str, seed: int) -> None:
                 airborne.set()
 
     threading.Thread(target=read_err, daemon=True).start()
+    return proc, airborne, err_lines
+
+
+def test_a_second_signal_exits_at_once() -> None:
+    proc, airborne, err_lines = _demo_in_flight("ardupilot", 9)
+    try:
+        assert airborne.wait(60), "".join(err_lines[-20:])
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 4
+    assert any("again: exiting now" in line for line in err_lines)
+    rows = re.findall(SUMMARY_ROW, out, re.M)
+    assert len(rows) == 4 and any(armed == "yes" and float(alt) > 0.5 for _, armed, alt, _ in rows), out
+    # (the mocks live in the demo process: exiting at once leaves them in the air, unlanded)
+
+
+def _sigterm_run(flavour: str, seed: int) -> None:
+    proc, airborne, err_lines = _demo_in_flight(flavour, seed)
     try:
         assert airborne.wait(60), "".join(err_lines[-20:])
         time.sleep(random.Random(seed).uniform(0.0, 14.0))
@@ -210,7 +237,7 @@ def _sigterm_run(flavour: str, seed: int) -> None:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 4, out[-2000:] + "".join(err_lines[-20:])
-    rows = re.findall(r"^\s+(\d)\s+[\d.]+\s+[\d.]+\s+\d+\s+\d+\s+[\d.]+\s+(yes|no)\s+(-?[\d.]+)\s+([\d.]+)$", out, re.M)
+    rows = re.findall(SUMMARY_ROW, out, re.M)
     assert len(rows) == 4, out
     for node, armed, alt, gap in rows:
         assert armed == "no" and abs(float(alt)) < 0.05, (node, armed, alt)
