@@ -67,6 +67,8 @@ _API: dict[str, str] = {
     "TransportError": "uwb2mav.errors",
     "CalibrationError": "uwb2mav.errors",
     "LocalizationError": "uwb2mav.errors",
+    "MissionError": "uwb2mav.errors",
+    "MissionPlanError": "uwb2mav.errors",
 }
 
 __all__ = [
@@ -110,6 +112,8 @@ __all__ = [
     "TransportError",
     "CalibrationError",
     "LocalizationError",
+    "MissionError",
+    "MissionPlanError",
 ]
 
 if TYPE_CHECKING:  # pragma: no cover - static view of the lazy names
@@ -121,6 +125,8 @@ if TYPE_CHECKING:  # pragma: no cover - static view of the lazy names
         CodecError,
         ConfigError,
         LocalizationError,
+        MissionError,
+        MissionPlanError,
         RecordingError,
         TransportError,
         TruncatedNotification,

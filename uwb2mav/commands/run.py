@@ -16,16 +16,18 @@ import threading
 import time
 from collections.abc import Callable
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from uwb2mav.bridge import Bridge
 from uwb2mav.bridge_config import load_bridge_config
 from uwb2mav.cli import example_parser
 from uwb2mav.errors import MissionPlanError
-from uwb2mav.flight import FormationFlight, load_mission
 from uwb2mav.io.recording import RecordingWriter
 from uwb2mav.io.sources import open_source
 from uwb2mav.signals import StopFlag
+
+if TYPE_CHECKING:
+    from uwb2mav.flight import FormationFlight
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -55,7 +57,11 @@ def run(args: argparse.Namespace) -> int:
     writer = RecordingWriter(args.record, config.network) if args.record else None
     source = open_source(config.source, config.network, tap=writer.write if writer else None)
     live = config.source.startswith("ble:")
-    mission = load_mission(args.mission) if args.mission else None
+    mission = None
+    if args.mission:
+        from uwb2mav.flight import load_mission
+
+        mission = load_mission(args.mission)
     bridge = Bridge(config, source, args.positions_out, live_clock=live).start()
     if mission is not None:
         try:
@@ -87,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
 
 def run_mission(args: argparse.Namespace, bridge: Bridge, mission: object) -> int:
     """The mission part of ``run``: fly (or ``--check``) it, then the exit code."""
+    from uwb2mav.flight import FormationFlight
+
     flight = FormationFlight(bridge, mission)  # type: ignore[arg-type]
     next_report = time.monotonic() + 1.0
 
