@@ -171,6 +171,8 @@ class MockVehicle:
         self.faults = faults or Faults()
         self.ekf_start_s = ekf_start_s
         self.stream_on_request = stream_on_request
+        self.arm_refusals = 0
+        """Refuse this many more arming attempts with "Arm: Gyros inconsistent" (a cold IMU)."""
         self.rng = random.Random(seed * 1000 + system_id)
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=system_id,
                                                source_component=1)
@@ -480,7 +482,7 @@ class MockVehicle:
 
     def _takeoff(self, alt: float) -> int:
         if self.flavour == "px4":
-            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # the flight climbs PX4 in OFFBOARD
+            return mavlink.MAV_RESULT_UNSUPPORTED  # AUTO_TAKEOFF is not modelled (the flight climbs in OFFBOARD)
         if not self.armed or not self.landed or self.mode != COPTER_MODES["GUIDED"] or alt <= -self.estimate[2]:
             return mavlink.MAV_RESULT_FAILED
         est = self.estimate
@@ -512,6 +514,10 @@ class MockVehicle:
                 self.text(mavlink.MAV_SEVERITY_CRITICAL, "Arming denied! Preflight checks have failed")
                 return mavlink.MAV_RESULT_TEMPORARILY_REJECTED
         else:
+            if self.arm_refusals > 0:
+                self.arm_refusals -= 1
+                self.text(mavlink.MAV_SEVERITY_CRITICAL, "Arm: Gyros inconsistent")
+                return mavlink.MAV_RESULT_FAILED
             if not self.ev_healthy():
                 self.text(mavlink.MAV_SEVERITY_CRITICAL, "Arm: VisOdom: not healthy")
                 return mavlink.MAV_RESULT_FAILED

@@ -29,6 +29,8 @@ def flown(request: pytest.FixtureRequest) -> dict:
 
     net = load_network(EXAMPLES / "paper-square.toml")
     world = build_world(net, layout("square", 4), request.param, ekf_start_s=5.0)
+    if request.param == "ardupilot":
+        world.vehicle(1).arm_refusals = 1  # "Arm: Gyros inconsistent" once: the flight must try again
     mission = load_mission(EXAMPLES / "demo-mission.toml")
     samples: list[tuple[float, np.ndarray, np.ndarray]] = []
     with world.fleet:
@@ -70,7 +72,13 @@ def test_every_step_confirmed_before_the_next_and_no_command_before_its_precondi
             by_name.setdefault(c.name, []).append(c)
         arm = [c for c in by_name["MAV_CMD_COMPONENT_ARM_DISARM"] if c.params[0] == 1.0]
         assert arm and arm[0].wall > done[mode] - 0.05 and arm[0].mode == mode
-        assert all(c.result == 0 for c in v.commands), [(c.name, c.result) for c in v.commands]  # 0: ACCEPTED
+        refused = [(c.name, c.result) for c in v.commands if c.result != 0]  # 0: ACCEPTED
+        if flown["flavour"] == "ardupilot" and node == 1:  # the cold IMU's refusal, retried a second later
+            assert refused == [("MAV_CMD_COMPONENT_ARM_DISARM", 4)] and arm[1].result == 0
+            assert arm[1].t - arm[0].t >= 0.9
+            assert any("Arm: Gyros inconsistent" in e for e in flight.log.vehicle_events[1])
+        else:
+            assert refused == []
         first_mode = by_name["MAV_CMD_DO_SET_MODE"][0]
         assert first_mode.position_ok and first_mode.t >= 5.0  # the EKF start delay was waited for
         if flown["flavour"] == "ardupilot":
@@ -117,7 +125,8 @@ def test_steady_state_error_at_most_ten_centimetres(flown: dict) -> None:
     flight = flown["flight"]
     holds = [(when, what) for when, what in flight.log.events if what.startswith("holding ")]
     assert len(holds) == 3
-    for (when, _), (_, p) in zip(holds, flight.log.plans[-3:], strict=True):
+    for when, _ in holds:  # the move that ended in this hold (a pause on a busy machine re-plans)
+        p = [plan for start, plan in flight.log.plans if start < when][-1]
         window = (t > when + 1.0) & (t < when + 2.8)
         rel = np.array([to_gauge(q[:, :2]) for q in truth[window]])
         err = np.linalg.norm(rel - p.goal[None, :, :2], axis=-1).mean(axis=0)

@@ -134,10 +134,9 @@ class SetpointStreamer:
             if delay > 0:
                 if self._stop.wait(delay):
                     break
-            elif delay < -self.period:
+            elif delay < -self.period:  # a stall: re-anchor the clock, drop the missed ticks, send this one
                 self.late_ticks += 1
                 due = time.monotonic()
-                continue
             try:
                 self.tick(time.monotonic())
             except Exception:  # the stream must outlive any one bad tick
