@@ -276,3 +276,30 @@ def test_bridge_asks_for_streams_and_sends_no_pose_without_attitude() -> None:
         assert {30, 32, 193, 245, 1} <= asked  # ATTITUDE, LOCAL_POSITION_NED, EKF_STATUS_REPORT, EXTENDED_SYS_STATE
         assert v.counters.received.get("ODOMETRY", 0) > 10
         assert v.ev_yaw == pytest.approx(0.5, abs=1e-3)
+
+
+def test_link_lost_in_flight_holds_everyone_and_resumes_when_it_is_back(tmp_path: Path) -> None:
+    net = load_network(EXAMPLES / "paper-square.toml")
+    world = build_world(net, layout("square", 4), "ardupilot", ekf_start_s=1.0)
+    mission = load_mission(EXAMPLES / "demo-mission.toml")
+    cut: dict[str, float] = {}
+
+    def cut_link(flight: FormationFlight) -> None:
+        while not any(w.startswith("holding square") for _, w in flight.log.events):
+            if flight.done.is_set():
+                return
+            time.sleep(0.02)
+        v = world.vehicle(2)
+        with v.lock:
+            v.faults.down_from_s, v.faults.down_until_s = v.t, v.t + 2.5  # nothing in or out for 2.5 s
+        cut["at"] = time.monotonic()
+
+    with world.fleet:
+        flight = _fly(world, mission, during=cut_link)
+    events = [what for _, what in flight.log.events]
+    assert "at" in cut and any(w.startswith("vehicle 2: link lost") for w in events), events
+    assert "every vehicle back: resuming" in events
+    assert flight.state == "done", events[-10:]
+    assert [w for w in events if w.startswith("holding ")][-1] == "holding square for 3.0 s"
+    for n in flight.nodes:
+        assert not world.vehicle(n).armed and world.vehicle(n).true_pos[2] == 0.0
