@@ -122,7 +122,8 @@ def test_one_vehicle_with_ground_nodes_takes_off_moves_and_lands(tmp_path: Path)
     # 0.5 m up: the 2-D solve reads the slant ranges to the ground nodes as horizontal (a few cm here)
     mission = load_mission(_mission(tmp_path, '[[formations]]\nshape = "line"\nspacing_m = 1.0\n'
                                     'centre = [2.0, 1.5]\nhold_s = 2.0\n', "one.toml",
-                                    HEADER.replace("altitude_m = 2.0", "altitude_m = 0.5")))
+                                    HEADER.replace("altitude_m = 2.0",
+                                                   'altitude_m = 0.5\nend = "hold"\nend_hold_s = 1.0')))
     held: list[np.ndarray] = []
 
     def watch(flight: FormationFlight) -> None:
@@ -138,6 +139,8 @@ def test_one_vehicle_with_ground_nodes_takes_off_moves_and_lands(tmp_path: Path)
         flight = _fly(world, mission, during=watch)
     v = world.vehicle(3)
     assert flight.state == "done", flight.log.events
+    events = [w for _, w in flight.log.events]
+    assert events.index("end: holding for 1.0 s") < events.index("landing 1 vehicles (mission complete)")
     assert len(held) > 10
     err = np.linalg.norm(np.array(held)[:, :2] - [2.0, 1.5], axis=1)
     assert err[len(err) // 2:].max() < 0.2  # true position against the goal, second half of the hold
@@ -199,10 +202,13 @@ def _demo_in_flight(flavour: str, seed: int) -> tuple[subprocess.Popen, threadin
 
     def read_err() -> None:
         assert proc.stderr is not None
-        for line in proc.stderr:
-            err_lines.append(line)
-            if "airborne at" in line:
-                airborne.set()
+        try:
+            for line in proc.stderr:
+                err_lines.append(line)
+                if "airborne at" in line:
+                    airborne.set()
+        except ValueError:
+            pass  # closed
 
     threading.Thread(target=read_err, daemon=True).start()
     return proc, airborne, err_lines
@@ -215,7 +221,8 @@ def test_a_second_signal_exits_at_once() -> None:
         proc.send_signal(signal.SIGTERM)
         time.sleep(0.3)
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=30)
+        proc.wait(timeout=30)
+        out = proc.stdout.read() if proc.stdout else ""
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -230,9 +237,10 @@ def _sigterm_run(flavour: str, seed: int) -> None:
     proc, airborne, err_lines = _demo_in_flight(flavour, seed)
     try:
         assert airborne.wait(60), "".join(err_lines[-20:])
-        time.sleep(random.Random(seed).uniform(0.0, 14.0))
+        time.sleep(random.Random(seed).uniform(0.0, 10.0))  # the formations fly for about 17 s after take-off
         proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=90)
+        proc.wait(timeout=90)
+        out = proc.stdout.read() if proc.stdout else ""
     finally:
         if proc.poll() is None:
             proc.kill()
