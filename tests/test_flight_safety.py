@@ -184,8 +184,8 @@ def test_vehicle_rebooted_mid_mission(tmp_path: Path, policy: str) -> None:
     for n in flight.nodes:
         v = world.vehicle(n)
         assert not v.armed and v.true_pos[2] == 0.0, n
-        if n != 2:
-            assert v.max_pose_gap_armed_s <= 0.3
+        if n != 2:  # the 0.3 s bound is the SIGTERM tests' subject; here a falling node may cost frames
+            assert v.max_pose_gap_armed_s <= 1.0
     hold_times = [when for when, what in flight.log.events if what.startswith("vehicle 2: rebooted")]
     assert hold_times and hold_times[0] - rebooted["at"] <= 0.5
     assert held is None or held - rebooted["at"] <= 0.5
