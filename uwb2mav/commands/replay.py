@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from collections.abc import Callable
 
-from uwb2mav.bridge import Bridge
+from uwb2mav.bridge import ATTITUDE_MAX_AGE_S, Bridge
 from uwb2mav.bridge_config import load_bridge_config
 from uwb2mav.cli import example_parser
 from uwb2mav.io.sources import open_source
@@ -26,6 +27,16 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
+def _wait_for_attitude(bridge: Bridge, should_stop: Callable[[], bool], timeout_s: float = 10.0) -> None:
+    """Hold the replay until every mock vehicle streams its ATTITUDE (no pose goes out without it)."""
+    deadline = time.monotonic() + timeout_s
+    states = [bridge.vehicle_states[v.node] for v in bridge.config.vehicles]
+    while not should_stop() and time.monotonic() < deadline:
+        if all(s.attitude_rpy(ATTITUDE_MAX_AGE_S) is not None for s in states):
+            return
+        time.sleep(0.02)
+
+
 def run(args: argparse.Namespace) -> int:
     config = load_bridge_config(args.config)
     fleet = None
@@ -42,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
     bridge = Bridge(config, source, args.positions_out).start()
     try:
         with StopFlag() as stop:
+            if fleet is not None:
+                _wait_for_attitude(bridge, stop.is_set)
             stats = bridge.run(stop.is_set)
         time.sleep(0.3)  # let the last datagrams land
     finally:
