@@ -2,27 +2,34 @@
 
 Frames with the same set of measured edges share one problem layout; within it, frames
 are taken in chunks of ``chunk`` consecutive frames, every frame of a chunk starting from
-the last solution of the chunk before (the first chunk from a per-frame ``solve``). Each
-chunk is one vectorised damped Gauss-Newton iteration over all its frames (iteratively
-reweighted for robust losses), each frame until its gradient is below ``gtol``, the test
-that ends trf per frame: the same minimiser, to about 1e-8 m. A frame that does not
-converge is solved with the per-frame path. Covariances and flags are computed for all frames at once with the
-same functions as the per-frame path.
+the last solution of the chunk before (the first chunk from a per-frame solve, with fresh
+starts as the Localizer makes on a changed edge set). Each chunk is one vectorised damped
+Gauss-Newton iteration over all its frames (iteratively reweighted for robust losses), each
+frame until its gradient is below ``gtol``, the test that ends trf per frame: the same
+minimiser, to about 1e-8 m. Every frame then takes the integrity test (``integrity``); a
+frame that fails it, or does not converge, is solved with the per-frame path (fresh starts,
+exclusion). Covariances and flags are computed for all frames at once with the same
+functions as the per-frame path; the MIRROR flag follows a node's tracked side as the
+Localizer does.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
+from uwb2mav.solver import integrity
 from uwb2mav.solver.flags import NodeFlag, geometry_flags
-from uwb2mav.solver.localization import GTOL, LOSSES, ROBUST_SCALE, solve
+from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Problem, solve_checked
+from uwb2mav.solver.localization import Fixed, _check_loss, edge_sigmas, solution_of, unlocated
 from uwb2mav.solver.losses import irls_weights, robust_cost
-from uwb2mav.solver.problem import Layout, check_gauge, node_blocks, normalise_ranges, problem_for
+from uwb2mav.solver.problem import MAX_RANGE_M, Gauge, Layout, make_gauge, node_blocks, normalise_ranges, problem_for
+from uwb2mav.solver.threads import single_thread
 
 
 @dataclass(frozen=True)
@@ -39,27 +46,36 @@ class BatchSolution:
     """(F,) RMS of range residuals, metres."""
     fallbacks: int
     """Frames that needed the per-frame path."""
+    refused: Counter[Pair] = field(default_factory=Counter)
+    """Ranges refused at the door, per pair."""
+    excluded: Counter[Pair] = field(default_factory=Counter)
+    """Edges the integrity monitor excluded, per pair."""
 
     @property
     def good_mask(self) -> np.ndarray:
         return (self.flags == 0) & np.isfinite(self.positions).all(axis=-1)
 
 
-def _evaluate(layout: Layout, x: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Residuals (F, E), Jacobians (F, E, K) and edge lengths (F, E) for parameters x (F, K)."""
+def _evaluate(layout: Layout, x: np.ndarray, measured: np.ndarray,
+              scale: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals (F, E), Jacobians (F, E, K) and edge lengths (F, E) for parameters x (F, K);
+    residuals and Jacobian rows times ``scale`` (E,) when given."""
     diff = layout.edge_vectors(x)
     norm = np.sqrt(np.einsum("fij,fij->fi", diff, diff))
-    return norm - measured, layout.jacobian(diff / np.maximum(norm, 1e-9)[..., None]), norm
+    u = diff / np.maximum(norm, 1e-9)[..., None]
+    if scale is None:
+        return norm - measured, layout.jacobian(u), norm
+    return (norm - measured) * scale, layout.jacobian(u * scale[:, None]), norm
 
 
 def _gauss_newton(layout: Layout, x: np.ndarray, measured: np.ndarray, loss: str, scale: float,
-                  gtol: float, max_iter: int) -> tuple[np.ndarray, np.ndarray]:
+                  gtol: float, max_iter: int, weights: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """Damped Gauss-Newton on every frame at once, each frame until its gradient J^T W r is below
     ``gtol`` (trf's own first test); returns (x, converged)."""
     x = x.copy()
     frames, k = x.shape
     damping = np.full(frames, 1e-9)
-    r, jac, _ = _evaluate(layout, x, measured)
+    r, jac, _ = _evaluate(layout, x, measured, weights)
     cost = robust_cost(r, loss, scale)
     converged = np.zeros(frames, dtype=bool)
     going = np.ones(frames, dtype=bool)
@@ -79,7 +95,7 @@ def _gauss_newton(layout: Layout, x: np.ndarray, measured: np.ndarray, loss: str
         except np.linalg.LinAlgError:
             step = -(np.linalg.pinv(scaled) @ grad[..., None])[..., 0]
         trial = x[idx] + step
-        r_t, jac_t, _ = _evaluate(layout, trial, measured[idx])
+        r_t, jac_t, _ = _evaluate(layout, trial, measured[idx], weights)
         cost_t = robust_cost(r_t, loss, scale)
         better = (cost_t <= cost[idx]) & ~done
         take = idx[better]
@@ -92,78 +108,183 @@ def _gauss_newton(layout: Layout, x: np.ndarray, measured: np.ndarray, loss: str
 
 
 def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: int = 0, x_axis: int = 1,
-                positive_y: int = 2, loss: str = "linear", sigma: float = 0.03, initial: np.ndarray | None = None,
-                chunk: int = 256, gtol: float = GTOL, max_iter: int = 60) -> BatchSolution:
-    """Solve every frame of ``frames`` ({(i, j): metres} each) in the gauge of ``solve``."""
-    check_gauge(n_nodes, origin, x_axis, positive_y)
-    if loss not in LOSSES:
-        raise LocalizationError(f"loss: one of {', '.join(LOSSES)}, got {loss!r}")
+                positive_y: int = 2, loss: str = "linear", sigma: float | Mapping[Pair, float] = 0.03,
+                initial: np.ndarray | None = None, chunk: int = 256, gtol: float = GTOL, max_iter: int = 60,
+                fixed: Fixed | None = None, max_range_m: float = MAX_RANGE_M,
+                calibrated: bool | None = None) -> BatchSolution:
+    """Solve every frame of ``frames`` ({(i, j): metres} each) as ``solve`` would, in order,
+    the Localizer's way. ``sigma``: one value or {pair: metres}; ``fixed``, ``max_range_m``
+    and ``calibrated`` as for ``solve``."""
+    gauge = make_gauge(n_nodes, origin, x_axis, positive_y, fixed)
+    _check_loss(loss, calibrated)
+    if not isinstance(sigma, (int, float, np.floating, Mapping)):
+        raise LocalizationError("sigma: one value or {pair: metres} for solve_batch")
+    with single_thread():
+        return _solve_batch(frames, gauge, loss, sigma, initial, chunk, gtol, max_iter, max_range_m)
+
+
+def _solve_batch(frames: Sequence[Mapping[Pair, float]], gauge: Gauge, loss: str, sigma: float | Mapping[Pair, float],
+                 initial: np.ndarray | None, chunk: int, gtol: float, max_iter: int,
+                 max_range_m: float) -> BatchSolution:
+    n_nodes = gauge.n_nodes
     count = len(frames)
-    positions = np.full((count, n_nodes, 2), np.nan)
-    covariances = np.full((count, n_nodes, 2, 2), np.nan)
-    flags = np.full((count, n_nodes), int(NodeFlag.UNDERDETERMINED))
+    empty = unlocated(gauge, "joint", "")
+    positions = np.repeat(empty.positions[None], count, axis=0)
+    covariances = np.repeat(empty.covariances[None], count, axis=0)
+    flags = np.repeat(empty.flags[None], count, axis=0)
     rms = np.full(count, np.nan)
-    clean = [normalise_ranges(f, n_nodes) for f in frames]
+    refused: Counter[Pair] = Counter()
+    excluded: Counter[Pair] = Counter()
+    clean = []
+    for f in frames:
+        c, bad = normalise_ranges(f, n_nodes, max_range_m)
+        clean.append(c)
+        refused.update(bad)
     groups: dict[tuple[Pair, ...], list[int]] = {}
     for index, f in enumerate(clean):
         groups.setdefault(tuple(sorted(f)), []).append(index)
-    scale = ROBUST_SCALE[loss] * sigma
     fallbacks = 0
-    measured_of: dict[tuple[Pair, ...], np.ndarray] = {}
+    own = np.zeros(count, dtype=bool)
+    """Frames whose flags come from their per-frame solve."""
     previous = None if initial is None else np.asarray(initial, dtype=float)
+
+    def problem_of(index: int) -> Problem:
+        ref, per = edge_sigmas(sigma, clean[index], clean[index])
+        return Problem(clean[index], per, ref, gauge, loss)
+
+    def per_frame(index: int, warm: np.ndarray | None) -> None:
+        problem = problem_of(index)
+        checked = solve_checked(problem, warm, True)
+        sol = unlocated(gauge, "joint", "") if checked is None else solution_of(problem, checked, None, ())
+        positions[index], covariances[index], flags[index], rms[index] = (sol.positions, sol.covariances,
+                                                                           sol.flags, sol.residual_rms)
+        excluded.update(sol.excluded)
+        own[index] = True
+
+    group_data = {}
     for edges_all, members in groups.items():
-        layout, usable, edges = problem_for(edges_all, n_nodes, origin, x_axis)
+        layout, usable, edges = problem_for(edges_all, gauge)
         if layout is None:
-            for index in members:
-                positions[index, origin] = 0.0
             continue
-        measured_all = measured_of[edges_all] = np.array([[clean[i][e] for e in edges] for i in members])
-        first = solve(clean[members[0]], n_nodes, "joint", origin, x_axis, positive_y, previous, loss, sigma)
-        start = layout.pack(np.nan_to_num(first.positions))
-        prior = first.positions
+        problem = problem_of(members[0])
+        scale = problem.scale_of(edges)
+        f_scale = ROBUST_SCALE[loss] * problem.sigma
+        measured_all = np.array([[clean[i][e] for e in edges] for i in members])
+        group_data[edges_all] = (layout, measured_all, scale, problem.sigma)
+        first = solve_checked(problem, previous, True)
+        simple = (first is not None and first.fit.layout is layout and not first.excluded
+                  and layout.n_params > 0)
+        if not simple:
+            for index in members:
+                fallbacks += 1
+                per_frame(index, previous)
+                previous = np.where(np.isfinite(positions[index]), positions[index], previous) \
+                    if previous is not None else positions[index]
+            continue
+        start = first.fit.x
+        prior_x = start
         for lo in range(0, len(members), chunk):
             rows = np.arange(lo, min(lo + chunk, len(members)))
             measured = measured_all[rows]
             x0 = np.repeat(start[None], len(rows), axis=0)
-            x, converged = _gauss_newton(layout, x0, measured, loss, scale, gtol, max_iter)
+            x, converged = _gauss_newton(layout, x0, measured, loss, f_scale, gtol, max_iter, scale)
             pos = layout.unpack(x)
-            pos[:, ~usable] = np.nan
-            r, jac, fitted = _evaluate(layout, x, measured)
-            w = irls_weights(r, loss, scale)
+            pos[:, ~layout.located] = np.nan
+            r, jac, _ = _evaluate(layout, x, measured, scale)
+            w = irls_weights(r, loss, f_scale)
             normal = (jac * w[..., None]).transpose(0, 2, 1) @ jac
             try:
-                param_cov = np.linalg.inv(normal) * sigma**2
+                param_cov = np.linalg.inv(normal) * problem.sigma**2
             except np.linalg.LinAlgError:
-                param_cov = np.linalg.pinv(normal) * sigma**2
+                param_cov = np.linalg.pinv(normal) * problem.sigma**2
             cov = node_blocks(layout, param_cov)
-            flip = usable[positive_y] & (pos[:, positive_y, 1] < 0)
-            pos[flip, :, 1] *= -1
-            cov[flip, :, 0, 1] *= -1
-            cov[flip, :, 1, 0] *= -1
+            _side(pos, cov, gauge, layout.located)
             index = np.asarray(members)[rows]
             positions[index], covariances[index] = pos, cov
-            rms[index] = np.sqrt(np.mean(r**2, axis=1))
-            for k in np.flatnonzero(~converged):
+            raw = r if scale is None else r / scale
+            rms[index] = np.sqrt(np.mean(raw**2, axis=1))
+            ok = converged & _passes(r, w, problem.sigma, layout.n_params, loss)
+            for k in np.flatnonzero(~ok):
                 fallbacks += 1
-                sol = solve(clean[index[k]], n_nodes, "joint", origin, x_axis, positive_y, prior, loss, sigma)
-                positions[index[k]], covariances[index[k]], rms[index[k]] = sol.positions, sol.covariances, \
-                    sol.residual_rms
-            prior = positions[index[-1]]
-            start = layout.pack(np.nan_to_num(prior))
+                warm = layout.unpack(x[k - 1] if k else prior_x)
+                per_frame(int(index[k]), warm)
+            prior_x = x[-1] if ok[-1] else layout.pack(np.nan_to_num(positions[index[-1]]))
+            start = prior_x
         previous = positions[members[-1]]
+    _flag_all(positions, flags, own, groups, group_data, gauge, initial)
+    return BatchSolution(positions, covariances, flags, rms, fallbacks, refused, excluded)
+
+
+def _passes(r: np.ndarray, w: np.ndarray, sigma: float, n_params: int, loss: str) -> np.ndarray:
+    """(F,) frames that pass the integrity test (or have no redundancy to test)."""
+    z2 = (r / sigma) ** 2
+    if loss == "linear":
+        total, used = z2.sum(axis=1), np.full(len(r), r.shape[1])
+    else:
+        kept = w >= integrity.ROBUST_KEPT
+        total, used = (z2 * kept).sum(axis=1), kept.sum(axis=1)
+    dof = used - n_params
+    limit = np.array([integrity.chi2_limit(int(d)) if d > 0 else np.inf for d in dof])
+    return total <= limit
+
+
+def _side(pos: np.ndarray, cov: np.ndarray, gauge: Gauge, located: np.ndarray) -> None:
+    """``joint.apply_side`` for (F, N, 2) positions and (F, N, 2, 2) covariances, in place."""
+    line = gauge.side_line
+    py = gauge.positive_y
+    if line is None or not 0 <= py < gauge.n_nodes or not located[py]:
+        return
+    a, b = pos[:, line[0]], pos[:, line[1]]
+    d = b - a
+    rel = pos[:, py] - a
+    flip = d[:, 0] * rel[:, 1] - d[:, 1] * rel[:, 0] < 0
+    if not flip.any():
+        return
+    unit = d[flip] / np.linalg.norm(d[flip], axis=1, keepdims=True)
+    m = 2 * unit[:, :, None] * unit[:, None, :] - np.eye(2)
+    rel_all = pos[flip] - a[flip][:, None, :]
+    pos[flip] = a[flip][:, None, :] + np.einsum("fij,fnj->fni", m, rel_all)
+    cov[flip] = np.einsum("fij,fnjk,flk->fnil", m, cov[flip], m)
+
+
+def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups: dict, group_data: dict,
+              gauge: Gauge, initial: np.ndarray | None) -> None:
+    """Flags of every frame not solved per frame, and MIRROR following tracked sides."""
+    count, n = flags.shape
     priors = _tracked_priors(positions, initial)
+    intrinsic = np.zeros((count, n), dtype=bool)
+    tracked = np.zeros((count, n), dtype=bool)
+    mirror = int(NodeFlag.MIRROR)
     for edges_all, members in groups.items():
-        layout, usable, edges = problem_for(edges_all, n_nodes, origin, x_axis)
-        if layout is None:
+        if edges_all not in group_data:
             continue
+        layout, measured, scale, sigma = group_data[edges_all]
         idx = np.asarray(members)
-        measured = measured_of[edges_all]
+        keep = ~own[idx]
+        if not keep.any():
+            continue
+        idx, measured = idx[keep], measured[keep]
         pos = np.nan_to_num(positions[idx])
         fitted = np.linalg.norm(pos[:, layout.ei] - pos[:, layout.ej], axis=-1)
-        group_flags = np.where(usable, 0, int(NodeFlag.UNDERDETERMINED))[None].repeat(len(idx), axis=0)
-        group_flags |= geometry_flags(pos, layout, fitted, measured, positive_y, sigma, priors[idx])
-        flags[idx] = group_flags
-    return BatchSolution(positions, covariances, flags, rms, fallbacks)
+        weights = None if scale is None else scale**2
+        base = np.where(layout.located, 0, int(NodeFlag.UNDERDETERMINED))[None].repeat(len(idx), axis=0)
+        alone = geometry_flags(pos, layout, fitted, measured, gauge.positive_y, sigma, None, weights)
+        with_prior = geometry_flags(pos, layout, fitted, measured, gauge.positive_y, sigma, priors[idx], weights)
+        flags[idx] = base | (alone & ~mirror)
+        intrinsic[idx] = (alone & mirror) != 0
+        tracked[idx] = (with_prior & mirror) != 0
+    intrinsic[own] = (flags[own] & mirror) != 0
+    tracked[own] = intrinsic[own]
+    located = np.isfinite(positions).all(axis=-1)
+    confirmed = np.zeros(n, dtype=bool)
+    if initial is not None:
+        confirmed = np.isfinite(np.asarray(initial, dtype=float)).all(axis=-1)
+    for f in range(count):
+        final = intrinsic[f] & ~(confirmed & ~tracked[f])
+        if not own[f]:
+            flags[f] |= np.where(final, mirror, 0)
+        ambiguous = (flags[f] & int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)) != 0
+        confirmed = np.where(located[f], ~ambiguous, confirmed)
 
 
 def _tracked_priors(positions: np.ndarray, initial: np.ndarray | None) -> np.ndarray:

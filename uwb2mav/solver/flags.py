@@ -14,13 +14,18 @@ from uwb2mav.solver.problem import Layout
 class NodeFlag(IntFlag):
     NONE = 0
     UNDERDETERMINED = 1
-    """Fewer than two edges to located nodes (one for the x-axis node): not located."""
+    """Not located: fewer than two edges to located nodes (one for the x-axis node), or not
+    observable (the Jacobian, gauge fixed, loses rank along it)."""
     MIRROR = 2
     """Its reflection across the line of its neighbours fits nearly as well, and no prior picks the side."""
     DEGENERATE = 4
     """Its ranges come from nearly one direction (near-collinear geometry)."""
     NOT_CONVERGED = 8
     """The solver stopped without converging."""
+    INCONSISTENT = 16
+    """The frame's ranges disagree with their sigmas (the integrity test failed) and the
+    redundancy does not tell which range is at fault; or other starts fit as well and put the
+    node elsewhere."""
 
 
 MIRROR_CHI2 = 9.0
@@ -35,14 +40,17 @@ _COMPLEX = np.array([1.0, 1.0j])
 
 @lru_cache(maxsize=256)
 def _flag_candidates(layout: Layout, positive_y: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N,) masks of the nodes that can be DEGENERATE (located, not origin or x_axis) and MIRROR
-    (also two or more neighbours, and not the positive_y node when the gauge alone places it),
-    and the size of sum w^2 (see ``geometry_flags``) above which a node is DEGENERATE."""
-    degenerate = layout.located.copy()
-    degenerate[[layout.origin, layout.x_axis]] = False
-    mirror = degenerate & (layout.degree >= 2)
+    """(N,) masks of the nodes that can be DEGENERATE (located, no coordinate held by the
+    gauge or a survey) and MIRROR (also two or more neighbours, and not the positive_y node
+    when the gauge's side rule alone places it), and the size of sum w^2 (see
+    ``geometry_flags``) above which a node is DEGENERATE."""
+    degenerate = layout.located & ~layout.pinned
+    mirror = layout.located & (layout.degree >= 2)
+    if layout.gauge.surveyed:
+        mirror[list(layout.gauge.fixed_nodes)] = False
+    line = layout.gauge.side_line
     neighbours = layout.inc_other[layout.inc_node == positive_y]
-    if positive_y < layout.n_nodes and set(neighbours.tolist()) <= {layout.origin, layout.x_axis}:
+    if line is not None and 0 <= positive_y < layout.n_nodes and set(neighbours.tolist()) <= set(line):
         mirror[positive_y] = False
     # (degree - size) < ratio (degree + size), with the degree as the trace
     threshold = layout.degree * (1 - DEGENERATE_RATIO) / (1 + DEGENERATE_RATIO)
@@ -50,7 +58,8 @@ def _flag_candidates(layout: Layout, positive_y: int) -> tuple[np.ndarray, np.nd
 
 
 def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, measured: np.ndarray,
-                    positive_y: int, sigma: float, initial: np.ndarray | None) -> np.ndarray:
+                    positive_y: int, sigma: float, initial: np.ndarray | None,
+                    weights: np.ndarray | None = None) -> np.ndarray:
     """MIRROR and DEGENERATE bits per node, from its own edges, for F frames at once.
 
     ``positions`` (F, N, 2); ``fitted`` and ``measured`` (F, E) edge lengths; ``initial``
@@ -58,7 +67,8 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
     differ by more than 1/DEGENERATE_RATIO. MIRROR: reflecting the node across the line
     that best fits its neighbours raises its cost by less than MIRROR_CHI2 sigma^2, and
     neither the gauge nor a prior in ``initial`` picks the side (the prior's side: the one
-    whose point, the node or its reflection, is nearer to it). Returns (F, N).
+    whose point, the node or its reflection, is nearer to it; NaN rows: no prior).
+    ``weights`` (E,): each edge's (sigma / sigma_e)^2, None for all ones. Returns (F, N).
 
     Points are complex, z = x + iy: with unit edge vectors w, sum w^2 = (a - c) + 2ib of the
     information sum [[a, b], [b, c]] (trace: the degree), so its size is the eigenvalue
@@ -87,9 +97,31 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
     mirrored = centre + (scatter + flat) / (length + flat) * np.conj(z - centre)
     here = (fitted - measured)[:, edge]
     there = np.abs(mirrored[:, k] - zn) - measured[:, edge]
-    rise = layout.incidence_sum((there * there - here * here)[:, None])[0]
+    change = there * there - here * here
+    if weights is not None:
+        change *= weights[edge]
+    rise = layout.incidence_sum(change[:, None])[0]
     ambiguous = may_mirror & (rise < MIRROR_CHI2 * sigma**2)
+    if ambiguous.any() and not layout.gauge.surveyed:
+        ambiguous &= ~_congruent(positions, layout, centre, scatter, ambiguous, sigma)
     if initial is not None:
         prior = initial @ _COMPLEX
         ambiguous &= ~(np.abs(prior - z) < np.abs(prior - mirrored))  # stays on the side it was tracked on
     return np.where(degenerate, int(NodeFlag.DEGENERATE), 0) | np.where(ambiguous, int(NodeFlag.MIRROR), 0)
+
+
+def _congruent(positions: np.ndarray, layout: Layout, centre: np.ndarray, scatter: np.ndarray,
+               candidates: np.ndarray, sigma: float) -> np.ndarray:
+    """(F, N) candidates whose reflection is the whole layout's mirror image (every other
+    located node within sigma of the line), which the gauge's side rule resolves."""
+    out = np.zeros_like(candidates)
+    z = positions @ _COMPLEX
+    located = layout.located
+    for f, k in zip(*np.nonzero(candidates), strict=True):
+        length = abs(scatter[f, k])
+        direction = np.sqrt(scatter[f, k] / length) if length > 0 else 1.0
+        others = located.copy()
+        others[k] = False
+        off = np.abs(((z[f, others] - centre[f, k]) * np.conj(direction)).imag)
+        out[f, k] = off.size == 0 or off.max() < sigma
+    return out

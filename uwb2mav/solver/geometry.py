@@ -55,34 +55,32 @@ def circle_intersections(pa: np.ndarray, ra: float, pb: np.ndarray, rb: float) -
     return base + h * perp, base - h * perp
 
 
-def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
-                usable: np.ndarray) -> np.ndarray:
-    """Initial positions built outward from the gauge nodes, one circle intersection at a time.
-
-    Node ``x_axis`` goes to (d, 0); each further node is placed from its two best-spread
-    located neighbours, on the side a third neighbour prefers, else on the +y side. Nodes
-    that cannot be placed stay NaN.
-    """
-    pos = np.full((n_nodes, 2), np.nan)
-    pos[origin] = 0.0
-    neighbours: dict[int, dict[int, float]] = {k: {} for k in range(n_nodes)}
+def neighbour_map(ranges: Mapping[Pair, float], usable: np.ndarray) -> dict[int, dict[int, float]]:
+    """{node: {neighbour: metres}} over the edges between usable nodes."""
+    neighbours: dict[int, dict[int, float]] = {k: {} for k in range(len(usable))}
     for (i, j), d in ranges.items():
         if usable[i] and usable[j]:
             neighbours[i][j] = d
             neighbours[j][i] = d
-    if x_axis in neighbours[origin]:
-        pos[x_axis] = (neighbours[origin][x_axis], 0.0)
-    located = {k for k in range(n_nodes) if not np.isnan(pos[k, 0])}
+    return neighbours
+
+
+def grow(pos: np.ndarray, neighbours: dict[int, dict[int, float]], usable: np.ndarray) -> np.ndarray:
+    """Place usable nodes outward from the located rows of ``pos`` (N, 2; NaN: not yet), one
+    circle intersection at a time: each from its two best-spread located neighbours, on the
+    side a third neighbour prefers, else on the +y side. Unplaceable nodes stay NaN."""
+    pos = pos.copy()
+    located = {k for k in range(len(pos)) if not np.isnan(pos[k, 0])}
     while True:
         best = None
-        for k in range(n_nodes):
+        for k in range(len(pos)):
             if k in located or not usable[k]:
                 continue
             known = [j for j in neighbours[k] if j in located]
             if len(known) >= 2 and (best is None or len(known) > len(best[1])):
                 best = (k, known)
         if best is None:
-            break
+            return pos
         k, known = best
         # the neighbour pair whose centres are farthest apart gives the best-conditioned fix
         a, b = max(((a, b) for ai, a in enumerate(known) for b in known[ai + 1:]),
@@ -96,6 +94,61 @@ def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis:
         else:
             pos[k] = c1 if c1[1] >= c2[1] else c2
         located.add(k)
-    if positive_y < n_nodes and not np.isnan(pos[positive_y, 1]) and pos[positive_y, 1] < 0:
-        pos[:, 1] *= -1
-    return pos
+
+
+def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
+                usable: np.ndarray) -> np.ndarray:
+    """Initial positions in the relative frame by circle intersections (``grow``).
+
+    From the gauge nodes when they share a range; otherwise (or when that leaves nodes
+    unplaced) from the seed edge that places the most nodes, then moved into the gauge
+    (which needs ``origin`` and ``x_axis`` placed). Nodes that cannot be placed stay NaN.
+    """
+    neighbours = neighbour_map(ranges, usable)
+    best = np.full((n_nodes, 2), np.nan)
+    seeds: list[Pair] = []
+    if x_axis in neighbours[origin]:
+        seeds.append((origin, x_axis))
+    # other seeds: edges in the most triangles first
+    tri = sorted(((len(set(neighbours[a]) & set(neighbours[b])), (a, b)) for a in range(n_nodes)
+                  for b in neighbours[a] if a < b), reverse=True)
+    seeds += [e for _, e in tri[:3] if e not in seeds]
+    for a, b in seeds:
+        pos = np.full((n_nodes, 2), np.nan)
+        pos[a] = 0.0
+        pos[b] = (neighbours[a][b], 0.0)
+        pos = grow(pos, neighbours, usable)
+        placed = np.isfinite(pos[:, 0])
+        if not (placed[origin] and placed[x_axis]) or np.hypot(*(pos[x_axis] - pos[origin])) < 1e-9:
+            continue
+        if placed.sum() > np.isfinite(best[:, 0]).sum():
+            out = np.full((n_nodes, 2), np.nan)
+            out[placed] = to_gauge(pos[placed], _index_in(placed, origin), _index_in(placed, x_axis),
+                                   _index_in(placed, positive_y))
+            best = out
+            if placed[usable].all():
+                break
+    return best
+
+
+def _index_in(mask: np.ndarray, node: int) -> int:
+    """Index of ``node`` among the True entries of ``mask``; len(mask) when absent."""
+    return int(np.count_nonzero(mask[:node])) if mask[node] else len(mask)
+
+
+def surveyed_start(ranges: Mapping[Pair, float], fixed: dict[int, tuple[float, float]],
+                   usable: np.ndarray) -> np.ndarray:
+    """Initial positions in the surveyed frame: fixed nodes at their positions, the rest
+    grown from them (``grow``); NaN where nothing places a node."""
+    pos = np.full((len(usable), 2), np.nan)
+    for node, xy in fixed.items():
+        pos[node] = xy
+    return grow(pos, neighbour_map(ranges, usable), usable)
+
+
+def reflect_across(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(…, 2) points reflected across the line through a and b."""
+    d = (b - a) / max(float(np.hypot(*(b - a))), 1e-12)
+    rel = points - a
+    along = rel @ d
+    return a + 2 * along[..., None] * d - rel

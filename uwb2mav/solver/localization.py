@@ -1,67 +1,79 @@
 """Relative 2D localization of N nodes from calibrated ranges, with scipy's trf.
 
-Frame: node ``origin`` at (0, 0), node ``x_axis`` on +x (its x is free), node
-``positive_y`` at y > 0; metres. ``solve`` is the public entry point:
+Frame (``problem.Gauge``): node ``origin`` at (0, 0), node ``x_axis`` on +x (its x is free),
+node ``positive_y`` at y > 0, metres; or, with surveyed ``fixed`` nodes, their frame.
+``solve`` is the public entry point:
 
 - mode ``seed``: the paper's method. Node ``x_axis`` at (d, 0); every other node from its
   ranges to ``origin`` and ``x_axis`` alone, one small ``least_squares(method="trf")`` each.
-- mode ``joint``: one trf problem over every measured edge, analytic Jacobian, warm start
-  from ``initial`` (else classical MDS or trilateration), optional robust loss.
+- mode ``joint`` (``joint``): one trf problem over every measured edge, analytic Jacobian,
+  warm start from ``initial`` (else classical MDS or trilateration), optional robust loss,
+  weighted by each edge's sigma; then observability and integrity (``integrity``).
 
-A node is flagged (``NodeFlag``) when it is under-determined, may be mirrored across the
-line of its neighbours, or sits in near-collinear geometry. Flagged nodes carry their
-estimate (NaN when none) but must not be passed on as good.
+Every frame returns a Solution; only a programming error raises (LocalizationError). A
+node is flagged (``NodeFlag``) when it is not located, may be mirrored, sits in
+near-collinear geometry, or its frame failed the integrity test in a way the redundancy
+cannot resolve. Flagged nodes carry their estimate (NaN when none) but must not be passed
+on as good.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.lapack import dposv
 from scipy.optimize import least_squares
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
 from uwb2mav.solver.flags import NodeFlag, geometry_flags
-from uwb2mav.solver.geometry import classical_mds, to_gauge, trilaterate
-from uwb2mav.solver.losses import irls_weights, robust_cost
+from uwb2mav.solver.integrity import unobservable
+from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Checked, Problem, flags_of, solve_checked
 from uwb2mav.solver.problem import (
+    MAX_RANGE_M,
+    Gauge,
     Objective,
-    check_gauge,
     covariances,
     inverse_spd,
     layout_for,
+    make_gauge,
     node_blocks,
     normal_equations,
     normalise_ranges,
-    problem_for,
 )
+from uwb2mav.solver.threads import single_thread
 
-__all__ = ["LOSSES", "ROBUST_SCALE", "GTOL", "NodeFlag", "Solution", "solve", "crlb", "Localizer"]
+__all__ = ["LOSSES", "ROBUST_SCALE", "GTOL", "MAX_RANGE_M", "NodeFlag", "Solution", "solve", "crlb", "Localizer"]
+
+log = logging.getLogger(__name__)
 
 LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
-
-ROBUST_SCALE = {"linear": 1.0, "soft_l1": 2.0, "huber": 2.0, "cauchy": 2.0, "arctan": 3.0}
-"""Robust losses leave the quadratic regime at ROBUST_SCALE[loss] * sigma. soft_l1 and huber
-grow linearly beyond it, so an NLOS range still pulls; cauchy and arctan (bounded: its
-weights fall as 1/z^2) all but ignore ranges many sigma off, arctan with a wider knee to
-keep its efficiency on clean data."""
 
 _SEED_GUESS = (0.5, 1.0)
 """Cold start of the seed method, as fractions of d(origin, x_axis): a point above the axis."""
 
+Fixed = Mapping[int, tuple[float, float]]
+"""Surveyed positions {node: (x, y)}, metres."""
+
+SigmaSpec = float | Mapping[Pair, float] | Sequence[float] | np.ndarray
+"""One ranging sigma for every edge, one per pair, or one per range in sorted(ranges) order; metres."""
+
+_warned_uncalibrated = False
+
 
 @dataclass(frozen=True)
 class Solution:
-    """Result of one ``solve``; positions in the relative frame, metres."""
+    """Result of one ``solve``; positions in the gauge's frame, metres."""
 
     positions: np.ndarray
     """(N, 2); NaN rows for nodes that could not be located."""
     covariances: np.ndarray
-    """(N, 2, 2) position covariance from the Jacobian at the solution, m^2."""
+    """(N, 2, 2) position covariance from the Jacobian at the solution, m^2; NaN for nodes not
+    located, zero for fixed coordinates."""
     flags: np.ndarray
     """(N,) NodeFlag bits per node."""
     residual_rms: float
@@ -74,6 +86,13 @@ class Solution:
     status: str = ""
     nfev: int = 0
     mode: str = "joint"
+    refused: tuple[Pair, ...] = ()
+    """Pairs whose range was refused at the door (not finite, <= 0 or > max_range_m)."""
+    excluded: tuple[Pair, ...] = ()
+    """Edges the integrity monitor excluded as faulty."""
+    integrity: bool | None = None
+    """The frame's chi-square test after any exclusion: True passed, False failed (its nodes
+    are INCONSISTENT), None no redundancy to test."""
 
     def good(self, node: int) -> bool:
         """True when ``node`` was located and carries no flag."""
@@ -84,24 +103,48 @@ class Solution:
         return (self.flags == 0) & np.isfinite(self.positions).all(axis=1)
 
 
-def _initial_positions(ranges: dict[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
-                       usable: np.ndarray) -> np.ndarray:
-    nodes = np.flatnonzero(usable)
-    complete = all((int(a), int(b)) in ranges for ai, a in enumerate(nodes) for b in nodes[ai + 1:])
-    if complete and len(nodes) >= 3:
-        dmat = np.zeros((len(nodes), len(nodes)))
-        for ai, a in enumerate(nodes):
-            for bi in range(ai + 1, len(nodes)):
-                dmat[ai, bi] = dmat[bi, ai] = ranges[(int(a), int(nodes[bi]))]
-        pts = np.full((n_nodes, 2), np.nan)
-        pts[nodes] = classical_mds(dmat)
-        index = {int(n): k for k, n in enumerate(nodes)}
-        if origin in index and x_axis in index:
-            py = positive_y if positive_y in index else origin
-            sub = to_gauge(pts[nodes], index[origin], index[x_axis], index[py] if py != origin else index[x_axis])
-            pts[nodes] = sub
-            return pts
-    return trilaterate(ranges, n_nodes, origin, x_axis, positive_y, usable)
+def edge_sigmas(sigma: SigmaSpec, ranges: Mapping[Pair, float],
+                clean: Mapping[Pair, float]) -> tuple[float, dict[Pair, float] | None]:
+    """(reference sigma, per-edge sigma of the clean edges or None when one for all)."""
+    if isinstance(sigma, (int, float, np.floating, np.integer)):
+        value = float(sigma)
+        if not (value > 0 and math.isfinite(value)):
+            raise LocalizationError(f"sigma: a positive standard deviation in metres, got {sigma}")
+        return value, None
+    per: dict[Pair, float] = {}
+    if isinstance(sigma, Mapping):
+        for key in clean:
+            value = sigma.get(key, sigma.get((key[1], key[0])))  # type: ignore[arg-type]
+            if value is None:
+                raise LocalizationError(f"sigma: no standard deviation for pair {key}")
+            per[key] = float(value)
+    else:
+        values = np.asarray(sigma, dtype=float).reshape(-1)
+        keys = sorted(ranges)
+        if len(values) != len(keys):
+            raise LocalizationError(f"sigma: one value or one per range in sorted(ranges) ({len(keys)}), "
+                                    f"got {len(values)}")
+        for (i, j), value in zip(keys, values, strict=True):
+            key = (min(i, j), max(i, j))
+            if key in clean:
+                per[key] = float(value)
+    bad = [k for k, v in per.items() if not (v > 0 and math.isfinite(v))]
+    if bad:
+        raise LocalizationError(f"sigma: positive standard deviations in metres, got {per[bad[0]]} for {bad[0]}")
+    if not per:
+        return 1.0, None
+    ref = float(np.sqrt(np.mean(np.square(list(per.values())))))
+    return ref, per
+
+
+def _check_loss(loss: str, calibrated: bool | None) -> None:
+    global _warned_uncalibrated
+    if loss not in LOSSES:
+        raise LocalizationError(f"loss: one of {', '.join(LOSSES)}, got {loss!r}")
+    if loss != "linear" and calibrated is False and not _warned_uncalibrated:
+        _warned_uncalibrated = True
+        log.warning("robust loss %r on uncalibrated ranges: their biases (tens of cm) reach the loss's knee, "
+                    "so it discards good ranges; calibrate first or use loss='linear'", loss)
 
 
 def solve(
@@ -113,119 +156,84 @@ def solve(
     positive_y: int = 2,
     initial: np.ndarray | None = None,
     loss: str = "linear",
-    sigma: float = 0.03,
+    sigma: SigmaSpec = 0.03,
+    fixed: Fixed | None = None,
+    max_range_m: float = MAX_RANGE_M,
+    calibrated: bool | None = None,
 ) -> Solution:
-    """Relative positions of ``n_nodes`` nodes from calibrated ``ranges`` {(i, j): metres}.
+    """Positions of ``n_nodes`` nodes from calibrated ``ranges`` {(i, j): metres}.
 
-    ``initial`` (N, 2) warm-starts the solver (rows may be NaN); ``sigma`` is the ranging
-    standard deviation in metres, used for covariances, flags and the robust loss scale.
+    ``initial`` (N, 2) warm-starts the solver (rows may be NaN) and, where it is given,
+    picks the side of a mirror ambiguity. ``sigma`` is the ranging standard deviation in
+    metres: one value, {pair: metres}, or one per range in ``sorted(ranges)`` order; it
+    weights the edges and scales covariances, flags, the integrity test and the robust
+    loss. ``fixed`` {node: (x, y)} holds surveyed nodes (see ``problem.Gauge`` for the
+    frame). Ranges that are not finite or outside (0, ``max_range_m``] are refused (listed
+    in ``Solution.refused``). ``calibrated``: whether the ranges are calibrated (False warns
+    once when a robust loss runs on them; None: not said).
     """
-    check_gauge(n_nodes, origin, x_axis, positive_y)
-    if loss not in LOSSES:
-        raise LocalizationError(f"loss: one of {', '.join(LOSSES)}, got {loss!r}")
-    if not sigma > 0:
-        raise LocalizationError(f"sigma: a positive standard deviation in metres, got {sigma}")
+    gauge, clean, refused, ref, per, initial = _prepare(ranges, n_nodes, origin, x_axis, positive_y, initial,
+                                                        loss, sigma, fixed, max_range_m, calibrated, mode)
+    with single_thread():
+        if mode == "seed":
+            return _solve_seed(clean, n_nodes, origin, x_axis, positive_y, initial, ref, refused)
+        problem = Problem(clean, per, ref, gauge, loss)
+        return _solve_joint(problem, initial, initial, initial is None, refused)
+
+
+def _prepare(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
+             initial: np.ndarray | None, loss: str, sigma: SigmaSpec, fixed: Fixed | None, max_range_m: float,
+             calibrated: bool | None, mode: str):  # noqa: ANN202
+    if mode not in ("joint", "seed"):
+        raise LocalizationError(f"mode: 'joint' or 'seed', got {mode!r}")
+    if mode == "seed" and fixed:
+        raise LocalizationError("fixed: surveyed nodes need mode 'joint' (the seed method has no fixed nodes)")
+    gauge = make_gauge(n_nodes, origin, x_axis, positive_y, fixed)
+    _check_loss(loss, calibrated)
+    if not max_range_m > 0:
+        raise LocalizationError(f"max_range_m: a positive distance in metres, got {max_range_m}")
     if initial is not None:
         initial = np.asarray(initial, dtype=float)
         if initial.shape != (n_nodes, 2):
             raise LocalizationError(f"initial: shape ({n_nodes}, 2), got {initial.shape}")
-    clean = normalise_ranges(ranges, n_nodes)
-    if mode == "seed":
-        return _solve_seed(clean, n_nodes, origin, x_axis, positive_y, initial, sigma)
-    if mode != "joint":
-        raise LocalizationError(f"mode: 'joint' or 'seed', got {mode!r}")
-    return _solve_joint(clean, n_nodes, origin, x_axis, positive_y, initial, loss, sigma)
+    clean, refused = normalise_ranges(ranges, n_nodes, max_range_m)
+    ref, per = edge_sigmas(sigma, ranges, clean)
+    return gauge, clean, refused, ref, per, initial
 
 
-def _solve_joint(ranges: dict[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
-                 initial: np.ndarray | None, loss: str, sigma: float) -> Solution:
-    layout, usable, edges = problem_for(tuple(ranges), n_nodes, origin, x_axis)
-    if layout is None:
-        nan = np.full((n_nodes, 2), np.nan)
-        nan[origin] = 0.0
-        return Solution(nan, np.zeros((n_nodes, 2, 2)), np.full(n_nodes, int(NodeFlag.UNDERDETERMINED)),
-                        float("nan"), (), np.zeros(0), False, "gauge nodes not located", 0, "joint")
-    measured = np.array([ranges[e] for e in edges])
-    if initial is None:
-        start = _initial_positions(ranges, n_nodes, origin, x_axis, positive_y, usable)
-    else:
-        start = initial
-        if math.isnan(start.sum()) and np.isnan(start[usable]).any():
-            fresh = _initial_positions(ranges, n_nodes, origin, x_axis, positive_y, usable)
-            start = np.where(np.isnan(start), fresh, start)
-    objective = Objective(layout, measured)
-    scale = ROBUST_SCALE[loss] * sigma
-    x0 = layout.pack(start)
-    normal = None
-    if initial is not None:
-        x0, normal = _predict(objective, x0, loss, scale)
-    # robust costs flatten near the optimum, where trf's default relative-cost test stops early
-    tight = {} if loss == "linear" else {"ftol": 1e-12, "xtol": 1e-12}
-    result = least_squares(objective.residuals, x0, jac=objective.jacobian, bounds=layout.bounds, method="trf",
-                           x_scale=layout.unit_scale, loss=loss, f_scale=scale, **tight)
-    positions = layout.unpack(result.x)
-    if layout.missing:
-        positions[~usable] = np.nan
-    if normal is None or not np.array_equal(result.x, x0):
-        r_final, u_final, _ = objective.geometry(result.x)
-        normal = normal_equations(layout, u_final, r_final,
-                                   None if loss == "linear" else irls_weights(r_final, loss, scale))[0]
-    cov = covariances(layout, normal, sigma)
-    if usable[positive_y] and positions[positive_y, 1] < 0:
-        positions[:, 1] *= -1
-        cov[:, 0, 1] *= -1
-        cov[:, 1, 0] *= -1
-    residuals = result.fun
-    flags = geometry_flags(positions[None], layout, (measured + residuals)[None], measured[None], positive_y,
-                            sigma, None if initial is None else initial[None])[0]
-    if layout.missing:
-        flags[~usable] |= int(NodeFlag.UNDERDETERMINED)
-    if result.status <= 0:
-        flags |= int(NodeFlag.NOT_CONVERGED)
-    return Solution(positions, cov, flags, math.sqrt(residuals @ residuals / len(residuals)), edges, residuals,
-                    result.status > 0, result.message, int(result.nfev), "joint")
+def unlocated(gauge: Gauge, mode: str, status: str, refused: tuple[Pair, ...] = ()) -> Solution:
+    """Every node UNDERDETERMINED with NaN positions and covariances (surveyed nodes at their
+    positions)."""
+    n = gauge.n_nodes
+    pos = np.full((n, 2), np.nan)
+    cov = np.full((n, 2, 2), np.nan)
+    flags = np.full(n, int(NodeFlag.UNDERDETERMINED))
+    if gauge.surveyed:
+        for node, x, y in gauge.fixed:
+            pos[node], cov[node], flags[node] = (x, y), 0.0, 0
+    return Solution(pos, cov, flags, float("nan"), (), np.zeros(0), False, status, 0, mode, refused)
 
 
-GTOL = 1e-8
-"""trf's gradient tolerance: it stops at once where the (weighted) gradient J^T rho' r is below it."""
+def _solve_joint(problem: Problem, warm: np.ndarray | None, prior: np.ndarray | None, fresh: bool,
+                 refused: tuple[Pair, ...]) -> Solution:
+    checked = solve_checked(problem, warm, fresh)
+    if checked is None:
+        return unlocated(problem.gauge, "joint", "gauge nodes not located", refused)
+    return solution_of(problem, checked, prior, refused)
 
 
-def _cost(r: np.ndarray, loss: str, scale: float) -> float:
-    return float(r @ r) if loss == "linear" else float(robust_cost(r, loss, scale))
-
-
-def _predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
-             steps: int = 20) -> tuple[np.ndarray, np.ndarray | None]:
-    """Gauss-Newton steps (reweighted for robust losses) from a warm start on this frame's
-    ranges: the predictor.
-
-    From the previous frame's solution a few steps bring the gradient below trf's gtol, so
-    trf confirms convergence on its first check instead of iterating itself. A step is
-    halved until it lowers the cost; four halvings without that end the prediction.
-    Returns the point and, when it converged there, J^T W J at it (the covariance reuses it).
-    """
-    r, u, _ = objective.geometry(x)
-    cost = _cost(r, loss, scale)
-    for _ in range(steps):
-        normal, grad = normal_equations(objective.layout, u, r,
-                                         None if loss == "linear" else irls_weights(r, loss, scale))
-        if grad @ grad < (GTOL / 2) ** 2:  # the 2-norm bounds trf's infinity norm
-            objective.keep(x, r, u)
-            return x, normal
-        _, step, info = dposv(normal, -grad)
-        if info != 0:
-            break
-        for _halving in range(4):
-            trial = x + step
-            r_trial, u_trial, _ = objective.geometry(trial)
-            cost_trial = _cost(r_trial, loss, scale)
-            if cost_trial < cost:
-                break
-            step = step / 2
-        else:
-            break
-        x, r, u, cost = trial, r_trial, u_trial, cost_trial
-    return x, None
+def solution_of(problem: Problem, checked: Checked, prior: np.ndarray | None,
+                refused: tuple[Pair, ...]) -> Solution:
+    """The Solution of a checked fit; ``prior`` picks the side of mirror ambiguities."""
+    result = checked.fit
+    flags = flags_of(problem, result, prior)
+    flags |= np.where(checked.inconsistent, int(NodeFlag.INCONSISTENT), 0)
+    residuals = result.residuals
+    rms = math.sqrt(float(residuals @ residuals) / len(residuals)) if len(residuals) else float("nan")
+    cov = result.covariances
+    cov[~result.layout.located] = np.nan
+    return Solution(result.positions, cov, flags, rms, result.edges, residuals, result.status > 0,
+                    result.message, result.nfev, "joint", refused, checked.excluded, checked.tested)
 
 
 def _seed_node(d0: float, d1: float, x1: float, x0: np.ndarray) -> np.ndarray:
@@ -236,7 +244,7 @@ def _seed_node(d0: float, d1: float, x1: float, x0: np.ndarray) -> np.ndarray:
 
 
 def _solve_seed(ranges: dict[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
-                initial: np.ndarray | None, sigma: float) -> Solution:
+                initial: np.ndarray | None, sigma: float, refused: tuple[Pair, ...] = ()) -> Solution:
     """The paper's method: node x_axis on the axis at its measured distance, then each other
     node from its two ranges to origin and x_axis alone."""
     positions = np.full((n_nodes, 2), np.nan)
@@ -245,8 +253,10 @@ def _solve_seed(ranges: dict[Pair, float], n_nodes: int, origin: int, x_axis: in
     flags[origin] = 0
     base = (min(origin, x_axis), max(origin, x_axis))
     if base not in ranges:
-        return Solution(positions, np.zeros((n_nodes, 2, 2)), flags, float("nan"), (), np.zeros(0), False,
-                        "no range between origin and x_axis", 0, "seed")
+        cov = np.full((n_nodes, 2, 2), np.nan)
+        cov[origin] = 0.0
+        return Solution(positions, cov, flags, float("nan"), (), np.zeros(0), False,
+                        "no range between origin and x_axis", 0, "seed", refused)
     x1 = ranges[base]
     positions[x_axis] = (x1, 0.0)
     flags[x_axis] = 0
@@ -267,24 +277,26 @@ def _solve_seed(ranges: dict[Pair, float], n_nodes: int, origin: int, x_axis: in
     fitted = np.array([np.linalg.norm(positions[i] - positions[j]) for i, j in edges])
     residuals = fitted - np.array([ranges[e] for e in edges])
     usable = flags == 0
-    layout = layout_for(n_nodes, edges, origin, x_axis, tuple(int(k) for k in np.flatnonzero(usable)))
+    gauge = make_gauge(n_nodes, origin, x_axis, positive_y, None)
+    layout = layout_for(n_nodes, edges, gauge, tuple(int(k) for k in np.flatnonzero(usable)))
     objective = Objective(layout, np.array([ranges[e] for e in edges]))
     r, u, _ = objective.geometry(layout.pack(positions))
     cov = covariances(layout, normal_equations(layout, u, r, None)[0], sigma)
     flags |= geometry_flags(positions[None], layout, fitted[None], np.array([ranges[e] for e in edges])[None],
                              positive_y, sigma, None if initial is None else initial[None])[0]
     return Solution(positions, cov, flags, float(np.sqrt(np.mean(residuals**2))), edges, residuals, True,
-                    "seed", 0, "seed")
+                    "seed", 0, "seed", refused)
 
 
 def crlb(positions: np.ndarray, edges: list[Pair] | tuple[Pair, ...], sigma: float | Sequence[float],
-         origin: int = 0, x_axis: int = 1) -> np.ndarray:
+         origin: int = 0, x_axis: int = 1, fixed: Fixed | None = None) -> np.ndarray:
     """Per-node Cramer-Rao bound on position RMSE (metres) in the gauge of ``solve``.
 
     Fisher information: sum over edges of u u^T / sigma_e^2 on the pair's coordinates, with
-    the gauge coordinates (origin x, y and x_axis y) removed. ``sigma`` is one standard
-    deviation for every edge or one per edge (in ``edges`` order), metres. Nodes without
-    information get inf.
+    the gauge's constant coordinates removed (origin x, y and x_axis y; or, with ``fixed``
+    nodes, theirs: a fixed node's bound is 0, and two or more leave no other gauge).
+    ``sigma`` is one standard deviation for every edge or one per edge (in ``edges`` order),
+    metres. With a rank-deficient information matrix, the nodes along its null space get inf.
     """
     positions = np.asarray(positions, dtype=float)
     n = positions.shape[0]
@@ -295,15 +307,38 @@ def crlb(positions: np.ndarray, edges: list[Pair] | tuple[Pair, ...], sigma: flo
         raise LocalizationError(f"sigma: one value or one per edge ({len(edges_t)}), got {np.size(sigma)}") from None
     if not (sigmas > 0).all():
         raise LocalizationError(f"sigma: positive standard deviations in metres, got {sigma}")
-    layout = layout_for(n, edges_t, origin, x_axis, tuple(range(n)))
-    objective = Objective(layout, np.zeros(len(edges_t)))
-    jac = objective.jacobian(layout.pack(positions)) / sigmas[:, None]
-    info = jac.T @ jac
-    if np.linalg.matrix_rank(info) < layout.n_params:
-        bound = np.full(n, np.inf)
-        bound[origin] = 0.0
-        return bound
-    blocks = node_blocks(layout, inverse_spd(info))
+    third = next((k for k in range(n) if k not in (origin, x_axis)), 2)  # the side does not change the bound
+    gauge = make_gauge(n, origin, x_axis, third, fixed)
+    with single_thread():
+        layout = layout_for(n, edges_t, gauge, tuple(range(n)))
+        if layout.n_params == 0:
+            return np.zeros(n)
+        pos = positions.copy()
+        for node, x, y in gauge.fixed:
+            pos[node] = (x, y)
+        objective = Objective(layout, np.zeros(len(edges_t)))
+        jac = objective.jacobian(layout.pack(pos)) / sigmas[:, None]
+        info = jac.T @ jac
+        weak = unobservable(layout, info)
+        if weak is not None:
+            keep = tuple(int(k) for k in np.flatnonzero(~weak))
+            sub_edges = tuple(e for e in edges_t if not weak[e[0]] and not weak[e[1]])
+            sub_sigmas = sigmas[[k for k, e in enumerate(edges_t) if not weak[e[0]] and not weak[e[1]]]]
+            bound = np.full(n, np.inf)
+            if sub_edges and all(r in keep for r in gauge.roots):
+                layout = layout_for(n, sub_edges, gauge, keep)
+                objective = Objective(layout, np.zeros(len(sub_edges)))
+                jac = objective.jacobian(layout.pack(pos)) / sub_sigmas[:, None]
+                info = jac.T @ jac
+                if unobservable(layout, info) is None:
+                    blocks = node_blocks(layout, inverse_spd(info))
+                    bound[list(keep)] = np.sqrt(np.clip(blocks[keep, 0, 0] + blocks[keep, 1, 1], 0.0, None))
+            for node in gauge.fixed_nodes:
+                bound[node] = 0.0
+            if not gauge.surveyed:
+                bound[gauge.origin] = 0.0
+            return bound
+        blocks = node_blocks(layout, inverse_spd(info))
     return np.sqrt(np.clip(blocks[:, 0, 0] + blocks[:, 1, 1], 0.0, None))
 
 
@@ -311,32 +346,69 @@ class Localizer:
     """Per-frame solving with the previous solution as the warm start.
 
     A node whose side of its neighbours' line the ranges cannot tell (two neighbours only)
-    is flagged MIRROR on the frame that first places it; from then on the warm start keeps
-    it on that side and the flag drops, unless it crosses over. Re-initialises (``resets``
-    counts it) when the solver fails, so that a bad frame never poisons the next.
+    is flagged MIRROR until a frame places it unambiguously; from then on the warm start
+    keeps it on that side and the flag stays off, unless it crosses over. A side picked by
+    nothing but the solver's first guess is never trusted. When the edge set changes or the
+    integrity test fails, the frame is solved from fresh starts too, and a warm start that
+    fits worse does not survive. Re-initialises (``resets`` counts it) when the solver
+    fails, so that a bad frame never poisons the next.
+
+    ``refused`` and ``excluded`` count, per pair, the ranges refused at the door and the
+    edges the integrity monitor excluded.
     """
 
     def __init__(self, n_nodes: int, origin: int = 0, x_axis: int = 1, positive_y: int = 2,
-                 mode: str = "joint", loss: str = "linear", sigma: float = 0.03) -> None:
-        check_gauge(n_nodes, origin, x_axis, positive_y)
+                 mode: str = "joint", loss: str = "linear", sigma: SigmaSpec = 0.03, fixed: Fixed | None = None,
+                 max_range_m: float = MAX_RANGE_M, calibrated: bool | None = None) -> None:
+        self.gauge = make_gauge(n_nodes, origin, x_axis, positive_y, fixed)
+        if mode not in ("joint", "seed"):
+            raise LocalizationError(f"mode: 'joint' or 'seed', got {mode!r}")
+        _check_loss(loss, calibrated)
         self.n_nodes = n_nodes
-        self.gauge = (origin, x_axis, positive_y)
+        self.keys = (origin, x_axis, positive_y)
         self.mode = mode
         self.loss = loss
         self.sigma = sigma
+        self.fixed = dict(fixed) if fixed else None
+        self.max_range_m = max_range_m
+        self.calibrated = calibrated
         self.previous: np.ndarray | None = None
+        self.confirmed = np.zeros(n_nodes, dtype=bool)
+        """Nodes whose tracked side came from an unambiguous frame."""
+        self._edges: frozenset[Pair] | None = None
         self.resets = 0
+        self.refused: Counter[Pair] = Counter()
+        self.excluded: Counter[Pair] = Counter()
 
     def solve(self, ranges: Mapping[Pair, float]) -> Solution:
-        origin, x_axis, positive_y = self.gauge
+        """Solve one frame {(i, j): metres}."""
+        origin, x_axis, positive_y = self.keys
         if self.previous is None:
             self.resets += 1
-        sol = solve(ranges, self.n_nodes, self.mode, origin, x_axis, positive_y, self.previous, self.loss,
-                    self.sigma)
+            self.confirmed[:] = False
+        gauge, clean, refused, ref, per, _ = _prepare(ranges, self.n_nodes, origin, x_axis, positive_y, None,
+                                                      self.loss, self.sigma, self.fixed, self.max_range_m, None,
+                                                      self.mode)
+        self.refused.update(refused)
+        with single_thread():
+            if self.mode == "seed":
+                sol = _solve_seed(clean, self.n_nodes, origin, x_axis, positive_y, self.previous, ref, refused)
+            else:
+                edges = frozenset(clean)
+                fresh = self.previous is None or edges != self._edges
+                self._edges = edges
+                prior = None
+                if self.previous is not None:
+                    prior = np.where(self.confirmed[:, None], self.previous, np.nan)
+                sol = _solve_joint(Problem(clean, per, ref, gauge, self.loss), self.previous, prior, fresh, refused)
+        self.excluded.update(sol.excluded)
         if sol.success:
             keep = np.isfinite(sol.positions).all(axis=1)
             prev = self.previous if self.previous is not None else np.full((self.n_nodes, 2), np.nan)
             self.previous = np.where(keep[:, None], sol.positions, prev)
+            ambiguous = (sol.flags & int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)) != 0
+            self.confirmed = np.where(keep, ~ambiguous, self.confirmed)
         else:
             self.previous = None
+            self._edges = None
         return sol

@@ -20,10 +20,17 @@ from scipy.optimize import Bounds
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
 
+MAX_RANGE_M = 300.0
+"""Default upper limit of a usable range, metres (the DWM1001 reaches far less)."""
 
-def normalise_ranges(ranges: Mapping[Pair, float], n_nodes: int) -> dict[Pair, float]:
-    """Keys as (smaller, larger) node ids; self-pairs, negative and non-finite distances dropped."""
+
+def normalise_ranges(ranges: Mapping[Pair, float], n_nodes: int,
+                     max_range_m: float = MAX_RANGE_M) -> tuple[dict[Pair, float], tuple[Pair, ...]]:
+    """Keys as (smaller, larger) node ids, self-pairs dropped; and the pairs refused at the
+    door: a distance that is not a finite number in (0, max_range_m] metres. A node id
+    outside 0..n_nodes-1 is the caller's error (LocalizationError)."""
     out: dict[Pair, float] = {}
+    refused: list[Pair] = []
     for key, d in ranges.items():
         i, j = key
         if i > j:
@@ -33,9 +40,16 @@ def normalise_ranges(ranges: Mapping[Pair, float], n_nodes: int) -> dict[Pair, f
             continue
         if i < 0 or j >= n_nodes:
             raise LocalizationError(f"range between nodes {i} and {j}: node ids must be in 0..{n_nodes - 1}")
-        if 0.0 <= d < math.inf:
-            out[key] = float(d)
-    return out
+        try:
+            value = float(d)
+        except (TypeError, ValueError):
+            refused.append(key)
+            continue
+        if 0.0 < value <= max_range_m:
+            out[key] = value
+        else:
+            refused.append(key)
+    return out, tuple(refused)
 
 
 def check_gauge(n_nodes: int, origin: int, x_axis: int, positive_y: int) -> None:
@@ -49,6 +63,124 @@ def check_gauge(n_nodes: int, origin: int, x_axis: int, positive_y: int) -> None
         raise LocalizationError("origin, x_axis and positive_y must be three different nodes")
 
 
+@dataclass(frozen=True)
+class Gauge:
+    """How the output frame is fixed: which coordinates are constants, and the side rule.
+
+    - No fixed node: node ``origin`` at (0, 0), node ``x_axis`` on +x, ``positive_y`` at y > 0.
+    - One fixed node: it takes the origin's role, held at its surveyed (x, y); the x-axis
+      node lies on the +x ray from it and ``positive_y`` above it (y greater than its y): the
+      relative frame, translated to the surveyed point. Where the fixed node is itself
+      ``x_axis`` or ``positive_y``, it swaps roles with ``origin``.
+    - Two or more fixed nodes: held at their surveyed positions; they alone define the
+      frame (the output is in the surveyed frame) and the gauge keys are not used, except
+      that when every fixed node lies on one line, ``positive_y`` (if it is a free node) is
+      put on the left of that line (directed from the first fixed node to the farthest one),
+      the reflection the ranges cannot tell.
+    """
+
+    n_nodes: int
+    origin: int
+    x_axis: int
+    positive_y: int
+    fixed: tuple[tuple[int, float, float], ...]
+    """(node, x, y) sorted by node, metres."""
+
+    @property
+    def fixed_nodes(self) -> tuple[int, ...]:
+        return tuple(f[0] for f in self.fixed)
+
+    @property
+    def surveyed(self) -> bool:
+        """Two or more fixed nodes: the frame is the surveyed one."""
+        return len(self.fixed) >= 2
+
+    @property
+    def pinned(self) -> tuple[tuple[int, float], ...]:
+        """(coordinate index node * 2 + axis, value) of every constant coordinate."""
+        if self.surveyed:
+            return tuple(c for node, x, y in self.fixed for c in ((2 * node, x), (2 * node + 1, y)))
+        x0, y0 = (self.fixed[0][1], self.fixed[0][2]) if self.fixed else (0.0, 0.0)
+        return ((2 * self.origin, x0), (2 * self.origin + 1, y0), (2 * self.x_axis + 1, y0))
+
+    @property
+    def need(self) -> np.ndarray:
+        """(N,) edges a node needs to other located nodes to stay in the problem."""
+        need = np.full(self.n_nodes, 2)
+        if self.surveyed:
+            need[list(self.fixed_nodes)] = 0
+        else:
+            need[[self.origin, self.x_axis]] = 1
+            if self.fixed:
+                need[self.origin] = 0
+        return need
+
+    @property
+    def roots(self) -> tuple[int, ...]:
+        """Nodes that must be located for the frame to exist."""
+        if self.surveyed:
+            return ()
+        return (self.x_axis,) if self.fixed else (self.origin, self.x_axis)
+
+    @property
+    def side_line(self) -> tuple[int, int] | None:
+        """The two nodes whose line ``positive_y`` must be left of (None: no side rule)."""
+        if not self.surveyed:
+            return (self.origin, self.x_axis)
+        pts = np.array([f[1:] for f in self.fixed])
+        far = int(np.argmax(np.hypot(*(pts - pts[0]).T)))
+        d = pts[far] - pts[0]
+        length = float(np.hypot(*d))
+        if length == 0 or self.positive_y in self.fixed_nodes or not 0 <= self.positive_y < self.n_nodes:
+            return None
+        off = np.abs((pts - pts[0]) @ np.array([-d[1], d[0]]) / length)
+        if off.max() > 1e-6 * max(length, 1.0):
+            return None
+        return (self.fixed[0][0], self.fixed[far][0])
+
+    def position(self, node: int) -> tuple[float, float] | None:
+        for f in self.fixed:
+            if f[0] == node:
+                return f[1], f[2]
+        return None
+
+
+def make_gauge(n_nodes: int, origin: int, x_axis: int, positive_y: int,
+               fixed: Mapping[int, tuple[float, float]] | None) -> Gauge:
+    """The Gauge for these keys and surveyed ``fixed`` positions {node: (x, y) metres};
+    LocalizationError on bad keys (a programming or configuration error)."""
+    items: list[tuple[int, float, float]] = []
+    for node, xy in (fixed or {}).items():
+        try:
+            node_i = int(node)
+            x, y = (float(v) for v in xy)
+        except (TypeError, ValueError):
+            raise LocalizationError(f"fixed[{node!r}]: a surveyed (x, y) in metres, got {xy!r}") from None
+        if not 0 <= node_i < n_nodes:
+            raise LocalizationError(f"fixed: node ids in 0..{n_nodes - 1}, got {node!r}")
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise LocalizationError(f"fixed[{node_i}]: finite metres, got {xy!r}")
+        items.append((node_i, x, y))
+    items.sort()
+    if len({i[0] for i in items}) != len(items):
+        raise LocalizationError("fixed: one position per node")
+    if len(items) >= 2:
+        if n_nodes < 2:
+            raise LocalizationError(f"n_nodes: at least 2 nodes, got {n_nodes}")
+        pts = np.array([i[1:] for i in items])
+        if np.hypot(*(pts - pts[0]).T).max() == 0:
+            raise LocalizationError("fixed: the surveyed positions must not all coincide")
+        return Gauge(n_nodes, origin, x_axis, positive_y, tuple(items))
+    check_gauge(n_nodes, origin, x_axis, positive_y)
+    if items:
+        f = items[0][0]
+        if f == x_axis:
+            origin, x_axis = f, origin
+        elif f == positive_y:
+            origin, positive_y = f, origin
+    return Gauge(n_nodes, origin, x_axis, positive_y, tuple(items))
+
+
 DENSE_LIMIT = 40
 """Problems with at most this many parameters form J densely: the product beats the scatter."""
 
@@ -59,8 +191,7 @@ class Layout:
 
     n_nodes: int
     edges: tuple[Pair, ...]
-    origin: int
-    x_axis: int
+    gauge: Gauge
     ei: np.ndarray
     ej: np.ndarray
     colmap: np.ndarray
@@ -68,6 +199,12 @@ class Layout:
     n_params: int
     free: np.ndarray
     """(2N,) bool: coordinate is a parameter."""
+    const: np.ndarray
+    """(2N,) value of every coordinate that is not a parameter (gauge or surveyed), metres."""
+    pinned: np.ndarray
+    """(N,) bool: some coordinate of the node is a constant."""
+    edge_offset: np.ndarray | None
+    """(2E,) the constants' share of the edge vectors, None when all are zero."""
     ci: np.ndarray
     cj: np.ndarray
     inc_node: np.ndarray
@@ -116,15 +253,19 @@ class Layout:
         return runs.transpose(1, 0, 2)
 
     def unpack(self, x: np.ndarray) -> np.ndarray:
-        """(..., N, 2) positions from (..., K) parameters; zero for fixed and unused coordinates."""
-        full = np.zeros(x.shape[:-1] + (2 * self.n_nodes,))
+        """(..., N, 2) positions from (..., K) parameters; the constants for fixed coordinates."""
+        full = np.empty(x.shape[:-1] + (2 * self.n_nodes,))
+        full[...] = self.const
         full[..., self.free] = x
         return full.reshape(x.shape[:-1] + (self.n_nodes, 2))
 
     def edge_vectors(self, x: np.ndarray) -> np.ndarray:
         """(..., E, 2) p_i - p_j of every edge (i, j) for (..., K) parameters, metres."""
         if self.edge_map is not None:
-            return (x @ self.edge_map).reshape(x.shape[:-1] + (-1, 2))
+            flat = x @ self.edge_map
+            if self.edge_offset is not None:
+                flat += self.edge_offset
+            return flat.reshape(x.shape[:-1] + (-1, 2))
         p = self.unpack(x)
         return p[..., self.ei, :] - p[..., self.ej, :]
 
@@ -148,18 +289,21 @@ class Layout:
 
 
 @lru_cache(maxsize=256)
-def layout_for(n_nodes: int, edges: tuple[Pair, ...], origin: int, x_axis: int, active: tuple[int, ...]) -> Layout:
+def layout_for(n_nodes: int, edges: tuple[Pair, ...], gauge: Gauge, active: tuple[int, ...]) -> Layout:
+    const = np.zeros(2 * n_nodes)
+    is_const = np.zeros(2 * n_nodes, dtype=bool)
+    for coord, value in gauge.pinned:
+        const[coord] = value
+        is_const[coord] = True
     colmap = np.full(2 * n_nodes, -1)
     k = 0
     for node in active:
-        if node == origin:
-            continue
-        colmap[2 * node] = k
-        k += 1
-        if node != x_axis:
-            colmap[2 * node + 1] = k
-            k += 1
+        for coord in (2 * node, 2 * node + 1):
+            if not is_const[coord]:
+                colmap[coord] = k
+                k += 1
     free = colmap >= 0
+    const[free] = 0.0
     colmap = np.where(free, colmap, k)
     ei = np.array([e[0] for e in edges], dtype=int)
     ej = np.array([e[1] for e in edges], dtype=int)
@@ -192,9 +336,14 @@ def layout_for(n_nodes: int, edges: tuple[Pair, ...], origin: int, x_axis: int, 
     located = np.zeros(n_nodes, dtype=bool)
     located[list(active)] = True
     block_index[~located] = k * k + 1
+    pinned = is_const.reshape(n_nodes, 2).any(axis=1)
+    cpos = const.reshape(n_nodes, 2)
+    offset = (cpos[ei] - cpos[ej]).reshape(-1) if len(edges) else np.zeros(0)
     return Layout(
-        n_nodes=n_nodes, edges=edges, origin=origin, x_axis=x_axis, ei=ei, ej=ej, colmap=colmap, n_params=k,
-        free=free, ci=ci, cj=cj, inc_node=inc_node, inc_other=inc_other, inc_edge=inc_edge, degree=degree,
+        n_nodes=n_nodes, edges=edges, gauge=gauge, ei=ei, ej=ej, colmap=colmap, n_params=k,
+        free=free, const=_frozen(const), pinned=_frozen(pinned),
+        edge_offset=_frozen(offset) if offset.any() else None, ci=ci, cj=cj, inc_node=inc_node,
+        inc_other=inc_other, inc_edge=inc_edge, degree=degree,
         safe_degree=np.maximum(degree, 1), located=located, missing=not located.all(), inc_start=inc_start,
         inc_owner=inc_owner,
         normal_index=normal_index.reshape(-1), normal_sign=normal_sign, edge_map=edge_map, edge_blocks=edge_blocks,
@@ -214,17 +363,24 @@ class Objective:
     geometry is kept for that (the predictor hands over its final one the same way).
     """
 
-    def __init__(self, layout: Layout, measured: np.ndarray) -> None:
+    def __init__(self, layout: Layout, measured: np.ndarray, scale: np.ndarray | None = None) -> None:
         self.layout = layout
         self.measured = measured
+        self.scale = scale
+        """(E,) sigma / sigma_e per edge (None: all ones): residuals and their unit vectors are
+        multiplied by it, which weights the normal equations by its square."""
         self._x: np.ndarray | None = None
         self._r = self._u = self._jac = measured
 
     def geometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(residuals, unit vectors from j to i, lengths) of every edge at ``x``."""
+        """(residuals, unit vectors from j to i, lengths) of every edge at ``x``; residuals and
+        unit vectors times ``scale``."""
         diff = self.layout.edge_vectors(x)
         norm = np.sqrt(np.einsum("...i,...i->...", diff, diff))
-        return norm - self.measured, diff / np.maximum(norm, 1e-9)[..., None], norm
+        u = diff / np.maximum(norm, 1e-9)[..., None]
+        if self.scale is None:
+            return norm - self.measured, u, norm
+        return (norm - self.measured) * self.scale, u * self.scale[:, None], norm
 
     def keep(self, x: np.ndarray, r: np.ndarray, u: np.ndarray) -> None:
         """Remember the geometry at ``x`` (not copied: the caller no longer changes it)."""
@@ -248,14 +404,14 @@ class Objective:
         return self._jac
 
 
-def located_set(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int) -> np.ndarray:
-    """Nodes with enough edges to other such nodes; pruned until stable."""
+def located_set(keys: tuple[Pair, ...], gauge: Gauge) -> np.ndarray:
+    """Nodes with enough edges to other such nodes (``Gauge.need``); pruned until stable."""
+    n_nodes = gauge.n_nodes
+    need = gauge.need
     usable = np.ones(n_nodes, dtype=bool)
-    if not ranges:
-        return ~usable
-    ends = np.array(list(ranges), dtype=int)
-    need = np.full(n_nodes, 2)
-    need[[x_axis, origin]] = 1
+    if not keys:
+        return need == 0
+    ends = np.array(keys, dtype=int)
     if (np.bincount(ends.reshape(-1), minlength=n_nodes) >= need).all():
         return usable
     while True:
@@ -267,17 +423,19 @@ def located_set(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis:
         usable &= ~drop
 
 
-@lru_cache(maxsize=256)
-def problem_for(keys: tuple[Pair, ...], n_nodes: int, origin: int,
-             x_axis: int) -> tuple[Layout | None, np.ndarray, tuple[Pair, ...]]:
+@lru_cache(maxsize=1024)
+def problem_for(keys: tuple[Pair, ...], gauge: Gauge) -> tuple[Layout | None, np.ndarray, tuple[Pair, ...]]:
     """For one set of measured edges: the nodes that can be located (read-only mask), the
-    edges among them (sorted) and their layout; layout None when the gauge nodes cannot be."""
-    usable = located_set(dict.fromkeys(keys, 0.0), n_nodes, origin, x_axis)
+    edges among them (sorted) and their layout; layout None when the frame cannot be fixed
+    (a gauge node not located) or nothing is left to solve."""
+    usable = located_set(keys, gauge)
+    if any(not usable[r] for r in gauge.roots):
+        usable = np.zeros(gauge.n_nodes, dtype=bool)
     usable.flags.writeable = False
     edges = tuple(sorted(e for e in keys if usable[e[0]] and usable[e[1]]))
-    if not usable[origin] or not usable[x_axis] or not edges:
+    if not usable.any() or (not edges and not gauge.surveyed):
         return None, usable, ()
-    return layout_for(n_nodes, edges, origin, x_axis, tuple(int(k) for k in np.flatnonzero(usable))), usable, edges
+    return layout_for(gauge.n_nodes, edges, gauge, tuple(int(k) for k in np.flatnonzero(usable))), usable, edges
 
 
 def normal_equations(layout: Layout, u: np.ndarray, r: np.ndarray,
@@ -327,5 +485,7 @@ def node_blocks(layout: Layout, param_cov: np.ndarray) -> np.ndarray:
 
 def covariances(layout: Layout, normal: np.ndarray, sigma: float) -> np.ndarray:
     """Per-node position covariance sigma^2 (J^T W J)^-1 (W: the loss's IRLS weights, all ones
-    for the linear loss), m^2; NaN for nodes not located."""
+    for the linear loss, times the edges' relative weights), m^2; NaN for nodes not located."""
+    if layout.n_params == 0:
+        return node_blocks(layout, np.zeros((0, 0)))
     return node_blocks(layout, inverse_spd(normal)) * sigma**2

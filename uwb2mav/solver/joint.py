@@ -1,0 +1,380 @@
+"""The joint solve of one frame: every measured edge in one trf problem, from one or more
+starts, then observability, integrity (``integrity``) and flags.
+
+Starts: the warm start (the previous frame's solution, gaps filled from a fresh start), and
+when asked for (cold frames, a changed edge set, a failed test) fresh ones: classical MDS or
+trilateration from the current ranges, and that start with each node of two neighbours
+reflected across their line. Each start runs the Gauss-Newton predictor; the lowest cost
+wins, except that the warm start is kept while it fits within MIRROR_CHI2 sigma^2 of the
+best (its side of an ambiguity is the tracked one). Where a fresh start wins, nodes that
+another start within that band puts elsewhere are MIRROR.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg.lapack import dposv
+from scipy.optimize import least_squares
+
+from uwb2mav.network import Pair
+from uwb2mav.solver import integrity
+from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags
+from uwb2mav.solver.geometry import classical_mds, reflect_across, surveyed_start, to_gauge, trilaterate
+from uwb2mav.solver.losses import irls_weights, robust_cost
+from uwb2mav.solver.problem import Gauge, Layout, Objective, inverse_spd, node_blocks, normal_equations, problem_for
+
+GTOL = 1e-8
+"""trf's gradient tolerance: it stops at once where the (weighted) gradient J^T rho' r is below it."""
+
+ROBUST_SCALE = {"linear": 1.0, "soft_l1": 2.0, "huber": 2.0, "cauchy": 2.0, "arctan": 3.0}
+"""Robust losses leave the quadratic regime at ROBUST_SCALE[loss] * sigma_e. soft_l1 and huber
+grow linearly beyond it, so an NLOS range still pulls; cauchy and arctan (bounded: its
+weights fall as 1/z^2) all but ignore ranges many sigma off, arctan with a wider knee to
+keep its efficiency on clean data."""
+
+MAX_MIRROR_STARTS = 6
+"""Most reflected fresh starts per frame (nodes with two neighbours, first by id)."""
+
+
+@dataclass
+class Problem:
+    """One frame's inputs: clean ranges, per-edge sigma, the gauge and the solver settings."""
+
+    ranges: dict[Pair, float]
+    sigmas: dict[Pair, float] | None
+    """Per-edge sigma, metres; None: ``sigma`` for every edge."""
+    sigma: float
+    """The reference sigma: residuals are scaled by sigma / sigma_e, metres."""
+    gauge: Gauge
+    loss: str
+
+    def without(self, edges: set[Pair]) -> Problem:
+        return Problem({e: d for e, d in self.ranges.items() if e not in edges}, self.sigmas, self.sigma,
+                       self.gauge, self.loss)
+
+    def scale_of(self, edges: tuple[Pair, ...]) -> np.ndarray | None:
+        if self.sigmas is None:
+            return None
+        return np.array([self.sigma / self.sigmas[e] for e in edges])
+
+
+@dataclass
+class Fit:
+    """A solved frame before flags; positions in the gauge's frame, metres."""
+
+    layout: Layout
+    edges: tuple[Pair, ...]
+    measured: np.ndarray
+    scale: np.ndarray | None
+    x: np.ndarray
+    positions: np.ndarray
+    scaled: np.ndarray
+    """(E,) residuals times sigma / sigma_e."""
+    u: np.ndarray
+    normal: np.ndarray
+    weights: np.ndarray | None
+    """IRLS weights of a robust loss at the solution; None for the linear loss."""
+    cost: float
+    status: int
+    message: str
+    nfev: int
+    dropped: np.ndarray
+    """(N,) nodes left out: no start could place them, or not observable."""
+    from_warm: bool
+    mirror: np.ndarray
+    """(N,) nodes another start within the equal-fit band puts elsewhere."""
+    covariances: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    @property
+    def residuals(self) -> np.ndarray:
+        return self.scaled if self.scale is None else self.scaled / self.scale
+
+
+def _cost(r: np.ndarray, loss: str, scale: float) -> float:
+    return float(r @ r) if loss == "linear" else float(robust_cost(r, loss, scale))
+
+
+def predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
+            steps: int = 20) -> tuple[np.ndarray, np.ndarray | None, float]:
+    """Gauss-Newton steps (reweighted for robust losses) from a start on this frame's ranges:
+    the predictor.
+
+    From the previous frame's solution a few steps bring the gradient below trf's gtol, so
+    trf confirms convergence on its first check instead of iterating itself. A step is
+    halved until it lowers the cost; four halvings without that end the prediction.
+    Returns the point, J^T W J at it when it converged there (else None), and its cost.
+    """
+    r, u, _ = objective.geometry(x)
+    cost = _cost(r, loss, scale)
+    for _ in range(steps):
+        normal, grad = normal_equations(objective.layout, u, r,
+                                         None if loss == "linear" else irls_weights(r, loss, scale))
+        if grad @ grad < (GTOL / 2) ** 2:  # the 2-norm bounds trf's infinity norm
+            objective.keep(x, r, u)
+            return x, normal, cost
+        _, step, info = dposv(normal, -grad)
+        if info != 0 or not np.isfinite(step).all():
+            break
+        for _halving in range(4):
+            trial = x + step
+            r_trial, u_trial, _ = objective.geometry(trial)
+            cost_trial = _cost(r_trial, loss, scale)
+            if cost_trial < cost:
+                break
+            step = step / 2
+        else:
+            break
+        x, r, u, cost = trial, r_trial, u_trial, cost_trial
+    return x, None, cost
+
+
+def fresh_start(problem: Problem, usable: np.ndarray) -> np.ndarray:
+    """A start from this frame's ranges alone, in the gauge's frame; NaN rows where nothing
+    places a node."""
+    g = problem.gauge
+    ranges = problem.ranges
+    if g.surveyed:
+        return surveyed_start(ranges, {f[0]: (f[1], f[2]) for f in g.fixed}, usable)
+    n = g.n_nodes
+    nodes = np.flatnonzero(usable)
+    pts = None
+    if len(nodes) >= 3 and all((int(a), int(b)) in ranges for ai, a in enumerate(nodes) for b in nodes[ai + 1:]):
+        dmat = np.zeros((len(nodes), len(nodes)))
+        for ai, a in enumerate(nodes):
+            for bi in range(ai + 1, len(nodes)):
+                dmat[ai, bi] = dmat[bi, ai] = ranges[(int(a), int(nodes[bi]))]
+        index = {int(k): i for i, k in enumerate(nodes)}
+        rel = classical_mds(dmat)
+        if np.hypot(*(rel[index[g.x_axis]] - rel[index[g.origin]])) > 1e-9:
+            pts = np.full((n, 2), np.nan)
+            pts[nodes] = to_gauge(rel, index[g.origin], index[g.x_axis], index.get(g.positive_y, len(nodes)))
+    if pts is None:
+        pts = trilaterate(ranges, n, g.origin, g.x_axis, g.positive_y, usable)
+    if g.fixed:
+        pts = pts + np.array(g.fixed[0][1:])
+    return pts
+
+
+def apply_side(positions: np.ndarray, gauge: Gauge, located: np.ndarray) -> np.ndarray | None:
+    """Reflect ``positions`` (in place) so that ``positive_y`` is on the left of the gauge's
+    line; returns the reflection matrix when it did, else None."""
+    line = gauge.side_line
+    py = gauge.positive_y
+    if line is None or not 0 <= py < gauge.n_nodes or not located[py]:
+        return None
+    a, b = positions[line[0]], positions[line[1]]
+    d = b - a
+    if not np.isfinite(d).all() or float(d @ d) == 0.0:
+        return None
+    rel = positions[py] - a
+    if d[0] * rel[1] - d[1] * rel[0] >= 0:
+        return None
+    unit = d / math.sqrt(float(d @ d))
+    positions[located] = reflect_across(positions[located], a.copy(), a + unit)
+    return 2 * np.outer(unit, unit) - np.eye(2)
+
+
+def _mirror_starts(start: np.ndarray, layout: Layout) -> list[np.ndarray]:
+    out = []
+    for node in np.flatnonzero((layout.degree == 2) & layout.located & ~layout.pinned)[:MAX_MIRROR_STARTS]:
+        a, b = layout.inc_other[layout.inc_node == node]
+        if np.isfinite(start[[a, b]]).all() and np.hypot(*(start[a] - start[b])) > 1e-9:
+            alt = start.copy()
+            alt[node] = reflect_across(start[node], start[a], start[b])
+            out.append(alt)
+    return out
+
+
+def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
+        drop: frozenset[int] = frozenset()) -> Fit | None:
+    """Solve ``problem`` from the warm start and (``fresh`` or no warm start) fresh starts;
+    None when no frame can be fixed (a gauge node not located)."""
+    g = problem.gauge
+    keys = tuple(e for e in problem.ranges if e[0] not in drop and e[1] not in drop)
+    layout, usable, edges = problem_for(keys, g)
+    if layout is None:
+        return None
+    measured = np.array([problem.ranges[e] for e in edges])
+    scale = problem.scale_of(edges)
+    objective = Objective(layout, measured, scale)
+    f_scale = ROBUST_SCALE[problem.loss] * problem.sigma
+    starts: list[tuple[np.ndarray, bool]] = []
+    cold = None
+    if warm is not None:
+        start = warm
+        if np.isnan(start[usable]).any():
+            cold = fresh_start(problem, usable)
+            start = np.where(np.isnan(start), cold, start)
+        starts.append((start, True))
+    if warm is None or fresh:
+        cold = fresh_start(problem, usable) if cold is None else cold
+        starts.append((cold, False))
+        if fresh:
+            starts += [(alt, False) for alt in _mirror_starts(cold, layout)]
+    unplaced = usable & np.isnan(starts[0][0]).any(axis=1)
+    if unplaced.any():
+        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)))
+    starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
+    results = []
+    for start, is_warm in starts:
+        x0 = layout.pack(np.nan_to_num(start))
+        if layout.n_params == 0:
+            results.append((x0, None, _cost(objective.geometry(x0)[0], problem.loss, f_scale), is_warm))
+            continue
+        x, normal, cost = predict(objective, x0, problem.loss, f_scale)
+        results.append((x, normal, cost, is_warm))
+    band = MIRROR_CHI2 * problem.sigma**2
+    best = min(range(len(results)), key=lambda i: results[i][2])
+    chosen = best
+    if results[0][3] and results[0][2] <= results[best][2] + band:
+        chosen = 0
+    x, normal, _, from_warm = results[chosen]
+    status, message, nfev = 1, "", 0
+    if layout.n_params:
+        if normal is None:
+            tight = {} if problem.loss == "linear" else {"ftol": 1e-12, "xtol": 1e-12}
+            result = least_squares(objective.residuals, x, jac=objective.jacobian, bounds=layout.bounds,
+                                   method="trf", x_scale=layout.unit_scale, loss=problem.loss, f_scale=f_scale,
+                                   **tight)
+            if not np.isfinite(result.x).all():
+                result.x = x
+                result.status = 0
+            status, message, nfev = int(result.status), str(result.message), int(result.nfev)
+            if not np.array_equal(result.x, x):
+                normal = None
+            x = result.x
+        else:
+            status, message, nfev = 1, "`gtol` termination condition is satisfied.", 1
+    scaled, u, _ = objective.geometry(x)
+    weights = None if problem.loss == "linear" else irls_weights(scaled, problem.loss, f_scale)
+    if normal is None and layout.n_params:
+        normal = normal_equations(layout, u, scaled, weights)[0]
+    if normal is None:
+        normal = np.zeros((0, 0))
+    weak = integrity.unobservable(layout, normal)
+    if weak is not None:
+        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)))
+    positions = layout.unpack(x)
+    positions[~layout.located] = np.nan
+    cov = node_blocks(layout, inverse_spd(normal) if layout.n_params else normal) * problem.sigma**2
+    flip = apply_side(positions, g, layout.located)
+    if flip is not None:
+        cov = flip @ cov @ flip
+    mirror = np.zeros(g.n_nodes, dtype=bool)
+    if not from_warm:
+        cost_chosen = results[chosen][2]
+        for i, (xa, _, ca, _) in enumerate(results):
+            if i == chosen or ca > cost_chosen + band:
+                continue
+            alt = layout.unpack(xa)
+            apply_side(alt, g, layout.located)
+            dist = np.hypot(*(alt - positions).T)
+            spread = np.sqrt(np.clip(np.trace(cov, axis1=1, axis2=2), 0.0, None))
+            mirror |= layout.located & (dist > np.maximum(0.05, 3 * spread))
+    dropped = np.zeros(g.n_nodes, dtype=bool)
+    dropped[list(drop)] = True
+    dropped |= ~layout.located
+    out = Fit(layout, edges, measured, scale, x, positions, scaled, u, normal, weights,
+              _cost(scaled, problem.loss, f_scale), status, message, nfev, dropped, from_warm, mirror)
+    out.covariances = cov
+    return out
+
+
+def flags_of(problem: Problem, result: Fit, prior: np.ndarray | None) -> np.ndarray:
+    """UNDERDETERMINED, MIRROR, DEGENERATE and NOT_CONVERGED bits of a fit."""
+    layout = result.layout
+    pos = np.nan_to_num(result.positions)
+    fitted = np.linalg.norm(pos[layout.ei] - pos[layout.ej], axis=-1) if len(layout.ei) else np.zeros(0)
+    weights = None if result.scale is None else result.scale**2
+    flags = geometry_flags(pos[None], layout, fitted[None], result.measured[None], problem.gauge.positive_y,
+                           problem.sigma, None if prior is None else prior[None], weights)[0]
+    flags |= np.where(result.mirror, int(NodeFlag.MIRROR), 0)
+    flags |= np.where(result.dropped, int(NodeFlag.UNDERDETERMINED), 0)
+    if result.status <= 0:
+        flags |= np.where(layout.located, int(NodeFlag.NOT_CONVERGED), 0)
+    return flags
+
+
+@dataclass
+class Checked:
+    """A fit after the integrity test and any exclusion."""
+
+    fit: Fit
+    excluded: tuple[Pair, ...]
+    inconsistent: np.ndarray
+    """(N,) nodes the exclusion could not clear."""
+    tested: bool | None
+    """Outcome of the final test: True passed, False failed, None no redundancy."""
+
+
+def _test(result: Fit, sigma: float) -> bool | None:
+    return integrity.passes(result.scaled, sigma, result.weights, result.layout.n_params)
+
+
+def solve_checked(problem: Problem, warm: np.ndarray | None, fresh: bool) -> Checked | None:
+    """``fit``, then the integrity test; on failure fresh starts, then exclusion."""
+    result = fit(problem, warm, fresh)
+    if result is None:
+        return None
+    n = problem.gauge.n_nodes
+    verdict = _test(result, problem.sigma)
+    if verdict is not False:
+        return Checked(result, (), np.zeros(n, dtype=bool), verdict)
+    if not fresh:
+        again = fit(problem, warm, True)
+        if again is not None:
+            result = again
+            verdict = _test(result, problem.sigma)
+            if verdict is not False:
+                return Checked(result, (), np.zeros(n, dtype=bool), verdict)
+    return _exclude(problem, result, warm)
+
+
+def _suspects(result: Fit, sigma: float) -> np.ndarray:
+    layout = result.layout
+    inv = inverse_spd(result.normal)
+    red = integrity.redundancy_numbers(layout, result.u, inv, result.weights)
+    std = integrity.standardised(result.scaled, sigma, red)
+    order = np.argsort(-std)
+    return order[std[order] > 0][: integrity.CANDIDATES]
+
+
+def _exclude(problem: Problem, failed: Fit, warm: np.ndarray | None) -> Checked:
+    n = problem.gauge.n_nodes
+    excluded: list[Pair] = []
+    current, base = failed, problem
+    for _round in range(integrity.MAX_EXCLUDED):
+        if len(current.edges) - current.layout.n_params < 2:
+            break
+        passing: list[tuple[Pair, Fit]] = []
+        for e in _suspects(current, problem.sigma):
+            edge = current.edges[int(e)]
+            trial = fit(base.without({edge}), current.positions, True)
+            if trial is not None and _test(trial, problem.sigma) is not False:
+                passing.append((edge, trial))
+                if len(passing) == 2:
+                    break
+        if passing:
+            edge, chosen = passing[0]
+            inconsistent = np.zeros(n, dtype=bool)
+            for _, other in passing[1:]:
+                both = chosen.layout.located & other.layout.located
+                dist = np.hypot(*(np.nan_to_num(other.positions) - np.nan_to_num(chosen.positions)).T)
+                spread = np.sqrt(np.clip(np.trace(np.nan_to_num(chosen.covariances), axis1=1, axis2=2), 0, None))
+                inconsistent |= both & (dist > np.maximum(0.05, 3 * spread))
+            return Checked(chosen, (*excluded, edge), inconsistent, True)
+        # no single exclusion clears it: take out the worst suspect and try again
+        suspects = _suspects(current, problem.sigma)
+        if not len(suspects):
+            break
+        edge = current.edges[int(suspects[0])]
+        trial = fit(base.without({edge}), current.positions, True)
+        if trial is None:
+            break
+        excluded.append(edge)
+        base, current = base.without({edge}), trial
+    located = failed.layout.located & ~failed.layout.pinned
+    return Checked(failed, (), located.copy(), False)
