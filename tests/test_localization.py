@@ -107,12 +107,17 @@ def test_flags() -> None:
     sol = solve(d, 5)
     assert sol.flags[4] & NodeFlag.DEGENERATE  # on the line between its only neighbours
     assert sol.flags[3] == 0 and sol.flags[2] == 0
-    # node 3 with two neighbours and no prior: its mirror image fits as well
-    sol5 = solve({e: v for e, v in d.items() if e not in [(2, 3)]}, 5)
+    # node 3 with two neighbours (1 and 2) and no prior: its mirror image fits as well
+    sol5 = solve({e: v for e, v in d.items() if e not in [(0, 3)]}, 5)
     assert sol5.flags[3] & NodeFlag.MIRROR
     assert not sol5.good(3)
-    tracked = solve({e: v for e, v in d.items() if e not in [(2, 3)]}, 5, initial=truth)
+    tracked = solve({e: v for e, v in d.items() if e not in [(0, 3)]}, 5, initial=truth)
     assert not tracked.flags[3] & NodeFlag.MIRROR
+    np.testing.assert_allclose(tracked.positions[3], truth[3], atol=1e-6)
+    # ranging only to origin and x_axis, the paper's convention puts it on the positive side
+    base = solve({e: v for e, v in d.items() if e not in [(2, 3)]}, 5)
+    assert base.flags[3] == 0
+    np.testing.assert_allclose(base.positions[3], truth[3], atol=1e-6)
     # a node with one range cannot be located; the rest still solve
     part = {(0, 1): 4.0, (0, 2): d[(0, 2)], (1, 2): d[(1, 2)], (2, 3): d[(2, 3)]}
     sol = solve(part, 5)

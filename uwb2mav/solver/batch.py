@@ -24,7 +24,7 @@ import numpy as np
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
 from uwb2mav.solver import integrity
-from uwb2mav.solver.flags import NodeFlag, geometry_flags
+from uwb2mav.solver.flags import NodeFlag, geometry_flags, side_nodes
 from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Problem, solve_checked
 from uwb2mav.solver.localization import Fixed, _check_loss, edge_sigmas, solution_of, unlocated
 from uwb2mav.solver.losses import irls_weights, robust_cost
@@ -198,7 +198,7 @@ def _solve_batch(frames: Sequence[Mapping[Pair, float]], gauge: Gauge, loss: str
             except np.linalg.LinAlgError:
                 param_cov = np.linalg.pinv(normal) * problem.sigma**2
             cov = node_blocks(layout, param_cov)
-            _side(pos, cov, gauge, layout.located)
+            _side(pos, cov, layout)
             index = np.asarray(members)[rows]
             positions[index], covariances[index] = pos, cov
             raw = r if scale is None else r / scale
@@ -228,23 +228,38 @@ def _passes(r: np.ndarray, w: np.ndarray, sigma: float, n_params: int, loss: str
     return total <= limit
 
 
-def _side(pos: np.ndarray, cov: np.ndarray, gauge: Gauge, located: np.ndarray) -> None:
+def _side(pos: np.ndarray, cov: np.ndarray, layout: Layout) -> None:
     """``joint.apply_side`` for (F, N, 2) positions and (F, N, 2, 2) covariances, in place."""
+    gauge = layout.gauge
     line = gauge.side_line
+    if line is None:
+        return
     py = gauge.positive_y
-    if line is None or not 0 <= py < gauge.n_nodes or not located[py]:
-        return
-    a, b = pos[:, line[0]], pos[:, line[1]]
+    a, b = pos[:, line[0]].copy(), pos[:, line[1]].copy()
     d = b - a
-    rel = pos[:, py] - a
-    flip = d[:, 0] * rel[:, 1] - d[:, 1] * rel[:, 0] < 0
-    if not flip.any():
-        return
-    unit = d[flip] / np.linalg.norm(d[flip], axis=1, keepdims=True)
+    unit = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
     m = 2 * unit[:, :, None] * unit[:, None, :] - np.eye(2)
-    rel_all = pos[flip] - a[flip][:, None, :]
-    pos[flip] = a[flip][:, None, :] + np.einsum("fij,fnj->fni", m, rel_all)
-    cov[flip] = np.einsum("fij,fnjk,flk->fnil", m, cov[flip], m)
+
+    def reflect(frames: np.ndarray, nodes: np.ndarray | slice) -> None:
+        rel = pos[frames][:, nodes] - a[frames][:, None, :]
+        pos[np.ix_(frames, np.arange(gauge.n_nodes)[nodes])] = a[frames][:, None, :] + np.einsum(
+            "fij,fnj->fni", m[frames], rel)
+        sub = cov[np.ix_(frames, np.arange(gauge.n_nodes)[nodes])]
+        cov[np.ix_(frames, np.arange(gauge.n_nodes)[nodes])] = np.einsum("fij,fnjk,flk->fnil", m[frames], sub,
+                                                                         m[frames])
+
+    def right_of(node: int) -> np.ndarray:
+        rel = pos[:, node] - a
+        return d[:, 0] * rel[:, 1] - d[:, 1] * rel[:, 0] < 0
+
+    if 0 <= py < gauge.n_nodes and layout.located[py]:
+        flip = np.flatnonzero(right_of(py))
+        if len(flip):
+            reflect(flip, layout.located)
+    for node in np.flatnonzero(side_nodes(layout)):
+        flip = np.flatnonzero(right_of(int(node)))
+        if len(flip):
+            reflect(flip, np.array([node]))
 
 
 def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups: dict, group_data: dict,

@@ -39,6 +39,25 @@ _COMPLEX = np.array([1.0, 1.0j])
 
 
 @lru_cache(maxsize=256)
+def side_nodes(layout: Layout) -> np.ndarray:
+    """(N,) located nodes whose only neighbours are the two nodes of the gauge's side line
+    (``Gauge.side_line``): the side rule places them, as it places ``positive_y`` (the
+    paper's convention: a node ranging only to origin and x_axis is on the positive side)."""
+    out = np.zeros(layout.n_nodes, dtype=bool)
+    line = layout.gauge.side_line
+    if line is None:
+        return out
+    on_line = np.isin(layout.inc_other, line)
+    off = np.bincount(layout.inc_node[~on_line], minlength=layout.n_nodes)
+    out = layout.located & (layout.degree >= 1) & (off == 0)
+    out[list(line)] = False
+    if not (layout.degree[list(line)] > 0).all():
+        out[:] = False
+    out.flags.writeable = False
+    return out
+
+
+@lru_cache(maxsize=256)
 def _flag_candidates(layout: Layout, positive_y: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(N,) masks of the nodes that can be DEGENERATE (located, no coordinate held by the
     gauge or a survey) and MIRROR (also two or more neighbours, and not the positive_y node
@@ -48,10 +67,7 @@ def _flag_candidates(layout: Layout, positive_y: int) -> tuple[np.ndarray, np.nd
     mirror = layout.located & (layout.degree >= 2)
     if layout.gauge.surveyed:
         mirror[list(layout.gauge.fixed_nodes)] = False
-    line = layout.gauge.side_line
-    neighbours = layout.inc_other[layout.inc_node == positive_y]
-    if line is not None and 0 <= positive_y < layout.n_nodes and set(neighbours.tolist()) <= set(line):
-        mirror[positive_y] = False
+    mirror &= ~side_nodes(layout)
     # (degree - size) < ratio (degree + size), with the degree as the trace
     threshold = layout.degree * (1 - DEGENERATE_RATIO) / (1 + DEGENERATE_RATIO)
     return degenerate, mirror, threshold

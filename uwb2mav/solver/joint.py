@@ -21,7 +21,7 @@ from scipy.optimize import least_squares
 
 from uwb2mav.network import Pair
 from uwb2mav.solver import integrity
-from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags
+from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags, side_nodes
 from uwb2mav.solver.geometry import classical_mds, reflect_across, surveyed_start, to_gauge, trilaterate
 from uwb2mav.solver.losses import irls_weights, robust_cost
 from uwb2mav.solver.problem import Gauge, Layout, Objective, inverse_spd, node_blocks, normal_equations, problem_for
@@ -86,6 +86,8 @@ class Fit:
     from_warm: bool
     mirror: np.ndarray
     """(N,) nodes another start within the equal-fit band puts elsewhere."""
+    lengths: np.ndarray
+    """(E,) fitted edge lengths, metres."""
     covariances: np.ndarray = field(default=None)  # type: ignore[assignment]
 
     @property
@@ -158,28 +160,44 @@ def fresh_start(problem: Problem, usable: np.ndarray) -> np.ndarray:
     return pts
 
 
-def apply_side(positions: np.ndarray, gauge: Gauge, located: np.ndarray) -> np.ndarray | None:
-    """Reflect ``positions`` (in place) so that ``positive_y`` is on the left of the gauge's
-    line; returns the reflection matrix when it did, else None."""
+def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout) -> None:
+    """The gauge's side rule, in place: reflect everything so that ``positive_y`` is on the
+    left of the gauge's line, then each ``side_nodes`` node still on its right alone."""
+    gauge = layout.gauge
     line = gauge.side_line
+    if line is None:
+        return
+    located = layout.located
+    ax, ay = positions[line[0]].tolist()
+    dx, dy = positions[line[1], 0] - ax, positions[line[1], 1] - ay
+    if not dx * dx + dy * dy > 0:
+        return
     py = gauge.positive_y
-    if line is None or not 0 <= py < gauge.n_nodes or not located[py]:
-        return None
-    a, b = positions[line[0]], positions[line[1]]
-    d = b - a
-    if not np.isfinite(d).all() or float(d @ d) == 0.0:
-        return None
-    rel = positions[py] - a
-    if d[0] * rel[1] - d[1] * rel[0] >= 0:
-        return None
+    swap = bool(0 <= py < gauge.n_nodes and located[py]
+                and dx * (positions[py, 1] - ay) - dy * (positions[py, 0] - ax) < 0)
+    others = side_nodes(layout)
+    if not swap and not others.any():
+        return
+    a = np.array([ax, ay])
+    d = np.array([dx, dy])
     unit = d / math.sqrt(float(d @ d))
-    positions[located] = reflect_across(positions[located], a.copy(), a + unit)
-    return 2 * np.outer(unit, unit) - np.eye(2)
+    flip = 2 * np.outer(unit, unit) - np.eye(2)
+    if swap:
+        positions[located] = reflect_across(positions[located], a, a + unit)
+        if cov is not None:
+            cov[:] = flip @ cov @ flip
+    for node in np.flatnonzero(others):
+        rel = positions[node] - a
+        if d[0] * rel[1] - d[1] * rel[0] < 0:
+            positions[node] = reflect_across(positions[node], a, a + unit)
+            if cov is not None:
+                cov[node] = flip @ cov[node] @ flip
 
 
 def _mirror_starts(start: np.ndarray, layout: Layout) -> list[np.ndarray]:
     out = []
-    for node in np.flatnonzero((layout.degree == 2) & layout.located & ~layout.pinned)[:MAX_MIRROR_STARTS]:
+    two = (layout.degree == 2) & layout.located & ~layout.pinned & ~side_nodes(layout)
+    for node in np.flatnonzero(two)[:MAX_MIRROR_STARTS]:
         a, b = layout.inc_other[layout.inc_node == node]
         if np.isfinite(start[[a, b]]).all() and np.hypot(*(start[a] - start[b])) > 1e-9:
             alt = start.copy()
@@ -220,7 +238,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
     results = []
     for start, is_warm in starts:
-        x0 = layout.pack(np.nan_to_num(start))
+        x0 = layout.pack(start)
         if layout.n_params == 0:
             results.append((x0, None, _cost(objective.geometry(x0)[0], problem.loss, f_scale), is_warm))
             continue
@@ -248,7 +266,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
             x = result.x
         else:
             status, message, nfev = 1, "`gtol` termination condition is satisfied.", 1
-    scaled, u, _ = objective.geometry(x)
+    scaled, u, lengths = objective.geometry(x)
     weights = None if problem.loss == "linear" else irls_weights(scaled, problem.loss, f_scale)
     if normal is None and layout.n_params:
         normal = normal_equations(layout, u, scaled, weights)[0]
@@ -260,9 +278,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     positions = layout.unpack(x)
     positions[~layout.located] = np.nan
     cov = node_blocks(layout, inverse_spd(normal) if layout.n_params else normal) * problem.sigma**2
-    flip = apply_side(positions, g, layout.located)
-    if flip is not None:
-        cov = flip @ cov @ flip
+    apply_side(positions, cov, layout)
     mirror = np.zeros(g.n_nodes, dtype=bool)
     if not from_warm:
         cost_chosen = results[chosen][2]
@@ -270,7 +286,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
             if i == chosen or ca > cost_chosen + band:
                 continue
             alt = layout.unpack(xa)
-            apply_side(alt, g, layout.located)
+            apply_side(alt, None, layout)
             dist = np.hypot(*(alt - positions).T)
             spread = np.sqrt(np.clip(np.trace(cov, axis1=1, axis2=2), 0.0, None))
             mirror |= layout.located & (dist > np.maximum(0.05, 3 * spread))
@@ -278,7 +294,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     dropped[list(drop)] = True
     dropped |= ~layout.located
     out = Fit(layout, edges, measured, scale, x, positions, scaled, u, normal, weights,
-              _cost(scaled, problem.loss, f_scale), status, message, nfev, dropped, from_warm, mirror)
+              _cost(scaled, problem.loss, f_scale), status, message, nfev, dropped, from_warm, mirror, lengths)
     out.covariances = cov
     return out
 
@@ -286,13 +302,15 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
 def flags_of(problem: Problem, result: Fit, prior: np.ndarray | None) -> np.ndarray:
     """UNDERDETERMINED, MIRROR, DEGENERATE and NOT_CONVERGED bits of a fit."""
     layout = result.layout
-    pos = np.nan_to_num(result.positions)
-    fitted = np.linalg.norm(pos[layout.ei] - pos[layout.ej], axis=-1) if len(layout.ei) else np.zeros(0)
+    pos = np.where(layout.located[:, None], result.positions, 0.0)
+    fitted = result.lengths
     weights = None if result.scale is None else result.scale**2
     flags = geometry_flags(pos[None], layout, fitted[None], result.measured[None], problem.gauge.positive_y,
                            problem.sigma, None if prior is None else prior[None], weights)[0]
-    flags |= np.where(result.mirror, int(NodeFlag.MIRROR), 0)
-    flags |= np.where(result.dropped, int(NodeFlag.UNDERDETERMINED), 0)
+    if result.mirror.any():
+        flags |= np.where(result.mirror, int(NodeFlag.MIRROR), 0)
+    if result.dropped.any():
+        flags |= np.where(result.dropped, int(NodeFlag.UNDERDETERMINED), 0)
     if result.status <= 0:
         flags |= np.where(layout.located, int(NodeFlag.NOT_CONVERGED), 0)
     return flags

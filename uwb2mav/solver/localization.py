@@ -182,14 +182,17 @@ def solve(
 
 
 def _prepare(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
-             initial: np.ndarray | None, loss: str, sigma: SigmaSpec, fixed: Fixed | None, max_range_m: float,
+             initial: np.ndarray | None, loss: str, sigma: SigmaSpec, fixed: Fixed | None | Gauge, max_range_m: float,
              calibrated: bool | None, mode: str):  # noqa: ANN202
-    if mode not in ("joint", "seed"):
-        raise LocalizationError(f"mode: 'joint' or 'seed', got {mode!r}")
-    if mode == "seed" and fixed:
-        raise LocalizationError("fixed: surveyed nodes need mode 'joint' (the seed method has no fixed nodes)")
-    gauge = make_gauge(n_nodes, origin, x_axis, positive_y, fixed)
-    _check_loss(loss, calibrated)
+    if isinstance(fixed, Gauge):
+        gauge = fixed
+    else:
+        if mode not in ("joint", "seed"):
+            raise LocalizationError(f"mode: 'joint' or 'seed', got {mode!r}")
+        if mode == "seed" and fixed:
+            raise LocalizationError("fixed: surveyed nodes need mode 'joint' (the seed method has no fixed nodes)")
+        gauge = make_gauge(n_nodes, origin, x_axis, positive_y, fixed)
+        _check_loss(loss, calibrated)
     if not max_range_m > 0:
         raise LocalizationError(f"max_range_m: a positive distance in metres, got {max_range_m}")
     if initial is not None:
@@ -363,7 +366,11 @@ class Localizer:
         self.gauge = make_gauge(n_nodes, origin, x_axis, positive_y, fixed)
         if mode not in ("joint", "seed"):
             raise LocalizationError(f"mode: 'joint' or 'seed', got {mode!r}")
+        if mode == "seed" and fixed:
+            raise LocalizationError("fixed: surveyed nodes need mode 'joint' (the seed method has no fixed nodes)")
         _check_loss(loss, calibrated)
+        if not max_range_m > 0:
+            raise LocalizationError(f"max_range_m: a positive distance in metres, got {max_range_m}")
         self.n_nodes = n_nodes
         self.keys = (origin, x_axis, positive_y)
         self.mode = mode
@@ -387,7 +394,7 @@ class Localizer:
             self.resets += 1
             self.confirmed[:] = False
         gauge, clean, refused, ref, per, _ = _prepare(ranges, self.n_nodes, origin, x_axis, positive_y, None,
-                                                      self.loss, self.sigma, self.fixed, self.max_range_m, None,
+                                                      self.loss, self.sigma, self.gauge, self.max_range_m, None,
                                                       self.mode)
         self.refused.update(refused)
         with single_thread():

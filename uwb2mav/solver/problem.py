@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 
 import numpy as np
 from scipy.linalg.lapack import dpotrf, dpotri
@@ -86,16 +86,16 @@ class Gauge:
     fixed: tuple[tuple[int, float, float], ...]
     """(node, x, y) sorted by node, metres."""
 
-    @property
+    @cached_property
     def fixed_nodes(self) -> tuple[int, ...]:
         return tuple(f[0] for f in self.fixed)
 
-    @property
+    @cached_property
     def surveyed(self) -> bool:
         """Two or more fixed nodes: the frame is the surveyed one."""
         return len(self.fixed) >= 2
 
-    @property
+    @cached_property
     def pinned(self) -> tuple[tuple[int, float], ...]:
         """(coordinate index node * 2 + axis, value) of every constant coordinate."""
         if self.surveyed:
@@ -103,7 +103,7 @@ class Gauge:
         x0, y0 = (self.fixed[0][1], self.fixed[0][2]) if self.fixed else (0.0, 0.0)
         return ((2 * self.origin, x0), (2 * self.origin + 1, y0), (2 * self.x_axis + 1, y0))
 
-    @property
+    @cached_property
     def need(self) -> np.ndarray:
         """(N,) edges a node needs to other located nodes to stay in the problem."""
         need = np.full(self.n_nodes, 2)
@@ -115,14 +115,14 @@ class Gauge:
                 need[self.origin] = 0
         return need
 
-    @property
+    @cached_property
     def roots(self) -> tuple[int, ...]:
         """Nodes that must be located for the frame to exist."""
         if self.surveyed:
             return ()
         return (self.x_axis,) if self.fixed else (self.origin, self.x_axis)
 
-    @property
+    @cached_property
     def side_line(self) -> tuple[int, int] | None:
         """The two nodes whose line ``positive_y`` must be left of (None: no side rule)."""
         if not self.surveyed:
