@@ -24,7 +24,7 @@ import numpy as np
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
 from uwb2mav.solver import integrity
-from uwb2mav.solver.flags import NodeFlag, geometry_flags, side_nodes
+from uwb2mav.solver.flags import NodeFlag, geometry_flags, side_nodes, spread_gauge_mirror
 from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Problem, solve_checked
 from uwb2mav.solver.localization import Fixed, _check_loss, edge_sigmas, solution_of, unlocated
 from uwb2mav.solver.losses import irls_weights, robust_cost
@@ -170,8 +170,9 @@ def _solve_batch(frames: Sequence[Mapping[Pair, float]], gauge: Gauge, loss: str
         scale = problem.scale_of(edges)
         f_scale = ROBUST_SCALE[loss] * problem.sigma
         measured_all = np.array([[clean[i][e] for e in edges] for i in members])
-        group_data[edges_all] = (layout, measured_all, scale, problem.sigma)
         first = solve_checked(problem, previous, True)
+        group_data[edges_all] = (layout, measured_all, scale, problem.sigma,
+                                 first.fit.mirror if first is not None else np.zeros(n_nodes, dtype=bool))
         simple = (first is not None and first.fit.layout is layout and not first.excluded
                   and layout.n_params > 0)
         if not simple:
@@ -198,7 +199,7 @@ def _solve_batch(frames: Sequence[Mapping[Pair, float]], gauge: Gauge, loss: str
             except np.linalg.LinAlgError:
                 param_cov = np.linalg.pinv(normal) * problem.sigma**2
             cov = node_blocks(layout, param_cov)
-            _side(pos, cov, layout)
+            _side(pos, cov, layout, convention=False)
             index = np.asarray(members)[rows]
             positions[index], covariances[index] = pos, cov
             raw = r if scale is None else r / scale
@@ -228,8 +229,10 @@ def _passes(r: np.ndarray, w: np.ndarray, sigma: float, n_params: int, loss: str
     return total <= limit
 
 
-def _side(pos: np.ndarray, cov: np.ndarray, layout: Layout) -> None:
-    """``joint.apply_side`` for (F, N, 2) positions and (F, N, 2, 2) covariances, in place."""
+def _side(pos: np.ndarray, cov: np.ndarray, layout: Layout, convention: bool) -> None:
+    """``joint.apply_side`` for (F, N, 2) positions and (F, N, 2, 2) covariances, in place;
+    the ``side_nodes`` convention only when ``convention`` (a chunk's frames keep the sides of
+    the start they share, which applied it)."""
     gauge = layout.gauge
     line = gauge.side_line
     if line is None:
@@ -256,7 +259,7 @@ def _side(pos: np.ndarray, cov: np.ndarray, layout: Layout) -> None:
         flip = np.flatnonzero(right_of(py))
         if len(flip):
             reflect(flip, layout.located)
-    for node in np.flatnonzero(side_nodes(layout)):
+    for node in np.flatnonzero(side_nodes(layout) if convention else []):
         flip = np.flatnonzero(right_of(int(node)))
         if len(flip):
             reflect(flip, np.array([node]))
@@ -273,7 +276,7 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
     for edges_all, members in groups.items():
         if edges_all not in group_data:
             continue
-        layout, measured, scale, sigma = group_data[edges_all]
+        layout, measured, scale, sigma, ambiguous = group_data[edges_all]
         idx = np.asarray(members)
         keep = ~own[idx]
         if not keep.any():
@@ -285,7 +288,7 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
         base = np.where(layout.located, 0, int(NodeFlag.UNDERDETERMINED))[None].repeat(len(idx), axis=0)
         alone = geometry_flags(pos, layout, fitted, measured, gauge.positive_y, sigma, None, weights)
         with_prior = geometry_flags(pos, layout, fitted, measured, gauge.positive_y, sigma, priors[idx], weights)
-        flags[idx] = base | (alone & ~mirror)
+        flags[idx] = base | (alone & ~mirror) | np.where(ambiguous, mirror, 0)[None]
         intrinsic[idx] = (alone & mirror) != 0
         tracked[idx] = (with_prior & mirror) != 0
     intrinsic[own] = (flags[own] & mirror) != 0
@@ -298,6 +301,7 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
         final = intrinsic[f] & ~(confirmed & ~tracked[f])
         if not own[f]:
             flags[f] |= np.where(final, mirror, 0)
+            flags[f] = spread_gauge_mirror(flags[f], gauge.defining, located[f])
         ambiguous = (flags[f] & int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)) != 0
         confirmed = np.where(located[f], ~ambiguous, confirmed)
 

@@ -41,8 +41,9 @@ _COMPLEX = np.array([1.0, 1.0j])
 @lru_cache(maxsize=256)
 def side_nodes(layout: Layout) -> np.ndarray:
     """(N,) located nodes whose only neighbours are the two nodes of the gauge's side line
-    (``Gauge.side_line``): the side rule places them, as it places ``positive_y`` (the
-    paper's convention: a node ranging only to origin and x_axis is on the positive side)."""
+    (``Gauge.side_line``). Without a tracked side, the side rule places them as it places
+    ``positive_y`` (the paper's convention: a node ranging only to origin and x_axis is on
+    the positive side); with one, the tracked side holds."""
     out = np.zeros(layout.n_nodes, dtype=bool)
     line = layout.gauge.side_line
     if line is None:
@@ -67,7 +68,11 @@ def _flag_candidates(layout: Layout, positive_y: int) -> tuple[np.ndarray, np.nd
     mirror = layout.located & (layout.degree >= 2)
     if layout.gauge.surveyed:
         mirror[list(layout.gauge.fixed_nodes)] = False
-    mirror &= ~side_nodes(layout)
+    line = layout.gauge.side_line
+    if line is not None and 0 <= positive_y < layout.n_nodes:
+        neighbours = layout.inc_other[layout.inc_node == positive_y]
+        if set(neighbours.tolist()) <= set(line):
+            mirror[positive_y] = False
     # (degree - size) < ratio (degree + size), with the degree as the trace
     threshold = layout.degree * (1 - DEGENERATE_RATIO) / (1 + DEGENERATE_RATIO)
     return degenerate, mirror, threshold
@@ -120,10 +125,26 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
     ambiguous = may_mirror & (rise < MIRROR_CHI2 * sigma**2)
     if ambiguous.any() and not layout.gauge.surveyed:
         ambiguous &= ~_congruent(positions, layout, centre, scatter, ambiguous, sigma)
+    convention = side_nodes(layout)
     if initial is not None:
         prior = initial @ _COMPLEX
         ambiguous &= ~(np.abs(prior - z) < np.abs(prior - mirrored))  # stays on the side it was tracked on
+        if convention.any():
+            ambiguous &= ~(convention & np.isnan(prior))
+    elif convention.any():
+        ambiguous &= ~convention
     return np.where(degenerate, int(NodeFlag.DEGENERATE), 0) | np.where(ambiguous, int(NodeFlag.MIRROR), 0)
+
+
+def spread_gauge_mirror(flags: np.ndarray, gauge_nodes: tuple[int, ...], located: np.ndarray) -> np.ndarray:
+    """(..., N) flags with MIRROR on every located node where a gauge node has it: the other
+    place that node fits equally defines another frame, which moves every node."""
+    if not gauge_nodes:
+        return flags
+    hit = (flags[..., list(gauge_nodes)] & int(NodeFlag.MIRROR)).any(axis=-1)
+    if not hit.any():
+        return flags
+    return flags | np.where(hit[..., None] & located, int(NodeFlag.MIRROR), 0)
 
 
 def _congruent(positions: np.ndarray, layout: Layout, centre: np.ndarray, scatter: np.ndarray,

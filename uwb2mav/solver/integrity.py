@@ -6,10 +6,14 @@ detection and exclusion), and the observability of the frame as a whole.
   probability of ``P_FALSE_ALARM``. Edges a robust loss has all but discarded (IRLS weight
   below ``ROBUST_KEPT``) are left out of the sum and of the redundancy.
 - Exclusion: with two or more redundant edges, the edge with the largest standardised
-  residual r_e / (sigma_e sqrt(redundancy number)) is the suspect; the frame is solved again
-  without it and tested again (up to ``MAX_EXCLUDED`` edges). When that does not pass, or
-  when another suspect's exclusion passes as well and puts nodes elsewhere, the ranges cannot
-  tell which edge is at fault: the nodes concerned are flagged INCONSISTENT.
+  residual r_e / (sigma_e sqrt(redundancy number)) is the first suspect; the frame is
+  solved again without each of the ``CANDIDATES`` worst suspects and tested again. Of the
+  exclusions that pass, the best fit is kept; where another one that passes puts nodes
+  elsewhere, the ranges cannot tell which edge is at fault and those nodes are flagged
+  INCONSISTENT. When no single exclusion passes, the worst suspect goes and the search runs
+  again (up to ``MAX_EXCLUDED`` edges); the nodes of the edges then excluded are flagged
+  INCONSISTENT too (two faults can mask each other). When nothing passes, every free node
+  of the frame is INCONSISTENT.
 - Observability: the rank of J^T W J with the gauge fixed. A node along the null space
   (it can move without changing any edge length) is not located.
 
@@ -37,7 +41,7 @@ ROBUST_KEPT = 0.5
 MAX_EXCLUDED = 2
 """Most edges the exclusion removes from one frame."""
 
-CANDIDATES = 3
+CANDIDATES = 8
 """Suspects tried per exclusion round, by standardised residual."""
 
 RANK_TOL = 1e-9

@@ -160,9 +160,11 @@ def fresh_start(problem: Problem, usable: np.ndarray) -> np.ndarray:
     return pts
 
 
-def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout) -> None:
+def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout,
+               tracked: np.ndarray | None = None) -> None:
     """The gauge's side rule, in place: reflect everything so that ``positive_y`` is on the
-    left of the gauge's line, then each ``side_nodes`` node still on its right alone."""
+    left of the gauge's line, then each ``side_nodes`` node still on its right alone, unless
+    ``tracked`` (N,) says a prior holds its side."""
     gauge = layout.gauge
     line = gauge.side_line
     if line is None:
@@ -176,6 +178,8 @@ def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout) ->
     swap = bool(0 <= py < gauge.n_nodes and located[py]
                 and dx * (positions[py, 1] - ay) - dy * (positions[py, 0] - ax) < 0)
     others = side_nodes(layout)
+    if tracked is not None and others.any():
+        others = others & ~tracked
     if not swap and not others.any():
         return
     a = np.array([ax, ay])
@@ -207,9 +211,10 @@ def _mirror_starts(start: np.ndarray, layout: Layout) -> list[np.ndarray]:
 
 
 def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
-        drop: frozenset[int] = frozenset()) -> Fit | None:
+        drop: frozenset[int] = frozenset(), tracked: np.ndarray | None = None) -> Fit | None:
     """Solve ``problem`` from the warm start and (``fresh`` or no warm start) fresh starts;
-    None when no frame can be fixed (a gauge node not located)."""
+    None when no frame can be fixed (a gauge node not located). ``tracked`` (N,): nodes
+    whose side a prior holds (``apply_side``)."""
     g = problem.gauge
     keys = tuple(e for e in problem.ranges if e[0] not in drop and e[1] not in drop)
     layout, usable, edges = problem_for(keys, g)
@@ -232,9 +237,16 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         starts.append((cold, False))
         if fresh:
             starts += [(alt, False) for alt in _mirror_starts(cold, layout)]
+            line = g.mirror_line
+            if line is not None and g.side_line is None:
+                for start, _ in list(starts):
+                    alt = start.copy()
+                    free = layout.located & ~layout.pinned
+                    alt[free] = reflect_across(start[free], start[line[0]], start[line[1]])
+                    starts.append((alt, False))
     unplaced = usable & np.isnan(starts[0][0]).any(axis=1)
     if unplaced.any():
-        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)))
+        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)), tracked)
     starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
     results = []
     for start, is_warm in starts:
@@ -274,22 +286,24 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         normal = np.zeros((0, 0))
     weak = integrity.unobservable(layout, normal)
     if weak is not None:
-        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)))
+        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked)
     positions = layout.unpack(x)
     positions[~layout.located] = np.nan
     cov = node_blocks(layout, inverse_spd(normal) if layout.n_params else normal) * problem.sigma**2
-    apply_side(positions, cov, layout)
+    apply_side(positions, cov, layout, tracked)
     mirror = np.zeros(g.n_nodes, dtype=bool)
-    if not from_warm:
+    if len(results) > 1:
         cost_chosen = results[chosen][2]
         for i, (xa, _, ca, _) in enumerate(results):
             if i == chosen or ca > cost_chosen + band:
                 continue
             alt = layout.unpack(xa)
-            apply_side(alt, None, layout)
+            apply_side(alt, None, layout, tracked)
             dist = np.hypot(*(alt - positions).T)
             spread = np.sqrt(np.clip(np.trace(cov, axis1=1, axis2=2), 0.0, None))
             mirror |= layout.located & (dist > np.maximum(0.05, 3 * spread))
+        if from_warm and tracked is not None:
+            mirror &= ~tracked  # the tracked side holds
     dropped = np.zeros(g.n_nodes, dtype=bool)
     dropped[list(drop)] = True
     dropped |= ~layout.located
@@ -332,9 +346,12 @@ def _test(result: Fit, sigma: float) -> bool | None:
     return integrity.passes(result.scaled, sigma, result.weights, result.layout.n_params)
 
 
-def solve_checked(problem: Problem, warm: np.ndarray | None, fresh: bool) -> Checked | None:
-    """``fit``, then the integrity test; on failure fresh starts, then exclusion."""
-    result = fit(problem, warm, fresh)
+def solve_checked(problem: Problem, warm: np.ndarray | None, fresh: bool,
+                  prior: np.ndarray | None = None) -> Checked | None:
+    """``fit``, then the integrity test; on failure fresh starts, then exclusion. ``prior``
+    (N, 2; NaN rows: none) holds the tracked sides."""
+    tracked = None if prior is None else np.isfinite(prior).all(axis=1)
+    result = fit(problem, warm, fresh, tracked=tracked)
     if result is None:
         return None
     n = problem.gauge.n_nodes
@@ -342,13 +359,13 @@ def solve_checked(problem: Problem, warm: np.ndarray | None, fresh: bool) -> Che
     if verdict is not False:
         return Checked(result, (), np.zeros(n, dtype=bool), verdict)
     if not fresh:
-        again = fit(problem, warm, True)
+        again = fit(problem, warm, True, tracked=tracked)
         if again is not None:
             result = again
             verdict = _test(result, problem.sigma)
             if verdict is not False:
                 return Checked(result, (), np.zeros(n, dtype=bool), verdict)
-    return _exclude(problem, result, warm)
+    return _exclude(problem, result, tracked)
 
 
 def _suspects(result: Fit, sigma: float) -> np.ndarray:
@@ -360,7 +377,7 @@ def _suspects(result: Fit, sigma: float) -> np.ndarray:
     return order[std[order] > 0][: integrity.CANDIDATES]
 
 
-def _exclude(problem: Problem, failed: Fit, warm: np.ndarray | None) -> Checked:
+def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Checked:
     n = problem.gauge.n_nodes
     excluded: list[Pair] = []
     current, base = failed, problem
@@ -370,29 +387,32 @@ def _exclude(problem: Problem, failed: Fit, warm: np.ndarray | None) -> Checked:
         passing: list[tuple[Pair, Fit]] = []
         for e in _suspects(current, problem.sigma):
             edge = current.edges[int(e)]
-            trial = fit(base.without({edge}), current.positions, True)
+            trial = fit(base.without({edge}), current.positions, True, tracked=tracked)
             if trial is not None and _test(trial, problem.sigma) is not False:
                 passing.append((edge, trial))
-                if len(passing) == 2:
-                    break
         if passing:
-            edge, chosen = passing[0]
+            edge, chosen = min(passing, key=lambda p: p[1].cost)
             inconsistent = np.zeros(n, dtype=bool)
-            for _, other in passing[1:]:
+            for _, other in passing:
                 both = chosen.layout.located & other.layout.located
                 dist = np.hypot(*(np.nan_to_num(other.positions) - np.nan_to_num(chosen.positions)).T)
                 spread = np.sqrt(np.clip(np.trace(np.nan_to_num(chosen.covariances), axis1=1, axis2=2), 0, None))
                 inconsistent |= both & (dist > np.maximum(0.05, 3 * spread))
+            if excluded:
+                # several faults: which ones the redundancy cannot tell for the nodes they touch
+                for i, j in (*excluded, edge):
+                    inconsistent[[i, j]] = True
+                inconsistent &= chosen.layout.free.reshape(-1, 2).any(axis=1)
             return Checked(chosen, (*excluded, edge), inconsistent, True)
         # no single exclusion clears it: take out the worst suspect and try again
         suspects = _suspects(current, problem.sigma)
         if not len(suspects):
             break
         edge = current.edges[int(suspects[0])]
-        trial = fit(base.without({edge}), current.positions, True)
+        trial = fit(base.without({edge}), current.positions, True, tracked=tracked)
         if trial is None:
             break
         excluded.append(edge)
         base, current = base.without({edge}), trial
-    located = failed.layout.located & ~failed.layout.pinned
-    return Checked(failed, (), located.copy(), False)
+    movable = failed.layout.free.reshape(-1, 2).any(axis=1)
+    return Checked(failed, (), movable, False)

@@ -30,7 +30,7 @@ from scipy.optimize import least_squares
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
-from uwb2mav.solver.flags import NodeFlag, geometry_flags
+from uwb2mav.solver.flags import NodeFlag, geometry_flags, spread_gauge_mirror
 from uwb2mav.solver.integrity import unobservable
 from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Checked, Problem, flags_of, solve_checked
 from uwb2mav.solver.problem import (
@@ -219,7 +219,7 @@ def unlocated(gauge: Gauge, mode: str, status: str, refused: tuple[Pair, ...] = 
 
 def _solve_joint(problem: Problem, warm: np.ndarray | None, prior: np.ndarray | None, fresh: bool,
                  refused: tuple[Pair, ...]) -> Solution:
-    checked = solve_checked(problem, warm, fresh)
+    checked = solve_checked(problem, warm, fresh, prior)
     if checked is None:
         return unlocated(problem.gauge, "joint", "gauge nodes not located", refused)
     return solution_of(problem, checked, prior, refused)
@@ -231,6 +231,7 @@ def solution_of(problem: Problem, checked: Checked, prior: np.ndarray | None,
     result = checked.fit
     flags = flags_of(problem, result, prior)
     flags |= np.where(checked.inconsistent, int(NodeFlag.INCONSISTENT), 0)
+    flags = spread_gauge_mirror(flags, problem.gauge.defining, result.layout.located)
     residuals = result.residuals
     rms = math.sqrt(float(residuals @ residuals) / len(residuals)) if len(residuals) else float("nan")
     cov = result.covariances
@@ -383,6 +384,9 @@ class Localizer:
         self.confirmed = np.zeros(n_nodes, dtype=bool)
         """Nodes whose tracked side came from an unambiguous frame."""
         self._edges: frozenset[Pair] | None = None
+        self._ambiguous = np.zeros(n_nodes, dtype=bool)
+        """Nodes the last fresh solve found other equally good places for; MIRROR while the
+        edge set stays."""
         self.resets = 0
         self.refused: Counter[Pair] = Counter()
         self.excluded: Counter[Pair] = Counter()
@@ -407,7 +411,15 @@ class Localizer:
                 prior = None
                 if self.previous is not None:
                     prior = np.where(self.confirmed[:, None], self.previous, np.nan)
-                sol = _solve_joint(Problem(clean, per, ref, gauge, self.loss), self.previous, prior, fresh, refused)
+                problem = Problem(clean, per, ref, gauge, self.loss)
+                checked = solve_checked(problem, self.previous, fresh, prior)
+                if checked is None:
+                    sol = unlocated(gauge, "joint", "gauge nodes not located", refused)
+                else:
+                    if fresh or checked.excluded:
+                        self._ambiguous = checked.fit.mirror
+                    checked.fit.mirror = checked.fit.mirror | self._ambiguous
+                    sol = solution_of(problem, checked, prior, refused)
         self.excluded.update(sol.excluded)
         if sol.success:
             keep = np.isfinite(sol.positions).all(axis=1)

@@ -71,7 +71,8 @@ class Gauge:
     - One fixed node: it takes the origin's role, held at its surveyed (x, y); the x-axis
       node lies on the +x ray from it and ``positive_y`` above it (y greater than its y): the
       relative frame, translated to the surveyed point. Where the fixed node is itself
-      ``x_axis`` or ``positive_y``, it swaps roles with ``origin``.
+      ``x_axis`` or ``positive_y``, it swaps roles with ``origin``; any other fixed node
+      simply replaces ``origin``.
     - Two or more fixed nodes: held at their surveyed positions; they alone define the
       frame (the output is in the surveyed frame) and the gauge keys are not used, except
       that when every fixed node lies on one line, ``positive_y`` (if it is a free node) is
@@ -104,6 +105,13 @@ class Gauge:
         return ((2 * self.origin, x0), (2 * self.origin + 1, y0), (2 * self.x_axis + 1, y0))
 
     @cached_property
+    def defining(self) -> tuple[int, ...]:
+        """Nodes whose placement defines the frame (``flags.spread_gauge_mirror``)."""
+        if self.surveyed:
+            return ()
+        return (self.origin, self.x_axis, self.positive_y)
+
+    @cached_property
     def need(self) -> np.ndarray:
         """(N,) edges a node needs to other located nodes to stay in the problem."""
         need = np.full(self.n_nodes, 2)
@@ -123,20 +131,28 @@ class Gauge:
         return (self.x_axis,) if self.fixed else (self.origin, self.x_axis)
 
     @cached_property
-    def side_line(self) -> tuple[int, int] | None:
-        """The two nodes whose line ``positive_y`` must be left of (None: no side rule)."""
+    def mirror_line(self) -> tuple[int, int] | None:
+        """Two fixed nodes whose line every fixed node lies on (a reflection across it fits
+        any ranges equally); None when the fixed nodes span the plane, or without a survey."""
         if not self.surveyed:
-            return (self.origin, self.x_axis)
+            return None
         pts = np.array([f[1:] for f in self.fixed])
         far = int(np.argmax(np.hypot(*(pts - pts[0]).T)))
         d = pts[far] - pts[0]
         length = float(np.hypot(*d))
-        if length == 0 or self.positive_y in self.fixed_nodes or not 0 <= self.positive_y < self.n_nodes:
-            return None
         off = np.abs((pts - pts[0]) @ np.array([-d[1], d[0]]) / length)
         if off.max() > 1e-6 * max(length, 1.0):
             return None
         return (self.fixed[0][0], self.fixed[far][0])
+
+    @cached_property
+    def side_line(self) -> tuple[int, int] | None:
+        """The two nodes whose line ``positive_y`` must be left of (None: no side rule)."""
+        if not self.surveyed:
+            return (self.origin, self.x_axis)
+        if self.positive_y in self.fixed_nodes or not 0 <= self.positive_y < self.n_nodes:
+            return None
+        return self.mirror_line
 
     def position(self, node: int) -> tuple[float, float] | None:
         for f in self.fixed:
@@ -178,6 +194,8 @@ def make_gauge(n_nodes: int, origin: int, x_axis: int, positive_y: int,
             origin, x_axis = f, origin
         elif f == positive_y:
             origin, positive_y = f, origin
+        else:
+            origin = f
     return Gauge(n_nodes, origin, x_axis, positive_y, tuple(items))
 
 
@@ -329,7 +347,7 @@ def layout_for(n_nodes: int, edges: tuple[Pair, ...], gauge: Gauge, active: tupl
             edge_blocks[rows, axis, ci[:, axis]] += 1.0
             edge_blocks[rows, axis, cj[:, axis]] -= 1.0
         edge_blocks = np.ascontiguousarray(edge_blocks[:, :, :k])
-        edge_map = np.ascontiguousarray(edge_blocks.reshape(-1, k).T)
+        edge_map = np.ascontiguousarray(edge_blocks.reshape(2 * len(edges), k).T)
     cols = colmap.reshape(n_nodes, 2)
     low, high = np.minimum(cols[:, :, None], cols[:, None, :]), np.maximum(cols[:, :, None], cols[:, None, :])
     block_index = np.where(high < k, low * k + high, k * k)
@@ -464,6 +482,8 @@ def normal_equations(layout: Layout, u: np.ndarray, r: np.ndarray,
 def inverse_spd(info: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric positive-definite matrix, valid in its upper triangle (the lower
     one may hold anything); the pseudo-inverse when the matrix is singular."""
+    if info.size == 0:
+        return info.copy()
     chol, status = dpotrf(info)
     if status == 0:
         inv, status = dpotri(chol)

@@ -1,0 +1,174 @@
+"""Property test of the localizer on random networks: any subset of edges, any gauge, fixed
+and free nodes, ranges corrupted at random. Nothing raises, and no node is returned with
+flags 0 and an error beyond max(0.3 m, 6x its Cramer-Rao bound).
+
+Ground truth in the solver's frame is built here from the rules documented in
+``problem.Gauge``, without the solver: the relative frame (to_gauge), translated to a single
+fixed node, or the surveyed frame itself. Where the gauge's side rule is a convention (a node
+ranging only to the two nodes of the side line is on its positive side, as ``positive_y``
+is), the truth is drawn to follow it; a node that loses all its other ranges in a frame
+falls under that convention too, so there either its true position or its reflection
+across the line passes.
+
+A gross error on an edge that no other range checks (its redundancy is nil, a node's only
+two ranges say) cannot be seen by any estimator; gross corruptions go only on edges between
+nodes with four or more ranges each, where the test has redundancy to work with.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from uwb2mav.solver.batch import solve_batch
+from uwb2mav.solver.geometry import to_gauge
+from uwb2mav.solver.localization import Localizer, crlb, solve
+
+SIGMA = 0.03
+BAD_VALUES = (float("nan"), float("inf"), 0.0, -1.5, 1e6)
+
+
+def _reflect(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = (b - a) / np.linalg.norm(b - a)
+    rel = p - a
+    return a + 2 * (rel @ d) * d - rel
+
+
+def _left(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
+    d, rel = b - a, p - a
+    return bool(d[0] * rel[1] - d[1] * rel[0] > 0)
+
+
+@st.composite
+def scenarios(draw: st.DrawFn) -> dict:
+    n = draw(st.integers(3, 16))
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    size = 2.0 + 1.5 * np.sqrt(n)
+    pts: list[np.ndarray] = []
+    while len(pts) < n:
+        p = rng.uniform(0, size, 2)
+        if all(np.hypot(*(p - q)) > 0.4 for q in pts):
+            pts.append(p)
+    truth = np.array(pts)
+    density = draw(st.floats(0.25, 1.0))
+    all_edges = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    edges = [e for e in all_edges if rng.random() < density]
+    origin, x_axis, positive_y = (int(k) for k in rng.permutation(n)[:3])
+    n_fixed = draw(st.sampled_from([0, 0, 1, 2, 3, 4]))
+    fixed_nodes = sorted(int(k) for k in rng.permutation(n)[: min(n_fixed, n)])
+    frames = draw(st.integers(1, 5))
+    corrupt_p = draw(st.sampled_from([0.0, 0.05, 0.15]))
+    return {"n": n, "truth": truth, "edges": edges, "gauge": (origin, x_axis, positive_y),
+            "fixed_nodes": fixed_nodes, "frames": frames, "corrupt_p": corrupt_p, "seed": seed}
+
+
+def _frames(sc: dict) -> tuple[list[dict], np.ndarray, dict | None, tuple[int, int, int], tuple | None]:
+    """Frames, the truth in the solver's frame, the fixed positions, the gauge used and the
+    side line."""
+    n, truth, edges = sc["n"], sc["truth"].copy(), sc["edges"]
+    origin, x_axis, positive_y = sc["gauge"]
+    rng = np.random.default_rng(sc["seed"] + 1)
+    fixed_nodes = sc["fixed_nodes"]
+    fixed = None
+    if len(fixed_nodes) >= 2:
+        line = None
+        pts = truth[fixed_nodes]
+        far = int(np.argmax(np.hypot(*(pts - pts[0]).T)))
+        d = pts[far] - pts[0]
+        off = np.abs((pts - pts[0]) @ np.array([-d[1], d[0]]) / np.linalg.norm(d))
+        if off.max() <= 1e-6 * max(np.linalg.norm(d), 1.0) and positive_y not in fixed_nodes:
+            line = (fixed_nodes[0], fixed_nodes[far])
+        frame_truth = truth
+    else:
+        if len(fixed_nodes) == 1:
+            f = fixed_nodes[0]
+            if f == x_axis:
+                origin, x_axis = f, origin
+            elif f == positive_y:
+                origin, positive_y = f, origin
+            else:
+                origin = f
+        frame_truth = to_gauge(truth, origin, x_axis, positive_y)
+        if len(fixed_nodes) == 1:
+            frame_truth = frame_truth + sc["truth"][fixed_nodes[0]]
+        line = (origin, x_axis)
+    if len(fixed_nodes) >= 2:
+        fixed = {k: (float(frame_truth[k, 0]), float(frame_truth[k, 1])) for k in fixed_nodes}
+    elif len(fixed_nodes) == 1:
+        fixed = {fixed_nodes[0]: (float(frame_truth[fixed_nodes[0], 0]), float(frame_truth[fixed_nodes[0], 1]))}
+    if line is not None:
+        a, b = frame_truth[line[0]], frame_truth[line[1]]
+        if len(fixed_nodes) >= 2 and not _left(frame_truth[positive_y], a, b):
+            free = [k for k in range(n) if k not in fixed_nodes]
+            frame_truth[free] = [_reflect(frame_truth[k], a, b) for k in free]
+        neighbours = {k: {j for e in edges for j in e if k in e and j != k} for k in range(n)}
+        for k in range(n):
+            if k not in line and neighbours[k] and neighbours[k] <= set(line) and not _left(frame_truth[k], a, b):
+                frame_truth[k] = _reflect(frame_truth[k], a, b)
+    frames = []
+    for _ in range(sc["frames"]):
+        frame = {}
+        valid = []
+        for i, j in edges:
+            if rng.random() < 0.1:
+                continue  # this frame lost the range
+            d = float(np.linalg.norm(frame_truth[i] - frame_truth[j]) + rng.normal(0, SIGMA))
+            if rng.random() < sc["corrupt_p"] / 2:
+                d = BAD_VALUES[int(rng.integers(len(BAD_VALUES)))]
+            else:
+                valid.append((i, j))
+            frame[(i, j)] = d
+        degree = np.bincount(np.array(valid, dtype=int).reshape(-1), minlength=n) if valid else np.zeros(n, int)
+        for i, j in valid:
+            if degree[i] >= 4 and degree[j] >= 4 and rng.random() < sc["corrupt_p"] / 2:
+                frame[(i, j)] += float(rng.uniform(0.5, 3.0))
+        frames.append({((j, i) if rng.random() < 0.3 else (i, j)): d for (i, j), d in frame.items()})
+    return frames, frame_truth, fixed, (origin, x_axis, positive_y), line
+
+
+def _check(positions: np.ndarray, flags: np.ndarray, used: tuple, truth: np.ndarray, gauge: tuple,
+           fixed: dict | None, line: tuple | None) -> None:
+    good = (flags == 0) & np.isfinite(positions).all(axis=1)
+    if not good.any():
+        return
+    bound = crlb(truth, list(used), SIGMA, gauge[0], gauge[1], fixed=fixed) if used else np.full(len(truth), np.inf)
+    err = np.hypot(*(positions - truth).T)
+    if line is not None:
+        for k in range(len(truth)):
+            neighbours = {j for e in used for j in e if k in e and j != k}
+            if k not in line and neighbours and neighbours <= set(line):
+                there = _reflect(truth[k], truth[line[0]], truth[line[1]])
+                err[k] = min(err[k], float(np.hypot(*(positions[k] - there))))
+    limit = np.maximum(0.3, 6 * bound)
+    bad = good & (err > limit)
+    assert not bad.any(), (np.flatnonzero(bad), err[bad], limit[bad])
+
+
+def _used(frame: dict, excluded: tuple = ()) -> tuple:
+    out = []
+    for (i, j), d in frame.items():
+        key = (min(i, j), max(i, j))
+        if np.isfinite(d) and 0 < d <= 300 and key not in excluded:
+            out.append(key)
+    return tuple(sorted(out))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(scenarios())
+def test_never_raises_and_never_an_unflagged_gross_error(sc: dict) -> None:
+    frames, truth, fixed, gauge, line = _frames(sc)
+    n = sc["n"]
+    origin, x_axis, positive_y = sc["gauge"]
+    loc = Localizer(n, origin, x_axis, positive_y, fixed=fixed)
+    for frame in frames:
+        one = solve(frame, n, origin=origin, x_axis=x_axis, positive_y=positive_y, fixed=fixed)
+        _check(one.positions, one.flags, one.edges, truth, gauge, fixed, line)
+        tracked = loc.solve(frame)
+        _check(tracked.positions, tracked.flags, tracked.edges, truth, gauge, fixed, line)
+    batch = solve_batch(frames, n, origin, x_axis, positive_y, fixed=fixed)
+    for k, frame in enumerate(frames):
+        # the batch's per-frame edges are the valid ones, less any exclusion (counted, not listed)
+        used = _used(frame, tuple(batch.excluded))
+        _check(batch.positions[k], batch.flags[k], used, truth, gauge, fixed, line)
