@@ -13,9 +13,13 @@ across the line passes.
 A gross error on an edge that no other range checks (its redundancy is nil, a node's only
 two ranges say) cannot be seen by any estimator; gross corruptions go only on edges between
 nodes with four or more ranges each, where the test has redundancy to work with.
+
+UWB2MAV_PROPERTY_EXAMPLES sets the number of examples (40 by default).
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 from hypothesis import HealthCheck, given, settings
@@ -155,7 +159,7 @@ def _used(frame: dict, excluded: tuple = ()) -> tuple:
     return tuple(sorted(out))
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=int(os.environ.get("UWB2MAV_PROPERTY_EXAMPLES", "40")), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(scenarios())
 def test_never_raises_and_never_an_unflagged_gross_error(sc: dict) -> None:
     frames, truth, fixed, gauge, line = _frames(sc)

@@ -270,6 +270,7 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
     """Flags of every frame not solved per frame, and MIRROR following tracked sides."""
     count, n = flags.shape
     priors = _tracked_priors(positions, initial)
+    priors[:, list(gauge.defining)] = np.nan
     intrinsic = np.zeros((count, n), dtype=bool)
     tracked = np.zeros((count, n), dtype=bool)
     mirror = int(NodeFlag.MIRROR)

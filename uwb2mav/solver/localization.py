@@ -219,10 +219,21 @@ def unlocated(gauge: Gauge, mode: str, status: str, refused: tuple[Pair, ...] = 
 
 def _solve_joint(problem: Problem, warm: np.ndarray | None, prior: np.ndarray | None, fresh: bool,
                  refused: tuple[Pair, ...]) -> Solution:
+    prior = usable_prior(prior, problem.gauge)
     checked = solve_checked(problem, warm, fresh, prior)
     if checked is None:
         return unlocated(problem.gauge, "joint", "gauge nodes not located", refused)
     return solution_of(problem, checked, prior, refused)
+
+
+def usable_prior(prior: np.ndarray | None, gauge: Gauge) -> np.ndarray | None:
+    """``prior`` without the rows of the nodes that define the frame: the gauge holds them
+    where they are, so their tracked position cannot tell a reflection of theirs."""
+    if prior is None or not gauge.defining:
+        return prior
+    out = np.array(prior, dtype=float)
+    out[list(gauge.defining)] = np.nan
+    return out
 
 
 def solution_of(problem: Problem, checked: Checked, prior: np.ndarray | None,
@@ -391,14 +402,16 @@ class Localizer:
         self.refused: Counter[Pair] = Counter()
         self.excluded: Counter[Pair] = Counter()
 
-    def solve(self, ranges: Mapping[Pair, float]) -> Solution:
-        """Solve one frame {(i, j): metres}."""
+    def solve(self, ranges: Mapping[Pair, float], sigma: SigmaSpec | None = None) -> Solution:
+        """Solve one frame {(i, j): metres}; ``sigma`` (as for ``solve``) overrides the
+        Localizer's for this frame (edges ranged from one end or both, say)."""
         origin, x_axis, positive_y = self.keys
         if self.previous is None:
             self.resets += 1
             self.confirmed[:] = False
         gauge, clean, refused, ref, per, _ = _prepare(ranges, self.n_nodes, origin, x_axis, positive_y, None,
-                                                      self.loss, self.sigma, self.gauge, self.max_range_m, None,
+                                                      self.loss, self.sigma if sigma is None else sigma, self.gauge,
+                                                      self.max_range_m, None,
                                                       self.mode)
         self.refused.update(refused)
         with single_thread():
@@ -410,7 +423,7 @@ class Localizer:
                 self._edges = edges
                 prior = None
                 if self.previous is not None:
-                    prior = np.where(self.confirmed[:, None], self.previous, np.nan)
+                    prior = usable_prior(np.where(self.confirmed[:, None], self.previous, np.nan), gauge)
                 problem = Problem(clean, per, ref, gauge, self.loss)
                 checked = solve_checked(problem, self.previous, fresh, prior)
                 if checked is None:

@@ -1,0 +1,244 @@
+"""Frames a live network produces: missing gauge edges, refused values, faults, surveyed
+anchors, weights. Accuracy against known truth and the Cramer-Rao bound."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from sitl.layouts import layout
+from uwb2mav.errors import LocalizationError
+from uwb2mav.solver.batch import solve_batch
+from uwb2mav.solver.localization import Localizer, NodeFlag, crlb, solve
+from uwb2mav.solver.threads import controller, single_thread
+
+SIGMA = 0.03
+ANCHORS = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 8.0], [0.0, 8.0]])
+TAGS = np.array([[3.0, 2.0], [6.0, 5.0], [8.0, 1.5]])
+CHI2_2D_95 = 5.991  # (2.45 sigma)^2
+
+
+def exact(truth: np.ndarray, edges: list) -> dict:
+    return {e: float(np.linalg.norm(truth[e[0]] - truth[e[1]])) for e in edges}
+
+
+def noisy(truth: np.ndarray, edges: list, frames: int, seed: int, sigma: float | np.ndarray = SIGMA) -> list[dict]:
+    rng = np.random.default_rng(seed)
+    true = np.array([np.linalg.norm(truth[i] - truth[j]) for i, j in edges])
+    return [dict(zip(edges, true + rng.normal(0, 1, len(edges)) * sigma, strict=True)) for _ in range(frames)]
+
+
+def full(n: int) -> list:
+    return [(i, j) for i in range(n) for j in range(i + 1, n)]
+
+
+def test_the_issue_frames_solve_without_raising() -> None:
+    square = layout("square", 4)
+    # no origin-x_axis range: still rigid (two triangles on 2-3), solved in the gauge
+    sol = solve({(0, 2): 3.0, (0, 3): 4.243, (1, 2): 4.243, (1, 3): 3.0, (2, 3): 3.0}, 4)
+    np.testing.assert_allclose(sol.positions, square, atol=2e-3)
+    # node 3 alone ranges: the frame cannot be fixed
+    sol = solve({(0, 3): 3.0, (1, 3): 4.243, (2, 3): 3.0}, 4)
+    assert (sol.flags & NodeFlag.UNDERDETERMINED).all() and np.isnan(sol.positions).all()
+    assert np.isnan(sol.covariances).all() and not sol.success
+    # four ranges, five unknowns: the four-cycle flexes; only the x-axis node's x is fixed (its
+    # range to the origin), the other two are not observable
+    sol = solve({(0, 1): 3.0, (1, 3): 3.0, (2, 3): 3.0, (0, 2): 3.0}, 4)
+    assert sol.good(1) and sol.positions[1] == pytest.approx([3.0, 0.0])
+    assert (sol.flags[2:] & NodeFlag.UNDERDETERMINED).all() and np.isnan(sol.positions[2:]).all()
+    assert np.isnan(sol.covariances[2:]).all()
+    # empty; one range (the gauge pair alone is located); a node with one range
+    assert not solve({}, 5).good_mask.any()
+    for frame in ({(0, 1): 2.0}, {(0, 1): 2.0, (1, 2): 2.0}):
+        out = solve(frame, 5)
+        assert out.good_mask.tolist() == [True, True, False, False, False]
+        assert out.positions[1] == pytest.approx([2.0, 0.0])
+    # a disconnected part: nodes 3-4-5 range among themselves only
+    truth = layout("random", 6, size_m=6.0, seed=3)
+    edges = [(0, 1), (0, 2), (1, 2), (3, 4), (3, 5), (4, 5)]
+    sol = solve(exact(truth, edges), 6)
+    np.testing.assert_allclose(sol.positions[:3], truth[:3], atol=1e-6)
+    assert (sol.flags[3:] & NodeFlag.UNDERDETERMINED).all() and sol.good_mask[:3].all()
+
+
+def test_ranges_that_cannot_be_ranges_are_refused_and_counted() -> None:
+    truth = layout("square", 4)
+    clean = exact(truth, full(4))
+    bad = dict(clean)
+    bad[(0, 3)] = float("nan")
+    bad[(1, 2)] = 0.0
+    bad[(2, 3)] = -1.0
+    sol = solve(bad, 4)
+    assert set(sol.refused) == {(0, 3), (1, 2), (2, 3)}
+    assert (0, 3) not in sol.edges
+    loc = Localizer(4, max_range_m=10.0)
+    for value in (float("inf"), 1e6, 11.0, 3.0):
+        loc.solve({**clean, (3, 0): value})
+    assert loc.refused[(0, 3)] == 3 and sum(loc.refused.values()) == 3
+    batch = solve_batch([bad, clean, {**clean, (0, 1): 400.0}], 4)
+    assert batch.refused == {(0, 3): 1, (1, 2): 1, (2, 3): 1, (0, 1): 1}
+    assert batch.good_mask[1].all()
+    with pytest.raises(LocalizationError, match="max_range_m"):
+        solve(clean, 4, max_range_m=0.0)
+
+
+def test_surveyed_anchors_locate_tags_at_the_bound() -> None:
+    truth = np.vstack([ANCHORS, TAGS])
+    fixed = {k: (float(x), float(y)) for k, (x, y) in enumerate(ANCHORS)}
+    edges = [(a, t) for a in range(4) for t in range(4, 7)]  # stock PANS: tags to anchors only
+    frames = noisy(truth, edges, 1500, seed=11)
+    bound = crlb(truth, edges, SIGMA, fixed=fixed)
+    assert (bound[:4] == 0).all()
+    loc = Localizer(7, fixed=fixed)
+    sols = [loc.solve(f) for f in frames]
+    est = np.array([s.positions for s in sols])
+    # a fault-free frame fails the test with probability 1e-3; where no exclusion is
+    # unambiguous its tags are withheld
+    assert np.mean([s.good_mask.all() for s in sols]) > 0.995
+    np.testing.assert_array_equal(est[:, :4], np.repeat(ANCHORS[None], len(frames), axis=0))
+    rmse = np.sqrt(((est - truth) ** 2).sum(-1).mean(0))
+    ratio = rmse[4:] / bound[4:]
+    assert (ratio <= 1.05).all(), ratio
+    err = est[:, 4:] - truth[4:]
+    cov = np.array([s.covariances[4:] for s in sols])
+    maha = np.einsum("fni,fnij,fnj->fn", err, np.linalg.inv(cov), err)
+    assert 0.93 < (maha < CHI2_2D_95).mean() < 0.97  # honest covariances
+    batch = solve_batch(frames, 7, fixed=fixed)
+    np.testing.assert_allclose(batch.positions, est, atol=1e-6)
+
+
+def test_one_fixed_node_translates_the_relative_frame() -> None:
+    truth = layout("quadrilateral", 4)
+    d = exact(truth, full(4))
+    rel = solve(d, 4)
+    moved = solve(d, 4, fixed={0: (5.0, -2.0)})
+    np.testing.assert_allclose(moved.positions, rel.positions + [5.0, -2.0], atol=1e-9)
+    # the fixed node as x_axis swaps roles with the origin: x_axis node 0 on +x from node 1
+    swapped = solve(d, 4, fixed={1: (1.0, 1.0)})
+    assert swapped.positions[1] == pytest.approx([1.0, 1.0])
+    assert swapped.positions[0, 1] == pytest.approx(1.0) and swapped.positions[0, 0] > 1.0
+    np.testing.assert_allclose(crlb(truth, full(4), SIGMA, fixed={0: (0.0, 0.0)}), crlb(truth, full(4), SIGMA))
+
+
+def test_two_fixed_nodes_frame_and_side() -> None:
+    truth = np.array([[1.0, 1.0], [5.0, 1.0], [2.0, 4.0], [4.0, 3.5], [3.0, -1.0]])
+    fixed = {0: (1.0, 1.0), 1: (5.0, 1.0)}
+    d = exact(truth, full(5))
+    sol = solve(d, 5, positive_y=2, fixed=fixed)
+    np.testing.assert_allclose(sol.positions, truth, atol=1e-6)
+    assert sol.good_mask.all()
+    # positive_y fixed: nothing picks the side of the anchors' line, every free node MIRROR
+    sol = solve(d, 5, positive_y=1, x_axis=2, fixed=fixed)
+    assert (sol.flags[2:] & NodeFlag.MIRROR).all() and sol.good_mask[:2].all()
+
+
+def test_single_fault_is_excluded_and_unresolvable_ones_flagged() -> None:
+    truth = layout("random", 8, size_m=6.0, seed=5)
+    d = exact(truth, full(8))
+    d[(2, 5)] += 0.8  # NLOS
+    sol = solve(d, 8)
+    assert sol.excluded == ((2, 5),) and sol.integrity is True
+    assert sol.good_mask.all()
+    np.testing.assert_allclose(sol.positions, truth, atol=1e-6)
+    # four nodes, six ranges: one redundant range shows a fault but cannot say which
+    square = layout("square", 4)
+    d4 = exact(square, full(4))
+    d4[(2, 3)] += 0.5
+    sol = solve(d4, 4)
+    assert sol.integrity is False and not sol.excluded
+    assert (sol.flags[1:] & NodeFlag.INCONSISTENT).all() and not sol.good_mask[1:].any()
+    loc = Localizer(4)
+    loc.solve(exact(square, full(4)))
+    assert not loc.solve(d4).good_mask[1:].any()
+
+
+def test_a_warm_start_on_the_mirror_side_does_not_survive() -> None:
+    # node 3 first ranges to 1 and 2 only (two neighbours, off the base line): placed on
+    # either side; when its range to 0 arrives the tracked side must go if it is wrong
+    truth = layout("quadrilateral", 4)
+    first = {e: v for e, v in exact(truth, full(4)).items() if e != (0, 3)}
+    wrong = truth.copy()
+    a, b = truth[1], truth[2]
+    dvec = (b - a) / np.linalg.norm(b - a)
+    rel = truth[3] - a
+    wrong[3] = a + 2 * (rel @ dvec) * dvec - rel
+    loc = Localizer(4)
+    loc.previous = wrong  # as if the first frames had placed it on the wrong side
+    sol = loc.solve(first)
+    assert sol.flags[3] & NodeFlag.MIRROR  # not confirmed by any frame: never published
+    frames = noisy(truth, full(4), 20, seed=3)
+    sols = [loc.solve(f) for f in frames]
+    est = np.array([s.positions for s in sols])
+    assert np.abs(est - truth).max() < 0.2
+    assert all(s.good_mask.all() for s in sols[1:])
+
+
+def test_mixed_sigma_reaches_the_weighted_bound() -> None:
+    truth = layout("random", 8, size_m=8.0, seed=8)
+    edges = full(8)
+    rng = np.random.default_rng(12)
+    four = rng.random(len(edges)) < 0.5  # half the edges ranged four times: sigma / 2
+    sig = np.where(four, SIGMA / 2, SIGMA)
+    frames = noisy(truth, edges, 3000, seed=13, sigma=sig)
+    per_pair = dict(zip(edges, sig.tolist(), strict=True))
+    weighted = solve_batch(frames, 8, sigma=per_pair)
+    plain = solve_batch(frames, 8, sigma=SIGMA)
+    bound = crlb(truth, edges, sig)
+    rmse_w = np.sqrt(((weighted.positions - truth) ** 2).sum(-1).mean(0))
+    rmse_p = np.sqrt(((plain.positions - truth) ** 2).sum(-1).mean(0))
+    ratio = rmse_w[1:].mean() / bound[1:].mean()
+    assert abs(ratio - 1) < 0.02, ratio
+    assert rmse_p[1:].mean() > 1.03 * rmse_w[1:].mean()  # one sigma for all loses accuracy
+    # the per-frame path takes the same weights in all three forms
+    f = frames[0]
+    by_map = solve(f, 8, sigma=per_pair)
+    by_array = solve(f, 8, sigma=[per_pair[k] for k in sorted(f)])
+    np.testing.assert_allclose(by_map.positions, by_array.positions, atol=1e-12)
+    np.testing.assert_allclose(by_map.positions, weighted.positions[0], atol=1e-6)
+    scaled = solve(f, 8, sigma={k: 2 * v for k, v in per_pair.items()})
+    np.testing.assert_allclose(scaled.positions, by_map.positions, atol=1e-9)
+    np.testing.assert_allclose(scaled.covariances, 4 * by_map.covariances, rtol=1e-6)
+    with pytest.raises(LocalizationError, match="one per range"):
+        solve(f, 8, sigma=[SIGMA] * 3)
+    with pytest.raises(LocalizationError, match="no standard deviation"):
+        solve(f, 8, sigma={(0, 1): SIGMA})
+
+
+def test_robust_loss_on_uncalibrated_ranges_warns_once(caplog: pytest.LogCaptureFixture) -> None:
+    import uwb2mav.solver.localization as loc_module
+
+    loc_module._warned_uncalibrated = False
+    truth = layout("square", 4)
+    with caplog.at_level(logging.WARNING, logger="uwb2mav.solver.localization"):
+        solve(exact(truth, full(4)), 4, loss="arctan", calibrated=True)
+        assert not caplog.records
+        for _ in range(3):
+            solve(exact(truth, full(4)), 4, loss="arctan", calibrated=False)
+        Localizer(4, loss="cauchy", calibrated=False)
+    assert len(caplog.records) == 1 and "uncalibrated" in caplog.records[0].message
+
+
+def test_per_frame_solve_runs_on_one_blas_thread() -> None:
+    with single_thread():
+        inside = [i["num_threads"] for i in controller().info() if i["user_api"] == "blas"]
+        with single_thread():
+            pass
+        again = [i["num_threads"] for i in controller().info() if i["user_api"] == "blas"]
+    assert inside and all(n == 1 for n in inside) and again == inside
+
+
+def test_covariances_are_honest_on_a_sparse_network() -> None:
+    truth = layout("random", 10, size_m=8.0, seed=21)
+    rng = np.random.default_rng(22)
+    edges = [e for e in full(10) if rng.random() < 0.55]
+    frames = noisy(truth, edges, 800, seed=23)
+    batch = solve_batch(frames, 10)
+    good = batch.good_mask[:, 2:]  # origin and x_axis have fixed coordinates
+    assert good.mean() > 0.5
+    err = np.nan_to_num(batch.positions[:, 2:] - truth[2:])
+    cov = np.where(good[..., None, None], batch.covariances[:, 2:], np.eye(2))
+    maha = np.einsum("fni,fnij,fnj->fn", err, np.linalg.inv(cov), err)
+    inside = (maha[good] < CHI2_2D_95).mean()
+    assert 0.93 < inside < 0.97, inside
