@@ -114,10 +114,13 @@ def test_flags() -> None:
     tracked = solve({e: v for e, v in d.items() if e not in [(0, 3)]}, 5, initial=truth)
     assert not tracked.flags[3] & NodeFlag.MIRROR
     np.testing.assert_allclose(tracked.positions[3], truth[3], atol=1e-6)
-    # ranging only to origin and x_axis, the paper's convention puts it on the positive side
+    # ranging only to origin and x_axis: the paper's convention puts it on positive_y's side;
+    # without the convention it could be on either
     base = solve({e: v for e, v in d.items() if e not in [(2, 3)]}, 5)
     assert base.flags[3] == 0
     np.testing.assert_allclose(base.positions[3], truth[3], atol=1e-6)
+    base = solve({e: v for e, v in d.items() if e not in [(2, 3)]}, 5, same_side=False)
+    assert base.flags[3] & NodeFlag.MIRROR
     # a node with one range cannot be located; the rest still solve
     part = {(0, 1): 4.0, (0, 2): d[(0, 2)], (1, 2): d[(1, 2)], (2, 3): d[(2, 3)]}
     sol = solve(part, 5)

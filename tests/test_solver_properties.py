@@ -6,7 +6,7 @@ Ground truth in the solver's frame is built here from the rules documented in
 ``problem.Gauge``, without the solver: the relative frame (to_gauge), translated to a single
 fixed node, or the surveyed frame itself. Where the gauge's side rule is a convention (a node
 ranging only to the two nodes of the side line is on its positive side, as ``positive_y``
-is), the truth is drawn to follow it; a node that loses all its other ranges in a frame
+is, with ``same_side``), the truth is drawn to follow it; a node that loses all its other ranges in a frame
 falls under that convention too, so there either its true position or its reflection
 across the line passes.
 
@@ -64,7 +64,8 @@ def scenarios(draw: st.DrawFn) -> dict:
     fixed_nodes = sorted(int(k) for k in rng.permutation(n)[: min(n_fixed, n)])
     frames = draw(st.integers(1, 5))
     corrupt_p = draw(st.sampled_from([0.0, 0.05, 0.15]))
-    return {"n": n, "truth": truth, "edges": edges, "gauge": (origin, x_axis, positive_y),
+    same_side = draw(st.booleans())
+    return {"same_side": same_side, "n": n, "truth": truth, "edges": edges, "gauge": (origin, x_axis, positive_y),
             "fixed_nodes": fixed_nodes, "frames": frames, "corrupt_p": corrupt_p, "seed": seed}
 
 
@@ -159,19 +160,23 @@ def _used(frame: dict, excluded: tuple = ()) -> tuple:
     return tuple(sorted(out))
 
 
-@settings(max_examples=int(os.environ.get("UWB2MAV_PROPERTY_EXAMPLES", "40")), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=int(os.environ.get("UWB2MAV_PROPERTY_EXAMPLES", "40")), deadline=None,
+          suppress_health_check=[HealthCheck.too_slow])
 @given(scenarios())
 def test_never_raises_and_never_an_unflagged_gross_error(sc: dict) -> None:
     frames, truth, fixed, gauge, line = _frames(sc)
     n = sc["n"]
     origin, x_axis, positive_y = sc["gauge"]
-    loc = Localizer(n, origin, x_axis, positive_y, fixed=fixed)
+    same = sc["same_side"]
+    if not same:
+        line = None  # no convention: a node ranging to the base line alone is MIRROR
+    loc = Localizer(n, origin, x_axis, positive_y, fixed=fixed, same_side=same)
     for frame in frames:
-        one = solve(frame, n, origin=origin, x_axis=x_axis, positive_y=positive_y, fixed=fixed)
+        one = solve(frame, n, origin=origin, x_axis=x_axis, positive_y=positive_y, fixed=fixed, same_side=same)
         _check(one.positions, one.flags, one.edges, truth, gauge, fixed, line)
         tracked = loc.solve(frame)
         _check(tracked.positions, tracked.flags, tracked.edges, truth, gauge, fixed, line)
-    batch = solve_batch(frames, n, origin, x_axis, positive_y, fixed=fixed)
+    batch = solve_batch(frames, n, origin, x_axis, positive_y, fixed=fixed, same_side=same)
     for k, frame in enumerate(frames):
         # the batch's per-frame edges are the valid ones, less any exclusion (counted, not listed)
         used = _used(frame, tuple(batch.excluded))

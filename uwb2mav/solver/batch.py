@@ -111,11 +111,11 @@ def solve_batch(frames: Sequence[Mapping[Pair, float]], n_nodes: int, origin: in
                 positive_y: int = 2, loss: str = "linear", sigma: float | Mapping[Pair, float] = 0.03,
                 initial: np.ndarray | None = None, chunk: int = 256, gtol: float = GTOL, max_iter: int = 60,
                 fixed: Fixed | None = None, max_range_m: float = MAX_RANGE_M,
-                calibrated: bool | None = None) -> BatchSolution:
+                calibrated: bool | None = None, same_side: bool = True) -> BatchSolution:
     """Solve every frame of ``frames`` ({(i, j): metres} each) as ``solve`` would, in order,
-    the Localizer's way. ``sigma``: one value or {pair: metres}; ``fixed``, ``max_range_m``
-    and ``calibrated`` as for ``solve``."""
-    gauge = make_gauge(n_nodes, origin, x_axis, positive_y, fixed)
+    the Localizer's way. ``sigma``: one value or {pair: metres}; ``fixed``, ``max_range_m``,
+    ``calibrated`` and ``same_side`` as for ``solve``."""
+    gauge = make_gauge(n_nodes, origin, x_axis, positive_y, fixed, same_side)
     _check_loss(loss, calibrated)
     if not isinstance(sigma, (int, float, np.floating, Mapping)):
         raise LocalizationError("sigma: one value or {pair: metres} for solve_batch")
@@ -154,7 +154,7 @@ def _solve_batch(frames: Sequence[Mapping[Pair, float]], gauge: Gauge, loss: str
 
     def per_frame(index: int, warm: np.ndarray | None) -> None:
         problem = problem_of(index)
-        checked = solve_checked(problem, warm, True)
+        checked = solve_checked(problem, warm, warm is None)
         sol = unlocated(gauge, "joint", "") if checked is None else solution_of(problem, checked, None, ())
         positions[index], covariances[index], flags[index], rms[index] = (sol.positions, sol.covariances,
                                                                            sol.flags, sol.residual_rms)

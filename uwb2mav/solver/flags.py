@@ -41,12 +41,14 @@ _COMPLEX = np.array([1.0, 1.0j])
 @lru_cache(maxsize=256)
 def side_nodes(layout: Layout) -> np.ndarray:
     """(N,) located nodes whose only neighbours are the two nodes of the gauge's side line
-    (``Gauge.side_line``). Without a tracked side, the side rule places them as it places
-    ``positive_y`` (the paper's convention: a node ranging only to origin and x_axis is on
-    the positive side); with one, the tracked side holds."""
+    (``Gauge.side_line``), when ``Gauge.same_side`` says so. Without a tracked side, the
+    side rule places them as it places ``positive_y`` (the paper's convention: a node
+    ranging only to origin and x_axis is on the positive side); with one, the tracked side
+    holds."""
     out = np.zeros(layout.n_nodes, dtype=bool)
     line = layout.gauge.side_line
-    if line is None:
+    if line is None or not layout.gauge.same_side:
+        out.flags.writeable = False
         return out
     on_line = np.isin(layout.inc_other, line)
     off = np.bincount(layout.inc_node[~on_line], minlength=layout.n_nodes)
@@ -133,7 +135,21 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
             ambiguous &= ~(convention & np.isnan(prior))
     elif convention.any():
         ambiguous &= ~convention
+    ambiguous |= unsided(layout, positive_y)
     return np.where(degenerate, int(NodeFlag.DEGENERATE), 0) | np.where(ambiguous, int(NodeFlag.MIRROR), 0)
+
+
+@lru_cache(maxsize=256)
+def unsided(layout: Layout, positive_y: int) -> np.ndarray:
+    """(N,) every located node off the side line when ``positive_y`` is not located: nothing
+    then says which of the frame and its mirror image is meant."""
+    out = np.zeros(layout.n_nodes, dtype=bool)
+    line = layout.gauge.side_line
+    if line is not None and 0 <= positive_y < layout.n_nodes and not layout.located[positive_y]:
+        out = layout.located & ~layout.pinned
+        out[list(line)] = False
+    out.flags.writeable = False
+    return out
 
 
 def spread_gauge_mirror(flags: np.ndarray, gauge_nodes: tuple[int, ...], located: np.ndarray) -> np.ndarray:

@@ -97,22 +97,25 @@ def grow(pos: np.ndarray, neighbours: dict[int, dict[int, float]], usable: np.nd
 
 
 def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
-                usable: np.ndarray) -> np.ndarray:
+                usable: np.ndarray, seeds_wanted: int = 1) -> list[np.ndarray]:
     """Initial positions in the relative frame by circle intersections (``grow``).
 
-    From the gauge nodes when they share a range; otherwise (or when that leaves nodes
-    unplaced) from the seed edge that places the most nodes, then moved into the gauge
-    (which needs ``origin`` and ``x_axis`` placed). Nodes that cannot be placed stay NaN.
+    From the gauge nodes when they share a range, and from the edges in the most triangles;
+    each result moved into the gauge (which needs ``origin`` and ``x_axis`` placed). Returns
+    the start that places the most nodes first, then up to ``seeds_wanted`` - 1 others that
+    place as many (another growth order can choose other sides, another local minimum).
+    Nodes that cannot be placed stay NaN.
     """
     neighbours = neighbour_map(ranges, usable)
     best = np.full((n_nodes, 2), np.nan)
+    others: list[np.ndarray] = []
     seeds: list[Pair] = []
     if x_axis in neighbours[origin]:
         seeds.append((origin, x_axis))
     # other seeds: edges in the most triangles first
     tri = sorted(((len(set(neighbours[a]) & set(neighbours[b])), (a, b)) for a in range(n_nodes)
                   for b in neighbours[a] if a < b), reverse=True)
-    seeds += [e for _, e in tri[:3] if e not in seeds]
+    seeds += [e for _, e in tri[:max(3, 2 * seeds_wanted)] if e not in seeds]
     for a, b in seeds:
         pos = np.full((n_nodes, 2), np.nan)
         pos[a] = 0.0
@@ -121,14 +124,21 @@ def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis:
         placed = np.isfinite(pos[:, 0])
         if not (placed[origin] and placed[x_axis]) or np.hypot(*(pos[x_axis] - pos[origin])) < 1e-9:
             continue
-        if placed.sum() > np.isfinite(best[:, 0]).sum():
-            out = np.full((n_nodes, 2), np.nan)
-            out[placed] = to_gauge(pos[placed], _index_in(placed, origin), _index_in(placed, x_axis),
-                                   _index_in(placed, positive_y))
+        out = np.full((n_nodes, 2), np.nan)
+        out[placed] = to_gauge(pos[placed], _index_in(placed, origin), _index_in(placed, x_axis),
+                               _index_in(placed, positive_y))
+        count, best_count = placed.sum(), np.isfinite(best[:, 0]).sum()
+        if count > best_count:
+            if best_count:
+                others.append(best)
             best = out
-            if placed[usable].all():
-                break
-    return best
+        elif count == best_count and not any(np.allclose(out, o, atol=1e-6, equal_nan=True)
+                                             for o in [best, *others]):
+            others.append(out)
+        if placed[usable].all() and len(others) + 1 >= seeds_wanted:
+            break
+    full = np.isfinite(best[:, 0]).sum()
+    return [best] + [o for o in others if np.isfinite(o[:, 0]).sum() == full][: seeds_wanted - 1]
 
 
 def _index_in(mask: np.ndarray, node: int) -> int:

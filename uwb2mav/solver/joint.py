@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy.linalg.lapack import dposv
@@ -35,8 +36,11 @@ grow linearly beyond it, so an NLOS range still pulls; cauchy and arctan (bounde
 weights fall as 1/z^2) all but ignore ranges many sigma off, arctan with a wider knee to
 keep its efficiency on clean data."""
 
-MAX_MIRROR_STARTS = 6
-"""Most reflected fresh starts per frame (nodes with two neighbours, first by id)."""
+FRESH_STARTS = 4
+"""Starts from the ranges alone that a fresh solve tries (MDS, trilateration in other orders)."""
+
+MAX_MIRROR_STARTS = 8
+"""Most reflected fresh starts per frame (nodes with two or three neighbours)."""
 
 
 @dataclass
@@ -133,13 +137,13 @@ def predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
     return x, None, cost
 
 
-def fresh_start(problem: Problem, usable: np.ndarray) -> np.ndarray:
-    """A start from this frame's ranges alone, in the gauge's frame; NaN rows where nothing
-    places a node."""
+def fresh_start(problem: Problem, usable: np.ndarray, wanted: int = 1) -> list[np.ndarray]:
+    """Starts from this frame's ranges alone, in the gauge's frame, best first (up to
+    ``wanted``: other growth orders); NaN rows where nothing places a node."""
     g = problem.gauge
     ranges = problem.ranges
     if g.surveyed:
-        return surveyed_start(ranges, {f[0]: (f[1], f[2]) for f in g.fixed}, usable)
+        return [surveyed_start(ranges, {f[0]: (f[1], f[2]) for f in g.fixed}, usable)]
     n = g.n_nodes
     nodes = np.flatnonzero(usable)
     pts = None
@@ -153,11 +157,12 @@ def fresh_start(problem: Problem, usable: np.ndarray) -> np.ndarray:
         if np.hypot(*(rel[index[g.x_axis]] - rel[index[g.origin]])) > 1e-9:
             pts = np.full((n, 2), np.nan)
             pts[nodes] = to_gauge(rel, index[g.origin], index[g.x_axis], index.get(g.positive_y, len(nodes)))
-    if pts is None:
-        pts = trilaterate(ranges, n, g.origin, g.x_axis, g.positive_y, usable)
+    starts = [pts] if pts is not None else []
+    if pts is None or wanted > 1:
+        starts += trilaterate(ranges, n, g.origin, g.x_axis, g.positive_y, usable, wanted - len(starts))
     if g.fixed:
-        pts = pts + np.array(g.fixed[0][1:])
-    return pts
+        starts = [s + np.array(g.fixed[0][1:]) for s in starts]
+    return starts[:wanted]
 
 
 def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout,
@@ -199,14 +204,86 @@ def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout,
 
 
 def _mirror_starts(start: np.ndarray, layout: Layout) -> list[np.ndarray]:
+    """``start`` with one node of two or three neighbours reflected across their (best-fit)
+    line, for up to MAX_MIRROR_STARTS nodes, fewest neighbours first."""
     out = []
-    two = (layout.degree == 2) & layout.located & ~layout.pinned & ~side_nodes(layout)
-    for node in np.flatnonzero(two)[:MAX_MIRROR_STARTS]:
-        a, b = layout.inc_other[layout.inc_node == node]
-        if np.isfinite(start[[a, b]]).all() and np.hypot(*(start[a] - start[b])) > 1e-9:
-            alt = start.copy()
-            alt[node] = reflect_across(start[node], start[a], start[b])
-            out.append(alt)
+    few = (layout.degree >= 2) & (layout.degree <= 3) & layout.located & ~layout.pinned & ~side_nodes(layout)
+    nodes = np.flatnonzero(few)
+    for node in nodes[np.argsort(layout.degree[nodes], kind="stable")][:MAX_MIRROR_STARTS]:
+        pts = start[layout.inc_other[layout.inc_node == node]]
+        if not np.isfinite(pts).all():
+            continue
+        centre = pts.mean(axis=0)
+        _, _, vt = np.linalg.svd(pts - centre)
+        if np.ptp(pts, axis=0).max() < 1e-9:
+            continue
+        alt = start.copy()
+        alt[node] = reflect_across(start[node], centre, centre + vt[0])
+        out.append(alt)
+    return out
+
+
+FLIP_SEARCH_NODES = 40
+"""Layouts with more located nodes skip the search for flippable parts (``flip_parts``)."""
+
+
+@lru_cache(maxsize=256)
+def flip_parts(layout: Layout) -> np.ndarray:
+    """(N,) nodes in a part that two nodes cut off from the rest: reflecting the part across
+    their line keeps every range, so it has another placement that fits exactly as well
+    (a graph with a cut pair is not globally rigid). A part the frame holds is not counted
+    (one with a fixed node, or origin or x_axis: the other parts are), nor ``positive_y``
+    cut off by the side line (the side rule places it), nor a single node under the
+    ``same_side`` convention. Where origin and x_axis are in different parts, every free
+    node is counted (the frame itself moves). Empty above FLIP_SEARCH_NODES located nodes."""
+    n = layout.n_nodes
+    out = np.zeros(n, dtype=bool)
+    nodes = [int(k) for k in np.flatnonzero(layout.located)]
+    if len(nodes) < 4 or len(nodes) > FLIP_SEARCH_NODES:
+        out.flags.writeable = False
+        return out
+    gauge = layout.gauge
+    adjacency: dict[int, set[int]] = {k: set() for k in nodes}
+    for i, j in layout.edges:
+        adjacency[i].add(j)
+        adjacency[j].add(i)
+    # nodes the frame holds: the survey's, or origin and x_axis; reflecting the part that
+    # holds them is reflecting the others
+    pins = set(gauge.fixed_nodes) if gauge.surveyed else {gauge.origin, gauge.x_axis}
+    line = set(gauge.side_line) if gauge.side_line is not None else set()
+    convention = set(np.flatnonzero(side_nodes(layout)).tolist())
+    movable = layout.free.reshape(-1, 2).any(axis=1)
+    for ai, a in enumerate(nodes):
+        for b in nodes[ai + 1:]:
+            seen = {a, b}
+            parts = []
+            for start in nodes:
+                if start in seen:
+                    continue
+                part, stack = {start}, [start]
+                seen.add(start)
+                while stack:
+                    for m in adjacency[stack.pop()]:
+                        if m not in seen:
+                            seen.add(m)
+                            part.add(m)
+                            stack.append(m)
+                parts.append(part)
+            if len(parts) < 2:
+                continue
+            anchored = [p for p in parts if p & pins]
+            if len(anchored) >= 2 and not gauge.surveyed:
+                out |= movable & layout.located  # origin and x_axis on different sides
+                continue
+            for part in parts:
+                if part & pins:
+                    continue
+                if {a, b} == line and gauge.positive_y in part:
+                    continue
+                if len(part) == 1 and part <= convention:
+                    continue
+                out[list(part)] = True
+    out.flags.writeable = False
     return out
 
 
@@ -229,12 +306,13 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     if warm is not None:
         start = warm
         if np.isnan(start[usable]).any():
-            cold = fresh_start(problem, usable)
+            cold = fresh_start(problem, usable)[0]
             start = np.where(np.isnan(start), cold, start)
         starts.append((start, True))
     if warm is None or fresh:
-        cold = fresh_start(problem, usable) if cold is None else cold
-        starts.append((cold, False))
+        colds = fresh_start(problem, usable, FRESH_STARTS if fresh else 1)
+        cold = colds[0]
+        starts += [(c, False) for c in colds]
         if fresh:
             starts += [(alt, False) for alt in _mirror_starts(cold, layout)]
             line = g.mirror_line
@@ -289,9 +367,13 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked)
     positions = layout.unpack(x)
     positions[~layout.located] = np.nan
-    cov = node_blocks(layout, inverse_spd(normal) if layout.n_params else normal) * problem.sigma**2
+    param_inv = inverse_spd(normal) if layout.n_params else normal
+    cov = node_blocks(layout, param_inv) * problem.sigma**2
     apply_side(positions, cov, layout, tracked)
     mirror = np.zeros(g.n_nodes, dtype=bool)
+    parts = flip_parts(layout)
+    if parts.any():
+        mirror |= parts if tracked is None else parts & ~tracked
     if len(results) > 1:
         cost_chosen = results[chosen][2]
         for i, (xa, _, ca, _) in enumerate(results):
@@ -387,7 +469,7 @@ def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Check
         passing: list[tuple[Pair, Fit]] = []
         for e in _suspects(current, problem.sigma):
             edge = current.edges[int(e)]
-            trial = fit(base.without({edge}), current.positions, True, tracked=tracked)
+            trial = fit(base.without({edge}), current.positions, False, tracked=tracked)
             if trial is not None and _test(trial, problem.sigma) is not False:
                 passing.append((edge, trial))
         if passing:
@@ -409,7 +491,7 @@ def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Check
         if not len(suspects):
             break
         edge = current.edges[int(suspects[0])]
-        trial = fit(base.without({edge}), current.positions, True, tracked=tracked)
+        trial = fit(base.without({edge}), current.positions, False, tracked=tracked)
         if trial is None:
             break
         excluded.append(edge)

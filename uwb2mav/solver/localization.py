@@ -160,6 +160,7 @@ def solve(
     fixed: Fixed | None = None,
     max_range_m: float = MAX_RANGE_M,
     calibrated: bool | None = None,
+    same_side: bool = True,
 ) -> Solution:
     """Positions of ``n_nodes`` nodes from calibrated ``ranges`` {(i, j): metres}.
 
@@ -170,15 +171,28 @@ def solve(
     loss. ``fixed`` {node: (x, y)} holds surveyed nodes (see ``problem.Gauge`` for the
     frame). Ranges that are not finite or outside (0, ``max_range_m``] are refused (listed
     in ``Solution.refused``). ``calibrated``: whether the ranges are calibrated (False warns
-    once when a robust loss runs on them; None: not said).
+    once when a robust loss runs on them; None: not said). ``same_side``: the paper's
+    assumption that nodes ranging only to origin and x_axis are on positive_y's side
+    (``problem.Gauge.same_side``).
     """
+    gauge = fixed_gauge(n_nodes, origin, x_axis, positive_y, fixed, same_side, mode)
     gauge, clean, refused, ref, per, initial = _prepare(ranges, n_nodes, origin, x_axis, positive_y, initial,
-                                                        loss, sigma, fixed, max_range_m, calibrated, mode)
+                                                        loss, sigma, gauge, max_range_m, calibrated, mode)
     with single_thread():
         if mode == "seed":
             return _solve_seed(clean, n_nodes, origin, x_axis, positive_y, initial, ref, refused)
         problem = Problem(clean, per, ref, gauge, loss)
         return _solve_joint(problem, initial, initial, initial is None, refused)
+
+
+def fixed_gauge(n_nodes: int, origin: int, x_axis: int, positive_y: int, fixed: Fixed | None, same_side: bool,
+                mode: str) -> Gauge:
+    """The Gauge of these settings; LocalizationError on bad ones."""
+    if mode not in ("joint", "seed"):
+        raise LocalizationError(f"mode: 'joint' or 'seed', got {mode!r}")
+    if mode == "seed" and fixed:
+        raise LocalizationError("fixed: surveyed nodes need mode 'joint' (the seed method has no fixed nodes)")
+    return make_gauge(n_nodes, origin, x_axis, positive_y, fixed, same_side)
 
 
 def _prepare(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
@@ -187,12 +201,8 @@ def _prepare(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: in
     if isinstance(fixed, Gauge):
         gauge = fixed
     else:
-        if mode not in ("joint", "seed"):
-            raise LocalizationError(f"mode: 'joint' or 'seed', got {mode!r}")
-        if mode == "seed" and fixed:
-            raise LocalizationError("fixed: surveyed nodes need mode 'joint' (the seed method has no fixed nodes)")
-        gauge = make_gauge(n_nodes, origin, x_axis, positive_y, fixed)
-        _check_loss(loss, calibrated)
+        gauge = fixed_gauge(n_nodes, origin, x_axis, positive_y, fixed, False, mode)
+    _check_loss(loss, calibrated)
     if not max_range_m > 0:
         raise LocalizationError(f"max_range_m: a positive distance in metres, got {max_range_m}")
     if initial is not None:
@@ -374,12 +384,8 @@ class Localizer:
 
     def __init__(self, n_nodes: int, origin: int = 0, x_axis: int = 1, positive_y: int = 2,
                  mode: str = "joint", loss: str = "linear", sigma: SigmaSpec = 0.03, fixed: Fixed | None = None,
-                 max_range_m: float = MAX_RANGE_M, calibrated: bool | None = None) -> None:
-        self.gauge = make_gauge(n_nodes, origin, x_axis, positive_y, fixed)
-        if mode not in ("joint", "seed"):
-            raise LocalizationError(f"mode: 'joint' or 'seed', got {mode!r}")
-        if mode == "seed" and fixed:
-            raise LocalizationError("fixed: surveyed nodes need mode 'joint' (the seed method has no fixed nodes)")
+                 max_range_m: float = MAX_RANGE_M, calibrated: bool | None = None, same_side: bool = True) -> None:
+        self.gauge = fixed_gauge(n_nodes, origin, x_axis, positive_y, fixed, same_side, mode)
         _check_loss(loss, calibrated)
         if not max_range_m > 0:
             raise LocalizationError(f"max_range_m: a positive distance in metres, got {max_range_m}")

@@ -86,6 +86,13 @@ class Gauge:
     positive_y: int
     fixed: tuple[tuple[int, float, float], ...]
     """(node, x, y) sorted by node, metres."""
+    same_side: bool = True
+    """The paper's assumption: a node whose only ranges are to the two nodes of the side line
+    (origin and x_axis) lies on ``positive_y``'s side of it (as in the paper's five-range
+    square, where node 3 can range to nothing else). On by default, as the project has always
+    solved it; a network where such a node could be on either side (tags that connect one
+    after another, compound nodes) must turn it off, and the node is then MIRROR until a
+    frame tells."""
 
     @cached_property
     def fixed_nodes(self) -> tuple[int, ...]:
@@ -162,7 +169,7 @@ class Gauge:
 
 
 def make_gauge(n_nodes: int, origin: int, x_axis: int, positive_y: int,
-               fixed: Mapping[int, tuple[float, float]] | None) -> Gauge:
+               fixed: Mapping[int, tuple[float, float]] | None, same_side: bool = True) -> Gauge:
     """The Gauge for these keys and surveyed ``fixed`` positions {node: (x, y) metres};
     LocalizationError on bad keys (a programming or configuration error)."""
     items: list[tuple[int, float, float]] = []
@@ -186,7 +193,7 @@ def make_gauge(n_nodes: int, origin: int, x_axis: int, positive_y: int,
         pts = np.array([i[1:] for i in items])
         if np.hypot(*(pts - pts[0]).T).max() == 0:
             raise LocalizationError("fixed: the surveyed positions must not all coincide")
-        return Gauge(n_nodes, origin, x_axis, positive_y, tuple(items))
+        return Gauge(n_nodes, origin, x_axis, positive_y, tuple(items), bool(same_side))
     check_gauge(n_nodes, origin, x_axis, positive_y)
     if items:
         f = items[0][0]
@@ -196,7 +203,7 @@ def make_gauge(n_nodes: int, origin: int, x_axis: int, positive_y: int,
             origin, positive_y = f, origin
         else:
             origin = f
-    return Gauge(n_nodes, origin, x_axis, positive_y, tuple(items))
+    return Gauge(n_nodes, origin, x_axis, positive_y, tuple(items), bool(same_side))
 
 
 DENSE_LIMIT = 40
