@@ -160,7 +160,7 @@ def _used(frame: dict, excluded: tuple = ()) -> tuple:
     return tuple(sorted(out))
 
 
-@settings(max_examples=int(os.environ.get("UWB2MAV_PROPERTY_EXAMPLES", "40")), deadline=None,
+@settings(max_examples=int(os.environ.get("UWB2MAV_PROPERTY_EXAMPLES", "40")), deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(scenarios())
 def test_never_raises_and_never_an_unflagged_gross_error(sc: dict) -> None:

@@ -162,3 +162,42 @@ def reflect_across(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarr
     rel = points - a
     along = rel @ d
     return a + 2 * along[..., None] * d - rel
+
+
+def mds_map(ranges: Mapping[Pair, float], usable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """MDS-MAP (Shang et al. 2003): distances of unmeasured pairs from shortest paths through
+    measured ones, then classical MDS. Returns (M, 2) coordinates, up to a rigid motion and a
+    reflection, for the returned (M,) node ids (the usable ones the measured edges connect
+    to the first of them)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    nodes = np.flatnonzero(usable)
+    index = {int(k): i for i, k in enumerate(nodes)}
+    rows, cols, vals = [], [], []
+    for (i, j), d in ranges.items():
+        if i in index and j in index:
+            rows += [index[i], index[j]]
+            cols += [index[j], index[i]]
+            vals += [d, d]
+    m = len(nodes)
+    graph = coo_matrix((vals, (rows, cols)), shape=(m, m)).tocsr()
+    dist = shortest_path(graph, directed=False)
+    reach = np.isfinite(dist[0])
+    sub = dist[np.ix_(reach, reach)]
+    return classical_mds(sub), nodes[reach]
+
+
+def align(points: np.ndarray, targets: np.ndarray, reflect: bool) -> np.ndarray:
+    """``points`` (M, 2) moved by the rigid motion (with a reflection first when ``reflect``)
+    that best maps its first K rows onto ``targets`` (K, 2), least squares (Kabsch)."""
+    p = points * np.array([1.0, -1.0]) if reflect else points
+    k = len(targets)
+    pc, tc = p[:k].mean(axis=0), targets.mean(axis=0)
+    h = (p[:k] - pc).T @ (targets - tc)
+    u, _, vt = np.linalg.svd(h)
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        u[:, -1] *= -1
+        r = u @ vt
+    return (p - pc) @ r + tc

@@ -23,7 +23,15 @@ from scipy.optimize import least_squares
 from uwb2mav.network import Pair
 from uwb2mav.solver import integrity
 from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags, side_nodes
-from uwb2mav.solver.geometry import classical_mds, reflect_across, surveyed_start, to_gauge, trilaterate
+from uwb2mav.solver.geometry import (
+    align,
+    classical_mds,
+    mds_map,
+    reflect_across,
+    surveyed_start,
+    to_gauge,
+    trilaterate,
+)
 from uwb2mav.solver.losses import irls_weights, robust_cost
 from uwb2mav.solver.problem import Gauge, Layout, Objective, inverse_spd, node_blocks, normal_equations, problem_for
 
@@ -143,7 +151,10 @@ def fresh_start(problem: Problem, usable: np.ndarray, wanted: int = 1) -> list[n
     g = problem.gauge
     ranges = problem.ranges
     if g.surveyed:
-        return [surveyed_start(ranges, {f[0]: (f[1], f[2]) for f in g.fixed}, usable)]
+        starts = [surveyed_start(ranges, {f[0]: (f[1], f[2]) for f in g.fixed}, usable)]
+        if wanted > 1:
+            starts += _mds_map_surveyed(problem, usable)
+        return starts[:wanted]
     n = g.n_nodes
     nodes = np.flatnonzero(usable)
     pts = None
@@ -160,9 +171,44 @@ def fresh_start(problem: Problem, usable: np.ndarray, wanted: int = 1) -> list[n
     starts = [pts] if pts is not None else []
     if pts is None or wanted > 1:
         starts += trilaterate(ranges, n, g.origin, g.x_axis, g.positive_y, usable, wanted - len(starts))
+    if pts is None and wanted > 1:
+        starts[1:1] = _mds_map_relative(problem, usable)
     if g.fixed:
         starts = [s + np.array(g.fixed[0][1:]) for s in starts]
     return starts[:wanted]
+
+
+def _mds_map_relative(problem: Problem, usable: np.ndarray) -> list[np.ndarray]:
+    g = problem.gauge
+    rel, nodes = mds_map(problem.ranges, usable)
+    index = {int(k): i for i, k in enumerate(nodes)}
+    if g.origin not in index or g.x_axis not in index or not usable[nodes].all():
+        return []
+    if np.hypot(*(rel[index[g.x_axis]] - rel[index[g.origin]])) < 1e-9:
+        return []
+    pts = np.full((g.n_nodes, 2), np.nan)
+    pts[nodes] = to_gauge(rel, index[g.origin], index[g.x_axis], index.get(g.positive_y, len(nodes)))
+    return [pts]
+
+
+def _mds_map_surveyed(problem: Problem, usable: np.ndarray) -> list[np.ndarray]:
+    g = problem.gauge
+    rel, nodes = mds_map(problem.ranges, usable)
+    fixed = [f for f in g.fixed if f[0] in set(nodes.tolist())]
+    if len(fixed) < 2:
+        return []
+    order = [int(np.flatnonzero(nodes == f[0])[0]) for f in fixed]
+    rest = [i for i in range(len(nodes)) if i not in order]
+    stacked = rel[order + rest]
+    targets = np.array([f[1:] for f in fixed])
+    out = []
+    for reflect in (False, True):
+        moved = align(stacked, targets, reflect)
+        pts = np.full((g.n_nodes, 2), np.nan)
+        pts[nodes[order + rest]] = moved
+        pts[[f[0] for f in fixed]] = targets
+        out.append(pts)
+    return out
 
 
 def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout,
