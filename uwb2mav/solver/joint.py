@@ -38,6 +38,9 @@ from uwb2mav.solver.problem import Gauge, Layout, Objective, inverse_spd, node_b
 GTOL = 1e-8
 """trf's gradient tolerance: it stops at once where the (weighted) gradient J^T rho' r is below it."""
 
+STEP_DONE = 1e-9
+"""A Gauss-Newton step this small (metres) ends the predictor: the next would be ~1e-18."""
+
 ROBUST_SCALE = {"linear": 1.0, "soft_l1": 2.0, "huber": 2.0, "cauchy": 2.0, "arctan": 3.0}
 """Robust losses leave the quadratic regime at ROBUST_SCALE[loss] * sigma_e. soft_l1 and huber
 grow linearly beyond it, so an NLOS range still pulls; cauchy and arctan (bounded: its
@@ -132,6 +135,12 @@ def predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
         _, step, info = dposv(normal, -grad)
         if info != 0 or not np.isfinite(step).all():
             break
+        if np.abs(step).max() < STEP_DONE:
+            # quadratic convergence: the gradient after this step is far below gtol
+            x = x + step
+            r, u, _ = objective.geometry(x)
+            objective.keep(x, r, u)
+            return x, normal, _cost(r, loss, scale)
         for _halving in range(4):
             trial = x + step
             r_trial, u_trial, _ = objective.geometry(trial)
