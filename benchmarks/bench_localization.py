@@ -108,7 +108,7 @@ def integrity_share() -> None:
     full = joint_time(frames, 4, truth)
     with mock.patch.object(integrity, "passes", lambda *a: None), \
             mock.patch.object(integrity, "unobservable", lambda *a: None), \
-            mock.patch.object(joint, "flip_parts", lambda layout: np.zeros(layout.n_nodes, dtype=bool)):
+            mock.patch.object(joint, "not_unique", lambda layout: np.zeros(layout.n_nodes, dtype=bool)):
         bare = joint_time(frames, 4, truth)
     print(f"\nintegrity checks: {full * 1e6:.0f} us a frame with, {bare * 1e6:.0f} us without: "
           f"{100 * (full - bare) / full:.0f} % of the per-frame time (target <= 30 %)")

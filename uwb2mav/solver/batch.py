@@ -295,6 +295,11 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
     intrinsic[own] = (flags[own] & mirror) != 0
     tracked[own] = intrinsic[own]
     located = np.isfinite(positions).all(axis=-1)
+    movable = np.ones(n, dtype=bool)
+    if gauge.surveyed:
+        movable[list(gauge.fixed_nodes)] = False
+    else:
+        movable[gauge.origin] = False
     confirmed = np.zeros(n, dtype=bool)
     if initial is not None:
         confirmed = np.isfinite(np.asarray(initial, dtype=float)).all(axis=-1)
@@ -302,7 +307,7 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
         final = intrinsic[f] & ~(confirmed & ~tracked[f])
         if not own[f]:
             flags[f] |= np.where(final, mirror, 0)
-            flags[f] = spread_gauge_mirror(flags[f], gauge.defining, located[f])
+            flags[f] = spread_gauge_mirror(flags[f], gauge.defining, located[f] & movable)
         ambiguous = (flags[f] & int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)) != 0
         confirmed = np.where(located[f], ~ambiguous, confirmed)
 

@@ -153,6 +153,7 @@ def unsided(layout: Layout, positive_y: int) -> np.ndarray:
 
 
 def spread_gauge_mirror(flags: np.ndarray, gauge_nodes: tuple[int, ...], located: np.ndarray) -> np.ndarray:
+    """``located``: the nodes that can move (located, with a free coordinate)."""
     """(..., N) flags with MIRROR on every located node where a gauge node has it: the other
     place that node fits equally defines another frame, which moves every node."""
     if not gauge_nodes:

@@ -278,68 +278,184 @@ def _mirror_starts(start: np.ndarray, layout: Layout) -> list[np.ndarray]:
     return out
 
 
-FLIP_SEARCH_NODES = 40
-"""Layouts with more located nodes skip the search for flippable parts (``flip_parts``)."""
-
-
 @lru_cache(maxsize=256)
-def flip_parts(layout: Layout) -> np.ndarray:
-    """(N,) nodes in a part that two nodes cut off from the rest: reflecting the part across
-    their line keeps every range, so it has another placement that fits exactly as well
-    (a graph with a cut pair is not globally rigid). A part the frame holds is not counted
-    (one with a fixed node, or origin or x_axis: the other parts are), nor ``positive_y``
-    cut off by the side line (the side rule places it), nor a single node under the
-    ``same_side`` convention. Where origin and x_axis are in different parts, every free
-    node is counted (the frame itself moves). Empty above FLIP_SEARCH_NODES located nodes."""
+def not_unique(layout: Layout) -> np.ndarray:
+    """(N,) located free nodes whose placement the edge graph does not make unique.
+
+    Unique (a sufficient test; Eren et al. 2004, trilateration graphs are globally rigid):
+    the nodes the frame holds (fixed nodes; or origin, x_axis and a node adjacent to both,
+    whose side the side rule picks), then every node with three or more neighbours already
+    unique, repeatedly; and a node placed by the side rule alone (``positive_y`` or, under
+    ``same_side``, a node ranging to the side line's two nodes only). Any other node may have
+    another placement that fits as well (a flip of the part it is in: a graph that is rigid
+    but not redundantly rigid is not globally rigid, Hendrickson 1992). In the relative
+    frame, where ``positive_y`` does not become unique, nothing is (the frame's side is its).
+    """
     n = layout.n_nodes
-    out = np.zeros(n, dtype=bool)
-    nodes = [int(k) for k in np.flatnonzero(layout.located)]
-    if len(nodes) < 4 or len(nodes) > FLIP_SEARCH_NODES:
-        out.flags.writeable = False
-        return out
     gauge = layout.gauge
-    adjacency: dict[int, set[int]] = {k: set() for k in nodes}
+    located = layout.located
+    adjacency: list[set[int]] = [set() for _ in range(n)]
     for i, j in layout.edges:
         adjacency[i].add(j)
         adjacency[j].add(i)
-    # nodes the frame holds: the survey's, or origin and x_axis; reflecting the part that
-    # holds them is reflecting the others
-    pins = set(gauge.fixed_nodes) if gauge.surveyed else {gauge.origin, gauge.x_axis}
-    line = set(gauge.side_line) if gauge.side_line is not None else set()
-    convention = set(np.flatnonzero(side_nodes(layout)).tolist())
-    movable = layout.free.reshape(-1, 2).any(axis=1)
-    for ai, a in enumerate(nodes):
-        for b in nodes[ai + 1:]:
-            seen = {a, b}
-            parts = []
-            for start in nodes:
-                if start in seen:
-                    continue
-                part, stack = {start}, [start]
-                seen.add(start)
-                while stack:
-                    for m in adjacency[stack.pop()]:
-                        if m not in seen:
-                            seen.add(m)
-                            part.add(m)
-                            stack.append(m)
-                parts.append(part)
-            if len(parts) < 2:
-                continue
-            anchored = [p for p in parts if p & pins]
-            if len(anchored) >= 2 and not gauge.surveyed:
-                out |= movable & layout.located  # origin and x_axis on different sides
-                continue
-            for part in parts:
-                if part & pins:
-                    continue
-                if {a, b} == line and gauge.positive_y in part:
-                    continue
-                if len(part) == 1 and part <= convention:
-                    continue
-                out[list(part)] = True
+    unique = np.zeros(n, dtype=bool)
+    line = gauge.side_line
+    if gauge.surveyed:
+        unique[list(gauge.fixed_nodes)] = True
+        if gauge.mirror_line is not None:  # collinear fixed nodes: the side rule needs positive_y
+            py = gauge.positive_y
+            if line is not None and located[py] and len(adjacency[py] & set(gauge.fixed_nodes)) >= 2:
+                unique[py] = True
+            elif line is None or not unique[py]:
+                unique[:] = False
+                unique[list(gauge.fixed_nodes)] = True
+                _grow_unique(unique, adjacency, located)
+                out = located & layout.free.reshape(-1, 2).any(axis=1)
+                out.flags.writeable = False
+                return out  # nothing picks the side: every free node may be mirrored
+    else:
+        o, x, py = gauge.origin, gauge.x_axis, gauge.positive_y
+        base = adjacency[o] & adjacency[x] & set(np.flatnonzero(located).tolist())
+        if x in adjacency[o] and base:
+            third = py if py in base else min(base)
+            unique[[o, x, third]] = True
+        elif x in adjacency[o] and located[py] and adjacency[py] <= {o, x} and adjacency[py]:
+            unique[[o, x, py]] = True
+        else:
+            # no triangle on the base: any triangle whose trilateration reaches the gauge nodes
+            for a in np.flatnonzero(located)[:64]:
+                for b in adjacency[a]:
+                    if b <= a:
+                        continue
+                    for c in adjacency[a] & adjacency[b]:
+                        if c <= b:
+                            continue
+                        trial = np.zeros(n, dtype=bool)
+                        trial[[a, b, c]] = True
+                        _grow_unique(trial, adjacency, located)
+                        if trial[[o, x, py]].all():
+                            unique = trial
+                            break
+                    if unique.any():
+                        break
+                if unique.any():
+                    break
+    convention = side_nodes(layout)
+    if unique.any():
+        unique |= convention & located
+        if line is not None and 0 <= gauge.positive_y < n and located[gauge.positive_y] \
+                and adjacency[gauge.positive_y] and adjacency[gauge.positive_y] <= set(line) \
+                and unique[list(line)].all():
+            unique[gauge.positive_y] = True
+        _grow_unique(unique, adjacency, located)
+    if not gauge.surveyed and not unique[gauge.positive_y]:
+        unique[:] = False
+        unique[[gauge.origin, gauge.x_axis]] = True
+    out = located & layout.free.reshape(-1, 2).any(axis=1) & ~unique
+    if not gauge.surveyed and (min(gauge.origin, gauge.x_axis), max(gauge.origin, gauge.x_axis)) in layout.edges:
+        out[gauge.x_axis] = False  # its x is its range to the origin
     out.flags.writeable = False
     return out
+
+
+GLOBAL_TEST_NODES = 40
+"""Layouts with more located nodes are judged by trilateration alone (``not_unique``)."""
+
+_unique_cache: dict[int, tuple[Layout, np.ndarray]] = {}
+
+
+def ambiguous_nodes(layout: Layout, u: np.ndarray, param_inv: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+    """(N,) nodes whose placement may not be unique: ``not_unique``, unless the whole graph
+    is globally rigid (Jackson and Jordan 2005: in the plane, 3-connected and redundantly
+    rigid; redundantly rigid when every edge's redundancy number is positive). Judged once
+    per layout (the answer is the graph's, for generic positions)."""
+    hit = _unique_cache.get(id(layout))
+    if hit is not None and hit[0] is layout:
+        return hit[1]
+    out = not_unique(layout)
+    located = [int(k) for k in np.flatnonzero(layout.located)]
+    if out.any() and 4 <= len(located) <= GLOBAL_TEST_NODES and len(layout.edges) > layout.n_params:
+        core = _core(layout, located)
+        if core is not None:
+            red = integrity.redundancy_numbers(layout, u, param_inv, weights)
+            inside = np.array([i in core and j in core for i, j in layout.edges])
+            if (red[inside] > 1e-6).all() and _three_connected(layout, sorted(core)):
+                out = out.copy()
+                out[list(core)] = False
+                out.flags.writeable = False
+    if len(_unique_cache) > 256:
+        _unique_cache.clear()
+    _unique_cache[id(layout)] = (layout, out)
+    return out
+
+
+def _core(layout: Layout, located: list[int]) -> set[int] | None:
+    """The located nodes left once nodes of two or fewer ranges are stripped, repeatedly (each
+    such node can flip; its ranges check nothing else); None when that strips a node the
+    frame needs or leaves fewer than four."""
+    gauge = layout.gauge
+    if gauge.surveyed:
+        needed = set(gauge.fixed_nodes)
+        if gauge.mirror_line is not None:
+            needed.add(gauge.positive_y)
+    else:
+        needed = {gauge.origin, gauge.x_axis, gauge.positive_y}
+    core = set(located)
+    adjacency: dict[int, set[int]] = {k: set() for k in located}
+    for i, j in layout.edges:
+        adjacency[i].add(j)
+        adjacency[j].add(i)
+    changed = True
+    while changed:
+        changed = False
+        for k in list(core):
+            if len(adjacency[k] & core) <= 2:
+                if k in needed and not gauge.surveyed:
+                    return None
+                if k not in set(gauge.fixed_nodes):
+                    core.discard(k)
+                    changed = True
+    if len(core) < 4 or not needed <= core:
+        return None
+    return core
+
+
+def _three_connected(layout: Layout, nodes: list[int]) -> bool:
+    adjacency: dict[int, set[int]] = {k: set() for k in nodes}
+    members = set(nodes)
+    for i, j in layout.edges:
+        if i in members and j in members:
+            adjacency[i].add(j)
+            adjacency[j].add(i)
+
+    def connected_without(cut: set[int]) -> bool:
+        rest = [k for k in nodes if k not in cut]
+        seen, stack = {rest[0]}, [rest[0]]
+        while stack:
+            for m in adjacency[stack.pop()]:
+                if m not in seen and m not in cut:
+                    seen.add(m)
+                    stack.append(m)
+        return len(seen) == len(rest)
+
+    return all(connected_without({a, b}) for ai, a in enumerate(nodes) for b in nodes[ai + 1:])
+
+
+def _grow_unique(unique: np.ndarray, adjacency: list[set[int]], located: np.ndarray) -> None:
+    count = np.zeros(len(unique), dtype=int)
+    for k in np.flatnonzero(unique):
+        for m in adjacency[k]:
+            count[m] += 1
+    queue = [k for k in range(len(unique)) if located[k] and not unique[k] and count[k] >= 3]
+    while queue:
+        k = queue.pop()
+        if unique[k]:
+            continue
+        unique[k] = True
+        for m in adjacency[k]:
+            count[m] += 1
+            if located[m] and not unique[m] and count[m] >= 3:
+                queue.append(m)
 
 
 def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
@@ -426,7 +542,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     cov = node_blocks(layout, param_inv) * problem.sigma**2
     apply_side(positions, cov, layout, tracked)
     mirror = np.zeros(g.n_nodes, dtype=bool)
-    parts = flip_parts(layout)
+    parts = ambiguous_nodes(layout, u, param_inv, weights) if layout.n_params else not_unique(layout)
     if parts.any():
         mirror |= parts if tracked is None else parts & ~tracked
     if len(results) > 1:

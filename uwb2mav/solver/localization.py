@@ -252,7 +252,8 @@ def solution_of(problem: Problem, checked: Checked, prior: np.ndarray | None,
     result = checked.fit
     flags = flags_of(problem, result, prior)
     flags |= np.where(checked.inconsistent, int(NodeFlag.INCONSISTENT), 0)
-    flags = spread_gauge_mirror(flags, problem.gauge.defining, result.layout.located)
+    flags = spread_gauge_mirror(flags, problem.gauge.defining,
+                                result.layout.located & result.layout.free.reshape(-1, 2).any(axis=1))
     residuals = result.residuals
     rms = math.sqrt(float(residuals @ residuals) / len(residuals)) if len(residuals) else float("nan")
     cov = result.covariances

@@ -113,9 +113,10 @@ class Gauge:
 
     @cached_property
     def defining(self) -> tuple[int, ...]:
-        """Nodes whose placement defines the frame (``flags.spread_gauge_mirror``)."""
+        """Nodes whose placement defines the frame (``flags.spread_gauge_mirror``): with a
+        survey, ``positive_y`` where the side rule uses it."""
         if self.surveyed:
-            return ()
+            return (self.positive_y,) if self.side_line is not None else ()
         return (self.origin, self.x_axis, self.positive_y)
 
     @cached_property
