@@ -50,7 +50,7 @@ keep its efficiency on clean data."""
 FRESH_STARTS = 4
 """Starts from the ranges alone that a fresh solve tries (MDS, trilateration in other orders)."""
 
-MAX_MIRROR_STARTS = 8
+MAX_MIRROR_STARTS = 16
 """Most reflected fresh starts per frame (nodes with two or three neighbours)."""
 
 
@@ -259,22 +259,24 @@ def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout,
 
 
 def _mirror_starts(start: np.ndarray, layout: Layout) -> list[np.ndarray]:
-    """``start`` with one node of two or three neighbours reflected across their (best-fit)
-    line, for up to MAX_MIRROR_STARTS nodes, fewest neighbours first."""
-    out = []
+    """``start`` with one node of two or three neighbours reflected across the line of two of
+    its neighbours (the other intersection of their range circles), up to MAX_MIRROR_STARTS
+    starts, fewest neighbours first."""
+    out: list[np.ndarray] = []
     few = (layout.degree >= 2) & (layout.degree <= 3) & layout.located & ~layout.pinned & ~side_nodes(layout)
     nodes = np.flatnonzero(few)
-    for node in nodes[np.argsort(layout.degree[nodes], kind="stable")][:MAX_MIRROR_STARTS]:
-        pts = start[layout.inc_other[layout.inc_node == node]]
-        if not np.isfinite(pts).all():
-            continue
-        centre = pts.mean(axis=0)
-        _, _, vt = np.linalg.svd(pts - centre)
-        if np.ptp(pts, axis=0).max() < 1e-9:
-            continue
-        alt = start.copy()
-        alt[node] = reflect_across(start[node], centre, centre + vt[0])
-        out.append(alt)
+    for node in nodes[np.argsort(layout.degree[nodes], kind="stable")]:
+        others = layout.inc_other[layout.inc_node == node]
+        for ai in range(len(others)):
+            for bi in range(ai + 1, len(others)):
+                a, b = start[others[ai]], start[others[bi]]
+                if not (np.isfinite(a).all() and np.isfinite(b).all()) or np.hypot(*(a - b)) < 1e-9:
+                    continue
+                alt = start.copy()
+                alt[node] = reflect_across(start[node], a, b)
+                out.append(alt)
+                if len(out) >= MAX_MIRROR_STARTS:
+                    return out
     return out
 
 
