@@ -5,7 +5,11 @@
    datagram of that frame has been written to its socket (frame assembly's own wait, up
    to one period, is by design and not counted). p50 and p99; target p99 < 2 ms.
 2. CPU share of the bridge loop at 4 tags x 10 Hz in real time (its thread's CPU time over
-   wall time; the simulated radios run in another thread). Target < 5 % of a core.
+   wall time; the simulated radios run in another thread). Target < 3 % of a core.
+
+Both with the default environment (no thread variables: OpenBLAS's pool as it comes) and
+with every BLAS pool limited to one thread (threadpoolctl); the per-frame solve limits its
+own pools either way (uwb2mav/solver/threads.py).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import threading
 import time
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from sitl.dwm_network import ErrorModel, SimulatedNetwork, static_positions
 from sitl.layouts import layout
@@ -49,7 +54,7 @@ def _config(network, ports):  # noqa: ANN001, ANN202
     return BridgeConfig(network, None, "bench://", vehicles, heartbeat_hz=0.0)
 
 
-def latency() -> None:
+def latency(label: str) -> None:
     network = compound_network(4)
     sim = SimulatedNetwork(network, static_positions(layout("square", 4)), ErrorModel(), seed=1)
     notes = sim.step(120.0)
@@ -66,11 +71,12 @@ def latency() -> None:
             samples.append((t1 - t0) / len(solved))
     bridge.close()
     lat = np.array(samples[10:]) * 1e3
-    print(f"latency, notification in -> 4 poses out ({len(lat)} frames): p50 {np.percentile(lat, 50):.3f} ms, "
+    print(f"[{label}] latency, notification in -> 4 poses out ({len(lat)} frames): "
+          f"p50 {np.percentile(lat, 50):.3f} ms, "
           f"p99 {np.percentile(lat, 99):.3f} ms  (target p99 < 2 ms)")
 
 
-def cpu_share(seconds: float = 10.0) -> None:
+def cpu_share(label: str, seconds: float = 10.0) -> None:
     network = compound_network(4)
     sim = SimulatedNetwork(network, static_positions(layout("square", 4)), ErrorModel(), seed=2)
     decoder = NotificationDecoder(network)
@@ -92,13 +98,16 @@ def cpu_share(seconds: float = 10.0) -> None:
     cpu, wall = time.thread_time() - cpu0, time.monotonic() - wall0
     producer.join()
     bridge.close()
-    print(f"CPU, 4 tags x 10 Hz for {wall:.1f} s: {stats.frames} frames, bridge thread {cpu:.3f} s CPU = "
-          f"{100 * cpu / wall:.2f} % of a core (target < 5 %)")
+    print(f"[{label}] CPU, 4 tags x 10 Hz for {wall:.1f} s: {stats.frames} frames, bridge thread {cpu:.3f} s "
+          f"CPU = {100 * cpu / wall:.2f} % of a core (target < 3 %)")
 
 
 def main() -> None:
-    latency()
-    cpu_share()
+    latency("default environment")
+    cpu_share("default environment")
+    with threadpool_limits(limits=1):
+        latency("BLAS 1 thread")
+        cpu_share("BLAS 1 thread")
 
 
 if __name__ == "__main__":

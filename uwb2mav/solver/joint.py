@@ -461,9 +461,12 @@ def _grow_unique(unique: np.ndarray, adjacency: list[set[int]], located: np.ndar
 
 
 def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
-        drop: frozenset[int] = frozenset(), tracked: np.ndarray | None = None) -> Fit | None:
-    """Solve ``problem`` from the warm start and (``fresh`` or no warm start) fresh starts;
-    None when no frame can be fixed (a gauge node not located). ``tracked`` (N,): nodes
+        drop: frozenset[int] = frozenset(), tracked: np.ndarray | None = None,
+        thorough: bool | None = None) -> Fit | None:
+    """Solve ``problem`` from the warm start and (``fresh`` or no warm start) fresh starts:
+    one, or with ``thorough`` (default: when there is no warm start) all of them (other
+    growth orders, MDS-MAP, reflected nodes); None when no frame can be fixed (a gauge node
+    not located). ``tracked`` (N,): nodes
     whose side a prior holds (``apply_side``)."""
     g = problem.gauge
     keys = tuple(e for e in problem.ranges if e[0] not in drop and e[1] not in drop)
@@ -482,12 +485,15 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
             cold = fresh_start(problem, usable)[0]
             start = np.where(np.isnan(start), cold, start)
         starts.append((start, True))
+    if thorough is None:
+        thorough = warm is None
     if warm is None or fresh:
-        colds = fresh_start(problem, usable, FRESH_STARTS if fresh else 1)
+        colds = fresh_start(problem, usable, FRESH_STARTS if fresh and thorough else 1)
         cold = colds[0]
         starts += [(c, False) for c in colds]
         if fresh:
-            starts += [(alt, False) for alt in _mirror_starts(cold, layout)]
+            if thorough:
+                starts += [(alt, False) for alt in _mirror_starts(cold, layout)]
             line = g.mirror_line
             if line is not None and g.side_line is None:
                 for start, _ in list(starts):
@@ -497,7 +503,8 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
                     starts.append((alt, False))
     unplaced = usable & np.isnan(starts[0][0]).any(axis=1)
     if unplaced.any():
-        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)), tracked)
+        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)), tracked,
+                   thorough)
     starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
     results = []
     for start, is_warm in starts:
@@ -537,7 +544,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         normal = np.zeros((0, 0))
     weak = integrity.unobservable(layout, normal)
     if weak is not None:
-        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked)
+        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked, thorough)
     positions = layout.unpack(x)
     positions[~layout.located] = np.nan
     param_inv = inverse_spd(normal) if layout.n_params else normal
@@ -613,8 +620,8 @@ def solve_checked(problem: Problem, warm: np.ndarray | None, fresh: bool,
     verdict = _test(result, problem.sigma)
     if verdict is not False:
         return Checked(result, (), np.zeros(n, dtype=bool), verdict)
-    if not fresh:
-        again = fit(problem, warm, True, tracked=tracked)
+    if warm is not None:  # the first fit was not thorough
+        again = fit(problem, warm, True, tracked=tracked, thorough=True)
         if again is not None:
             result = again
             verdict = _test(result, problem.sigma)
