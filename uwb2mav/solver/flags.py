@@ -154,11 +154,12 @@ def unsided(layout: Layout, positive_y: int) -> np.ndarray:
 
 def spread_gauge_mirror(flags: np.ndarray, gauge_nodes: tuple[int, ...], located: np.ndarray) -> np.ndarray:
     """``located``: the nodes that can move (located, with a free coordinate)."""
-    """(..., N) flags with MIRROR on every located node where a gauge node has it: the other
-    place that node fits equally defines another frame, which moves every node."""
+    """(..., N) flags with MIRROR on every located node where a gauge node is MIRROR or
+    DEGENERATE: the other place that node fits (nearly) as well defines another frame, which
+    moves every node."""
     if not gauge_nodes:
         return flags
-    hit = (flags[..., list(gauge_nodes)] & int(NodeFlag.MIRROR)).any(axis=-1)
+    hit = (flags[..., list(gauge_nodes)] & int(NodeFlag.MIRROR | NodeFlag.DEGENERATE)).any(axis=-1)
     if not hit.any():
         return flags
     return flags | np.where(hit[..., None] & located, int(NodeFlag.MIRROR), 0)
