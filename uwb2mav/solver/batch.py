@@ -182,7 +182,7 @@ def _solve_batch(frames: Sequence[Mapping[Pair, float]], gauge: Gauge, loss: str
                 previous = np.where(np.isfinite(positions[index]), positions[index], previous) \
                     if previous is not None else positions[index]
             continue
-        start = first.fit.x
+        start = layout.pack(first.fit.positions)  # after the side rule
         prior_x = start
         for lo in range(0, len(members), chunk):
             rows = np.arange(lo, min(lo + chunk, len(members)))
