@@ -55,34 +55,32 @@ def circle_intersections(pa: np.ndarray, ra: float, pb: np.ndarray, rb: float) -
     return base + h * perp, base - h * perp
 
 
-def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
-                usable: np.ndarray) -> np.ndarray:
-    """Initial positions built outward from the gauge nodes, one circle intersection at a time.
-
-    Node ``x_axis`` goes to (d, 0); each further node is placed from its two best-spread
-    located neighbours, on the side a third neighbour prefers, else on the +y side. Nodes
-    that cannot be placed stay NaN.
-    """
-    pos = np.full((n_nodes, 2), np.nan)
-    pos[origin] = 0.0
-    neighbours: dict[int, dict[int, float]] = {k: {} for k in range(n_nodes)}
+def neighbour_map(ranges: Mapping[Pair, float], usable: np.ndarray) -> dict[int, dict[int, float]]:
+    """{node: {neighbour: metres}} over the edges between usable nodes."""
+    neighbours: dict[int, dict[int, float]] = {k: {} for k in range(len(usable))}
     for (i, j), d in ranges.items():
         if usable[i] and usable[j]:
             neighbours[i][j] = d
             neighbours[j][i] = d
-    if x_axis in neighbours[origin]:
-        pos[x_axis] = (neighbours[origin][x_axis], 0.0)
-    located = {k for k in range(n_nodes) if not np.isnan(pos[k, 0])}
+    return neighbours
+
+
+def grow(pos: np.ndarray, neighbours: dict[int, dict[int, float]], usable: np.ndarray) -> np.ndarray:
+    """Place usable nodes outward from the located rows of ``pos`` (N, 2; NaN: not yet), one
+    circle intersection at a time: each from its two best-spread located neighbours, on the
+    side a third neighbour prefers, else on the +y side. Unplaceable nodes stay NaN."""
+    pos = pos.copy()
+    located = {k for k in range(len(pos)) if not np.isnan(pos[k, 0])}
     while True:
         best = None
-        for k in range(n_nodes):
+        for k in range(len(pos)):
             if k in located or not usable[k]:
                 continue
             known = [j for j in neighbours[k] if j in located]
             if len(known) >= 2 and (best is None or len(known) > len(best[1])):
                 best = (k, known)
         if best is None:
-            break
+            return pos
         k, known = best
         # the neighbour pair whose centres are farthest apart gives the best-conditioned fix
         a, b = max(((a, b) for ai, a in enumerate(known) for b in known[ai + 1:]),
@@ -96,6 +94,110 @@ def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis:
         else:
             pos[k] = c1 if c1[1] >= c2[1] else c2
         located.add(k)
-    if positive_y < n_nodes and not np.isnan(pos[positive_y, 1]) and pos[positive_y, 1] < 0:
-        pos[:, 1] *= -1
-    return pos
+
+
+def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
+                usable: np.ndarray, seeds_wanted: int = 1) -> list[np.ndarray]:
+    """Initial positions in the relative frame by circle intersections (``grow``).
+
+    From the gauge nodes when they share a range, and from the edges in the most triangles;
+    each result moved into the gauge (which needs ``origin`` and ``x_axis`` placed). Returns
+    the start that places the most nodes first, then up to ``seeds_wanted`` - 1 others that
+    place as many (another growth order can choose other sides, another local minimum).
+    Nodes that cannot be placed stay NaN.
+    """
+    neighbours = neighbour_map(ranges, usable)
+    best = np.full((n_nodes, 2), np.nan)
+    others: list[np.ndarray] = []
+    seeds: list[Pair] = []
+    if x_axis in neighbours[origin]:
+        seeds.append((origin, x_axis))
+    # other seeds: edges in the most triangles first
+    tri = sorted(((len(set(neighbours[a]) & set(neighbours[b])), (a, b)) for a in range(n_nodes)
+                  for b in neighbours[a] if a < b), reverse=True)
+    seeds += [e for _, e in tri[:max(3, 2 * seeds_wanted)] if e not in seeds]
+    for a, b in seeds:
+        pos = np.full((n_nodes, 2), np.nan)
+        pos[a] = 0.0
+        pos[b] = (neighbours[a][b], 0.0)
+        pos = grow(pos, neighbours, usable)
+        placed = np.isfinite(pos[:, 0])
+        if not (placed[origin] and placed[x_axis]) or np.hypot(*(pos[x_axis] - pos[origin])) < 1e-9:
+            continue
+        out = np.full((n_nodes, 2), np.nan)
+        out[placed] = to_gauge(pos[placed], _index_in(placed, origin), _index_in(placed, x_axis),
+                               _index_in(placed, positive_y))
+        count, best_count = placed.sum(), np.isfinite(best[:, 0]).sum()
+        if count > best_count:
+            if best_count:
+                others.append(best)
+            best = out
+        elif count == best_count and not any(np.allclose(out, o, atol=1e-6, equal_nan=True)
+                                             for o in [best, *others]):
+            others.append(out)
+        if placed[usable].all() and len(others) + 1 >= seeds_wanted:
+            break
+    full = np.isfinite(best[:, 0]).sum()
+    return [best] + [o for o in others if np.isfinite(o[:, 0]).sum() == full][: seeds_wanted - 1]
+
+
+def _index_in(mask: np.ndarray, node: int) -> int:
+    """Index of ``node`` among the True entries of ``mask``; len(mask) when absent."""
+    return int(np.count_nonzero(mask[:node])) if mask[node] else len(mask)
+
+
+def surveyed_start(ranges: Mapping[Pair, float], fixed: dict[int, tuple[float, float]],
+                   usable: np.ndarray) -> np.ndarray:
+    """Initial positions in the surveyed frame: fixed nodes at their positions, the rest
+    grown from them (``grow``); NaN where nothing places a node."""
+    pos = np.full((len(usable), 2), np.nan)
+    for node, xy in fixed.items():
+        pos[node] = xy
+    return grow(pos, neighbour_map(ranges, usable), usable)
+
+
+def reflect_across(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(…, 2) points reflected across the line through a and b."""
+    d = (b - a) / max(float(np.hypot(*(b - a))), 1e-12)
+    rel = points - a
+    along = rel @ d
+    return a + 2 * along[..., None] * d - rel
+
+
+def mds_map(ranges: Mapping[Pair, float], usable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """MDS-MAP (Shang et al. 2003): distances of unmeasured pairs from shortest paths through
+    measured ones, then classical MDS. Returns (M, 2) coordinates, up to a rigid motion and a
+    reflection, for the returned (M,) node ids (the usable ones the measured edges connect
+    to the first of them)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    nodes = np.flatnonzero(usable)
+    index = {int(k): i for i, k in enumerate(nodes)}
+    rows, cols, vals = [], [], []
+    for (i, j), d in ranges.items():
+        if i in index and j in index:
+            rows += [index[i], index[j]]
+            cols += [index[j], index[i]]
+            vals += [d, d]
+    m = len(nodes)
+    graph = coo_matrix((vals, (rows, cols)), shape=(m, m)).tocsr()
+    dist = shortest_path(graph, directed=False)
+    reach = np.isfinite(dist[0])
+    sub = dist[np.ix_(reach, reach)]
+    return classical_mds(sub), nodes[reach]
+
+
+def align(points: np.ndarray, targets: np.ndarray, reflect: bool) -> np.ndarray:
+    """``points`` (M, 2) moved by the rigid motion (with a reflection first when ``reflect``)
+    that best maps its first K rows onto ``targets`` (K, 2), least squares (Kabsch)."""
+    p = points * np.array([1.0, -1.0]) if reflect else points
+    k = len(targets)
+    pc, tc = p[:k].mean(axis=0), targets.mean(axis=0)
+    h = (p[:k] - pc).T @ (targets - tc)
+    u, _, vt = np.linalg.svd(h)
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        u[:, -1] *= -1
+        r = u @ vt
+    return (p - pc) @ r + tc

@@ -1,0 +1,680 @@
+"""The joint solve of one frame: every measured edge in one trf problem, from one or more
+starts, then observability, integrity (``integrity``) and flags.
+
+Starts: the warm start (the previous frame's solution, gaps filled from a fresh start), and
+when asked for (cold frames, a changed edge set, a failed test) fresh ones: classical MDS or
+trilateration from the current ranges, and that start with each node of two neighbours
+reflected across their line. Each start runs the Gauss-Newton predictor; the lowest cost
+wins, except that the warm start is kept while it fits within MIRROR_CHI2 sigma^2 of the
+best (its side of an ambiguity is the tracked one). Where a fresh start wins, nodes that
+another start within that band puts elsewhere are MIRROR.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+from scipy.linalg.lapack import dposv
+from scipy.optimize import least_squares
+
+from uwb2mav.network import Pair
+from uwb2mav.solver import integrity
+from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags, side_nodes
+from uwb2mav.solver.geometry import (
+    align,
+    classical_mds,
+    mds_map,
+    reflect_across,
+    surveyed_start,
+    to_gauge,
+    trilaterate,
+)
+from uwb2mav.solver.losses import irls_weights, robust_cost
+from uwb2mav.solver.problem import Gauge, Layout, Objective, inverse_spd, node_blocks, normal_equations, problem_for
+
+GTOL = 1e-8
+"""trf's gradient tolerance: it stops at once where the (weighted) gradient J^T rho' r is below it."""
+
+STEP_DONE = 1e-9
+"""A Gauss-Newton step this small (metres) ends the predictor: the next would be ~1e-18."""
+
+ROBUST_SCALE = {"linear": 1.0, "soft_l1": 2.0, "huber": 2.0, "cauchy": 2.0, "arctan": 3.0}
+"""Robust losses leave the quadratic regime at ROBUST_SCALE[loss] * sigma_e. soft_l1 and huber
+grow linearly beyond it, so an NLOS range still pulls; cauchy and arctan (bounded: its
+weights fall as 1/z^2) all but ignore ranges many sigma off, arctan with a wider knee to
+keep its efficiency on clean data."""
+
+FRESH_STARTS = 4
+"""Starts from the ranges alone that a fresh solve tries (MDS, trilateration in other orders)."""
+
+MAX_MIRROR_STARTS = 16
+"""Most reflected fresh starts per frame (nodes with two or three neighbours)."""
+
+
+@dataclass
+class Problem:
+    """One frame's inputs: clean ranges, per-edge sigma, the gauge and the solver settings."""
+
+    ranges: dict[Pair, float]
+    sigmas: dict[Pair, float] | None
+    """Per-edge sigma, metres; None: ``sigma`` for every edge."""
+    sigma: float
+    """The reference sigma: residuals are scaled by sigma / sigma_e, metres."""
+    gauge: Gauge
+    loss: str
+
+    def without(self, edges: set[Pair]) -> Problem:
+        return Problem({e: d for e, d in self.ranges.items() if e not in edges}, self.sigmas, self.sigma,
+                       self.gauge, self.loss)
+
+    def scale_of(self, edges: tuple[Pair, ...]) -> np.ndarray | None:
+        if self.sigmas is None:
+            return None
+        return np.array([self.sigma / self.sigmas[e] for e in edges])
+
+
+@dataclass
+class Fit:
+    """A solved frame before flags; positions in the gauge's frame, metres."""
+
+    layout: Layout
+    edges: tuple[Pair, ...]
+    measured: np.ndarray
+    scale: np.ndarray | None
+    x: np.ndarray
+    positions: np.ndarray
+    scaled: np.ndarray
+    """(E,) residuals times sigma / sigma_e."""
+    u: np.ndarray
+    normal: np.ndarray
+    weights: np.ndarray | None
+    """IRLS weights of a robust loss at the solution; None for the linear loss."""
+    cost: float
+    status: int
+    message: str
+    nfev: int
+    dropped: np.ndarray
+    """(N,) nodes left out: no start could place them, or not observable."""
+    from_warm: bool
+    mirror: np.ndarray
+    """(N,) nodes another start within the equal-fit band puts elsewhere."""
+    lengths: np.ndarray
+    """(E,) fitted edge lengths, metres."""
+    covariances: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    @property
+    def residuals(self) -> np.ndarray:
+        return self.scaled if self.scale is None else self.scaled / self.scale
+
+
+def _cost(r: np.ndarray, loss: str, scale: float) -> float:
+    return float(r @ r) if loss == "linear" else float(robust_cost(r, loss, scale))
+
+
+def predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
+            steps: int = 20) -> tuple[np.ndarray, np.ndarray | None, float]:
+    """Gauss-Newton steps (reweighted for robust losses) from a start on this frame's ranges:
+    the predictor.
+
+    From the previous frame's solution a few steps bring the gradient below trf's gtol, so
+    trf confirms convergence on its first check instead of iterating itself. A step is
+    halved until it lowers the cost; four halvings without that end the prediction.
+    Returns the point, J^T W J at it when it converged there (else None), and its cost.
+    """
+    r, u, _ = objective.geometry(x)
+    cost = _cost(r, loss, scale)
+    for _ in range(steps):
+        normal, grad = normal_equations(objective.layout, u, r,
+                                         None if loss == "linear" else irls_weights(r, loss, scale))
+        if grad @ grad < (GTOL / 2) ** 2:  # the 2-norm bounds trf's infinity norm
+            objective.keep(x, r, u)
+            return x, normal, cost
+        _, step, info = dposv(normal, -grad)
+        if info != 0 or not np.isfinite(step).all():
+            break
+        if np.abs(step).max() < STEP_DONE:
+            # quadratic convergence: the gradient after this step is far below gtol
+            x = x + step
+            r, u, _ = objective.geometry(x)
+            objective.keep(x, r, u)
+            return x, normal, _cost(r, loss, scale)
+        for _halving in range(4):
+            trial = x + step
+            r_trial, u_trial, _ = objective.geometry(trial)
+            cost_trial = _cost(r_trial, loss, scale)
+            if cost_trial < cost:
+                break
+            step = step / 2
+        else:
+            break
+        x, r, u, cost = trial, r_trial, u_trial, cost_trial
+    return x, None, cost
+
+
+def fresh_start(problem: Problem, usable: np.ndarray, wanted: int = 1) -> list[np.ndarray]:
+    """Starts from this frame's ranges alone, in the gauge's frame, best first (up to
+    ``wanted``: other growth orders); NaN rows where nothing places a node."""
+    g = problem.gauge
+    ranges = problem.ranges
+    if g.surveyed:
+        starts = [surveyed_start(ranges, {f[0]: (f[1], f[2]) for f in g.fixed}, usable)]
+        if wanted > 1:
+            starts += _mds_map_surveyed(problem, usable)
+        return starts[:wanted]
+    n = g.n_nodes
+    nodes = np.flatnonzero(usable)
+    pts = None
+    if len(nodes) >= 3 and all((int(a), int(b)) in ranges for ai, a in enumerate(nodes) for b in nodes[ai + 1:]):
+        dmat = np.zeros((len(nodes), len(nodes)))
+        for ai, a in enumerate(nodes):
+            for bi in range(ai + 1, len(nodes)):
+                dmat[ai, bi] = dmat[bi, ai] = ranges[(int(a), int(nodes[bi]))]
+        index = {int(k): i for i, k in enumerate(nodes)}
+        rel = classical_mds(dmat)
+        if np.hypot(*(rel[index[g.x_axis]] - rel[index[g.origin]])) > 1e-9:
+            pts = np.full((n, 2), np.nan)
+            pts[nodes] = to_gauge(rel, index[g.origin], index[g.x_axis], index.get(g.positive_y, len(nodes)))
+    starts = [pts] if pts is not None else []
+    if pts is None or wanted > 1:
+        starts += trilaterate(ranges, n, g.origin, g.x_axis, g.positive_y, usable, wanted - len(starts))
+    if pts is None and wanted > 1:
+        starts[1:1] = _mds_map_relative(problem, usable)
+    if g.fixed:
+        starts = [s + np.array(g.fixed[0][1:]) for s in starts]
+    return starts[:wanted]
+
+
+def _mds_map_relative(problem: Problem, usable: np.ndarray) -> list[np.ndarray]:
+    g = problem.gauge
+    rel, nodes = mds_map(problem.ranges, usable)
+    index = {int(k): i for i, k in enumerate(nodes)}
+    if g.origin not in index or g.x_axis not in index or not usable[nodes].all():
+        return []
+    if np.hypot(*(rel[index[g.x_axis]] - rel[index[g.origin]])) < 1e-9:
+        return []
+    pts = np.full((g.n_nodes, 2), np.nan)
+    pts[nodes] = to_gauge(rel, index[g.origin], index[g.x_axis], index.get(g.positive_y, len(nodes)))
+    return [pts]
+
+
+def _mds_map_surveyed(problem: Problem, usable: np.ndarray) -> list[np.ndarray]:
+    g = problem.gauge
+    rel, nodes = mds_map(problem.ranges, usable)
+    fixed = [f for f in g.fixed if f[0] in set(nodes.tolist())]
+    if len(fixed) < 2:
+        return []
+    order = [int(np.flatnonzero(nodes == f[0])[0]) for f in fixed]
+    rest = [i for i in range(len(nodes)) if i not in order]
+    stacked = rel[order + rest]
+    targets = np.array([f[1:] for f in fixed])
+    out = []
+    for reflect in (False, True):
+        moved = align(stacked, targets, reflect)
+        pts = np.full((g.n_nodes, 2), np.nan)
+        pts[nodes[order + rest]] = moved
+        pts[[f[0] for f in fixed]] = targets
+        out.append(pts)
+    return out
+
+
+def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout,
+               tracked: np.ndarray | None = None) -> None:
+    """The gauge's side rule, in place: reflect everything so that ``positive_y`` is on the
+    left of the gauge's line, then each ``side_nodes`` node still on its right alone, unless
+    ``tracked`` (N,) says a prior holds its side."""
+    gauge = layout.gauge
+    line = gauge.side_line
+    if line is None:
+        return
+    located = layout.located
+    ax, ay = positions[line[0]].tolist()
+    dx, dy = positions[line[1], 0] - ax, positions[line[1], 1] - ay
+    if not dx * dx + dy * dy > 0:
+        return
+    py = gauge.positive_y
+    swap = bool(0 <= py < gauge.n_nodes and located[py]
+                and dx * (positions[py, 1] - ay) - dy * (positions[py, 0] - ax) < 0)
+    others = side_nodes(layout)
+    if tracked is not None and others.any():
+        others = others & ~tracked
+    if not swap and not others.any():
+        return
+    a = np.array([ax, ay])
+    d = np.array([dx, dy])
+    unit = d / math.sqrt(float(d @ d))
+    flip = 2 * np.outer(unit, unit) - np.eye(2)
+    if swap:
+        positions[located] = reflect_across(positions[located], a, a + unit)
+        if cov is not None:
+            cov[:] = flip @ cov @ flip
+    for node in np.flatnonzero(others):
+        rel = positions[node] - a
+        if d[0] * rel[1] - d[1] * rel[0] < 0:
+            positions[node] = reflect_across(positions[node], a, a + unit)
+            if cov is not None:
+                cov[node] = flip @ cov[node] @ flip
+
+
+def _mirror_starts(start: np.ndarray, layout: Layout) -> list[np.ndarray]:
+    """``start`` with one node of two or three neighbours reflected across the line of two of
+    its neighbours (the other intersection of their range circles), up to MAX_MIRROR_STARTS
+    starts, fewest neighbours first."""
+    out: list[np.ndarray] = []
+    few = (layout.degree >= 2) & (layout.degree <= 3) & layout.located & ~layout.pinned & ~side_nodes(layout)
+    nodes = np.flatnonzero(few)
+    for node in nodes[np.argsort(layout.degree[nodes], kind="stable")]:
+        others = layout.inc_other[layout.inc_node == node]
+        for ai in range(len(others)):
+            for bi in range(ai + 1, len(others)):
+                a, b = start[others[ai]], start[others[bi]]
+                if not (np.isfinite(a).all() and np.isfinite(b).all()) or np.hypot(*(a - b)) < 1e-9:
+                    continue
+                alt = start.copy()
+                alt[node] = reflect_across(start[node], a, b)
+                out.append(alt)
+                if len(out) >= MAX_MIRROR_STARTS:
+                    return out
+    return out
+
+
+@lru_cache(maxsize=256)
+def not_unique(layout: Layout) -> np.ndarray:
+    """(N,) located free nodes whose placement the edge graph does not make unique.
+
+    Unique (a sufficient test; Eren et al. 2004, trilateration graphs are globally rigid):
+    the nodes the frame holds (fixed nodes; or origin, x_axis and a node adjacent to both,
+    whose side the side rule picks), then every node with three or more neighbours already
+    unique, repeatedly; and a node placed by the side rule alone (``positive_y`` or, under
+    ``same_side``, a node ranging to the side line's two nodes only). Any other node may have
+    another placement that fits as well (a flip of the part it is in: a graph that is rigid
+    but not redundantly rigid is not globally rigid, Hendrickson 1992). In the relative
+    frame, where ``positive_y`` does not become unique, nothing is (the frame's side is its).
+    """
+    n = layout.n_nodes
+    gauge = layout.gauge
+    located = layout.located
+    adjacency: list[set[int]] = [set() for _ in range(n)]
+    for i, j in layout.edges:
+        adjacency[i].add(j)
+        adjacency[j].add(i)
+    unique = np.zeros(n, dtype=bool)
+    line = gauge.side_line
+    if gauge.surveyed:
+        unique[list(gauge.fixed_nodes)] = True
+        if gauge.mirror_line is not None:  # collinear fixed nodes: the side rule needs positive_y
+            py = gauge.positive_y
+            if line is not None and located[py] and len(adjacency[py] & set(gauge.fixed_nodes)) >= 2:
+                unique[py] = True
+            elif line is None or not unique[py]:
+                unique[:] = False
+                unique[list(gauge.fixed_nodes)] = True
+                _grow_unique(unique, adjacency, located)
+                out = located & layout.free.reshape(-1, 2).any(axis=1)
+                out.flags.writeable = False
+                return out  # nothing picks the side: every free node may be mirrored
+    else:
+        o, x, py = gauge.origin, gauge.x_axis, gauge.positive_y
+        base = adjacency[o] & adjacency[x] & set(np.flatnonzero(located).tolist())
+        if x in adjacency[o] and base:
+            third = py if py in base else min(base)
+            unique[[o, x, third]] = True
+        elif x in adjacency[o] and located[py] and adjacency[py] <= {o, x} and adjacency[py]:
+            unique[[o, x, py]] = True
+        else:
+            # no triangle on the base: any triangle whose trilateration reaches the gauge nodes
+            for a in np.flatnonzero(located)[:64]:
+                for b in adjacency[a]:
+                    if b <= a:
+                        continue
+                    for c in adjacency[a] & adjacency[b]:
+                        if c <= b:
+                            continue
+                        trial = np.zeros(n, dtype=bool)
+                        trial[[a, b, c]] = True
+                        _grow_unique(trial, adjacency, located)
+                        if trial[[o, x, py]].all():
+                            unique = trial
+                            break
+                    if unique.any():
+                        break
+                if unique.any():
+                    break
+    convention = side_nodes(layout)
+    if unique.any():
+        unique |= convention & located
+        if line is not None and 0 <= gauge.positive_y < n and located[gauge.positive_y] \
+                and adjacency[gauge.positive_y] and adjacency[gauge.positive_y] <= set(line) \
+                and unique[list(line)].all():
+            unique[gauge.positive_y] = True
+        _grow_unique(unique, adjacency, located)
+    if not gauge.surveyed and not unique[gauge.positive_y]:
+        unique[:] = False
+        unique[[gauge.origin, gauge.x_axis]] = True
+    out = located & layout.free.reshape(-1, 2).any(axis=1) & ~unique
+    if not gauge.surveyed and (min(gauge.origin, gauge.x_axis), max(gauge.origin, gauge.x_axis)) in layout.edges:
+        out[gauge.x_axis] = False  # its x is its range to the origin
+    out.flags.writeable = False
+    return out
+
+
+GLOBAL_TEST_NODES = 40
+"""Layouts with more located nodes are judged by trilateration alone (``not_unique``)."""
+
+_unique_cache: dict[int, tuple[Layout, np.ndarray]] = {}
+
+
+def ambiguous_nodes(layout: Layout, u: np.ndarray, param_inv: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+    """(N,) nodes whose placement may not be unique: ``not_unique``, unless the whole graph
+    is globally rigid (Jackson and Jordan 2005: in the plane, 3-connected and redundantly
+    rigid; redundantly rigid when every edge's redundancy number is positive). Judged once
+    per layout (the answer is the graph's, for generic positions)."""
+    hit = _unique_cache.get(id(layout))
+    if hit is not None and hit[0] is layout:
+        return hit[1]
+    out = not_unique(layout)
+    located = [int(k) for k in np.flatnonzero(layout.located)]
+    if out.any() and 4 <= len(located) <= GLOBAL_TEST_NODES and len(layout.edges) > layout.n_params:
+        core = _core(layout, located)
+        if core is not None:
+            red = integrity.redundancy_numbers(layout, u, param_inv, weights)
+            inside = np.array([i in core and j in core for i, j in layout.edges])
+            if (red[inside] > 1e-6).all() and _three_connected(layout, sorted(core)):
+                out = out.copy()
+                out[list(core)] = False
+                out.flags.writeable = False
+    if len(_unique_cache) > 256:
+        _unique_cache.clear()
+    _unique_cache[id(layout)] = (layout, out)
+    return out
+
+
+def _core(layout: Layout, located: list[int]) -> set[int] | None:
+    """The located nodes left once nodes of two or fewer ranges are stripped, repeatedly (each
+    such node can flip; its ranges check nothing else); None when that strips a node the
+    frame needs or leaves fewer than four."""
+    gauge = layout.gauge
+    if gauge.surveyed:
+        needed = set(gauge.fixed_nodes)
+        if gauge.mirror_line is not None:
+            needed.add(gauge.positive_y)
+    else:
+        needed = {gauge.origin, gauge.x_axis, gauge.positive_y}
+    core = set(located)
+    adjacency: dict[int, set[int]] = {k: set() for k in located}
+    for i, j in layout.edges:
+        adjacency[i].add(j)
+        adjacency[j].add(i)
+    changed = True
+    while changed:
+        changed = False
+        for k in list(core):
+            if len(adjacency[k] & core) <= 2:
+                if k in needed and not gauge.surveyed:
+                    return None
+                if k not in set(gauge.fixed_nodes):
+                    core.discard(k)
+                    changed = True
+    if len(core) < 4 or not needed <= core:
+        return None
+    return core
+
+
+def _three_connected(layout: Layout, nodes: list[int]) -> bool:
+    adjacency: dict[int, set[int]] = {k: set() for k in nodes}
+    members = set(nodes)
+    for i, j in layout.edges:
+        if i in members and j in members:
+            adjacency[i].add(j)
+            adjacency[j].add(i)
+
+    def connected_without(cut: set[int]) -> bool:
+        rest = [k for k in nodes if k not in cut]
+        seen, stack = {rest[0]}, [rest[0]]
+        while stack:
+            for m in adjacency[stack.pop()]:
+                if m not in seen and m not in cut:
+                    seen.add(m)
+                    stack.append(m)
+        return len(seen) == len(rest)
+
+    return all(connected_without({a, b}) for ai, a in enumerate(nodes) for b in nodes[ai + 1:])
+
+
+def _grow_unique(unique: np.ndarray, adjacency: list[set[int]], located: np.ndarray) -> None:
+    count = np.zeros(len(unique), dtype=int)
+    for k in np.flatnonzero(unique):
+        for m in adjacency[k]:
+            count[m] += 1
+    queue = [k for k in range(len(unique)) if located[k] and not unique[k] and count[k] >= 3]
+    while queue:
+        k = queue.pop()
+        if unique[k]:
+            continue
+        unique[k] = True
+        for m in adjacency[k]:
+            count[m] += 1
+            if located[m] and not unique[m] and count[m] >= 3:
+                queue.append(m)
+
+
+def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
+        drop: frozenset[int] = frozenset(), tracked: np.ndarray | None = None,
+        thorough: bool | None = None) -> Fit | None:
+    """Solve ``problem`` from the warm start and (``fresh`` or no warm start) fresh starts:
+    one, or with ``thorough`` (default: when there is no warm start) all of them (other
+    growth orders, MDS-MAP, reflected nodes); None when no frame can be fixed (a gauge node
+    not located). ``tracked`` (N,): nodes
+    whose side a prior holds (``apply_side``)."""
+    g = problem.gauge
+    keys = tuple(e for e in problem.ranges if e[0] not in drop and e[1] not in drop)
+    layout, usable, edges = problem_for(keys, g)
+    if layout is None:
+        return None
+    measured = np.array([problem.ranges[e] for e in edges])
+    scale = problem.scale_of(edges)
+    objective = Objective(layout, measured, scale)
+    f_scale = ROBUST_SCALE[problem.loss] * problem.sigma
+    starts: list[tuple[np.ndarray, bool]] = []
+    cold = None
+    if warm is not None:
+        start = warm
+        if np.isnan(start[usable]).any():
+            cold = fresh_start(problem, usable)[0]
+            start = np.where(np.isnan(start), cold, start)
+        starts.append((start, True))
+    if thorough is None:
+        thorough = warm is None
+    if warm is None or fresh:
+        colds = fresh_start(problem, usable, FRESH_STARTS if fresh and thorough else 1)
+        cold = colds[0]
+        starts += [(c, False) for c in colds]
+        if fresh:
+            if thorough:
+                starts += [(alt, False) for alt in _mirror_starts(cold, layout)]
+            line = g.mirror_line
+            if line is not None and g.side_line is None:
+                for start, _ in list(starts):
+                    alt = start.copy()
+                    free = layout.located & ~layout.pinned
+                    alt[free] = reflect_across(start[free], start[line[0]], start[line[1]])
+                    starts.append((alt, False))
+    unplaced = usable & np.isnan(starts[0][0]).any(axis=1)
+    if unplaced.any():
+        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)), tracked,
+                   thorough)
+    starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
+    results = []
+    for start, is_warm in starts:
+        x0 = layout.pack(start)
+        if layout.n_params == 0:
+            results.append((x0, None, _cost(objective.geometry(x0)[0], problem.loss, f_scale), is_warm))
+            continue
+        x, normal, cost = predict(objective, x0, problem.loss, f_scale)
+        results.append((x, normal, cost, is_warm))
+    band = MIRROR_CHI2 * problem.sigma**2
+    best = min(range(len(results)), key=lambda i: results[i][2])
+    chosen = best
+    if results[0][3] and results[0][2] <= results[best][2] + band:
+        chosen = 0
+    x, normal, _, from_warm = results[chosen]
+    status, message, nfev = 1, "", 0
+    if layout.n_params:
+        if normal is None:
+            tight = {} if problem.loss == "linear" else {"ftol": 1e-12, "xtol": 1e-12}
+            result = least_squares(objective.residuals, x, jac=objective.jacobian, bounds=layout.bounds,
+                                   method="trf", x_scale=layout.unit_scale, loss=problem.loss, f_scale=f_scale,
+                                   **tight)
+            if not np.isfinite(result.x).all():
+                result.x = x
+                result.status = 0
+            status, message, nfev = int(result.status), str(result.message), int(result.nfev)
+            if not np.array_equal(result.x, x):
+                normal = None
+            x = result.x
+        else:
+            status, message, nfev = 1, "`gtol` termination condition is satisfied.", 1
+    scaled, u, lengths = objective.geometry(x)
+    weights = None if problem.loss == "linear" else irls_weights(scaled, problem.loss, f_scale)
+    if normal is None and layout.n_params:
+        normal = normal_equations(layout, u, scaled, weights)[0]
+    if normal is None:
+        normal = np.zeros((0, 0))
+    weak = integrity.unobservable(layout, normal)
+    if weak is not None:
+        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked, thorough)
+    positions = layout.unpack(x)
+    positions[~layout.located] = np.nan
+    param_inv = inverse_spd(normal) if layout.n_params else normal
+    cov = node_blocks(layout, param_inv) * problem.sigma**2
+    apply_side(positions, cov, layout, tracked)
+    mirror = np.zeros(g.n_nodes, dtype=bool)
+    parts = ambiguous_nodes(layout, u, param_inv, weights) if layout.n_params else not_unique(layout)
+    if parts.any():
+        mirror |= parts if tracked is None else parts & ~tracked
+    if len(results) > 1:
+        cost_chosen = results[chosen][2]
+        for i, (xa, _, ca, _) in enumerate(results):
+            if i == chosen or ca > cost_chosen + band:
+                continue
+            alt = layout.unpack(xa)
+            apply_side(alt, None, layout, tracked)
+            dist = np.hypot(*(alt - positions).T)
+            spread = np.sqrt(np.clip(np.trace(cov, axis1=1, axis2=2), 0.0, None))
+            mirror |= layout.located & (dist > np.maximum(0.05, 3 * spread))
+        if from_warm and tracked is not None:
+            mirror &= ~tracked  # the tracked side holds
+    dropped = np.zeros(g.n_nodes, dtype=bool)
+    dropped[list(drop)] = True
+    dropped |= ~layout.located
+    out = Fit(layout, edges, measured, scale, x, positions, scaled, u, normal, weights,
+              _cost(scaled, problem.loss, f_scale), status, message, nfev, dropped, from_warm, mirror, lengths)
+    out.covariances = cov
+    return out
+
+
+def flags_of(problem: Problem, result: Fit, prior: np.ndarray | None) -> np.ndarray:
+    """UNDERDETERMINED, MIRROR, DEGENERATE and NOT_CONVERGED bits of a fit."""
+    layout = result.layout
+    pos = np.where(layout.located[:, None], result.positions, 0.0)
+    fitted = result.lengths
+    weights = None if result.scale is None else result.scale**2
+    flags = geometry_flags(pos[None], layout, fitted[None], result.measured[None], problem.gauge.positive_y,
+                           problem.sigma, None if prior is None else prior[None], weights)[0]
+    if result.mirror.any():
+        flags |= np.where(result.mirror, int(NodeFlag.MIRROR), 0)
+    if result.dropped.any():
+        flags |= np.where(result.dropped, int(NodeFlag.UNDERDETERMINED), 0)
+    if result.status <= 0:
+        flags |= np.where(layout.located, int(NodeFlag.NOT_CONVERGED), 0)
+    return flags
+
+
+@dataclass
+class Checked:
+    """A fit after the integrity test and any exclusion."""
+
+    fit: Fit
+    excluded: tuple[Pair, ...]
+    inconsistent: np.ndarray
+    """(N,) nodes the exclusion could not clear."""
+    tested: bool | None
+    """Outcome of the final test: True passed, False failed, None no redundancy."""
+
+
+def _test(result: Fit, sigma: float) -> bool | None:
+    return integrity.passes(result.scaled, sigma, result.weights, result.layout.n_params)
+
+
+def solve_checked(problem: Problem, warm: np.ndarray | None, fresh: bool,
+                  prior: np.ndarray | None = None) -> Checked | None:
+    """``fit``, then the integrity test; on failure fresh starts, then exclusion. ``prior``
+    (N, 2; NaN rows: none) holds the tracked sides."""
+    tracked = None if prior is None else np.isfinite(prior).all(axis=1)
+    result = fit(problem, warm, fresh, tracked=tracked)
+    if result is None:
+        return None
+    n = problem.gauge.n_nodes
+    verdict = _test(result, problem.sigma)
+    if verdict is not False:
+        return Checked(result, (), np.zeros(n, dtype=bool), verdict)
+    if warm is not None:  # the first fit was not thorough
+        again = fit(problem, warm, True, tracked=tracked, thorough=True)
+        if again is not None:
+            result = again
+            verdict = _test(result, problem.sigma)
+            if verdict is not False:
+                return Checked(result, (), np.zeros(n, dtype=bool), verdict)
+    return _exclude(problem, result, tracked)
+
+
+def _suspects(result: Fit, sigma: float) -> np.ndarray:
+    layout = result.layout
+    inv = inverse_spd(result.normal)
+    red = integrity.redundancy_numbers(layout, result.u, inv, result.weights)
+    std = integrity.standardised(result.scaled, sigma, red)
+    order = np.argsort(-std)
+    return order[std[order] > 0][: integrity.CANDIDATES]
+
+
+def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Checked:
+    n = problem.gauge.n_nodes
+    excluded: list[Pair] = []
+    current, base = failed, problem
+    for _round in range(integrity.MAX_EXCLUDED):
+        if len(current.edges) - current.layout.n_params < 2:
+            break
+        passing: list[tuple[Pair, Fit]] = []
+        for e in _suspects(current, problem.sigma):
+            edge = current.edges[int(e)]
+            trial = fit(base.without({edge}), current.positions, False, tracked=tracked)
+            if trial is not None and _test(trial, problem.sigma) is not False:
+                passing.append((edge, trial))
+        if passing:
+            edge, chosen = min(passing, key=lambda p: p[1].cost)
+            inconsistent = np.zeros(n, dtype=bool)
+            for _, other in passing:
+                both = chosen.layout.located & other.layout.located
+                dist = np.hypot(*(np.nan_to_num(other.positions) - np.nan_to_num(chosen.positions)).T)
+                spread = np.sqrt(np.clip(np.trace(np.nan_to_num(chosen.covariances), axis1=1, axis2=2), 0, None))
+                inconsistent |= both & (dist > np.maximum(0.05, 3 * spread))
+            if excluded:
+                # several faults: which ones the redundancy cannot tell for the nodes they touch
+                for i, j in (*excluded, edge):
+                    inconsistent[[i, j]] = True
+                inconsistent &= chosen.layout.free.reshape(-1, 2).any(axis=1)
+            return Checked(chosen, (*excluded, edge), inconsistent, True)
+        # no single exclusion clears it: take out the worst suspect and try again
+        suspects = _suspects(current, problem.sigma)
+        if not len(suspects):
+            break
+        edge = current.edges[int(suspects[0])]
+        trial = fit(base.without({edge}), current.positions, False, tracked=tracked)
+        if trial is None:
+            break
+        excluded.append(edge)
+        base, current = base.without({edge}), trial
+    movable = failed.layout.free.reshape(-1, 2).any(axis=1)
+    return Checked(failed, (), movable, False)
