@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import gzip
-import inspect
 import math
 import os
 from pathlib import Path
@@ -24,7 +23,6 @@ import pytest
 from uwb2mav.network import Network, load_network_dict
 from uwb2mav.solver.calibration import Calibration, PlacementSamples, fit_pair_model
 from uwb2mav.solver.heights import horizontal_ranges
-from uwb2mav.solver.localization import solve
 
 ROOT = Path(__file__).resolve().parent.parent
 TRAIN_YAWS = (0, 120, 240)
@@ -163,8 +161,6 @@ def test_data_conversion_with_a_plain_solver(data: dict) -> None:
     assert rmse["calibrated"] < 0.5 * rmse["uncalibrated"]
 
 
-@pytest.mark.skipif("fixed" not in inspect.signature(solve).parameters,
-                    reason="needs the solver's fixed-node support (issue 13, solver core)")
 def test_fixed_anchors_calibrated_and_uncalibrated_tag_rmse(data: dict) -> None:
     """The acceptance figure, from the project's path: the network's surveyed anchors held by
     the solver, the project's pair calibration, the project's height reduction."""

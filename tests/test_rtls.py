@@ -3,11 +3,9 @@
 
 from __future__ import annotations
 
-import inspect
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from sitl.dwm_network import ErrorModel, SimulatedNetwork, static_positions
 from sitl.scenarios import record_simulation
@@ -15,12 +13,9 @@ from uwb2mav.ble.decoding import NotificationDecoder
 from uwb2mav.network import Network, load_network, load_network_dict
 from uwb2mav.ranges import Notification
 from uwb2mav.solver.heights import horizontal_sigma
-from uwb2mav.solver.localization import crlb, solve
+from uwb2mav.solver.localization import crlb
 
 from .conftest import EXAMPLES
-
-needs_fixed = pytest.mark.skipif("fixed" not in inspect.signature(solve).parameters,
-                                 reason="needs the solver's fixed-node support (issue 13, solver core)")
 
 TAGS_XY = np.array([[3.0, 2.5], [6.5, 5.0], [4.5, 6.0]])
 """True tag positions in the surveyed frame, metres (anchors at the corners of 10 m x 8 m)."""
@@ -70,7 +65,6 @@ def test_tags_range_only_to_anchors_with_slant_distances() -> None:
         assert slant - float(np.linalg.norm(xyz[i, :2] - xyz[j, :2])) > 0.15  # heights matter here
 
 
-@needs_fixed
 def test_fixed_anchors_tags_at_the_crlb(tmp_path: Path) -> None:
     """Four surveyed anchors and three tags ranging only to them, through the offline path
     (heights from the network file, anchors held): the tags' RMSE against the CRLB."""
@@ -93,7 +87,6 @@ def test_fixed_anchors_tags_at_the_crlb(tmp_path: Path) -> None:
     assert not (good & (err > np.maximum(0.3, 6 * bound[None]))).any()
 
 
-@needs_fixed
 def test_bridge_publishes_tags_in_the_surveyed_frame() -> None:
     """The live loop with the example network: the Localizer holds the anchors and the tags come
     out in the surveyed frame."""

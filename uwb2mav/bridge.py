@@ -12,7 +12,6 @@ network file's, or a vehicle's live LOCAL_POSITION_NED; see ``bridge_config``) b
 
 from __future__ import annotations
 
-import inspect
 import logging
 import math
 import time
@@ -22,7 +21,7 @@ from pathlib import Path
 from typing import IO
 
 from uwb2mav.bridge_config import BridgeConfig
-from uwb2mav.io.offline import SOLVER_TAKES_FIXED, FlagCounts
+from uwb2mav.io.offline import FlagCounts
 from uwb2mav.io.sources import RangeSource
 from uwb2mav.mavlink.mav import MavLink
 from uwb2mav.mavlink.publisher import ground_station_messages, pose_message, pose_of
@@ -32,8 +31,6 @@ from uwb2mav.ranges import Range
 from uwb2mav.solver.assembler import Frame, FrameAssembler
 from uwb2mav.solver.heights import HorizontalRanges, horizontal_ranges
 from uwb2mav.solver.localization import Localizer, Solution
-
-_SOLVE_TAKES_SIGMA = "sigma" in inspect.signature(Localizer.solve).parameters
 
 LIVE_HEIGHT_TIMEOUT_S = 1.0
 """A vehicle whose last LOCAL_POSITION_NED is older than this (seconds) has no known height:
@@ -109,7 +106,8 @@ class Bridge:
         self.frame_sigma = self.network.frame_sigma(config.sigma_m)
         self.localizer = Localizer(self.network.n_nodes, g.origin, g.x_axis, g.positive_y, config.mode,
                                    config.loss, self.frame_sigma,
-                                   **({"fixed": fixed} if fixed and SOLVER_TAKES_FIXED else {}))
+                                   fixed=fixed or None, calibrated=config.calibration is not None,
+                                   same_side=g.same_side)
         self.pair_sigma = {e: config.sigma_m / math.sqrt(c) for e, c in self.network.edge_counts().items()}
         self.stats = BridgeStats(flags=FlagCounts(self.network.n_nodes))
         self.live_clock = live_clock
@@ -200,13 +198,7 @@ class Bridge:
         return flat
 
     def _solve(self, flat: HorizontalRanges) -> Solution:
-        if _SOLVE_TAKES_SIGMA:
-            return self.localizer.solve(flat.ranges, sigma=flat.sigmas)  # type: ignore[call-arg]
-        if SOLVER_TAKES_FIXED:
-            self.localizer.sigma = flat.sigmas  # type: ignore[assignment]
-        else:  # one sigma per frame: the largest edge's, so covariances stay on the safe side
-            self.localizer.sigma = max(self.frame_sigma, max(flat.sigmas.values(), default=self.frame_sigma))
-        return self.localizer.solve(flat.ranges)
+        return self.localizer.solve(flat.ranges, sigma=flat.sigmas)
 
     def handle_frame(self, frame: Frame) -> Solution:
         self.stats.frames += 1

@@ -111,6 +111,10 @@ class Gauge:
     origin: int = 0
     x_axis: int = 1
     positive_y: int = 2
+    same_side: bool = False
+    """Nodes that range only to ``origin`` and ``x_axis`` are taken on ``positive_y``'s side of
+    their line (the paper's layouts: a square or rectangle of four nodes with five ranges). Off,
+    such a node is flagged MIRROR until a range to a third node confirms its side."""
 
 
 @dataclass(frozen=True)
@@ -216,6 +220,7 @@ class Network:
                 "origin": self.gauge.origin,
                 "x_axis": self.gauge.x_axis,
                 "positive_y": self.gauge.positive_y,
+                "same_side": self.gauge.same_side,
             },
             "nodes": [
                 {
@@ -360,6 +365,7 @@ def load_network_dict(data: dict[str, Any], source: str = "<network>") -> Networ
         origin=gt.int("origin", 0, lo=0, hi=n - 1),
         x_axis=gt.int("x_axis", 1, lo=0, hi=n - 1),
         positive_y=gt.int("positive_y", 2 if n > 2 else 1, lo=0, hi=n - 1),
+        same_side=gt.bool("same_side", False),
     )
     gt.reject_unknown()
     if n > 2 and len({gauge.origin, gauge.x_axis, gauge.positive_y}) != 3:
@@ -379,7 +385,7 @@ def save_network(network: Network, path: str | Path) -> Path:
     """Write ``network`` as a network file (TOML) that load_network reads back."""
     g = network.gauge
     lines = [f'format = "{NETWORK_FORMAT}"', f"version = {NETWORK_VERSIONS[-1]}", f"name = {_quote(network.name)}",
-             "", "[gauge]", f"origin = {g.origin}", f"x_axis = {g.x_axis}", f"positive_y = {g.positive_y}"]
+             "", "[gauge]", f"origin = {g.origin}", f"x_axis = {g.x_axis}", f"positive_y = {g.positive_y}"] + (["same_side = true"] if g.same_side else [])
     for n in network.nodes:
         lines += ["", "[[nodes]]", f"id = {n.id}", f"name = {_quote(n.name)}"]
         if n.mavlink_system_id is not None:

@@ -31,7 +31,6 @@ import numpy as np
 
 from uwb2mav.errors import ConfigError, RecordingError
 from uwb2mav.io.offline import (
-    SOLVER_TAKES_FIXED,
     FlagCounts,
     assemble,
     horizontal_frames,
@@ -206,7 +205,7 @@ def layout_bound(network: Network, truth_xy: np.ndarray, sigma: float) -> np.nda
         slant = float(np.hypot(np.linalg.norm(truth_xy[i] - truth_xy[j]), dz))
         sigmas.append(horizontal_sigma(slant, dz, s, height_sigmas[i] ** 2 + height_sigmas[j] ** 2) if dz else s)
     fixed = network.fixed_positions()
-    extra = {"fixed": fixed} if fixed and SOLVER_TAKES_FIXED else {}
+    extra = {"fixed": fixed} if fixed else {}
     return crlb(truth_xy, edges, sigmas, network.gauge.origin, network.gauge.x_axis, **extra)
 
 

@@ -7,7 +7,6 @@ before the solve, and nodes with surveyed positions are held there.
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -25,9 +24,7 @@ from uwb2mav.solver.batch import BatchSolution, solve_batch
 from uwb2mav.solver.calibration import Calibration
 from uwb2mav.solver.flags import NodeFlag
 from uwb2mav.solver.heights import horizontal_ranges
-from uwb2mav.solver.localization import solve
 
-SOLVER_TAKES_FIXED = "fixed" in inspect.signature(solve).parameters
 """True once the solver holds surveyed nodes itself (``fixed=``) and takes per-edge sigmas."""
 
 
@@ -83,13 +80,11 @@ def horizontal_frames(frames: Iterable[Mapping[Pair, float]], network: Network, 
 
 
 def solver_options(network: Network, sigmas: Mapping[Pair, float], frame_sigma: float) -> dict[str, Any]:
-    """Keyword arguments for ``solve``/``solve_batch``/``Localizer``: the surveyed nodes and the
-    per-edge sigmas where the solver takes them, else the frame's one sigma (the largest edge
-    sigma when heights spread them, which keeps covariances on the safe side)."""
-    if SOLVER_TAKES_FIXED:
-        fixed = network.fixed_positions()
-        return {"sigma": dict(sigmas), **({"fixed": fixed} if fixed else {})}
-    return {"sigma": max(frame_sigma, max(sigmas.values(), default=frame_sigma))}
+    """Keyword arguments for ``solve``/``solve_batch``: the surveyed nodes and the per-edge sigmas
+    (``frame_sigma`` for an edge the mapping lacks)."""
+    fixed = network.fixed_positions()
+    return {"sigma": dict(sigmas) if sigmas else frame_sigma, "same_side": network.gauge.same_side,
+            **({"fixed": fixed} if fixed else {})}
 
 
 @dataclass(frozen=True)
