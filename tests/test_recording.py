@@ -47,7 +47,7 @@ def test_malformed_middle_line(tmp_path: Path, paper_network) -> None:
         w.write(_notes(1)[0])
     lines = path.read_text().splitlines(keepends=True)
     path.write_text(lines[0] + '{"t_wall": 1}\n' + lines[1])
-    with pytest.raises(RecordingError, match=r"s\.jsonl:2: expected a notification line"):
+    with pytest.raises(RecordingError, match=r"s\.jsonl:2: bad notification fields: expected a notification line"):
         list(RecordingReader(path))
     tolerant = RecordingReader(path, strict=False)
     assert len(list(tolerant)) == 1 and tolerant.bad_lines == 1
@@ -56,17 +56,22 @@ def test_malformed_middle_line(tmp_path: Path, paper_network) -> None:
 def test_unknown_version_refused(tmp_path: Path) -> None:
     path = tmp_path / "s.jsonl"
     path.write_text(json.dumps({"format": "uwb2mav-recording", "version": 99}) + "\n")
-    with pytest.raises(RecordingError, match="version 99 is not one this software"):
+    with pytest.raises(RecordingError, match=r"s\.jsonl:1: version: expected one this software .* reads \(1\), got 99"):
         RecordingReader(path)
     path.write_text("hello\n")
     with pytest.raises(RecordingError, match=":1: expected a JSON header"):
         RecordingReader(path)
 
 
-@given(st.lists(st.builds(Range, st.floats(0, 1e5).map(lambda t: round(t, 6)), st.integers(0, 0xFFFF),
-                          st.integers(0, 0xFFFF), st.integers(0, 10**6).map(lambda v: v / 1000),
-                          st.integers(0, 255)), max_size=30))
-def test_range_log_round_trip(tmp_path_factory: pytest.TempPathFactory, ranges: list[Range]) -> None:
+PAPER_PAIRS = [(0x1A01, 0x1B00), (0x1C01, 0x1A00), (0x1C01, 0x1B00), (0x1D01, 0x1A00), (0x1D01, 0x1B00)]
+"""The tag-anchor pairs of examples/paper-square.toml that range two nodes."""
+
+
+@given(st.lists(st.tuples(st.floats(0, 1e5).map(lambda t: round(t, 6)), st.sampled_from(PAPER_PAIRS),
+                          st.integers(1, 300_000).map(lambda v: v / 1000), st.integers(0, 255)), max_size=30))
+def test_range_log_round_trip(tmp_path_factory: pytest.TempPathFactory,
+                              rows: list[tuple[float, tuple[int, int], float, int]]) -> None:
+    ranges = [Range(t, tag, anchor, d, q) for t, (tag, anchor), d, q in sorted(rows, key=lambda r: r[0])]
     path = tmp_path_factory.mktemp("csv") / "r.csv"
     write_range_log(path, ranges)
     assert path.read_text().splitlines()[0] == "t,tag,anchor,distance_m,quality"
@@ -82,8 +87,11 @@ def test_range_log_round_trip(tmp_path_factory: pytest.TempPathFactory, ranges: 
 def test_range_log_bad_line(tmp_path: Path, paper_network) -> None:
     path = tmp_path / "r.csv"
     path.write_text("t,tag,anchor,distance_m,quality\n0.1,0x1a01,0x1b00,3.0,100\n0.2,0x1a01,zz,3.0,100\n")
-    with pytest.raises(RecordingError, match=r"r\.csv:3: expected a UWB address"):
-        list(CsvRangeSource(path, paper_network))
+    with pytest.raises(RecordingError, match=r"r\.csv:3: bad address: expected UWB addresses like 0x1a2b"):
+        list(CsvRangeSource(path, paper_network, strict=True))
+    lenient = CsvRangeSource(path, paper_network)
+    assert [r for batch in lenient for r in batch] == [Range(0.1, 0x1A01, 0x1B00, 3.0, 100)]
+    assert lenient.bad.counts == {"bad address": 1}
 
 
 def test_replay_source_decodes(tmp_path: Path, paper_network) -> None:

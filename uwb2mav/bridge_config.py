@@ -40,9 +40,11 @@
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from uwb2mav.errors import ConfigError
 from uwb2mav.mavlink.mav import load_signing_key
 from uwb2mav.network import Network, load_network
 from uwb2mav.solver.calibration import Calibration, load_calibration
@@ -96,10 +98,72 @@ def _path(base: Path, value: str) -> Path:
     return p if p.is_absolute() else base / p
 
 
-def load_bridge_config(path: str | Path, source_override: str | None = None) -> BridgeConfig:
+LINK_SCHEMES = ("udpout", "udpin", "udp", "udpbcast", "tcp", "tcpin")
+"""Network link schemes of pymavlink connection strings; serial links are device paths."""
+
+SERIAL_PREFIXES = ("/dev/", "COM")
+
+
+def link_problem(spec: str) -> str | None:
+    """What is wrong with a MAVLink link spec, or None when it is usable.
+
+    Accepted: ``udpout:HOST:PORT``, ``udpin:HOST:PORT``, ``udp:``/``udpbcast:``/``tcp:``/``tcpin:HOST:PORT``,
+    and serial devices ``/dev/ttyUSB0`` or ``/dev/ttyAMA0,921600`` (``COM3`` on Windows). A bare
+    ``HOST:PORT`` is refused: pymavlink would silently listen on it.
+    """
+    expected = ("an explicit link such as udpout:127.0.0.1:14551, udpin:0.0.0.0:14550, tcp:HOST:PORT "
+                "or /dev/ttyAMA0,921600")
+    if spec.startswith(SERIAL_PREFIXES):
+        _, _, baud = spec.partition(",")
+        if baud and not (baud.isdigit() and int(baud) > 0):
+            return f"a serial device with a positive baud rate (/dev/ttyAMA0,921600), got {spec!r}"
+        return None
+    scheme, sep, rest = spec.partition(":")
+    if not sep or scheme not in LINK_SCHEMES:
+        return f"{expected}, got {spec!r}"
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        return f"{scheme}:HOST:PORT with a port 1..65535, got {spec!r}"
+    return None
+
+
+def with_baudrate(spec: str, baudrate: int | None) -> str:
+    """A serial link with ``baudrate`` appended when it names none; other links unchanged."""
+    if baudrate is None or not spec.startswith(SERIAL_PREFIXES) or "," in spec:
+        return spec
+    return f"{spec},{baudrate}"
+
+
+def parse_link_override(text: str) -> tuple[int, str]:
+    """``NODE=SPEC`` of ``--link`` as (node, spec); raises ConfigError."""
+    node, sep, spec = text.partition("=")
+    if not sep or not node.strip().isdigit() or not spec:
+        raise ConfigError("command line", "--link", f"NODE=SPEC such as 1=udpout:127.0.0.1:14551, got {text!r}")
+    return int(node), spec
+
+
+def find_config(name: str = "bridge.toml") -> Path | None:
+    """The first ``name`` in ./, $XDG_CONFIG_HOME/uwb2mav (~/.config/uwb2mav), /etc/uwb2mav."""
+    for directory in config_search_path():
+        candidate = directory / name
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def config_search_path() -> list[Path]:
+    xdg = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return [Path.cwd(), Path(xdg) / "uwb2mav", Path("/etc/uwb2mav")]
+
+
+def load_bridge_config(path: str | Path, source_override: str | None = None, links: list[str] | None = None,
+                       ground_stations: list[str] | None = None, baudrate: int | None = None) -> BridgeConfig:
     """Read a bridge config file (TOML, ``format = "uwb2mav-bridge"``) with its network and calibration.
 
-    ``source_override`` replaces the file's ``source`` spec. Raises ``ConfigError`` naming the file and key.
+    ``source_override`` replaces the file's ``source`` spec; ``links`` (``NODE=SPEC``, the CLI's
+    ``--link``) replace a vehicle's link or add a vehicle for that node (system id from the network
+    file); ``ground_stations`` (``--gcs``) add ground-station links; ``baudrate`` completes serial
+    links that name none. Raises ``ConfigError`` naming the file (or the option) and key.
     """
     path = Path(path)
     root = Table(load_toml(path), str(path))
@@ -109,7 +173,8 @@ def load_bridge_config(path: str | Path, source_override: str | None = None) -> 
     network = load_network(net_path)
     cal_name = root.str("calibration", None)
     calibration = load_calibration(_path(base, cal_name), network) if cal_name else None
-    source = source_override or root.str("source", "ble://gatttool")
+    file_source = root.str("source", "ble://gatttool")
+    source = source_override or file_source
     loc = root.table("localization", optional=True)
     mode = loc.str("mode", "joint", choices=("joint", "seed"))
     loss = loc.str("loss", "linear", choices=("linear", "soft_l1", "huber", "cauchy", "arctan"))
@@ -133,9 +198,10 @@ def load_bridge_config(path: str | Path, source_override: str | None = None) -> 
                                                                      for a in allow)):
         raise mav.error("allow_sysids", "a list of system ids 1..255")
     mav.reject_unknown()
+    vehicle_tables = _with_link_overrides(root.tables("vehicles", optional=True), links or [])
     vehicles = []
     seen_nodes: set[int] = set()
-    for vt in root.tables("vehicles", optional=True):
+    for vt in vehicle_tables:
         node = vt.int("node", lo=0, hi=network.n_nodes - 1)
         if node in seen_nodes:
             raise vt.error("node", f"one [[vehicles]] entry per node; node {node} appears twice")
@@ -143,20 +209,61 @@ def load_bridge_config(path: str | Path, source_override: str | None = None) -> 
         default_sysid = network.nodes[node].mavlink_system_id
         sysid = vt.int("system_id", default_sysid, lo=1, hi=255)
         if sysid is None:
-            raise vt.error("system_id", "a system id (the network file gives none for this node)")
+            raise vt.error("system_id", f"a system id (node {node} has no mavlink_system_id in "
+                                        f"{network.source}); add one there or a system_id here")
         v_profile = vt.str("profile", profile, choices=PROFILES)
         v_message = vt.str("message", message, choices=MESSAGES)
         if v_profile == "px4" and v_message != "odometry":
             raise vt.error("message", "'odometry' for PX4 (it ignores VISION_POSITION_ESTIMATE in this set-up)")
-        vehicles.append(VehicleLink(node, vt.str("link"), sysid, v_profile, v_message))
+        vehicles.append(VehicleLink(node, with_baudrate(vt.str("link"), baudrate), sysid, v_profile, v_message))
         vt.reject_unknown()
+    station_tables = root.tables("ground_stations", optional=True)
+    station_tables += [Table({"link": spec}, "command line", f"--gcs {spec}") for spec in ground_stations or []]
     stations = []
-    for gt in root.tables("ground_stations", optional=True):
-        stations.append(GroundStation(gt.str("link"), gt.float("rate_hz", 2.0, lo=0.1, hi=50.0)))
+    for gt in station_tables:
+        stations.append(GroundStation(with_baudrate(gt.str("link"), baudrate),
+                                      gt.float("rate_hz", 2.0, lo=0.1, hi=50.0)))
         gt.reject_unknown()
     root.reject_unknown()
     if not vehicles and not stations:
-        raise root.error("vehicles", "at least one [[vehicles]] or [[ground_stations]] entry")
+        raise root.error("vehicles", "at least one [[vehicles]] or [[ground_stations]] entry (or --link/--gcs)")
+    _check_links(root, vehicle_tables, vehicles, station_tables, stations, system_id)
     return BridgeConfig(network, calibration, source, tuple(vehicles), tuple(stations), mode, loss, sigma, period,
                         staleness, system_id, heading, z_source, z_m, z_var, heartbeat, key,
                         frozenset(allow) if allow is not None else None, str(path))
+
+
+def _with_link_overrides(tables: list[Table], links: list[str]) -> list[Table]:
+    """The [[vehicles]] tables with ``--link NODE=SPEC`` applied: a node's link replaced, or a vehicle added."""
+    out = list(tables)
+    for text in links:
+        node, spec = parse_link_override(text)
+        for i, vt in enumerate(out):
+            if vt.data.get("node") == node:
+                out[i] = Table({**vt.data, "link": spec}, "command line", f"--link {text} (with {vt.path})")
+                break
+        else:
+            out.append(Table({"node": node, "link": spec}, "command line", f"--link {text}"))
+    return out
+
+
+def _check_links(root: Table, vehicle_tables: list[Table], vehicles: list[VehicleLink],
+                 station_tables: list[Table], stations: list[GroundStation], bridge_sysid: int) -> None:
+    """Explicit link schemes, one vehicle per link, unique system ids (the bridge's own included)."""
+    used: dict[str, str] = {}
+    for table, link in [*zip(vehicle_tables, (v.link for v in vehicles), strict=True),
+                        *zip(station_tables, (g.link for g in stations), strict=True)]:
+        problem = link_problem(link)
+        if problem is not None:
+            raise table.error("link", problem)
+        key = link.strip().lower()
+        if key in used:
+            raise table.error("link", f"one vehicle or ground station per link; {link!r} is also {used[key]} "
+                                      "(pose messages carry no target: every autopilot on a link fuses all of them)")
+        used[key] = table.key("link")
+    sysids: dict[int, str] = {bridge_sysid: "mavlink.system_id (the bridge's own)"}
+    for table, v in zip(vehicle_tables, vehicles, strict=True):
+        if v.system_id in sysids:
+            raise table.error("system_id", f"a system id unique on the MAVLink network; {v.system_id} (node "
+                                           f"{v.node}) is also {sysids[v.system_id]}")
+        sysids[v.system_id] = f"{table.key('system_id')} (node {v.node})"

@@ -45,3 +45,13 @@ class CalibrationError(Uwb2MavError):
 
 class LocalizationError(Uwb2MavError):
     """Inputs to the localizer are unusable (unknown nodes, bad gauge, ...)."""
+
+
+class UsageError(Uwb2MavError):
+    """The command line asks for something impossible (exit code 2): a bad option value, a
+    missing config, an output that exists without ``--force``."""
+
+
+class RuntimeFailure(Uwb2MavError):
+    """A run started but failed (exit code 4): no vehicle answered, a mission failed, a device
+    could not be reached. Subclass it for the failures of a phase (e.g. missions)."""

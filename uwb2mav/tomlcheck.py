@@ -12,17 +12,33 @@ from typing import Any
 
 from uwb2mav.errors import ConfigError
 
+MAX_TOML_BYTES = 16 * 1024 * 1024
+"""Larger files are refused before parsing: no configuration file of the project comes near."""
+
 
 def load_toml(path: str | Path) -> dict[str, Any]:
-    """Parse a TOML file; a missing file or a syntax error becomes a ConfigError."""
+    """Parse a TOML file; every OS, decode or syntax error becomes a one-line ConfigError."""
     path = Path(path)
     try:
         with path.open("rb") as fh:
-            return tomllib.load(fh)
+            raw = fh.read(MAX_TOML_BYTES + 1)
     except FileNotFoundError:
-        raise ConfigError(str(path), "<file>", "an existing TOML file") from None
+        raise ConfigError(str(path), "file", "an existing TOML file (no such file)") from None
+    except IsADirectoryError:
+        raise ConfigError(str(path), "file", "a TOML file, not a directory") from None
+    except OSError as exc:
+        raise ConfigError(str(path), "file", f"a readable TOML file ({exc.strerror or exc})") from None
+    if len(raw) > MAX_TOML_BYTES:
+        raise ConfigError(str(path), "file", f"a TOML file of at most {MAX_TOML_BYTES // 2**20} MiB")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ConfigError(str(path), f"line {line}", "UTF-8 text (a TOML file); this looks binary") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), "<syntax>", f"valid TOML ({exc})") from None
+        raise ConfigError(str(path), "syntax", f"valid TOML ({exc})") from None
 
 
 class Table:
@@ -116,11 +132,18 @@ class Table:
 
 
 def check_format(table: Table, fmt: str, versions: tuple[int, ...]) -> int:
-    """Check the ``format`` and ``version`` keys of a versioned file; return the version."""
-    found = table.str("format", fmt)
+    """Check the required ``format`` and ``version`` keys of a versioned file; return the version.
+
+    A missing key's message gives the line to add.
+    """
+    if not table.has("format"):
+        raise table.error("format", f'a value (missing); add the line  format = "{fmt}"  at the top of the file')
+    found = table.str("format")
     if found != fmt:
         raise table.error("format", f"{fmt!r}, got {found!r}")
-    version = table.int("version", versions[-1])
+    if not table.has("version"):
+        raise table.error("version", f"a value (missing); add the line  version = {versions[-1]}  after format")
+    version = table.int("version")
     if version not in versions:
         raise table.error(
             "version", f"a version this software reads ({', '.join(map(str, versions))}), got {version}"

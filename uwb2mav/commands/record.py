@@ -8,7 +8,7 @@ import time
 
 from uwb2mav.ble.acquisition import WatchdogPolicy
 from uwb2mav.ble.dwm1001 import LocationDataMode
-from uwb2mav.cli import example_parser
+from uwb2mav.cli import check_output, example_parser, seconds
 from uwb2mav.io.recording import RecordingWriter
 from uwb2mav.io.sources import open_source
 from uwb2mav.network import load_network
@@ -20,16 +20,22 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = example_parser(sub, "record", "record raw Location Data notifications of every tag (JSON Lines)",
                        "uwb2mav record --network examples/paper-square.toml --out session.jsonl --duration 120")
     p.add_argument("--network", required=True, help="network file (TOML)")
-    p.add_argument("--out", required=True, help="recording to write (.jsonl)")
-    p.add_argument("--duration", type=float, help="seconds to record (default: until Ctrl-C)")
+    p.add_argument("--out", required=True, help="recording to write (.jsonl); an existing one needs --force")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+    p.add_argument("--duration", type=seconds, help="seconds to record, > 0 (default: until Ctrl-C)")
     p.add_argument("--source", default="ble://gatttool",
-                   help="range source spec: ble://gatttool?hci=hci0, ble://bgapi?port=/dev/ttyACM0, sim://square")
+                   help="range source spec: ble://gatttool?hci=hci0, ble://bgapi?port=/dev/ttyACM0, "
+                        "ble://bumble?transport=usb:0, sim://square?seed=1, simble://square")
     p.add_argument("--set-mode", choices=[m.name.lower() for m in LocationDataMode],
                    help="write this Location Data Mode to every tag after connecting")
-    p.add_argument("--stall-timeout", type=float, default=1.0, help="resubscribe after this many silent seconds")
+    p.add_argument("--stall-timeout", type=seconds, default=1.0, help="resubscribe after this many silent seconds")
     p.add_argument("--mtu", type=int, default=247, help="ATT MTU to request (0: keep the default 23)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
+
+
+def check_args(args: argparse.Namespace) -> None:
+    check_output(args.out, args.force, "--out")
 
 
 def progress_line(elapsed: float, stats: dict[str, TagStats]) -> str:

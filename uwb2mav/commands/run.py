@@ -3,39 +3,104 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 
 from uwb2mav.bridge import Bridge
-from uwb2mav.bridge_config import load_bridge_config
-from uwb2mav.cli import example_parser
+from uwb2mav.bridge_config import VehicleLink, config_search_path, find_config, load_bridge_config
+from uwb2mav.cli import check_output, example_parser, int_in, seconds
+from uwb2mav.errors import UsageError
 from uwb2mav.io.recording import RecordingWriter
 from uwb2mav.io.sources import open_source
 from uwb2mav.signals import StopFlag
 
+log = logging.getLogger(__name__)
+
+
+HEARTBEAT_GRACE_S = 3.0
+"""A vehicle that sent no HEARTBEAT this long after start is warned about (autopilots send 1 Hz)."""
+
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = example_parser(sub, "run", "run the bridge: ranges in, each vehicle's relative position out over MAVLink",
-                       "uwb2mav run --config examples/bridge-demo.toml --positions-out positions.csv")
-    p.add_argument("--config", required=True, help="bridge config (TOML)")
-    p.add_argument("--source", help="override the config's range source spec")
-    p.add_argument("--record", help="also record raw notifications to this .jsonl")
+                       "uwb2mav run --config examples/bridge-demo.toml --link 0=udpout:127.0.0.1:14551 "
+                       "--gcs udpout:127.0.0.1:14560")
+    p.add_argument("--config", help="bridge config (TOML); default: the first bridge.toml in "
+                                    + ", ".join(str(d) for d in config_search_path()))
+    p.add_argument("--source", help="override the config's range source spec (ble://, replay://, csv://, sim://, "
+                                    "simble://)")
+    p.add_argument("--link", action="append", default=[], metavar="NODE=SPEC",
+                   help="the vehicle on NODE talks on SPEC (udpout:HOST:PORT, tcp:HOST:PORT, /dev/ttyAMA0,921600): "
+                        "replaces its [[vehicles]] link or adds the vehicle (system id from the network file); "
+                        "repeatable")
+    p.add_argument("--gcs", action="append", default=[], metavar="SPEC",
+                   help="add a ground-station link (like MAVProxy's --out); repeatable")
+    p.add_argument("--baudrate", type=int_in(1200, 12_000_000), metavar="BAUD",
+                   help="baud rate of serial links that name none (/dev/ttyAMA0 -> /dev/ttyAMA0,BAUD)")
+    p.add_argument("--record", help="also record raw notifications to this .jsonl (an existing one needs --force)")
+    p.add_argument("--force", action="store_true", help="overwrite --record and --positions-out if they exist")
     p.add_argument("--positions-out", help="write every solved frame: t,node,x,y,cov_xx,cov_xy,cov_yy,flags")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--duration", type=seconds, help="stop after this many seconds (default: until Ctrl-C/SIGTERM)")
     p.add_argument("--mission", help="fly this mission (TOML: formations with hold times and limits)")
-    p.add_argument("--quiet", action="store_true")
     return p
 
 
-def status_line(bridge: Bridge) -> str:
+def check_args(args: argparse.Namespace) -> None:
+    if args.config is None:
+        found = find_config()
+        if found is None:
+            raise UsageError("no --config given and no bridge.toml in "
+                             + ", ".join(str(d) for d in config_search_path()))
+        args.config = str(found)
+        logging.getLogger(__name__).info("using the bridge config %s", found)
+    if args.record:
+        check_output(args.record, args.force, "--record")
+    if args.positions_out:
+        check_output(args.positions_out, True, "--positions-out")
+
+
+class HeartbeatWatch:
+    """Which vehicles have sent a HEARTBEAT on their link; warns once per vehicle after ``grace_s``."""
+
+    def __init__(self, bridge: Bridge, grace_s: float = HEARTBEAT_GRACE_S) -> None:
+        self.bridge = bridge
+        self.grace_s = grace_s
+        self.start = time.monotonic()
+        self.warned: set[int] = set()
+
+    def silent(self) -> list[VehicleLink]:
+        """Vehicles without any HEARTBEAT from their system id so far."""
+        links = self.bridge.vehicle_links
+        return [v for v in self.bridge.config.vehicles if links[v.node].latest(v.system_id, "HEARTBEAT") is None]
+
+    def check(self, now: float) -> None:
+        if now - self.start < self.grace_s:
+            return
+        for v in self.silent():
+            if v.node not in self.warned:
+                self.warned.add(v.node)
+                log.warning("vehicle node %d (system %d) on %s: no HEARTBEAT within %.0f s; is the link right, "
+                            "the autopilot on and its port's protocol MAVLink 2?",
+                            v.node, v.system_id, v.link, self.grace_s)
+
+    def status(self) -> str:
+        if time.monotonic() - self.start < self.grace_s:
+            return ""
+        silent = self.silent()
+        return " no heartbeat: " + " ".join(f"v{v.node}" for v in silent) if silent else ""
+
+
+def status_line(bridge: Bridge, watch: HeartbeatWatch | None = None) -> str:
     s = bridge.stats
     sent = " ".join(f"v{k}:{n}" for k, n in sorted(s.sent.items()))
     rms = bridge.last_solution.residual_rms if bridge.last_solution is not None else float("nan")
-    return f"frames {s.frames} solved {s.solved} dropped {s.dropped} rms {rms * 100:.1f} cm sent {sent}"
+    return (f"frames {s.frames} solved {s.solved} dropped {s.dropped} rms {rms * 100:.1f} cm sent {sent}"
+            + (watch.status() if watch is not None else ""))
 
 
 def run(args: argparse.Namespace) -> int:
-    config = load_bridge_config(args.config, args.source)
+    config = load_bridge_config(args.config, args.source, args.link, args.gcs, args.baudrate)
     writer = RecordingWriter(args.record, config.network) if args.record else None
     source = open_source(config.source, config.network, tap=writer.write if writer else None)
     live = config.source.startswith("ble:")
@@ -47,14 +112,16 @@ def run(args: argparse.Namespace) -> int:
         flight = FormationFlight(bridge, load_mission(args.mission)).start()
     start = time.monotonic()
     next_report = start + 1.0
+    watch = HeartbeatWatch(bridge)
     try:
         with StopFlag() as stop:
             def should_stop() -> bool:
                 nonlocal next_report
                 now = time.monotonic()
+                watch.check(now)
                 if not args.quiet and now >= next_report:
                     next_report = now + 1.0
-                    print(status_line(bridge), file=sys.stderr, flush=True)
+                    print(status_line(bridge, watch), file=sys.stderr, flush=True)
                 return stop.is_set()
 
             bridge.run(should_stop, args.duration)
@@ -64,7 +131,9 @@ def run(args: argparse.Namespace) -> int:
         bridge.close()
         if writer is not None:
             writer.close()
-    print(status_line(bridge))
+    print(status_line(bridge, watch))
+    for v in watch.silent():
+        print(f"vehicle node {v.node} (system {v.system_id}) on {v.link}: no HEARTBEAT received")
     if flight is not None:
         print(f"flight: {flight.state}" + (f" ({flight.error})" if flight.error else ""))
     return 0

@@ -15,6 +15,7 @@ project's codec and can tap raw notifications into a recorder.
 from __future__ import annotations
 
 import csv
+import math
 import queue
 import time
 from abc import ABC, abstractmethod
@@ -29,6 +30,7 @@ from uwb2mav.ble.decoding import NotificationDecoder
 from uwb2mav.ble.dwm1001 import LOCATION_DATA_MODE_UUID, LocationDataMode, encode_location_data_mode
 from uwb2mav.ble.transports import Adapter, Transport, open_adapter
 from uwb2mav.errors import ConfigError, RecordingError
+from uwb2mav.io.baddata import DEFAULTS, BadData, excerpt, open_binary, read_lines
 from uwb2mav.io.recording import RecordingReader
 from uwb2mav.network import Network
 from uwb2mav.ranges import Notification, Range
@@ -155,6 +157,10 @@ class LiveNotifications(NotificationSource):
         self.acquisition.stop()
 
 
+MAX_WAIT_S = 0.25
+"""Longest single sleep of a paced source (so stop requests are seen within 0.5 s)."""
+
+
 class Pacer:
     """Sleeps so that events stamped on a recording's clock come out at ``speed`` x real time.
 
@@ -168,16 +174,24 @@ class Pacer:
         self._t0_rec: float | None = None
         self._t0_mono = 0.0
 
-    def wait_until(self, t_rec: float) -> None:
+    def wait_until(self, t_rec: float, timeout_s: float | None = None) -> bool:
+        """Sleep until ``t_rec`` is due, but at most ``timeout_s`` (None: ``MAX_WAIT_S``); True when due.
+
+        Waits are bounded so that the caller's loop sees Ctrl-C/SIGTERM within half a second
+        whatever the speed.
+        """
         if self.speed is None:
-            return
+            return True
         if self._t0_rec is None:
             self._t0_rec, self._t0_mono = t_rec, time.monotonic()
-            return
+            return True
         due = self._t0_mono + (t_rec - self._t0_rec) / self.speed
         delay = due - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
+        if delay <= 0:
+            return True
+        budget = MAX_WAIT_S if timeout_s is None else min(timeout_s, MAX_WAIT_S)
+        time.sleep(min(delay, budget))
+        return delay <= budget
 
 
 class RecordedNotifications(NotificationSource):
@@ -187,12 +201,20 @@ class RecordedNotifications(NotificationSource):
         self.reader = RecordingReader(Path(path), strict=strict)
         self._iter = iter(self.reader)
         self._pacer = Pacer(speed)
+        self._pending: Notification | None = None
 
-    def recv(self, timeout_s: float | None) -> Notification | None:
-        note = next(self._iter, None)
-        if note is not None:
-            self._pacer.wait_until(note.t_mono)
+    def recv(self, timeout_s: float | None) -> Notification | None | bool:
+        note = self._pending or next(self._iter, None)
+        self._pending = None
+        if note is not None and not self._pacer.wait_until(note.t_mono, timeout_s):
+            self._pending = note
+            return False
         return note
+
+
+MAX_DISTANCE_M = 300.0
+"""A range log's distances must lie in (0, MAX_DISTANCE_M]: the DWM1001 is specified for about 60 m
+line of sight, so anything beyond a few hundred metres is a corrupt value, not a range."""
 
 
 def parse_address(text: str, where: str) -> int:
@@ -205,41 +227,120 @@ def parse_address(text: str, where: str) -> int:
     return value
 
 
-class CsvRangeSource(RangeSource):
-    """A range log: ``t,tag,anchor,distance_m,quality``, one range per line."""
+def _address(text: str) -> int | None:
+    try:
+        value = int(text, 16) if text.strip().lower().startswith("0x") else int(text)
+    except ValueError:
+        return None
+    return value if 0 <= value <= 0xFFFF else None
 
-    def __init__(self, path: str | Path, network: Network, speed: float | None = None) -> None:
+
+class CsvRangeSource(RangeSource):
+    """A range log (optionally gzip-compressed): ``t,tag,anchor,distance_m,quality``, one range per line.
+
+    A bad row follows the bad-data policy of ``uwb2mav.io.baddata`` (counted per reason in ``bad``,
+    reported once, skipped; fatal with ``strict``): wrong field count, a value that is not a number,
+    a time that is not finite or runs backwards, a distance outside (0, MAX_DISTANCE_M] (0, negative,
+    NaN, inf, 1e6), an unknown address, or a pair that is no tag-anchor pair of two nodes.
+    """
+
+    def __init__(self, path: str | Path, network: Network, speed: float | None = None, strict: bool = False,
+                 max_line_bytes: int | None = None) -> None:
         self.path = Path(path)
         self.network = network
+        self.bad = BadData(str(self.path), strict)
+        self.max_line_bytes = max_line_bytes
         self._pacer = Pacer(speed)
+        self._fh = open_binary(self.path, "range log")
+        self._lines = read_lines(self._fh, self.path, max_line_bytes)
+        self._check_header()
         self._rows = self._read()
+        self._pending: Range | None = None
+
+    def _check_header(self) -> None:
+        first = next(self._lines, None)
+        expected = ",".join(RANGE_LOG_HEADER)
+        if first is None:
+            self._fh.close()
+            raise RecordingError(f"{self.path}:1: expected the header {expected}, got an empty file")
+        text = first.data.decode("utf-8", errors="replace").lstrip("\ufeff")
+        if first.too_long or tuple(h.strip() for h in text.strip().split(",")) != RANGE_LOG_HEADER:
+            self._fh.close()
+            raise RecordingError(f"{self.path}:1: expected the header {expected}, got {excerpt(text)}")
 
     def _read(self) -> Iterator[Range]:
-        try:
-            fh = self.path.open(newline="", encoding="utf-8")
-        except FileNotFoundError:
-            raise RecordingError(f"{self.path}: no such range log") from None
-        with fh:
-            reader = csv.reader(fh)
-            header = next(reader, None)
-            if header is None or tuple(h.strip() for h in header) != RANGE_LOG_HEADER:
-                raise RecordingError(f"{self.path}:1: expected the header {','.join(RANGE_LOG_HEADER)}")
-            for row in reader:
-                where = f"{self.path}:{reader.line_num}"
+        last_t = -math.inf
+        bad = self.bad.bad
+        with self._fh:
+            for line in self._lines:
+                n = line.number
+                if line.too_long:
+                    bad("line too long", n, line.data[:400],
+                        f"at most {self.max_line_bytes or DEFAULTS.max_line_bytes} bytes, got {line.length}")
+                    continue
+                try:
+                    text = line.data.decode("utf-8")
+                except UnicodeDecodeError:
+                    bad("invalid UTF-8", n, line.data, "UTF-8 text")
+                    continue
+                if not text.strip():
+                    continue
+                row = next(csv.reader([text]), [])
                 if len(row) != 5:
-                    raise RecordingError(f"{where}: expected 5 fields, got {len(row)}")
+                    bad("wrong field count", n, text, f"5 fields {','.join(RANGE_LOG_HEADER)}, got {len(row)}")
+                    continue
                 try:
                     t, dist, quality = float(row[0]), float(row[3]), int(row[4])
-                except ValueError as exc:
-                    raise RecordingError(f"{where}: expected numbers in t, distance_m, quality ({exc})") from None
-                yield Range(t, parse_address(row[1], where), parse_address(row[2], where), dist, quality)
+                except ValueError:
+                    bad("not a number", n, text, "numbers in t, distance_m and an integer quality")
+                    continue
+                if not math.isfinite(t):
+                    bad("time not finite", n, text, "a finite time t (seconds)")
+                    continue
+                if t < last_t:
+                    bad("time went backwards", n, text, f"t >= {last_t!r} (the previous row's; logs are in time order)")
+                    continue
+                if not (0.0 < dist <= MAX_DISTANCE_M):  # also NaN
+                    bad("bad distance", n, text, f"distance_m in (0, {MAX_DISTANCE_M:g}] metres")
+                    continue
+                if not 0 <= quality <= 255:
+                    bad("bad quality", n, text, "quality 0..255")
+                    continue
+                tag, anchor = _address(row[1]), _address(row[2])
+                if tag is None or anchor is None:
+                    bad("bad address", n, text, "UWB addresses like 0x1a2b in tag and anchor")
+                    continue
+                reason = self._pair_problem(tag, anchor)
+                if reason is not None:
+                    bad(reason[0], n, text, reason[1])
+                    continue
+                last_t = t
+                yield Range(t, tag, anchor, dist, quality)
+
+    def _pair_problem(self, tag: int, anchor: int) -> tuple[str, str] | None:
+        net = self.network
+        if net.edge(tag, anchor) is not None:
+            return None
+        t_dev, a_dev = net.device_by_uwb(tag), net.device_by_uwb(anchor)
+        if t_dev is None or a_dev is None:
+            return "unknown address", f"addresses of the network {net.source}"
+        if t_dev.role != "tag" or a_dev.role != "anchor":
+            return "not a tag-anchor pair", "a tag address in tag and an anchor address in anchor"
+        return "tag and anchor on one node", f"a tag and an anchor of two nodes (both are node {t_dev.node})"
 
     def _recv_internal(self, timeout_s: float | None) -> list[Range] | None:
-        rng = next(self._rows, None)
+        rng = self._pending or next(self._rows, None)
+        self._pending = None
         if rng is None:
             return None
-        self._pacer.wait_until(rng.t)
+        if not self._pacer.wait_until(rng.t, timeout_s):
+            self._pending = rng
+            return []
         return [rng]
+
+    def close(self) -> None:
+        self._rows.close()
+        self._fh.close()
 
 
 def write_range_log(path: str | Path, ranges: Iterator[Range] | list[Range]) -> int:
@@ -254,16 +355,36 @@ def write_range_log(path: str | Path, ranges: Iterator[Range] | list[Range]) -> 
     return n
 
 
-def _speed(value: str) -> float | None:
+def parse_speed(value: str, where: str = "speed") -> float | None:
+    """``max`` (None: as fast as possible) or a finite positive factor of real time."""
     if value == "max":
         return None
     try:
         speed = float(value)
     except ValueError:
-        speed = 0.0
-    if speed <= 0:
-        raise ConfigError("<source>", "speed", f"a positive number or 'max', got {value!r}")
+        speed = math.nan
+    if not (math.isfinite(speed) and speed > 0):
+        raise ConfigError(where, "speed", f"a finite positive number or 'max', got {value!r}")
     return speed
+
+
+def _flag(query: dict[str, str], name: str, spec: str) -> bool:
+    value = query.get(name, "0").lower()
+    if value not in ("0", "1", "true", "false", "yes", "no"):
+        raise ConfigError(f"source {spec!r}", name, f"0 or 1, got {value!r}")
+    return value in ("1", "true", "yes")
+
+
+def _max_line(query: dict[str, str], spec: str) -> int | None:
+    if "max_line" not in query:
+        return None
+    try:
+        value = int(query["max_line"])
+    except ValueError:
+        value = 0
+    if value < 256:
+        raise ConfigError(f"source {spec!r}", "max_line", f"a line length in bytes >= 256, got {query['max_line']!r}")
+    return value
 
 
 def open_source(
@@ -290,13 +411,21 @@ def open_source(
         decoder = NotificationDecoder(network)
         notes = LiveNotifications(network, backend, policy, decoder.stats, set_mode, **options)
         return DecodedSource(notes, network, tap, decoder)
-    if scheme == "replay":
+    where = f"source {spec!r}"
+    if scheme in ("replay", "csv"):
         path = parts.netloc + parts.path
-        return DecodedSource(RecordedNotifications(path, _speed(query.get("speed", "max"))), network, tap)
-    if scheme == "csv":
-        return CsvRangeSource(parts.netloc + parts.path, network, _speed(query.get("speed", "max")))
-    for ep in entry_points(group="uwb2mav.sources"):
-        if ep.name == scheme:
-            return ep.load()(spec, network, tap, policy)  # type: ignore[no-any-return]
-    raise ConfigError("<source>", "source",
-                      f"a spec starting ble://, replay://, csv:// or a plug-in scheme, got {spec!r}")
+        if not path:
+            raise ConfigError(where, "path", f"a file name after {scheme}://, as in {scheme}://session.jsonl")
+        speed = parse_speed(query.get("speed", "max"), where)
+        strict = _flag(query, "strict", spec)
+        max_line = _max_line(query, spec)
+        if scheme == "csv":
+            return CsvRangeSource(path, network, speed, strict, max_line)
+        notes = RecordedNotifications(path, speed, strict)
+        notes.reader.max_line_bytes = max_line
+        return DecodedSource(notes, network, tap)
+    plugins = {ep.name: ep for ep in entry_points(group="uwb2mav.sources")}
+    if scheme in plugins:
+        return plugins[scheme].load()(spec, network, tap, policy)  # type: ignore[no-any-return]
+    schemes = ", ".join(f"{s}://" for s in ("ble", "replay", "csv", *sorted(plugins)))
+    raise ConfigError(where, "scheme", f"a spec starting {schemes}, got {scheme + '://' if scheme else 'none'}")
