@@ -242,8 +242,29 @@ def _slug(text: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in text.lower()).strip("-")
 
 
+NODE_STYLES = ("-", "--", "-.", ":")
+"""Line styles by node, so series on top of each other (two nodes at one x) stay visible."""
+
+
+def node_colour(k: int) -> str:
+    """Node k's colour in every figure (matplotlib's tab10 cycle)."""
+    return f"C{k % 10}"
+
+
+def _variant_text(variant: str) -> str:
+    if variant == "calibrated":
+        return "calibrated ranges"
+    if variant == "uncalibrated":
+        return "uncalibrated ranges"
+    return "positions as published by run/replay" if not variant else variant
+
+
 def draw_figures(results: list[RunResult], out: Path) -> dict[str, list[Path]]:
-    """PNG figures per run (configuration): scatter, box plot, CDF, x over time."""
+    """PNG figures per run (configuration): scatter, box plot, CDF, x over time.
+
+    Node k has colour ``node_colour(k)`` in every figure; the CDF draws calibrated runs solid and
+    uncalibrated dashed; titles say which treatment a figure shows.
+    """
     from uwb2mav.plots import pyplot
 
     plt = pyplot()
@@ -255,49 +276,72 @@ def draw_figures(results: list[RunResult], out: Path) -> dict[str, list[Path]]:
         main = group[0]
         slug = _slug(name)
         paths = []
+        n = main.truth.shape[0]
         fig, ax = plt.subplots(figsize=(5, 5))
-        ax.plot(main.positions[..., 0].ravel(), main.positions[..., 1].ravel(), ".", ms=2, color="tab:blue",
-                label="estimates")
-        ax.plot(main.truth[:, 0], main.truth[:, 1], "o", mfc="none", mec="red", ms=12, label="reference")
+        for k in range(n):
+            ax.plot(main.positions[:, k, 0], main.positions[:, k, 1], ".", ms=2, color=node_colour(k), alpha=0.6,
+                    label=f"node {k} estimates")
+        ax.plot(main.truth[:, 0], main.truth[:, 1], "o", mfc="none", mec="black", ms=12, label="reference")
         for k, (x, y) in enumerate(main.truth):
-            ax.annotate(f"node {k}", (x, y), textcoords="offset points", xytext=(8, 8))
+            ax.annotate(f"node {k}", (x, y), textcoords="offset points", xytext=(8, 8), color=node_colour(k))
         ax.set_aspect("equal")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
-        ax.set_title(f"{main.label}: estimated positions")
-        ax.legend(loc="best")
+        ax.set_title(f"{main.label}: estimated positions", fontsize=10)
+        ax.legend(loc="best", fontsize=7)
         paths.append(_save(fig, out / f"{slug}-positions.png", plt))
         fig, ax = plt.subplots(figsize=(5, 4))
-        ax.boxplot([e * 100 for e in main.errors], tick_labels=[f"node {k}" for k in range(len(main.errors))])
+        box = ax.boxplot([e * 100 for e in main.errors], tick_labels=[f"node {k}" for k in range(n)],
+                         patch_artist=True)
+        for k, patch in enumerate(box["boxes"]):
+            patch.set_facecolor(node_colour(k))
+            patch.set_alpha(0.5)
         ax.set_ylabel("Euclidean error (cm)")
-        ax.set_title(f"{main.label}: error per node")
+        ax.set_title(f"{main.label}: error per node", fontsize=10)
         paths.append(_save(fig, out / f"{slug}-boxplot.png", plt))
         fig, ax = plt.subplots(figsize=(5, 4))
         for r in group:
             for k, e in enumerate(r.errors):
                 if e.size and k != 0:
                     xs = np.sort(e) * 100
-                    ax.step(xs, np.arange(1, xs.size + 1) / xs.size, where="post",
-                            ls="-" if r.variant != "uncalibrated" else "--",
+                    ax.step(xs, np.arange(1, xs.size + 1) / xs.size, where="post", color=node_colour(k),
+                            ls="--" if r.variant == "uncalibrated" else "-",
                             label=f"node {k}{f' ({r.variant})' if r.variant else ''}")
         ax.set_xlabel("Euclidean error (cm)")
         ax.set_ylabel("empirical CDF")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
-        ax.set_title(f"{name}: error CDF")
+        ax.set_title(f"{name}: error CDF" + (" (solid calibrated, dashed uncalibrated)" if len(group) > 1 else ""),
+                     fontsize=10)
         paths.append(_save(fig, out / f"{slug}-cdf.png", plt))
         fig, ax = plt.subplots(figsize=(6, 3.5))
         t = main.t - main.t[0]
-        for k in range(main.truth.shape[0]):
-            ax.plot(t, main.positions[:, k, 0], lw=0.8, label=f"node {k}")
-            ax.axhline(main.truth[k, 0], color="grey", lw=0.5, ls=":")
+        for k in range(n):
+            ax.plot(t, main.positions[:, k, 0], lw=2.4 - 1.6 * k / max(n - 1, 1), ls=NODE_STYLES[k % len(NODE_STYLES)],
+                    color=node_colour(k), alpha=0.85, zorder=n - k, label=f"node {k}")
+            ax.axhline(main.truth[k, 0], color=node_colour(k), lw=0.5, ls=":")
         ax.set_xlabel("time (s)")
         ax.set_ylabel("x (m)")
-        ax.set_title(f"{main.label}: x estimates")
+        ax.set_title(f"{main.label}: x estimates", fontsize=10)
         ax.legend(fontsize=7, ncol=4)
         paths.append(_save(fig, out / f"{slug}-x.png", plt))
         figures[name] = paths
     return figures
+
+
+def figure_captions(results: list[RunResult], figures: dict[str, list[Path]]) -> dict[Path, str]:
+    """One caption per figure, saying which treatment (calibrated, uncalibrated, as published) it shows."""
+    captions: dict[Path, str] = {}
+    for name, paths in figures.items():
+        group = [r for r in results if r.name == name]
+        main = _variant_text(group[0].variant) if group else ""
+        every = ", ".join(_variant_text(r.variant) for r in group)
+        for p in paths:
+            kind = p.stem.rsplit("-", 1)[-1]
+            what = {"positions": "estimated positions against the reference", "boxplot": "error per node",
+                    "cdf": "error CDF per node (node 0 is the origin)", "x": "x estimate over time, dotted: truth"}
+            captions[p] = f"{name}: {what.get(kind, kind)}; {every if kind == 'cdf' else main}."
+    return captions
 
 
 def _save(fig: Any, path: Path, plt: Any) -> Path:
@@ -307,15 +351,24 @@ def _save(fig: Any, path: Path, plt: Any) -> Path:
     return path
 
 
-def write_html(results: list[RunResult], figures: dict[str, list[Path]], out: Path) -> Path:
+def write_html(results: list[RunResult], figures: dict[str, list[Path]], out: Path,
+               settings: dict[str, str] | None = None) -> Path:
+    """The report page: the inputs and settings (``settings``: label -> value), the RMSE table and
+    every figure with a caption."""
     header, rows = table_rows(results)
+    captions = figure_captions(results, figures)
     parts = ["<!doctype html><html><head><meta charset='utf-8'><title>uwb2mav report</title>",
              "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
              "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}td:first-child{text-align:left}"
-             "img{max-width:48%;margin:1%}</style></head><body>",
-             "<h1>uwb2mav evaluation report</h1>",
-             "<p>RMSE in metres per node, with the Cramer-Rao bound of the layout in brackets.</p><table><tr>",
-             "".join(f"<th>{html.escape(h)}</th>" for h in header), "</tr>"]
+             "figure{display:inline-block;width:48%;margin:1%;vertical-align:top}img{max-width:100%}"
+             "figcaption{font-size:0.85em;color:#333}</style></head><body>",
+             "<h1>uwb2mav evaluation report</h1>"]
+    if settings:
+        parts.append("<h2>Inputs and settings</h2><table class='settings'>")
+        parts += [f"<tr><th>{html.escape(k)}</th><td>{html.escape(v)}</td></tr>" for k, v in settings.items()]
+        parts.append("</table>")
+    parts += ["<p>RMSE in metres per node, with the Cramer-Rao bound of the layout in brackets.</p><table><tr>",
+              "".join(f"<th>{html.escape(h)}</th>" for h in header), "</tr>"]
     for row in rows:
         parts.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>")
     parts.append("</table>")
@@ -323,7 +376,8 @@ def write_html(results: list[RunResult], figures: dict[str, list[Path]], out: Pa
         parts.append(f"<h2>{html.escape(name)}</h2>")
         for p in paths:
             data = base64.b64encode(p.read_bytes()).decode()
-            parts.append(f"<img alt='{html.escape(p.stem)}' src='data:image/png;base64,{data}'>")
+            parts.append(f"<figure><img alt='{html.escape(p.stem)}' src='data:image/png;base64,{data}'>"
+                         f"<figcaption>{html.escape(captions.get(p, p.stem))}</figcaption></figure>")
     parts.append("</body></html>")
     path = out / "report.html"
     path.write_text("\n".join(parts))

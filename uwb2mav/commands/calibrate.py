@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
+import sys
+from pathlib import Path
 
 import numpy as np
 
 from uwb2mav.ble.decoding import NotificationDecoder
-from uwb2mav.cli import example_parser
+from uwb2mav.cli import check_output, example_parser
 from uwb2mav.io.recording import RecordingReader
-from uwb2mav.network import load_network
+from uwb2mav.network import Network, load_network
 from uwb2mav.plots import PlotUnavailable, calibration_curves
 from uwb2mav.solver.calibration import (
     collect_samples,
@@ -29,12 +32,62 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("recordings", nargs="+", help="recordings, one per placement (matched to REF by file name)")
     p.add_argument("--network", required=True)
     p.add_argument("--reference", required=True, help="true node-pair distances of each placement (TOML)")
-    p.add_argument("--out", required=True, help="calibration file to write")
+    p.add_argument("--out", required=True, help="calibration file to write (an existing one needs --force)")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--model", choices=("pair", "node"), default="pair",
                    help="pair: the paper's line per tag-anchor pair; node: one offset per device, jointly")
     p.add_argument("--fit-slope", action="store_true", help="node model: also fit one shared slope")
     p.add_argument("--plot", help="draw measured versus reference with the fitted lines (PNG)")
     return p
+
+
+LARGE_RESIDUAL_M = 0.10
+"""A pair whose per-sample residual RMS exceeds this (m) is warned about: ranging noise is about 3 cm."""
+
+SAME_MEANS_M = 0.01
+"""Two placements of one pair whose mean measured distances differ by less than this (m) while their
+reference distances differ by more than ``SAME_REFERENCE_M`` look like one placement recorded twice."""
+
+SAME_REFERENCE_M = 0.05
+
+
+def check_args(args: argparse.Namespace) -> None:
+    check_output(args.out, args.force, "--out")
+    if args.plot:
+        check_output(args.plot, True, "--plot")
+
+
+def format_table(header: list[str], rows: list[list[str]], left: set[int] | None = None) -> list[str]:
+    """Columns padded to their widest cell; right-aligned except the columns in ``left``."""
+    left = left or set()
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+
+    def line(cells: list[str]) -> str:
+        return "  ".join(c.ljust(w) if i in left else c.rjust(w)
+                         for i, (c, w) in enumerate(zip(cells, widths, strict=True))).rstrip()
+
+    return [line(header), *(line(r) for r in rows)]
+
+
+def placement_warnings(paths: list[str], samples: list, network: Network) -> list[str]:
+    """Warnings for placements that look identical (same bytes, or same means at different references)."""
+    out = []
+    digests: dict[str, str] = {}
+    for path in paths:
+        digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        if digest in digests:
+            out.append(f"{path} and {digests[digest]} are the same recording (identical bytes): each placement "
+                       "needs its own recording")
+        digests.setdefault(digest, path)
+    for key, entries in sorted(placement_means(samples, network).items()):
+        for i in range(len(entries)):
+            for j in range(i + 1, len(entries)):
+                (ref_i, mean_i, *_), (ref_j, mean_j, *_) = entries[i], entries[j]
+                if abs(ref_i - ref_j) > SAME_REFERENCE_M and abs(mean_i - mean_j) < SAME_MEANS_M:
+                    out.append(f"tag {key[0]:#06x} / anchor {key[1]:#06x}: placements at {ref_i:g} m and {ref_j:g} m "
+                               f"measured the same mean ({mean_i:.3f} m vs {mean_j:.3f} m): were the nodes moved "
+                               "between recordings?")
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -49,32 +102,48 @@ def run(args: argparse.Namespace) -> int:
         ranges_by_recording[path] = ranges
     samples = collect_samples(placements, network, ranges_by_recording)
     cal = fit(samples, network, args.model, args.fit_slope)
+    warnings = placement_warnings(args.recordings, samples, network)
     print(f"{args.model} model from {len(samples)} placements")
-    print(f"{'tag':>6} {'anchor':>6} {'nodes':>5} {'slope':>8} {'intercept m':>11} {'residual m':>10} "
-          f"{'refs m':<24} samples")
+    rows = []
     for c in sorted(cal.pairs.values(), key=lambda c: (c.tag, c.anchor)):
         edge = network.edge(c.tag, c.anchor)
-        refs = ", ".join(f"{r:g}" for r in c.reference_m)
-        print(f"{c.tag:#06x} {c.anchor:#06x} {edge[0]}-{edge[1]:<3} {c.slope:8.4f} {c.intercept:11.4f} "  # type: ignore[index]
-              f"{c.residual_rms_m:10.4f} {refs:<24} {sum(c.samples)}")
+        assert edge is not None
+        rows.append([f"{c.tag:#06x}", f"{c.anchor:#06x}", f"{edge[0]}-{edge[1]}", f"{c.slope:.4f}",
+                     f"{c.intercept:.4f}", f"{c.residual_rms_m:.4f}", ", ".join(f"{r:g}" for r in c.reference_m),
+                     str(sum(c.samples))])
+        if c.residual_rms_m > LARGE_RESIDUAL_M:
+            warnings.append(f"tag {c.tag:#06x} / anchor {c.anchor:#06x}: residual {c.residual_rms_m:.3f} m is "
+                            f"large (> {LARGE_RESIDUAL_M:g} m; ranging noise is about 0.03 m): check its "
+                            "placements, reference distances and line of sight")
+    for line in format_table(["tag", "anchor", "nodes", "slope", "intercept m", "residual m", "refs m", "samples"],
+                             rows, left={6}):
+        print(line)
     if cal.model == "node":
         print("device offsets: " + ", ".join(f"{a:#06x} {o:+.4f} m" for a, o in sorted(cal.offsets_m.items()))
               + (f"; shared slope {cal.slope:.4f}" if args.fit_slope else ""))
-    print("\nmodel   train residual m   held-out error m")
+    score_rows = []
     for s in score_models(samples, network, args.fit_slope):
         held = "n/a (one placement)" if s.heldout_rms_m is None else f"{s.heldout_rms_m:.4f}"
         train = "cannot fit" if np.isnan(s.train_rms_m) else f"{s.train_rms_m:.4f}"
-        print(f"{s.model:<7} {train:>16}   {held}")
+        score_rows.append([s.model, train, held])
+    print()
+    for line in format_table(["model", "train residual m", "held-out error m"], score_rows, left={0}):
+        print(line)
+    print("(train residual: RMS of every sample about the fitted line, ranging noise included; held-out error: "
+          "each placement left out in turn, its calibrated mean distance against the reference, so noise "
+          "averages out and it can be the smaller)")
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
     save_calibration(cal, args.out)
-    print(f"\nwrote {args.out}")
+    print(f"\nwrote {args.out}" + (f" ({len(warnings)} warnings above)" if warnings else ""))
     if args.plot:
-        rows = {}
+        rows_plot = {}
         for key, entries in sorted(placement_means(samples, network).items()):
             c = cal.pairs[key]
-            rows[f"tag {key[0]:#06x} / anchor {key[1]:#06x}"] = (
+            rows_plot[f"tag {key[0]:#06x} / anchor {key[1]:#06x}"] = (
                 [e[0] for e in entries], [e[1] for e in entries], c.slope, c.intercept)
         try:
-            calibration_curves(rows, args.plot)
+            calibration_curves(rows_plot, args.plot)
             print(f"wrote {args.plot}")
         except PlotUnavailable as exc:
             print(f"no plot: {exc}")

@@ -14,7 +14,9 @@ from importlib.resources import files
 import numpy as np
 
 from uwb2mav.bridge import Bridge
-from uwb2mav.cli import example_parser
+from uwb2mav.bridge_config import GroundStation, link_problem
+from uwb2mav.cli import example_parser, seconds
+from uwb2mav.errors import UsageError
 from uwb2mav.io.sources import DecodedSource
 from uwb2mav.network import load_network
 from uwb2mav.solver.geometry import to_gauge
@@ -26,12 +28,24 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                        "rectangle, square", "uwb2mav demo --vehicles 4")
     p.add_argument("--vehicles", type=int, default=4, help="number of vehicles (4: the paper's layout)")
     p.add_argument("--flavour", choices=("ardupilot", "px4"), default="ardupilot")
-    p.add_argument("--duration", type=float, default=45.0, help="at most this many seconds (real time)")
+    p.add_argument("--duration", type=seconds, default=45.0, help="at most this many seconds (real time)")
     p.add_argument("--hover", action="store_true", help="no mission: the vehicles stay where they are")
     p.add_argument("--mission", help="mission file (default: square, rectangle, square; 4 vehicles)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--quiet", action="store_true", help="no live table")
+    p.add_argument("--gcs", action="append", default=[], metavar="SPEC",
+                   help="also send the ground-station view here (udpout:127.0.0.1:14560 for "
+                        "`uwb2mav monitor`); repeatable")
     return p
+
+
+def demo_ground_stations(specs: list[str]) -> tuple[GroundStation, ...]:
+    """``--gcs`` links, checked like a bridge config's."""
+    for spec in specs:
+        problem = link_problem(spec)
+        if problem is not None:
+            raise UsageError(f"--gcs: expected {problem}")
+    return tuple(GroundStation(spec, 2.0) for spec in specs)
 
 
 def default_network_path() -> str:
@@ -74,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         print("demo: the built-in mission flies four vehicles; pass --hover or --mission", file=sys.stderr)
         return 2
     with world.fleet:
-        config = world.bridge_config(profile=args.flavour)
+        config = world.bridge_config(profile=args.flavour, ground_stations=demo_ground_stations(args.gcs))
         notes = world.simulated_notifications(seed=args.seed, speed=1.0, duration_s=args.duration)
         source = DecodedSource(notes, network)
         bridge = Bridge(config, source).start()

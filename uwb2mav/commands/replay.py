@@ -8,7 +8,7 @@ import time
 
 from uwb2mav.bridge import Bridge
 from uwb2mav.bridge_config import load_bridge_config
-from uwb2mav.cli import example_parser
+from uwb2mav.cli import example_parser, speed
 from uwb2mav.io.sources import open_source
 from uwb2mav.signals import StopFlag
 
@@ -19,7 +19,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                        "--speed max --vehicles sitl")
     p.add_argument("recording")
     p.add_argument("--config", required=True)
-    p.add_argument("--speed", default="1", help="1 = real time, N = N times faster, max = no waiting")
+    p.add_argument("--speed", default="1", type=speed,
+                   help="1 = real time, N = N times faster (finite, > 0), max = no waiting")
     p.add_argument("--positions-out", help="write every solved frame as CSV")
     p.add_argument("--vehicles", choices=("config", "sitl"), default="config",
                    help="sitl: start mock vehicles for the config's [[vehicles]] and send to them instead")
