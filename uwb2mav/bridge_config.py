@@ -44,7 +44,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from uwb2mav.errors import ConfigError
+from uwb2mav.errors import ConfigError, OptionError
 from uwb2mav.mavlink.mav import load_signing_key
 from uwb2mav.network import Network, load_network
 from uwb2mav.solver.calibration import Calibration, load_calibration
@@ -134,11 +134,21 @@ def with_baudrate(spec: str, baudrate: int | None) -> str:
     return f"{spec},{baudrate}"
 
 
+class _OptionTable(Table):
+    """A table made from command-line options: its errors are usage errors naming the option."""
+
+    def __init__(self, data: dict, option: str) -> None:
+        super().__init__(data, "command line", option)
+
+    def error(self, name: str, expected: str) -> ConfigError:
+        return OptionError(f"{self.path}: {name}: expected {expected}")  # type: ignore[return-value]
+
+
 def parse_link_override(text: str) -> tuple[int, str]:
-    """``NODE=SPEC`` of ``--link`` as (node, spec); raises ConfigError."""
+    """``NODE=SPEC`` of ``--link`` as (node, spec); raises OptionError."""
     node, sep, spec = text.partition("=")
     if not sep or not node.strip().isdigit() or not spec:
-        raise ConfigError("command line", "--link", f"NODE=SPEC such as 1=udpout:127.0.0.1:14551, got {text!r}")
+        raise OptionError(f"--link: expected NODE=SPEC such as 1=udpout:127.0.0.1:14551, got {text!r}")
     return int(node), spec
 
 
@@ -218,7 +228,7 @@ def load_bridge_config(path: str | Path, source_override: str | None = None, lin
         vehicles.append(VehicleLink(node, with_baudrate(vt.str("link"), baudrate), sysid, v_profile, v_message))
         vt.reject_unknown()
     station_tables = root.tables("ground_stations", optional=True)
-    station_tables += [Table({"link": spec}, "command line", f"--gcs {spec}") for spec in ground_stations or []]
+    station_tables += [_OptionTable({"link": spec}, f"--gcs {spec}") for spec in ground_stations or []]
     stations = []
     for gt in station_tables:
         stations.append(GroundStation(with_baudrate(gt.str("link"), baudrate),
@@ -240,10 +250,10 @@ def _with_link_overrides(tables: list[Table], links: list[str]) -> list[Table]:
         node, spec = parse_link_override(text)
         for i, vt in enumerate(out):
             if vt.data.get("node") == node:
-                out[i] = Table({**vt.data, "link": spec}, "command line", f"--link {text} (with {vt.path})")
+                out[i] = _OptionTable({**vt.data, "link": spec}, f"--link {text} (with {vt.path} of {vt.source})")
                 break
         else:
-            out.append(Table({"node": node, "link": spec}, "command line", f"--link {text}"))
+            out.append(_OptionTable({"node": node, "link": spec}, f"--link {text}"))
     return out
 
 

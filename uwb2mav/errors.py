@@ -55,3 +55,7 @@ class UsageError(Uwb2MavError):
 class RuntimeFailure(Uwb2MavError):
     """A run started but failed (exit code 4): no vehicle answered, a mission failed, a device
     could not be reached. Subclass it for the failures of a phase (e.g. missions)."""
+
+
+class OptionError(UsageError):
+    """A command-line option's value is invalid; the message names the option and what was expected."""

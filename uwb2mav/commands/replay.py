@@ -9,7 +9,7 @@ import time
 from uwb2mav.bridge import Bridge
 from uwb2mav.bridge_config import load_bridge_config
 from uwb2mav.cli import example_parser, speed
-from uwb2mav.io.sources import open_source
+from uwb2mav.io.sources import bad_records_line, open_source
 from uwb2mav.signals import StopFlag
 
 
@@ -50,6 +50,9 @@ def run(args: argparse.Namespace) -> int:
         if fleet is not None:
             fleet.stop()
     print(f"replayed {args.recording}: {stats.frames} frames, {stats.solved} solved, {stats.dropped} dropped")
+    bad = bad_records_line(source)
+    if bad:
+        print(bad)
     for v in config.vehicles:
         line = f"  vehicle node {v.node} (system {v.system_id}): {stats.sent.get(v.node, 0)} poses sent, " \
                f"{stats.withheld.get(v.node, 0)} withheld"

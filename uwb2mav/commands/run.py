@@ -10,9 +10,9 @@ import time
 from uwb2mav.bridge import Bridge
 from uwb2mav.bridge_config import VehicleLink, config_search_path, find_config, load_bridge_config
 from uwb2mav.cli import check_output, example_parser, int_in, seconds
-from uwb2mav.errors import UsageError
+from uwb2mav.errors import ConfigError, OptionError, UsageError
 from uwb2mav.io.recording import RecordingWriter
-from uwb2mav.io.sources import open_source
+from uwb2mav.io.sources import bad_records_line, open_source
 from uwb2mav.signals import StopFlag
 
 log = logging.getLogger(__name__)
@@ -101,15 +101,33 @@ def status_line(bridge: Bridge, watch: HeartbeatWatch | None = None) -> str:
 
 def run(args: argparse.Namespace) -> int:
     config = load_bridge_config(args.config, args.source, args.link, args.gcs, args.baudrate)
-    writer = RecordingWriter(args.record, config.network) if args.record else None
-    source = open_source(config.source, config.network, tap=writer.write if writer else None)
-    live = config.source.startswith("ble:")
-    bridge = Bridge(config, source, args.positions_out, live_clock=live).start()
-    flight = None
-    if args.mission:
-        from uwb2mav.flight import FormationFlight, load_mission
+    log.info("%s: source %s, %d vehicles, %d ground stations", config.path, config.source, len(config.vehicles),
+             len(config.ground_stations))
+    for v in config.vehicles:
+        log.debug("vehicle node %d: system %d, %s, %s on %s", v.node, v.system_id, v.profile, v.message, v.link)
+    from uwb2mav.flight import FormationFlight, load_mission
 
-        flight = FormationFlight(bridge, load_mission(args.mission)).start()
+    mission = load_mission(args.mission) if args.mission else None  # every file read before anything starts
+    writer = RecordingWriter(args.record, config.network) if args.record else None
+    try:
+        source = open_source(config.source, config.network, tap=writer.write if writer else None)
+    except ConfigError as exc:
+        if writer is not None:
+            writer.close()
+        if args.source:
+            raise OptionError(f"--source: {exc}") from None
+        raise
+    live = config.source.startswith("ble:")
+    try:
+        bridge = Bridge(config, source, args.positions_out, live_clock=live).start()
+    except BaseException:
+        source.close()
+        if writer is not None:
+            writer.close()
+        raise
+    flight = None
+    if mission is not None:
+        flight = FormationFlight(bridge, mission).start()
     start = time.monotonic()
     next_report = start + 1.0
     watch = HeartbeatWatch(bridge)
@@ -132,6 +150,9 @@ def run(args: argparse.Namespace) -> int:
         if writer is not None:
             writer.close()
     print(status_line(bridge, watch))
+    bad = bad_records_line(source)
+    if bad:
+        print(bad)
     for v in watch.silent():
         print(f"vehicle node {v.node} (system {v.system_id}) on {v.link}: no HEARTBEAT received")
     if flight is not None:

@@ -343,6 +343,24 @@ class CsvRangeSource(RangeSource):
         self._fh.close()
 
 
+def bad_records(source: RangeSource) -> BadData | None:
+    """The bad-record counts of a file-backed source (range log or recording), None for others."""
+    if isinstance(source, CsvRangeSource):
+        return source.bad
+    notes = getattr(source, "notes", None)
+    if isinstance(notes, RecordedNotifications):
+        return notes.reader.bad
+    return None
+
+
+def bad_records_line(source: RangeSource) -> str | None:
+    """``"ranges.csv: 4 bad records skipped: ..."`` when the source skipped any, else None."""
+    bad = bad_records(source)
+    if bad is None or not bad.total:
+        return None
+    return f"{bad.source}: {bad.total} bad records skipped: {bad.summary()}"
+
+
 def write_range_log(path: str | Path, ranges: Iterator[Range] | list[Range]) -> int:
     """Write ranges as a CSV range log; return how many were written."""
     n = 0
