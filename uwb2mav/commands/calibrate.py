@@ -101,8 +101,10 @@ def run(args: argparse.Namespace) -> int:
             ranges.extend((r.tag, r.anchor, r.distance_m) for r in decoder.decode(note))
         ranges_by_recording[path] = ranges
     samples = collect_samples(placements, network, ranges_by_recording)
+    for w in placement_warnings(args.recordings, samples, network):
+        print(f"warning: {w}", file=sys.stderr)
     cal = fit(samples, network, args.model, args.fit_slope)
-    warnings = placement_warnings(args.recordings, samples, network)
+    warnings: list[str] = []
     print(f"{args.model} model from {len(samples)} placements")
     rows = []
     for c in sorted(cal.pairs.values(), key=lambda c: (c.tag, c.anchor)):
@@ -135,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     for w in warnings:
         print(f"warning: {w}", file=sys.stderr)
     save_calibration(cal, args.out)
-    print(f"\nwrote {args.out}" + (f" ({len(warnings)} warnings above)" if warnings else ""))
+    print(f"\nwrote {args.out}")
     if args.plot:
         rows_plot = {}
         for key, entries in sorted(placement_means(samples, network).items()):
