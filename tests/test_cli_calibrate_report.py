@@ -79,9 +79,27 @@ def test_calibrate_warns_about_identical_placements_and_large_residuals(placemen
     assert "Traceback" not in proc.stderr
     assert proc.returncode == 0, proc.stderr
     warnings = [ln for ln in proc.stderr.splitlines() if ln.startswith("warning:")]
-    assert sum("identical bytes" in w for w in warnings) == 2
-    assert any("measured the same mean" in w for w in warnings)
-    assert any(re.search(r"residual 0\.\d+ m is large", w) for w in warnings)
+    assert len(warnings) == 2, warnings
+    assert "are one recording (3 files with identical bytes)" in warnings[0]
+    assert re.search(r"5 of 5 pairs have a large residual .* residual \d\.\d+ m", warnings[1])
+
+
+def test_calibrate_warns_when_moved_placements_measure_the_same(placements: dict, tmp_path: Path) -> None:
+    tmp = placements["tmp"]
+    names = list(placements["xy"])
+    shutil.copy(tmp / names[0], tmp_path / names[0])
+    shutil.copy(tmp / names[2], tmp_path / names[2])
+    # the 2 m placement re-recorded without moving the nodes from 1 m: other bytes, same distances
+    net = load_network(EXAMPLES / "paper-square.toml")
+    record_simulation(tmp_path / names[1], net, placements["xy"][names[0]],
+                      ErrorModel(node_offsets_m={0: 0.1, 1: 0.05}), seed=77, duration_s=3.0)
+    proc = cli("calibrate", "--network", str(placements["net"]), "--reference", str(placements["ref"]),
+               *[str(tmp_path / n) for n in names], "--out", str(tmp_path / "cal.toml"))
+    assert proc.returncode == 0, proc.stderr
+    warnings = [ln for ln in proc.stderr.splitlines() if ln.startswith("warning:")]
+    expected = f"placements {names[0]} and {names[1]}: 5 of 5 pairs measured about the same mean"
+    assert any(expected in w for w in warnings), warnings
+    assert not any("identical bytes" in w for w in warnings)
 
 
 def test_report_html_names_inputs_and_treatments(placements: dict, tmp_path: Path) -> None:

@@ -15,6 +15,7 @@ from uwb2mav.io.recording import RecordingReader
 from uwb2mav.network import Network, load_network
 from uwb2mav.plots import PlotUnavailable, calibration_curves
 from uwb2mav.solver.calibration import (
+    PlacementSamples,
     collect_samples,
     fit,
     load_reference,
@@ -44,9 +45,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 LARGE_RESIDUAL_M = 0.10
 """A pair whose per-sample residual RMS exceeds this (m) is warned about: ranging noise is about 3 cm."""
 
-SAME_MEANS_M = 0.01
-"""Two placements of one pair whose mean measured distances differ by less than this (m) while their
-reference distances differ by more than ``SAME_REFERENCE_M`` look like one placement recorded twice."""
+SAME_FRACTION = 0.2
+"""Two placements of one pair whose mean measured distances differ by less than this fraction of the
+difference of their reference distances (more than ``SAME_REFERENCE_M`` apart) look like one placement
+recorded twice: a ranging slope is close to 1."""
 
 SAME_REFERENCE_M = 0.05
 
@@ -69,24 +71,39 @@ def format_table(header: list[str], rows: list[list[str]], left: set[int] | None
     return [line(header), *(line(r) for r in rows)]
 
 
-def placement_warnings(paths: list[str], samples: list, network: Network) -> list[str]:
-    """Warnings for placements that look identical (same bytes, or same means at different references)."""
+def placement_warnings(paths: list[str], samples: list[PlacementSamples], network: Network) -> list[str]:
+    """Warnings for placements that look identical: the same bytes, or the same mean distances
+    although their reference distances differ."""
     out = []
-    digests: dict[str, str] = {}
+    digest_of: dict[str, str] = {}
+    groups: dict[str, list[str]] = {}
     for path in paths:
         digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
-        if digest in digests:
-            out.append(f"{path} and {digests[digest]} are the same recording (identical bytes): each placement "
-                       "needs its own recording")
-        digests.setdefault(digest, path)
-    for key, entries in sorted(placement_means(samples, network).items()):
-        for i in range(len(entries)):
-            for j in range(i + 1, len(entries)):
-                (ref_i, mean_i, *_), (ref_j, mean_j, *_) = entries[i], entries[j]
-                if abs(ref_i - ref_j) > SAME_REFERENCE_M and abs(mean_i - mean_j) < SAME_MEANS_M:
-                    out.append(f"tag {key[0]:#06x} / anchor {key[1]:#06x}: placements at {ref_i:g} m and {ref_j:g} m "
-                               f"measured the same mean ({mean_i:.3f} m vs {mean_j:.3f} m): were the nodes moved "
-                               "between recordings?")
+        digest_of[Path(path).name] = digest
+        groups.setdefault(digest, []).append(path)
+    for group in groups.values():
+        if len(group) > 1:
+            out.append(f"{', '.join(group)} are one recording ({len(group)} files with identical bytes): each "
+                       "placement needs its own recording")
+    for i, a in enumerate(samples):
+        for b in samples[i + 1:]:
+            da, db = digest_of.get(Path(a.name).name), digest_of.get(Path(b.name).name)
+            if da is not None and da == db:
+                continue
+            same, compared = 0, 0
+            for key in set(a.measured) & set(b.measured):
+                edge = network.edge(*key)
+                if edge is None or not a.measured[key] or not b.measured[key]:
+                    continue
+                compared += 1
+                d_ref = abs(a.truth[edge] - b.truth[edge])
+                d_mean = abs(np.mean(a.measured[key]) - np.mean(b.measured[key]))
+                if d_ref > SAME_REFERENCE_M and d_mean < SAME_FRACTION * d_ref:
+                    same += 1
+            if same:
+                out.append(f"placements {a.name} and {b.name}: {same} of {compared} pairs measured about the same "
+                           f"mean distance (they differ by less than {SAME_FRACTION:.0%} of what the reference "
+                           "distances say): were the nodes moved between the recordings?")
     return out
 
 
@@ -107,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
     warnings: list[str] = []
     print(f"{args.model} model from {len(samples)} placements")
     rows = []
+    large = []
     for c in sorted(cal.pairs.values(), key=lambda c: (c.tag, c.anchor)):
         edge = network.edge(c.tag, c.anchor)
         assert edge is not None
@@ -114,9 +132,13 @@ def run(args: argparse.Namespace) -> int:
                      f"{c.intercept:.4f}", f"{c.residual_rms_m:.4f}", ", ".join(f"{r:g}" for r in c.reference_m),
                      str(sum(c.samples))])
         if c.residual_rms_m > LARGE_RESIDUAL_M:
-            warnings.append(f"tag {c.tag:#06x} / anchor {c.anchor:#06x}: residual {c.residual_rms_m:.3f} m is "
-                            f"large (> {LARGE_RESIDUAL_M:g} m; ranging noise is about 0.03 m): check its "
-                            "placements, reference distances and line of sight")
+            large.append(c)
+    if large:
+        worst = max(large, key=lambda c: c.residual_rms_m)
+        warnings.append(f"{len(large)} of {len(cal.pairs)} pairs have a large residual (> {LARGE_RESIDUAL_M:g} m; "
+                        f"ranging noise is about 0.03 m), the largest tag {worst.tag:#06x} / anchor "
+                        f"{worst.anchor:#06x} with residual {worst.residual_rms_m:.3f} m: check the placements, "
+                        "the reference distances and the line of sight")
     for line in format_table(["tag", "anchor", "nodes", "slope", "intercept m", "residual m", "refs m", "samples"],
                              rows, left={6}):
         print(line)
@@ -125,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
               + (f"; shared slope {cal.slope:.4f}" if args.fit_slope else ""))
     score_rows = []
     for s in score_models(samples, network, args.fit_slope):
-        held = "n/a (one placement)" if s.heldout_rms_m is None else f"{s.heldout_rms_m:.4f}"
+        held = f"{s.heldout_rms_m:.4f}" if s.heldout_rms_m is not None else (
+            "n/a (one placement)" if len(samples) == 1 else "n/a (no fold could be fitted)")
         train = "cannot fit" if np.isnan(s.train_rms_m) else f"{s.train_rms_m:.4f}"
         score_rows.append([s.model, train, held])
     print()
