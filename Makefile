@@ -9,6 +9,8 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 
 $(STAMP): pyproject.toml | $(PY)
+	@echo "Installing uwb2mav and its dependencies (numpy, scipy, pymavlink, pygatt, ruckig, matplotlib, bumble,"
+	@echo "pytest) into $(VENV); the first run only, about a minute..."
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
