@@ -170,6 +170,10 @@ def corpus(tmp: Path) -> list[Case]:
         add(f"replay --speed {value}", ["replay", str(tmp / "hello.jsonl"), "--config", good_cfg, "--speed", value],
             2, "--speed", "finite positive")
     add("monitor --duration -1", ["monitor", "--duration", "-1"], 2, "--duration")
+    add("monitor --link without scheme", ["monitor", "--link", "foo"], 2, "--link", "explicit link", "'foo'")
+    add("replay --positions-out a directory", ["replay", str(tmp / "hello.jsonl"), "--config", good_cfg,
+                                               "--positions-out", str(tmp / "netdir")], 2, "--positions-out",
+        "directory")
     add("demo --duration 0", ["demo", "--duration", "0"], 2, "--duration")
     add("demo --gcs without scheme", ["demo", "--gcs", "127.0.0.1:14560", "--duration", "1"], 2, "--gcs",
         "explicit link")

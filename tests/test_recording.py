@@ -103,3 +103,78 @@ def test_replay_source_decodes(tmp_path: Path, paper_network) -> None:
         ranges = [r for batch in src for r in batch]
     assert len(ranges) == 10
     assert ranges[0] == Range(100.0, 0x1A01, 0x1B00, 3.0, 100)
+
+
+def test_lines_are_read_in_bounded_pieces(tmp_path: Path) -> None:
+    import io
+
+    from uwb2mav.io.baddata import read_lines
+
+    class Counting(io.BytesIO):
+        largest = 0
+
+        def readline(self, size: int = -1) -> bytes:  # type: ignore[override]
+            data = super().readline(size)
+            Counting.largest = max(Counting.largest, len(data))
+            return data
+
+    stream = Counting(b"short\n" + b"x" * 1_000_000 + b"\nafter\nlast")
+    lines = list(read_lines(stream, tmp_path / "f", max_line_bytes=1024))  # type: ignore[arg-type]
+    assert [(ln.number, ln.too_long, ln.length) for ln in lines] == [(1, False, 6), (2, True, 1_000_001),
+                                                                     (3, False, 6), (4, False, 4)]
+    assert len(lines[1].data) == 1024 and Counting.largest <= 1025
+    assert lines[3].data == b"last"
+
+
+def test_excerpts_hold_at_most_200_characters() -> None:
+    from uwb2mav.io.baddata import excerpt
+
+    assert excerpt("abc\n") == "'abc'"
+    cut = excerpt("é" * 5000)
+    assert cut.startswith("'" + "é" * 200 + "'...") and cut.endswith("(5000 characters)")
+    assert excerpt(b"\xff\xfeab") == repr("\ufffd\ufffdab")
+
+
+def test_gzip_recording_reads_like_the_plain_one(tmp_path: Path, paper_network) -> None:
+    import gzip
+
+    plain = tmp_path / "s.jsonl"
+    with RecordingWriter(plain, paper_network) as w:
+        for note in _notes(30):
+            w.write(note)
+    packed = tmp_path / "s.jsonl.gz"
+    packed.write_bytes(gzip.compress(plain.read_bytes()))
+    assert list(RecordingReader(packed)) == list(RecordingReader(plain)) == _notes(30)
+    torn = tmp_path / "torn.gz"
+    torn.write_bytes(gzip.compress(plain.read_bytes())[:-30])  # cut inside the compressed stream
+    with pytest.raises(RecordingError, match=r"torn\.gz:\d+: cannot read"):
+        list(RecordingReader(torn))
+
+
+def test_recording_writer_refuses_to_overwrite_unless_asked(tmp_path: Path, paper_network) -> None:
+    from uwb2mav.io.recording import OutputExists
+
+    path = tmp_path / "s.jsonl"
+    path.write_text("precious\n")
+    with pytest.raises(OutputExists, match=r"s\.jsonl: the recording exists; pass --force"):
+        RecordingWriter(path, paper_network, overwrite=False)
+    assert path.read_text() == "precious\n"
+    with pytest.raises(RecordingError, match=r"directory .*missing does not exist"):
+        RecordingWriter(tmp_path / "missing" / "s.jsonl", paper_network)
+
+
+def test_paced_replay_returns_within_the_timeout(tmp_path: Path, paper_network) -> None:
+    import time
+
+    from uwb2mav.io.sources import RecordedNotifications
+
+    path = tmp_path / "s.jsonl"
+    with RecordingWriter(path, paper_network) as w:
+        for note in _notes(3):
+            w.write(note)
+    notes = RecordedNotifications(path, speed=1e-6)
+    assert notes.recv(0.05) == _notes(1)[0]  # the first sets the clock
+    start = time.monotonic()
+    assert notes.recv(0.05) is False  # due in 1e5 s: not yet, but back within the timeout
+    assert notes.recv(None) is False  # no timeout: still back after at most MAX_WAIT_S
+    assert time.monotonic() - start < 0.05 + 0.25 + 0.2

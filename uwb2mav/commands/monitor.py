@@ -15,7 +15,9 @@ import threading
 import time
 from typing import Any
 
+from uwb2mav.bridge_config import link_problem
 from uwb2mav.cli import example_parser, int_in, seconds
+from uwb2mav.errors import OptionError
 from uwb2mav.mavlink.mav import MavLink, mavlink
 from uwb2mav.mavlink.publisher import decode_ground_station
 from uwb2mav.network import Network, load_network
@@ -43,6 +45,12 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--system-id", type=int_in(1, 255), default=254, help="this ground station's system id")
     p.add_argument("--plot", action="store_true", help="live formation plot (needs matplotlib and a display)")
     return p
+
+
+def check_args(args: argparse.Namespace) -> None:
+    problem = link_problem(args.link)
+    if problem is not None:
+        raise OptionError(f"--link: expected {problem}")
 
 
 def flag_names(flags: int) -> str:

@@ -8,7 +8,7 @@ import time
 
 from uwb2mav.bridge import Bridge
 from uwb2mav.bridge_config import load_bridge_config
-from uwb2mav.cli import example_parser, speed
+from uwb2mav.cli import check_output, example_parser, speed
 from uwb2mav.io.sources import bad_records_line, open_source
 from uwb2mav.signals import StopFlag
 
@@ -25,6 +25,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--vehicles", choices=("config", "sitl"), default="config",
                    help="sitl: start mock vehicles for the config's [[vehicles]] and send to them instead")
     return p
+
+
+def check_args(args: argparse.Namespace) -> None:
+    if args.positions_out:
+        check_output(args.positions_out, True, "--positions-out")
 
 
 def run(args: argparse.Namespace) -> int:
