@@ -81,8 +81,10 @@ def test_monitor_shows_stale_within_two_seconds_after_the_bridge_stops(tmp_path:
         assert live is not None, reader.text()[-2000:]
         assert reader.first(r"heartbeat \d+\.\d s ago, ok", after=live) is not None
         screen = reader.text()
-        assert re.search(r"tags: node 0 \d+\.\d Hz \d+ gaps, node 2 .*, node 3 ", screen), screen[-1500:]
-        assert re.search(r"residual \d+\.\d cm", screen) and "e-" not in screen.split("residual")[-1][:30]
+        assert re.search(r"tags: node 0 \(t0\) \d+\.\d Hz \d+ gaps, node 2 \(t1\) .*, node 3 \(t2\) ", screen), \
+            screen[-1500:]
+        assert re.search(r"uwb_rms \d+\.\d cm \(residual\)", screen)
+        assert "e-" not in screen.split("uwb_rms")[-1][:30]
         bridge.terminate()
         bridge.communicate(timeout=30)
         stopped = time.monotonic()

@@ -67,6 +67,8 @@ _API: dict[str, str] = {
     "TransportError": "uwb2mav.errors",
     "CalibrationError": "uwb2mav.errors",
     "LocalizationError": "uwb2mav.errors",
+    "UsageError": "uwb2mav.errors",
+    "RuntimeFailure": "uwb2mav.errors",
 }
 
 __all__ = [
@@ -110,6 +112,8 @@ __all__ = [
     "TransportError",
     "CalibrationError",
     "LocalizationError",
+    "UsageError",
+    "RuntimeFailure",
 ]
 
 if TYPE_CHECKING:  # pragma: no cover - static view of the lazy names
@@ -122,8 +126,10 @@ if TYPE_CHECKING:  # pragma: no cover - static view of the lazy names
         ConfigError,
         LocalizationError,
         RecordingError,
+        RuntimeFailure,
         TransportError,
         TruncatedNotification,
+        UsageError,
         Uwb2MavError,
     )
     from uwb2mav.flight import FormationFlight, Mission, load_mission

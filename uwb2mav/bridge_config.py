@@ -48,7 +48,7 @@ from uwb2mav.errors import ConfigError, OptionError
 from uwb2mav.mavlink.mav import load_signing_key
 from uwb2mav.network import Network, load_network
 from uwb2mav.solver.calibration import Calibration, load_calibration
-from uwb2mav.tomlcheck import Table, check_format, load_toml
+from uwb2mav.tomlcheck import SERIAL_PREFIXES, Table, check_format, link_problem, load_toml
 
 BRIDGE_FORMAT = "uwb2mav-bridge"
 PROFILES = ("ardupilot", "px4")
@@ -96,35 +96,6 @@ class BridgeConfig:
 def _path(base: Path, value: str) -> Path:
     p = Path(value)
     return p if p.is_absolute() else base / p
-
-
-LINK_SCHEMES = ("udpout", "udpin", "udp", "udpbcast", "tcp", "tcpin")
-"""Network link schemes of pymavlink connection strings; serial links are device paths."""
-
-SERIAL_PREFIXES = ("/dev/", "COM")
-
-
-def link_problem(spec: str) -> str | None:
-    """What is wrong with a MAVLink link spec, or None when it is usable.
-
-    Accepted: ``udpout:HOST:PORT``, ``udpin:HOST:PORT``, ``udp:``/``udpbcast:``/``tcp:``/``tcpin:HOST:PORT``,
-    and serial devices ``/dev/ttyUSB0`` or ``/dev/ttyAMA0,921600`` (``COM3`` on Windows). A bare
-    ``HOST:PORT`` is refused: pymavlink would silently listen on it.
-    """
-    expected = ("an explicit link such as udpout:127.0.0.1:14551, udpin:0.0.0.0:14550, tcp:HOST:PORT "
-                "or /dev/ttyAMA0,921600")
-    if spec.startswith(SERIAL_PREFIXES):
-        _, _, baud = spec.partition(",")
-        if baud and not (baud.isdigit() and int(baud) > 0):
-            return f"a serial device with a positive baud rate (/dev/ttyAMA0,921600), got {spec!r}"
-        return None
-    scheme, sep, rest = spec.partition(":")
-    if not sep or scheme not in LINK_SCHEMES:
-        return f"{expected}, got {spec!r}"
-    host, sep, port = rest.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        return f"{scheme}:HOST:PORT with a port 1..65535, got {spec!r}"
-    return None
 
 
 def with_baudrate(spec: str, baudrate: int | None) -> str:

@@ -156,7 +156,30 @@ def add_common(p: argparse.ArgumentParser, top: bool) -> None:
                    help="longest line read from a data file; longer lines are skipped as bad records")
 
 
-def build_parser() -> argparse.ArgumentParser:
+TOP_OPTIONS_WITH_VALUES = ("--log-file", "--max-line-bytes")
+
+
+def command_of(argv: list[str]) -> str | None:
+    """The subcommand named in ``argv`` (skipping the values of the common options), or None."""
+    skip = False
+    for token in argv:
+        if skip:
+            skip = False
+            continue
+        if token in TOP_OPTIONS_WITH_VALUES:
+            skip = True
+        elif token == "--":
+            return None
+        elif token in COMMANDS:
+            return token
+        elif not token.startswith("-"):
+            return None
+    return None
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line; with ``only``, just that subcommand's module is imported (the
+    others are placeholders), so a command starts without loading what it does not use."""
     parser = argparse.ArgumentParser(
         prog="uwb2mav",
         description="Relative UWB localization of DWM1001 nodes over BLE, bridged to MAVLink.",
@@ -167,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_common(parser, top=True)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
+        if only is not None and name != only:
+            sub.add_parser(name)
+            continue
         module = importlib.import_module(f"uwb2mav.commands.{name}")
         p = module.add_parser(sub)
         add_common(p, top=False)
@@ -229,7 +255,8 @@ def os_error_line(exc: OSError) -> tuple[str, int]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(command_of(argv))
     args = parser.parse_args(argv)
     args.quiet = bool(getattr(args, "quiet", False))
     prefix = f"uwb2mav {args.command}: error:"

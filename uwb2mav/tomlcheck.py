@@ -41,6 +41,13 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(str(path), "syntax", f"valid TOML ({exc})") from None
 
 
+def _bounds(lo: float | None, hi: float | None, sep: str) -> str:
+    """``in 1..5`` / ``in [0.1, 2]``, or ``>= lo`` / ``<= hi`` when one side is open."""
+    if lo is not None and hi is not None:
+        return f"in {lo}..{hi}" if sep == ".." else f"in [{lo}, {hi}]"
+    return f">= {lo}" if lo is not None else f"<= {hi}"
+
+
 class Table:
     """A TOML table with its file and dotted path, handing out checked values."""
 
@@ -76,7 +83,7 @@ class Table:
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(name, f"an integer, got {value!r}")
         if (lo is not None and value < lo) or (hi is not None and value > hi):
-            raise self.error(name, f"an integer in {lo}..{hi}, got {value}")
+            raise self.error(name, f"an integer {_bounds(lo, hi, '..')}, got {value}")
         return value
 
     def float(self, name: str, default: Any = ..., lo: float | None = None, hi: float | None = None) -> Any:
@@ -86,7 +93,7 @@ class Table:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             raise self.error(name, f"a finite number, got {value!r}")
         if (lo is not None and value < lo) or (hi is not None and value > hi):
-            raise self.error(name, f"a number in [{lo}, {hi}], got {value}")
+            raise self.error(name, f"a number {_bounds(lo, hi, ', ')}, got {value}")
         return float(value)
 
     def str(self, name: str, default: Any = ..., choices: tuple[str, ...] | None = None) -> Any:
@@ -149,3 +156,32 @@ def check_format(table: Table, fmt: str, versions: tuple[int, ...]) -> int:
             "version", f"a version this software reads ({', '.join(map(str, versions))}), got {version}"
         )
     return version
+
+
+LINK_SCHEMES = ("udpout", "udpin", "udp", "udpbcast", "tcp", "tcpin")
+"""Network link schemes of pymavlink connection strings; serial links are device paths."""
+
+SERIAL_PREFIXES = ("/dev/", "COM")
+
+
+def link_problem(spec: str) -> str | None:
+    """What is wrong with a MAVLink link spec, or None when it is usable.
+
+    Accepted: ``udpout:HOST:PORT``, ``udpin:HOST:PORT``, ``udp:``/``udpbcast:``/``tcp:``/``tcpin:HOST:PORT``,
+    and serial devices ``/dev/ttyUSB0`` or ``/dev/ttyAMA0,921600`` (``COM3`` on Windows). A bare
+    ``HOST:PORT`` is refused: pymavlink would silently listen on it.
+    """
+    expected = ("an explicit link such as udpout:127.0.0.1:14551, udpin:0.0.0.0:14550, tcp:HOST:PORT "
+                "or /dev/ttyAMA0,921600")
+    if spec.startswith(SERIAL_PREFIXES):
+        _, _, baud = spec.partition(",")
+        if baud and not (baud.isdigit() and int(baud) > 0):
+            return f"a serial device with a positive baud rate (/dev/ttyAMA0,921600), got {spec!r}"
+        return None
+    scheme, sep, rest = spec.partition(":")
+    if not sep or scheme not in LINK_SCHEMES:
+        return f"{expected}, got {spec!r}"
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        return f"{scheme}:HOST:PORT with a port 1..65535, got {spec!r}"
+    return None

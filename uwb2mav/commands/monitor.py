@@ -15,14 +15,15 @@ import threading
 import time
 from typing import Any
 
-from uwb2mav.bridge_config import link_problem
 from uwb2mav.cli import example_parser, int_in, seconds
 from uwb2mav.errors import OptionError
 from uwb2mav.mavlink.mav import MavLink, mavlink
-from uwb2mav.mavlink.publisher import decode_ground_station
 from uwb2mav.network import Network, load_network
 from uwb2mav.signals import StopFlag
-from uwb2mav.solver.flags import NodeFlag
+from uwb2mav.tomlcheck import link_problem
+
+# The link is opened before the solver's modules (scipy) load, so the monitor listens within half a
+# second of starting; decode_ground_station and NodeFlag are imported after that.
 
 STALE_S = 1.5
 """A node's data or the bridge's heartbeat older than this (s) is shown as stale: the bridge sends
@@ -31,8 +32,9 @@ heartbeats at 1 Hz and the ground-station view at 2 Hz by default."""
 REFRESH_S = 0.25
 """Screen refresh period on a terminal (s); once a second when the output is not a terminal."""
 
-FLAG_NAMES = {NodeFlag.UNDERDETERMINED: "unlocated", NodeFlag.MIRROR: "mirror?", NodeFlag.DEGENERATE: "collinear",
-              NodeFlag.NOT_CONVERGED: "not-converged"}
+FLAG_NAMES = {"UNDERDETERMINED": "unlocated", "MIRROR": "mirror?", "DEGENERATE": "collinear",
+              "NOT_CONVERGED": "not-converged"}
+"""Short names of the NodeFlag bits (uwb2mav.solver.flags)."""
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -55,10 +57,13 @@ def check_args(args: argparse.Namespace) -> None:
 
 def flag_names(flags: int) -> str:
     """``ok`` or the names of the set NodeFlag bits, ``+``-joined."""
+    from uwb2mav.solver.flags import NodeFlag
+
     if flags < 0:
         return "?"
-    names = [name for bit, name in FLAG_NAMES.items() if flags & bit]
-    unknown = flags & ~sum(FLAG_NAMES)
+    bits = {NodeFlag[key]: name for key, name in FLAG_NAMES.items()}
+    names = [name for bit, name in bits.items() if flags & bit]
+    unknown = flags & ~sum(bits)
     if unknown:
         names.append(f"0x{unknown:x}")
     return "+".join(names) or "ok"
@@ -75,6 +80,9 @@ class MonitorView:
         self.messages = 0
         self.network = network
         self._lock = threading.Lock()
+        from uwb2mav.mavlink.publisher import decode_ground_station
+
+        self._decode = decode_ground_station
 
     def handle(self, msg: Any) -> None:
         now = time.monotonic()
@@ -86,7 +94,7 @@ class MonitorView:
                     self.bridge_sysid = msg.get_srcSystem()
                 return
             self.messages += 1
-            decode_ground_station(msg, self.view)
+            self._decode(msg, self.view)
             if kind in ("DEBUG_VECT", "DEBUG_FLOAT_ARRAY"):
                 name = msg.name if isinstance(msg.name, str) else msg.name.decode()
                 if kind == "DEBUG_VECT" and name.startswith("UWB") and name[3:].isdigit():
@@ -141,16 +149,16 @@ class MonitorView:
             return []
         parts = []
         if "uwb_rms" in health:
-            parts.append(f"residual {health['uwb_rms'] * 100:.1f} cm")
+            parts.append(f"uwb_rms {health['uwb_rms'] * 100:.1f} cm (residual)")
         if "uwb_hz" in health:
-            parts.append(f"solved {health['uwb_hz']:.1f} frames/s")
+            parts.append(f"uwb_hz {health['uwb_hz']:.1f} solved frames/s")
         if "uwb_drop" in health:
-            parts.append(f"dropped {health['uwb_drop']:.0f} frames")
+            parts.append(f"uwb_drop {health['uwb_drop']:.0f} frames without a solution")
         per: dict[str, dict[str, float]] = {}
         for name, value in health.items():
             label = self.health_label(name)
             if label is not None:
-                per.setdefault(label[0], {})[label[1]] = value
+                per.setdefault(f"{label[0]} ({name.partition('_')[0]})", {})[label[1]] = value
             elif name not in ("uwb_rms", "uwb_hz", "uwb_drop"):
                 parts.append(f"{name} {value:.3g}")
         lines = ["health: " + ", ".join(parts)] if parts else []
@@ -171,29 +179,16 @@ def display_problem() -> str | None:
 
 def run(args: argparse.Namespace) -> int:
     network = load_network(args.network) if args.network else None
-    state = MonitorView(network)
-    plot = None
-    if args.plot:
-        from uwb2mav.plots import PlotUnavailable, pyplot
-
-        problem = display_problem()
-        if problem is None:
-            try:
-                plt = pyplot(interactive=True)
-                plt.ion()
-                plot = plt.subplots()
-            except PlotUnavailable as exc:
-                problem = str(exc)
-        if problem is not None:
-            print(f"--plot: {problem}; showing the table only", file=sys.stderr)
-    link = MavLink(args.link, args.system_id, source_component=190, name="monitor")
-    link.on_message(state.handle)
-    link.start(heartbeat_hz=0)
+    link = MavLink(args.link, args.system_id, source_component=190, name="monitor")  # listening from here on
     print(f"listening on {args.link} for the bridge's HEARTBEAT and ground-station messages", flush=True)
-    start = time.monotonic()
-    tty = sys.stdout.isatty()
-    period = REFRESH_S if tty else 1.0
     try:
+        state = MonitorView(network)
+        plot = open_plot() if args.plot else None
+        link.on_message(state.handle)
+        link.start(heartbeat_hz=0)
+        start = time.monotonic()
+        tty = sys.stdout.isatty()
+        period = REFRESH_S if tty else 1.0
         with StopFlag() as stop:
             while not stop.is_set() and (args.duration is None or time.monotonic() - start < args.duration):
                 time.sleep(period)
@@ -206,6 +201,22 @@ def run(args: argparse.Namespace) -> int:
     finally:
         link.close()
     return 0
+
+
+def open_plot() -> Any:
+    """A live figure, or None after saying why there can be none."""
+    from uwb2mav.plots import PlotUnavailable, pyplot
+
+    problem = display_problem()
+    if problem is None:
+        try:
+            plt = pyplot(interactive=True)
+            plt.ion()
+            return plt.subplots()
+        except PlotUnavailable as exc:
+            problem = str(exc)
+    print(f"--plot: {problem}; showing the table only", file=sys.stderr)
+    return None
 
 
 def draw(plot: Any, view: dict[str, Any]) -> None:
