@@ -185,6 +185,8 @@ def corpus(tmp: Path) -> list[Case]:
     add("--log-file in a missing directory", ["run", "--config", good_cfg, "--log-file",
                                               str(tmp / "no" / "x.log")], 2, "--log-file", "x.log")
     add("unknown command", ["fly"], 2, "invalid choice")
+    add("scan with no BLED112 dongle", ["scan", "--backend", "bgapi", "--port", str(tmp / "ttyACM9")], 4,
+        "BLE backend", "ttyACM9")
     return cases
 
 

@@ -212,11 +212,15 @@ def setup_logging(args: argparse.Namespace) -> None:
     level = logging.ERROR if args.quiet else logging.WARNING - 10 * min(verbose, 2)
     root = logging.getLogger()
     for handler in list(root.handlers):
-        root.removeHandler(handler)
-    console = logging.StreamHandler(sys.stderr)
-    console.setLevel(level)
-    console.setFormatter(logging.Formatter(LOG_FORMAT))
-    root.addHandler(console)
+        if getattr(handler, "_uwb2mav", False):  # ours from an earlier main() in this process
+            root.removeHandler(handler)
+            handler.close()
+    if not root.handlers:  # as logging.basicConfig: an embedding program's (or pytest's) handlers stay in charge
+        console = logging.StreamHandler(sys.stderr)
+        console._uwb2mav = True  # type: ignore[attr-defined]
+        console.setLevel(level)
+        console.setFormatter(logging.Formatter(LOG_FORMAT))
+        root.addHandler(console)
     lowest = level
     if args.log_file:
         try:
@@ -224,6 +228,7 @@ def setup_logging(args: argparse.Namespace) -> None:
         except OSError as exc:
             raise UsageError(f"--log-file {args.log_file}: cannot open for appending ({exc.strerror or exc})") from None
         file_level = min(level, logging.INFO)
+        handler._uwb2mav = True  # type: ignore[attr-defined]
         handler.setLevel(file_level)
         handler.setFormatter(logging.Formatter(LOG_FORMAT))
         root.addHandler(handler)
@@ -254,6 +259,12 @@ def os_error_line(exc: OSError) -> tuple[str, int]:
     return f"{what} ({exc})", EXIT_RUNTIME
 
 
+def ble_backend_error(exc: BaseException) -> bool:
+    """A pygatt error (no dongle, adapter down, device gone): a device failure, not a bug of ours."""
+    module = sys.modules.get("pygatt.exceptions")
+    return module is not None and isinstance(exc, module.BLEError)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser(command_of(argv))
@@ -281,7 +292,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"uwb2mav {args.command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except Exception:  # noqa: BLE001 - the one place a traceback is right: a bug
+    except Exception as exc:  # noqa: BLE001 - the one place a traceback is right: a bug
+        if ble_backend_error(exc):
+            print(f"{prefix} BLE backend: {exc} (is the adapter or dongle plugged in, and the port right?)",
+                  file=sys.stderr)
+            return EXIT_RUNTIME
         traceback.print_exc()
         print(f"uwb2mav {args.command}: internal error (uwb2mav {__version__}, Python {platform.python_version()}): "
               f"{BUG_REPORT}", file=sys.stderr)

@@ -6,7 +6,6 @@ import argparse
 import dataclasses
 import time
 
-from uwb2mav.bridge import Bridge
 from uwb2mav.bridge_config import load_bridge_config
 from uwb2mav.cli import check_output, example_parser, speed
 from uwb2mav.io.sources import bad_records_line, open_source
@@ -34,6 +33,8 @@ def check_args(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = load_bridge_config(args.config)
+    from uwb2mav.bridge import Bridge  # the solver loads once the config is known to be good
+
     fleet = None
     if args.vehicles == "sitl":
         from sitl.vehicle import Fleet, MockVehicle, free_udp_ports

@@ -6,8 +6,8 @@ import argparse
 import logging
 import sys
 import time
+from typing import TYPE_CHECKING
 
-from uwb2mav.bridge import Bridge
 from uwb2mav.bridge_config import VehicleLink, config_search_path, find_config, load_bridge_config
 from uwb2mav.cli import check_output, example_parser, int_in, seconds
 from uwb2mav.errors import ConfigError, OptionError, UsageError
@@ -60,6 +60,10 @@ def check_args(args: argparse.Namespace) -> None:
         check_output(args.positions_out, True, "--positions-out")
 
 
+if TYPE_CHECKING:
+    from uwb2mav.bridge import Bridge
+
+
 class HeartbeatWatch:
     """Which vehicles have sent a HEARTBEAT on their link; warns once per vehicle after ``grace_s``."""
 
@@ -101,6 +105,8 @@ def status_line(bridge: Bridge, watch: HeartbeatWatch | None = None) -> str:
 
 def run(args: argparse.Namespace) -> int:
     config = load_bridge_config(args.config, args.source, args.link, args.gcs, args.baudrate)
+    from uwb2mav.bridge import Bridge  # the solver loads once the inputs are known to be good
+
     log.info("%s: source %s, %d vehicles, %d ground stations", config.path, config.source, len(config.vehicles),
              len(config.ground_stations))
     for v in config.vehicles:
