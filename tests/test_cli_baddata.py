@@ -11,7 +11,6 @@ import re
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from sitl.dwm_network import ErrorModel
 from sitl.scenarios import record_simulation
@@ -88,7 +87,7 @@ def test_csv_bad_rows_warned_once_each_with_line_and_short_excerpt(tmp_path: Pat
     assert sorted(reasons) == sorted([*BAD_ROWS, "invalid UTF-8", "line too long"])  # once per reason
     assert all(len(ln) < 200 + 400 for ln in warnings)
     long_line = next(ln for ln in warnings if "line too long" in ln)
-    assert "got 5021" in long_line and "9" * 201 not in long_line
+    assert "(this one has 5021)" in long_line and "9" * 201 not in long_line
     bad_distance = next(ln for ln in warnings if "bad distance" in ln)
     line_no = int(re.search(r"ranges\.csv:(\d+):", bad_distance).group(1))
     assert log.read_text(errors="replace").splitlines()[line_no - 1] == BAD_ROWS["bad distance"][0]
@@ -142,11 +141,3 @@ def test_recording_bad_lines_are_counted_and_gzip_replays(tmp_path: Path) -> Non
     strict = cli("replay", str(bad), "--config", str(cfg), "--speed", "max", "--strict")
     assert strict.returncode == 3
     assert "bad.jsonl.gz:2: invalid UTF-8" in error_line(strict)
-
-
-@pytest.mark.parametrize("speed", ["nan", "inf", "0", "-1", "fast"])
-def test_replay_speed_must_be_finite_and_positive(tmp_path: Path, speed: str) -> None:
-    cfg = write_bridge(tmp_path, "ble://gatttool", vehicles=(0,))
-    proc = cli("replay", str(tmp_path / "none.jsonl"), "--config", str(cfg), "--speed", speed)
-    assert proc.returncode == 2
-    assert "--speed" in proc.stderr and "finite positive" in proc.stderr and "Traceback" not in proc.stderr

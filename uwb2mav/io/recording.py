@@ -171,7 +171,8 @@ class RecordingReader:
         expected = "a notification line {\"t_wall\": s, \"t_mono\": s, \"tag\": \"C4:0B:...\", \"hex\": \"...\"}"
         if line.too_long:
             self.bad.bad("line too long", line.number, line.data[:400],
-                         f"at most {self.max_line_bytes or DEFAULTS.max_line_bytes} bytes, got {line.length}")
+                         f"a line of at most {self.max_line_bytes or DEFAULTS.max_line_bytes} bytes "
+                         f"(this one has {line.length})")
             return None
         try:
             text = line.data.decode("utf-8")

@@ -276,7 +276,8 @@ class CsvRangeSource(RangeSource):
                 n = line.number
                 if line.too_long:
                     bad("line too long", n, line.data[:400],
-                        f"at most {self.max_line_bytes or DEFAULTS.max_line_bytes} bytes, got {line.length}")
+                        f"a line of at most {self.max_line_bytes or DEFAULTS.max_line_bytes} bytes "
+                        f"(this one has {line.length})")
                     continue
                 try:
                     text = line.data.decode("utf-8")
