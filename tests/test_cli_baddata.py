@@ -51,7 +51,7 @@ def _run_csv(tmp: Path, log: Path, *extra: str) -> tuple:
     port = free_udp_ports(1)[0]
     pos = tmp / "positions.csv"
     proc = cli("run", "--config", str(cfg), "--source", f"csv://{log}", "--link", f"1=udpout:127.0.0.1:{port}",
-               "--positions-out", str(pos), "--max-line-bytes", "1024", "-q", *extra)
+               "--positions-out", str(pos), "--max-line-bytes", "1024", *extra)
     return proc, pos
 
 
@@ -60,6 +60,7 @@ def test_csv_bad_rows_are_skipped_counted_and_reported_once(tmp_path: Path) -> N
     proc, pos = _run_csv(tmp_path, log)
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
+    _check_warnings(proc.stderr, log)
     summary = next(ln for ln in proc.stdout.splitlines() if "bad records skipped" in ln)
     counts = {reason: len(rows) for reason, rows in BAD_ROWS.items()}
     counts.update({"invalid UTF-8": 1, "line too long": 1})
@@ -75,14 +76,9 @@ def test_csv_bad_rows_are_skipped_counted_and_reported_once(tmp_path: Path) -> N
             assert math.hypot(float(r[2]) - SQUARE[k, 0], float(r[3]) - SQUARE[k, 1]) < 0.05, r
 
 
-def test_csv_bad_rows_warned_once_each_with_line_and_short_excerpt(tmp_path: Path) -> None:
-    log = _bad_log(tmp_path)
-    cfg = write_bridge(tmp_path, "ble://gatttool")
-    port = free_udp_ports(1)[0]
-    proc = cli("run", "--config", str(cfg), "--source", f"csv://{log}", "--link", f"1=udpout:127.0.0.1:{port}",
-               "--max-line-bytes", "1024")
-    assert proc.returncode == 0 and "Traceback" not in proc.stderr
-    warnings = [ln for ln in proc.stderr.splitlines() if "ranges.csv:" in ln and "skipped" in ln]
+def _check_warnings(stderr: str, log: Path) -> None:
+    """One warning per reason, with the line number and at most 200 characters of the line."""
+    warnings = [ln for ln in stderr.splitlines() if "ranges.csv:" in ln and "skipped" in ln]
     reasons = [re.search(r"ranges\.csv:\d+: ([^:]+):", ln).group(1) for ln in warnings]
     assert sorted(reasons) == sorted([*BAD_ROWS, "invalid UTF-8", "line too long"])  # once per reason
     assert all(len(ln) < 200 + 400 for ln in warnings)

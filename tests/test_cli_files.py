@@ -11,8 +11,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import pytest
-
 from .cli_util import EXAMPLES, cli, error_line, good_rows, range_log, write_bridge, write_network
 
 NET_TEXT = (EXAMPLES / "paper-square.toml").read_text()
@@ -233,17 +231,17 @@ def test_example_files_carry_format_and_version() -> None:
         assert 'format = "uwb2mav-' in head and "\nversion = " in head, path
 
 
-@pytest.mark.parametrize("where", ["before", "after"])
-def test_common_options_at_any_position(tmp_path: Path, where: str) -> None:
-    log = tmp_path / "uwb.log"
-    opts = ["-vv", "--log-file", str(log)]
-    args = [*opts, "run"] if where == "before" else ["run", *opts]
+def test_common_options_at_any_position(tmp_path: Path) -> None:
     cfg = write_bridge(tmp_path, f"csv://{range_log(tmp_path / 'r.csv', good_rows(5))}", vehicles=(0,))
-    proc = cli(*args, "--config", str(cfg))
-    assert proc.returncode == 0, proc.stderr
-    assert " DEBUG " in proc.stderr and " DEBUG " in log.read_text()
-    quiet = cli("run", "--config", str(cfg), "-q")
-    assert quiet.returncode == 0 and quiet.stderr == ""
+    before, after = tmp_path / "before.log", tmp_path / "after.log"
+    first = cli("-v", "--log-file", str(before), "run", "-v", "--config", str(cfg))  # -v twice: debug
+    second = cli("run", "--config", str(cfg), "-vv", "--log-file", str(after))
+    for proc, log in ((first, before), (second, after)):
+        assert proc.returncode == 0, proc.stderr
+        assert " DEBUG uwb2mav.commands.run: vehicle node 0: system 1" in proc.stderr
+        assert " DEBUG uwb2mav.commands.run: vehicle node 0" in log.read_text()
+    quiet = cli("-q", "run", "--config", str(cfg))
+    assert quiet.returncode == 0 and quiet.stderr == "" and "frames 4 " in quiet.stdout
     for argv in (["--version"], ["run", "--version"], ["monitor", "--version"]):
         version = cli(*argv)
         assert version.returncode == 0 and version.stdout.startswith("uwb2mav ")

@@ -100,5 +100,6 @@ def test_slow_replay_stops_within_half_a_second_of_sigterm(tmp_path: Path) -> No
             proc.kill()
     assert proc.returncode == 0, err
     assert "replayed" in out and "0 frames" in out
+    print(f"replay: exited {took:.2f} s after SIGTERM")
     # the paced wait sleeps at most 0.25 s at a time; closing the links and the last 0.3 s grace add the rest
     assert took < 2.0, took
