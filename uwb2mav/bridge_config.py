@@ -35,6 +35,11 @@
     [[ground_stations]]
     link = "udpout:127.0.0.1:14560"
     rate_hz = 2.0
+
+Links are pymavlink connection strings with an explicit scheme (udpout:, udpin:, udp:, udpbcast:,
+tcp:, tcpin:) or serial devices (/dev/ttyAMA0,921600); each vehicle and ground station has its own
+link, and every system id (the bridge's included) is unique. The command line's ``--link NODE=SPEC``,
+``--gcs SPEC`` and ``--baudrate`` are applied before these checks (``load_bridge_config``).
 """
 
 from __future__ import annotations

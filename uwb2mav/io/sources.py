@@ -4,9 +4,13 @@ A source is opened from a spec, pyserial-style::
 
     ble://gatttool?hci=hci0&reset=1     live tags through pygatt's GATTTool backend
     ble://bgapi?port=/dev/ttyACM0       live tags through a BGAPI dongle
+    ble://bumble?transport=usb:0        live tags through bumble's own BLE stack
     replay://session.jsonl?speed=max    a recording (speed: 1 = real time, N, or max)
     csv://ranges.csv                    a range log (t,tag,anchor,distance_m,quality)
-    sim://...                           registered by the sitl package (entry point)
+    sim://..., simble://...             registered by the sitl package (entry points)
+
+``replay://`` and ``csv://`` read gzip-compressed files too and take ``strict=1`` (the first bad
+record is fatal) and ``max_line=N`` (bytes); bad records follow ``uwb2mav.io.baddata``.
 
 Every source yields batches of Range; notification-based sources decode with the
 project's codec and can tap raw notifications into a recorder.
