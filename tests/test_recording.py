@@ -178,3 +178,21 @@ def test_paced_replay_returns_within_the_timeout(tmp_path: Path, paper_network) 
     assert notes.recv(0.05) is False  # due in 1e5 s: not yet, but back within the timeout
     assert notes.recv(None) is False  # no timeout: still back after at most MAX_WAIT_S
     assert time.monotonic() - start < 0.05 + 0.25 + 0.2
+
+
+def test_tags_may_interleave_slightly_out_of_order_but_never_go_back(tmp_path: Path, paper_network) -> None:
+    payload = bytes.fromhex("0101001bb80b000064")
+    a, b = "C4:0B:3A:1D:00:01", "C4:0B:3A:1D:00:02"
+    # live threads stamp before the shared queue orders them: b's 10.00 lands after a's 10.01
+    notes = [Notification(10.01, 1.0, a, payload), Notification(10.00, 1.0, b, payload),
+             Notification(10.11, 1.0, a, payload), Notification(10.05, 1.0, a, payload),  # a went back
+             Notification(9.0, 1.0, b, payload),  # b far behind the latest record
+             Notification(10.20, 1.0, b, payload)]
+    path = tmp_path / "s.jsonl"
+    with RecordingWriter(path, paper_network) as w:
+        for note in notes:
+            w.write(note)
+    reader = RecordingReader(path, strict=False)
+    assert [n.t_mono for n in reader] == [10.01, 10.00, 10.11, 10.20]
+    assert reader.bad.counts == {"time went backwards": 2}
+    assert reader.bad.first_line["time went backwards"] == 5

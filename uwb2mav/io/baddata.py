@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import gzip
 import logging
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,34 @@ EXCERPT_CHARS = 200
 DEFAULT_MAX_LINE_BYTES = 64 * 1024
 
 GZIP_MAGIC = b"\x1f\x8b"
+
+REORDER_TOLERANCE_S = 0.5
+"""Records of different tags may be this far (s) out of time order: live acquisition stamps each
+notification in its tag's own thread before the shared queue orders them. A tag's own records
+never go backwards."""
+
+
+class TimeOrder:
+    """Accepts a time per stream key when it does not run backwards: not before that key's last,
+    nor more than ``REORDER_TOLERANCE_S`` before the latest of all keys."""
+
+    def __init__(self) -> None:
+        self.last: dict[object, float] = {}
+        self.latest = -math.inf
+
+    def problem(self, key: object, t: float) -> str | None:
+        """What the previous times expected instead of ``t``, or None when ``t`` is in order."""
+        own = self.last.get(key, -math.inf)
+        if t < own:
+            return f"a time >= {own!r} (this tag's previous; a tag's records are in time order)"
+        if t < self.latest - REORDER_TOLERANCE_S:
+            return (f"a time >= {self.latest - REORDER_TOLERANCE_S!r} (at most {REORDER_TOLERANCE_S:g} s before "
+                    f"the latest record, {self.latest!r})")
+        return None
+
+    def accept(self, key: object, t: float) -> None:
+        self.last[key] = t
+        self.latest = max(self.latest, t)
 
 
 @dataclass

@@ -26,7 +26,7 @@ from typing import IO, Any
 
 from uwb2mav import __version__
 from uwb2mav.errors import RecordingError
-from uwb2mav.io.baddata import DEFAULTS, BadData, Line, excerpt, open_binary, read_lines
+from uwb2mav.io.baddata import DEFAULTS, BadData, Line, TimeOrder, excerpt, open_binary, read_lines
 from uwb2mav.network import Network
 from uwb2mav.ranges import Notification
 
@@ -153,21 +153,21 @@ class RecordingReader:
         self.bad = BadData(str(self.path), self.strict)
         self.bad_lines = 0
         self.torn_tail = False
-        last_t = -math.inf
+        order = TimeOrder()
         with open_binary(self.path, "recording") as fh:
             lines = read_lines(fh, self.path, self.max_line_bytes)
             next(lines, None)
             for line in lines:
-                note = self._parse(line, last_t)
+                note = self._parse(line, order)
                 self.bad_lines = self.bad.total
                 if note is None:
                     if self.torn_tail:
                         return
                     continue
-                last_t = note.t_mono
+                order.accept(note.tag_ble, note.t_mono)
                 yield note
 
-    def _parse(self, line: Line, last_t: float) -> Notification | None:
+    def _parse(self, line: Line, order: TimeOrder) -> Notification | None:
         expected = "a notification line {\"t_wall\": s, \"t_mono\": s, \"tag\": \"C4:0B:...\", \"hex\": \"...\"}"
         if line.too_long:
             self.bad.bad("line too long", line.number, line.data[:400],
@@ -194,9 +194,9 @@ class RecordingReader:
         if not (math.isfinite(note.t_mono) and math.isfinite(note.t_wall)):
             self.bad.bad("time not finite", line.number, text, "finite t_mono and t_wall (seconds)")
             return None
-        if note.t_mono < last_t:
-            self.bad.bad("time went backwards", line.number, text,
-                         f"t_mono >= {last_t!r} (the previous line's; recordings are in time order)")
+        problem = order.problem(note.tag_ble, note.t_mono)
+        if problem is not None:
+            self.bad.bad("time went backwards", line.number, text, f"t_mono: {problem}")
             return None
         return note
 

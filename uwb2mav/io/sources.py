@@ -34,7 +34,7 @@ from uwb2mav.ble.decoding import NotificationDecoder
 from uwb2mav.ble.dwm1001 import LOCATION_DATA_MODE_UUID, LocationDataMode, encode_location_data_mode
 from uwb2mav.ble.transports import Adapter, Transport, open_adapter
 from uwb2mav.errors import ConfigError, RecordingError
-from uwb2mav.io.baddata import DEFAULTS, BadData, excerpt, open_binary, read_lines
+from uwb2mav.io.baddata import DEFAULTS, BadData, TimeOrder, excerpt, open_binary, read_lines
 from uwb2mav.io.recording import RecordingReader
 from uwb2mav.network import Network
 from uwb2mav.ranges import Notification, Range
@@ -273,7 +273,7 @@ class CsvRangeSource(RangeSource):
             raise RecordingError(f"{self.path}:1: expected the header {expected}, got {excerpt(text)}")
 
     def _read(self) -> Iterator[Range]:
-        last_t = -math.inf
+        order = TimeOrder()
         bad = self.bad.bad
         with self._fh:
             for line in self._lines:
@@ -302,9 +302,6 @@ class CsvRangeSource(RangeSource):
                 if not math.isfinite(t):
                     bad("time not finite", n, text, "a finite time t (seconds)")
                     continue
-                if t < last_t:
-                    bad("time went backwards", n, text, f"t >= {last_t!r} (the previous row's; logs are in time order)")
-                    continue
                 if not (0.0 < dist <= MAX_DISTANCE_M):  # also NaN
                     bad("bad distance", n, text, f"distance_m in (0, {MAX_DISTANCE_M:g}] metres")
                     continue
@@ -319,7 +316,11 @@ class CsvRangeSource(RangeSource):
                 if reason is not None:
                     bad(reason[0], n, text, reason[1])
                     continue
-                last_t = t
+                problem = order.problem(tag, t)
+                if problem is not None:
+                    bad("time went backwards", n, text, f"t: {problem}")
+                    continue
+                order.accept(tag, t)
                 yield Range(t, tag, anchor, dist, quality)
 
     def _pair_problem(self, tag: int, anchor: int) -> tuple[str, str] | None:
