@@ -52,7 +52,7 @@ def test_no_bluez_is_one_clear_error_at_once(tmp_path: Path, monkeypatch: pytest
     rc = main(args)
     elapsed = time.monotonic() - t0
     err = capsys.readouterr().err
-    assert rc == 2 and elapsed < 2.0
+    assert rc == 4 and elapsed < 2.0
     assert "gatttool not found" in err and "apt-get install bluez" in err and "ble://bumble" in err
     assert "retrying" not in err
 
@@ -63,20 +63,20 @@ def test_no_bluez_exits_non_zero_as_a_process(tmp_path: Path) -> None:
     env = {**os.environ, "PATH": str(tmp_path / "empty-bin"), "PYTHONPATH": str(ROOT)}
     proc = subprocess.run(uwb2mav_cmd("record", "--network", str(net), "--out", str(tmp_path / "s.jsonl")),
                           env=env, capture_output=True, text=True, timeout=180)
-    assert proc.returncode == 2 and "apt-get install bluez" in proc.stderr
+    assert proc.returncode == 4 and "apt-get install bluez" in proc.stderr
     assert proc.stderr.count("\n") == 1  # one line, no traceback
 
 
 def test_scan_without_hcitool_names_what_to_do(emulated_ble, monkeypatch: pytest.MonkeyPatch, capsys) -> None:  # noqa: ANN001
     emulated_ble.scenario(tag_network(1), tag_positions(1))
     monkeypatch.setenv("PATH", str(emulated_ble.bin))  # the shim gatttool, no hcitool
-    assert main(["scan", "--timeout", "1"]) == 2
+    assert main(["scan", "--timeout", "1"]) == 4
     err = capsys.readouterr().err
     assert "hcitool" in err and "apt-get install bluez" in err and "--network" in err and "bumble" in err
 
 
 def test_scan_bgapi_without_a_dongle(capsys) -> None:  # noqa: ANN001
-    assert main(["scan", "--backend", "bgapi", "--port", "/dev/no-such-bled112"]) == 2
+    assert main(["scan", "--backend", "bgapi", "--port", "/dev/no-such-bled112"]) == 4
     err = capsys.readouterr().err
     assert "/dev/no-such-bled112 does not exist" in err and "ble://gatttool" in err
 
@@ -87,7 +87,7 @@ def test_bgapi_source_without_a_dongle_is_not_retried(tmp_path: Path) -> None:
 
 
 def test_scan_bumble_without_a_dongle(capsys) -> None:  # noqa: ANN001
-    assert main(["scan", "--backend", "bumble", "--transport", "usb:99", "--timeout", "1"]) == 2
+    assert main(["scan", "--backend", "bumble", "--transport", "usb:99", "--timeout", "1"]) == 4
     err = capsys.readouterr().err
     assert "cannot open usb:99" in err and "ble://gatttool" in err
 

@@ -103,7 +103,19 @@ def _calibration(data: dict) -> Calibration:
     return fit_pair_model(samples, net)
 
 
-def _frames(data: dict, calibration: Calibration | None) -> tuple[list, list, list]:
+def _range_sigma(data: dict, calibration: Calibration) -> float:
+    """One range's standard deviation after calibration, measured on the training runs (metres):
+    the spread of calibrated minus true slant distances, the figure a user reads off a survey."""
+    net = data["net"]
+    errors = []
+    for run in data["train"]:
+        true = _true_slants(net, data["truth"][run])
+        errors += [calibration.correct(tag, anchor, d) - true[net.edge(tag, anchor)]
+                   for epoch in data["epochs"][run] for tag, anchor, d in epoch]
+    return float(np.sqrt(np.mean(np.square(errors))))
+
+
+def _frames(data: dict, calibration: Calibration | None, sigma_m: float = SIGMA_M) -> tuple[list, list, list]:
     """Per test epoch: horizontal ranges, their sigmas, and the true tag positions."""
     net = data["net"]
     heights, height_sigmas = net.heights(), net.height_sigmas()
@@ -113,7 +125,7 @@ def _frames(data: dict, calibration: Calibration | None) -> tuple[list, list, li
             slant = {}
             for tag, anchor, d in epoch:
                 slant[net.edge(tag, anchor)] = calibration.correct(tag, anchor, d) if calibration else d
-            flat = horizontal_ranges(slant, heights, height_sigmas, SIGMA_M)
+            flat = horizontal_ranges(slant, heights, height_sigmas, sigma_m)
             assert flat.inconsistent == ()
             frames.append(flat.ranges)
             sigmas.append(flat.sigmas)
@@ -170,8 +182,11 @@ def test_fixed_anchors_calibrated_and_uncalibrated_tag_rmse(data: dict) -> None:
     g = net.gauge
     fixed = net.fixed_positions()
     rmse, published = {}, {}
-    for name, calibration in (("calibrated", _calibration(data)), ("uncalibrated", None)):
-        frames, sigmas, truth = _frames(data, calibration)
+    calibration = _calibration(data)
+    range_sigma = _range_sigma(data, calibration)
+    assert 0.02 < range_sigma < 0.1, range_sigma
+    for name, cal, sigma_m in (("calibrated", calibration, range_sigma), ("uncalibrated", None, SIGMA_M)):
+        frames, sigmas, truth = _frames(data, cal, sigma_m)
         edge_sigma: dict[tuple[int, int], float] = {}
         for frame_sigmas in sigmas:  # one epoch lacks a range: take every frame's edges
             for e, s in frame_sigmas.items():
@@ -184,6 +199,7 @@ def test_fixed_anchors_calibrated_and_uncalibrated_tag_rmse(data: dict) -> None:
         assert np.isfinite(tags).all(), "every tag of every epoch located"
         rmse[name] = _pooled_rmse([{8 + j: p[j] for j in range(3)} for p in tags], truth)
         published[name] = float((sol.flags[:, 8:] == 0).mean())
-    print(f"lias-planar, anchors fixed: tag RMSE {rmse}, published fraction {published}")
+    print(f"lias-planar, anchors fixed: tag RMSE {rmse}, published fraction {published}, "
+          f"calibrated range sigma {range_sigma:.3f} m")
     assert rmse["calibrated"] <= CALIBRATED_MAX_M, rmse
     assert rmse["uncalibrated"] <= UNCALIBRATED_MAX_M, rmse

@@ -71,6 +71,8 @@ _API: dict[str, str] = {
     "LocalizationError": "uwb2mav.errors",
     "MissionError": "uwb2mav.errors",
     "MissionPlanError": "uwb2mav.errors",
+    "UsageError": "uwb2mav.errors",
+    "RuntimeFailure": "uwb2mav.errors",
 }
 
 __all__ = [
@@ -118,6 +120,8 @@ __all__ = [
     "LocalizationError",
     "MissionError",
     "MissionPlanError",
+    "UsageError",
+    "RuntimeFailure",
 ]
 
 if TYPE_CHECKING:  # pragma: no cover - static view of the lazy names
@@ -132,8 +136,10 @@ if TYPE_CHECKING:  # pragma: no cover - static view of the lazy names
         MissionError,
         MissionPlanError,
         RecordingError,
+        RuntimeFailure,
         TransportError,
         TruncatedNotification,
+        UsageError,
         Uwb2MavError,
     )
     from uwb2mav.flight import FormationFlight, Mission, load_mission

@@ -47,7 +47,21 @@ class LocalizationError(Uwb2MavError):
     """Inputs to the localizer are unusable (unknown nodes, bad gauge, ...)."""
 
 
-class MissionError(Uwb2MavError):
+class UsageError(Uwb2MavError):
+    """The command line asks for something impossible (exit code 2): a bad option value, a
+    missing config, an output that exists without ``--force``."""
+
+
+class RuntimeFailure(Uwb2MavError):
+    """A run started but failed (exit code 4): no vehicle answered, a mission failed, a device
+    could not be reached. Subclass it for the failures of a phase (e.g. missions)."""
+
+
+class OptionError(UsageError):
+    """A command-line option's value is invalid; the message names the option and what was expected."""
+
+
+class MissionError(RuntimeFailure):
     """A mission failed or was aborted while running: ``uwb2mav run`` exits 4.
 
     The message names the vehicle (node and system id) and the step that failed.

@@ -385,7 +385,8 @@ def save_network(network: Network, path: str | Path) -> Path:
     """Write ``network`` as a network file (TOML) that load_network reads back."""
     g = network.gauge
     lines = [f'format = "{NETWORK_FORMAT}"', f"version = {NETWORK_VERSIONS[-1]}", f"name = {_quote(network.name)}",
-             "", "[gauge]", f"origin = {g.origin}", f"x_axis = {g.x_axis}", f"positive_y = {g.positive_y}"] + (["same_side = true"] if g.same_side else [])
+             "", "[gauge]", f"origin = {g.origin}", f"x_axis = {g.x_axis}", f"positive_y = {g.positive_y}"]
+    lines += ["same_side = true"] if g.same_side else []
     for n in network.nodes:
         lines += ["", "[[nodes]]", f"id = {n.id}", f"name = {_quote(n.name)}"]
         if n.mavlink_system_id is not None:

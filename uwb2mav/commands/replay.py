@@ -6,12 +6,15 @@ import argparse
 import dataclasses
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
-from uwb2mav.bridge import ATTITUDE_MAX_AGE_S, Bridge
 from uwb2mav.bridge_config import load_bridge_config
-from uwb2mav.cli import example_parser
-from uwb2mav.io.sources import open_source
+from uwb2mav.cli import check_output, example_parser, speed
+from uwb2mav.io.sources import bad_records_line, open_source
 from uwb2mav.signals import StopFlag
+
+if TYPE_CHECKING:
+    from uwb2mav.bridge import Bridge
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -20,7 +23,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                        "--speed max --vehicles sitl")
     p.add_argument("recording")
     p.add_argument("--config", required=True)
-    p.add_argument("--speed", default="1", help="1 = real time, N = N times faster, max = no waiting")
+    p.add_argument("--speed", default="1", type=speed,
+                   help="1 = real time, N = N times faster (finite, > 0), max = no waiting")
     p.add_argument("--positions-out", help="write every solved frame as CSV")
     p.add_argument("--vehicles", choices=("config", "sitl"), default="config",
                    help="sitl: start mock vehicles for the config's [[vehicles]] and send to them instead")
@@ -29,6 +33,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def _wait_for_attitude(bridge: Bridge, should_stop: Callable[[], bool], timeout_s: float = 10.0) -> None:
     """Hold the replay until every mock vehicle streams its ATTITUDE (no pose goes out without it)."""
+    from uwb2mav.bridge import ATTITUDE_MAX_AGE_S
+
     deadline = time.monotonic() + timeout_s
     states = [bridge.vehicle_states[v.node] for v in bridge.config.vehicles]
     while not should_stop() and time.monotonic() < deadline:
@@ -37,8 +43,15 @@ def _wait_for_attitude(bridge: Bridge, should_stop: Callable[[], bool], timeout_
         time.sleep(0.02)
 
 
+def check_args(args: argparse.Namespace) -> None:
+    if args.positions_out:
+        check_output(args.positions_out, True, "--positions-out")
+
+
 def run(args: argparse.Namespace) -> int:
     config = load_bridge_config(args.config)
+    from uwb2mav.bridge import Bridge  # the solver loads once the config is known to be good
+
     fleet = None
     if args.vehicles == "sitl":
         from sitl.vehicle import Fleet, MockVehicle, free_udp_ports
@@ -62,6 +75,9 @@ def run(args: argparse.Namespace) -> int:
         if fleet is not None:
             fleet.stop()
     print(f"replayed {args.recording}: {stats.frames} frames, {stats.solved} solved, {stats.dropped} dropped")
+    bad = bad_records_line(source)
+    if bad:
+        print(bad)
     for v in config.vehicles:
         line = f"  vehicle node {v.node} (system {v.system_id}): {stats.sent.get(v.node, 0)} poses sent, " \
                f"{stats.withheld.get(v.node, 0)} withheld"
