@@ -35,6 +35,8 @@ import numpy as np
 from uwb2mav.mavlink.mav import mavlink, mavutil
 from uwb2mav.mavlink.ned import quaternion_to_euler
 
+from .ekf_checks import POSE_MESSAGES, ExternalNavChecks
+
 COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
 PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
 
@@ -121,6 +123,8 @@ class MockVehicle:
         self.ev_yaw: float | None = None
         self.ev_fusing = False
         self.counters = Counters()
+        self.ekf_checks = ExternalNavChecks(flavour)
+        """What the autopilot reads in each pose and companion heartbeat (sitl/ekf_checks.py)."""
         self._inbox: deque[tuple[float, Any]] = deque()
         self._outbox: deque[tuple[float, Any]] = deque()
         self.lock = threading.Lock()
@@ -167,6 +171,11 @@ class MockVehicle:
         kind = msg.get_type()
         c = self.counters
         c.received[kind] = c.received.get(kind, 0) + 1
+        if kind in POSE_MESSAGES and not self.ekf_checks.on_pose(msg, self.t, self.estimate, self.yaw, self.true_pos):
+            c.odometry_ignored += 1
+            return
+        if kind == "HEARTBEAT":
+            self.ekf_checks.on_heartbeat(msg, self.t)
         if kind == "ODOMETRY":
             self._on_odometry(msg)
         elif kind == "VISION_POSITION_ESTIMATE":
@@ -217,6 +226,7 @@ class MockVehicle:
         # horizontal only: ArduPilot (EK3_SRC1_POSZ=1) and PX4 (EKF2_EV_CTRL=1) take height from the baro
         self.offset[:2] = ned[:2] - self.true_pos[:2]
         self.counters.odometry_fused += 1
+        self.ekf_checks.fused(self.t)
 
     def _on_setpoint(self, msg: Any) -> None:
         c = self.counters
@@ -330,6 +340,7 @@ class MockVehicle:
         with self.lock:
             self.t += dt
             self._receive()
+            self.ekf_checks.tick(self.t)
             self._rules()
             self._dynamics(dt)
             self._telemetry()
