@@ -166,3 +166,9 @@ def test_yaw_between_the_frame_and_ned() -> None:
     assert yaw_to_ned(math.radians(-170), math.radians(20)) == pytest.approx(math.radians(-170))
     assert quaternion_to_euler(_quat(0.1, -0.2, 2.9)) == pytest.approx((0.1, -0.2, 2.9), abs=1e-9)
     assert quaternion_to_euler(_quat(0.0, math.pi / 2, 0.0))[1] == pytest.approx(math.pi / 2)
+
+
+def test_pitch_of_a_slightly_long_quaternion_is_clamped_to_ninety_degrees() -> None:
+    # |q| a little over 1 (float32 on the wire): 2 (w y - z x) exceeds 1 and asin must not fail
+    assert quaternion_to_euler([0.7072, 0.0, 0.7072, 0.0])[1] == pytest.approx(math.pi / 2)
+    assert quaternion_to_euler([0.7072, 0.0, -0.7072, 0.0])[1] == pytest.approx(-math.pi / 2)
