@@ -23,7 +23,6 @@ from uwb2mav.bridge_config import BridgeConfig, GroundStation, VehicleLink, load
 from uwb2mav.errors import ConfigError
 from uwb2mav.io.sources import DecodedSource
 from uwb2mav.mavlink.mav import MavLink, mavlink, mavutil
-from uwb2mav.mavlink.ned import relative_to_ned
 from uwb2mav.mavlink.publisher import decode_ground_station
 from uwb2mav.solver.geometry import to_gauge
 from uwb2mav.solver.localization import crlb
@@ -71,6 +70,12 @@ def _config(network, ports, heading_deg: float = 0.0, **kw) -> BridgeConfig:
     return BridgeConfig(network, None, "sim://", vehicles, heading_rad=math.radians(heading_deg), **kw)
 
 
+def _ned_30(xy) -> tuple[float, float]:  # noqa: ANN001
+    """Relative (x, y) at heading 30 degrees: north = x cos h + y sin h, east = x sin h - y cos h."""
+    c, s = math.cos(math.radians(30.0)), math.sin(math.radians(30.0))
+    return c * xy[0] + s * xy[1], s * xy[0] - c * xy[1]
+
+
 def _sim_source(network, seconds: float, seed: int = 3, speed: float | None = 1.0) -> DecodedSource:
     sim = SimulatedNetwork(network, static_positions(TRUTH), ErrorModel(), seed=seed)
     return DecodedSource(SimulatedNotifications(sim, speed=speed, duration_s=seconds), network)
@@ -97,11 +102,11 @@ def test_each_vehicle_gets_only_its_own_pose(paper_network) -> None:
         assert len(odo) == len(good) == bridge.stats.sent[k]
         assert len(odo) >= 0.9 * len(solutions)  # one per frame, about 10 Hz
         for msg, sol in zip(odo, good, strict=True):
-            n, east, d = relative_to_ned(sol.positions[k], 0.0, math.radians(30.0))
+            n, east = _ned_30(sol.positions[k])
             assert abs(msg.x - n) < 1e-3 and abs(msg.y - east) < 1e-3 and msg.z == 0.0
             assert msg.frame_id == mavlink.MAV_FRAME_LOCAL_FRD and msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD
             assert msg.get_srcSystem() == 245 and msg.get_srcComponent() == 191
-            others = [relative_to_ned(sol.positions[j], 0.0, math.radians(30.0)) for j in range(4) if j != k]
+            others = [_ned_30(sol.positions[j]) for j in range(4) if j != k]
             assert all(math.hypot(msg.x - o[0], msg.y - o[1]) > 0.5 for o in others)  # no cross-delivery
         times = [m.time_usec for m in odo]
         assert all(b > a for a, b in zip(times, times[1:], strict=False))
