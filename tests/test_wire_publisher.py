@@ -172,3 +172,27 @@ def test_pitch_of_a_slightly_long_quaternion_is_clamped_to_ninety_degrees() -> N
     # |q| a little over 1 (float32 on the wire): 2 (w y - z x) exceeds 1 and asin must not fail
     assert quaternion_to_euler([0.7072, 0.0, 0.7072, 0.0])[1] == pytest.approx(math.pi / 2)
     assert quaternion_to_euler([0.7072, 0.0, -0.7072, 0.0])[1] == pytest.approx(-math.pi / 2)
+
+
+def test_ground_station_stamps_and_non_finite_values() -> None:
+    sol = _solution()
+    sol.covariances[2, 0, 0] = math.inf  # a runaway covariance goes out as NaN, never inf
+    before_us, before_ms = time.time() * 1e6, time.monotonic() * 1000
+    msgs = [_wire(m) for m in ground_station_messages(MAV, sol, 1.0, {"uwb_hz": 10.0})]
+    after_us, after_ms = time.time() * 1e6, time.monotonic() * 1000
+    vect, arr, named = msgs[0], msgs[5], msgs[-1]
+    assert before_us - 1 <= vect.time_usec <= after_us + 1 and before_us - 1 <= arr.time_usec <= after_us + 1
+    assert int(before_ms) - 1 <= named.time_boot_ms <= int(after_ms) + 1  # wraps at 2^32 ms (49 days)
+    assert math.isnan(arr.data[0]) and arr.data[2] == pytest.approx(0.0009)
+
+
+def test_monitor_decoder_takes_each_message_on_its_own() -> None:
+    view: dict = {}
+    decode_ground_station(_wire(MAV.debug_float_array_encode(0, b"UWBCOV", 5, [0.1, 0.2, 0.3, 4.0, 0.0, 7.5]
+                                                              + [0.0] * 52)), view)
+    assert view["nodes"][5]["flags"] == 4 and view["nodes"][5]["t"] == 7.5  # a node first seen by its covariance
+    np.testing.assert_allclose(view["nodes"][5]["cov"], [[0.1, 0.2], [0.2, 0.3]], rtol=1e-6)
+    decode_ground_station(_wire(MAV.debug_vect_encode(b"UWB6", 0, 1.0, 2.0, 8.0)), view)
+    assert view["nodes"][6] == {"x": 1.0, "y": 2.0, "flags": 8}
+    decode_ground_station(_wire(MAV.debug_vect_encode(b"ABC12", 0, 1.0, 2.0, 3.0)), view)  # not a UWB node
+    assert sorted(view["nodes"]) == [5, 6]
