@@ -196,3 +196,18 @@ def test_monitor_decoder_takes_each_message_on_its_own() -> None:
     assert view["nodes"][6] == {"x": 1.0, "y": 2.0, "flags": 8}
     decode_ground_station(_wire(MAV.debug_vect_encode(b"ABC12", 0, 1.0, 2.0, 3.0)), view)  # not a UWB node
     assert sorted(view["nodes"]) == [5, 6]
+
+
+def test_messages_as_built_before_packing() -> None:
+    """The objects themselves, as an in-process consumer sees them: pymavlink keeps what it is
+    given until it packs, so fixed-size fields must already have their wire size."""
+    sol = _solution()
+    msgs = ground_station_messages(MAV, sol, 1.0, {"a_very_long_name": 1.0})
+    assert msgs[-1].name == "a_very_lon" and all(len(m.data) == 58 for m in msgs[1:8:2])
+    odo = pose_message(MAV, pose_of(sol, 1, 0.0, 0.0, 0.01, (0.0, 0.0, 0.0), 0), "px4", "odometry", time_usec=1)
+    assert len(odo.velocity_covariance) == 21 and len(odo.pose_covariance) == 21
+    view: dict = {}
+    for m in msgs:
+        decode_ground_station(m, view)
+    assert sorted(view["nodes"]) == [0, 1, 2, 3] and view["health"] == {"a_very_lon": 1.0}
+    assert view["nodes"][2]["flags"] == 2
