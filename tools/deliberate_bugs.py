@@ -126,12 +126,14 @@ def check_imports(root: Path) -> None:
 def run_tests(root: Path, tests: tuple[str, ...], timeout_s: float) -> tuple[str, float, str]:
     start = time.monotonic()
     try:
-        proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *tests],
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-rf", "-p", "no:cacheprovider", *tests],
                               cwd=root, env=_env(root), capture_output=True, text=True, timeout=timeout_s)
     except subprocess.TimeoutExpired:
         return "killed (timeout)", time.monotonic() - start, ""
     took = time.monotonic() - start
-    last = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else proc.stderr.strip()[-200:]
+    lines = proc.stdout.strip().splitlines()
+    failed = [line[:300] for line in lines if line.startswith("FAILED")]
+    last = "; ".join([lines[-1], *failed]) if lines else proc.stderr.strip()[-300:]
     outcome = {0: "survived", 1: "killed", 5: "no tests"}.get(proc.returncode, f"error (pytest {proc.returncode})")
     return outcome, took, last
 
