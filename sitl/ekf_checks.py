@@ -22,7 +22,8 @@ names where the real autopilot has it:
   is not fused and counts ``innovation_rejected``. The mock's state variance ``P`` is the
   last fused pose's variance (the vehicle calls ``fused``) growing by ``STATE_VARIANCE_GROWTH``
   m^2/s, since between poses its estimate follows the true motion; before the first fused
-  pose there is no gate.
+  pose there is no gate. A moving vehicle's gate widens by its speed times
+  ``LATENCY_ALLOWANCE_S`` (the EKFs compare at the pose's time of validity, the mock at arrival).
 - **Covariance against the truth** (the twin's own oracle, not an autopilot rule: a mock
   knows where it really is). A pose whose error against the true position is outside its
   full 2x2 north-east covariance, NEES above the chi-square(2) 99.9 % point, counts
@@ -78,6 +79,10 @@ NEES_FLOOR_M2 = 1e-6
 """Added to the covariance's diagonal before inverting (a degenerate covariance is legal)."""
 YAW_LIMIT_RAD = math.radians(10.0)
 JUMP_M = 0.5
+LATENCY_ALLOWANCE_S = 0.5
+"""Both EKFs fuse a pose against the state at its time of validity (delayed horizon, EKF2_EV_DELAY,
+VISO_DELAY_MS); the mock compares with its current estimate, so for a moving vehicle the gate
+and the jump limit widen by its speed times this, to be no stricter than they are."""
 HEARTBEAT_TIMEOUT_S = 3.0
 HEARTBEAT_LATE_S = 1.5
 """PX4's telemetry_status HEARTBEAT_TIMEOUT_US."""
@@ -115,6 +120,7 @@ class ExternalNavChecks:
         self._heartbeat_t: float | None = None
         self._heartbeat_lost = False
         self._pending = np.array([math.inf, math.inf])
+        self._truth_prev: tuple[float, np.ndarray] | None = None
 
     # --- heartbeats --------------------------------------------------------------------
     def on_heartbeat(self, msg: Any, t: float) -> None:
@@ -165,16 +171,17 @@ class ExternalNavChecks:
         self._reset_counter = reset
         innov = pos - np.asarray(estimate_ned[:2], dtype=float)
         obs_var = self._obs_variance(cov)
+        lag = self._speed(t, true_ned) * LATENCY_ALLOWANCE_S
         self._pending = obs_var
         if bumped:
             c["resets"] += 1
             return True
-        if float(np.hypot(*innov)) > JUMP_M and math.isfinite(self._state_var[0]):
+        if float(np.hypot(*innov)) > JUMP_M + lag and math.isfinite(self._state_var[0]):
             c["jump_without_reset"] += 1
         state_var = self._state_var + STATE_VARIANCE_GROWTH * max(t - self._state_t, 0.0)
         if not math.isfinite(state_var[0]):
             return True
-        var_innov = state_var + obs_var
+        var_innov = state_var + obs_var + lag**2
         if self.flavour == "ardupilot":
             gate = max(0.01 * EK3_POS_I_GATE, 1.0)
             ratio = float(innov @ innov) / (gate**2 * float(var_innov.sum()))
@@ -186,6 +193,16 @@ class ExternalNavChecks:
             c["innovation_rejected"] += 1
             return False
         return True
+
+    def _speed(self, t: float, true_ned: np.ndarray | None) -> float:
+        """Horizontal speed (m/s) of the true position between this pose and the last."""
+        if true_ned is None:
+            return 0.0
+        now = np.asarray(true_ned[:2], dtype=float).copy()
+        prev, self._truth_prev = self._truth_prev, (t, now)
+        if prev is None or t <= prev[0]:
+            return 0.0
+        return float(np.hypot(*(now - prev[1]))) / (t - prev[0])
 
     def _obs_variance(self, cov: list[float]) -> np.ndarray:
         """Per-axis (north, east) observation variance, m^2, as the flavour's EKF reads it."""
