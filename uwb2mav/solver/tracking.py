@@ -1,0 +1,585 @@
+"""Tracking moving nodes: one extended Kalman filter over every node's 2-D position and
+velocity, fed each range at its own time.
+
+State, in the relative frame of the frame solver (metres, m/s): the gauge-reduced position
+coordinates of ``solve`` (node ``origin`` is not in the state, node ``x_axis`` has its x
+only, every other node x and y), followed by one velocity per position coordinate. The
+gauge therefore holds by construction at every instant: the origin sits at (0, 0) with zero
+velocity, the x-axis node stays on +x, and ``positive_y`` keeps the sign it was initialised
+with (a crossing is an integrity failure that re-initialises the filter).
+
+Motion model per node: static nodes (``static``) have no velocity; the others move with
+constant velocity driven by white acceleration of spectral density q (m^2/s^3), one of two
+levels per node. ``hover_psd_m2s3`` holds while the node hovers, so that a still node averages
+many seconds of ranges; ``accel_psd_m2s3`` holds while it manoeuvres. A node changes to the
+manoeuvre level when a score test on its own signed innovations (the information-weighted
+mean of its edges' innovations over ``detect_tau_s``, a chi-square with two degrees of
+freedom under the hover model) passes ``detect_chi2``; it returns to hover once its velocity
+has been indistinguishable from zero (chi-square, two dof, < ``hover_chi2``) for
+``hover_hold_s``. A formation starts and stops together, so this adapts within a few hundred
+milliseconds of jerk-limited motion.
+
+Measurements: each range r (tag, anchor, metres, calibrated by ``correct``) at
+``r.t - latency`` (receive time less the tag's configured latency), sigma ``sigma_m`` (one
+range's standard deviation: both directions of a compound pair are fused on their own).
+The filter never runs backwards: a range older than the state (another tag's latency) is
+fused through the constant-velocity retrodiction p(t) = p - (t_state - t) v. Every innovation
+is gated by its chi-square (``gate_chi2``, one dof); rejected ranges (NLOS, outliers) are
+counted and do not enter the manoeuvre test. The ranges of one notification share a time
+and are fused as one vector update.
+
+Initialisation and fall-back: the filter starts from a frame solution (``observe_frame``)
+whose every node is good (flags 0), and starts over (``resets``) when
+(1) it diverges: the mean NIS of the accepted ranges over ``window_s`` exceeds
+``divergence_nis``, or more than ``max_reject_fraction`` of the ranges are gated;
+(2) it disagrees with the frame solve: a node good in ``confirm_frames`` consecutive frames
+lies outside the chi-square bound of both covariances (plus the motion inside a frame);
+(3) no range arrived for ``gap_s``; (4) ``positive_y`` crossed the x axis.
+Until ``settle_s`` after a start ``converged`` is False and callers fall back to frames.
+
+Why an EKF and not a sliding-window least squares: the problem is mildly nonlinear (range
+noise over range, 0.03/3 = 1 %, so the linearisation error is below 0.1 mm), where the EKF
+with a time-ordered stream is as accurate as a window re-solve and keeps each update at
+O(n^2 m) for n states and m ranges of one notification. A window of W frames re-solves a
+problem W times as large on every frame (a 10-frame window at 32 nodes: a 1220-parameter
+least squares per frame, against the frame solve's 61 that already costs 1.4 ms), and needs
+the same motion model to bridge the ranges' different times. Measured in
+``benchmarks/bench_tracking.py``: the EKF meets the 1 s and 10 s hover bounds and costs a
+few tens of microseconds per range at four nodes.
+
+``estimate(t)`` predicts to any time without changing the filter.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from uwb2mav.errors import LocalizationError
+from uwb2mav.network import Network
+from uwb2mav.ranges import Range
+from uwb2mav.solver.flags import NodeFlag
+from uwb2mav.solver.localization import Solution
+from uwb2mav.solver.problem import check_gauge
+
+__all__ = ["TrackerConfig", "TrackEstimate", "Tracker", "TrackerStats"]
+
+HOVER, MOVING = 0, 1
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tuning of the tracker; SI units (metres, seconds)."""
+
+    sigma_m: float = 0.03
+    """One range's standard deviation."""
+    accel_psd_m2s3: float = 1.0
+    """White-acceleration spectral density while a node manoeuvres."""
+    hover_psd_m2s3: float = 1e-6
+    """White-acceleration spectral density while a node hovers (set equal to accel_psd_m2s3
+    for a single constant-velocity model)."""
+    gate_chi2: float = 16.0
+    """Innovation gate, chi-square with one dof (16: 4 sigma)."""
+    latency_s: float = 0.0
+    """Range measurement time before its receive time, every tag."""
+    tag_latency_s: Mapping[int, float] = field(default_factory=dict)
+    """Per-tag override of latency_s, by tag UWB address."""
+    detect_tau_s: float = 0.2
+    detect_chi2: float = 13.8
+    hover_hold_s: float = 0.6
+    steady_sigmas: float = 2.5
+    steady_speed_ms: float = 0.05
+    """A manoeuvring node returns to the steady level when its velocity has stayed within
+    max(steady_sigmas * its sigma, steady_speed_ms) of one value for hover_hold_s."""
+    hover_velocity_sigma_ms: float = 0.02
+    """Velocity standard deviation at a start (nodes start hovering)."""
+    manoeuvre_velocity_sigma_ms: float = 1.0
+    """Velocity standard deviation added when a node starts to manoeuvre."""
+    manoeuvre_position_sigma_m: float = 0.03
+    """Position standard deviation added then (the lag built up before detection)."""
+    lookback_s: float = 0.5
+    """On a manoeuvre, the ranges of the last lookback_s are fused again at the manoeuvre level."""
+    snapshot_s: float = 0.1
+    window_s: float = 2.0
+    divergence_nis: float = 4.0
+    max_reject_fraction: float = 0.3
+    confirm_frames: int = 5
+    consistency_chi2: float = 18.4
+    gap_s: float = 0.5
+    settle_s: float = 0.5
+    max_position_sigma_m: float = 0.3
+    """A node whose position sigma exceeds this is not good."""
+
+    def check(self) -> None:
+        for name in ("sigma_m", "accel_psd_m2s3", "hover_psd_m2s3", "gate_chi2", "detect_tau_s", "window_s",
+                     "gap_s", "max_position_sigma_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise LocalizationError(f"tracker {name}: a positive number, got {value}")
+        for name, value in (("latency_s", self.latency_s), *((f"tag_latency_s[0x{k:04x}]", v)
+                                                              for k, v in self.tag_latency_s.items())):
+            if not (math.isfinite(value) and 0 <= value < 1.0):
+                raise LocalizationError(f"tracker {name}: a latency in [0, 1) s, got {value}")
+
+    def latency(self, tag: int) -> float:
+        return self.tag_latency_s.get(tag, self.latency_s)
+
+
+@dataclass
+class TrackerStats:
+    ranges: int = 0
+    """Ranges fused or gated while the filter ran."""
+    accepted: int = 0
+    rejected: int = 0
+    """Ranges the chi-square gate refused (NLOS, outliers)."""
+    skipped: int = 0
+    """Ranges that arrived while the filter waited for a start, or named unknown devices."""
+    resets: int = 0
+    reset_reasons: dict[str, int] = field(default_factory=dict)
+    manoeuvres: int = 0
+    """Hover-to-manoeuvre changes, all nodes."""
+
+
+@dataclass(frozen=True)
+class TrackEstimate:
+    """The filter's state predicted to ``t`` (range clock, seconds); relative frame."""
+
+    t: float
+    positions: np.ndarray
+    """(N, 2) metres."""
+    velocities: np.ndarray
+    """(N, 2) m/s."""
+    covariances: np.ndarray
+    """(N, 2, 2) position covariance, m^2."""
+    velocity_covariances: np.ndarray
+    """(N, 2, 2) m^2/s^2."""
+    flags: np.ndarray
+    """(N,) NodeFlag bits: NOT_CONVERGED while the filter settles or is not running,
+    UNDERDETERMINED for a node without recent ranges or with a position sigma above the limit."""
+    converged: bool
+
+    def good(self, node: int) -> bool:
+        return int(self.flags[node]) == 0
+
+    def solution(self) -> Solution:
+        """The estimate as a frame ``Solution`` (for the publisher and the positions file)."""
+        return Solution(self.positions, self.covariances, self.flags, float("nan"), (), np.zeros(0),
+                        self.converged, "tracker", 0, "tracker")
+
+
+class Tracker:
+    """The filter; feed it ranges (``push``) and frame solutions (``observe_frame``) in time order."""
+
+    def __init__(self, network: Network, config: TrackerConfig | None = None,
+                 correct: Callable[[int, int, float], float] | None = None,
+                 static: Iterable[int] = ()) -> None:
+        self.network = network
+        self.config = config or TrackerConfig()
+        self.config.check()
+        g = network.gauge
+        n = network.n_nodes
+        check_gauge(n, g.origin, g.x_axis, g.positive_y)
+        self.n_nodes = n
+        self.gauge = (g.origin, g.x_axis, g.positive_y)
+        self.correct = correct
+        self.static = frozenset(int(k) for k in static)
+        self.stats = TrackerStats()
+        # coordinate index of (node, axis): -1 for the gauge's fixed ones
+        col = np.full((n, 2), -1)
+        k = 0
+        for node in range(n):
+            if node == g.origin:
+                continue
+            col[node, 0] = k
+            k += 1
+            if node != g.x_axis:
+                col[node, 1] = k
+                k += 1
+        self.col = col
+        self.k = k
+        self.coord_node = np.array([node for node in range(n) for a in range(2) if col[node, a] >= 0])
+        self.moves = np.array([node not in self.static for node in self.coord_node])
+        self._edges: dict[tuple[int, int], tuple[int, int] | None] = {}
+        self.initialised = False
+        self.t = -math.inf
+        self.t_init = -math.inf
+        self.t_last = -math.inf
+        self.x = np.zeros(2 * k)
+        self.P = np.zeros((2 * k, 2 * k))
+        self._reset_monitors()
+
+    # --- bookkeeping ----------------------------------------------------------------------
+    def _reset_monitors(self) -> None:
+        n = self.n_nodes
+        self.mode = np.full(n, HOVER)
+        self.score = np.zeros((n, 2))
+        self.score_info = np.zeros((n, 2, 2))
+        self.t_score = np.full(n, self.t)
+        self.quiet_since = np.full(n, math.inf)
+        self.v_ref = np.zeros((n, 2))
+        self.node_last = np.full(n, self.t)
+        self._nis_sum = self._nis_weight = self._reject_weight = self._total_weight = 0.0
+        self._t_window = self.t
+        self._disagree = np.zeros(n, dtype=int)
+        self._touched: set[int] = set()
+        self._snapshots: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, int]] = []
+        self._history: list[tuple[float, list[tuple[int, int, float]]]] = []
+        self._snap_t = -math.inf
+        self._q = np.where(self.moves, self.config.hover_psd_m2s3, 0.0)
+
+    @property
+    def converged(self) -> bool:
+        return self.initialised and self.t - self.t_init >= self.config.settle_s
+
+    @property
+    def resets(self) -> int:
+        return self.stats.resets
+
+    def _edge(self, tag: int, anchor: int) -> tuple[int, int] | None:
+        key = (tag, anchor)
+        if key not in self._edges:
+            e = self.network.edge(tag, anchor)
+            if e is not None:
+                t_dev, a_dev = self.network.device_by_uwb(tag), self.network.device_by_uwb(anchor)
+                e = (t_dev.node, a_dev.node)  # type: ignore[union-attr]
+            self._edges[key] = e
+        return self._edges[key]
+
+    def _stop(self, reason: str) -> None:
+        if self.initialised:
+            self.stats.reset_reasons[reason] = self.stats.reset_reasons.get(reason, 0) + 1
+        self.initialised = False
+
+    # --- starting from a frame ------------------------------------------------------------
+    def observe_frame(self, t: float, solution: Solution) -> None:
+        """A frame solution at ``t``: starts the filter, or checks it against the frame."""
+        good = solution.good_mask
+        if not self.initialised:
+            if solution.success and bool(good.all()):
+                self._start(t, solution)
+            return
+        if t - self.t_last > self.config.gap_s:
+            self._stop("gap")
+            if solution.success and bool(good.all()):
+                self._start(t, solution)
+            return
+        est = self.estimate(t)
+        speed2 = (est.velocities**2).sum(-1)
+        tol = (speed2 * 0.1**2 + 0.0)[:, None, None] * np.eye(2)  # the frame mixes 100 ms of motion
+        bad = np.zeros(self.n_nodes, dtype=bool)
+        for node in np.flatnonzero(good):
+            d = est.positions[node] - solution.positions[node]
+            cov = est.covariances[node] + solution.covariances[node] + tol[node] + 1e-8 * np.eye(2)
+            bad[node] = float(d @ np.linalg.solve(cov, d)) > self.config.consistency_chi2
+        self._disagree = np.where(bad, self._disagree + 1, 0)
+        if (self._disagree >= self.config.confirm_frames).any():
+            self._stop("frame disagrees")
+            if solution.success and bool(good.all()):
+                self._start(t, solution)
+
+    def _start(self, t: float, solution: Solution) -> None:
+        cfg = self.config
+        k = self.k
+        self.x = np.zeros(2 * k)
+        self.P = np.zeros((2 * k, 2 * k))
+        for node in range(self.n_nodes):
+            cols = self.col[node]
+            for a in range(2):
+                if cols[a] < 0:
+                    continue
+                self.x[cols[a]] = solution.positions[node, a]
+                for b in range(2):
+                    if cols[b] >= 0:
+                        self.P[cols[a], cols[b]] = 2.0 * solution.covariances[node, a, b]
+        vel = np.flatnonzero(self.moves) + k
+        self.P[vel, vel] = cfg.hover_velocity_sigma_ms**2
+        self.t = self.t_init = self.t_last = t
+        self._reset_monitors()
+        self.initialised = True
+        self.stats.resets += 1
+
+    # --- the filter -----------------------------------------------------------------------
+    def _predict_into(self, x: np.ndarray, P: np.ndarray, dt: float) -> None:
+        """Constant-velocity prediction by ``dt`` >= 0 seconds, in place."""
+        if dt <= 0:
+            return
+        k = self.k
+        x[:k] += dt * x[k:]
+        A, B, C = P[:k, :k], P[:k, k:], P[k:, k:]
+        A += dt * (B + B.T) + (dt * dt) * C
+        B += dt * C
+        P[k:, :k] = B.T
+        q = self._q
+        idx = np.arange(k)
+        A[idx, idx] += q * (dt**3 / 3)
+        B[idx, idx] += q * (dt**2 / 2)
+        P[k + idx, idx] += q * (dt**2 / 2)
+        C[idx, idx] += q * dt
+
+    def push(self, ranges: Iterable[Range]) -> None:
+        """Fuse ranges (time-ordered by receive time); one notification's share one update."""
+        group: list[Range] = []
+        for r in ranges:
+            if group and (r.t != group[0].t or r.tag != group[0].tag):
+                self._fuse(group)
+                group = []
+            group.append(r)
+        if group:
+            self._fuse(group)
+
+    def _fuse(self, group: list[Range]) -> None:
+        cfg = self.config
+        tag = group[0].tag
+        t_meas = group[0].t - cfg.latency(tag)
+        rows = []
+        for r in group:
+            e = self._edge(r.tag, r.anchor)
+            d = r.distance_m
+            if e is None or not (math.isfinite(d) and d > 0):
+                self.stats.skipped += 1
+                continue
+            if self.correct is not None:
+                d = self.correct(r.tag, r.anchor, d)
+            rows.append((e[0], e[1], d))
+        if not rows:
+            return
+        if not self.initialised:
+            self.stats.skipped += len(rows)
+            return
+        if t_meas - self.t_last > cfg.gap_s:
+            self._stop("gap")
+            self.stats.skipped += len(rows)
+            return
+        if t_meas - self._snap_t >= cfg.snapshot_s:
+            self._snapshots.append((self.t, self.x.copy(), self.P.copy(), self.mode.copy(), len(self._history)))
+            self._snap_t = t_meas
+            while len(self._snapshots) > 2 and self._snapshots[1][0] < t_meas - cfg.lookback_s:
+                drop = self._snapshots[1][4]
+                del self._snapshots[0]
+                del self._history[:drop]
+                self._snapshots = [(a, b, c, d, i - drop) for a, b, c, d, i in self._snapshots]
+        self._history.append((t_meas, rows))
+        self._apply(t_meas, rows)
+        if self._monitor(t_meas):
+            self._refilter()
+
+    def _apply(self, t_meas: float, rows: list[tuple[int, int, float]], replay: bool = False) -> None:
+        if t_meas > self.t:
+            self._predict_into(self.x, self.P, t_meas - self.t)
+            self.t = t_meas
+        self.t_last = max(self.t_last, t_meas)
+        back = t_meas - self.t  # <= 0: retrodict a late range
+        self._update(rows, back, t_meas, replay)
+
+    def _refilter(self) -> None:
+        """A manoeuvre began inside the last lookback_s: fuse that stretch again from the
+        snapshot before it, at the manoeuvre level, so that the lag the steady level built up
+        while the test gathered evidence does not stay in the state."""
+        if not self._snapshots:
+            return
+        t0, x0, P0, mode0, start = self._snapshots[0]
+        mode_now = self.mode.copy()
+        self.x, self.P, self.t = x0.copy(), P0.copy(), t0
+        self.mode = mode0
+        for node in np.flatnonzero(mode_now == MOVING):
+            if self.mode[node] != MOVING:
+                self._manoeuvre(int(node), count=False)
+        self._set_q()
+        for t_meas, rows in self._history[start:]:
+            self._apply(t_meas, rows, replay=True)
+        self._snapshots = []
+        self._history = []
+        self._snap_t = -math.inf
+
+    def _update(self, rows: list[tuple[int, int, float]], back: float, t_meas: float, replay: bool = False) -> None:
+        cfg = self.config
+        k = self.k
+        x, P = self.x, self.P
+        m = len(rows)
+        n_state = 2 * k
+        H = np.zeros((m, n_state))
+        nu = np.empty(m)
+        us = np.empty((m, 2))
+        for row, (i, j, d) in enumerate(rows):
+            pi, pj = self._pos(x, i, back), self._pos(x, j, back)
+            diff = pi - pj
+            r = math.hypot(diff[0], diff[1])
+            u = diff / max(r, 1e-9)
+            us[row] = u
+            nu[row] = d - r
+            for node, sign in ((i, 1.0), (j, -1.0)):
+                for a in range(2):
+                    c = self.col[node, a]
+                    if c >= 0:
+                        H[row, c] += sign * u[a]
+                        if back != 0.0:
+                            H[row, k + c] += sign * u[a] * back
+        PHt = P @ H.T
+        S = H @ PHt + cfg.sigma_m**2 * np.eye(m)
+        nis = nu**2 / np.diag(S)
+        accept = nis <= cfg.gate_chi2
+        n_acc = int(accept.sum())
+        if not replay:
+            self.stats.ranges += m
+            self.stats.accepted += n_acc
+            self.stats.rejected += m - n_acc
+            self._window(t_meas, nis[accept], m - n_acc, m)
+        # the manoeuvre score: each node's own innovations, gated ones clipped at the gate
+        s_diag = np.diag(S)
+        clip = np.sqrt(cfg.gate_chi2 * s_diag)
+        nu_c = np.clip(nu, -clip, clip)
+        for (i, j, _), u, v, s in zip(rows, us, nu_c, s_diag, strict=True):
+            for node, sign in ((i, 1.0), (j, -1.0)):
+                self.node_last[node] = t_meas
+                if not replay:
+                    self._score(node, sign * u * (v / s), np.outer(u, u) / s, t_meas)
+                    self._touched.add(node)
+        if n_acc == 0:
+            return
+        if n_acc < m:
+            H, PHt, nu = H[accept], PHt[:, accept], nu[accept]
+            S = S[np.ix_(accept, accept)]
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            self._stop("singular innovation")
+            return
+        # K = PHt S^-1 through the Cholesky factor: W = PHt L^-T, K nu = W (L^-1 nu)
+        W = np.linalg.solve(L, PHt.T).T
+        x += W @ np.linalg.solve(L, nu)
+        P -= W @ W.T
+        P += P.T
+        P *= 0.5
+
+    def _pos(self, x: np.ndarray, node: int, back: float) -> np.ndarray:
+        c = self.col[node]
+        k = self.k
+        out = np.zeros(2)
+        for a in range(2):
+            if c[a] >= 0:
+                out[a] = x[c[a]] + back * x[k + c[a]]
+        return out
+
+    def _score(self, node: int, g: np.ndarray, info: np.ndarray, t: float) -> None:
+        decay = math.exp(-(t - self.t_score[node]) / self.config.detect_tau_s)
+        self.t_score[node] = t
+        self.score[node] = self.score[node] * decay + g
+        self.score_info[node] = self.score_info[node] * decay * decay + info
+
+    def _window(self, t: float, nis: np.ndarray, rejected: int, total: int) -> None:
+        decay = math.exp(-(t - self._t_window) / self.config.window_s)
+        self._t_window = t
+        self._nis_sum = self._nis_sum * decay + float(nis.sum())
+        self._nis_weight = self._nis_weight * decay + len(nis)
+        self._reject_weight = self._reject_weight * decay + rejected
+        self._total_weight = self._total_weight * decay + total
+
+    def _monitor(self, t: float) -> bool:
+        """Integrity and motion-level checks after an update; True when a manoeuvre began."""
+        cfg = self.config
+        if self._nis_weight > 20 and self._nis_sum / self._nis_weight > cfg.divergence_nis:
+            self._stop("divergence")
+            return False
+        if self._total_weight > 20 and self._reject_weight / self._total_weight > cfg.max_reject_fraction:
+            self._stop("gated")
+            return False
+        _, _, positive_y = self.gauge
+        cy = self.col[positive_y, 1]
+        if self.x[cy] < 0:
+            self._stop("mirror")
+            return False
+        k = self.k
+        changed = started = False
+        touched, self._touched = self._touched, set()
+        for node in touched:
+            cols = self.col[node][self.col[node] >= 0]
+            if not len(cols) or node in self.static:
+                continue
+            if self.mode[node] == HOVER:
+                info = self.score_info[node]
+                g = self.score[node]
+                if len(cols) == 1:
+                    stat = g[0] ** 2 / info[0, 0] if info[0, 0] > 0 else 0.0
+                else:
+                    det = info[0, 0] * info[1, 1] - info[0, 1] ** 2
+                    stat = (info[1, 1] * g[0] ** 2 - 2 * info[0, 1] * g[0] * g[1] + info[0, 0] * g[1] ** 2) / det \
+                        if det > 1e-12 * max(info[0, 0] * info[1, 1], 1e-300) else 0.0
+                # a node on the x axis has one coordinate: its x, and the projection of its score
+                if stat > cfg.detect_chi2:
+                    # a formation starts and stops together: every moving node changes level
+                    for other in range(self.n_nodes):
+                        if self.mode[other] == HOVER and other not in self.static and other != self.gauge[0]:
+                            self._manoeuvre(other)
+                    changed = started = True
+                    break
+            else:
+                # back to the steady level once the velocity has held still (any velocity) for hover_hold_s
+                v = self.x[k + cols]
+                spread = max(cfg.steady_sigmas * math.sqrt(float(np.trace(self.P[np.ix_(k + cols, k + cols)]))),
+                             cfg.steady_speed_ms)
+                if not math.isfinite(self.quiet_since[node]) or np.abs(v - self.v_ref[node, :len(cols)]).max() > spread:
+                    self.quiet_since[node] = t
+                    self.v_ref[node, :len(cols)] = v
+                elif t - self.quiet_since[node] >= cfg.hover_hold_s:
+                    self.mode[node] = HOVER
+                    self.score[node] = 0.0
+                    self.score_info[node] = 0.0
+                    changed = True
+        if changed:
+            self._set_q()
+        return started
+
+    def _set_q(self) -> None:
+        cfg = self.config
+        psd = np.where(self.mode == MOVING, cfg.accel_psd_m2s3, cfg.hover_psd_m2s3)
+        self._q = np.where(self.moves, psd[self.coord_node], 0.0)
+
+    def _manoeuvre(self, node: int, count: bool = True) -> None:
+        cfg = self.config
+        cols = self.col[node][self.col[node] >= 0]
+        self.mode[node] = MOVING
+        self.stats.manoeuvres += count
+        self.quiet_since[node] = math.inf
+        self.P[self.k + cols, self.k + cols] += cfg.manoeuvre_velocity_sigma_ms**2
+        self.P[cols, cols] += cfg.manoeuvre_position_sigma_m**2
+
+    # --- output ---------------------------------------------------------------------------
+    def estimate(self, t: float | None = None) -> TrackEstimate:
+        """Positions, velocities and covariances predicted to ``t`` (default: the filter's time);
+        the filter itself is left as it is."""
+        n, k = self.n_nodes, self.k
+        t = self.t if t is None else t
+        x, P = self.x.copy(), self.P.copy()
+        if math.isfinite(self.t):
+            self._predict_into(x, P, t - self.t)
+        pos = np.zeros((n, 2))
+        vel = np.zeros((n, 2))
+        cov = np.zeros((n, 2, 2))
+        vcov = np.zeros((n, 2, 2))
+        for node in range(n):
+            for a in range(2):
+                ca = self.col[node, a]
+                if ca < 0:
+                    continue
+                pos[node, a] = x[ca]
+                vel[node, a] = x[k + ca]
+                for b in range(2):
+                    cb = self.col[node, b]
+                    if cb >= 0:
+                        cov[node, a, b] = P[ca, cb]
+                        vcov[node, a, b] = P[k + ca, k + cb]
+        flags = np.zeros(n, dtype=int)
+        converged = self.converged
+        if not converged:
+            flags[:] = int(NodeFlag.NOT_CONVERGED)
+        stale = (t - self.node_last) > self.config.gap_s
+        stale[self.gauge[0]] = False
+        big = np.trace(cov, axis1=1, axis2=2) > self.config.max_position_sigma_m**2
+        flags[stale | big] |= int(NodeFlag.UNDERDETERMINED)
+        if not self.initialised:
+            pos[:] = np.nan
+            vel[:] = np.nan
+        return TrackEstimate(t, pos, vel, cov, vcov, flags, converged)
