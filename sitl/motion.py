@@ -198,4 +198,5 @@ def fly(network: Network, positions: PositionsFn, duration_s: float, errors: Err
         fvel[1:] = diff - np.array([truth_vel(t) for t in mids])
     return Flight(ft, np.array(frame_err).reshape(-1, n, 2), np.array(track_t),
                   np.array(track_err).reshape(-1, n, 2), np.array(track_vel).reshape(-1, n, 2), fvel,
-                  np.array(track_sigma).reshape(-1, n), np.array(modes).reshape(-1, n), tracker, n_ranges, cpu_track, cpu_frame, len(ft))
+                  np.array(track_sigma).reshape(-1, n), np.array(modes).reshape(-1, n), tracker, n_ranges,
+                  cpu_track, cpu_frame, len(ft))

@@ -88,7 +88,9 @@ class TrackerConfig:
     tag_latency_s: Mapping[int, float] = field(default_factory=dict)
     """Per-tag override of latency_s, by tag UWB address."""
     detect_tau_s: float = 0.2
-    detect_chi2: float = 13.8
+    detect_chi2: float = 16.0
+    score_clip: float = 3.0
+    gated_clip: float = 1.5
     hover_hold_s: float = 0.6
     steady_sigmas: float = 2.5
     steady_speed_ms: float = 0.05
@@ -107,6 +109,9 @@ class TrackerConfig:
     divergence_nis: float = 4.0
     max_reject_fraction: float = 0.3
     confirm_frames: int = 5
+    init_frames: int = 3
+    init_span_s: float = 0.45
+    """A start needs init_frames good frame solutions within init_span_s."""
     consistency_chi2: float = 18.4
     gap_s: float = 0.5
     settle_s: float = 0.5
@@ -200,10 +205,13 @@ class Tracker:
                 k += 1
         self.col = col
         self.k = k
+        self._pcols = [col[node][col[node] >= 0] for node in range(n)]
+        self._paxes = [np.flatnonzero(col[node] >= 0) for node in range(n)]
         self.coord_node = np.array([node for node in range(n) for a in range(2) if col[node, a] >= 0])
         self.moves = np.array([node not in self.static for node in self.coord_node])
         self._edges: dict[tuple[int, int], tuple[int, int] | None] = {}
         self.initialised = False
+        self._frames: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.t = -math.inf
         self.t_init = -math.inf
         self.t_last = -math.inf
@@ -256,48 +264,81 @@ class Tracker:
     # --- starting from a frame ------------------------------------------------------------
     def observe_frame(self, t: float, solution: Solution) -> None:
         """A frame solution at ``t``: starts the filter, or checks it against the frame."""
-        good = solution.good_mask
-        if not self.initialised:
-            if solution.success and bool(good.all()):
-                self._start(t, solution)
-            return
-        if t - self.t_last > self.config.gap_s:
+        good = bool(solution.success) and bool(solution.good_mask.all())
+        if self.initialised and t - self.t_last > self.config.gap_s:
             self._stop("gap")
-            if solution.success and bool(good.all()):
-                self._start(t, solution)
+        if not self.initialised:
+            self._frames = [f for f in self._frames if t - f[0] <= self.config.init_span_s] if good else []
+            if good:
+                self._frames.append((t, solution.positions.copy(), solution.covariances.copy()))
+                if len(self._frames) >= self.config.init_frames:
+                    self._start()
             return
         est = self.estimate(t)
         speed2 = (est.velocities**2).sum(-1)
-        tol = (speed2 * 0.1**2 + 0.0)[:, None, None] * np.eye(2)  # the frame mixes 100 ms of motion
+        tol = (speed2 * 0.1**2)[:, None, None] * np.eye(2)  # a frame mixes 100 ms of motion
         bad = np.zeros(self.n_nodes, dtype=bool)
-        for node in np.flatnonzero(good):
+        for node in np.flatnonzero(solution.good_mask):
             d = est.positions[node] - solution.positions[node]
             cov = est.covariances[node] + solution.covariances[node] + tol[node] + 1e-8 * np.eye(2)
             bad[node] = float(d @ np.linalg.solve(cov, d)) > self.config.consistency_chi2
         self._disagree = np.where(bad, self._disagree + 1, 0)
         if (self._disagree >= self.config.confirm_frames).any():
             self._stop("frame disagrees")
-            if solution.success and bool(good.all()):
-                self._start(t, solution)
+            self._frames = []
 
-    def _start(self, t: float, solution: Solution) -> None:
+    def _start(self) -> None:
+        """Start from the good frames of the last init_span_s: per coordinate a straight-line fit
+        (position at the last frame, velocity); a velocity indistinguishable from zero starts the
+        node at the steady level with zero velocity, any other at the manoeuvre level."""
         cfg = self.config
         k = self.k
+        ts = np.array([f[0] for f in self._frames])
+        pos = np.array([f[1] for f in self._frames])
+        covs = np.array([f[2] for f in self._frames])
+        t = float(ts[-1])
+        dt = ts - t
+        m = len(ts)
+        design = np.c_[np.ones(m), dt]
+        inv = np.linalg.inv(design.T @ design)
+        coef = inv @ design.T @ pos.reshape(m, -1)  # (2, N*2): position at t, velocity
+        p_fit, v_fit = coef[0].reshape(-1, 2), coef[1].reshape(-1, 2)
+        mean_cov = covs.mean(axis=0)
         self.x = np.zeros(2 * k)
         self.P = np.zeros((2 * k, 2 * k))
+        self._reset_monitors()
+        moving = []
         for node in range(self.n_nodes):
             cols = self.col[node]
-            for a in range(2):
-                if cols[a] < 0:
-                    continue
-                self.x[cols[a]] = solution.positions[node, a]
-                for b in range(2):
-                    if cols[b] >= 0:
-                        self.P[cols[a], cols[b]] = 2.0 * solution.covariances[node, a, b]
-        vel = np.flatnonzero(self.moves) + k
-        self.P[vel, vel] = cfg.hover_velocity_sigma_ms**2
+            used = [a for a in range(2) if cols[a] >= 0]
+            if not used:
+                continue
+            c = mean_cov[node][np.ix_(used, used)]
+            v = v_fit[node, used]
+            v_cov = c * inv[1, 1]
+            try:
+                stat = float(v @ np.linalg.solve(v_cov + 1e-12 * np.eye(len(used)), v))
+            except np.linalg.LinAlgError:
+                stat = 0.0
+            if node not in self.static and stat > cfg.detect_chi2:
+                moving.append(node)
+                p_here, p_cov = p_fit[node, used], c * inv[0, 0]
+                self.x[k + cols[used]] = v
+                self.P[np.ix_(k + cols[used], k + cols[used])] = v_cov
+            else:
+                p_here, p_cov = pos[:, node][:, used].mean(axis=0), c / m
+                if node not in self.static:
+                    self.P[k + cols[used], k + cols[used]] = cfg.hover_velocity_sigma_ms**2
+            self.x[cols[used]] = p_here
+            self.P[np.ix_(cols[used], cols[used])] = 2.0 * p_cov
         self.t = self.t_init = self.t_last = t
-        self._reset_monitors()
+        self.node_last[:] = t
+        self.t_score[:] = t
+        self._t_window = t
+        for node in moving:
+            self._manoeuvre(node, count=False)
+        self._set_q()
+        self._frames = []
         self.initialised = True
         self.stats.resets += 1
 
@@ -395,64 +436,61 @@ class Tracker:
         self._snap_t = -math.inf
 
     def _update(self, rows: list[tuple[int, int, float]], back: float, t_meas: float, replay: bool = False) -> None:
+        """One scalar update per range, each gated on its own innovation (sequential updates
+        equal one joint update for independent ranges, and keep LAPACK, with its thread pool,
+        out of the per-range path)."""
         cfg = self.config
         k = self.k
         x, P = self.x, self.P
-        m = len(rows)
-        n_state = 2 * k
-        H = np.zeros((m, n_state))
-        nu = np.empty(m)
-        us = np.empty((m, 2))
-        for row, (i, j, d) in enumerate(rows):
-            pi, pj = self._pos(x, i, back), self._pos(x, j, back)
-            diff = pi - pj
-            r = math.hypot(diff[0], diff[1])
-            u = diff / max(r, 1e-9)
-            us[row] = u
-            nu[row] = d - r
-            for node, sign in ((i, 1.0), (j, -1.0)):
-                for a in range(2):
-                    c = self.col[node, a]
-                    if c >= 0:
-                        H[row, c] += sign * u[a]
-                        if back != 0.0:
-                            H[row, k + c] += sign * u[a] * back
-        PHt = P @ H.T
-        S = H @ PHt + cfg.sigma_m**2 * np.eye(m)
-        nis = nu**2 / np.diag(S)
-        accept = nis <= cfg.gate_chi2
-        n_acc = int(accept.sum())
+        sigma2 = cfg.sigma_m**2
+        gate, score_clip, gated_clip = cfg.gate_chi2, cfg.score_clip, cfg.gated_clip
+        rejected = 0
+        nis_acc = []
+        for i, j, d in rows:
+            ci, ai = self._pcols[i], self._paxes[i]
+            cj, aj = self._pcols[j], self._paxes[j]
+            pi = x[ci] + back * x[k + ci] if back else x[ci]
+            pj = x[cj] + back * x[k + cj] if back else x[cj]
+            dx = (self._fill(pi, ai) - self._fill(pj, aj))
+            r = math.hypot(dx[0], dx[1])
+            u = dx / max(r, 1e-9)
+            nz = np.concatenate((ci, cj))
+            hv = np.concatenate((u[ai], -u[aj]))
+            if back:
+                nz = np.concatenate((nz, nz + k))
+                hv = np.concatenate((hv, hv * back))
+            ph = P[:, nz] @ hv
+            s_row = float(hv @ ph[nz]) + sigma2
+            nu = d - r
+            nis = nu * nu / s_row
+            ok = nis <= gate
+            if not replay:
+                c = (score_clip if ok else gated_clip) * math.sqrt(s_row)
+                g = (min(max(nu, -c), c) / s_row) * u
+                info = np.outer(u, u) / s_row
+                self._score(i, g, info, t_meas)
+                self._score(j, -g, info, t_meas)
+                self._touched.add(i)
+                self._touched.add(j)
+            self.node_last[i] = self.node_last[j] = t_meas
+            if not ok:
+                rejected += 1
+                continue
+            nis_acc.append(nis)
+            x += ph * (nu / s_row)
+            P -= np.outer(ph, ph / s_row)
         if not replay:
+            m = len(rows)
             self.stats.ranges += m
-            self.stats.accepted += n_acc
-            self.stats.rejected += m - n_acc
-            self._window(t_meas, nis[accept], m - n_acc, m)
-        # the manoeuvre score: each node's own innovations, gated ones clipped at the gate
-        s_diag = np.diag(S)
-        clip = np.sqrt(cfg.gate_chi2 * s_diag)
-        nu_c = np.clip(nu, -clip, clip)
-        for (i, j, _), u, v, s in zip(rows, us, nu_c, s_diag, strict=True):
-            for node, sign in ((i, 1.0), (j, -1.0)):
-                self.node_last[node] = t_meas
-                if not replay:
-                    self._score(node, sign * u * (v / s), np.outer(u, u) / s, t_meas)
-                    self._touched.add(node)
-        if n_acc == 0:
-            return
-        if n_acc < m:
-            H, PHt, nu = H[accept], PHt[:, accept], nu[accept]
-            S = S[np.ix_(accept, accept)]
-        try:
-            L = np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:
-            self._stop("singular innovation")
-            return
-        # K = PHt S^-1 through the Cholesky factor: W = PHt L^-T, K nu = W (L^-1 nu)
-        W = np.linalg.solve(L, PHt.T).T
-        x += W @ np.linalg.solve(L, nu)
-        P -= W @ W.T
-        P += P.T
-        P *= 0.5
+            self.stats.accepted += m - rejected
+            self.stats.rejected += rejected
+            self._window(t_meas, nis_acc, rejected, m)
+
+    @staticmethod
+    def _fill(values: np.ndarray, axes: np.ndarray) -> np.ndarray:
+        out = np.zeros(2)
+        out[axes] = values
+        return out
 
     def _pos(self, x: np.ndarray, node: int, back: float) -> np.ndarray:
         c = self.col[node]
@@ -469,10 +507,10 @@ class Tracker:
         self.score[node] = self.score[node] * decay + g
         self.score_info[node] = self.score_info[node] * decay * decay + info
 
-    def _window(self, t: float, nis: np.ndarray, rejected: int, total: int) -> None:
+    def _window(self, t: float, nis: list[float], rejected: int, total: int) -> None:
         decay = math.exp(-(t - self._t_window) / self.config.window_s)
         self._t_window = t
-        self._nis_sum = self._nis_sum * decay + float(nis.sum())
+        self._nis_sum = self._nis_sum * decay + float(sum(nis))
         self._nis_weight = self._nis_weight * decay + len(nis)
         self._reject_weight = self._reject_weight * decay + rejected
         self._total_weight = self._total_weight * decay + total
