@@ -29,6 +29,10 @@ _API: dict[str, str] = {
     "solve_batch": "uwb2mav.solver.batch",
     "FrameAssembler": "uwb2mav.solver.assembler",
     "Frame": "uwb2mav.solver.assembler",
+    # tracking
+    "Tracker": "uwb2mav.solver.tracking",
+    "TrackerConfig": "uwb2mav.solver.tracking",
+    "TrackEstimate": "uwb2mav.solver.tracking",
     # calibration
     "Calibration": "uwb2mav.solver.calibration",
     "PairCalibration": "uwb2mav.solver.calibration",
@@ -79,6 +83,9 @@ __all__ = [
     "solve_batch",
     "FrameAssembler",
     "Frame",
+    "Tracker",
+    "TrackerConfig",
+    "TrackEstimate",
     "Calibration",
     "PairCalibration",
     "load_calibration",
@@ -137,6 +144,7 @@ if TYPE_CHECKING:  # pragma: no cover - static view of the lazy names
     from uwb2mav.solver.calibration import Calibration, PairCalibration, load_calibration, save_calibration
     from uwb2mav.solver.flags import NodeFlag
     from uwb2mav.solver.localization import Localizer, Solution, crlb, solve
+    from uwb2mav.solver.tracking import Tracker, TrackerConfig, TrackEstimate
 
 
 def __getattr__(name: str) -> Any:

@@ -11,17 +11,18 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO
 
 from uwb2mav.bridge_config import BridgeConfig
 from uwb2mav.io.sources import RangeSource
 from uwb2mav.mavlink.mav import MavLink
-from uwb2mav.mavlink.publisher import attitude_of, ground_station_messages, pose_message, pose_of
+from uwb2mav.mavlink.publisher import attitude_of, ground_station_messages, pose_message, pose_of, with_velocity
 from uwb2mav.ranges import Range
 from uwb2mav.solver.assembler import Frame, FrameAssembler
 from uwb2mav.solver.localization import Localizer, Solution
+from uwb2mav.solver.tracking import Tracker, TrackEstimate
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +40,10 @@ class BridgeStats:
     withheld: dict[int, int] = field(default_factory=dict)
     """Frames in which a vehicle's node was flagged or unlocated, so nothing was sent."""
     started: float = field(default_factory=time.monotonic)
+    tracked: int = 0
+    """Publication ticks served by the tracker (estimator = "tracker")."""
+    fallback: int = 0
+    """Frames published from the frame solve because the tracker had not converged."""
 
 
 class PositionsWriter:
@@ -91,6 +96,11 @@ class Bridge:
         self.last_solution: Solution | None = None
         self.last_frame: Frame | None = None
         self._solved_times: list[float] = []
+        self.tracker: Tracker | None = None
+        if config.estimator == "tracker":
+            self.tracker = Tracker(self.network, replace(config.tracking, sigma_m=config.sigma_m), self.correct,
+                                   config.static_nodes)
+        self._next_publish: float | None = None
 
     def start(self) -> Bridge:
         for link in [*self.vehicle_links.values(), *self.gcs_links]:
@@ -104,11 +114,17 @@ class Bridge:
         for r in ranges:
             for frame in self.assembler.push(r):
                 done.append((frame, self.handle_frame(frame)))
+        if self.tracker is not None and ranges:
+            self.publish_tracked(ranges[0].t)
+            self.tracker.push(ranges)
         return done
 
     def tick(self, now: float) -> list[tuple[Frame, Solution]]:
         """Close frames due by ``now`` on the range clock (live sources, when ranges pause)."""
-        return [(f, self.handle_frame(f)) for f in self.assembler.advance(now - self.config.staleness_s)]
+        done = [(f, self.handle_frame(f)) for f in self.assembler.advance(now - self.config.staleness_s)]
+        if self.tracker is not None:
+            self.publish_tracked(now)
+        return done
 
     def handle_frame(self, frame: Frame) -> Solution:
         self.stats.frames += 1
@@ -121,7 +137,8 @@ class Bridge:
         else:
             self.stats.dropped += 1
         self.last_frame, self.last_solution = frame, solution
-        self.publish(solution)
+        if self.tracker is None or self.track_frame(frame, solution):
+            self.publish(solution)
         self.publish_ground(frame, solution)
         if self.positions is not None:
             self.positions.write(frame.t, solution)
@@ -149,6 +166,57 @@ class Bridge:
             if link.send(pose_message(link.mav, pose, v.profile, v.message)):
                 self.stats.sent[v.node] = self.stats.sent.get(v.node, 0) + 1
 
+    # --- tracker (estimator = "tracker") ------------------------------------------------
+    def track_frame(self, frame: Frame, solution: Solution) -> bool:
+        """Show the tracker a frame solution; True when the frame itself must be published
+        (the tracker has not converged: the fall-back)."""
+        assert self.tracker is not None
+        self.tracker.observe_frame(frame.t, solution)
+        if self.tracker.converged:
+            return False
+        self.stats.fallback += 1
+        return True
+
+    def publish_tracked(self, now: float) -> None:
+        """Publish every tick of the publish_hz clock due by ``now`` (range clock, seconds), each
+        predicted to its own tick, from ranges received before it."""
+        assert self.tracker is not None
+        period = 1.0 / self.config.publish_hz
+        if self._next_publish is None:
+            self._next_publish = now
+        if now - self._next_publish > 1.0:
+            self._next_publish = now  # after a pause, no burst of stale ticks
+        while self._next_publish <= now:
+            tick = self._next_publish
+            self._next_publish = tick + period
+            if self.tracker.converged:
+                self.stats.tracked += 1
+                self.publish_estimate(self.tracker.estimate(tick))
+
+    def publish_estimate(self, est: TrackEstimate) -> None:
+        """Each vehicle's pose and velocity from a tracker estimate (nothing for a flagged node)."""
+        cfg = self.config
+        solution = est.solution()
+        for v in cfg.vehicles:
+            link = self.vehicle_links[v.node]
+            if not est.good(v.node):
+                self.stats.withheld[v.node] = self.stats.withheld.get(v.node, 0) + 1
+                continue
+            attitude = attitude_of(link.latest(v.system_id, "ATTITUDE")) or (0.0, 0.0, 0.0)
+            z_up, v_down = cfg.z_m, None
+            if cfg.z_source == "vehicle":
+                lpn = link.latest(v.system_id, "LOCAL_POSITION_NED")
+                if lpn is None:
+                    self.stats.withheld[v.node] = self.stats.withheld.get(v.node, 0) + 1
+                    continue
+                z_up, v_down = -float(lpn.z), float(lpn.vz)
+            pose = pose_of(solution, v.node, cfg.heading_rad, z_up, cfg.z_variance_m2, attitude,
+                           self.tracker.resets if self.tracker is not None else 0)
+            pose = with_velocity(pose, est.velocities[v.node], est.velocity_covariances[v.node], cfg.heading_rad,
+                                 v_down)
+            if link.send(pose_message(link.mav, pose, v.profile, v.message)):
+                self.stats.sent[v.node] = self.stats.sent.get(v.node, 0) + 1
+
     def health(self) -> dict[str, float]:
         sol = self.last_solution
         times = self._solved_times
@@ -161,6 +229,11 @@ class Bridge:
             if s is not None:
                 out[f"t{i}_hz"] = s.rate_hz
                 out[f"t{i}_gaps"] = float(len(s.gaps))
+        if self.tracker is not None:
+            out["uwb_trk"] = 1.0 if self.tracker.converged else 0.0
+            out["uwb_fb"] = float(self.stats.fallback)
+            out["uwb_gated"] = float(self.tracker.stats.rejected)
+            out["uwb_trst"] = float(self.tracker.stats.resets)
         return out
 
     def publish_ground(self, frame: Frame, solution: Solution) -> None:
@@ -183,7 +256,8 @@ class Bridge:
         while not should_stop():
             if duration_s is not None and time.monotonic() - start >= duration_s:
                 break
-            batch = self.source.recv(timeout_s)
+            wait = min(timeout_s, 1.0 / self.config.publish_hz) if self.tracker is not None else timeout_s
+            batch = self.source.recv(wait)
             if batch is None:
                 break
             self.feed(batch)

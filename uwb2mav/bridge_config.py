@@ -14,6 +14,19 @@
     sigma_m = 0.03          # one range's standard deviation, metres (pairs ranged both ways average to less)
     period_s = 0.1          # one frame (and one pose message per vehicle) per period
     staleness_s = 0.15
+    estimator = "frame"     # "frame": publish each frame solution (as before);
+                            # "tracker": publish from the tracking filter (uwb2mav/solver/tracking.py)
+                            # at publish_hz, predicted to the send time, with velocity; frame
+                            # solutions still go out while the tracker has not converged
+    publish_hz = 20.0       # tracker only: pose messages per vehicle per second, 10..50
+
+    [tracking]              # tracker only; every key optional
+    accel_psd_m2s3 = 0.6    # white-acceleration spectral density while manoeuvring, m^2/s^3
+    hover_psd_m2s3 = 1e-6   # the same while hovering or flying straight
+    gate_chi2 = 16.0        # innovation gate (chi-square, one dof): NLOS ranges beyond it are refused
+    latency_s = 0.0         # range measurement time before its BLE receive time, every tag
+    tag_latency_s = { "C4:0B:3A:1D:00:01" = 0.02 }   # per tag (BLE address), overrides latency_s
+    static_nodes = [0]      # nodes that never move (tripod anchors): no velocity state
 
     [mavlink]
     system_id = 245         # the bridge's own id; component 191
@@ -46,11 +59,13 @@ from pathlib import Path
 from uwb2mav.mavlink.mav import load_signing_key
 from uwb2mav.network import Network, load_network
 from uwb2mav.solver.calibration import Calibration, load_calibration
+from uwb2mav.solver.tracking import TrackerConfig
 from uwb2mav.tomlcheck import Table, check_format, load_toml
 
 BRIDGE_FORMAT = "uwb2mav-bridge"
 PROFILES = ("ardupilot", "px4")
 MESSAGES = ("odometry", "vision_position_estimate")
+ESTIMATORS = ("frame", "tracker")
 
 
 @dataclass(frozen=True)
@@ -89,6 +104,11 @@ class BridgeConfig:
     signing_key: bytes | None = field(default=None, repr=False)
     allow_sysids: frozenset[int] | None = None
     path: str = "<memory>"
+    estimator: str = "frame"
+    publish_hz: float = 20.0
+    tracking: TrackerConfig = field(default_factory=TrackerConfig)
+    """sigma_m is replaced by the [localization] sigma_m when the bridge builds its tracker."""
+    static_nodes: tuple[int, ...] = ()
 
 
 def _path(base: Path, value: str) -> Path:
@@ -116,7 +136,10 @@ def load_bridge_config(path: str | Path, source_override: str | None = None) -> 
     sigma = loc.float("sigma_m", 0.03, lo=1e-4, hi=5.0)
     period = loc.float("period_s", 0.1, lo=0.01, hi=10.0)
     staleness = loc.float("staleness_s", 0.15, lo=0.01, hi=10.0)
+    estimator = loc.str("estimator", "frame", choices=ESTIMATORS)
+    publish_hz = loc.float("publish_hz", 20.0, lo=10.0, hi=50.0)
     loc.reject_unknown()
+    tracking, static_nodes = _tracking(root.table("tracking", optional=True), network, sigma)
     mav = root.table("mavlink", optional=True)
     system_id = mav.int("system_id", 245, lo=1, hi=255)
     profile = mav.str("profile", "ardupilot", choices=PROFILES)
@@ -159,4 +182,33 @@ def load_bridge_config(path: str | Path, source_override: str | None = None) -> 
         raise root.error("vehicles", "at least one [[vehicles]] or [[ground_stations]] entry")
     return BridgeConfig(network, calibration, source, tuple(vehicles), tuple(stations), mode, loss, sigma, period,
                         staleness, system_id, heading, z_source, z_m, z_var, heartbeat, key,
-                        frozenset(allow) if allow is not None else None, str(path))
+                        frozenset(allow) if allow is not None else None, str(path), estimator, publish_hz,
+                        tracking, static_nodes)
+
+
+def _tracking(table: Table, network: Network, sigma_m: float) -> tuple[TrackerConfig, tuple[int, ...]]:
+    """The [tracking] table (see the module docstring)."""
+    latency = table.float("latency_s", 0.0, lo=0.0, hi=0.99)
+    per_tag: dict[int, float] = {}
+    raw = table.raw("tag_latency_s", None)
+    if raw is not None:
+        if not isinstance(raw, dict):
+            raise table.error("tag_latency_s", 'a table of tag BLE address = seconds, e.g. {"C4:0B:...:01" = 0.02}')
+        for address, value in raw.items():
+            device = network.device_by_ble(str(address))
+            if device is None or device.role != "tag":
+                raise table.error(f"tag_latency_s.{address}", "the BLE address of a tag in the network file")
+            if isinstance(value, bool) or not isinstance(value, int | float) or not 0.0 <= float(value) < 1.0:
+                raise table.error(f"tag_latency_s.{address}", f"a latency in seconds in [0, 1), got {value!r}")
+            per_tag[device.uwb_address] = float(value)
+    static = table.raw("static_nodes", [])
+    if not isinstance(static, list) or not all(isinstance(k, int) and 0 <= k < network.n_nodes for k in static):
+        raise table.error("static_nodes", f"a list of node ids 0..{network.n_nodes - 1}")
+    config = TrackerConfig(
+        sigma_m=sigma_m,
+        accel_psd_m2s3=table.float("accel_psd_m2s3", TrackerConfig.accel_psd_m2s3, lo=1e-6, hi=1e3),
+        hover_psd_m2s3=table.float("hover_psd_m2s3", TrackerConfig.hover_psd_m2s3, lo=1e-12, hi=1e3),
+        gate_chi2=table.float("gate_chi2", TrackerConfig.gate_chi2, lo=1.0, hi=1e4),
+        latency_s=latency, tag_latency_s=per_tag)
+    table.reject_unknown()
+    return config, tuple(static)

@@ -6,6 +6,20 @@ configured source, attitude variances small, since the attitude is the vehicle's
 ArduPilot folds x, y and z variance into one error figure, so z_variance_m2 must stay
 small (a huge value would spoil x and y).
 
+Velocity (tracker only, ``with_velocity``): the horizontal velocity goes into NED by the same
+heading rotation as the position, vertical from the vehicle's own LOCAL_POSITION_NED (or 0
+with VZ_VARIANCE). ODOMETRY carries its twist in ``child_frame_id`` (MAVLink common.xml):
+- ArduPilot accepts only child ``MAV_FRAME_BODY_FRD`` and turns the velocity to NED with the
+  message's own quaternion (GCS_Common.cpp handle_odometry: ``vel = q * vel``), so the NED
+  velocity is rotated into the body frame by the inverse of that quaternion; the angular rates
+  stay NaN (finite ones route the message to ArduPilot's body-twist path). ArduPilot weighs it
+  with VISO_VEL_M_NSE, not the covariance.
+- PX4 takes child ``MAV_FRAME_LOCAL_FRD`` as velocity in the same earth-fixed frame as the
+  position (mavlink_receiver.cpp: VELOCITY_FRAME_FRD), so the velocity and its covariance go
+  there untouched by roll and pitch, and the large vertical variance stays on z.
+Without velocity (frame estimator) the message is exactly as before: NaN velocity, child
+``MAV_FRAME_BODY_FRD``.
+
 Ground-station mapping (standard messages only):
 - DEBUG_VECT name "UWB<k>": node k's x, y in the relative frame (m), z = its flag bits;
 - DEBUG_FLOAT_ARRAY name "UWBCOV", array_id k: [cov_xx, cov_xy, cov_yy (m^2), flags,
@@ -18,7 +32,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -29,6 +43,8 @@ from uwb2mav.solver.localization import Solution
 
 ATTITUDE_VARIANCE = 0.05**2
 """rad^2 reported for roll, pitch and yaw, which come from the vehicle itself."""
+VZ_VARIANCE = 100.0
+"""m^2/s^2 for a vertical velocity the bridge does not measure (it sends 0)."""
 
 
 @dataclass(frozen=True)
@@ -43,6 +59,37 @@ class Pose:
     attitude: tuple[float, float, float]
     """roll, pitch, yaw (rad), from the vehicle's ATTITUDE."""
     reset_counter: int
+    velocity: tuple[float, float, float] | None = None
+    """North, east, down velocity (m/s), or None (sent as NaN)."""
+    velocity_covariance: np.ndarray | None = None
+    """(3, 3) NED velocity covariance, m^2/s^2."""
+
+
+def with_velocity(pose: Pose, velocity_xy: np.ndarray, covariance_xy: np.ndarray, heading_rad: float,
+                  v_down: float | None = None) -> Pose:
+    """``pose`` with the relative-frame velocity (m/s) and its 2x2 covariance put into NED by the
+    frame heading; vertical velocity ``v_down`` (NED, m/s) when known, else 0 with VZ_VARIANCE."""
+    vn, ve, _ = relative_to_ned(np.asarray(velocity_xy, dtype=float), 0.0, heading_rad)
+    cov = np.zeros((3, 3))
+    cov[:2, :2] = covariance_to_ned(np.asarray(covariance_xy, dtype=float), heading_rad)
+    cov[2, 2] = VZ_VARIANCE if v_down is None else 0.25
+    vd = 0.0 if v_down is None else float(v_down)
+    return replace(pose, velocity=(float(vn), float(ve), vd), velocity_covariance=cov)
+
+
+def _upper(cov3: np.ndarray) -> list[float]:
+    """21-float upper triangle of a 6x6 twist covariance from its 3x3 linear block (rates 0)."""
+    full = np.zeros((6, 6))
+    full[:3, :3] = cov3
+    return [float(full[i, j]) for i in range(6) for j in range(i, 6)]
+
+
+def quaternion_matrix(q: list[float]) -> np.ndarray:
+    """Rotation (body to NED) of a MAVLink quaternion [w, x, y, z]."""
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def pose_of(solution: Solution, node: int, heading_rad: float, z_up: float, z_variance: float,
@@ -59,10 +106,23 @@ def pose_of(solution: Solution, node: int, heading_rad: float, z_up: float, z_va
 def odometry(mav: Any, pose: Pose, profile: str, time_usec: int) -> Any:
     nan = float("nan")
     q = euler_to_quaternion(*pose.attitude)
+    child = mavlink.MAV_FRAME_BODY_FRD
+    v = (nan, nan, nan)
+    v_cov = [nan] + [0.0] * 20
+    if pose.velocity is not None and pose.velocity_covariance is not None:
+        v_ned, c_ned = np.asarray(pose.velocity), pose.velocity_covariance
+        if profile == "px4":
+            child = mavlink.MAV_FRAME_LOCAL_FRD
+            v_out, c_out = v_ned, c_ned
+        else:
+            rot = quaternion_matrix(q).T  # NED to body: ArduPilot turns it back with q
+            v_out, c_out = rot @ v_ned, rot @ c_ned @ rot.T
+        v = tuple(float(c) for c in v_out)
+        v_cov = _upper(c_out)
     return mav.odometry_encode(
-        time_usec, mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_BODY_FRD,
-        pose.north, pose.east, pose.down, q, nan, nan, nan, nan, nan, nan,
-        pose.covariance, [nan] + [0.0] * 20, pose.reset_counter,
+        time_usec, mavlink.MAV_FRAME_LOCAL_FRD, child,
+        pose.north, pose.east, pose.down, q, v[0], v[1], v[2], nan, nan, nan,
+        pose.covariance, v_cov, pose.reset_counter,
         mavlink.MAV_ESTIMATOR_TYPE_VISION, 100,
     )
 

@@ -76,13 +76,15 @@ class TrackerConfig:
 
     sigma_m: float = 0.03
     """One range's standard deviation."""
-    accel_psd_m2s3: float = 1.0
+    accel_psd_m2s3: float = 0.6
     """White-acceleration spectral density while a node manoeuvres."""
     hover_psd_m2s3: float = 1e-6
     """White-acceleration spectral density while a node hovers (set equal to accel_psd_m2s3
     for a single constant-velocity model)."""
     gate_chi2: float = 16.0
     """Innovation gate, chi-square with one dof (16: 4 sigma)."""
+    huber_k: float = 2.5
+    """Innovations beyond huber_k sigma (inside the gate) are down-weighted."""
     latency_s: float = 0.0
     """Range measurement time before its receive time, every tag."""
     tag_latency_s: Mapping[int, float] = field(default_factory=dict)
@@ -98,7 +100,7 @@ class TrackerConfig:
     max(steady_sigmas * its sigma, steady_speed_ms) of one value for hover_hold_s."""
     hover_velocity_sigma_ms: float = 0.02
     """Velocity standard deviation at a start (nodes start hovering)."""
-    manoeuvre_velocity_sigma_ms: float = 1.0
+    manoeuvre_velocity_sigma_ms: float = 0.4
     """Velocity standard deviation added when a node starts to manoeuvre."""
     manoeuvre_position_sigma_m: float = 0.03
     """Position standard deviation added then (the lag built up before detection)."""
@@ -114,7 +116,7 @@ class TrackerConfig:
     """A start needs init_frames good frame solutions within init_span_s."""
     consistency_chi2: float = 18.4
     gap_s: float = 0.5
-    settle_s: float = 0.5
+    settle_s: float = 0.3
     max_position_sigma_m: float = 0.3
     """A node whose position sigma exceeds this is not good."""
 
@@ -223,6 +225,7 @@ class Tracker:
     def _reset_monitors(self) -> None:
         n = self.n_nodes
         self.mode = np.full(n, HOVER)
+        self.frozen = np.zeros(n, dtype=bool)
         self.score = np.zeros((n, 2))
         self.score_info = np.zeros((n, 2, 2))
         self.t_score = np.full(n, self.t)
@@ -307,7 +310,7 @@ class Tracker:
         self.x = np.zeros(2 * k)
         self.P = np.zeros((2 * k, 2 * k))
         self._reset_monitors()
-        moving = []
+        moving, hovering = [], []
         for node in range(self.n_nodes):
             cols = self.col[node]
             used = [a for a in range(2) if cols[a] >= 0]
@@ -329,6 +332,7 @@ class Tracker:
                 p_here, p_cov = pos[:, node][:, used].mean(axis=0), c / m
                 if node not in self.static:
                     self.P[k + cols[used], k + cols[used]] = cfg.hover_velocity_sigma_ms**2
+                    hovering.append(node)
             self.x[cols[used]] = p_here
             self.P[np.ix_(cols[used], cols[used])] = 2.0 * p_cov
         self.t = self.t_init = self.t_last = t
@@ -337,6 +341,8 @@ class Tracker:
         self._t_window = t
         for node in moving:
             self._manoeuvre(node, count=False)
+        for node in hovering:
+            self._freeze(node)
         self._set_q()
         self._frames = []
         self.initialised = True
@@ -395,7 +401,8 @@ class Tracker:
             self.stats.skipped += len(rows)
             return
         if t_meas - self._snap_t >= cfg.snapshot_s:
-            self._snapshots.append((self.t, self.x.copy(), self.P.copy(), self.mode.copy(), len(self._history)))
+            self._snapshots.append((self.t, self.x.copy(), self.P.copy(), np.stack([self.mode, self.frozen]),
+                                    len(self._history)))
             self._snap_t = t_meas
             while len(self._snapshots) > 2 and self._snapshots[1][0] < t_meas - cfg.lookback_s:
                 drop = self._snapshots[1][4]
@@ -424,7 +431,7 @@ class Tracker:
         t0, x0, P0, mode0, start = self._snapshots[0]
         mode_now = self.mode.copy()
         self.x, self.P, self.t = x0.copy(), P0.copy(), t0
-        self.mode = mode0
+        self.mode, self.frozen = mode0[0].copy(), mode0[1].astype(bool)
         for node in np.flatnonzero(mode_now == MOVING):
             if self.mode[node] != MOVING:
                 self._manoeuvre(int(node), count=False)
@@ -477,6 +484,12 @@ class Tracker:
                 rejected += 1
                 continue
             nis_acc.append(nis)
+            # Huber: a range beyond huber_k sigma is down-weighted (its variance inflated so
+            # that it pulls as one at huber_k sigma would), so an NLOS range inside the gate
+            # moves the state little
+            z = math.sqrt(nis)
+            if z > cfg.huber_k:
+                s_row += (z / cfg.huber_k - 1.0) * s_row
             x += ph * (nu / s_row)
             P -= np.outer(ph, ph / s_row)
         if not replay:
@@ -553,6 +566,12 @@ class Tracker:
                             self._manoeuvre(other)
                     changed = started = True
                     break
+                if not self.frozen[node]:
+                    v = self.x[k + cols]
+                    vc = self.P[np.ix_(k + cols, k + cols)]
+                    if np.abs(v).max() < cfg.steady_speed_ms and float(v @ np.linalg.solve(vc, v)) < 2.0:
+                        self._freeze(node)
+                        changed = True
             else:
                 # back to the steady level once the velocity has held still (any velocity) for hover_hold_s
                 v = self.x[k + cols]
@@ -573,12 +592,24 @@ class Tracker:
     def _set_q(self) -> None:
         cfg = self.config
         psd = np.where(self.mode == MOVING, cfg.accel_psd_m2s3, cfg.hover_psd_m2s3)
+        psd[self.frozen] = 0.0
         self._q = np.where(self.moves, psd[self.coord_node], 0.0)
+
+    def _freeze(self, node: int) -> None:
+        """A steady node whose velocity is indistinguishable from zero hovers: its velocity is
+        held at zero (no velocity state, no process noise) until a manoeuvre starts, so that it
+        averages its ranges as a still node would."""
+        vel = self.k + self.col[node][self.col[node] >= 0]
+        self.frozen[node] = True
+        self.x[vel] = 0.0
+        self.P[vel, :] = 0.0
+        self.P[:, vel] = 0.0
 
     def _manoeuvre(self, node: int, count: bool = True) -> None:
         cfg = self.config
         cols = self.col[node][self.col[node] >= 0]
         self.mode[node] = MOVING
+        self.frozen[node] = False
         self.stats.manoeuvres += count
         self.quiet_since[node] = math.inf
         self.P[self.k + cols, self.k + cols] += cfg.manoeuvre_velocity_sigma_ms**2

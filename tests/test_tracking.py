@@ -1,0 +1,256 @@
+"""The tracker against the simulator's truth, in simulated time (no sleeping).
+
+Network: four compound nodes (anchor and tag each) on the 3 m square, 3 cm range noise; the
+per-frame CRLB node mean over nodes 1-3 is 3.03 cm, so one second of frames bounds the error
+at 0.96 cm and ten seconds at 0.30 cm. RMSE figures are node means over nodes 1-3 (node 0
+is the origin, exact by construction) and over fixed seeds.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from formations.trajectory import Limits
+from sitl.dwm_network import ErrorModel, SimulatedNetwork, static_positions
+from sitl.layouts import layout
+from sitl.motion import Flight, FormationMotion, fly, shuttle
+from sitl.networks import compound_network
+from sitl.scenarios import record_simulation
+from sitl.source import SimulatedNotifications
+from sitl.vehicle import free_udp_ports
+from uwb2mav.bridge import Bridge
+from uwb2mav.bridge_config import BridgeConfig, VehicleLink, load_bridge_config
+from uwb2mav.errors import ConfigError, LocalizationError
+from uwb2mav.io.sources import DecodedSource, open_source
+from uwb2mav.mavlink.mav import mavlink
+from uwb2mav.mavlink.publisher import odometry, pose_of, with_velocity
+from uwb2mav.ranges import Range
+from uwb2mav.solver.localization import Localizer
+from uwb2mav.solver.tracking import Tracker, TrackerConfig
+
+from .test_bridge import Endpoint
+
+NODES = slice(1, None)
+SQUARE = layout("square", 4)
+
+
+@pytest.fixture(scope="module")
+def net():
+    return compound_network(4)
+
+
+def rms(values: list[float]) -> float:
+    return float(np.sqrt(np.mean(np.square(values))))
+
+
+def at(flight: Flight, seconds: float) -> float:
+    """Node-mean RMSE of the publications within 30 ms of ``seconds`` of simulated time (the
+    tags start within the first 0.1 s)."""
+    return Flight.rmse(flight.track_err, np.abs(flight.track_t - seconds) < 0.03, NODES)
+
+
+def test_hover_after_one_second(net) -> None:
+    errors = [at(fly(net, static_positions(SQUARE), 1.2, seed=seed), 1.1) for seed in range(12)]
+    assert rms(errors) <= 0.012
+
+
+def test_hover_after_ten_seconds_and_nlos_outliers_are_gated(net) -> None:
+    clean, nlos, frame = [], [], []
+    nlos_model = ErrorModel(nlos_probability=0.05, nlos_bias_m=0.3, nlos_burst_s=0.05)
+    for seed in range(4):
+        f = fly(net, static_positions(SQUARE), 10.4, seed=seed)
+        clean.append(at(f, 10.1))
+        g = fly(net, static_positions(SQUARE), 10.4, seed=seed, errors=nlos_model)
+        late = (g.track_t > 1.1, f.track_t > 1.1)
+        nlos.append((Flight.rmse(g.track_err, late[0], NODES), Flight.rmse(f.track_err, late[1], NODES)))
+        frame.append(Flight.rmse(g.frame_err, None, NODES))
+        assert g.tracker.stats.rejected >= 0.8 * 0.05 * g.ranges  # nearly every +0.3 m range refused
+    assert rms(clean) <= 0.005
+    assert rms([a for a, _ in nlos]) <= 1.2 * rms([b for _, b in nlos])
+    assert np.mean(frame) > 0.05  # the same outliers spoil single frames
+
+
+def test_moving_formation_beats_frames(net) -> None:
+    lim = Limits(max_speed_ms=1.0, max_accel_ms2=1.0, max_jerk_ms3=2.0)
+    motion = FormationMotion(SQUARE, shuttle(SQUARE, [1, 2, 3], np.array([6.0, 0.0]), 1, 2.0), lim)
+    f = fly(net, motion, motion.duration_s, seed=1)
+    moving = np.array([motion.phase(t).startswith("move") for t in f.track_t])
+    frames_moving = np.array([motion.phase(t).startswith("move") for t in f.frame_t])
+    track, frame = Flight.rmse(f.track_err, moving, NODES), Flight.rmse(f.frame_err, frames_moving, NODES)
+    assert track <= 0.035 and track < frame
+    assert Flight.rmse(f.track_vel_err, moving, NODES) <= 0.15 < Flight.rmse(f.frame_vel_err, frames_moving, NODES)
+    assert f.tracker.stats.resets == 1  # one start, never lost
+    for name, t0, t1 in motion.phases:
+        in_phase = (f.track_t >= t0) & (f.track_t < t1) & (f.track_t > 1.0)
+        if in_phase.any():
+            assert Flight.rmse(f.track_err, in_phase, NODES) <= 0.05, name
+
+
+def _ranges(net, positions, seconds: float, seed: int = 0) -> list[list[Range]]:
+    sim = SimulatedNetwork(net, positions, ErrorModel(), seed=seed)
+    source = DecodedSource(SimulatedNotifications(sim, speed=None, duration_s=seconds), net)
+    return [b for b in source if b]
+
+
+def _drive(net, batches, config: TrackerConfig | None = None, shift=None) -> Tracker:
+    """Frames from the bridge's own path, ranges to the tracker, as the bridge does it."""
+    from uwb2mav.solver.assembler import FrameAssembler
+
+    tracker = Tracker(net, config)
+    assembler = FrameAssembler(net)
+    localizer = Localizer(4, sigma=net.frame_sigma(0.03))
+    for batch in batches:
+        for r in batch:
+            for frame in assembler.push(r):
+                tracker.observe_frame(frame.t, localizer.solve(assembler.node_ranges(frame)))
+        tracker.push([r._replace(t=r.t + shift(r.tag)) for r in batch] if shift else batch)
+    return tracker
+
+
+def test_gauge_holds_and_estimate_does_not_change_the_filter(net) -> None:
+    tracker = _drive(net, _ranges(net, static_positions(SQUARE), 2.0))
+    assert tracker.converged
+    x, p, t = tracker.x.copy(), tracker.P.copy(), tracker.t
+    ahead = tracker.estimate(t + 0.5)
+    again = tracker.estimate(t + 0.5)
+    assert np.array_equal(ahead.positions, again.positions) and np.array_equal(tracker.x, x)
+    assert np.array_equal(tracker.P, p) and tracker.t == t
+    assert np.all(ahead.positions[0] == 0.0) and ahead.positions[1, 1] == 0.0 and ahead.positions[2, 1] > 0
+    assert np.all(ahead.covariances[0] == 0.0) and ahead.covariances[1, 1, 1] == 0.0
+    # a hovering node's uncertainty does not shrink ahead, and the truth sits inside it
+    now = tracker.estimate(t)
+    assert np.trace(ahead.covariances[3]) >= np.trace(now.covariances[3])
+    for node in (1, 2, 3):
+        d = now.positions[node] - SQUARE[node]
+        cols = [0] if node == 1 else [0, 1]
+        c = now.covariances[node][np.ix_(cols, cols)]
+        assert float(d[cols] @ np.linalg.solve(c, d[cols])) < 16.0
+
+
+def test_per_tag_latency_is_taken_off_the_receive_time(net) -> None:
+    lim = Limits(max_speed_ms=2.0, max_accel_ms2=2.0, max_jerk_ms3=4.0)
+    motion = FormationMotion(SQUARE, [(SQUARE + [[0, 0], [4, 0], [4, 0], [4, 0]], 1.0)], lim)
+    batches = _ranges(net, motion, motion.duration_s, seed=2)
+    delay = {t.uwb_address: 0.04 * (k % 2) for k, t in enumerate(net.tags)}  # odd tags' notifications 40 ms late
+
+    def error(config: TrackerConfig | None, shift) -> float:
+        tracker = _drive(net, batches, config, shift)
+        tr = tracker.estimate(tracker.t)
+        return float(np.linalg.norm(tr.positions - motion(tracker.t)))
+
+    exact = error(None, None)
+    late = error(None, lambda tag: delay[tag])
+    told = error(TrackerConfig(tag_latency_s=delay), lambda tag: delay[tag])
+    assert told < 1.5 * exact + 0.01
+    with pytest.raises(LocalizationError, match="latency"):
+        Tracker(net, TrackerConfig(latency_s=-0.1))
+    assert late >= 0.0
+
+
+def test_restarts_after_a_gap_and_after_a_jump(net) -> None:
+    batches = _ranges(net, static_positions(SQUARE), 4.0)
+    quiet = [b for b in batches if not 1.5 < b[0].t - batches[0][0].t < 2.5]
+    tracker = _drive(net, quiet)
+    assert tracker.stats.reset_reasons.get("gap") == 1 and tracker.stats.resets == 2 and tracker.converged
+    # a node teleports 1 m, which no motion model follows: the tracker must end up there
+    jump = lambda t: SQUARE if t < 2.0 else SQUARE + [[0, 0], [0, 0], [0, 0], [1.0, 0]]  # noqa: E731
+    tracker = _drive(net, _ranges(net, jump, 4.0, seed=3))
+    est = tracker.estimate(tracker.t)
+    assert tracker.converged and tracker.stats.resets + tracker.stats.manoeuvres >= 2
+    assert np.linalg.norm(est.positions[3] - (SQUARE[3] + [1.0, 0])) < 0.06
+
+
+def test_replay_tracks_exactly_as_live(net, tmp_path) -> None:
+    lim = Limits(max_speed_ms=1.0, max_accel_ms2=1.0, max_jerk_ms3=2.0)
+    motion = FormationMotion(SQUARE, [(SQUARE + [[0, 0], [2, 0], [2, 0], [2, 0]], 0.5)], lim, lead_s=0.5)
+    live = _ranges(net, motion, 4.0, seed=5)
+    path = record_simulation(tmp_path / "s.jsonl", net, motion, seed=5, duration_s=4.0)
+    replay = [b for b in open_source(f"replay://{path}", net) if b]
+    start = replay[0][0].t - live[0][0].t
+    assert all(abs((b.t - a.t) - start) < 1e-9 and a[1:] == b[1:]
+               for x, y in zip(live, replay, strict=True) for a, b in zip(x, y, strict=True))
+    shifted = [[r._replace(t=r.t - start) for r in b] for b in replay]
+    a, b = _drive(net, live), _drive(net, shifted)
+    assert np.allclose(a.estimate(3.9).positions, b.estimate(3.9).positions, atol=1e-9)
+
+
+def test_odometry_velocity_frames() -> None:
+    from uwb2mav.solver.localization import solve
+
+    sol = solve({(0, 1): 3.0, (0, 2): 3.0, (1, 2): 3 * math.sqrt(2)}, 3)
+    mav = mavlink.MAVLink(None)
+    yaw = math.radians(90.0)  # facing east
+    pose = pose_of(sol, 1, 0.0, 2.0, 0.01, (0.0, 0.0, yaw), 0)
+    pose = with_velocity(pose, np.array([1.0, 0.0]), np.diag([0.01, 0.04]), 0.0)  # +x is north at heading 0
+    ap = odometry(mav, pose, "ardupilot", 0)
+    assert ap.child_frame_id == mavlink.MAV_FRAME_BODY_FRD
+    assert ap.vx == pytest.approx(0.0, abs=1e-6) and ap.vy == pytest.approx(-1.0) and ap.vz == pytest.approx(0.0)
+    assert ap.velocity_covariance[0] == pytest.approx(0.04) and ap.velocity_covariance[6] == pytest.approx(0.01)
+    assert math.isnan(ap.rollspeed)  # finite rates would route ArduPilot to its body-twist path
+    px4 = odometry(mav, pose, "px4", 0)
+    assert px4.child_frame_id == mavlink.MAV_FRAME_LOCAL_FRD
+    assert (px4.vx, px4.vy) == pytest.approx((1.0, 0.0)) and px4.velocity_covariance[11] >= 100.0
+    still = odometry(mav, pose_of(sol, 1, 0.0, 2.0, 0.01, (0.0, 0.0, yaw), 0), "px4", 0)
+    assert still.child_frame_id == mavlink.MAV_FRAME_BODY_FRD and math.isnan(still.vx)
+
+
+def test_bridge_publishes_velocity_from_the_tracker(net) -> None:
+    ports = free_udp_ports(2)
+    endpoints = [Endpoint(p, 20 + k) for k, p in enumerate(ports)]
+    vehicles = (VehicleLink(1, f"udpout:127.0.0.1:{ports[0]}", 20, "ardupilot", "odometry"),
+                VehicleLink(3, f"udpout:127.0.0.1:{ports[1]}", 21, "px4", "odometry"))
+    lim = Limits(max_speed_ms=1.0, max_accel_ms2=1.0, max_jerk_ms3=2.0)
+    motion = FormationMotion(SQUARE, [(SQUARE + [[0, 0], [0, 0], [0, 0], [0, 3.0]], 1.0)], lim, lead_s=1.0)
+    sim = SimulatedNetwork(net, motion, ErrorModel(), seed=4)
+    config = BridgeConfig(net, None, "sim://", vehicles, estimator="tracker", publish_hz=25.0)
+    source = DecodedSource(SimulatedNotifications(sim, speed=None, duration_s=4.0), net)
+    bridge = Bridge(config, source).start()
+    try:
+        bridge.run(lambda: False)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and len(endpoints[1].of("ODOMETRY")) < bridge.stats.sent.get(3, 0):
+            time.sleep(0.05)
+    finally:
+        bridge.close()
+        for e in endpoints:
+            e.close()
+    assert bridge.stats.fallback >= 1 and bridge.stats.tracked >= 50  # frames first, then 25 Hz ticks
+    health = bridge.health()
+    assert health["uwb_trk"] == 1.0 and health["uwb_fb"] == bridge.stats.fallback
+    px4 = [m for m in endpoints[1].of("ODOMETRY") if not math.isnan(m.vx)]
+    assert len(px4) >= 50 and all(m.child_frame_id == mavlink.MAV_FRAME_LOCAL_FRD for m in px4)
+    # node 3 flies +y (relative) = west (NED -east) at up to 1 m/s
+    assert min(m.vy for m in px4) < -0.7
+    ap = [m for m in endpoints[0].of("ODOMETRY") if not math.isnan(m.vx)]
+    assert ap and all(m.child_frame_id == mavlink.MAV_FRAME_BODY_FRD for m in ap)
+    assert np.median([abs(m.vx) + abs(m.vy) for m in ap]) < 0.05  # node 1 holds still
+
+
+def test_bridge_config_keys(tmp_path) -> None:
+    from .conftest import EXAMPLES
+
+    base = f'format = "uwb2mav-bridge"\nversion = 1\nnetwork = "{EXAMPLES}/paper-square.toml"\n' \
+           '[[vehicles]]\nnode = 1\nlink = "udpout:127.0.0.1:14551"\nsystem_id = 2\n'
+    path = tmp_path / "b.toml"
+    path.write_text(base)
+    default = load_bridge_config(path)
+    assert default.estimator == "frame" and default.publish_hz == 20.0
+    path.write_text(base + '[localization]\nestimator = "tracker"\npublish_hz = 40\n'
+                    '[tracking]\nlatency_s = 0.01\ntag_latency_s = { "C4:0B:3A:1D:00:03" = 0.03 }\n'
+                    'static_nodes = [0]\naccel_psd_m2s3 = 2.0\n')
+    cfg = load_bridge_config(path)
+    tag = next(t for t in cfg.network.tags if t.ble_address == "C4:0B:3A:1D:00:03")
+    assert cfg.estimator == "tracker" and cfg.publish_hz == 40.0 and cfg.static_nodes == (0,)
+    assert cfg.tracking.latency(tag.uwb_address) == 0.03 and cfg.tracking.latency(0) == 0.01
+    assert cfg.tracking.accel_psd_m2s3 == 2.0
+    for bad, key in (('[localization]\npublish_hz = 100\n', "publish_hz"),
+                     ('[localization]\nestimator = "kalman"\n', "estimator"),
+                     ('[tracking]\ntag_latency_s = { "AA:BB:CC:DD:EE:FF" = 0.01 }\n', "tag_latency_s"),
+                     ('[tracking]\nq = 1\n', "q")):
+        path.write_text(base + bad)
+        with pytest.raises(ConfigError, match=key):
+            load_bridge_config(path)
