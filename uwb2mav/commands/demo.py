@@ -31,6 +31,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--mission", help="mission file (default: square, rectangle, square; 4 vehicles)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--quiet", action="store_true", help="no live table")
+    p.add_argument("--estimator", choices=("frame", "tracker"), default="frame",
+                   help="what the bridge publishes (the summary shows both errors either way)")
     return p
 
 
@@ -74,10 +76,12 @@ def run(args: argparse.Namespace) -> int:
         print("demo: the built-in mission flies four vehicles; pass --hover or --mission", file=sys.stderr)
         return 2
     with world.fleet:
-        config = world.bridge_config(profile=args.flavour)
+        config = world.bridge_config(profile=args.flavour, estimator=args.estimator)
         notes = world.simulated_notifications(seed=args.seed, speed=1.0, duration_s=args.duration)
-        source = DecodedSource(notes, network)
+        side = TrackingScore(network)
+        source = DecodedSource(notes, network, tap=side.tap)
         bridge = Bridge(config, source).start()
+        side.attach(bridge, lambda: world_truth(world, g))
 
         def score(frame, sol) -> None:  # noqa: ANN001
             if frame.index >= 10:
@@ -124,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
         fused_err = np.linalg.norm(v.estimate[:2] - v.true_pos[:2]) * 100
         print(f"{k:>4} {rmse[k] * 100:8.2f} {bound[k] * 100:8.2f} {stats.sent.get(k, 0):>10} "
               f"{v.counters.odometry_fused:>6} {fused_err:12.2f}")
+    print(side.summary())
     for addr, s in source.tag_stats.items():
         print(f"tag {addr}: {s.rate_hz:.2f} Hz, {len(s.gaps)} gaps, {s.decode_errors} decode errors")
     if flight is not None:
@@ -133,6 +138,46 @@ def run(args: argparse.Namespace) -> int:
         if flight.state != "done":
             return 1
     return 0
+
+
+class TrackingScore:
+    """The tracker's error beside the frames': the bridge's own tracker (estimator = "tracker")
+    or one fed the same notifications, scored at every frame against the truth."""
+
+    def __init__(self, network) -> None:  # noqa: ANN001
+        from uwb2mav.ble.decoding import NotificationDecoder
+        from uwb2mav.solver.tracking import Tracker
+
+        self.decoder = NotificationDecoder(network)
+        self.tracker = Tracker(network)
+        self.own = True
+        self.errors: list[np.ndarray] = []
+
+    def tap(self, note) -> None:  # noqa: ANN001
+        if self.own:
+            self.tracker.push(self.decoder.decode(note))
+
+    def attach(self, bridge: Bridge, truth) -> None:  # noqa: ANN001
+        if bridge.tracker is not None:
+            self.tracker, self.own = bridge.tracker, False
+
+        def score(frame, sol) -> None:  # noqa: ANN001
+            if self.own:
+                self.tracker.observe_frame(frame.t, sol)
+            if self.tracker.converged:
+                est = self.tracker.estimate(max(frame.t, self.tracker.t))
+                self.errors.append(np.where((est.flags == 0)[:, None], est.positions - truth(), np.nan))
+
+        bridge.listeners.append(score)
+
+    def summary(self) -> str:
+        if not self.errors:
+            return "tracking: not converged"
+        err = np.array(self.errors)
+        rmse = np.sqrt(np.nanmean((err**2).sum(-1), axis=0)) * 100
+        s = self.tracker.stats
+        return (f"tracking RMSE cm per node: {' '.join(f'{v:.2f}' for v in rmse)} "
+                f"(mean {np.nanmean(rmse[1:]):.2f}; {s.rejected} ranges gated, {s.resets} starts)")
 
 
 def world_truth(world, gauge) -> np.ndarray:  # noqa: ANN001

@@ -57,6 +57,7 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg.blas import dger
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Network
@@ -473,10 +474,10 @@ class Tracker:
             ok = nis <= gate
             if not replay:
                 c = (score_clip if ok else gated_clip) * math.sqrt(s_row)
-                g = (min(max(nu, -c), c) / s_row) * u
-                info = np.outer(u, u) / s_row
-                self._score(i, g, info, t_meas)
-                self._score(j, -g, info, t_meas)
+                w = min(max(nu, -c), c) / s_row
+                ux, uy = float(u[0]), float(u[1])
+                self._score(i, w * ux, w * uy, ux * ux / s_row, ux * uy / s_row, uy * uy / s_row, t_meas)
+                self._score(j, -w * ux, -w * uy, ux * ux / s_row, ux * uy / s_row, uy * uy / s_row, t_meas)
                 self._touched.add(i)
                 self._touched.add(j)
             self.node_last[i] = self.node_last[j] = t_meas
@@ -491,7 +492,7 @@ class Tracker:
             if z > cfg.huber_k:
                 s_row += (z / cfg.huber_k - 1.0) * s_row
             x += ph * (nu / s_row)
-            P -= np.outer(ph, ph / s_row)
+            dger(-1.0 / s_row, ph, ph, a=P.T, overwrite_a=True)  # P -= ph ph^T / s, in place
         if not replay:
             m = len(rows)
             self.stats.ranges += m
@@ -514,11 +515,16 @@ class Tracker:
                 out[a] = x[c[a]] + back * x[k + c[a]]
         return out
 
-    def _score(self, node: int, g: np.ndarray, info: np.ndarray, t: float) -> None:
+    def _score(self, node: int, gx: float, gy: float, ixx: float, ixy: float, iyy: float, t: float) -> None:
         decay = math.exp(-(t - self.t_score[node]) / self.config.detect_tau_s)
         self.t_score[node] = t
-        self.score[node] = self.score[node] * decay + g
-        self.score_info[node] = self.score_info[node] * decay * decay + info
+        g, info = self.score[node], self.score_info[node]
+        d2 = decay * decay
+        g[0] = g[0] * decay + gx
+        g[1] = g[1] * decay + gy
+        info[0, 0] = info[0, 0] * d2 + ixx
+        info[0, 1] = info[1, 0] = info[0, 1] * d2 + ixy
+        info[1, 1] = info[1, 1] * d2 + iyy
 
     def _window(self, t: float, nis: list[float], rejected: int, total: int) -> None:
         decay = math.exp(-(t - self._t_window) / self.config.window_s)

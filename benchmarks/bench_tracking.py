@@ -1,0 +1,153 @@
+"""Tracking: accuracy against the simulator's truth and cost, the tracker beside the frame solve.
+
+Network: four compound nodes on the 3 m square (sitl.networks.compound_network), 3 cm range
+noise, fixed seeds, simulated time. RMSE: node mean over nodes 1-3 (node 0 is the origin),
+tracker at its 20 Hz publication ticks (predicted to them), frames at their frame time (when
+the bridge publishes them). Velocity of the frame path: consecutive frames differenced.
+
+1. Hover: RMSE 1 s and 10 s after start (bounds: per-frame CRLB / sqrt(frames)). Targets
+   <= 1.2 cm and <= 0.5 cm.
+2. Moving formation (nodes 1-3 shuttle 6 m / 18 m along x and back, ruckig-planned): RMSE while
+   moving at 1 m/s (<= 3.5 cm) and 3 m/s (<= 6 cm), velocity RMSE at 1 m/s (<= 0.15 m/s), each
+   against the frame path on the same ranges (ratio printed).
+3. The demo mission's manoeuvres (square, rectangle, square; 1 m/s, 1 m/s^2, 2 m/s^3; 3 s
+   holds): RMSE per phase (<= 5 cm).
+4. 5 % NLOS outliers (+0.3 m): RMSE against the clean run (within 20 %), hovering and at 1 m/s.
+5. Cost: per range update at 4 nodes (<= 0.2 ms), per frame of ranges at 32 nodes (<= 2 ms),
+   each with the frame solve's per-frame time in the same run.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from formations.trajectory import Limits
+from sitl.dwm_network import ErrorModel, SimulatedNetwork, static_positions
+from sitl.layouts import layout
+from sitl.motion import Flight, FormationMotion, fly, shuttle
+from sitl.networks import compound_network
+from sitl.source import SimulatedNotifications
+from uwb2mav.io.sources import DecodedSource
+from uwb2mav.solver.assembler import FrameAssembler
+from uwb2mav.solver.localization import Localizer, crlb
+from uwb2mav.solver.tracking import Tracker
+
+NODES = slice(1, None)
+SQUARE = layout("square", 4)
+NLOS = ErrorModel(nlos_probability=0.05, nlos_bias_m=0.3, nlos_burst_s=0.05)
+
+
+def rms(values: list[float]) -> float:
+    return float(np.sqrt(np.mean(np.square(values))))
+
+
+def at(f: Flight, seconds: float) -> float:
+    return Flight.rmse(f.track_err, np.abs(f.track_t - seconds) < 0.03, NODES)
+
+
+def hover(net) -> None:  # noqa: ANN001
+    bound = float(crlb(SQUARE, net.measurable_edges(), net.edge_sigmas(0.03))[NODES].mean())
+    one = [at(fly(net, static_positions(SQUARE), 1.2, seed=s), 1.1) for s in range(20)]
+    ten, clean, dirty = [], [], []
+    for s in range(6):
+        f = fly(net, static_positions(SQUARE), 10.4, seed=s)
+        g = fly(net, static_positions(SQUARE), 10.4, seed=s, errors=NLOS)
+        ten.append(at(f, 10.1))
+        clean.append(Flight.rmse(f.track_err, f.track_t > 1.1, NODES))
+        dirty.append(Flight.rmse(g.track_err, g.track_t > 1.1, NODES))
+    print(f"hover (per-frame CRLB {bound * 100:.2f} cm): RMSE at 1 s {rms(one) * 100:.2f} cm "
+          f"(bound {bound / np.sqrt(10) * 100:.2f}, target <= 1.2), at 10 s {rms(ten) * 100:.2f} cm "
+          f"(bound {bound / 10 * 100:.2f}, target <= 0.5)")
+    print(f"hover, 5 % NLOS +0.3 m: {rms(dirty) * 100:.2f} cm against {rms(clean) * 100:.2f} cm clean "
+          f"({rms(dirty) / rms(clean):.2f}x, target <= 1.2x)")
+
+
+def moving(net) -> None:  # noqa: ANN001
+    print("\nmoving formation, RMSE while moving (3 seeds):")
+    print(f"  {'speed':>6} {'tracker cm':>10} {'frames cm':>9} {'ratio':>6} {'vel m/s':>8} {'frame-diff m/s':>14} "
+          f"{'NLOS cm':>8}")
+    for speed, target in ((1.0, 3.5), (3.0, 6.0)):
+        lim = Limits(max_speed_ms=speed, max_accel_ms2=speed, max_jerk_ms3=2 * speed)
+        motion = FormationMotion(SQUARE, shuttle(SQUARE, [1, 2, 3], np.array([6.0 * speed, 0.0]), 1, 2.0), lim)
+        rows = []
+        for seed in (1, 2, 3):
+            f = fly(net, motion, motion.duration_s, seed=seed)
+            g = fly(net, motion, motion.duration_s, seed=seed, errors=NLOS)
+            mt = np.array([motion.phase(t).startswith("move") for t in f.track_t])
+            mf = np.array([motion.phase(t).startswith("move") for t in f.frame_t])
+            mg = np.array([motion.phase(t).startswith("move") for t in g.track_t])
+            rows.append((Flight.rmse(f.track_err, mt, NODES), Flight.rmse(f.frame_err, mf, NODES),
+                         Flight.rmse(f.track_vel_err, mt, NODES), Flight.rmse(f.frame_vel_err, mf, NODES),
+                         Flight.rmse(g.track_err, mg, NODES)))
+        r = np.sqrt(np.mean(np.square(rows), axis=0))
+        print(f"  {speed:>4.0f} m/s {r[0] * 100:10.2f} {r[1] * 100:9.2f} {r[1] / r[0]:5.1f}x {r[2]:8.3f} {r[3]:14.3f} "
+              f"{r[4] * 100:8.2f}   (targets: <= {target} cm" + (", <= 0.15 m/s)" if speed == 1.0 else ")"))
+
+
+def mission(net) -> None:  # noqa: ANN001
+    # examples/demo-mission.toml: square 3 m, rectangle 4.5 x 3 m, square; node 0 at the origin, node 1 on +x
+    rectangle = np.array([[0, 0], [4.5, 0], [0, 3], [4.5, 3]], dtype=float)
+    lim = Limits(max_speed_ms=1.0, max_accel_ms2=1.0, max_jerk_ms3=2.0)
+    motion = FormationMotion(SQUARE, [(rectangle, 3.0), (SQUARE, 3.0)], lim)
+    flights = [fly(net, motion, motion.duration_s, seed=s) for s in (1, 2, 3)]
+    print("\ndemo mission manoeuvres, RMSE per phase (3 seeds; target <= 5 cm):")
+    for name, t0, t1 in motion.phases:
+        tr = rms([Flight.rmse(f.track_err, (f.track_t >= max(t0, 1.1)) & (f.track_t < t1), NODES) for f in flights])
+        fr = rms([Flight.rmse(f.frame_err, (f.frame_t >= max(t0, 1.1)) & (f.frame_t < t1), NODES) for f in flights])
+        print(f"  {name:<8} {t1 - t0:5.1f} s  tracker {tr * 100:5.2f} cm   frames {fr * 100:5.2f} cm")
+
+
+def _batches(net, positions, seconds: float) -> list:  # noqa: ANN001
+    sim = SimulatedNetwork(net, positions, ErrorModel(), seed=7)
+    return [b for b in DecodedSource(SimulatedNotifications(sim, speed=None, duration_s=seconds), net) if b]
+
+
+def cost(n: int) -> tuple[float, float, int, float]:
+    """(tracker s per range, frame solve s per frame, ranges per frame, tracker s per frame)."""
+    net = compound_network(n)
+    xy = SQUARE if n == 4 else layout("random", n, size_m=2.0 * np.sqrt(n), seed=n)
+    batches = _batches(net, static_positions(xy), 3.0 if n == 4 else 2.0)
+    g = net.gauge
+    assembler = FrameAssembler(net)
+    localizer = Localizer(n, g.origin, g.x_axis, g.positive_y, sigma=net.frame_sigma(0.03))
+    tracker = Tracker(net)
+    solve_t = push_t = 0.0
+    frames = ranges = 0
+    for batch in batches:
+        for r in batch:
+            for frame in assembler.push(r):
+                edges = assembler.node_ranges(frame)
+                t0 = time.perf_counter()
+                sol = localizer.solve(edges)
+                solve_t += time.perf_counter() - t0
+                frames += 1
+                tracker.observe_frame(frame.t, sol)
+        if tracker.converged:
+            t0 = time.perf_counter()
+            tracker.push(batch)
+            push_t += time.perf_counter() - t0
+            ranges += len(batch)
+        else:
+            tracker.push(batch)
+    span = batches[-1][0].t - tracker.t_init
+    per_frame = ranges / span * 0.1
+    return push_t / ranges, solve_t / frames, int(round(per_frame)), push_t / ranges * per_frame
+
+
+def main() -> None:
+    net = compound_network(4)
+    hover(net)
+    moving(net)
+    mission(net)
+    print("\ncost (same run, frame solve = joint Localizer per 100 ms frame):")
+    for n, target in ((4, "<= 0.2 ms per range"), (32, "<= 2 ms per frame")):
+        per_range, per_solve, per_frame_ranges, per_frame = cost(n)
+        print(f"  {n:>2} nodes: tracker {per_range * 1e6:6.1f} us per range, {per_frame * 1e3:6.2f} ms per frame "
+              f"({per_frame_ranges} ranges); frame solve {per_solve * 1e3:6.2f} ms per frame; "
+              f"tracker/frame {per_frame / per_solve:.2f}x  (target {target})")
+
+
+if __name__ == "__main__":
+    main()
