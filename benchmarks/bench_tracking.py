@@ -94,6 +94,8 @@ def mission(net) -> None:  # noqa: ANN001
     flights = [fly(net, motion, motion.duration_s, seed=s) for s in (1, 2, 3)]
     print("\ndemo mission manoeuvres, RMSE per phase (3 seeds; target <= 5 cm):")
     for name, t0, t1 in motion.phases:
+        if t1 <= 1.1:
+            continue  # the lead-in, before the tracker has started
         tr = rms([Flight.rmse(f.track_err, (f.track_t >= max(t0, 1.1)) & (f.track_t < t1), NODES) for f in flights])
         fr = rms([Flight.rmse(f.frame_err, (f.frame_t >= max(t0, 1.1)) & (f.frame_t < t1), NODES) for f in flights])
         print(f"  {name:<8} {t1 - t0:5.1f} s  tracker {tr * 100:5.2f} cm   frames {fr * 100:5.2f} cm")
