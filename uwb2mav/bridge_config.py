@@ -22,7 +22,7 @@
 
     [tracking]              # tracker only; every key optional
     accel_psd_m2s3 = 0.6    # white-acceleration spectral density while manoeuvring, m^2/s^3
-    hover_psd_m2s3 = 1e-6   # the same while hovering or flying straight
+    hover_psd_m2s3 = 1e-6   # the same in straight flight (a hovering node's velocity is held at zero)
     gate_chi2 = 16.0        # innovation gate (chi-square, one dof): NLOS ranges beyond it are refused
     latency_s = 0.0         # range measurement time before its BLE receive time, every tag
     tag_latency_s = { "C4:0B:3A:1D:00:01" = 0.02 }   # per tag (BLE address), overrides latency_s

@@ -8,28 +8,34 @@ gauge therefore holds by construction at every instant: the origin sits at (0, 0
 velocity, the x-axis node stays on +x, and ``positive_y`` keeps the sign it was initialised
 with (a crossing is an integrity failure that re-initialises the filter).
 
-Motion model per node: static nodes (``static``) have no velocity; the others move with
-constant velocity driven by white acceleration of spectral density q (m^2/s^3), one of two
-levels per node. ``hover_psd_m2s3`` holds while the node hovers, so that a still node averages
-many seconds of ranges; ``accel_psd_m2s3`` holds while it manoeuvres. A node changes to the
-manoeuvre level when a score test on its own signed innovations (the information-weighted
-mean of its edges' innovations over ``detect_tau_s``, a chi-square with two degrees of
-freedom under the hover model) passes ``detect_chi2``; it returns to hover once its velocity
-has been indistinguishable from zero (chi-square, two dof, < ``hover_chi2``) for
-``hover_hold_s``. A formation starts and stops together, so this adapts within a few hundred
-milliseconds of jerk-limited motion.
+Motion model per node: static nodes (``static``) have no velocity; the others are at one of
+three levels. Hovering: the velocity is held at zero (no velocity state, no process noise), so
+a still node averages every range it gets. Steady: constant velocity driven by white
+acceleration of spectral density ``hover_psd_m2s3`` (m^2/s^3), for straight flight.
+Manoeuvring: the same with ``accel_psd_m2s3``. A node leaves hover or steady flight when a
+score test on its own innovations passes ``detect_chi2`` (the information-weighted sum of its
+edges' innovations over ``detect_tau_s``, Huber-clipped at ``score_clip`` sigma, gated ones at
+``gated_clip`` sigma; chi-square with two degrees of freedom under the steady model). A
+formation starts and stops together, so then every moving node changes to the manoeuvre
+level, and the ranges of the last ``lookback_s`` are fused again from a snapshot at that level
+(the lag built up while the test gathered evidence does not stay in the state). A node
+returns to the steady level once its velocity has stayed within max(``steady_sigmas`` sigma,
+``steady_speed_ms``) of one value for ``hover_hold_s``, and to hover once that velocity is
+indistinguishable from zero.
 
 Measurements: each range r (tag, anchor, metres, calibrated by ``correct``) at
 ``r.t - latency`` (receive time less the tag's configured latency), sigma ``sigma_m`` (one
 range's standard deviation: both directions of a compound pair are fused on their own).
 The filter never runs backwards: a range older than the state (another tag's latency) is
-fused through the constant-velocity retrodiction p(t) = p - (t_state - t) v. Every innovation
-is gated by its chi-square (``gate_chi2``, one dof); rejected ranges (NLOS, outliers) are
-counted and do not enter the manoeuvre test. The ranges of one notification share a time
-and are fused as one vector update.
+fused through the constant-velocity retrodiction p(t) = p - (t_state - t) v. One scalar
+update per range: gated by its chi-square (``gate_chi2``, one dof; rejected ranges, NLOS and
+outliers, are counted), and beyond ``huber_k`` sigma down-weighted (a Huber update), so an
+NLOS range inside the gate moves the state little.
 
-Initialisation and fall-back: the filter starts from a frame solution (``observe_frame``)
-whose every node is good (flags 0), and starts over (``resets``) when
+Starting and falling back: the filter starts from ``init_frames`` good frame solutions
+(``observe_frame``, every node flags 0) within ``init_span_s``: a straight-line fit per
+coordinate gives position and velocity, and a node whose velocity is indistinguishable from
+zero starts hovering. It starts over (``resets``, ``stats.reset_reasons``) when
 (1) it diverges: the mean NIS of the accepted ranges over ``window_s`` exceeds
 ``divergence_nis``, or more than ``max_reject_fraction`` of the ranges are gated;
 (2) it disagrees with the frame solve: a node good in ``confirm_frames`` consecutive frames
@@ -40,12 +46,13 @@ Until ``settle_s`` after a start ``converged`` is False and callers fall back to
 Why an EKF and not a sliding-window least squares: the problem is mildly nonlinear (range
 noise over range, 0.03/3 = 1 %, so the linearisation error is below 0.1 mm), where the EKF
 with a time-ordered stream is as accurate as a window re-solve and keeps each update at
-O(n^2 m) for n states and m ranges of one notification. A window of W frames re-solves a
-problem W times as large on every frame (a 10-frame window at 32 nodes: a 1220-parameter
-least squares per frame, against the frame solve's 61 that already costs 1.4 ms), and needs
-the same motion model to bridge the ranges' different times. Measured in
-``benchmarks/bench_tracking.py``: the EKF meets the 1 s and 10 s hover bounds and costs a
-few tens of microseconds per range at four nodes.
+O(n^2) for n states. A window of W frames re-solves a problem W times as large on every
+frame (a 10-frame window at 32 nodes: a 1220-parameter least squares per frame, against the
+frame solve's 61 that already costs 1.4 ms), and needs the same motion model to bridge the
+ranges' different times. Measured in ``benchmarks/bench_tracking.py`` (four compound nodes,
+3 cm noise): 1.01 cm one second after start against a bound of 0.96 cm, 0.42 cm after ten
+seconds against 0.30 cm, so a window could gain little; the EKF costs about 1.5x the frame
+solve at 4 nodes and 2.4x at 32 (the O(n^2) covariance update per range).
 
 ``estimate(t)`` predicts to any time without changing the filter.
 """
@@ -80,8 +87,7 @@ class TrackerConfig:
     accel_psd_m2s3: float = 0.6
     """White-acceleration spectral density while a node manoeuvres."""
     hover_psd_m2s3: float = 1e-6
-    """White-acceleration spectral density while a node hovers (set equal to accel_psd_m2s3
-    for a single constant-velocity model)."""
+    """White-acceleration spectral density in steady (straight, constant-velocity) flight."""
     gate_chi2: float = 16.0
     """Innovation gate, chi-square with one dof (16: 4 sigma)."""
     huber_k: float = 2.5
