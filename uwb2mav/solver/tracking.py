@@ -247,6 +247,7 @@ class Tracker:
         self._history: list[tuple[float, list[tuple[int, int, float]]]] = []
         self._snap_t = -math.inf
         self._q = np.where(self.moves, self.config.hover_psd_m2s3, 0.0)
+        self._active = np.flatnonzero(self._q > 0)
 
     @property
     def converged(self) -> bool:
@@ -357,21 +358,36 @@ class Tracker:
 
     # --- the filter -----------------------------------------------------------------------
     def _predict_into(self, x: np.ndarray, P: np.ndarray, dt: float) -> None:
-        """Constant-velocity prediction by ``dt`` >= 0 seconds, in place."""
+        """Constant-velocity prediction by ``dt`` >= 0 seconds, in place. Coordinates without a
+        velocity (hovering, static: zero velocity, zero velocity covariance, no process noise)
+        do not change, so only the moving ones' rows and columns are touched."""
         if dt <= 0:
             return
         k = self.k
-        x[:k] += dt * x[k:]
-        A, B, C = P[:k, :k], P[:k, k:], P[k:, k:]
-        A += dt * (B + B.T) + (dt * dt) * C
-        B += dt * C
-        P[k:, :k] = B.T
-        q = self._q
-        idx = np.arange(k)
-        A[idx, idx] += q * (dt**3 / 3)
-        B[idx, idx] += q * (dt**2 / 2)
-        P[k + idx, idx] += q * (dt**2 / 2)
-        C[idx, idx] += q * dt
+        a = self._active
+        if not len(a):
+            return
+        q = self._q[a]
+        v = a + k
+        if len(a) == k:
+            x[:k] += dt * x[k:]
+            A, B, C = P[:k, :k], P[:k, k:], P[k:, k:]
+            A += dt * (B + B.T) + (dt * dt) * C
+            B += dt * C
+            P[k:, :k] = B.T
+        else:
+            x[a] += dt * x[v]
+            M = P[:k, v]  # position rows, moving velocity columns (a copy: the old B)
+            Caa = P[np.ix_(v, v)]
+            P[:k, a] += dt * M
+            P[a, :k] += dt * M.T
+            P[np.ix_(a, a)] += (dt * dt) * Caa
+            P[np.ix_(a, v)] += dt * Caa
+            P[np.ix_(v, a)] += dt * Caa.T
+        P[a, a] += q * (dt**3 / 3)
+        P[a, v] += q * (dt**2 / 2)
+        P[v, a] += q * (dt**2 / 2)
+        P[v, v] += q * dt
 
     def push(self, ranges: Iterable[Range]) -> None:
         """Fuse ranges (time-ordered by receive time); one notification's share one update."""
@@ -606,6 +622,7 @@ class Tracker:
         psd = np.where(self.mode == MOVING, cfg.accel_psd_m2s3, cfg.hover_psd_m2s3)
         psd[self.frozen] = 0.0
         self._q = np.where(self.moves, psd[self.coord_node], 0.0)
+        self._active = np.flatnonzero(self._q > 0)
 
     def _freeze(self, node: int) -> None:
         """A steady node whose velocity is indistinguishable from zero hovers: its velocity is
