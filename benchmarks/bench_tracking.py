@@ -19,6 +19,7 @@ the bridge publishes them). Velocity of the frame path: consecutive frames diffe
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import numpy as np
@@ -106,11 +107,19 @@ def _batches(net, positions, seconds: float) -> list:  # noqa: ANN001
     return [b for b in DecodedSource(SimulatedNotifications(sim, speed=None, duration_s=seconds), net) if b]
 
 
-def cost(n: int) -> tuple[float, float, int, float]:
-    """(tracker s per range, frame solve s per frame, ranges per frame, tracker s per frame)."""
+def cost(n: int, moving: bool = False) -> tuple[float, float, int, float]:
+    """(tracker s per range, frame solve s per frame, ranges per frame, tracker s per frame);
+    ``moving``: every node but the origin circles at 0.5 m/s (no node hovers)."""
     net = compound_network(n)
     xy = SQUARE if n == 4 else layout("random", n, size_m=2.0 * np.sqrt(n), seed=n)
-    batches = _batches(net, static_positions(xy), 3.0 if n == 4 else 2.0)
+    phase = np.arange(n)[:, None] * 0.7
+
+    def circling(t: float) -> np.ndarray:
+        offset = 0.5 * np.c_[np.cos(t + phase), np.sin(t + phase)]
+        offset[0] = 0.0
+        return xy + offset
+
+    batches = _batches(net, circling if moving else static_positions(xy), 3.0 if n == 4 else 2.0)
     g = net.gauge
     assembler = FrameAssembler(net)
     localizer = Localizer(n, g.origin, g.x_axis, g.positive_y, sigma=net.frame_sigma(0.03))
@@ -144,10 +153,12 @@ def main() -> None:
     moving(net)
     mission(net)
     print("\ncost (same run, frame solve = joint Localizer per 100 ms frame):")
-    for n, target in ((4, "<= 0.2 ms per range"), (32, "<= 2 ms per frame")):
-        per_range, per_solve, per_frame_ranges, per_frame = cost(n)
-        print(f"  {n:>2} nodes: tracker {per_range * 1e6:6.1f} us per range, {per_frame * 1e3:6.2f} ms per frame "
-              f"({per_frame_ranges} ranges); frame solve {per_solve * 1e3:6.2f} ms per frame; "
+    for (n, target), flying in itertools.product(((4, "<= 0.2 ms per range"), (32, "<= 2 ms per frame")),
+                                                 (False, True)):
+        per_range, per_solve, per_frame_ranges, per_frame = cost(n, flying)
+        print(f"  {n:>2} nodes {'moving' if flying else 'still':>6}: tracker {per_range * 1e6:6.1f} us per range, "
+              f"{per_frame * 1e3:6.2f} ms per frame ({per_frame_ranges} ranges); "
+              f"frame solve {per_solve * 1e3:6.2f} ms per frame; "
               f"tracker/frame {per_frame / per_solve:.2f}x  (target {target})")
 
 

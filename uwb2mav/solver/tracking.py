@@ -596,14 +596,13 @@ class Tracker:
                     break
                 if not self.frozen[node]:
                     v = self.x[k + cols]
-                    vc = self.P[np.ix_(k + cols, k + cols)]
-                    if np.abs(v).max() < cfg.steady_speed_ms and float(v @ np.linalg.solve(vc, v)) < 2.0:
+                    if np.abs(v).max() < cfg.steady_speed_ms and self._mahalanobis(v, k + cols) < 2.0:
                         self._freeze(node)
                         changed = True
             else:
                 # back to the steady level once the velocity has held still (any velocity) for hover_hold_s
                 v = self.x[k + cols]
-                spread = max(cfg.steady_sigmas * math.sqrt(float(np.trace(self.P[np.ix_(k + cols, k + cols)]))),
+                spread = max(cfg.steady_sigmas * math.sqrt(float(self.P[k + cols, k + cols].sum())),
                              cfg.steady_speed_ms)
                 if not math.isfinite(self.quiet_since[node]) or np.abs(v - self.v_ref[node, :len(cols)]).max() > spread:
                     self.quiet_since[node] = t
@@ -616,6 +615,18 @@ class Tracker:
         if changed:
             self._set_q()
         return started
+
+    def _mahalanobis(self, v: np.ndarray, idx: np.ndarray) -> float:
+        """v^T P[idx, idx]^-1 v for one or two coordinates, in closed form (no LAPACK)."""
+        P = self.P
+        if len(idx) == 1:
+            var = float(P[idx[0], idx[0]])
+            return float(v[0] ** 2 / var) if var > 0 else math.inf
+        a, b, d = float(P[idx[0], idx[0]]), float(P[idx[0], idx[1]]), float(P[idx[1], idx[1]])
+        det = a * d - b * b
+        if det <= 0:
+            return math.inf
+        return (d * v[0] ** 2 - 2 * b * v[0] * v[1] + a * v[1] ** 2) / det
 
     def _set_q(self) -> None:
         cfg = self.config
