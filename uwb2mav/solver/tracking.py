@@ -51,8 +51,9 @@ frame (a 10-frame window at 32 nodes: a 1220-parameter least squares per frame, 
 frame solve's 61 that already costs 1.4 ms), and needs the same motion model to bridge the
 ranges' different times. Measured in ``benchmarks/bench_tracking.py`` (four compound nodes,
 3 cm noise): 1.01 cm one second after start against a bound of 0.96 cm, 0.42 cm after ten
-seconds against 0.30 cm, so a window could gain little; the EKF costs about 1.5x the frame
-solve at 4 nodes and 2.4x at 32 (the O(n^2) covariance update per range).
+seconds against 0.30 cm, so a window could gain little; the EKF costs 0.8x to 0.9x the frame
+solve at 4 nodes and 2.1x (still) to 4.9x (all moving) at 32 nodes, the O(n^2) covariance
+update and prediction per notification.
 
 ``estimate(t)`` predicts to any time without changing the filter.
 """
