@@ -31,6 +31,10 @@ _API: dict[str, str] = {
     "HorizontalRanges": "uwb2mav.solver.heights",
     "FrameAssembler": "uwb2mav.solver.assembler",
     "Frame": "uwb2mav.solver.assembler",
+    # tracking
+    "Tracker": "uwb2mav.solver.tracking",
+    "TrackerConfig": "uwb2mav.solver.tracking",
+    "TrackEstimate": "uwb2mav.solver.tracking",
     # calibration
     "Calibration": "uwb2mav.solver.calibration",
     "PairCalibration": "uwb2mav.solver.calibration",
@@ -87,6 +91,9 @@ __all__ = [
     "HorizontalRanges",
     "FrameAssembler",
     "Frame",
+    "Tracker",
+    "TrackerConfig",
+    "TrackEstimate",
     "Calibration",
     "PairCalibration",
     "load_calibration",
@@ -153,6 +160,7 @@ if TYPE_CHECKING:  # pragma: no cover - static view of the lazy names
     from uwb2mav.solver.calibration import Calibration, PairCalibration, load_calibration, save_calibration
     from uwb2mav.solver.flags import NodeFlag
     from uwb2mav.solver.localization import Localizer, Solution, crlb, solve
+    from uwb2mav.solver.tracking import Tracker, TrackerConfig, TrackEstimate
 
 
 def __getattr__(name: str) -> Any:

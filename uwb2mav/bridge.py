@@ -16,7 +16,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO
 
@@ -24,13 +24,14 @@ from uwb2mav.bridge_config import BridgeConfig
 from uwb2mav.io.offline import FlagCounts
 from uwb2mav.io.sources import RangeSource
 from uwb2mav.mavlink.mav import MavLink
-from uwb2mav.mavlink.publisher import ground_station_messages, pose_message, pose_of
+from uwb2mav.mavlink.publisher import ground_station_messages, pose_message, pose_of, with_velocity
 from uwb2mav.mavlink.telemetry import StreamKeeper, VehicleState, streams_for
 from uwb2mav.network import Pair
 from uwb2mav.ranges import Range
 from uwb2mav.solver.assembler import Frame, FrameAssembler
 from uwb2mav.solver.heights import HorizontalRanges, horizontal_ranges
 from uwb2mav.solver.localization import Localizer, Solution
+from uwb2mav.solver.tracking import Tracker, TrackEstimate
 
 LIVE_HEIGHT_TIMEOUT_S = 1.0
 """A vehicle whose last LOCAL_POSITION_NED is older than this (seconds) has no known height:
@@ -69,6 +70,10 @@ class BridgeStats:
     withheld_why: dict[str, int] = field(default_factory=dict)
     """Withheld poses by reason ("no ATTITUDE", "unlocated or flagged", ...)."""
     started: float = field(default_factory=time.monotonic)
+    tracked: int = 0
+    """Publication ticks served by the tracker (estimator = "tracker")."""
+    fallback: int = 0
+    """Frames published from the frame solve because the tracker had not converged."""
 
 
 class PositionsWriter:
@@ -133,6 +138,11 @@ class Bridge:
         self._solved_times: list[float] = []
         self._unknown_heights: set[int] = set()
         self._withheld_said: set[tuple[int, str]] = set()
+        self.tracker: Tracker | None = None
+        if config.estimator == "tracker":
+            self.tracker = Tracker(self.network, replace(config.tracking, sigma_m=config.sigma_m), self.correct,
+                                   config.static_nodes)
+        self._next_publish: float | None = None
 
     def start(self) -> Bridge:
         for link in [*self.vehicle_links.values(), *self.gcs_links]:
@@ -147,11 +157,17 @@ class Bridge:
         for r in ranges:
             for frame in self.assembler.push(r):
                 done.append((frame, self.handle_frame(frame)))
+        if self.tracker is not None and ranges:
+            self.publish_tracked(ranges[0].t)
+            self.tracker.push(ranges)
         return done
 
     def tick(self, now: float) -> list[tuple[Frame, Solution]]:
         """Close frames due by ``now`` on the range clock (live sources, when ranges pause)."""
-        return [(f, self.handle_frame(f)) for f in self.assembler.advance(now - self.config.staleness_s)]
+        done = [(f, self.handle_frame(f)) for f in self.assembler.advance(now - self.config.staleness_s)]
+        if self.tracker is not None:
+            self.publish_tracked(now)
+        return done
 
     def node_heights(self) -> tuple[list[float], list[float], set[int]]:
         """Every node's height and its standard deviation now, metres (z up), and the vehicle
@@ -215,7 +231,8 @@ class Bridge:
         else:
             self.stats.dropped += 1
         self.last_frame, self.last_solution = frame, solution
-        self.publish(solution)
+        if self.tracker is None or self.track_frame(frame, solution):
+            self.publish(solution)
         self.publish_ground(frame, solution)
         if self.positions is not None:
             self.positions.write(frame.t, solution)
@@ -256,6 +273,60 @@ class Bridge:
             log.warning("vehicle %d: pose withheld: %s (none received, or none for %.1f s)", node, why,
                         ATTITUDE_MAX_AGE_S)
 
+    # --- tracker (estimator = "tracker") ------------------------------------------------
+    def track_frame(self, frame: Frame, solution: Solution) -> bool:
+        """Show the tracker a frame solution; True when the frame itself must be published
+        (the tracker has not converged: the fall-back)."""
+        assert self.tracker is not None
+        self.tracker.observe_frame(frame.t, solution)
+        if self.tracker.converged:
+            return False
+        self.stats.fallback += 1
+        return True
+
+    def publish_tracked(self, now: float) -> None:
+        """Publish every tick of the publish_hz clock due by ``now`` (range clock, seconds), each
+        predicted to its own tick, from ranges received before it."""
+        assert self.tracker is not None
+        period = 1.0 / self.config.publish_hz
+        if self._next_publish is None:
+            self._next_publish = now
+        if now - self._next_publish > 1.0:
+            self._next_publish = now  # after a pause, no burst of stale ticks
+        while self._next_publish <= now:
+            tick = self._next_publish
+            self._next_publish = tick + period
+            if self.tracker.converged:
+                self.stats.tracked += 1
+                self.publish_estimate(self.tracker.estimate(tick))
+
+    def publish_estimate(self, est: TrackEstimate) -> None:
+        """Each vehicle's pose and velocity from a tracker estimate (nothing for a flagged node)."""
+        cfg = self.config
+        solution = est.solution()
+        for v in cfg.vehicles:
+            link = self.vehicle_links[v.node]
+            if not est.good(v.node):
+                self._withhold(v.node, "unlocated or flagged")
+                continue
+            attitude = self.vehicle_states[v.node].attitude_rpy(ATTITUDE_MAX_AGE_S)
+            if attitude is None:  # never a made-up attitude: the EKF would take its yaw
+                self._withhold(v.node, "no ATTITUDE")
+                continue
+            z_up, v_down = cfg.z_m, None
+            if cfg.z_source == "vehicle":
+                lpn = link.latest(v.system_id, "LOCAL_POSITION_NED")
+                if lpn is None:
+                    self._withhold(v.node, "no LOCAL_POSITION_NED")
+                    continue
+                z_up, v_down = -float(lpn.z), float(lpn.vz)
+            pose = pose_of(solution, v.node, cfg.heading_rad, z_up, cfg.z_variance_m2, attitude,
+                           self.tracker.resets if self.tracker is not None else 0)
+            pose = with_velocity(pose, est.velocities[v.node], est.velocity_covariances[v.node], cfg.heading_rad,
+                                 v_down)
+            if link.send(pose_message(link.mav, pose, v.profile, v.message)):
+                self.stats.sent[v.node] = self.stats.sent.get(v.node, 0) + 1
+
     def health(self) -> dict[str, float]:
         sol = self.last_solution
         times = self._solved_times
@@ -270,6 +341,11 @@ class Bridge:
                 out[f"t{i}_gaps"] = float(len(s.gaps))
                 out[f"t{i}_empty"] = float(s.empty)
                 out[f"t{i}_pos"] = float(s.position_only)
+        if self.tracker is not None:
+            out["uwb_trk"] = 1.0 if self.tracker.converged else 0.0
+            out["uwb_fb"] = float(self.stats.fallback)
+            out["uwb_gated"] = float(self.tracker.stats.rejected)
+            out["uwb_trst"] = float(self.tracker.stats.resets)
         return out
 
     def publish_ground(self, frame: Frame, solution: Solution) -> None:
@@ -292,7 +368,8 @@ class Bridge:
         while not should_stop():
             if duration_s is not None and time.monotonic() - start >= duration_s:
                 break
-            batch = self.source.recv(timeout_s)
+            wait = min(timeout_s, 1.0 / self.config.publish_hz) if self.tracker is not None else timeout_s
+            batch = self.source.recv(wait)
             if batch is None:
                 break
             self.feed(batch)

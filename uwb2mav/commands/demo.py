@@ -41,6 +41,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--gcs", action="append", default=[], metavar="SPEC",
                    help="also send the ground-station view here (udpout:127.0.0.1:14560 for "
                         "`uwb2mav monitor`); repeatable")
+    p.add_argument("--estimator", choices=("frame", "tracker"), default="frame",
+                   help="what the bridge publishes (the summary shows both errors either way)")
     return p
 
 
@@ -93,11 +95,14 @@ def run(args: argparse.Namespace) -> int:
         print("demo: the built-in mission flies four vehicles; pass --hover or --mission", file=sys.stderr)
         return 2
     with world.fleet:
-        config = world.bridge_config(profile=args.flavour, ground_stations=demo_ground_stations(args.gcs))
+        config = world.bridge_config(profile=args.flavour, ground_stations=demo_ground_stations(args.gcs),
+                                     estimator=args.estimator)
         margin = 0.0 if args.hover else 120.0  # the mission's landing outlasts --duration
         notes = world.simulated_notifications(seed=args.seed, speed=1.0, duration_s=args.duration + margin)
-        source = DecodedSource(notes, network)
+        side = TrackingScore(network)
+        source = DecodedSource(notes, network, tap=side.tap)
         bridge = Bridge(config, source).start()
+        side.attach(bridge, lambda: world_truth(world, g))
 
         def score(frame, sol) -> None:  # noqa: ANN001
             if frame.index >= 10:
@@ -150,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{k:>4} {rmse[k] * 100:8.2f} {bound[k] * 100:8.2f} {stats.sent.get(k, 0):>10} "
               f"{v.counters.odometry_fused:>6} {fused_err:12.2f} {'yes' if v.armed else 'no':>5} "
               f"{-v.true_pos[2]:5.2f} {v.max_pose_gap_armed_s:16.2f}")
+    print(side.summary())
     for addr, s in source.tag_stats.items():
         print(f"tag {addr}: {s.rate_hz:.2f} Hz, {len(s.gaps)} gaps, {s.decode_errors} decode errors")
     if flight is not None:
@@ -157,6 +163,46 @@ def run(args: argparse.Namespace) -> int:
         for when, what in flight.log.events:
             print(f"  {when - stats.started:6.1f} s  {what}")
     return code
+
+
+class TrackingScore:
+    """The tracker's error beside the frames': the bridge's own tracker (estimator = "tracker")
+    or one fed the same notifications, scored at every frame against the truth."""
+
+    def __init__(self, network) -> None:  # noqa: ANN001
+        from uwb2mav.ble.decoding import NotificationDecoder
+        from uwb2mav.solver.tracking import Tracker
+
+        self.decoder = NotificationDecoder(network)
+        self.tracker = Tracker(network)
+        self.own = True
+        self.errors: list[np.ndarray] = []
+
+    def tap(self, note) -> None:  # noqa: ANN001
+        if self.own:
+            self.tracker.push(self.decoder.decode(note))
+
+    def attach(self, bridge: Bridge, truth) -> None:  # noqa: ANN001
+        if bridge.tracker is not None:
+            self.tracker, self.own = bridge.tracker, False
+
+        def score(frame, sol) -> None:  # noqa: ANN001
+            if self.own:
+                self.tracker.observe_frame(frame.t, sol)
+            if self.tracker.converged:
+                est = self.tracker.estimate(max(frame.t, self.tracker.t))
+                self.errors.append(np.where((est.flags == 0)[:, None], est.positions - truth(), np.nan))
+
+        bridge.listeners.append(score)
+
+    def summary(self) -> str:
+        if not self.errors:
+            return "tracking: not converged"
+        err = np.array(self.errors)
+        rmse = np.sqrt(np.nanmean((err**2).sum(-1), axis=0)) * 100
+        s = self.tracker.stats
+        return (f"tracking RMSE cm per node: {' '.join(f'{v:.2f}' for v in rmse)} "
+                f"(mean {np.nanmean(rmse[1:]):.2f}; {s.rejected} ranges gated, {s.resets} starts)")
 
 
 def world_truth(world, gauge) -> np.ndarray:  # noqa: ANN001
