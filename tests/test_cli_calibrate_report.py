@@ -15,17 +15,9 @@ from sitl.scenarios import record_simulation
 from uwb2mav.network import load_network
 
 from .cli_util import EXAMPLES, cli, write_network
+from .test_calibration import _reference
 
 SIZES = (1, 2, 3)
-
-
-def _reference(path: Path, placements: dict[str, np.ndarray]) -> Path:
-    lines = ['format = "uwb2mav-reference"', "version = 1"]
-    for name, xy in placements.items():
-        lines += ["[[placements]]", f'recording = "{name}"', "[placements.positions]"]
-        lines += [f'"{k}" = [{x}, {y}]' for k, (x, y) in enumerate(xy)]
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 @pytest.fixture(scope="module")

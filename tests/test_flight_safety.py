@@ -305,7 +305,8 @@ def test_link_lost_in_flight_holds_everyone_and_resumes_when_it_is_back(tmp_path
     with world.fleet:
         flight = _fly(world, mission, during=cut_link)
     events = [what for _, what in flight.log.events]
-    assert "at" in cut and any(w.startswith("vehicle 2: link lost") for w in events), events
+    # the first sign may be the link's silence or the pose it can no longer be sent (no ATTITUDE, no height)
+    assert "at" in cut and any(w.startswith(("vehicle 2: link lost", "vehicle 2: pose stale")) for w in events), events
     assert "every vehicle back: resuming" in events
     assert flight.state == "done", events[-10:]
     assert [w for w in events if w.startswith("holding ")][-1] == "holding square for 3.0 s"

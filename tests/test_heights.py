@@ -213,7 +213,9 @@ def test_bridge_heights_live_from_local_position_ned_plus_takeoff_height(tmp_pat
     fc = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=5, source_component=1)
     cfg = dataclasses.replace(cfg, vehicles=tuple(dataclasses.replace(v, system_id=5 if v.node == 4 else 6)
                                                   for v in cfg.vehicles))
-    bridge = Bridge(cfg, open_source("csv:///dev/null", cfg.network)).start()
+    empty = tmp_path / "none.csv"
+    empty.write_text("t,tag,anchor,distance_m,quality\n")
+    bridge = Bridge(cfg, open_source(f"csv://{empty}", cfg.network)).start()
     try:
         deadline = time.monotonic() + 10.0
         live: set[int] = set()
@@ -285,5 +287,6 @@ def test_offline_path_reduces_with_the_network_heights(tmp_path) -> None:  # noq
             assert good[:, 1:].mean() > 0.95
             assert np.all(rmse / bound <= 1.1), (rmse, bound)
             assert not (good & (err > 0.3)).any()
-        else:
-            assert np.max(rmse / bound) > 3.0, (rmse, bound)
+        else:  # slant ranges taken as horizontal: the integrity test withholds what would be wrong
+            assert good[:, 3:].mean() < 0.05, good.mean(axis=0)
+            assert not (good & (err > 6 * np.r_[0.0, bound][None, :] + 0.05)).any()

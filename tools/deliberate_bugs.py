@@ -73,17 +73,15 @@ BUGS = (
         "uwb2mav/bridge.py",
         "if not solution.success or not solution.good(v.node):",
         "if not solution.success or solution.positions[v.node][0] != solution.positions[v.node][0]:",
-        ("tests/test_wire_bridge.py::test_mirror_flagged_node_gets_nothing_until_the_flag_drops",
+        ("tests/test_wire_bridge.py::test_mirror_flagged_node_gets_nothing",
          "tests/test_wire_bridge.py::test_heading_height_attitude_and_covariance_on_the_wire")),
     Bug("watchdog-never-reconnects", "watchdog never escalating to a reconnect",
         "uwb2mav/ble/acquisition.py",
-        '"tag %s: still silent after resubscribing; reconnecting"',
-        "resubscribed = False\ncontinue",
+        "if now - resubscribed_at >= timeout:",
+        "if False:  # deliberate bug: a stall after the resubscribe is never escalated",
         ("tests/test_transport_contract.py", "tests/test_record.py", "tests/test_bumble_record.py",
          "-k", "reconnect or stall or hung or watchdog"),
-        line=True,
-        note="needs peripherals that stall in a way a resubscribe does not cure (issue 18, helper 15's part); "
-             "until those tests exist this bug survives"),
+        line=True),
 )
 
 

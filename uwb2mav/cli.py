@@ -209,7 +209,8 @@ def example_parser(sub: argparse._SubParsersAction, name: str, help: str, exampl
 
 def setup_logging(args: argparse.Namespace) -> None:
     verbose = args.verbose + getattr(args, "verbose_sub", 0)
-    level = logging.ERROR if args.quiet else logging.WARNING - 10 * min(verbose, 2)
+    # -q silences warnings unless -v asks for more (a subcommand's --quiet only drops its live output)
+    level = logging.ERROR if args.quiet and not verbose else logging.WARNING - 10 * min(verbose, 2)
     root = logging.getLogger()
     for handler in list(root.handlers):
         if getattr(handler, "_uwb2mav", False):  # ours from an earlier main() in this process
