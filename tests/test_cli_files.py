@@ -225,6 +225,19 @@ def test_record_refuses_to_overwrite_without_force(tmp_path: Path) -> None:
     assert out.read_text().startswith('{"format":"uwb2mav-recording"')
 
 
+def test_record_leaves_no_file_when_its_source_cannot_open(tmp_path: Path) -> None:
+    net = write_network(tmp_path)
+    out = tmp_path / "s.jsonl"
+    proc = cli("record", "--network", str(net), "--out", str(out), "--source", f"ble://bgapi?port={tmp_path}/none")
+    assert proc.returncode == 4 and "serial port" in error_line(proc)
+    assert not out.exists()
+
+
+def test_scan_timeout_is_checked() -> None:
+    proc = cli("scan", "--timeout", "-1")
+    assert proc.returncode == 2 and "--timeout" in error_line(proc) and "seconds" in error_line(proc)
+
+
 def test_example_files_carry_format_and_version() -> None:
     for path in EXAMPLES.glob("*.toml"):
         head = path.read_text()

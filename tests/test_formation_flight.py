@@ -12,9 +12,11 @@ import time
 import numpy as np
 import pytest
 
+from formations.errors import FormationError
 from sitl.closed_loop import build_world
 from sitl.layouts import layout
 from uwb2mav.bridge import Bridge
+from uwb2mav.errors import ConfigError
 from uwb2mav.flight import FormationFlight, load_mission
 from uwb2mav.io.sources import DecodedSource
 from uwb2mav.mavlink.ned import yaw_to_ned
@@ -150,14 +152,14 @@ def test_bad_plans_are_refused_before_any_setpoint(tmp_path) -> None:  # noqa: A
             flight._on_solution(None, bridge.last_solution)
             # node 0 and node 1 fix the frame, so the square is placed from node 0's slot: 10 m sides reach 14 m
             far = FormationStep("square", {"side_m": 10.0, "centre": (20.0, 0.0), "heading_rad": 0.0}, 1.0)
-            with pytest.raises(Exception, match="outside the 5.0 m geofence"):
+            with pytest.raises(FormationError, match="outside the 5.0 m geofence"):
                 flight.fly(far)
             tight = FormationStep("square", {"side_m": 0.5, "centre": (0.0, 0.0), "heading_rad": 0.0}, 1.0)
-            with pytest.raises(Exception, match="below the minimum separation"):
+            with pytest.raises(FormationError, match="below the minimum separation"):
                 flight.fly(tight)
             moving = FormationStep("moving", {"side_m": 3.0, "speed_ms": 0.5, "centre": (0.0, 0.0),
                                               "heading_rad": 0.0, "waypoints": [[0, 0], [5, 0]]}, 1.0)
-            with pytest.raises(Exception, match="fixed by static nodes"):
+            with pytest.raises(FormationError, match="fixed by static nodes"):
                 flight.fly(moving)
             assert flight.log.setpoints_sent == 0
         finally:
@@ -182,5 +184,5 @@ def test_mission_yaw_is_read_in_degrees_and_checked(tmp_path) -> None:  # noqa: 
     assert [s.yaw_rad for s in mission.steps] == [None, pytest.approx(np.pi / 2), 0.0]
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace("yaw_deg = 90.0", 'yaw_deg = "north"'))
-    with pytest.raises(Exception, match=r"bad\.toml.*yaw_deg.*a finite number"):
+    with pytest.raises(ConfigError, match=r"bad\.toml.*yaw_deg.*a finite number"):
         load_mission(bad)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 from uwb2mav.ble.acquisition import WatchdogPolicy
 from uwb2mav.ble.dwm1001 import LocationDataMode
@@ -53,7 +54,12 @@ def run(args: argparse.Namespace) -> int:
     mode = LocationDataMode[args.set_mode.upper()] if args.set_mode else None
     policy = WatchdogPolicy(stall_timeout_s=args.stall_timeout, mtu=args.mtu)
     writer = RecordingWriter(args.out, network)
-    source = open_source(args.source, network, tap=writer.write, policy=policy, set_mode=mode)
+    try:
+        source = open_source(args.source, network, tap=writer.write, policy=policy, set_mode=mode)
+    except BaseException:
+        writer.close()
+        Path(args.out).unlink(missing_ok=True)  # it holds the header alone: no recording was made
+        raise
     start = time.monotonic()
     next_report = start + 1.0
     try:

@@ -7,7 +7,7 @@ import argparse
 from uwb2mav.ble import dwm1001 as dwm
 from uwb2mav.ble.transports import Adapter, Transport, available_backends, open_adapter
 from uwb2mav.ble.transports.base import ConnectFailed
-from uwb2mav.cli import example_parser
+from uwb2mav.cli import example_parser, seconds
 from uwb2mav.errors import CodecError, TransportError
 from uwb2mav.network import Network, load_network
 
@@ -21,7 +21,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--hci", default="hci0", help="HCI device of the gatttool backend")
     p.add_argument("--port", help="serial port of the bgapi backend (default: the first BLED112 found)")
     p.add_argument("--transport", default="usb:0", help="bumble transport of the bumble backend (usb:0, serial:...)")
-    p.add_argument("--timeout", type=float, default=5.0, help="scan and connect timeout, seconds")
+    p.add_argument("--timeout", type=seconds, default=5.0, help="scan and connect timeout, seconds")
     return p
 
 
