@@ -1,11 +1,27 @@
-"""The bridge end to end.
+"""The bridge end to end, publishing to mock autopilots in another process over real UDP.
 
-1. Processing latency from notification bytes in to MAVLink bytes out, 4 nodes: the time
-   from handing the notification that closes a frame to the decoder until the last pose
-   datagram of that frame has been written to its socket (frame assembly's own wait, up
-   to one period, is by design and not counted). p50 and p99; target p99 < 2 ms.
-2. CPU share of the bridge loop at 4 tags x 10 Hz in real time (its thread's CPU time over
-   wall time; the simulated radios run in another thread). Target < 3 % of a core.
+Set-up: four compound nodes on the 3 m square, every node a vehicle; four mock ArduPilot
+vehicles (``sitl.vehicle``) run in a child process (as real autopilots are outside the
+bridge's process) and stream their ATTITUDE and LOCAL_POSITION_NED, so every solved frame
+really sends four ODOMETRY datagrams (a pose goes out only with a fresh ATTITUDE) and the
+bridge's reader and heartbeat threads run as in the field; one ground station link gets the
+node view and the health figures at 2 Hz; the positions CSV is written to a temporary file.
+
+1. Latency, notification bytes in to pose datagrams out: from handing the notification that
+   closes a frame to the decoder until the last pose datagram of that frame has been written
+   to its socket (frame assembly's own wait, up to one period, is by design and not counted).
+   The simulated session is replayed at ``SPEEDUP`` times real time (the bridge idles between
+   notifications as it does live). Reported: wall-clock p50 / p99 / p99.9, and the bridge
+   thread's own CPU time for the frame (``time.thread_time``) at the same percentiles: on a
+   2-core machine shared with other work the wall tail measures the scheduler (time the
+   thread was runnable but not running), the CPU tail measures the bridge. Target p99 < 2 ms.
+2. Stage breakdown (a second, instrumented replay, exclusive wall time per stage, p50 and
+   p99 and share of the mean): decode, assemble, horizontal reduction, fit, integrity (test,
+   re-solves, exclusion), solution/flags, publish (4 poses), ground station, positions CSV,
+   the rest; and the garbage collector's pauses during the plain replay.
+3. CPU share at 4 tags x 10 Hz in real time: the bridge loop thread's CPU time over wall
+   time, and the whole bridge process's (loop, MAVLink readers and heartbeats; the simulated
+   radios' thread excluded). Target < 3 % of a core.
 
 Both with the default environment (no thread variables: OpenBLAS's pool as it comes) and
 with every BLAS pool limited to one thread (threadpoolctl); the per-frame solve limits its
@@ -14,9 +30,18 @@ own pools either way (uwb2mav/solver/threads.py).
 
 from __future__ import annotations
 
+import gc
+import multiprocessing
+import os
 import queue
+import socket
+import tempfile
 import threading
 import time
+from collections import defaultdict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -27,9 +52,18 @@ from sitl.networks import compound_network
 from sitl.vehicle import free_udp_ports
 from uwb2mav.ble.decoding import NotificationDecoder
 from uwb2mav.bridge import Bridge
-from uwb2mav.bridge_config import BridgeConfig, VehicleLink
+from uwb2mav.bridge_config import BridgeConfig, GroundStation, VehicleLink
 from uwb2mav.io.sources import RangeSource
 from uwb2mav.ranges import Notification, Range
+from uwb2mav.solver import joint, localization
+
+SPEEDUP = 20.0
+"""Replay speed of the latency runs (times real time): a frame every 5 ms."""
+LATENCY_S = 100.0
+"""Simulated seconds replayed for the latency percentiles (1000 frames)."""
+BREAKDOWN_S = 40.0
+"""Simulated seconds replayed, instrumented, for the stage breakdown."""
+SQUARE = layout("square", 4)
 
 
 class QueueSource(RangeSource):
@@ -48,61 +82,280 @@ class QueueSource(RangeSource):
         return None if note is None else self.decoder.decode(note)
 
 
-def _config(network, ports):  # noqa: ANN001, ANN202
-    vehicles = tuple(VehicleLink(k, f"udpout:127.0.0.1:{p}", k + 1, "ardupilot", "odometry")
-                     for k, p in enumerate(ports))
-    return BridgeConfig(network, None, "bench://", vehicles, heartbeat_hz=0.0)
+def _vehicles(ports: list[int], pipe: Any) -> None:
+    """Child process: mock ArduPilot vehicles at the layout's NED positions until told to stop;
+    sends back how many pose messages each received."""
+    from sitl.vehicle import Fleet, MockVehicle
+
+    fleet = Fleet([MockVehicle(k + 1, p, "ardupilot", position_ned=(SQUARE[k, 0], -SQUARE[k, 1], 0.0))
+                   for k, p in enumerate(ports)], rate_hz=50.0).start()
+    pipe.recv()
+    fleet.stop()
+    pipe.send([v.counters.received.get("ODOMETRY", 0) for v in fleet.vehicles])
+
+
+class Vehicles:
+    """Four mock vehicles in a child process, listening on free loopback ports."""
+
+    def __init__(self) -> None:
+        self.ports = free_udp_ports(4)
+        ctx = multiprocessing.get_context("spawn")
+        self._pipe, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_vehicles, args=(self.ports, child), daemon=True)
+        self._proc.start()
+
+    def stop(self) -> list[int]:
+        self._pipe.send("stop")
+        received = self._pipe.recv() if self._pipe.poll(10.0) else []
+        self._proc.join(5.0)
+        return received
+
+
+def _bridge(vehicles: Vehicles, gcs_port: int, csv: Path, source_of: Callable) -> Bridge:  # noqa: ANN001
+    network = compound_network(4)
+    links = tuple(VehicleLink(k, f"udpout:127.0.0.1:{p}", k + 1, "ardupilot", "odometry")
+                  for k, p in enumerate(vehicles.ports))
+    config = BridgeConfig(network, None, "bench://", links, (GroundStation(f"udpout:127.0.0.1:{gcs_port}"),))
+    bridge = Bridge(config, source_of(network), positions_out=csv).start()
+    deadline = time.monotonic() + 20.0
+    while any(s.attitude_rpy(0.5) is None for s in bridge.vehicle_states.values()):
+        if time.monotonic() > deadline:
+            raise RuntimeError("bench_bridge: no ATTITUDE from the mock vehicles within 20 s")
+        time.sleep(0.05)
+    return bridge
+
+
+def _pct(values: list[float] | np.ndarray, scale: float = 1e3) -> str:
+    v = np.asarray(values) * scale
+    return (f"p50 {np.percentile(v, 50):.3f}, p99 {np.percentile(v, 99):.3f}, "
+            f"p99.9 {np.percentile(v, 99.9):.3f}, max {v.max():.3f} ms")
+
+
+class Stages:
+    """Exclusive wall time per named stage of the frame being processed (a stack: entering a
+    stage pauses the one around it)."""
+
+    def __init__(self) -> None:
+        self.stack: list[str] = []
+        self.mark = 0.0
+        self.now: dict[str, float] = defaultdict(float)
+        self.frames: list[dict[str, float]] = []
+        self._fits = 0
+
+    def enter(self, name: str) -> None:
+        t = time.perf_counter()
+        if self.stack:
+            self.now[self.stack[-1]] += t - self.mark
+        self.stack.append(name)
+        self.mark = t
+
+    def leave(self) -> None:
+        t = time.perf_counter()
+        self.now[self.stack.pop()] += t - self.mark
+        self.mark = t
+
+    def wrap(self, name: str | Callable[[], str], fn: Callable) -> Callable:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            self.enter(name if isinstance(name, str) else name())
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.leave()
+        return timed
+
+    def fit_name(self) -> str:
+        """The first top-level fit of a frame is the solve; later ones (and those inside the
+        exclusion) belong to the integrity monitor."""
+        if self.stack and self.stack[-1] in ("fit", "integrity"):
+            return self.stack[-1]
+        self._fits += 1
+        return "fit" if self._fits == 1 else "integrity"
+
+    def frame_done(self) -> None:
+        self.frames.append(dict(self.now))
+        self.now.clear()
+        self._fits = 0
+
+    def drop(self) -> None:
+        self.now.clear()
+        self._fits = 0
+
+
+def _instrument(bridge: Bridge, decoder: NotificationDecoder, stages: Stages) -> Callable[[], None]:
+    """Stage timers around the bridge's parts; returns the undo."""
+    undo = []
+
+    def patch(obj: Any, attr: str, name: str | Callable[[], str]) -> None:
+        original = getattr(obj, attr)
+        setattr(obj, attr, stages.wrap(name, original))
+        undo.append((obj, attr, original, isinstance(obj, type) or hasattr(obj, "__file__")))
+
+    patch(decoder, "decode", "decode")
+    patch(bridge.assembler, "push", "assemble")
+    patch(bridge.assembler, "node_ranges", "assemble")
+    patch(bridge, "horizontal", "horizontal")
+    patch(bridge, "publish", "publish")
+    patch(bridge, "publish_ground", "ground station")
+    patch(bridge.positions, "write", "positions CSV")
+    patch(bridge.localizer, "solve", "solution/flags")
+    patch(joint, "fit", stages.fit_name)
+    patch(joint, "_test", "integrity")
+    patch(joint, "_exclude", "integrity")
+    patch(localization, "solve_checked", "solution/flags")
+
+    def restore() -> None:
+        for obj, attr, original, is_module in reversed(undo):
+            if is_module:
+                setattr(obj, attr, original)
+            else:
+                delattr(obj, attr)
+    return restore
+
+
+def _replay(bridge: Bridge, decoder: NotificationDecoder, notes: list, stages: Stages | None = None,
+            ) -> tuple[list[float], list[float], int]:
+    """Feed ``notes`` paced at SPEEDUP; per closing notification its wall and thread-CPU time
+    to the end of ``publish``; and the count of notifications that closed more than one frame."""
+    published = [0.0, 0.0]
+    inner = bridge.publish
+
+    def publish(solution: Any) -> None:
+        inner(solution)
+        published[0], published[1] = time.perf_counter(), time.thread_time()
+
+    saved = bridge.__dict__.get("publish")
+    bridge.publish = publish  # type: ignore[method-assign]
+    walls, cpus, multi = [], [], 0
+    start = time.perf_counter()
+    first = notes[0][0]
+    for when, addr, value in notes:
+        delay = start + (when - first) / SPEEDUP - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        note = Notification(when, when, addr, value)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        if stages is not None:
+            stages.enter("other")
+        solved = bridge.feed(decoder.decode(note))
+        if stages is not None:
+            stages.leave()
+        if not solved:
+            if stages is not None:
+                stages.drop()
+            continue
+        multi += len(solved) > 1
+        walls.append(published[0] - t0)
+        cpus.append(published[1] - c0)
+        if stages is not None:
+            stages.frame_done()
+    if saved is None:
+        del bridge.publish
+    else:
+        bridge.publish = saved  # type: ignore[method-assign]
+    return walls, cpus, multi
 
 
 def latency(label: str) -> None:
     network = compound_network(4)
-    sim = SimulatedNetwork(network, static_positions(layout("square", 4)), ErrorModel(), seed=1)
-    notes = sim.step(120.0)
+    sim = SimulatedNetwork(network, static_positions(SQUARE), ErrorModel(), seed=1)
+    notes = sim.step(LATENCY_S + BREAKDOWN_S)
+    split = next(i for i, n in enumerate(notes) if n[0] > LATENCY_S)
     decoder = NotificationDecoder(network)
-    bridge = Bridge(_config(network, free_udp_ports(4)), QueueSource(network, decoder))
-    bridge.start()
-    time.sleep(0.05)
-    samples = []
-    for when, addr, value in notes:
-        t0 = time.perf_counter()
-        solved = bridge.feed(decoder.decode(Notification(when, when, addr, value)))
-        t1 = time.perf_counter()
-        if solved:
-            samples.append((t1 - t0) / len(solved))
-    bridge.close()
-    lat = np.array(samples[10:]) * 1e3
-    print(f"[{label}] latency, notification in -> 4 poses out ({len(lat)} frames): "
-          f"p50 {np.percentile(lat, 50):.3f} ms, "
-          f"p99 {np.percentile(lat, 99):.3f} ms  (target p99 < 2 ms)")
+    vehicles = Vehicles()
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    with tempfile.TemporaryDirectory() as tmp:
+        bridge = _bridge(vehicles, gcs.getsockname()[1], Path(tmp) / "positions.csv",
+                         lambda net: QueueSource(net, decoder))
+        pauses: list[float] = []
+        gc_start: list[float] = []
+
+        def on_gc(phase: str, info: dict) -> None:
+            if phase == "start":
+                gc_start.append(time.perf_counter())
+            elif gc_start:
+                pauses.append(time.perf_counter() - gc_start.pop())
+
+        sent0 = sum(bridge.stats.sent.values())
+        gc.callbacks.append(on_gc)
+        walls, cpus, multi = _replay(bridge, decoder, notes[:split])
+        gc.callbacks.remove(on_gc)
+        frames = len(walls)
+        sent = sum(bridge.stats.sent.values()) - sent0
+        stages = Stages()
+        restore = _instrument(bridge, decoder, stages)
+        try:
+            _replay(bridge, decoder, notes[split:], stages)
+        finally:
+            restore()
+        bridge.close()
+    received = vehicles.stop()
+    gcs.close()
+    w, c = np.array(walls[10:]), np.array(cpus[10:])
+    print(f"[{label}] latency, notification in -> 4 poses out ({len(w)} frames, {sent} poses sent for {frames} "
+          f"frames, received by the vehicles {received}; {multi} notifications closed 2+ frames):")
+    print(f"    wall        {_pct(w)}  (target p99 < 2 ms)")
+    print(f"    thread CPU  {_pct(c)}")
+    print(f"    waiting (wall - CPU) p99 {np.percentile(w - c, 99) * 1e3:.3f} ms; GC: {len(pauses)} collections, "
+          f"longest {max(pauses, default=0.0) * 1e3:.3f} ms, total {sum(pauses) * 1e3:.1f} ms")
+    _print_stages(stages.frames[10:])
+
+
+def _print_stages(frames: list[dict[str, float]]) -> None:
+    names = ["decode", "assemble", "horizontal", "fit", "integrity", "solution/flags", "publish",
+             "ground station", "positions CSV", "other"]
+    table = np.array([[f.get(n, 0.0) for n in names] for f in frames]) * 1e3
+    total = table.sum(axis=1)
+    print(f"    stages ({len(frames)} instrumented frames, exclusive wall ms; total p50 "
+          f"{np.percentile(total, 50):.3f}, p99 {np.percentile(total, 99):.3f}):")
+    for k, n in enumerate(names):
+        col = table[:, k]
+        print(f"      {n:15s} p50 {np.percentile(col, 50):7.3f}  p99 {np.percentile(col, 99):7.3f}  "
+              f"mean share {100 * col.mean() / total.mean():5.1f} %")
 
 
 def cpu_share(label: str, seconds: float = 10.0) -> None:
     network = compound_network(4)
-    sim = SimulatedNetwork(network, static_positions(layout("square", 4)), ErrorModel(), seed=2)
+    sim = SimulatedNetwork(network, static_positions(SQUARE), ErrorModel(), seed=2)
     decoder = NotificationDecoder(network)
-    source = QueueSource(network, decoder)
-    bridge = Bridge(_config(network, free_udp_ports(4)), source).start()
+    vehicles = Vehicles()
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    with tempfile.TemporaryDirectory() as tmp:
+        source = QueueSource(network, decoder)
+        bridge = _bridge(vehicles, gcs.getsockname()[1], Path(tmp) / "positions.csv", lambda net: source)
+        radio_cpu = [0.0]
 
-    def radios() -> None:
-        start = time.monotonic()
-        while (now := time.monotonic() - start) < seconds:
-            for when, addr, value in sim.step(now):
-                source.queue.put(Notification(start + when, time.time(), addr, value))
-            time.sleep(0.005)
-        source.queue.put(None)
+        def radios() -> None:
+            c0 = time.thread_time()
+            start = time.monotonic()
+            while (now := time.monotonic() - start) < seconds:
+                for when, addr, value in sim.step(now):
+                    source.queue.put(Notification(start + when, time.time(), addr, value))
+                time.sleep(0.005)
+            source.queue.put(None)
+            radio_cpu[0] = time.thread_time() - c0
 
-    producer = threading.Thread(target=radios)
-    cpu0, wall0 = time.thread_time(), time.monotonic()
-    producer.start()
-    stats = bridge.run(lambda: False)
-    cpu, wall = time.thread_time() - cpu0, time.monotonic() - wall0
-    producer.join()
-    bridge.close()
-    print(f"[{label}] CPU, 4 tags x 10 Hz for {wall:.1f} s: {stats.frames} frames, bridge thread {cpu:.3f} s "
-          f"CPU = {100 * cpu / wall:.2f} % of a core (target < 3 %)")
+        producer = threading.Thread(target=radios)
+        sent0 = sum(bridge.stats.sent.values())
+        cpu0, proc0, wall0 = time.thread_time(), time.process_time(), time.monotonic()
+        producer.start()
+        stats = bridge.run(lambda: False)
+        cpu, wall = time.thread_time() - cpu0, time.monotonic() - wall0
+        producer.join()
+        proc = time.process_time() - proc0 - radio_cpu[0]
+        sent = sum(stats.sent.values()) - sent0
+        bridge.close()
+    vehicles.stop()
+    gcs.close()
+    print(f"[{label}] CPU, 4 tags x 10 Hz for {wall:.1f} s: {stats.frames} frames, {sent} poses sent; "
+          f"bridge loop thread {cpu:.3f} s = {100 * cpu / wall:.2f} % of a core (target < 3 %); whole bridge "
+          f"process (readers, heartbeats) {100 * proc / wall:.2f} %")
 
 
 def main() -> None:
+    load = os.getloadavg()
+    print(f"machine: {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     latency("default environment")
     cpu_share("default environment")
     with threadpool_limits(limits=1):

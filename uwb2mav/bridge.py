@@ -12,6 +12,7 @@ network file's, or a vehicle's live LOCAL_POSITION_NED; see ``bridge_config``) b
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import time
@@ -84,12 +85,9 @@ class PositionsWriter:
         self._fh.write(POSITIONS_HEADER + "\n")
 
     def write(self, t: float, solution: Solution) -> None:
-        rows = []
-        for k in range(solution.positions.shape[0]):
-            x, y = solution.positions[k]
-            c = solution.covariances[k]
-            rows.append(f"{t:.6f},{k},{x:.6f},{y:.6f},{c[0, 0]:.3e},{c[0, 1]:.3e},{c[1, 1]:.3e},"
-                        f"{int(solution.flags[k])}\n")
+        rows = [f"{t:.6f},{k},{x:.6f},{y:.6f},{c[0][0]:.3e},{c[0][1]:.3e},{c[1][1]:.3e},{int(f)}\n"
+                for k, ((x, y), c, f) in enumerate(zip(solution.positions.tolist(), solution.covariances.tolist(),
+                                                       solution.flags.tolist(), strict=True))]
         self._fh.write("".join(rows))
         self._fh.flush()
 
@@ -145,9 +143,13 @@ class Bridge:
         self._next_publish: float | None = None
 
     def start(self) -> Bridge:
+        """Start the links' threads; everything alive now (modules, configuration, links) moves
+        out of the garbage collector's view (``gc.freeze``), so that a full collection in the
+        loop walks only what the loop made (about 20 ms per collection otherwise); ``close`` undoes it."""
         for link in [*self.vehicle_links.values(), *self.gcs_links]:
             link.start(self.config.heartbeat_hz)
         self.streams.start()
+        gc.freeze()
         return self
 
     # --- the loop ----------------------------------------------------------------------
@@ -385,3 +387,4 @@ class Bridge:
             link.close()
         if self.positions is not None:
             self.positions.close()
+        gc.unfreeze()  # let the collector see them again (nanobind objects, say, before the interpreter exits)

@@ -133,8 +133,21 @@ class FlagCounts:
         self.reasons = self.reasons or [{} for _ in range(self.n_nodes)]
 
     def add(self, flags: np.ndarray, positions: np.ndarray) -> None:
-        """One frame: (N,) flag bits and (N, 2) positions."""
-        self.add_frames(np.asarray(flags)[None], np.asarray(positions)[None])
+        """One frame: (N,) flag bits and (N, 2) positions (``add_frames`` of one frame, in plain
+        Python: the bridge calls it on every frame)."""
+        bits = np.asarray(flags, dtype=np.int64).tolist()
+        located = np.isfinite(positions).all(axis=-1).tolist()
+        self.frames += 1
+        for k in range(self.n_nodes):
+            f = bits[k]
+            if f == 0 and located[k]:
+                continue
+            self.withheld[k] += 1
+            for flag in FLAG_NAMES if f else ():
+                if f & flag.value:
+                    self.count(k, str(flag.name))
+            if not f:
+                self.count(k, "UNLOCATED")
 
     def add_frames(self, flags: np.ndarray, positions: np.ndarray) -> None:
         """Many frames: (F, N) flag bits and (F, N, 2) positions."""

@@ -30,6 +30,7 @@ Ground-station mapping (standard messages only):
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, replace
@@ -38,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from uwb2mav.mavlink.mav import mavlink
-from uwb2mav.mavlink.ned import covariance_to_ned, euler_to_quaternion, relative_to_ned
+from uwb2mav.mavlink.ned import covariance_to_ned, euler_to_quaternion, ned_rotation, relative_to_ned
 from uwb2mav.solver.localization import Solution
 
 ATTITUDE_VARIANCE = 0.05**2
@@ -92,12 +93,24 @@ def quaternion_matrix(q: list[float]) -> np.ndarray:
                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
+@functools.lru_cache(maxsize=16)
+def _rotation(heading_rad: float) -> tuple[float, float, float, float]:
+    """``ned_rotation(heading_rad)`` as plain floats (a, b, c, d) of [[a, b], [c, d]]."""
+    (a, b), (c, d) = ned_rotation(heading_rad).tolist()
+    return a, b, c, d
+
+
 def pose_of(solution: Solution, node: int, heading_rad: float, z_up: float, z_variance: float,
             attitude: tuple[float, float, float], reset_counter: int) -> Pose:
-    north, east, down = relative_to_ned(solution.positions[node], z_up, heading_rad)
-    c = covariance_to_ned(solution.covariances[node], heading_rad)
+    """The pose of ``node``: relative_to_ned and covariance_to_ned worked out in scalars (a
+    2x2 numpy product costs more than the rest of the pose)."""
+    a, b, c, d = _rotation(heading_rad)
+    x, y = solution.positions[node].tolist()
+    (sxx, sxy), (syx, syy) = solution.covariances[node].tolist()
+    north, east, down = a * x + b * y, c * x + d * y, -float(z_up)
+    ax, ay = a * sxx + b * syx, a * sxy + b * syy  # first row of R S
     cov = [0.0] * 21
-    cov[0], cov[1], cov[6] = float(c[0, 0]), float(c[0, 1]), float(c[1, 1])
+    cov[0], cov[1], cov[6] = ax * a + ay * b, ax * c + ay * d, (c * sxx + d * syx) * c + (c * sxy + d * syy) * d
     cov[11] = z_variance
     cov[15] = cov[18] = cov[20] = ATTITUDE_VARIANCE
     return Pose(north, east, down, cov, attitude, reset_counter % 256)
