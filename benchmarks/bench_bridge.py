@@ -56,6 +56,7 @@ from uwb2mav.bridge_config import BridgeConfig, GroundStation, VehicleLink
 from uwb2mav.io.sources import RangeSource
 from uwb2mav.ranges import Notification, Range
 from uwb2mav.solver import joint, localization
+from uwb2mav.solver.threads import single_thread
 
 SPEEDUP = 20.0
 """Replay speed of the latency runs (times real time): a frame every 5 ms."""
@@ -87,11 +88,13 @@ def _vehicles(ports: list[int], pipe: Any) -> None:
     sends back how many pose messages each received."""
     from sitl.vehicle import Fleet, MockVehicle
 
+    os.nice(10)  # the autopilots run on their own hardware: they must not take the bridge's core here
     fleet = Fleet([MockVehicle(k + 1, p, "ardupilot", position_ned=(SQUARE[k, 0], -SQUARE[k, 1], 0.0))
                    for k, p in enumerate(ports)], rate_hz=50.0).start()
     pipe.recv()
     fleet.stop()
     pipe.send([v.counters.received.get("ODOMETRY", 0) for v in fleet.vehicles])
+    pipe.send(time.process_time())
 
 
 class Vehicles:
@@ -105,8 +108,11 @@ class Vehicles:
         self._proc.start()
 
     def stop(self) -> list[int]:
+        """Stop them; the pose messages each received."""
         self._pipe.send("stop")
         received = self._pipe.recv() if self._pipe.poll(10.0) else []
+        self.cpu_s = self._pipe.recv() if self._pipe.poll(5.0) else float("nan")
+        """The child process's CPU time, seconds."""
         self._proc.join(5.0)
         return received
 
@@ -212,10 +218,24 @@ def _instrument(bridge: Bridge, decoder: NotificationDecoder, stages: Stages) ->
     return restore
 
 
+def _switches() -> tuple[int, int]:
+    """This thread's (voluntary, involuntary) context switches so far (Linux; else zeros):
+    voluntary ones are waits (for the GIL, a lock, I/O), involuntary ones preemption by the
+    scheduler."""
+    try:
+        with open("/proc/thread-self/status", encoding="ascii") as fh:
+            text = fh.read()
+    except OSError:
+        return 0, 0
+    fields = dict(line.split(":\t") for line in text.splitlines() if "ctxt_switches" in line)
+    return int(fields.get("voluntary_ctxt_switches", 0)), int(fields.get("nonvoluntary_ctxt_switches", 0))
+
+
 def _replay(bridge: Bridge, decoder: NotificationDecoder, notes: list, stages: Stages | None = None,
-            ) -> tuple[list[float], list[float], int]:
+            ) -> tuple[list[float], list[float], int, list[tuple[int, int]]]:
     """Feed ``notes`` paced at SPEEDUP; per closing notification its wall and thread-CPU time
-    to the end of ``publish``; and the count of notifications that closed more than one frame."""
+    to the end of ``publish`` and the context switches during its ``feed`` (read outside the
+    timed span); and the count of notifications that closed more than one frame."""
     published = [0.0, 0.0]
     inner = bridge.publish
 
@@ -225,7 +245,9 @@ def _replay(bridge: Bridge, decoder: NotificationDecoder, notes: list, stages: S
 
     saved = bridge.__dict__.get("publish")
     bridge.publish = publish  # type: ignore[method-assign]
-    walls, cpus, multi = [], [], 0
+    walls, cpus, multi, switches = [], [], 0, []
+    limit = single_thread()  # as Bridge.run holds it around its loop
+    limit.__enter__()
     start = time.perf_counter()
     first = notes[0][0]
     for when, addr, value in notes:
@@ -233,6 +255,7 @@ def _replay(bridge: Bridge, decoder: NotificationDecoder, notes: list, stages: S
         if delay > 0:
             time.sleep(delay)
         note = Notification(when, when, addr, value)
+        v0, i0 = _switches() if stages is None else (0, 0)
         t0, c0 = time.perf_counter(), time.thread_time()
         if stages is not None:
             stages.enter("other")
@@ -246,13 +269,16 @@ def _replay(bridge: Bridge, decoder: NotificationDecoder, notes: list, stages: S
         multi += len(solved) > 1
         walls.append(published[0] - t0)
         cpus.append(published[1] - c0)
+        v1, i1 = _switches() if stages is None else (0, 0)
+        switches.append((v1 - v0, i1 - i0))
         if stages is not None:
             stages.frame_done()
+    limit.__exit__(None, None, None)
     if saved is None:
         del bridge.publish
     else:
         bridge.publish = saved  # type: ignore[method-assign]
-    return walls, cpus, multi
+    return walls, cpus, multi, switches
 
 
 def latency(label: str) -> None:
@@ -277,9 +303,11 @@ def latency(label: str) -> None:
                 pauses.append(time.perf_counter() - gc_start.pop())
 
         sent0 = sum(bridge.stats.sent.values())
+        gc_before = [g["collections"] for g in gc.get_stats()]
         gc.callbacks.append(on_gc)
-        walls, cpus, multi = _replay(bridge, decoder, notes[:split])
+        walls, cpus, multi, switches = _replay(bridge, decoder, notes[:split])
         gc.callbacks.remove(on_gc)
+        by_generation = [g["collections"] - b for g, b in zip(gc.get_stats(), gc_before, strict=True)]
         frames = len(walls)
         sent = sum(bridge.stats.sent.values()) - sent0
         stages = Stages()
@@ -291,13 +319,18 @@ def latency(label: str) -> None:
         bridge.close()
     received = vehicles.stop()
     gcs.close()
-    w, c = np.array(walls[10:]), np.array(cpus[10:])
+    w, c, sw = np.array(walls[10:]), np.array(cpus[10:]), np.array(switches[10:]).reshape(-1, 2)
+    slow = (w - c) > 1e-3
     print(f"[{label}] latency, notification in -> 4 poses out ({len(w)} frames, {sent} poses sent for {frames} "
           f"frames, received by the vehicles {received}; {multi} notifications closed 2+ frames):")
     print(f"    wall        {_pct(w)}  (target p99 < 2 ms)")
     print(f"    thread CPU  {_pct(c)}")
-    print(f"    waiting (wall - CPU) p99 {np.percentile(w - c, 99) * 1e3:.3f} ms; GC: {len(pauses)} collections, "
-          f"longest {max(pauses, default=0.0) * 1e3:.3f} ms, total {sum(pauses) * 1e3:.1f} ms")
+    print(f"    waiting (wall - CPU) p99 {np.percentile(w - c, 99) * 1e3:.3f} ms; {slow.sum()} frames waited > 1 ms: "
+          f"{(slow & (sw[:, 1] > 0)).sum()} preempted by the scheduler, {(slow & (sw[:, 1] == 0)).sum()} only "
+          f"blocked (GIL, lock, I/O)")
+    print(f"    GC: {len(pauses)} collections (per generation {by_generation}), longest "
+          f"{max(pauses, default=0.0) * 1e3:.3f} ms, total {sum(pauses) * 1e3:.1f} ms; mock vehicles' process "
+          f"(nice 10) {vehicles.cpu_s:.2f} s CPU")
     _print_stages(stages.frames[10:])
 
 

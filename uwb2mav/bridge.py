@@ -32,6 +32,7 @@ from uwb2mav.ranges import Range
 from uwb2mav.solver.assembler import Frame, FrameAssembler
 from uwb2mav.solver.heights import HorizontalRanges, horizontal_ranges
 from uwb2mav.solver.localization import Localizer, Solution
+from uwb2mav.solver.threads import single_thread
 from uwb2mav.solver.tracking import Tracker, TrackEstimate
 
 LIVE_HEIGHT_TIMEOUT_S = 1.0
@@ -245,9 +246,10 @@ class Bridge:
     def publish(self, solution: Solution) -> None:
         cfg = self.config
         reset = self.localizer.resets
+        good = solution.good_mask.tolist() if solution.success else [False] * self.network.n_nodes
         for v in cfg.vehicles:
             link = self.vehicle_links[v.node]
-            if not solution.success or not solution.good(v.node):
+            if not good[v.node]:
                 self._withhold(v.node, "unlocated or flagged")
                 continue
             attitude = self.vehicle_states[v.node].attitude_rpy(ATTITUDE_MAX_AGE_S)
@@ -365,7 +367,13 @@ class Bridge:
 
     def run(self, should_stop: Callable[[], bool], duration_s: float | None = None,
             timeout_s: float = 0.05) -> BridgeStats:
-        """Loop until ``should_stop()``, the source ends, or ``duration_s`` passes."""
+        """Loop until ``should_stop()``, the source ends, or ``duration_s`` passes. The BLAS
+        pools stay at one thread for the whole loop (``single_thread``, which every solve asks
+        for anyway: set once here, not twice per frame at about 25 us)."""
+        with single_thread():
+            return self._loop(should_stop, duration_s, timeout_s)
+
+    def _loop(self, should_stop: Callable[[], bool], duration_s: float | None, timeout_s: float) -> BridgeStats:
         start = time.monotonic()
         while not should_stop():
             if duration_s is not None and time.monotonic() - start >= duration_s:
