@@ -19,6 +19,8 @@ node view and the health figures at 2 Hz; the positions CSV is written to a temp
    p99 and share of the mean): decode, assemble, horizontal reduction, fit, integrity (test,
    re-solves, exclusion), solution/flags, publish (4 poses), ground station, positions CSV,
    the rest; and the garbage collector's pauses during the plain replay.
+   Once more with field errors (entries missing from notifications, gross outliers): a frame
+   whose integrity test fails is solved again from fresh starts, and that tail is the solver's.
 3. CPU share at 4 tags x 10 Hz in real time: the bridge loop thread's CPU time over wall
    time, and the whole bridge process's (loop, MAVLink readers and heartbeats; the simulated
    radios' thread excluded). Target < 3 % of a core.
@@ -281,9 +283,9 @@ def _replay(bridge: Bridge, decoder: NotificationDecoder, notes: list, stages: S
     return walls, cpus, multi, switches
 
 
-def latency(label: str) -> None:
+def latency(label: str, errors: ErrorModel | None = None) -> None:
     network = compound_network(4)
-    sim = SimulatedNetwork(network, static_positions(SQUARE), ErrorModel(), seed=1)
+    sim = SimulatedNetwork(network, static_positions(SQUARE), errors or ErrorModel(), seed=1)
     notes = sim.step(LATENCY_S + BREAKDOWN_S)
     split = next(i for i, n in enumerate(notes) if n[0] > LATENCY_S)
     decoder = NotificationDecoder(network)
@@ -303,11 +305,21 @@ def latency(label: str) -> None:
                 pauses.append(time.perf_counter() - gc_start.pop())
 
         sent0 = sum(bridge.stats.sent.values())
+        verdicts: list[bool | None] = []
+        inner_solve = bridge.localizer.solve
+
+        def solve(*args: Any, **kwargs: Any) -> Any:
+            sol = inner_solve(*args, **kwargs)
+            verdicts.append(sol.integrity if not sol.excluded else False)
+            return sol
+
+        bridge.localizer.solve = solve  # type: ignore[method-assign]
         gc_before = [g["collections"] for g in gc.get_stats()]
         gc.callbacks.append(on_gc)
         walls, cpus, multi, switches = _replay(bridge, decoder, notes[:split])
         gc.callbacks.remove(on_gc)
         by_generation = [g["collections"] - b for g, b in zip(gc.get_stats(), gc_before, strict=True)]
+        del bridge.localizer.solve
         frames = len(walls)
         sent = sum(bridge.stats.sent.values()) - sent0
         stages = Stages()
@@ -331,6 +343,8 @@ def latency(label: str) -> None:
     print(f"    GC: {len(pauses)} collections (per generation {by_generation}), longest "
           f"{max(pauses, default=0.0) * 1e3:.3f} ms, total {sum(pauses) * 1e3:.1f} ms; mock vehicles' process "
           f"(nice 10) {vehicles.cpu_s:.2f} s CPU")
+    print(f"    frames whose integrity test failed (re-solved from fresh starts, or an edge excluded): "
+          f"{sum(v is False for v in verdicts)} of {len(verdicts)}")
     _print_stages(stages.frames[10:])
 
 
@@ -390,6 +404,8 @@ def main() -> None:
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     latency("default environment")
+    latency("default environment, field errors: 5 % of entries missing, 0.5 % outliers",
+            ErrorModel(dropout_probability=0.05, outlier_probability=0.005))
     cpu_share("default environment")
     with threadpool_limits(limits=1):
         latency("BLAS 1 thread")
