@@ -23,7 +23,10 @@ node view and the health figures at 2 Hz; the positions CSV is written to a temp
    whose integrity test fails is solved again from fresh starts, and that tail is the solver's.
 3. CPU share at 4 tags x 10 Hz in real time: the bridge loop thread's CPU time over wall
    time, and the whole bridge process's (loop, MAVLink readers and heartbeats; the simulated
-   radios' thread excluded). Target < 3 % of a core.
+   radios' thread excluded). Target < 3 % of a core. The same run gives the latency in real
+   time (fewer frames, measured from the loop taking the closing notification off its queue):
+   with 100 ms between frames the caches are colder than in the faster replay, and each frame
+   costs more CPU.
 
 Both with the default environment (no thread variables: OpenBLAS's pool as it comes) and
 with every BLAS pool limited to one thread (threadpoolctl); the per-frame solve limits its
@@ -66,6 +69,8 @@ LATENCY_S = 100.0
 """Simulated seconds replayed for the latency percentiles (1000 frames)."""
 BREAKDOWN_S = 40.0
 """Simulated seconds replayed, instrumented, for the stage breakdown."""
+REAL_TIME_S = 30.0
+"""Seconds of the real-time run (CPU share, and latency with the caches as cold as live)."""
 SQUARE = layout("square", 4)
 
 
@@ -76,12 +81,15 @@ class QueueSource(RangeSource):
         self.network = network
         self.decoder = decoder
         self.queue: queue.SimpleQueue[Notification | None] = queue.SimpleQueue()
+        self.picked = (0.0, 0.0)
+        """perf_counter and thread_time when the loop took the last notification."""
 
     def _recv_internal(self, timeout_s: float | None) -> list[Range] | None:
         try:
             note = self.queue.get(timeout=timeout_s)
         except queue.Empty:
             return []
+        self.picked = (time.perf_counter(), time.thread_time())
         return None if note is None else self.decoder.decode(note)
 
 
@@ -361,7 +369,7 @@ def _print_stages(frames: list[dict[str, float]]) -> None:
               f"mean share {100 * col.mean() / total.mean():5.1f} %")
 
 
-def cpu_share(label: str, seconds: float = 10.0) -> None:
+def cpu_share(label: str, seconds: float = REAL_TIME_S) -> None:
     network = compound_network(4)
     sim = SimulatedNetwork(network, static_positions(SQUARE), ErrorModel(), seed=2)
     decoder = NotificationDecoder(network)
@@ -383,6 +391,14 @@ def cpu_share(label: str, seconds: float = 10.0) -> None:
             source.queue.put(None)
             radio_cpu[0] = time.thread_time() - c0
 
+        frames: list[tuple[float, float]] = []
+        publish = bridge.publish
+
+        def timed_publish(solution: Any) -> None:
+            publish(solution)
+            frames.append((time.perf_counter() - source.picked[0], time.thread_time() - source.picked[1]))
+
+        bridge.publish = timed_publish  # type: ignore[method-assign]
         producer = threading.Thread(target=radios)
         sent0 = sum(bridge.stats.sent.values())
         cpu0, proc0, wall0 = time.thread_time(), time.process_time(), time.monotonic()
@@ -398,6 +414,9 @@ def cpu_share(label: str, seconds: float = 10.0) -> None:
     print(f"[{label}] CPU, 4 tags x 10 Hz for {wall:.1f} s: {stats.frames} frames, {sent} poses sent; "
           f"bridge loop thread {cpu:.3f} s = {100 * cpu / wall:.2f} % of a core (target < 3 %); whole bridge "
           f"process (readers, heartbeats) {100 * proc / wall:.2f} %")
+    w, c = np.array(frames[5:]).T
+    print(f"    latency in real time ({len(w)} frames; from the loop taking the notification): wall {_pct(w)}")
+    print(f"    latency in real time, thread CPU: {_pct(c)}")
 
 
 def main() -> None:
