@@ -15,6 +15,9 @@ node view and the health figures at 2 Hz; the positions CSV is written to a temp
    thread's own CPU time for the frame (``time.thread_time``) at the same percentiles: on a
    2-core machine shared with other work the wall tail measures the scheduler (time the
    thread was runnable but not running), the CPU tail measures the bridge. Target p99 < 2 ms.
+   Frames that waited more than 1 ms are told apart by the thread's context switches during
+   them (``/proc/thread-self/status``): involuntary ones are the scheduler's preemption,
+   voluntary ones alone a wait for the GIL, a lock or I/O.
 2. Stage breakdown (a second, instrumented replay, exclusive wall time per stage, p50 and
    p99 and share of the mean): decode, assemble, horizontal reduction, fit, integrity (test,
    re-solves, exclusion), solution/flags, publish (4 poses), ground station, positions CSV,
@@ -202,7 +205,9 @@ def _instrument(bridge: Bridge, decoder: NotificationDecoder, stages: Stages) ->
     undo = []
 
     def patch(obj: Any, attr: str, name: str | Callable[[], str]) -> None:
-        original = getattr(obj, attr)
+        original = getattr(obj, attr, None)
+        if original is None:  # the solver changed shape: its time stays in the stage around it
+            return
         setattr(obj, attr, stages.wrap(name, original))
         undo.append((obj, attr, original, isinstance(obj, type) or hasattr(obj, "__file__")))
 
