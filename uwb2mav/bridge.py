@@ -12,6 +12,7 @@ network file's, or a vehicle's live LOCAL_POSITION_NED; see ``bridge_config``) b
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import time
@@ -31,6 +32,7 @@ from uwb2mav.ranges import Range
 from uwb2mav.solver.assembler import Frame, FrameAssembler
 from uwb2mav.solver.heights import HorizontalRanges, horizontal_ranges
 from uwb2mav.solver.localization import Localizer, Solution
+from uwb2mav.solver.threads import single_thread
 from uwb2mav.solver.tracking import Tracker, TrackEstimate
 
 LIVE_HEIGHT_TIMEOUT_S = 1.0
@@ -84,12 +86,9 @@ class PositionsWriter:
         self._fh.write(POSITIONS_HEADER + "\n")
 
     def write(self, t: float, solution: Solution) -> None:
-        rows = []
-        for k in range(solution.positions.shape[0]):
-            x, y = solution.positions[k]
-            c = solution.covariances[k]
-            rows.append(f"{t:.6f},{k},{x:.6f},{y:.6f},{c[0, 0]:.3e},{c[0, 1]:.3e},{c[1, 1]:.3e},"
-                        f"{int(solution.flags[k])}\n")
+        rows = [f"{t:.6f},{k},{x:.6f},{y:.6f},{c[0][0]:.3e},{c[0][1]:.3e},{c[1][1]:.3e},{int(f)}\n"
+                for k, ((x, y), c, f) in enumerate(zip(solution.positions.tolist(), solution.covariances.tolist(),
+                                                       solution.flags.tolist(), strict=True))]
         self._fh.write("".join(rows))
         self._fh.flush()
 
@@ -145,9 +144,13 @@ class Bridge:
         self._next_publish: float | None = None
 
     def start(self) -> Bridge:
+        """Start the links' threads; everything alive now (modules, configuration, links) moves
+        out of the garbage collector's view (``gc.freeze``), so that a full collection in the
+        loop walks only what the loop made (about 20 ms per collection otherwise); ``close`` undoes it."""
         for link in [*self.vehicle_links.values(), *self.gcs_links]:
             link.start(self.config.heartbeat_hz)
         self.streams.start()
+        gc.freeze()
         return self
 
     # --- the loop ----------------------------------------------------------------------
@@ -243,9 +246,10 @@ class Bridge:
     def publish(self, solution: Solution) -> None:
         cfg = self.config
         reset = self.localizer.resets
+        good = solution.good_mask.tolist() if solution.success else [False] * self.network.n_nodes
         for v in cfg.vehicles:
             link = self.vehicle_links[v.node]
-            if not solution.success or not solution.good(v.node):
+            if not good[v.node]:
                 self._withhold(v.node, "unlocated or flagged")
                 continue
             attitude = self.vehicle_states[v.node].attitude_rpy(ATTITUDE_MAX_AGE_S)
@@ -363,7 +367,13 @@ class Bridge:
 
     def run(self, should_stop: Callable[[], bool], duration_s: float | None = None,
             timeout_s: float = 0.05) -> BridgeStats:
-        """Loop until ``should_stop()``, the source ends, or ``duration_s`` passes."""
+        """Loop until ``should_stop()``, the source ends, or ``duration_s`` passes. The BLAS
+        pools stay at one thread for the whole loop (``single_thread``, which every solve asks
+        for anyway: set once here, not twice per frame at about 25 us)."""
+        with single_thread():
+            return self._loop(should_stop, duration_s, timeout_s)
+
+    def _loop(self, should_stop: Callable[[], bool], duration_s: float | None, timeout_s: float) -> BridgeStats:
         start = time.monotonic()
         while not should_stop():
             if duration_s is not None and time.monotonic() - start >= duration_s:
@@ -385,3 +395,4 @@ class Bridge:
             link.close()
         if self.positions is not None:
             self.positions.close()
+        gc.unfreeze()  # let the collector see them again (nanobind objects, say, before the interpreter exits)
