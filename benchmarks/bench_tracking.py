@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -32,7 +33,8 @@ from sitl.networks import compound_network
 from sitl.source import SimulatedNotifications
 from uwb2mav.io.sources import DecodedSource
 from uwb2mav.solver.assembler import FrameAssembler
-from uwb2mav.solver.localization import Localizer, crlb
+from uwb2mav.solver.flags import NodeFlag
+from uwb2mav.solver.localization import Localizer, Solution, crlb
 from uwb2mav.solver.tracking import Tracker
 
 NODES = slice(1, None)
@@ -107,6 +109,15 @@ def _batches(net, positions, seconds: float) -> list:  # noqa: ANN001
     return [b for b in DecodedSource(SimulatedNotifications(sim, speed=None, duration_s=seconds), net) if b]
 
 
+def _inconsistency_cleared(sol: Solution) -> Solution:
+    """The frame with its INCONSISTENT flags cleared: on the 32-node random layout the frame
+    solver flags most still frames INCONSISTENT while their residual RMS equals the range sigma
+    (the integrity test's false alarm, localization's business), which would keep the tracker
+    from ever starting; the cost run only needs it started."""
+    flags = sol.flags & ~int(NodeFlag.INCONSISTENT)
+    return replace(sol, flags=flags)
+
+
 def cost(n: int, moving: bool = False) -> tuple[float, float, int, float]:
     """(tracker s per range, frame solve s per frame, ranges per frame, tracker s per frame);
     ``moving``: every node but the origin circles at 0.5 m/s (no node hovers)."""
@@ -134,7 +145,7 @@ def cost(n: int, moving: bool = False) -> tuple[float, float, int, float]:
                 sol = localizer.solve(edges)
                 solve_t += time.perf_counter() - t0
                 frames += 1
-                tracker.observe_frame(frame.t, sol)
+                tracker.observe_frame(frame.t, _inconsistency_cleared(sol))
         if tracker.converged:
             t0 = time.perf_counter()
             tracker.push(batch)

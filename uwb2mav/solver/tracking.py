@@ -61,11 +61,12 @@ update and prediction per notification.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.blas import dger
+from scipy.linalg.blas import dgemm
+from scipy.linalg.lapack import dpotrf, dtrtrs
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Network
@@ -73,6 +74,7 @@ from uwb2mav.ranges import Range
 from uwb2mav.solver.flags import NodeFlag
 from uwb2mav.solver.localization import Solution
 from uwb2mav.solver.problem import check_gauge
+from uwb2mav.solver.threads import single_thread
 
 __all__ = ["TrackerConfig", "TrackEstimate", "Tracker", "TrackerStats"]
 
@@ -115,6 +117,12 @@ class TrackerConfig:
     lookback_s: float = 0.5
     """On a manoeuvre, the ranges of the last lookback_s are fused again at the manoeuvre level."""
     snapshot_s: float = 0.1
+    predict_step_s: float = 0.02
+    monitor_step_s: float = 0.02
+    """The motion-level and integrity checks run at most this often (range time)."""
+    """The covariance is predicted when a range is this much newer than the state; ranges in
+    between are fused as p + (t - t_state) v with the process noise over that interval added
+    to their variance (at 32 nodes a prediction costs as much as an update)."""
     window_s: float = 2.0
     divergence_nis: float = 4.0
     max_reject_fraction: float = 0.3
@@ -151,7 +159,10 @@ class TrackerStats:
     rejected: int = 0
     """Ranges the chi-square gate refused (NLOS, outliers)."""
     skipped: int = 0
-    """Ranges that arrived while the filter waited for a start, or named unknown devices."""
+    """Ranges that arrived while the filter waited for a start, or named unknown devices or a
+    node of unknown height."""
+    inconsistent: int = 0
+    """Ranges refused as shorter than their pair's height difference."""
     resets: int = 0
     reset_reasons: dict[str, int] = field(default_factory=dict)
     manoeuvres: int = 0
@@ -216,6 +227,8 @@ class Tracker:
         self.col = col
         self.k = k
         self._pcols = [col[node][col[node] >= 0] for node in range(n)]
+        self._one_coord = (col >= 0).sum(1) == 1
+        self._monitored = ((col >= 0).sum(1) > 0) & ~np.isin(np.arange(n), list(self.static))
         self._paxes = [np.flatnonzero(col[node] >= 0) for node in range(n)]
         self.coord_node = np.array([node for node in range(n) for a in range(2) if col[node, a] >= 0])
         self.moves = np.array([node not in self.static for node in self.coord_node])
@@ -225,8 +238,22 @@ class Tracker:
         self.t = -math.inf
         self.t_init = -math.inf
         self.t_last = -math.inf
-        self.x = np.zeros(2 * k)
-        self.P = np.zeros((2 * k, 2 * k))
+        # state and covariance live in buffers with one more entry, a state held at zero (its
+        # row and column of P zero) that the gauge's fixed coordinates index: every node then
+        # has two position and two velocity indices and the updates need no per-node branches
+        dummy = 2 * k
+        self._pc = np.where(col >= 0, col, dummy)
+        self._vc = np.where(col >= 0, col + k, dummy)
+        self._xb = np.zeros(2 * k + 1)
+        self._Pb = np.zeros((2 * k + 1, 2 * k + 1))
+        self.x = self._xb[:dummy]
+        self.P = self._Pb[:dummy, :dummy]
+        self._qb = np.zeros(2 * k + 1)
+        self._z = np.zeros(n)
+        self._zvar = np.zeros(n)
+        self._zl = [0.0] * n
+        self._flat = True
+        self._pow5 = np.array([1, 1, 2, 2, 2])
         self._reset_monitors()
 
     # --- bookkeeping ----------------------------------------------------------------------
@@ -234,8 +261,8 @@ class Tracker:
         n = self.n_nodes
         self.mode = np.full(n, HOVER)
         self.frozen = np.zeros(n, dtype=bool)
-        self.score = np.zeros((n, 2))
-        self.score_info = np.zeros((n, 2, 2))
+        self.score5 = np.zeros((n, 5))
+        """Per node the decayed score (g_x, g_y) and its information (i_xx, i_xy, i_yy)."""
         self.t_score = np.full(n, self.t)
         self.quiet_since = np.full(n, math.inf)
         self.v_ref = np.zeros((n, 2))
@@ -247,11 +274,14 @@ class Tracker:
         self._snapshots: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, int]] = []
         self._history: list[tuple[float, list[tuple[int, int, float]]]] = []
         self._snap_t = -math.inf
-        self._q = np.where(self.moves, self.config.hover_psd_m2s3, 0.0)
-        self._active = np.flatnonzero(self._q > 0)
+        self._t_monitor = -math.inf
+        self._pending: list[tuple[float, list[tuple[int, int, float]]]] = []
+        self._t_pending = -math.inf
+        self._set_q(np.where(self.moves, self.config.hover_psd_m2s3, 0.0))
 
     @property
     def converged(self) -> bool:
+        self.flush()
         return self.initialised and self.t - self.t_init >= self.config.settle_s
 
     @property
@@ -276,6 +306,7 @@ class Tracker:
     # --- starting from a frame ------------------------------------------------------------
     def observe_frame(self, t: float, solution: Solution) -> None:
         """A frame solution at ``t``: starts the filter, or checks it against the frame."""
+        self.flush()
         good = bool(solution.success) and bool(solution.good_mask.all())
         if self.initialised and t - self.t_last > self.config.gap_s:
             self._stop("gap")
@@ -316,8 +347,8 @@ class Tracker:
         coef = inv @ design.T @ pos.reshape(m, -1)  # (2, N*2): position at t, velocity
         p_fit, v_fit = coef[0].reshape(-1, 2), coef[1].reshape(-1, 2)
         mean_cov = covs.mean(axis=0)
-        self.x = np.zeros(2 * k)
-        self.P = np.zeros((2 * k, 2 * k))
+        self.x[:] = 0.0
+        self.P[:] = 0.0
         self._reset_monitors()
         moving, hovering = [], []
         for node in range(self.n_nodes):
@@ -390,16 +421,35 @@ class Tracker:
         P[v, a] += q * (dt**2 / 2)
         P[v, v] += q * dt
 
+    def set_heights(self, heights_m: Sequence[float], sigmas_m: Sequence[float]) -> None:
+        """Every node's height (metres, z up, one datum) and its standard deviation, for the
+        ranges fused from now on: a range is the slant distance sqrt(dx^2 + dy^2 + dz^2) with dz
+        the pair's height difference, its variance raised by (dz / range)^2 (s_i^2 + s_j^2). A
+        node whose height is NaN (unknown) has its ranges skipped; a range shorter than the
+        pair's |dz| is refused (``stats.inconsistent``). Default: every node at 0 m, exact."""
+        n = self.n_nodes
+        if len(heights_m) != n or len(sigmas_m) != n:
+            raise LocalizationError(f"tracker heights: one height and one sigma per node ({n}), got "
+                                    f"{len(heights_m)} and {len(sigmas_m)}")
+        z = np.asarray(heights_m, dtype=float)
+        sz = np.asarray(sigmas_m, dtype=float)
+        known = np.isfinite(z)
+        self._zl = z.tolist()
+        self._z = np.where(known, z, 0.0)
+        self._zvar = np.where(known & np.isfinite(sz), sz * sz, 0.0)
+        self._flat = not (self._z.any() or self._zvar.any())
+
     def push(self, ranges: Iterable[Range]) -> None:
         """Fuse ranges (time-ordered by receive time); one notification's share one update."""
         group: list[Range] = []
-        for r in ranges:
-            if group and (r.t != group[0].t or r.tag != group[0].tag):
+        with single_thread():  # small matrices: BLAS threads only wait for each other
+            for r in ranges:
+                if group and (r.t != group[0].t or r.tag != group[0].tag):
+                    self._fuse(group)
+                    group = []
+                group.append(r)
+            if group:
                 self._fuse(group)
-                group = []
-            group.append(r)
-        if group:
-            self._fuse(group)
 
     def _fuse(self, group: list[Range]) -> None:
         cfg = self.config
@@ -414,16 +464,39 @@ class Tracker:
                 continue
             if self.correct is not None:
                 d = self.correct(r.tag, r.anchor, d)
+            dz = self._zl[e[0]] - self._zl[e[1]]
+            if dz:
+                if not math.isfinite(dz):
+                    self.stats.skipped += 1
+                    continue
+                if d < abs(dz):
+                    self.stats.inconsistent += 1
+                    continue
             rows.append((e[0], e[1], d))
         if not rows:
             return
         if not self.initialised:
             self.stats.skipped += len(rows)
             return
-        if t_meas - self.t_last > cfg.gap_s:
+        if t_meas - max(self.t_last, self._t_pending) > cfg.gap_s:
+            self.flush()
             self._stop("gap")
             self.stats.skipped += len(rows)
             return
+        if self._pending and t_meas - self._pending[0][0] > cfg.predict_step_s:
+            self.flush()
+        self._pending.append((t_meas, rows))
+        self._t_pending = max(self._t_pending, t_meas)
+
+    def flush(self) -> None:
+        """Fuse the ranges held back (at most predict_step_s of them, ``push`` defers them to
+        fuse them as one update); ``estimate``, ``observe_frame`` and ``converged`` call it."""
+        pending = self._pending
+        if not pending:
+            return
+        self._pending = []
+        cfg = self.config
+        t_meas = pending[0][0]
         if t_meas - self._snap_t >= cfg.snapshot_s:
             self._snapshots.append((self.t, self.x.copy(), self.P.copy(), np.stack([self.mode, self.frozen]),
                                     len(self._history)))
@@ -433,18 +506,32 @@ class Tracker:
                 del self._snapshots[0]
                 del self._history[:drop]
                 self._snapshots = [(a, b, c, d, i - drop) for a, b, c, d, i in self._snapshots]
-        self._history.append((t_meas, rows))
-        self._apply(t_meas, rows)
-        if self._monitor(t_meas):
-            self._refilter()
+        self._history.extend(pending)
+        if len(pending) == 1:
+            rows = pending[0][1]
+            times = np.full(len(rows), t_meas)
+        else:
+            rows = [row for _, group in pending for row in group]
+            times = np.array([t for t, group in pending for _ in group])
+        self._apply(t_meas, rows, times)
+        t_end = float(times.max())
+        if t_end - self._t_monitor >= cfg.monitor_step_s:
+            self._t_monitor = t_end
+            if self._monitor(t_end):
+                self._refilter()
 
-    def _apply(self, t_meas: float, rows: list[tuple[int, int, float]], replay: bool = False) -> None:
+    def _apply(self, t_meas: float, rows: list[tuple[int, int, float]], times: np.ndarray,
+               replay: bool = False) -> None:
+        """Fuse ``rows`` measured at ``times`` (seconds, the first ``t_meas``), predicting the
+        state to t_meas first when it is more than predict_step_s older."""
         if t_meas > self.t:
-            self._predict_into(self.x, self.P, t_meas - self.t)
-            self.t = t_meas
-        self.t_last = max(self.t_last, t_meas)
-        back = t_meas - self.t  # <= 0: retrodict a late range
-        self._update(rows, back, t_meas, replay)
+            if not len(self._active):
+                self.t = t_meas  # nothing moves: the prediction is the identity
+            elif t_meas - self.t > self.config.predict_step_s:
+                self._predict_into(self.x, self.P, t_meas - self.t)
+                self.t = t_meas
+        self.t_last = max(self.t_last, float(times.max()))
+        self._update(rows, times, replay)
 
     def _refilter(self) -> None:
         """A manoeuvre began inside the last lookback_s: fuse that stretch again from the
@@ -454,105 +541,166 @@ class Tracker:
             return
         t0, x0, P0, mode0, start = self._snapshots[0]
         mode_now = self.mode.copy()
-        self.x, self.P, self.t = x0.copy(), P0.copy(), t0
+        self.x[:], self.P[:], self.t = x0, P0, t0
         self.mode, self.frozen = mode0[0].copy(), mode0[1].astype(bool)
         for node in np.flatnonzero(mode_now == MOVING):
             if self.mode[node] != MOVING:
                 self._manoeuvre(int(node), count=False)
         self._set_q()
-        for t_meas, rows in self._history[start:]:
-            self._apply(t_meas, rows, replay=True)
+        # the stretch is fused again in groups of predict_step_s (one update each, every range
+        # at its own time through the velocity), not notification by notification
+        hist = self._history[start:]
+        step = self.config.predict_step_s
+        i = 0
+        while i < len(hist):
+            t0 = hist[i][0]
+            j = i
+            rows: list[tuple[int, int, float]] = []
+            times: list[float] = []
+            while j < len(hist) and hist[j][0] - t0 <= step:
+                rows.extend(hist[j][1])
+                times.extend([hist[j][0]] * len(hist[j][1]))
+                j += 1
+            self._apply(t0, rows, np.array(times), replay=True)
+            i = j
         self._snapshots = []
         self._history = []
         self._snap_t = -math.inf
 
-    def _update(self, rows: list[tuple[int, int, float]], back: float, t_meas: float, replay: bool = False) -> None:
-        """One scalar update per range, each gated on its own innovation (sequential updates
-        equal one joint update for independent ranges, and keep LAPACK, with its thread pool,
-        out of the per-range path)."""
+    def _update(self, rows: list[tuple[int, int, float]], times: np.ndarray, replay: bool = False) -> None:
+        """Ranges (i, j, metres) measured at ``times`` (seconds, in time order) fused as the
+        sequence of scalar updates they equal (each gated on its innovation given the ranges
+        before it; beyond huber_k sigma down-weighted, its variance inflated so that it pulls as
+        one at huber_k sigma would: an NLOS range inside the gate moves the state little), but
+        carried out in the space of the m ranges (``_gains``): the whitened innovations
+        e = L^-1 nu are those sequential ones, so the ranges up to the first one the gate or
+        the Huber weight must treat are fused at once (x += e^T W, P -= W^T W, one BLAS call:
+        P stays symmetric), that one is decided, and the rest go again from the new state."""
         cfg = self.config
-        k = self.k
-        x, P = self.x, self.P
-        sigma2 = cfg.sigma_m**2
-        gate, score_clip, gated_clip = cfg.gate_chi2, cfg.score_clip, cfg.gated_clip
+        m = len(rows)
+        arr = np.array(rows)
+        ij = arr[:, :2].astype(np.intp)
+        dist = arr[:, 2]
+        huber2 = cfg.huber_k**2
+        infl = np.ones(m)
+        todo = np.ones(m, dtype=bool)  # neither fused nor rejected
+        decided = np.zeros(m, dtype=bool)  # Huber-weighted, its score taken
+        nis_rec = np.zeros(m)
+        gated = np.zeros(m, dtype=bool)
+        scores = np.zeros((m, 5))
         rejected = 0
-        nis_acc = []
-        for i, j, d in rows:
-            ci, ai = self._pcols[i], self._paxes[i]
-            cj, aj = self._pcols[j], self._paxes[j]
-            pi = x[ci] + back * x[k + ci] if back else x[ci]
-            pj = x[cj] + back * x[k + cj] if back else x[cj]
-            dx = (self._fill(pi, ai) - self._fill(pj, aj))
-            r = math.hypot(dx[0], dx[1])
-            u = dx / max(r, 1e-9)
-            nz = np.concatenate((ci, cj))
-            hv = np.concatenate((u[ai], -u[aj]))
-            if back:
-                nz = np.concatenate((nz, nz + k))
-                hv = np.concatenate((hv, hv * back))
-            ph = P[:, nz] @ hv
-            s_row = float(hv @ ph[nz]) + sigma2
-            nu = d - r
-            nis = nu * nu / s_row
-            ok = nis <= gate
-            if not replay:
-                c = (score_clip if ok else gated_clip) * math.sqrt(s_row)
-                w = min(max(nu, -c), c) / s_row
-                ux, uy = float(u[0]), float(u[1])
-                self._score(i, w * ux, w * uy, ux * ux / s_row, ux * uy / s_row, uy * uy / s_row, t_meas)
-                self._score(j, -w * ux, -w * uy, ux * ux / s_row, ux * uy / s_row, uy * uy / s_row, t_meas)
-                self._touched.add(i)
-                self._touched.add(j)
-            self.node_last[i] = self.node_last[j] = t_meas
-            if not ok:
+        xb, Pb = self._xb, self._Pb
+        while todo.any():
+            sel = np.flatnonzero(todo)
+            got = self._gains(ij[sel], dist[sel], times[sel], infl[sel])
+            if got is None:
+                break
+            u, sd, e, W, R = got
+            nis = e * e
+            bad = np.flatnonzero((nis > huber2) & ~decided[sel])
+            f = int(bad[0]) if len(bad) else len(sel)
+            if f:
+                rows_f = sel[:f]
+                new = ~decided[rows_f]
+                nis_rec[rows_f[new]] = nis[:f][new]
+                if not replay and new.any():
+                    sdn, en, un = sd[:f][new], e[:f][new], u[:f][new]
+                    inv_s = 1.0 / (sdn * sdn)
+                    c = cfg.score_clip * sdn
+                    scores[rows_f[new], :2] = (np.clip(en * sdn, -c, c) * inv_s)[:, None] * un
+                    scores[rows_f[new], 2:] = un[:, (0, 0, 1)] * un[:, (0, 1, 1)] * inv_s[:, None]
+                xb += e[:f] @ W[:f]
+                dgemm(-1.0, W[:f], W[:f], 1.0, Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
+                todo[rows_f] = False
+            if f == len(sel):
+                break
+            a = sel[f]
+            s_row, nu_a = float(sd[f] ** 2), float(e[f] * sd[f])
+            ok = nis[f] <= cfg.gate_chi2
+            c = (cfg.score_clip if ok else cfg.gated_clip) * float(sd[f])
+            w = min(max(nu_a, -c), c) / s_row
+            scores[a, :2] = w * u[f]
+            scores[a, 2:] = u[f, (0, 0, 1)] * u[f, (0, 1, 1)] / s_row
+            decided[a] = True
+            if ok:  # the innovation's whole variance s_row scaled by z / huber_k, through R
+                r_a = float(R[f])
+                infl[a] = (s_row * math.sqrt(float(nis[f])) / cfg.huber_k - (s_row - r_a)) / r_a
+                nis_rec[a] = nis[f]
+            else:
+                todo[a] = False
+                gated[a] = True
                 rejected += 1
-                continue
-            nis_acc.append(nis)
-            # Huber: a range beyond huber_k sigma is down-weighted (its variance inflated so
-            # that it pulls as one at huber_k sigma would), so an NLOS range inside the gate
-            # moves the state little
-            z = math.sqrt(nis)
-            if z > cfg.huber_k:
-                s_row += (z / cfg.huber_k - 1.0) * s_row
-            x += ph * (nu / s_row)
-            dger(-1.0 / s_row, ph, ph, a=P.T, overwrite_a=True)  # P -= ph ph^T / s, in place
+        nodes = ij.T.ravel()
+        self.node_last[nodes] = np.concatenate((times, times))
         if not replay:
-            m = len(rows)
+            t_meas = float(times.max())
+            # each range's terms decayed from its own time to t_meas, then every node to t_meas
+            age = np.exp((times - t_meas) / cfg.detect_tau_s)
+            scores[:, :2] *= age[:, None]
+            scores[:, 2:] *= (age * age)[:, None]
+            decay = np.exp((self.t_score[nodes] - t_meas) / cfg.detect_tau_s)
+            self.score5[nodes] *= decay[:, None] ** self._pow5
+            self.t_score[nodes] = t_meas
+            terms = np.concatenate((scores, scores))
+            terms[m:, :2] *= -1.0
+            np.add.at(self.score5, nodes, terms)
+            self._touched.update(nodes.tolist())
             self.stats.ranges += m
             self.stats.accepted += m - rejected
             self.stats.rejected += rejected
-            self._window(t_meas, nis_acc, rejected, m)
+            self._window(t_meas, nis_rec[~gated & ~todo], rejected, m)
 
-    @staticmethod
-    def _fill(values: np.ndarray, axes: np.ndarray) -> np.ndarray:
-        out = np.zeros(2)
-        out[axes] = values
-        return out
+    def _gains(self, ij: np.ndarray, dist: np.ndarray, times: np.ndarray, infl: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """For ranges between nodes ij (m, 2), ``dist`` metres at ``times``, variances scaled by
+        ``infl``: the measurement gradients u (m, 2) of range over the first node's position,
+        the conditional standard deviations sd (m,), the whitened innovations e (m,) and the
+        whitened gains W (m, N) = L^-1 H P, with L L^T = H P H^T + R. A range at time t sees
+        p + (t - t_state) v, and the process noise over |t - t_state| adds to its variance;
+        a height difference dz makes it a slant range, with (dz / r)^2 of the heights'
+        variance added; and R (m,), the ranges' own variances. None when S is not positive
+        definite."""
+        cfg = self.config
+        m = len(dist)
+        xb, Pb = self._xb, self._Pb
+        back = times - self.t
+        moving = bool(len(self._active)) and bool(back.any())
+        idx = self._pc[ij].reshape(m, 4)  # state indices of the two nodes' positions
+        xp = xb[idx]
+        dx = xp[:, :2] - xp[:, 2:]
+        if moving:
+            vidx = self._vc[ij].reshape(m, 4)
+            xv = xb[vidx]
+            dx += back[:, None] * (xv[:, :2] - xv[:, 2:])
+        R = cfg.sigma_m**2 * infl
+        if self._flat:
+            r = np.hypot(dx[:, 0], dx[:, 1])
+        else:
+            zz = self._z[ij]
+            dz = zz[:, 0] - zz[:, 1]
+            r = np.sqrt((dx * dx).sum(1) + dz * dz)  # slant range predicted, metres
+            R = R + (dz / r) ** 2 * self._zvar[ij].sum(1) * infl
+        u = dx / r[:, None]
+        hv = np.concatenate((u, -u), axis=1)
+        if moving:
+            R = R + (np.abs(back) ** 3 / 3.0) * (self._qb[idx] * hv * hv).sum(1) * infl
+            idx = np.concatenate((idx, vidx), axis=1)
+            hv = np.concatenate((hv, back[:, None] * hv), axis=1)
+        G = np.matmul(hv[:, None, :], Pb[idx])[:, 0, :]  # (m, N) = H P
+        S = (G[:, idx] * hv).sum(2)  # (m, m) = H P H^T
+        S.flat[:: m + 1] += R
+        L, info = dpotrf(S, lower=1, clean=1)
+        if info != 0:
+            return None
+        X, info = dtrtrs(L, np.concatenate(((dist - r)[:, None], G), axis=1), lower=1)
+        if info != 0:
+            return None
+        return u, np.diag(L).copy(), X[:, 0], X[:, 1:], R
 
-    def _pos(self, x: np.ndarray, node: int, back: float) -> np.ndarray:
-        c = self.col[node]
-        k = self.k
-        out = np.zeros(2)
-        for a in range(2):
-            if c[a] >= 0:
-                out[a] = x[c[a]] + back * x[k + c[a]]
-        return out
-
-    def _score(self, node: int, gx: float, gy: float, ixx: float, ixy: float, iyy: float, t: float) -> None:
-        decay = math.exp(-(t - self.t_score[node]) / self.config.detect_tau_s)
-        self.t_score[node] = t
-        g, info = self.score[node], self.score_info[node]
-        d2 = decay * decay
-        g[0] = g[0] * decay + gx
-        g[1] = g[1] * decay + gy
-        info[0, 0] = info[0, 0] * d2 + ixx
-        info[0, 1] = info[1, 0] = info[0, 1] * d2 + ixy
-        info[1, 1] = info[1, 1] * d2 + iyy
-
-    def _window(self, t: float, nis: list[float], rejected: int, total: int) -> None:
+    def _window(self, t: float, nis: list[float] | np.ndarray, rejected: int, total: int) -> None:
         decay = math.exp(-(t - self._t_window) / self.config.window_s)
         self._t_window = t
-        self._nis_sum = self._nis_sum * decay + float(sum(nis))
+        self._nis_sum = self._nis_sum * decay + float(np.sum(nis))
         self._nis_weight = self._nis_weight * decay + len(nis)
         self._reject_weight = self._reject_weight * decay + rejected
         self._total_weight = self._total_weight * decay + total
@@ -571,48 +719,57 @@ class Tracker:
         if self.x[cy] < 0:
             self._stop("mirror")
             return False
-        k = self.k
-        changed = started = False
         touched, self._touched = self._touched, set()
-        for node in touched:
-            cols = self.col[node][self.col[node] >= 0]
-            if not len(cols) or node in self.static:
-                continue
-            if self.mode[node] == HOVER:
-                info = self.score_info[node]
-                g = self.score[node]
-                if len(cols) == 1:
-                    stat = g[0] ** 2 / info[0, 0] if info[0, 0] > 0 else 0.0
-                else:
-                    det = info[0, 0] * info[1, 1] - info[0, 1] ** 2
-                    stat = (info[1, 1] * g[0] ** 2 - 2 * info[0, 1] * g[0] * g[1] + info[0, 0] * g[1] ** 2) / det \
-                        if det > 1e-12 * max(info[0, 0] * info[1, 1], 1e-300) else 0.0
-                # a node on the x axis has one coordinate: its x, and the projection of its score
-                if stat > cfg.detect_chi2:
-                    # a formation starts and stops together: every moving node changes level
-                    for other in range(self.n_nodes):
-                        if self.mode[other] == HOVER and other not in self.static and other != self.gauge[0]:
-                            self._manoeuvre(other)
-                    changed = started = True
-                    break
-                if not self.frozen[node]:
-                    v = self.x[k + cols]
-                    if np.abs(v).max() < cfg.steady_speed_ms and self._mahalanobis(v, k + cols) < 2.0:
-                        self._freeze(node)
-                        changed = True
+        if not touched:
+            return False
+        nodes = np.fromiter(touched, np.intp, len(touched))
+        nodes = nodes[self._monitored[nodes]]
+        changed = started = False
+        hov = nodes[self.mode[nodes] == HOVER]
+        mov = nodes[self.mode[nodes] != HOVER]
+        xb, Pb = self._xb, self._Pb
+        if len(hov):
+            gx, gy, ixx, ixy, iyy = self.score5[hov].T
+            one = self._one_coord[hov]  # the x-axis node: its x only, the projection of its score
+            det = ixx * iyy - ixy * ixy
+            with np.errstate(divide="ignore", invalid="ignore"):
+                stat = np.where(one, np.where(ixx > 0, gx * gx / ixx, 0.0),
+                                np.where(det > 1e-12 * np.maximum(ixx * iyy, 1e-300),
+                                         (iyy * gx * gx - 2 * ixy * gx * gy + ixx * gy * gy) / det, 0.0))
+            if (stat > cfg.detect_chi2).any():
+                # a formation starts and stops together: every moving node changes level
+                for other in range(self.n_nodes):
+                    if self.mode[other] == HOVER and other not in self.static and other != self.gauge[0]:
+                        self._manoeuvre(other)
+                changed = started = True
+                mov = mov[:0]
             else:
-                # back to the steady level once the velocity has held still (any velocity) for hover_hold_s
-                v = self.x[k + cols]
-                spread = max(cfg.steady_sigmas * math.sqrt(float(self.P[k + cols, k + cols].sum())),
-                             cfg.steady_speed_ms)
-                if not math.isfinite(self.quiet_since[node]) or np.abs(v - self.v_ref[node, :len(cols)]).max() > spread:
-                    self.quiet_since[node] = t
-                    self.v_ref[node, :len(cols)] = v
-                elif t - self.quiet_since[node] >= cfg.hover_hold_s:
-                    self.mode[node] = HOVER
-                    self.score[node] = 0.0
-                    self.score_info[node] = 0.0
-                    changed = True
+                cand = hov[~self.frozen[hov]]
+                if len(cand):
+                    vi = self._vc[cand]
+                    v = xb[vi]
+                    B = Pb[vi[:, :, None], vi[:, None, :]]
+                    B[:, 1, 1] += self._one_coord[cand]  # the dummy's zero variance: v_y = 0 over 1
+                    a_, b_, d_ = B[:, 0, 0], B[:, 0, 1], B[:, 1, 1]
+                    det = a_ * d_ - b_ * b_
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        maha = np.where(det > 0, (d_ * v[:, 0] ** 2 - 2 * b_ * v[:, 0] * v[:, 1]
+                                                  + a_ * v[:, 1] ** 2) / det, np.inf)
+                    for node in cand[(np.abs(v).max(1) < cfg.steady_speed_ms) & (maha < 2.0)]:
+                        self._freeze(int(node))
+                        changed = True
+        if len(mov):
+            # back to the steady level once the velocity has held still (any velocity) for hover_hold_s
+            vi = self._vc[mov]
+            v = xb[vi]
+            spread = np.maximum(cfg.steady_sigmas * np.sqrt(Pb[vi, vi].sum(1)), cfg.steady_speed_ms)
+            moved = ~np.isfinite(self.quiet_since[mov]) | (np.abs(v - self.v_ref[mov]).max(1) > spread)
+            self.quiet_since[mov[moved]] = t
+            self.v_ref[mov[moved]] = v[moved]
+            for node in mov[~moved & (t - self.quiet_since[mov] >= cfg.hover_hold_s)]:
+                self.mode[node] = HOVER
+                self.score5[node] = 0.0
+                changed = True
         if changed:
             self._set_q()
         return started
@@ -629,12 +786,17 @@ class Tracker:
             return math.inf
         return (d * v[0] ** 2 - 2 * b * v[0] * v[1] + a * v[1] ** 2) / det
 
-    def _set_q(self) -> None:
-        cfg = self.config
-        psd = np.where(self.mode == MOVING, cfg.accel_psd_m2s3, cfg.hover_psd_m2s3)
-        psd[self.frozen] = 0.0
-        self._q = np.where(self.moves, psd[self.coord_node], 0.0)
-        self._active = np.flatnonzero(self._q > 0)
+    def _set_q(self, q: np.ndarray | None = None) -> None:
+        """Process noise per position coordinate (m^2/s^3, zero: no velocity state) from the
+        nodes' motion levels, or ``q``."""
+        if q is None:
+            cfg = self.config
+            psd = np.where(self.mode == MOVING, cfg.accel_psd_m2s3, cfg.hover_psd_m2s3)
+            psd[self.frozen] = 0.0
+            q = np.where(self.moves, psd[self.coord_node], 0.0)
+        self._q = q
+        self._qb[: self.k] = q
+        self._active = np.flatnonzero(q > 0)
 
     def _freeze(self, node: int) -> None:
         """A steady node whose velocity is indistinguishable from zero hovers: its velocity is
@@ -660,6 +822,7 @@ class Tracker:
     def estimate(self, t: float | None = None) -> TrackEstimate:
         """Positions, velocities and covariances predicted to ``t`` (default: the filter's time);
         the filter itself is left as it is."""
+        self.flush()
         n, k = self.n_nodes, self.k
         t = self.t if t is None else t
         x, P = self.x.copy(), self.P.copy()
