@@ -117,12 +117,12 @@ class TrackerConfig:
     lookback_s: float = 0.5
     """On a manoeuvre, the ranges of the last lookback_s are fused again at the manoeuvre level."""
     snapshot_s: float = 0.1
-    predict_step_s: float = 0.02
-    monitor_step_s: float = 0.02
-    """The motion-level and integrity checks run at most this often (range time)."""
-    """The covariance is predicted when a range is this much newer than the state; ranges in
-    between are fused as p + (t - t_state) v with the process noise over that interval added
-    to their variance (at 32 nodes a prediction costs as much as an update)."""
+    batch_s: float = 0.01
+    """Ranges are held back and fused as one update per batch of this span (range time; each
+    ``estimate`` and frame fuses those held): the state is predicted to the batch's first
+    range, the later ones are fused as p + (t - t_state) v with the process noise over that
+    interval added to their variance, and the motion-level and integrity checks run once a
+    batch. At 32 nodes a batch holds six or seven notifications, at 4 nodes one."""
     window_s: float = 2.0
     divergence_nis: float = 4.0
     max_reject_fraction: float = 0.3
@@ -274,7 +274,6 @@ class Tracker:
         self._snapshots: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, int]] = []
         self._history: list[tuple[float, list[tuple[int, int, float]]]] = []
         self._snap_t = -math.inf
-        self._t_monitor = -math.inf
         self._pending: list[tuple[float, list[tuple[int, int, float]]]] = []
         self._t_pending = -math.inf
         self._set_q(np.where(self.moves, self.config.hover_psd_m2s3, 0.0))
@@ -483,14 +482,14 @@ class Tracker:
             self._stop("gap")
             self.stats.skipped += len(rows)
             return
-        if self._pending and t_meas - self._pending[0][0] > cfg.predict_step_s:
+        if self._pending and t_meas - self._pending[0][0] > cfg.batch_s:
             self.flush()
         self._pending.append((t_meas, rows))
         self._t_pending = max(self._t_pending, t_meas)
 
     def flush(self) -> None:
-        """Fuse the ranges held back (at most predict_step_s of them, ``push`` defers them to
-        fuse them as one update); ``estimate``, ``observe_frame`` and ``converged`` call it."""
+        """Fuse the ranges held back (at most batch_s of them: ``push`` defers them to fuse
+        them as one update); ``estimate``, ``observe_frame`` and ``converged`` call it."""
         pending = self._pending
         if not pending:
             return
@@ -514,22 +513,16 @@ class Tracker:
             rows = [row for _, group in pending for row in group]
             times = np.array([t for t, group in pending for _ in group])
         self._apply(t_meas, rows, times)
-        t_end = float(times.max())
-        if t_end - self._t_monitor >= cfg.monitor_step_s:
-            self._t_monitor = t_end
-            if self._monitor(t_end):
-                self._refilter()
+        if self._monitor(float(times.max())):
+            self._refilter()
 
     def _apply(self, t_meas: float, rows: list[tuple[int, int, float]], times: np.ndarray,
                replay: bool = False) -> None:
-        """Fuse ``rows`` measured at ``times`` (seconds, the first ``t_meas``), predicting the
-        state to t_meas first when it is more than predict_step_s older."""
+        """Fuse ``rows`` measured at ``times`` (seconds, the first ``t_meas``), the state
+        predicted to t_meas first."""
         if t_meas > self.t:
-            if not len(self._active):
-                self.t = t_meas  # nothing moves: the prediction is the identity
-            elif t_meas - self.t > self.config.predict_step_s:
-                self._predict_into(self.x, self.P, t_meas - self.t)
-                self.t = t_meas
+            self._predict_into(self.x, self.P, t_meas - self.t)
+            self.t = t_meas
         self.t_last = max(self.t_last, float(times.max()))
         self._update(rows, times, replay)
 
@@ -547,10 +540,10 @@ class Tracker:
             if self.mode[node] != MOVING:
                 self._manoeuvre(int(node), count=False)
         self._set_q()
-        # the stretch is fused again in groups of predict_step_s (one update each, every range
-        # at its own time through the velocity), not notification by notification
+        # the stretch is fused again in batches of batch_s (one update each, every range at its
+        # own time through the velocity), not notification by notification
         hist = self._history[start:]
-        step = self.config.predict_step_s
+        step = self.config.batch_s
         i = 0
         while i < len(hist):
             t0 = hist[i][0]
@@ -823,27 +816,21 @@ class Tracker:
         """Positions, velocities and covariances predicted to ``t`` (default: the filter's time);
         the filter itself is left as it is."""
         self.flush()
-        n, k = self.n_nodes, self.k
+        n = self.n_nodes
         t = self.t if t is None else t
-        x, P = self.x.copy(), self.P.copy()
-        if math.isfinite(self.t):
-            self._predict_into(x, P, t - self.t)
-        pos = np.zeros((n, 2))
-        vel = np.zeros((n, 2))
-        cov = np.zeros((n, 2, 2))
-        vcov = np.zeros((n, 2, 2))
-        for node in range(n):
-            for a in range(2):
-                ca = self.col[node, a]
-                if ca < 0:
-                    continue
-                pos[node, a] = x[ca]
-                vel[node, a] = x[k + ca]
-                for b in range(2):
-                    cb = self.col[node, b]
-                    if cb >= 0:
-                        cov[node, a, b] = P[ca, cb]
-                        vcov[node, a, b] = P[k + ca, k + cb]
+        dt = t - self.t if math.isfinite(self.t) and t > self.t else 0.0
+        # each node's blocks of the constant-velocity prediction F P F^T + Q, nothing else
+        xb, Pb, pc, vc = self._xb, self._Pb, self._pc, self._vc
+        vel = xb[vc]
+        pos = xb[pc] + dt * vel
+        A = Pb[pc[:, :, None], pc[:, None, :]]
+        B = Pb[pc[:, :, None], vc[:, None, :]]
+        vcov = Pb[vc[:, :, None], vc[:, None, :]]
+        cov = A + dt * (B + B.transpose(0, 2, 1)) + (dt * dt) * vcov
+        if dt:
+            q = self._qb[pc]
+            cov[:, (0, 1), (0, 1)] += q * (dt**3 / 3)
+            vcov[:, (0, 1), (0, 1)] += q * dt
         flags = np.zeros(n, dtype=int)
         converged = self.converged
         if not converged:
