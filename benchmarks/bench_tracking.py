@@ -14,12 +14,16 @@ the bridge publishes them). Velocity of the frame path: consecutive frames diffe
    holds): RMSE per phase (<= 5 cm).
 4. 5 % NLOS outliers (+0.3 m): RMSE against the clean run (within 20 %), hovering and at 1 m/s.
 5. Cost: per range update at 4 nodes (<= 0.2 ms), per frame of ranges at 32 nodes (<= 2 ms),
-   each with the frame solve's per-frame time in the same run.
+   each with the frame solve's per-frame time in the same run. The tracker's cost is all its
+   work once started (ranges, frame checks, one estimate per 20 Hz publication tick), CPU
+   time (``time.process_time``: the machine's other load does not count, its cache effects
+   do). Set OPENBLAS_NUM_THREADS=1 for the frame solve's figure on a busy machine.
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 import time
 from dataclasses import replace
 
@@ -137,19 +141,28 @@ def cost(n: int, moving: bool = False) -> tuple[float, float, int, float]:
     tracker = Tracker(net)
     solve_t = push_t = 0.0
     frames = ranges = 0
+    tick = -math.inf
     for batch in batches:
         for r in batch:
             for frame in assembler.push(r):
                 edges = assembler.node_ranges(frame)
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 sol = localizer.solve(edges)
-                solve_t += time.perf_counter() - t0
-                frames += 1
+                t1 = time.process_time()
                 tracker.observe_frame(frame.t, _inconsistency_cleared(sol))
+                solve_t += t1 - t0
+                frames += 1
+                if ranges:
+                    push_t += time.process_time() - t1
         if tracker.converged:
-            t0 = time.perf_counter()
+            # all the tracker's work as the bridge asks for it: ranges, frames, and an estimate
+            # at every 20 Hz publication tick
+            t0 = time.process_time()
             tracker.push(batch)
-            push_t += time.perf_counter() - t0
+            if batch[0].t >= tick:
+                tracker.estimate(batch[0].t)
+                tick = batch[0].t + 0.05
+            push_t += time.process_time() - t0
             ranges += len(batch)
         else:
             tracker.push(batch)

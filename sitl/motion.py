@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,9 +23,10 @@ from formations.trajectory import Limits, Plan, plan
 from uwb2mav.ble.decoding import NotificationDecoder
 from uwb2mav.network import Network
 from uwb2mav.ranges import Notification
-from uwb2mav.solver.assembler import FrameAssembler
+from uwb2mav.solver.assembler import Frame, FrameAssembler
 from uwb2mav.solver.geometry import to_gauge
-from uwb2mav.solver.localization import Localizer
+from uwb2mav.solver.heights import horizontal_ranges
+from uwb2mav.solver.localization import Localizer, Solution
 from uwb2mav.solver.tracking import Tracker, TrackerConfig
 
 from .dwm_network import ErrorModel, PositionsFn, SimulatedNetwork
@@ -127,8 +129,14 @@ def relative_truth(positions: PositionsFn, t: float, network: Network) -> np.nda
 
 def fly(network: Network, positions: PositionsFn, duration_s: float, errors: ErrorModel | None = None,
         seed: int = 0, config: TrackerConfig | None = None, publish_hz: float = 20.0, period_s: float = 0.1,
-        staleness_s: float = 0.15, sigma_m: float = 0.03, static: tuple[int, ...] = ()) -> Flight:
-    """Simulate ``duration_s`` seconds and score both estimators (see the module docstring)."""
+        staleness_s: float = 0.15, sigma_m: float = 0.03, static: tuple[int, ...] = (),
+        heights: Sequence[float] | None = None, height_sigmas: Sequence[float] | None = None) -> Flight:
+    """Simulate ``duration_s`` seconds and score both estimators (see the module docstring).
+
+    ``heights`` (N,) metres, z up, with ``height_sigmas`` (N,) metres (default zero): the
+    nodes' heights as the bridge knows them (``positions`` must then give (N, 3)); the frame
+    path reduces each frame's slant ranges to horizontal with them
+    (``uwb2mav.solver.heights``), the tracker fuses slant ranges (``Tracker.set_heights``)."""
     errors = errors or ErrorModel(sigma_m=sigma_m)
     sim = SimulatedNetwork(network, positions, errors, seed=seed)
     decoder = NotificationDecoder(network)
@@ -138,6 +146,18 @@ def fly(network: Network, positions: PositionsFn, duration_s: float, errors: Err
                           network.frame_sigma(sigma_m))
     tracker = Tracker(network, config or TrackerConfig(sigma_m=sigma_m), static=static)
     n = network.n_nodes
+    pair_sigma = {e: sigma_m / math.sqrt(c) for e, c in network.edge_counts().items()}
+    if heights is not None:
+        height_sigmas = list(height_sigmas) if height_sigmas is not None else [0.0] * n
+        tracker.set_heights(list(heights), height_sigmas)
+
+    def solve(frame: Frame) -> Solution:
+        edges = assembler.node_ranges(frame)
+        if heights is None:
+            return localizer.solve(edges)
+        flat = horizontal_ranges(edges, list(heights), height_sigmas, pair_sigma)  # type: ignore[arg-type]
+        return localizer.solve(flat.ranges, sigma=flat.sigmas)
+
     frame_t, frame_err, frame_pos = [], [], []
     track_t, track_err, track_vel, track_sigma, modes = [], [], [], [], []
     next_pub = None
@@ -176,7 +196,7 @@ def fly(network: Network, positions: PositionsFn, duration_s: float, errors: Err
             for r in ranges:
                 for frame in assembler.push(r):
                     c0 = time.perf_counter()
-                    sol = localizer.solve(assembler.node_ranges(frame))
+                    sol = solve(frame)
                     c1 = time.perf_counter()
                     tracker.observe_frame(frame.t, sol)
                     cpu_frame += c1 - c0

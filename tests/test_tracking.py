@@ -90,6 +90,45 @@ def test_moving_formation_beats_frames(net) -> None:
             assert Flight.rmse(f.track_err, in_phase, NODES) <= 0.05, name
 
 
+
+def test_vehicle_above_ground_nodes_tracks_as_flat(net) -> None:
+    """Node 3 flies the 1 m/s shuttle 3 m above the others (at 0 m): slant ranges, the tracker
+    given the heights (as the bridge gives it node_heights()). Same bounds as the flat case
+    (test_moving_formation_beats_frames) for position; velocity within 0.2 m/s (the steep
+    edges carry less horizontal information: 0.15 flat)."""
+    z = np.array([0.0, 0.0, 0.0, 3.0])
+    lim = Limits(max_speed_ms=1.0, max_accel_ms2=1.0, max_jerk_ms3=2.0)
+    motion = FormationMotion(SQUARE, shuttle(SQUARE, [1, 2, 3], np.array([6.0, 0.0]), 1, 2.0), lim)
+    f = fly(net, lambda t: np.c_[np.asarray(motion(t))[:, :2], z], motion.duration_s, seed=1, heights=z,
+            height_sigmas=[0.0, 0.0, 0.0, 0.02])
+    moving = np.array([motion.phase(t).startswith("move") for t in f.track_t])
+    frames_moving = np.array([motion.phase(t).startswith("move") for t in f.frame_t])
+    track, frame = Flight.rmse(f.track_err, moving, NODES), Flight.rmse(f.frame_err, frames_moving, NODES)
+    assert track <= 0.035 and track < frame
+    assert Flight.rmse(f.track_vel_err, moving, NODES) <= 0.2
+    holding = ~moving & (f.track_t > 1.1)
+    assert Flight.rmse(f.track_err, holding, NODES) <= 0.03
+    assert f.tracker.stats.resets == 1 and f.tracker.stats.inconsistent == 0
+
+
+def test_heights_refuse_ranges_shorter_than_the_height_difference(net) -> None:
+    batches = _ranges(net, static_positions(SQUARE), 2.0)
+    tracker = _drive(net, batches)
+    assert tracker.converged
+    tag3 = next(t for t in net.tags if t.node == 3).uwb_address
+    anchor0 = next(a for a in net.anchors if a.node == 0).uwb_address
+    tracker.set_heights([0.0, 0.0, 0.0, 5.0], [0.0] * 4)
+    before = tracker.stats.inconsistent
+    tracker.push([Range(tracker.t + 0.01, tag3, anchor0, 4.0, 100)])  # 4 m slant, 5 m apart in height
+    tracker.flush()
+    assert tracker.stats.inconsistent == before + 1
+    tracker.set_heights([0.0, 0.0, 0.0, math.nan], [0.0] * 4)  # node 3's height unknown: skipped
+    skipped = tracker.stats.skipped
+    tracker.push([Range(tracker.t + 0.02, tag3, anchor0, 4.0, 100)])
+    assert tracker.stats.skipped == skipped + 1
+    with pytest.raises(LocalizationError, match="one height"):
+        tracker.set_heights([0.0] * 3, [0.0] * 3)
+
 def _ranges(net, positions, seconds: float, seed: int = 0) -> list[list[Range]]:
     sim = SimulatedNetwork(net, positions, ErrorModel(), seed=seed)
     source = DecodedSource(SimulatedNotifications(sim, speed=None, duration_s=seconds), net)

@@ -286,8 +286,11 @@ class Bridge:
 
     def publish_tracked(self, now: float) -> None:
         """Publish every tick of the publish_hz clock due by ``now`` (range clock, seconds), each
-        predicted to its own tick, from ranges received before it."""
+        predicted to its own tick, from ranges received before it; and give the tracker the
+        nodes' heights now (``node_heights``) for the ranges that follow."""
         assert self.tracker is not None
+        heights, sigmas, _ = self.node_heights()  # the ranges pushed next are slant ranges at these
+        self.tracker.set_heights(heights, sigmas)
         period = 1.0 / self.config.publish_hz
         if self._next_publish is None:
             self._next_publish = now

@@ -252,6 +252,7 @@ class Tracker:
         self._z = np.zeros(n)
         self._zvar = np.zeros(n)
         self._zl = [0.0] * n
+        self._zs = [0.0] * n
         self._flat = True
         self._pow5 = np.array([1, 1, 2, 2, 2])
         self._reset_monitors()
@@ -317,13 +318,14 @@ class Tracker:
                     self._start()
             return
         est = self.estimate(t)
+        good = solution.good_mask
         speed2 = (est.velocities**2).sum(-1)
-        tol = (speed2 * 0.1**2)[:, None, None] * np.eye(2)  # a frame mixes 100 ms of motion
-        bad = np.zeros(self.n_nodes, dtype=bool)
-        for node in np.flatnonzero(solution.good_mask):
-            d = est.positions[node] - solution.positions[node]
-            cov = est.covariances[node] + solution.covariances[node] + tol[node] + 1e-8 * np.eye(2)
-            bad[node] = float(d @ np.linalg.solve(cov, d)) > self.config.consistency_chi2
+        tol = speed2 * 0.1**2 + 1e-8  # a frame mixes 100 ms of motion
+        d = np.where(good[:, None], est.positions - solution.positions, 0.0)
+        cov = est.covariances + np.where(good[:, None, None], solution.covariances, 0.0)
+        a_, b_, c_ = cov[:, 0, 0] + tol, cov[:, 0, 1], cov[:, 1, 1] + tol
+        chi2 = (c_ * d[:, 0] ** 2 - 2 * b_ * d[:, 0] * d[:, 1] + a_ * d[:, 1] ** 2) / (a_ * c_ - b_ * b_)
+        bad = good & (chi2 > self.config.consistency_chi2)
         self._disagree = np.where(bad, self._disagree + 1, 0)
         if (self._disagree >= self.config.confirm_frames).any():
             self._stop("frame disagrees")
@@ -430,6 +432,9 @@ class Tracker:
         if len(heights_m) != n or len(sigmas_m) != n:
             raise LocalizationError(f"tracker heights: one height and one sigma per node ({n}), got "
                                     f"{len(heights_m)} and {len(sigmas_m)}")
+        if list(heights_m) == self._zl and list(sigmas_m) == self._zs:
+            return
+        self._zs = list(sigmas_m)
         z = np.asarray(heights_m, dtype=float)
         sz = np.asarray(sigmas_m, dtype=float)
         known = np.isfinite(z)
