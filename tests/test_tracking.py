@@ -269,6 +269,54 @@ def test_bridge_publishes_velocity_from_the_tracker(net) -> None:
     assert np.median([abs(m.vx) + abs(m.vy) for m in ap]) < 0.05  # node 1 holds still
 
 
+def test_positions_file_records_what_the_tracker_published(net, tmp_path) -> None:
+    """Tracker mode: the positions file holds the frames published as the fall-back (tracked 0)
+    and then the estimate of every publication tick (tracked 1); each ODOMETRY the vehicle got
+    is one of those rows (NED: x, -y), and ``report`` reads the file."""
+    from uwb2mav.report import read_positions
+
+    port = free_udp_ports(1)[0]
+    endpoint = Endpoint(port, 21)
+    vehicles = (VehicleLink(3, f"udpout:127.0.0.1:{port}", 21, "px4", "odometry"),)
+    lim = Limits(max_speed_ms=1.0, max_accel_ms2=1.0, max_jerk_ms3=2.0)
+    motion = FormationMotion(SQUARE, [(SQUARE + [[0, 0], [0, 0], [0, 0], [0, 2.0]], 1.0)], lim, lead_s=1.0)
+    sim = SimulatedNetwork(net, motion, ErrorModel(), seed=6)
+    config = BridgeConfig(net, None, "sim://", vehicles, estimator="tracker", publish_hz=25.0)
+    notifications = SimulatedNotifications(sim, speed=None, duration_s=3.0)
+    source = DecodedSource(notifications, net)
+    path = tmp_path / "p.csv"
+    bridge = Bridge(config, source, positions_out=path).start()
+    try:
+        bridge.run(lambda: False)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and len(endpoint.of("ODOMETRY")) < bridge.stats.sent.get(3, 0):
+            time.sleep(0.05)
+    finally:
+        bridge.close()
+        endpoint.close()
+    lines = path.read_text().splitlines()
+    assert lines[0] == "t,node,x,y,cov_xx,cov_xy,cov_yy,flags,tracked"
+    rows = np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
+    frames, ticks = rows[rows[:, 8] == 0], rows[rows[:, 8] == 1]
+    assert len(frames) == 4 * bridge.stats.fallback and len(ticks) == 4 * bridge.stats.tracked
+    assert bridge.stats.fallback >= 3 and bridge.stats.tracked >= 40
+    assert frames[:, 0].max() < ticks[:, 0].min()  # the fall-back only before the tracker converged
+    tick_t = np.unique(ticks[:, 0])
+    assert np.allclose(np.diff(tick_t), 1 / 25.0, atol=1e-5)
+    # against the truth at the tick
+    node3 = ticks[ticks[:, 1] == 3]
+    truth = np.array([motion(t - notifications._start)[3] for t in node3[:, 0]])  # range clock: start + sim time
+    assert np.sqrt(np.mean(np.sum((node3[:, 2:4] - truth) ** 2, axis=1))) < 0.05
+    published = [m for m in endpoint.of("ODOMETRY") if not math.isnan(m.vx)]  # the tracker's, with velocity
+    assert len(published) >= 40
+    for m in published:
+        assert np.abs(node3[:, 2] - m.x).min() < 1e-4 and np.abs(node3[:, 3] + m.y).min() < 1e-4
+        k = int(np.argmin(np.abs(node3[:, 2] - m.x) + np.abs(node3[:, 3] + m.y)))
+        assert abs(node3[k, 2] - m.x) < 1e-4 and abs(node3[k, 3] + m.y) < 1e-4
+    times, positions, counts = read_positions(path, 4)
+    assert len(times) == bridge.stats.fallback + bridge.stats.tracked
+    assert np.allclose(positions[-1, 3], node3[-1, 2:4])
+
 def test_bridge_config_keys(tmp_path) -> None:
     from .conftest import EXAMPLES
 

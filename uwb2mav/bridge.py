@@ -77,19 +77,21 @@ class BridgeStats:
 
 
 class PositionsWriter:
-    """``t,node,x,y,cov_xx,cov_xy,cov_yy,flags`` per node per frame, flushed per frame."""
+    """``t,node,x,y,cov_xx,cov_xy,cov_yy,flags`` per node per frame, flushed per frame; with
+    ``tracked`` (estimator = "tracker") one more column, ``tracked``: 1 for the tracker's
+    estimate at a publication tick, 0 for a frame solution published as the fall-back."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, tracked: bool = False) -> None:
         self._fh: IO[str] = Path(path).open("w", encoding="utf-8", buffering=1)
-        self._fh.write(POSITIONS_HEADER + "\n")
+        self._fh.write(POSITIONS_HEADER + (",tracked" if tracked else "") + "\n")
 
-    def write(self, t: float, solution: Solution) -> None:
+    def write(self, t: float, solution: Solution, tracked: bool | None = None) -> None:
         rows = []
         for k in range(solution.positions.shape[0]):
             x, y = solution.positions[k]
             c = solution.covariances[k]
             rows.append(f"{t:.6f},{k},{x:.6f},{y:.6f},{c[0, 0]:.3e},{c[0, 1]:.3e},{c[1, 1]:.3e},"
-                        f"{int(solution.flags[k])}\n")
+                        f"{int(solution.flags[k])}" + ("" if tracked is None else f",{int(tracked)}") + "\n")
         self._fh.write("".join(rows))
         self._fh.flush()
 
@@ -116,7 +118,7 @@ class Bridge:
         self.pair_sigma = {e: config.sigma_m / math.sqrt(c) for e, c in self.network.edge_counts().items()}
         self.stats = BridgeStats(flags=FlagCounts(self.network.n_nodes))
         self.live_clock = live_clock
-        self.positions = PositionsWriter(positions_out) if positions_out else None
+        self.positions = PositionsWriter(positions_out, config.estimator == "tracker") if positions_out else None
         self.correct = config.calibration.correct if config.calibration is not None else None
         allow = set(config.allow_sysids) if config.allow_sysids is not None else None
         self.vehicle_links: dict[int, MavLink] = {
@@ -234,7 +236,7 @@ class Bridge:
         if self.tracker is None or self.track_frame(frame, solution):
             self.publish(solution)
         self.publish_ground(frame, solution)
-        if self.positions is not None:
+        if self.positions is not None and self.tracker is None:  # the tracker's are in track_frame, publish_tracked
             self.positions.write(frame.t, solution)
         for listener in self.listeners:
             listener(frame, solution)
@@ -276,12 +278,14 @@ class Bridge:
     # --- tracker (estimator = "tracker") ------------------------------------------------
     def track_frame(self, frame: Frame, solution: Solution) -> bool:
         """Show the tracker a frame solution; True when the frame itself must be published
-        (the tracker has not converged: the fall-back)."""
+        (the tracker has not converged: the fall-back), and then it goes to the positions file."""
         assert self.tracker is not None
         self.tracker.observe_frame(frame.t, solution)
         if self.tracker.converged:
             return False
         self.stats.fallback += 1
+        if self.positions is not None:
+            self.positions.write(frame.t, solution, tracked=False)
         return True
 
     def publish_tracked(self, now: float) -> None:
@@ -301,7 +305,10 @@ class Bridge:
             self._next_publish = tick + period
             if self.tracker.converged:
                 self.stats.tracked += 1
-                self.publish_estimate(self.tracker.estimate(tick))
+                est = self.tracker.estimate(tick)
+                self.publish_estimate(est)
+                if self.positions is not None:
+                    self.positions.write(tick, est.solution(), tracked=True)
 
     def publish_estimate(self, est: TrackEstimate) -> None:
         """Each vehicle's pose and velocity from a tracker estimate (nothing for a flagged node)."""
