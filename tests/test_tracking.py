@@ -317,6 +317,63 @@ def test_positions_file_records_what_the_tracker_published(net, tmp_path) -> Non
     assert len(times) == bridge.stats.fallback + bridge.stats.tracked
     assert np.allclose(positions[-1, 3], node3[-1, 2:4])
 
+def test_flight_judges_staleness_by_the_published_tracker_estimates() -> None:
+    """estimator = "tracker": the flight's pose age comes from the estimates the bridge
+    publishes, not from frame solutions. Mock ArduPilot on loopback UDP for node 3 (a vehicle
+    among three ground nodes); ranges fed in simulated time, so the ages are the range clock's:
+    no good frame yet: stale; fall-back frames: fresh; a converged tracker: fresh; no range of
+    node 3 for 0.45 s (more than stale_s 0.35, less than the tracker's gap_s 0.5, so its
+    estimate is still unflagged): stale; node 3 ranged to one node only (every frame leaves it
+    unlocated, the tracker keeps it, fed in real time): fresh."""
+    from sitl.closed_loop import build_world
+    from uwb2mav.flight import FormationFlight, load_mission
+
+    from .conftest import EXAMPLES
+
+    net = compound_network(4, vehicles=[3])
+    world = build_world(net, SQUARE, "ardupilot", ekf_start_s=0.5)
+    mission = load_mission(EXAMPLES / "demo-mission.toml")
+    stale = mission.stale_s
+    batches = _ranges(net, static_positions(SQUARE), 3.2, seed=8)
+    t0 = batches[0][0].t
+    with world.fleet:
+        bridge = Bridge(world.bridge_config(estimator="tracker"), DecodedSource(
+            SimulatedNotifications(SimulatedNetwork(net, static_positions(SQUARE), ErrorModel()), speed=None,
+                                   duration_s=0.0), net)).start()
+        flight = FormationFlight(bridge, mission)
+        published: list = []
+        bridge.estimate_listeners.append(published.append)
+
+        def feed(t_from: float, t_to: float, keep=lambda i, j: True, paced: bool = False) -> None:  # noqa: ANN001
+            start = time.monotonic()
+            for batch in batches:
+                if t_from <= batch[0].t - t0 < t_to:
+                    if paced:  # in real time: a pose judged by wall-clock arrival would age
+                        time.sleep(max(0.0, batch[0].t - t0 - t_from - (time.monotonic() - start)))
+                    edges = [net.edge(r.tag, r.anchor) for r in batch]
+                    kept = [r for r, e in zip(batch, edges, strict=True) if e is not None and keep(*e)]
+                    if kept:
+                        bridge.feed(kept)
+
+        try:
+            assert flight.pose_age(3) == math.inf  # nothing yet: stale
+            feed(0.0, 0.25)
+            assert not bridge.tracker.converged and bridge.stats.fallback >= 1 and not published
+            assert bridge.last_solution.good(3) and flight.pose_age(3) < stale  # the fall-back frame
+            feed(0.25, 2.0)
+            assert bridge.tracker.converged and published and flight.pose_age(3) < stale
+            feed(2.0, 2.45, lambda i, j: 3 not in (i, j))
+            assert published[-1].good(3) and published[-1].range_ages[3] > stale
+            assert flight.pose_age(3) > stale  # predicting beyond its last range
+            feed(2.45, 3.2, lambda i, j: 3 not in (i, j) or {i, j} == {0, 3}, paced=True)
+            assert not bridge.last_solution.good(3)  # frames cannot place node 3 on one range
+            assert published[-1].good(3) and flight.pose_age(3) < stale
+            err = np.linalg.norm(published[-1].positions[3] - SQUARE[3])
+            assert err < 0.05
+        finally:
+            bridge.close()
+    assert world.vehicle(3).counters.received.get("ODOMETRY", 0) > 0
+
 def test_bridge_config_keys(tmp_path) -> None:
     from .conftest import EXAMPLES
 

@@ -141,6 +141,8 @@ class Bridge:
         self._unknown_heights: set[int] = set()
         self._withheld_said: set[tuple[int, str]] = set()
         self.tracker: Tracker | None = None
+        self.estimate_listeners: list[Callable[[TrackEstimate], None]] = []
+        """Called with every tracker estimate published (estimator = "tracker", converged)."""
         if config.estimator == "tracker":
             self.tracker = Tracker(self.network, replace(config.tracking, sigma_m=config.sigma_m), self.correct,
                                    config.static_nodes)
@@ -309,6 +311,8 @@ class Bridge:
                 self.publish_estimate(est)
                 if self.positions is not None:
                     self.positions.write(tick, est.solution(), tracked=True)
+                for listener in self.estimate_listeners:
+                    listener(est)
 
     def publish_estimate(self, est: TrackEstimate) -> None:
         """Each vehicle's pose and velocity from a tracker estimate (nothing for a flagged node)."""

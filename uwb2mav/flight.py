@@ -127,14 +127,31 @@ class FormationFlight:
         self.done = threading.Event()
         self.error: Exception | None = None
         bridge.listeners.append(self._on_solution)
+        bridge.estimate_listeners.append(self._on_estimate)
 
     # --- inputs ------------------------------------------------------------------------------
     def _on_solution(self, _frame: Any, solution: Any) -> None:
+        """A frame solution: it counts as a pose only when it was published (frame mode, or the
+        tracker's fall-back while it has not converged)."""
+        tracker = self.bridge.tracker
+        if tracker is not None and tracker.converged:
+            return
         now = time.monotonic()
         for node in self.nodes:
             if solution.success and solution.good(node):
                 self._last_good[node] = now
                 n, e, _ = relative_to_ned(solution.positions[node], 0.0, self.config.heading_rad)
+                self._last_pose_ned[node] = np.array([n, e])
+
+    def _on_estimate(self, est: Any) -> None:
+        """A tracker estimate published (estimator = "tracker"): a good node's pose is as old as
+        its latest range fused (an estimate predicted beyond it is that much older), so a
+        tracker that predicts without ranges for more than stale_s makes the pose stale."""
+        now = time.monotonic()
+        for node in self.nodes:
+            if est.good(node):
+                self._last_good[node] = now - float(est.range_ages[node])
+                n, e, _ = relative_to_ned(est.positions[node], 0.0, self.config.heading_rad)
                 self._last_pose_ned[node] = np.array([n, e])
 
     def _vehicle(self, node: int) -> Any:
@@ -144,6 +161,8 @@ class FormationFlight:
         return self.states[node].lpn
 
     def pose_age(self, node: int) -> float:
+        """Seconds since the data behind ``node``'s latest published pose: its good frame
+        solution's arrival, or (tracker) the latest range its estimate fused; inf before one."""
         return time.monotonic() - self._last_good.get(node, -math.inf)
 
     def healthy(self) -> bool:

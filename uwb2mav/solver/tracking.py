@@ -186,6 +186,9 @@ class TrackEstimate:
     """(N,) NodeFlag bits: NOT_CONVERGED while the filter settles or is not running,
     UNDERDETERMINED for a node without recent ranges or with a position sigma above the limit."""
     converged: bool
+    range_ages: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(N,) seconds from each node's latest range fused to ``t``: how far the estimate is a
+    prediction (zero for the origin, which needs none)."""
 
     def good(self, node: int) -> bool:
         return int(self.flags[node]) == 0
@@ -847,4 +850,6 @@ class Tracker:
         if not self.initialised:
             pos[:] = np.nan
             vel[:] = np.nan
-        return TrackEstimate(t, pos, vel, cov, vcov, flags, converged)
+        ages = np.maximum(t - self.node_last, 0.0)
+        ages[self.gauge[0]] = 0.0
+        return TrackEstimate(t, pos, vel, cov, vcov, flags, converged, ages)
