@@ -153,6 +153,7 @@ def _drive(net, batches, config: TrackerConfig | None = None, shift=None) -> Tra
 def test_gauge_holds_and_estimate_does_not_change_the_filter(net) -> None:
     tracker = _drive(net, _ranges(net, static_positions(SQUARE), 2.0))
     assert tracker.converged
+    tracker.flush()  # the ranges held back for the next update (estimate would fuse them first)
     x, p, t = tracker.x.copy(), tracker.P.copy(), tracker.t
     ahead = tracker.estimate(t + 0.5)
     again = tracker.estimate(t + 0.5)

@@ -66,7 +66,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg.blas import dgemm
-from scipy.linalg.lapack import dpotrf, dtrtrs
+from scipy.linalg.lapack import dpotrf, dtrtri
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Network
@@ -79,6 +79,8 @@ from uwb2mav.solver.threads import single_thread
 __all__ = ["TrackerConfig", "TrackEstimate", "Tracker", "TrackerStats"]
 
 HOVER, MOVING = 0, 1
+BATCH_TAGS = 8
+"""Networks with more tags than this fuse their ranges in batches (``TrackerConfig.batch_s``)."""
 
 
 @dataclass(frozen=True)
@@ -117,12 +119,14 @@ class TrackerConfig:
     lookback_s: float = 0.5
     """On a manoeuvre, the ranges of the last lookback_s are fused again at the manoeuvre level."""
     snapshot_s: float = 0.1
-    batch_s: float = 0.01
+    batch_s: float | None = None
     """Ranges are held back and fused as one update per batch of this span (range time; each
     ``estimate`` and frame fuses those held): the state is predicted to the batch's first
     range, the later ones are fused as p + (t - t_state) v with the process noise over that
     interval added to their variance, and the motion-level and integrity checks run once a
-    batch. At 32 nodes a batch holds six or seven notifications, at 4 nodes one."""
+    batch. None: 0.02 s with more than ``BATCH_TAGS`` tags (at 32 tags six or seven
+    notifications), else 0 (one update per notification: few tags, 25 ms apart at 4, gain
+    nothing from batching)."""
     window_s: float = 2.0
     divergence_nis: float = 4.0
     max_reject_fraction: float = 0.3
@@ -216,6 +220,8 @@ class Tracker:
         self.correct = correct
         self.static = frozenset(int(k) for k in static)
         self.stats = TrackerStats()
+        batch = self.config.batch_s
+        self._batch_s = batch if batch is not None else (0.02 if len(network.tags) > BATCH_TAGS else 0.0)
         # coordinate index of (node, axis): -1 for the gauge's fixed ones
         col = np.full((n, 2), -1)
         k = 0
@@ -252,6 +258,9 @@ class Tracker:
         self.x = self._xb[:dummy]
         self.P = self._Pb[:dummy, :dummy]
         self._qb = np.zeros(2 * k + 1)
+        c, nb = np.arange(k), 2 * k + 1
+        self._q_index = np.concatenate((c * (nb + 1), c * nb + k + c, (k + c) * nb + c, (k + c) * (nb + 1)))
+        """Flat indices in the buffer of P of the process noise: position, the two cross terms, velocity."""
         self._z = np.zeros(n)
         self._zvar = np.zeros(n)
         self._zl = [0.0] * n
@@ -284,8 +293,8 @@ class Tracker:
 
     @property
     def converged(self) -> bool:
-        self.flush()
-        return self.initialised and self.t - self.t_init >= self.config.settle_s
+        """Started, and settle_s of ranges since (those held back for the next batch count)."""
+        return self.initialised and max(self.t, self._t_pending) - self.t_init >= self.config.settle_s
 
     @property
     def resets(self) -> int:
@@ -393,37 +402,20 @@ class Tracker:
         self.stats.resets += 1
 
     # --- the filter -----------------------------------------------------------------------
-    def _predict_into(self, x: np.ndarray, P: np.ndarray, dt: float) -> None:
-        """Constant-velocity prediction by ``dt`` >= 0 seconds, in place. Coordinates without a
-        velocity (hovering, static: zero velocity, zero velocity covariance, no process noise)
-        do not change, so only the moving ones' rows and columns are touched."""
-        if dt <= 0:
+    def _predict(self, dt: float) -> None:
+        """Constant-velocity prediction by ``dt`` >= 0 seconds, in place: x = F x,
+        P = F P F^T + Q, F = [[I, dt I], [0, I]], done as a row and a column operation on the
+        whole matrix. Coordinates without a velocity (hovering, static) have zero velocity and
+        zero velocity rows, so they do not change, and no process noise."""
+        if dt <= 0 or not len(self._active):
             return
         k = self.k
-        a = self._active
-        if not len(a):
-            return
-        q = self._q[a]
-        v = a + k
-        if len(a) == k:
-            x[:k] += dt * x[k:]
-            A, B, C = P[:k, :k], P[:k, k:], P[k:, k:]
-            A += dt * (B + B.T) + (dt * dt) * C
-            B += dt * C
-            P[k:, :k] = B.T
-        else:
-            x[a] += dt * x[v]
-            M = P[:k, v]  # position rows, moving velocity columns (a copy: the old B)
-            Caa = P[np.ix_(v, v)]
-            P[:k, a] += dt * M
-            P[a, :k] += dt * M.T
-            P[np.ix_(a, a)] += (dt * dt) * Caa
-            P[np.ix_(a, v)] += dt * Caa
-            P[np.ix_(v, a)] += dt * Caa.T
-        P[a, a] += q * (dt**3 / 3)
-        P[a, v] += q * (dt**2 / 2)
-        P[v, a] += q * (dt**2 / 2)
-        P[v, v] += q * dt
+        xb, Pb = self._xb, self._Pb
+        xb[:k] += dt * xb[k: 2 * k]
+        Pb[:k] += dt * Pb[k: 2 * k]
+        Pb[:, :k] += dt * Pb[:, k: 2 * k]
+        q = self._q
+        Pb.flat[self._q_index] += np.concatenate((q * (dt**3 / 3), q * (dt**2 / 2), q * (dt**2 / 2), q * dt))
 
     def set_heights(self, heights_m: Sequence[float], sigmas_m: Sequence[float]) -> None:
         """Every node's height (metres, z up, one datum) and its standard deviation, for the
@@ -490,14 +482,14 @@ class Tracker:
             self._stop("gap")
             self.stats.skipped += len(rows)
             return
-        if self._pending and t_meas - self._pending[0][0] > cfg.batch_s:
+        if self._pending and t_meas - self._pending[0][0] > self._batch_s:
             self.flush()
         self._pending.append((t_meas, rows))
         self._t_pending = max(self._t_pending, t_meas)
 
     def flush(self) -> None:
         """Fuse the ranges held back (at most batch_s of them: ``push`` defers them to fuse
-        them as one update); ``estimate``, ``observe_frame`` and ``converged`` call it."""
+        them as one update); ``estimate`` and ``observe_frame`` call it."""
         pending = self._pending
         if not pending:
             return
@@ -529,7 +521,7 @@ class Tracker:
         """Fuse ``rows`` measured at ``times`` (seconds, the first ``t_meas``), the state
         predicted to t_meas first."""
         if t_meas > self.t:
-            self._predict_into(self.x, self.P, t_meas - self.t)
+            self._predict(t_meas - self.t)
             self.t = t_meas
         self.t_last = max(self.t_last, float(times.max()))
         self._update(rows, times, replay)
@@ -551,7 +543,7 @@ class Tracker:
         # the stretch is fused again in batches of batch_s (one update each, every range at its
         # own time through the velocity), not notification by notification
         hist = self._history[start:]
-        step = self.config.batch_s
+        step = self._batch_s
         i = 0
         while i < len(hist):
             t0 = hist[i][0]
@@ -582,6 +574,49 @@ class Tracker:
         arr = np.array(rows)
         ij = arr[:, :2].astype(np.intp)
         dist = arr[:, 2]
+        xb, Pb = self._xb, self._Pb
+        got = self._gains(ij, dist, times, None)
+        if got is not None and float(np.abs(got[2]).max()) ** 2 <= min(cfg.huber_k**2, cfg.gate_chi2):
+            # every range within huber_k sigma: all at once (the common case)
+            u, sd, e, W, _ = got
+            xb += e @ W
+            dgemm(-1.0, W, W, 1.0, Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
+            rejected, nis_acc = 0, e * e
+            if not replay:
+                inv_s = 1.0 / (sd * sd)
+                c = cfg.score_clip * sd
+                scores = np.empty((m, 5))
+                scores[:, :2] = (np.clip(e * sd, -c, c) * inv_s)[:, None] * u
+                scores[:, 2:] = u[:, (0, 0, 1)] * u[:, (0, 1, 1)] * inv_s[:, None]
+        else:
+            rejected, nis_acc, scores = self._one_by_one(ij, dist, times, replay)
+        nodes = ij.T.ravel()
+        self.node_last[nodes] = np.concatenate((times, times))
+        if not replay:
+            t_meas = float(times.max())
+            if times[0] != t_meas:  # each range's terms decayed from its own time to t_meas
+                age = np.exp((times - t_meas) / cfg.detect_tau_s)
+                scores[:, :2] *= age[:, None]
+                scores[:, 2:] *= (age * age)[:, None]
+            decay = np.exp((self.t_score[nodes] - t_meas) / cfg.detect_tau_s)
+            self.score5[nodes] *= decay[:, None] ** self._pow5
+            self.t_score[nodes] = t_meas
+            terms = np.concatenate((scores, scores))
+            terms[m:, :2] *= -1.0
+            np.add.at(self.score5, nodes, terms)
+            self._touched.update(nodes.tolist())
+            self.stats.ranges += m
+            self.stats.accepted += m - rejected
+            self.stats.rejected += rejected
+            self._window(t_meas, nis_acc, rejected, m)
+
+    def _one_by_one(self, ij: np.ndarray, dist: np.ndarray, times: np.ndarray, replay: bool
+                    ) -> tuple[int, np.ndarray, np.ndarray]:
+        """Some range is beyond huber_k sigma: the ranges up to the first such one are fused at
+        once, that one is gated or Huber-weighted, and the rest go again from the new state.
+        Returns the count rejected, the accepted ranges' NIS and the score terms."""
+        cfg = self.config
+        m = len(dist)
         huber2 = cfg.huber_k**2
         infl = np.ones(m)
         todo = np.ones(m, dtype=bool)  # neither fused nor rejected
@@ -631,27 +666,9 @@ class Tracker:
                 todo[a] = False
                 gated[a] = True
                 rejected += 1
-        nodes = ij.T.ravel()
-        self.node_last[nodes] = np.concatenate((times, times))
-        if not replay:
-            t_meas = float(times.max())
-            # each range's terms decayed from its own time to t_meas, then every node to t_meas
-            age = np.exp((times - t_meas) / cfg.detect_tau_s)
-            scores[:, :2] *= age[:, None]
-            scores[:, 2:] *= (age * age)[:, None]
-            decay = np.exp((self.t_score[nodes] - t_meas) / cfg.detect_tau_s)
-            self.score5[nodes] *= decay[:, None] ** self._pow5
-            self.t_score[nodes] = t_meas
-            terms = np.concatenate((scores, scores))
-            terms[m:, :2] *= -1.0
-            np.add.at(self.score5, nodes, terms)
-            self._touched.update(nodes.tolist())
-            self.stats.ranges += m
-            self.stats.accepted += m - rejected
-            self.stats.rejected += rejected
-            self._window(t_meas, nis_rec[~gated & ~todo], rejected, m)
+        return rejected, nis_rec[~gated & ~todo], scores
 
-    def _gains(self, ij: np.ndarray, dist: np.ndarray, times: np.ndarray, infl: np.ndarray
+    def _gains(self, ij: np.ndarray, dist: np.ndarray, times: np.ndarray, infl: np.ndarray | None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """For ranges between nodes ij (m, 2), ``dist`` metres at ``times``, variances scaled by
         ``infl``: the measurement gradients u (m, 2) of range over the first node's position,
@@ -673,30 +690,30 @@ class Tracker:
             vidx = self._vc[ij].reshape(m, 4)
             xv = xb[vidx]
             dx += back[:, None] * (xv[:, :2] - xv[:, 2:])
-        R = cfg.sigma_m**2 * infl
+        R = cfg.sigma_m**2 * (infl if infl is not None else np.ones(m))
         if self._flat:
             r = np.hypot(dx[:, 0], dx[:, 1])
         else:
             zz = self._z[ij]
             dz = zz[:, 0] - zz[:, 1]
             r = np.sqrt((dx * dx).sum(1) + dz * dz)  # slant range predicted, metres
-            R = R + (dz / r) ** 2 * self._zvar[ij].sum(1) * infl
+            R = R + (dz / r) ** 2 * self._zvar[ij].sum(1) * (infl if infl is not None else 1.0)
         u = dx / r[:, None]
         hv = np.concatenate((u, -u), axis=1)
         if moving:
-            R = R + (np.abs(back) ** 3 / 3.0) * (self._qb[idx] * hv * hv).sum(1) * infl
+            R = R + (np.abs(back) ** 3 / 3.0) * (self._qb[idx] * hv * hv).sum(1) * (infl if infl is not None else 1.0)
             idx = np.concatenate((idx, vidx), axis=1)
             hv = np.concatenate((hv, back[:, None] * hv), axis=1)
         G = np.matmul(hv[:, None, :], Pb[idx])[:, 0, :]  # (m, N) = H P
-        S = (G[:, idx] * hv).sum(2)  # (m, m) = H P H^T
+        S = np.einsum("abs,bs->ab", G[:, idx], hv)  # (m, m) = H P H^T
         S.flat[:: m + 1] += R
         L, info = dpotrf(S, lower=1, clean=1)
         if info != 0:
             return None
-        X, info = dtrtrs(L, np.concatenate(((dist - r)[:, None], G), axis=1), lower=1)
+        Linv, info = dtrtri(L, lower=1)
         if info != 0:
             return None
-        return u, np.diag(L).copy(), X[:, 0], X[:, 1:], R
+        return u, np.diag(L).copy(), Linv @ (dist - r), Linv @ G, R
 
     def _window(self, t: float, nis: list[float] | np.ndarray, rejected: int, total: int) -> None:
         decay = math.exp(-(t - self._t_window) / self.config.window_s)
