@@ -568,17 +568,18 @@ class Tracker:
         carried out in the space of the m ranges (``_gains``): the whitened innovations
         e = L^-1 nu are those sequential ones, so the ranges up to the first one the gate or
         the Huber weight must treat are fused at once (x += e^T W, P -= W^T W, one BLAS call:
-        P stays symmetric), that one is decided, and the rest go again from the new state."""
+        P stays symmetric), that one is decided, and the rest go on conditioned on those fused
+        (``_one_by_one``)."""
         cfg = self.config
         m = len(rows)
         arr = np.array(rows)
         ij = arr[:, :2].astype(np.intp)
         dist = arr[:, 2]
         xb, Pb = self._xb, self._Pb
-        got = self._gains(ij, dist, times, None)
+        got = self._gains(ij, dist, times)
         if got is not None and float(np.abs(got[2]).max()) ** 2 <= min(cfg.huber_k**2, cfg.gate_chi2):
             # every range within huber_k sigma: all at once (the common case)
-            u, sd, e, W, _ = got
+            u, sd, e, W, _, _ = got
             xb += e @ W
             dgemm(-1.0, W, W, 1.0, Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
             rejected, nis_acc = 0, e * e
@@ -589,7 +590,8 @@ class Tracker:
                 scores[:, :2] = (np.clip(e * sd, -c, c) * inv_s)[:, None] * u
                 scores[:, 2:] = u[:, (0, 0, 1)] * u[:, (0, 1, 1)] * inv_s[:, None]
         else:
-            rejected, nis_acc, scores = self._one_by_one(ij, dist, times, replay)
+            rejected, nis_acc, scores = self._one_by_one(got, replay) if got is not None else \
+                (0, np.zeros(0), np.zeros((m, 5)))
         nodes = ij.T.ravel()
         self.node_last[nodes] = np.concatenate((times, times))
         if not replay:
@@ -610,28 +612,25 @@ class Tracker:
             self.stats.rejected += rejected
             self._window(t_meas, nis_acc, rejected, m)
 
-    def _one_by_one(self, ij: np.ndarray, dist: np.ndarray, times: np.ndarray, replay: bool
-                    ) -> tuple[int, np.ndarray, np.ndarray]:
+    def _one_by_one(self, got: tuple[np.ndarray, ...], replay: bool) -> tuple[int, np.ndarray, np.ndarray]:
         """Some range is beyond huber_k sigma: the ranges up to the first such one are fused at
-        once, that one is gated or Huber-weighted, and the rest go again from the new state.
+        once, that one is gated or Huber-weighted, and the rest go again, conditioned on those
+        fused, in the space of the ranges: with L the Cholesky factor, the rest's H P and
+        innovation given the ones fused are L_rr W_r and L_rr e_r, and their S is L_rr L_rr^T
+        (plus the Huber-weighted range's extra variance). ``got`` is ``_gains``' answer.
         Returns the count rejected, the accepted ranges' NIS and the score terms."""
         cfg = self.config
-        m = len(dist)
+        u, sd, e, W, _, L = got
+        m = len(e)
         huber2 = cfg.huber_k**2
-        infl = np.ones(m)
-        todo = np.ones(m, dtype=bool)  # neither fused nor rejected
+        sel = np.arange(m)  # the rows of e, W, L: ranges neither fused nor rejected
         decided = np.zeros(m, dtype=bool)  # Huber-weighted, its score taken
         nis_rec = np.zeros(m)
-        gated = np.zeros(m, dtype=bool)
+        accepted = np.zeros(m, dtype=bool)
         scores = np.zeros((m, 5))
         rejected = 0
         xb, Pb = self._xb, self._Pb
-        while todo.any():
-            sel = np.flatnonzero(todo)
-            got = self._gains(ij[sel], dist[sel], times[sel], infl[sel])
-            if got is None:
-                break
-            u, sd, e, W, R = got
+        while len(sel):
             nis = e * e
             bad = np.flatnonzero((nis > huber2) & ~decided[sel])
             f = int(bad[0]) if len(bad) else len(sel)
@@ -639,15 +638,15 @@ class Tracker:
                 rows_f = sel[:f]
                 new = ~decided[rows_f]
                 nis_rec[rows_f[new]] = nis[:f][new]
+                accepted[rows_f] = True
                 if not replay and new.any():
-                    sdn, en, un = sd[:f][new], e[:f][new], u[:f][new]
+                    sdn, en, un = sd[:f][new], e[:f][new], u[rows_f[new]]
                     inv_s = 1.0 / (sdn * sdn)
                     c = cfg.score_clip * sdn
                     scores[rows_f[new], :2] = (np.clip(en * sdn, -c, c) * inv_s)[:, None] * un
                     scores[rows_f[new], 2:] = un[:, (0, 0, 1)] * un[:, (0, 1, 1)] * inv_s[:, None]
                 xb += e[:f] @ W[:f]
                 dgemm(-1.0, W[:f], W[:f], 1.0, Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
-                todo[rows_f] = False
             if f == len(sel):
                 break
             a = sel[f]
@@ -655,28 +654,39 @@ class Tracker:
             ok = nis[f] <= cfg.gate_chi2
             c = (cfg.score_clip if ok else cfg.gated_clip) * float(sd[f])
             w = min(max(nu_a, -c), c) / s_row
-            scores[a, :2] = w * u[f]
-            scores[a, 2:] = u[f, (0, 0, 1)] * u[f, (0, 1, 1)] / s_row
+            scores[a, :2] = w * u[a]
+            scores[a, 2:] = u[a, (0, 0, 1)] * u[a, (0, 1, 1)] / s_row
             decided[a] = True
-            if ok:  # the innovation's whole variance s_row scaled by z / huber_k, through R
-                r_a = float(R[f])
-                infl[a] = (s_row * math.sqrt(float(nis[f])) / cfg.huber_k - (s_row - r_a)) / r_a
+            Lr = L[f:, f:]
+            G, nu, S = Lr @ W[f:], Lr @ e[f:], Lr @ Lr.T
+            if ok:  # its innovation's variance s_row scaled by z / huber_k
+                S[0, 0] += s_row * (math.sqrt(float(nis[f])) / cfg.huber_k - 1.0)
                 nis_rec[a] = nis[f]
+                sel = sel[f:]
             else:
-                todo[a] = False
-                gated[a] = True
+                G, nu, S = G[1:], nu[1:], S[1:, 1:]
                 rejected += 1
-        return rejected, nis_rec[~gated & ~todo], scores
+                sel = sel[f + 1:]
+            if not len(sel):
+                break
+            L, info = dpotrf(S, lower=1, clean=1)
+            if info != 0:
+                break
+            Linv, info = dtrtri(L, lower=1)
+            if info != 0:
+                break
+            sd, e, W = np.diag(L).copy(), Linv @ nu, Linv @ G
+        return rejected, nis_rec[accepted], scores
 
-    def _gains(self, ij: np.ndarray, dist: np.ndarray, times: np.ndarray, infl: np.ndarray | None
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-        """For ranges between nodes ij (m, 2), ``dist`` metres at ``times``, variances scaled by
-        ``infl``: the measurement gradients u (m, 2) of range over the first node's position,
+    def _gains(self, ij: np.ndarray, dist: np.ndarray, times: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """For ranges between nodes ij (m, 2), ``dist`` metres at ``times``: the measurement
+        gradients u (m, 2) of range over the first node's position,
         the conditional standard deviations sd (m,), the whitened innovations e (m,) and the
         whitened gains W (m, N) = L^-1 H P, with L L^T = H P H^T + R. A range at time t sees
         p + (t - t_state) v, and the process noise over |t - t_state| adds to its variance;
         a height difference dz makes it a slant range, with (dz / r)^2 of the heights'
-        variance added; and R (m,), the ranges' own variances. None when S is not positive
+        variance added; R (m,), the ranges' own variances; and L. None when S is not positive
         definite."""
         cfg = self.config
         m = len(dist)
@@ -690,18 +700,18 @@ class Tracker:
             vidx = self._vc[ij].reshape(m, 4)
             xv = xb[vidx]
             dx += back[:, None] * (xv[:, :2] - xv[:, 2:])
-        R = cfg.sigma_m**2 * (infl if infl is not None else np.ones(m))
+        R = np.full(m, cfg.sigma_m**2)
         if self._flat:
             r = np.hypot(dx[:, 0], dx[:, 1])
         else:
             zz = self._z[ij]
             dz = zz[:, 0] - zz[:, 1]
             r = np.sqrt((dx * dx).sum(1) + dz * dz)  # slant range predicted, metres
-            R = R + (dz / r) ** 2 * self._zvar[ij].sum(1) * (infl if infl is not None else 1.0)
+            R = R + (dz / r) ** 2 * self._zvar[ij].sum(1)
         u = dx / r[:, None]
         hv = np.concatenate((u, -u), axis=1)
         if moving:
-            R = R + (np.abs(back) ** 3 / 3.0) * (self._qb[idx] * hv * hv).sum(1) * (infl if infl is not None else 1.0)
+            R = R + (np.abs(back) ** 3 / 3.0) * (self._qb[idx] * hv * hv).sum(1)
             idx = np.concatenate((idx, vidx), axis=1)
             hv = np.concatenate((hv, back[:, None] * hv), axis=1)
         G = np.matmul(hv[:, None, :], Pb[idx])[:, 0, :]  # (m, N) = H P
@@ -713,7 +723,7 @@ class Tracker:
         Linv, info = dtrtri(L, lower=1)
         if info != 0:
             return None
-        return u, np.diag(L).copy(), Linv @ (dist - r), Linv @ G, R
+        return u, np.diag(L).copy(), Linv @ (dist - r), Linv @ G, R, L
 
     def _window(self, t: float, nis: list[float] | np.ndarray, rejected: int, total: int) -> None:
         decay = math.exp(-(t - self._t_window) / self.config.window_s)
