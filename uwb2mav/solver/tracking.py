@@ -25,12 +25,20 @@ indistinguishable from zero.
 
 Measurements: each range r (tag, anchor, metres, calibrated by ``correct``) at
 ``r.t - latency`` (receive time less the tag's configured latency), sigma ``sigma_m`` (one
-range's standard deviation: both directions of a compound pair are fused on their own).
+range's standard deviation: both directions of a compound pair are fused on their own). A
+range is the slant distance sqrt(dx^2 + dy^2 + dz^2), dz the pair's height difference from
+the heights the caller gives (``set_heights``: the bridge's ``node_heights()``, as the frame
+solver uses), the heights' variance times (dz / r)^2 added to the range's; a range shorter
+than |dz| is refused and counted (``stats.inconsistent``); all heights zero, the plane.
 The filter never runs backwards: a range older than the state (another tag's latency) is
-fused through the constant-velocity retrodiction p(t) = p - (t_state - t) v. One scalar
-update per range: gated by its chi-square (``gate_chi2``, one dof; rejected ranges, NLOS and
-outliers, are counted), and beyond ``huber_k`` sigma down-weighted (a Huber update), so an
-NLOS range inside the gate moves the state little.
+fused through the constant-velocity retrodiction p(t) = p - (t_state - t) v. Ranges are
+fused as the sequence of scalar updates they equal, each gated by its chi-square
+(``gate_chi2``, one dof; rejected ranges, NLOS and outliers, are counted) and beyond
+``huber_k`` sigma down-weighted (a Huber update, so an NLOS range inside the gate moves the
+state little), but computed for a notification (on networks of more than ``BATCH_TAGS``
+tags, for ``batch_s`` of them) at once in the space of its m ranges: H has at most 8
+nonzeros a row, so H P is a gather of rows of P, and the covariance takes one rank-m BLAS
+update (``_update``).
 
 Starting and falling back: the filter starts from ``init_frames`` good frame solutions
 (``observe_frame``, every node flags 0) within ``init_span_s``: a straight-line fit per
@@ -48,12 +56,11 @@ noise over range, 0.03/3 = 1 %, so the linearisation error is below 0.1 mm), whe
 with a time-ordered stream is as accurate as a window re-solve and keeps each update at
 O(n^2) for n states. A window of W frames re-solves a problem W times as large on every
 frame (a 10-frame window at 32 nodes: a 1220-parameter least squares per frame, against the
-frame solve's 61 that already costs 1.4 ms), and needs the same motion model to bridge the
-ranges' different times. Measured in ``benchmarks/bench_tracking.py`` (four compound nodes,
-3 cm noise): 1.01 cm one second after start against a bound of 0.96 cm, 0.42 cm after ten
-seconds against 0.30 cm, so a window could gain little; the EKF costs 0.8x to 0.9x the frame
-solve at 4 nodes and 2.1x (still) to 4.9x (all moving) at 32 nodes, the O(n^2) covariance
-update and prediction per notification.
+frame solve's 61), and needs the same motion model to bridge the ranges' different times.
+Measured in ``benchmarks/bench_tracking.py`` (four compound nodes, 3 cm noise): 1.01 cm one
+second after start against a bound of 0.96 cm, 0.41 cm after ten seconds against 0.30 cm, so
+a window could gain little. Its cost there (all the tracker's work, frames and 20 Hz
+estimates included) is printed beside the frame solve's.
 
 ``estimate(t)`` predicts to any time without changing the filter.
 """
@@ -540,10 +547,10 @@ class Tracker:
             if self.mode[node] != MOVING:
                 self._manoeuvre(int(node), count=False)
         self._set_q()
-        # the stretch is fused again in batches of batch_s (one update each, every range at its
-        # own time through the velocity), not notification by notification
+        # the stretch is fused again in batches of 2.5 batch_s (one update each, every range at
+        # its own time through the velocity), not notification by notification
         hist = self._history[start:]
-        step = self._batch_s
+        step = 2.5 * self._batch_s
         i = 0
         while i < len(hist):
             t0 = hist[i][0]
