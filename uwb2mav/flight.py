@@ -20,7 +20,9 @@ and the command name and retried until the step's timeout). A failed step, an ab
 ``error`` then holds a MissionError naming the vehicle and step.
 
 During the formations every flying vehicle is watched on each setpoint tick: one that
-leaves the flight mode, disarms, reboots, goes silent, or whose pose goes stale makes
+leaves the flight mode, disarms, reboots, goes silent, or whose pose goes stale (older than
+``stale_s``: its last good published frame; with estimator = "tracker", the latest range the
+published estimate fused, frames counting only while they are the fall-back) makes
 every vehicle hold on that tick. A stale pose or link that comes back resumes the
 mission; a vehicle that needs a new start is restarted (``on_vehicle_loss = "resume"``)
 or makes all land (``"land"``); nothing comes back within ``recover_timeout_s``: all land.
