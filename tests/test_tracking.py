@@ -90,6 +90,45 @@ def test_moving_formation_beats_frames(net) -> None:
             assert Flight.rmse(f.track_err, in_phase, NODES) <= 0.05, name
 
 
+
+def test_vehicle_above_ground_nodes_tracks_as_flat(net) -> None:
+    """Node 3 flies the 1 m/s shuttle 3 m above the others (at 0 m): slant ranges, the tracker
+    given the heights (as the bridge gives it node_heights()). Same bounds as the flat case
+    (test_moving_formation_beats_frames) for position; velocity within 0.2 m/s (the steep
+    edges carry less horizontal information: 0.15 flat)."""
+    z = np.array([0.0, 0.0, 0.0, 3.0])
+    lim = Limits(max_speed_ms=1.0, max_accel_ms2=1.0, max_jerk_ms3=2.0)
+    motion = FormationMotion(SQUARE, shuttle(SQUARE, [1, 2, 3], np.array([6.0, 0.0]), 1, 2.0), lim)
+    f = fly(net, lambda t: np.c_[np.asarray(motion(t))[:, :2], z], motion.duration_s, seed=1, heights=z,
+            height_sigmas=[0.0, 0.0, 0.0, 0.02])
+    moving = np.array([motion.phase(t).startswith("move") for t in f.track_t])
+    frames_moving = np.array([motion.phase(t).startswith("move") for t in f.frame_t])
+    track, frame = Flight.rmse(f.track_err, moving, NODES), Flight.rmse(f.frame_err, frames_moving, NODES)
+    assert track <= 0.035 and track < frame
+    assert Flight.rmse(f.track_vel_err, moving, NODES) <= 0.2
+    holding = ~moving & (f.track_t > 1.1)
+    assert Flight.rmse(f.track_err, holding, NODES) <= 0.03
+    assert f.tracker.stats.resets == 1 and f.tracker.stats.inconsistent == 0
+
+
+def test_heights_refuse_ranges_shorter_than_the_height_difference(net) -> None:
+    batches = _ranges(net, static_positions(SQUARE), 2.0)
+    tracker = _drive(net, batches)
+    assert tracker.converged
+    tag3 = next(t for t in net.tags if t.node == 3).uwb_address
+    anchor0 = next(a for a in net.anchors if a.node == 0).uwb_address
+    tracker.set_heights([0.0, 0.0, 0.0, 5.0], [0.0] * 4)
+    before = tracker.stats.inconsistent
+    tracker.push([Range(tracker.t + 0.01, tag3, anchor0, 4.0, 100)])  # 4 m slant, 5 m apart in height
+    tracker.flush()
+    assert tracker.stats.inconsistent == before + 1
+    tracker.set_heights([0.0, 0.0, 0.0, math.nan], [0.0] * 4)  # node 3's height unknown: skipped
+    skipped = tracker.stats.skipped
+    tracker.push([Range(tracker.t + 0.02, tag3, anchor0, 4.0, 100)])
+    assert tracker.stats.skipped == skipped + 1
+    with pytest.raises(LocalizationError, match="one height"):
+        tracker.set_heights([0.0] * 3, [0.0] * 3)
+
 def _ranges(net, positions, seconds: float, seed: int = 0) -> list[list[Range]]:
     sim = SimulatedNetwork(net, positions, ErrorModel(), seed=seed)
     source = DecodedSource(SimulatedNotifications(sim, speed=None, duration_s=seconds), net)
@@ -114,6 +153,7 @@ def _drive(net, batches, config: TrackerConfig | None = None, shift=None) -> Tra
 def test_gauge_holds_and_estimate_does_not_change_the_filter(net) -> None:
     tracker = _drive(net, _ranges(net, static_positions(SQUARE), 2.0))
     assert tracker.converged
+    tracker.flush()  # the ranges held back for the next update (estimate would fuse them first)
     x, p, t = tracker.x.copy(), tracker.P.copy(), tracker.t
     ahead = tracker.estimate(t + 0.5)
     again = tracker.estimate(t + 0.5)
@@ -229,6 +269,111 @@ def test_bridge_publishes_velocity_from_the_tracker(net) -> None:
     assert ap and all(m.child_frame_id == mavlink.MAV_FRAME_BODY_FRD for m in ap)
     assert np.median([abs(m.vx) + abs(m.vy) for m in ap]) < 0.05  # node 1 holds still
 
+
+def test_positions_file_records_what_the_tracker_published(net, tmp_path) -> None:
+    """Tracker mode: the positions file holds the frames published as the fall-back (tracked 0)
+    and then the estimate of every publication tick (tracked 1); each ODOMETRY the vehicle got
+    is one of those rows (NED: x, -y), and ``report`` reads the file."""
+    from uwb2mav.report import read_positions
+
+    port = free_udp_ports(1)[0]
+    endpoint = Endpoint(port, 21)
+    vehicles = (VehicleLink(3, f"udpout:127.0.0.1:{port}", 21, "px4", "odometry"),)
+    lim = Limits(max_speed_ms=1.0, max_accel_ms2=1.0, max_jerk_ms3=2.0)
+    motion = FormationMotion(SQUARE, [(SQUARE + [[0, 0], [0, 0], [0, 0], [0, 2.0]], 1.0)], lim, lead_s=1.0)
+    sim = SimulatedNetwork(net, motion, ErrorModel(), seed=6)
+    config = BridgeConfig(net, None, "sim://", vehicles, estimator="tracker", publish_hz=25.0)
+    notifications = SimulatedNotifications(sim, speed=None, duration_s=3.0)
+    source = DecodedSource(notifications, net)
+    path = tmp_path / "p.csv"
+    bridge = Bridge(config, source, positions_out=path).start()
+    try:
+        bridge.run(lambda: False)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and len(endpoint.of("ODOMETRY")) < bridge.stats.sent.get(3, 0):
+            time.sleep(0.05)
+    finally:
+        bridge.close()
+        endpoint.close()
+    lines = path.read_text().splitlines()
+    assert lines[0] == "t,node,x,y,cov_xx,cov_xy,cov_yy,flags,tracked"
+    rows = np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
+    frames, ticks = rows[rows[:, 8] == 0], rows[rows[:, 8] == 1]
+    assert len(frames) == 4 * bridge.stats.fallback and len(ticks) == 4 * bridge.stats.tracked
+    assert bridge.stats.fallback >= 3 and bridge.stats.tracked >= 40
+    assert frames[:, 0].max() < ticks[:, 0].min()  # the fall-back only before the tracker converged
+    tick_t = np.unique(ticks[:, 0])
+    assert np.allclose(np.diff(tick_t), 1 / 25.0, atol=1e-5)
+    # against the truth at the tick
+    node3 = ticks[ticks[:, 1] == 3]
+    truth = np.array([motion(t - notifications._start)[3] for t in node3[:, 0]])  # range clock: start + sim time
+    assert np.sqrt(np.mean(np.sum((node3[:, 2:4] - truth) ** 2, axis=1))) < 0.05
+    published = [m for m in endpoint.of("ODOMETRY") if not math.isnan(m.vx)]  # the tracker's, with velocity
+    assert len(published) >= 40
+    for m in published:
+        assert np.abs(node3[:, 2] - m.x).min() < 1e-4 and np.abs(node3[:, 3] + m.y).min() < 1e-4
+        k = int(np.argmin(np.abs(node3[:, 2] - m.x) + np.abs(node3[:, 3] + m.y)))
+        assert abs(node3[k, 2] - m.x) < 1e-4 and abs(node3[k, 3] + m.y) < 1e-4
+    times, positions, counts = read_positions(path, 4)
+    assert len(times) == bridge.stats.fallback + bridge.stats.tracked
+    assert np.allclose(positions[-1, 3], node3[-1, 2:4])
+
+def test_flight_judges_staleness_by_the_published_tracker_estimates() -> None:
+    """estimator = "tracker": the flight's pose age comes from the estimates the bridge
+    publishes, not from frame solutions. Mock ArduPilot on loopback UDP for node 3 (a vehicle
+    among three ground nodes); ranges fed in simulated time, so the ages are the range clock's:
+    no good frame yet: stale; fall-back frames: fresh; a converged tracker: fresh; no range of
+    node 3 for 0.45 s (more than stale_s 0.35, less than the tracker's gap_s 0.5, so its
+    estimate is still unflagged): stale; node 3 ranged to one node only (every frame leaves it
+    unlocated, the tracker keeps it, fed in real time): fresh."""
+    from sitl.closed_loop import build_world
+    from uwb2mav.flight import FormationFlight, load_mission
+
+    from .conftest import EXAMPLES
+
+    net = compound_network(4, vehicles=[3])
+    world = build_world(net, SQUARE, "ardupilot", ekf_start_s=0.5)
+    mission = load_mission(EXAMPLES / "demo-mission.toml")
+    stale = mission.stale_s
+    batches = _ranges(net, static_positions(SQUARE), 3.2, seed=8)
+    t0 = batches[0][0].t
+    with world.fleet:
+        bridge = Bridge(world.bridge_config(estimator="tracker"), DecodedSource(
+            SimulatedNotifications(SimulatedNetwork(net, static_positions(SQUARE), ErrorModel()), speed=None,
+                                   duration_s=0.0), net)).start()
+        flight = FormationFlight(bridge, mission)
+        published: list = []
+        bridge.estimate_listeners.append(published.append)
+
+        def feed(t_from: float, t_to: float, keep=lambda i, j: True, paced: bool = False) -> None:  # noqa: ANN001
+            start = time.monotonic()
+            for batch in batches:
+                if t_from <= batch[0].t - t0 < t_to:
+                    if paced:  # in real time: a pose judged by wall-clock arrival would age
+                        time.sleep(max(0.0, batch[0].t - t0 - t_from - (time.monotonic() - start)))
+                    edges = [net.edge(r.tag, r.anchor) for r in batch]
+                    kept = [r for r, e in zip(batch, edges, strict=True) if e is not None and keep(*e)]
+                    if kept:
+                        bridge.feed(kept)
+
+        try:
+            assert flight.pose_age(3) == math.inf  # nothing yet: stale
+            feed(0.0, 0.25)
+            assert not bridge.tracker.converged and bridge.stats.fallback >= 1 and not published
+            assert bridge.last_solution.good(3) and flight.pose_age(3) < stale  # the fall-back frame
+            feed(0.25, 2.0)
+            assert bridge.tracker.converged and published and flight.pose_age(3) < stale
+            feed(2.0, 2.45, lambda i, j: 3 not in (i, j))
+            assert published[-1].good(3) and published[-1].range_ages[3] > stale
+            assert flight.pose_age(3) > stale  # predicting beyond its last range
+            feed(2.45, 3.2, lambda i, j: 3 not in (i, j) or {i, j} == {0, 3}, paced=True)
+            assert not bridge.last_solution.good(3)  # frames cannot place node 3 on one range
+            assert published[-1].good(3) and flight.pose_age(3) < stale
+            err = np.linalg.norm(published[-1].positions[3] - SQUARE[3])
+            assert err < 0.05
+        finally:
+            bridge.close()
+    assert world.vehicle(3).counters.received.get("ODOMETRY", 0) > 0
 
 def test_bridge_config_keys(tmp_path) -> None:
     from .conftest import EXAMPLES

@@ -25,12 +25,20 @@ indistinguishable from zero.
 
 Measurements: each range r (tag, anchor, metres, calibrated by ``correct``) at
 ``r.t - latency`` (receive time less the tag's configured latency), sigma ``sigma_m`` (one
-range's standard deviation: both directions of a compound pair are fused on their own).
+range's standard deviation: both directions of a compound pair are fused on their own). A
+range is the slant distance sqrt(dx^2 + dy^2 + dz^2), dz the pair's height difference from
+the heights the caller gives (``set_heights``: the bridge's ``node_heights()``, as the frame
+solver uses), the heights' variance times (dz / r)^2 added to the range's; a range shorter
+than |dz| is refused and counted (``stats.inconsistent``); all heights zero, the plane.
 The filter never runs backwards: a range older than the state (another tag's latency) is
-fused through the constant-velocity retrodiction p(t) = p - (t_state - t) v. One scalar
-update per range: gated by its chi-square (``gate_chi2``, one dof; rejected ranges, NLOS and
-outliers, are counted), and beyond ``huber_k`` sigma down-weighted (a Huber update), so an
-NLOS range inside the gate moves the state little.
+fused through the constant-velocity retrodiction p(t) = p - (t_state - t) v. Ranges are
+fused as the sequence of scalar updates they equal, each gated by its chi-square
+(``gate_chi2``, one dof; rejected ranges, NLOS and outliers, are counted) and beyond
+``huber_k`` sigma down-weighted (a Huber update, so an NLOS range inside the gate moves the
+state little), but computed for a notification (on networks of more than ``BATCH_TAGS``
+tags, for ``batch_s`` of them) at once in the space of its m ranges: H has at most 8
+nonzeros a row, so H P is a gather of rows of P, and the covariance takes one rank-m BLAS
+update (``_update``).
 
 Starting and falling back: the filter starts from ``init_frames`` good frame solutions
 (``observe_frame``, every node flags 0) within ``init_span_s``: a straight-line fit per
@@ -48,12 +56,11 @@ noise over range, 0.03/3 = 1 %, so the linearisation error is below 0.1 mm), whe
 with a time-ordered stream is as accurate as a window re-solve and keeps each update at
 O(n^2) for n states. A window of W frames re-solves a problem W times as large on every
 frame (a 10-frame window at 32 nodes: a 1220-parameter least squares per frame, against the
-frame solve's 61 that already costs 1.4 ms), and needs the same motion model to bridge the
-ranges' different times. Measured in ``benchmarks/bench_tracking.py`` (four compound nodes,
-3 cm noise): 1.01 cm one second after start against a bound of 0.96 cm, 0.42 cm after ten
-seconds against 0.30 cm, so a window could gain little; the EKF costs 0.8x to 0.9x the frame
-solve at 4 nodes and 2.1x (still) to 4.9x (all moving) at 32 nodes, the O(n^2) covariance
-update and prediction per notification.
+frame solve's 61), and needs the same motion model to bridge the ranges' different times.
+Measured in ``benchmarks/bench_tracking.py`` (four compound nodes, 3 cm noise): 1.01 cm one
+second after start against a bound of 0.96 cm, 0.41 cm after ten seconds against 0.30 cm, so
+a window could gain little. Its cost there (all the tracker's work, frames and 20 Hz
+estimates included) is printed beside the frame solve's.
 
 ``estimate(t)`` predicts to any time without changing the filter.
 """
@@ -61,11 +68,12 @@ update and prediction per notification.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.blas import dger
+from scipy.linalg.blas import dgemm
+from scipy.linalg.lapack import dpotrf, dtrtri
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Network
@@ -73,10 +81,13 @@ from uwb2mav.ranges import Range
 from uwb2mav.solver.flags import NodeFlag
 from uwb2mav.solver.localization import Solution
 from uwb2mav.solver.problem import check_gauge
+from uwb2mav.solver.threads import single_thread
 
 __all__ = ["TrackerConfig", "TrackEstimate", "Tracker", "TrackerStats"]
 
 HOVER, MOVING = 0, 1
+BATCH_TAGS = 8
+"""Networks with more tags than this fuse their ranges in batches (``TrackerConfig.batch_s``)."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +126,14 @@ class TrackerConfig:
     lookback_s: float = 0.5
     """On a manoeuvre, the ranges of the last lookback_s are fused again at the manoeuvre level."""
     snapshot_s: float = 0.1
+    batch_s: float | None = None
+    """Ranges are held back and fused as one update per batch of this span (range time; each
+    ``estimate`` and frame fuses those held): the state is predicted to the batch's first
+    range, the later ones are fused as p + (t - t_state) v with the process noise over that
+    interval added to their variance, and the motion-level and integrity checks run once a
+    batch. None: 0.02 s with more than ``BATCH_TAGS`` tags (at 32 tags six or seven
+    notifications), else 0 (one update per notification: few tags, 25 ms apart at 4, gain
+    nothing from batching)."""
     window_s: float = 2.0
     divergence_nis: float = 4.0
     max_reject_fraction: float = 0.3
@@ -151,7 +170,10 @@ class TrackerStats:
     rejected: int = 0
     """Ranges the chi-square gate refused (NLOS, outliers)."""
     skipped: int = 0
-    """Ranges that arrived while the filter waited for a start, or named unknown devices."""
+    """Ranges that arrived while the filter waited for a start, or named unknown devices or a
+    node of unknown height."""
+    inconsistent: int = 0
+    """Ranges refused as shorter than their pair's height difference."""
     resets: int = 0
     reset_reasons: dict[str, int] = field(default_factory=dict)
     manoeuvres: int = 0
@@ -175,6 +197,9 @@ class TrackEstimate:
     """(N,) NodeFlag bits: NOT_CONVERGED while the filter settles or is not running,
     UNDERDETERMINED for a node without recent ranges or with a position sigma above the limit."""
     converged: bool
+    range_ages: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """(N,) seconds from each node's latest range fused to ``t``: how far the estimate is a
+    prediction (zero for the origin, which needs none)."""
 
     def good(self, node: int) -> bool:
         return int(self.flags[node]) == 0
@@ -202,6 +227,8 @@ class Tracker:
         self.correct = correct
         self.static = frozenset(int(k) for k in static)
         self.stats = TrackerStats()
+        batch = self.config.batch_s
+        self._batch_s = batch if batch is not None else (0.02 if len(network.tags) > BATCH_TAGS else 0.0)
         # coordinate index of (node, axis): -1 for the gauge's fixed ones
         col = np.full((n, 2), -1)
         k = 0
@@ -216,6 +243,8 @@ class Tracker:
         self.col = col
         self.k = k
         self._pcols = [col[node][col[node] >= 0] for node in range(n)]
+        self._one_coord = (col >= 0).sum(1) == 1
+        self._monitored = ((col >= 0).sum(1) > 0) & ~np.isin(np.arange(n), list(self.static))
         self._paxes = [np.flatnonzero(col[node] >= 0) for node in range(n)]
         self.coord_node = np.array([node for node in range(n) for a in range(2) if col[node, a] >= 0])
         self.moves = np.array([node not in self.static for node in self.coord_node])
@@ -225,8 +254,26 @@ class Tracker:
         self.t = -math.inf
         self.t_init = -math.inf
         self.t_last = -math.inf
-        self.x = np.zeros(2 * k)
-        self.P = np.zeros((2 * k, 2 * k))
+        # state and covariance live in buffers with one more entry, a state held at zero (its
+        # row and column of P zero) that the gauge's fixed coordinates index: every node then
+        # has two position and two velocity indices and the updates need no per-node branches
+        dummy = 2 * k
+        self._pc = np.where(col >= 0, col, dummy)
+        self._vc = np.where(col >= 0, col + k, dummy)
+        self._xb = np.zeros(2 * k + 1)
+        self._Pb = np.zeros((2 * k + 1, 2 * k + 1))
+        self.x = self._xb[:dummy]
+        self.P = self._Pb[:dummy, :dummy]
+        self._qb = np.zeros(2 * k + 1)
+        c, nb = np.arange(k), 2 * k + 1
+        self._q_index = np.concatenate((c * (nb + 1), c * nb + k + c, (k + c) * nb + c, (k + c) * (nb + 1)))
+        """Flat indices in the buffer of P of the process noise: position, the two cross terms, velocity."""
+        self._z = np.zeros(n)
+        self._zvar = np.zeros(n)
+        self._zl = [0.0] * n
+        self._zs = [0.0] * n
+        self._flat = True
+        self._pow5 = np.array([1, 1, 2, 2, 2])
         self._reset_monitors()
 
     # --- bookkeeping ----------------------------------------------------------------------
@@ -234,8 +281,8 @@ class Tracker:
         n = self.n_nodes
         self.mode = np.full(n, HOVER)
         self.frozen = np.zeros(n, dtype=bool)
-        self.score = np.zeros((n, 2))
-        self.score_info = np.zeros((n, 2, 2))
+        self.score5 = np.zeros((n, 5))
+        """Per node the decayed score (g_x, g_y) and its information (i_xx, i_xy, i_yy)."""
         self.t_score = np.full(n, self.t)
         self.quiet_since = np.full(n, math.inf)
         self.v_ref = np.zeros((n, 2))
@@ -247,12 +294,14 @@ class Tracker:
         self._snapshots: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, int]] = []
         self._history: list[tuple[float, list[tuple[int, int, float]]]] = []
         self._snap_t = -math.inf
-        self._q = np.where(self.moves, self.config.hover_psd_m2s3, 0.0)
-        self._active = np.flatnonzero(self._q > 0)
+        self._pending: list[tuple[float, list[tuple[int, int, float]]]] = []
+        self._t_pending = -math.inf
+        self._set_q(np.where(self.moves, self.config.hover_psd_m2s3, 0.0))
 
     @property
     def converged(self) -> bool:
-        return self.initialised and self.t - self.t_init >= self.config.settle_s
+        """Started, and settle_s of ranges since (those held back for the next batch count)."""
+        return self.initialised and max(self.t, self._t_pending) - self.t_init >= self.config.settle_s
 
     @property
     def resets(self) -> int:
@@ -276,6 +325,7 @@ class Tracker:
     # --- starting from a frame ------------------------------------------------------------
     def observe_frame(self, t: float, solution: Solution) -> None:
         """A frame solution at ``t``: starts the filter, or checks it against the frame."""
+        self.flush()
         good = bool(solution.success) and bool(solution.good_mask.all())
         if self.initialised and t - self.t_last > self.config.gap_s:
             self._stop("gap")
@@ -287,13 +337,14 @@ class Tracker:
                     self._start()
             return
         est = self.estimate(t)
+        good = solution.good_mask
         speed2 = (est.velocities**2).sum(-1)
-        tol = (speed2 * 0.1**2)[:, None, None] * np.eye(2)  # a frame mixes 100 ms of motion
-        bad = np.zeros(self.n_nodes, dtype=bool)
-        for node in np.flatnonzero(solution.good_mask):
-            d = est.positions[node] - solution.positions[node]
-            cov = est.covariances[node] + solution.covariances[node] + tol[node] + 1e-8 * np.eye(2)
-            bad[node] = float(d @ np.linalg.solve(cov, d)) > self.config.consistency_chi2
+        tol = speed2 * 0.1**2 + 1e-8  # a frame mixes 100 ms of motion
+        d = np.where(good[:, None], est.positions - solution.positions, 0.0)
+        cov = est.covariances + np.where(good[:, None, None], solution.covariances, 0.0)
+        a_, b_, c_ = cov[:, 0, 0] + tol, cov[:, 0, 1], cov[:, 1, 1] + tol
+        chi2 = (c_ * d[:, 0] ** 2 - 2 * b_ * d[:, 0] * d[:, 1] + a_ * d[:, 1] ** 2) / (a_ * c_ - b_ * b_)
+        bad = good & (chi2 > self.config.consistency_chi2)
         self._disagree = np.where(bad, self._disagree + 1, 0)
         if (self._disagree >= self.config.confirm_frames).any():
             self._stop("frame disagrees")
@@ -316,8 +367,8 @@ class Tracker:
         coef = inv @ design.T @ pos.reshape(m, -1)  # (2, N*2): position at t, velocity
         p_fit, v_fit = coef[0].reshape(-1, 2), coef[1].reshape(-1, 2)
         mean_cov = covs.mean(axis=0)
-        self.x = np.zeros(2 * k)
-        self.P = np.zeros((2 * k, 2 * k))
+        self.x[:] = 0.0
+        self.P[:] = 0.0
         self._reset_monitors()
         moving, hovering = [], []
         for node in range(self.n_nodes):
@@ -358,48 +409,53 @@ class Tracker:
         self.stats.resets += 1
 
     # --- the filter -----------------------------------------------------------------------
-    def _predict_into(self, x: np.ndarray, P: np.ndarray, dt: float) -> None:
-        """Constant-velocity prediction by ``dt`` >= 0 seconds, in place. Coordinates without a
-        velocity (hovering, static: zero velocity, zero velocity covariance, no process noise)
-        do not change, so only the moving ones' rows and columns are touched."""
-        if dt <= 0:
+    def _predict(self, dt: float) -> None:
+        """Constant-velocity prediction by ``dt`` >= 0 seconds, in place: x = F x,
+        P = F P F^T + Q, F = [[I, dt I], [0, I]], done as a row and a column operation on the
+        whole matrix. Coordinates without a velocity (hovering, static) have zero velocity and
+        zero velocity rows, so they do not change, and no process noise."""
+        if dt <= 0 or not len(self._active):
             return
         k = self.k
-        a = self._active
-        if not len(a):
+        xb, Pb = self._xb, self._Pb
+        xb[:k] += dt * xb[k: 2 * k]
+        Pb[:k] += dt * Pb[k: 2 * k]
+        Pb[:, :k] += dt * Pb[:, k: 2 * k]
+        q = self._q
+        Pb.flat[self._q_index] += np.concatenate((q * (dt**3 / 3), q * (dt**2 / 2), q * (dt**2 / 2), q * dt))
+
+    def set_heights(self, heights_m: Sequence[float], sigmas_m: Sequence[float]) -> None:
+        """Every node's height (metres, z up, one datum) and its standard deviation, for the
+        ranges fused from now on: a range is the slant distance sqrt(dx^2 + dy^2 + dz^2) with dz
+        the pair's height difference, its variance raised by (dz / range)^2 (s_i^2 + s_j^2). A
+        node whose height is NaN (unknown) has its ranges skipped; a range shorter than the
+        pair's |dz| is refused (``stats.inconsistent``). Default: every node at 0 m, exact."""
+        n = self.n_nodes
+        if len(heights_m) != n or len(sigmas_m) != n:
+            raise LocalizationError(f"tracker heights: one height and one sigma per node ({n}), got "
+                                    f"{len(heights_m)} and {len(sigmas_m)}")
+        if list(heights_m) == self._zl and list(sigmas_m) == self._zs:
             return
-        q = self._q[a]
-        v = a + k
-        if len(a) == k:
-            x[:k] += dt * x[k:]
-            A, B, C = P[:k, :k], P[:k, k:], P[k:, k:]
-            A += dt * (B + B.T) + (dt * dt) * C
-            B += dt * C
-            P[k:, :k] = B.T
-        else:
-            x[a] += dt * x[v]
-            M = P[:k, v]  # position rows, moving velocity columns (a copy: the old B)
-            Caa = P[np.ix_(v, v)]
-            P[:k, a] += dt * M
-            P[a, :k] += dt * M.T
-            P[np.ix_(a, a)] += (dt * dt) * Caa
-            P[np.ix_(a, v)] += dt * Caa
-            P[np.ix_(v, a)] += dt * Caa.T
-        P[a, a] += q * (dt**3 / 3)
-        P[a, v] += q * (dt**2 / 2)
-        P[v, a] += q * (dt**2 / 2)
-        P[v, v] += q * dt
+        self._zs = list(sigmas_m)
+        z = np.asarray(heights_m, dtype=float)
+        sz = np.asarray(sigmas_m, dtype=float)
+        known = np.isfinite(z)
+        self._zl = z.tolist()
+        self._z = np.where(known, z, 0.0)
+        self._zvar = np.where(known & np.isfinite(sz), sz * sz, 0.0)
+        self._flat = not (self._z.any() or self._zvar.any())
 
     def push(self, ranges: Iterable[Range]) -> None:
         """Fuse ranges (time-ordered by receive time); one notification's share one update."""
         group: list[Range] = []
-        for r in ranges:
-            if group and (r.t != group[0].t or r.tag != group[0].tag):
+        with single_thread():  # small matrices: BLAS threads only wait for each other
+            for r in ranges:
+                if group and (r.t != group[0].t or r.tag != group[0].tag):
+                    self._fuse(group)
+                    group = []
+                group.append(r)
+            if group:
                 self._fuse(group)
-                group = []
-            group.append(r)
-        if group:
-            self._fuse(group)
 
     def _fuse(self, group: list[Range]) -> None:
         cfg = self.config
@@ -414,16 +470,39 @@ class Tracker:
                 continue
             if self.correct is not None:
                 d = self.correct(r.tag, r.anchor, d)
+            dz = self._zl[e[0]] - self._zl[e[1]]
+            if dz:
+                if not math.isfinite(dz):
+                    self.stats.skipped += 1
+                    continue
+                if d < abs(dz):
+                    self.stats.inconsistent += 1
+                    continue
             rows.append((e[0], e[1], d))
         if not rows:
             return
         if not self.initialised:
             self.stats.skipped += len(rows)
             return
-        if t_meas - self.t_last > cfg.gap_s:
+        if t_meas - max(self.t_last, self._t_pending) > cfg.gap_s:
+            self.flush()
             self._stop("gap")
             self.stats.skipped += len(rows)
             return
+        if self._pending and t_meas - self._pending[0][0] > self._batch_s:
+            self.flush()
+        self._pending.append((t_meas, rows))
+        self._t_pending = max(self._t_pending, t_meas)
+
+    def flush(self) -> None:
+        """Fuse the ranges held back (at most batch_s of them: ``push`` defers them to fuse
+        them as one update); ``estimate`` and ``observe_frame`` call it."""
+        pending = self._pending
+        if not pending:
+            return
+        self._pending = []
+        cfg = self.config
+        t_meas = pending[0][0]
         if t_meas - self._snap_t >= cfg.snapshot_s:
             self._snapshots.append((self.t, self.x.copy(), self.P.copy(), np.stack([self.mode, self.frozen]),
                                     len(self._history)))
@@ -433,18 +512,26 @@ class Tracker:
                 del self._snapshots[0]
                 del self._history[:drop]
                 self._snapshots = [(a, b, c, d, i - drop) for a, b, c, d, i in self._snapshots]
-        self._history.append((t_meas, rows))
-        self._apply(t_meas, rows)
-        if self._monitor(t_meas):
+        self._history.extend(pending)
+        if len(pending) == 1:
+            rows = pending[0][1]
+            times = np.full(len(rows), t_meas)
+        else:
+            rows = [row for _, group in pending for row in group]
+            times = np.array([t for t, group in pending for _ in group])
+        self._apply(t_meas, rows, times)
+        if self._monitor(float(times.max())):
             self._refilter()
 
-    def _apply(self, t_meas: float, rows: list[tuple[int, int, float]], replay: bool = False) -> None:
+    def _apply(self, t_meas: float, rows: list[tuple[int, int, float]], times: np.ndarray,
+               replay: bool = False) -> None:
+        """Fuse ``rows`` measured at ``times`` (seconds, the first ``t_meas``), the state
+        predicted to t_meas first."""
         if t_meas > self.t:
-            self._predict_into(self.x, self.P, t_meas - self.t)
+            self._predict(t_meas - self.t)
             self.t = t_meas
-        self.t_last = max(self.t_last, t_meas)
-        back = t_meas - self.t  # <= 0: retrodict a late range
-        self._update(rows, back, t_meas, replay)
+        self.t_last = max(self.t_last, float(times.max()))
+        self._update(rows, times, replay)
 
     def _refilter(self) -> None:
         """A manoeuvre began inside the last lookback_s: fuse that stretch again from the
@@ -454,105 +541,201 @@ class Tracker:
             return
         t0, x0, P0, mode0, start = self._snapshots[0]
         mode_now = self.mode.copy()
-        self.x, self.P, self.t = x0.copy(), P0.copy(), t0
+        self.x[:], self.P[:], self.t = x0, P0, t0
         self.mode, self.frozen = mode0[0].copy(), mode0[1].astype(bool)
         for node in np.flatnonzero(mode_now == MOVING):
             if self.mode[node] != MOVING:
                 self._manoeuvre(int(node), count=False)
         self._set_q()
-        for t_meas, rows in self._history[start:]:
-            self._apply(t_meas, rows, replay=True)
+        # the stretch is fused again in batches of 2.5 batch_s (one update each, every range at
+        # its own time through the velocity), not notification by notification
+        hist = self._history[start:]
+        step = 2.5 * self._batch_s
+        i = 0
+        while i < len(hist):
+            t0 = hist[i][0]
+            j = i
+            rows: list[tuple[int, int, float]] = []
+            times: list[float] = []
+            while j < len(hist) and hist[j][0] - t0 <= step:
+                rows.extend(hist[j][1])
+                times.extend([hist[j][0]] * len(hist[j][1]))
+                j += 1
+            self._apply(t0, rows, np.array(times), replay=True)
+            i = j
         self._snapshots = []
         self._history = []
         self._snap_t = -math.inf
 
-    def _update(self, rows: list[tuple[int, int, float]], back: float, t_meas: float, replay: bool = False) -> None:
-        """One scalar update per range, each gated on its own innovation (sequential updates
-        equal one joint update for independent ranges, and keep LAPACK, with its thread pool,
-        out of the per-range path)."""
+    def _update(self, rows: list[tuple[int, int, float]], times: np.ndarray, replay: bool = False) -> None:
+        """Ranges (i, j, metres) measured at ``times`` (seconds, in time order) fused as the
+        sequence of scalar updates they equal (each gated on its innovation given the ranges
+        before it; beyond huber_k sigma down-weighted, its variance inflated so that it pulls as
+        one at huber_k sigma would: an NLOS range inside the gate moves the state little), but
+        carried out in the space of the m ranges (``_gains``): the whitened innovations
+        e = L^-1 nu are those sequential ones, so the ranges up to the first one the gate or
+        the Huber weight must treat are fused at once (x += e^T W, P -= W^T W, one BLAS call:
+        P stays symmetric), that one is decided, and the rest go on conditioned on those fused
+        (``_one_by_one``)."""
         cfg = self.config
-        k = self.k
-        x, P = self.x, self.P
-        sigma2 = cfg.sigma_m**2
-        gate, score_clip, gated_clip = cfg.gate_chi2, cfg.score_clip, cfg.gated_clip
-        rejected = 0
-        nis_acc = []
-        for i, j, d in rows:
-            ci, ai = self._pcols[i], self._paxes[i]
-            cj, aj = self._pcols[j], self._paxes[j]
-            pi = x[ci] + back * x[k + ci] if back else x[ci]
-            pj = x[cj] + back * x[k + cj] if back else x[cj]
-            dx = (self._fill(pi, ai) - self._fill(pj, aj))
-            r = math.hypot(dx[0], dx[1])
-            u = dx / max(r, 1e-9)
-            nz = np.concatenate((ci, cj))
-            hv = np.concatenate((u[ai], -u[aj]))
-            if back:
-                nz = np.concatenate((nz, nz + k))
-                hv = np.concatenate((hv, hv * back))
-            ph = P[:, nz] @ hv
-            s_row = float(hv @ ph[nz]) + sigma2
-            nu = d - r
-            nis = nu * nu / s_row
-            ok = nis <= gate
+        m = len(rows)
+        arr = np.array(rows)
+        ij = arr[:, :2].astype(np.intp)
+        dist = arr[:, 2]
+        xb, Pb = self._xb, self._Pb
+        got = self._gains(ij, dist, times)
+        if got is not None and float(np.abs(got[2]).max()) ** 2 <= min(cfg.huber_k**2, cfg.gate_chi2):
+            # every range within huber_k sigma: all at once (the common case)
+            u, sd, e, W, _, _ = got
+            xb += e @ W
+            dgemm(-1.0, W, W, 1.0, Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
+            rejected, nis_acc = 0, e * e
             if not replay:
-                c = (score_clip if ok else gated_clip) * math.sqrt(s_row)
-                w = min(max(nu, -c), c) / s_row
-                ux, uy = float(u[0]), float(u[1])
-                self._score(i, w * ux, w * uy, ux * ux / s_row, ux * uy / s_row, uy * uy / s_row, t_meas)
-                self._score(j, -w * ux, -w * uy, ux * ux / s_row, ux * uy / s_row, uy * uy / s_row, t_meas)
-                self._touched.add(i)
-                self._touched.add(j)
-            self.node_last[i] = self.node_last[j] = t_meas
-            if not ok:
-                rejected += 1
-                continue
-            nis_acc.append(nis)
-            # Huber: a range beyond huber_k sigma is down-weighted (its variance inflated so
-            # that it pulls as one at huber_k sigma would), so an NLOS range inside the gate
-            # moves the state little
-            z = math.sqrt(nis)
-            if z > cfg.huber_k:
-                s_row += (z / cfg.huber_k - 1.0) * s_row
-            x += ph * (nu / s_row)
-            dger(-1.0 / s_row, ph, ph, a=P.T, overwrite_a=True)  # P -= ph ph^T / s, in place
+                inv_s = 1.0 / (sd * sd)
+                c = cfg.score_clip * sd
+                scores = np.empty((m, 5))
+                scores[:, :2] = (np.clip(e * sd, -c, c) * inv_s)[:, None] * u
+                scores[:, 2:] = u[:, (0, 0, 1)] * u[:, (0, 1, 1)] * inv_s[:, None]
+        else:
+            rejected, nis_acc, scores = self._one_by_one(got, replay) if got is not None else \
+                (0, np.zeros(0), np.zeros((m, 5)))
+        nodes = ij.T.ravel()
+        self.node_last[nodes] = np.concatenate((times, times))
         if not replay:
-            m = len(rows)
+            t_meas = float(times.max())
+            if times[0] != t_meas:  # each range's terms decayed from its own time to t_meas
+                age = np.exp((times - t_meas) / cfg.detect_tau_s)
+                scores[:, :2] *= age[:, None]
+                scores[:, 2:] *= (age * age)[:, None]
+            decay = np.exp((self.t_score[nodes] - t_meas) / cfg.detect_tau_s)
+            self.score5[nodes] *= decay[:, None] ** self._pow5
+            self.t_score[nodes] = t_meas
+            terms = np.concatenate((scores, scores))
+            terms[m:, :2] *= -1.0
+            np.add.at(self.score5, nodes, terms)
+            self._touched.update(nodes.tolist())
             self.stats.ranges += m
             self.stats.accepted += m - rejected
             self.stats.rejected += rejected
             self._window(t_meas, nis_acc, rejected, m)
 
-    @staticmethod
-    def _fill(values: np.ndarray, axes: np.ndarray) -> np.ndarray:
-        out = np.zeros(2)
-        out[axes] = values
-        return out
+    def _one_by_one(self, got: tuple[np.ndarray, ...], replay: bool) -> tuple[int, np.ndarray, np.ndarray]:
+        """Some range is beyond huber_k sigma: the ranges up to the first such one are fused at
+        once, that one is gated or Huber-weighted, and the rest go again, conditioned on those
+        fused, in the space of the ranges: with L the Cholesky factor, the rest's H P and
+        innovation given the ones fused are L_rr W_r and L_rr e_r, and their S is L_rr L_rr^T
+        (plus the Huber-weighted range's extra variance). ``got`` is ``_gains``' answer.
+        Returns the count rejected, the accepted ranges' NIS and the score terms."""
+        cfg = self.config
+        u, sd, e, W, _, L = got
+        m = len(e)
+        huber2 = cfg.huber_k**2
+        sel = np.arange(m)  # the rows of e, W, L: ranges neither fused nor rejected
+        decided = np.zeros(m, dtype=bool)  # Huber-weighted, its score taken
+        nis_rec = np.zeros(m)
+        accepted = np.zeros(m, dtype=bool)
+        scores = np.zeros((m, 5))
+        rejected = 0
+        xb, Pb = self._xb, self._Pb
+        while len(sel):
+            nis = e * e
+            bad = np.flatnonzero((nis > huber2) & ~decided[sel])
+            f = int(bad[0]) if len(bad) else len(sel)
+            if f:
+                rows_f = sel[:f]
+                new = ~decided[rows_f]
+                nis_rec[rows_f[new]] = nis[:f][new]
+                accepted[rows_f] = True
+                if not replay and new.any():
+                    sdn, en, un = sd[:f][new], e[:f][new], u[rows_f[new]]
+                    inv_s = 1.0 / (sdn * sdn)
+                    c = cfg.score_clip * sdn
+                    scores[rows_f[new], :2] = (np.clip(en * sdn, -c, c) * inv_s)[:, None] * un
+                    scores[rows_f[new], 2:] = un[:, (0, 0, 1)] * un[:, (0, 1, 1)] * inv_s[:, None]
+                xb += e[:f] @ W[:f]
+                dgemm(-1.0, W[:f], W[:f], 1.0, Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
+            if f == len(sel):
+                break
+            a = sel[f]
+            s_row, nu_a = float(sd[f] ** 2), float(e[f] * sd[f])
+            ok = nis[f] <= cfg.gate_chi2
+            c = (cfg.score_clip if ok else cfg.gated_clip) * float(sd[f])
+            w = min(max(nu_a, -c), c) / s_row
+            scores[a, :2] = w * u[a]
+            scores[a, 2:] = u[a, (0, 0, 1)] * u[a, (0, 1, 1)] / s_row
+            decided[a] = True
+            Lr = L[f:, f:]
+            G, nu, S = Lr @ W[f:], Lr @ e[f:], Lr @ Lr.T
+            if ok:  # its innovation's variance s_row scaled by z / huber_k
+                S[0, 0] += s_row * (math.sqrt(float(nis[f])) / cfg.huber_k - 1.0)
+                nis_rec[a] = nis[f]
+                sel = sel[f:]
+            else:
+                G, nu, S = G[1:], nu[1:], S[1:, 1:]
+                rejected += 1
+                sel = sel[f + 1:]
+            if not len(sel):
+                break
+            L, info = dpotrf(S, lower=1, clean=1)
+            if info != 0:
+                break
+            Linv, info = dtrtri(L, lower=1)
+            if info != 0:
+                break
+            sd, e, W = np.diag(L).copy(), Linv @ nu, Linv @ G
+        return rejected, nis_rec[accepted], scores
 
-    def _pos(self, x: np.ndarray, node: int, back: float) -> np.ndarray:
-        c = self.col[node]
-        k = self.k
-        out = np.zeros(2)
-        for a in range(2):
-            if c[a] >= 0:
-                out[a] = x[c[a]] + back * x[k + c[a]]
-        return out
+    def _gains(self, ij: np.ndarray, dist: np.ndarray, times: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """For ranges between nodes ij (m, 2), ``dist`` metres at ``times``: the measurement
+        gradients u (m, 2) of range over the first node's position,
+        the conditional standard deviations sd (m,), the whitened innovations e (m,) and the
+        whitened gains W (m, N) = L^-1 H P, with L L^T = H P H^T + R. A range at time t sees
+        p + (t - t_state) v, and the process noise over |t - t_state| adds to its variance;
+        a height difference dz makes it a slant range, with (dz / r)^2 of the heights'
+        variance added; R (m,), the ranges' own variances; and L. None when S is not positive
+        definite."""
+        cfg = self.config
+        m = len(dist)
+        xb, Pb = self._xb, self._Pb
+        back = times - self.t
+        moving = bool(len(self._active)) and bool(back.any())
+        idx = self._pc[ij].reshape(m, 4)  # state indices of the two nodes' positions
+        xp = xb[idx]
+        dx = xp[:, :2] - xp[:, 2:]
+        if moving:
+            vidx = self._vc[ij].reshape(m, 4)
+            xv = xb[vidx]
+            dx += back[:, None] * (xv[:, :2] - xv[:, 2:])
+        R = np.full(m, cfg.sigma_m**2)
+        if self._flat:
+            r = np.hypot(dx[:, 0], dx[:, 1])
+        else:
+            zz = self._z[ij]
+            dz = zz[:, 0] - zz[:, 1]
+            r = np.sqrt((dx * dx).sum(1) + dz * dz)  # slant range predicted, metres
+            R = R + (dz / r) ** 2 * self._zvar[ij].sum(1)
+        u = dx / r[:, None]
+        hv = np.concatenate((u, -u), axis=1)
+        if moving:
+            R = R + (np.abs(back) ** 3 / 3.0) * (self._qb[idx] * hv * hv).sum(1)
+            idx = np.concatenate((idx, vidx), axis=1)
+            hv = np.concatenate((hv, back[:, None] * hv), axis=1)
+        G = np.matmul(hv[:, None, :], Pb[idx])[:, 0, :]  # (m, N) = H P
+        S = np.einsum("abs,bs->ab", G[:, idx], hv)  # (m, m) = H P H^T
+        S.flat[:: m + 1] += R
+        L, info = dpotrf(S, lower=1, clean=1)
+        if info != 0:
+            return None
+        Linv, info = dtrtri(L, lower=1)
+        if info != 0:
+            return None
+        return u, np.diag(L).copy(), Linv @ (dist - r), Linv @ G, R, L
 
-    def _score(self, node: int, gx: float, gy: float, ixx: float, ixy: float, iyy: float, t: float) -> None:
-        decay = math.exp(-(t - self.t_score[node]) / self.config.detect_tau_s)
-        self.t_score[node] = t
-        g, info = self.score[node], self.score_info[node]
-        d2 = decay * decay
-        g[0] = g[0] * decay + gx
-        g[1] = g[1] * decay + gy
-        info[0, 0] = info[0, 0] * d2 + ixx
-        info[0, 1] = info[1, 0] = info[0, 1] * d2 + ixy
-        info[1, 1] = info[1, 1] * d2 + iyy
-
-    def _window(self, t: float, nis: list[float], rejected: int, total: int) -> None:
+    def _window(self, t: float, nis: list[float] | np.ndarray, rejected: int, total: int) -> None:
         decay = math.exp(-(t - self._t_window) / self.config.window_s)
         self._t_window = t
-        self._nis_sum = self._nis_sum * decay + float(sum(nis))
+        self._nis_sum = self._nis_sum * decay + float(np.sum(nis))
         self._nis_weight = self._nis_weight * decay + len(nis)
         self._reject_weight = self._reject_weight * decay + rejected
         self._total_weight = self._total_weight * decay + total
@@ -571,48 +754,57 @@ class Tracker:
         if self.x[cy] < 0:
             self._stop("mirror")
             return False
-        k = self.k
-        changed = started = False
         touched, self._touched = self._touched, set()
-        for node in touched:
-            cols = self.col[node][self.col[node] >= 0]
-            if not len(cols) or node in self.static:
-                continue
-            if self.mode[node] == HOVER:
-                info = self.score_info[node]
-                g = self.score[node]
-                if len(cols) == 1:
-                    stat = g[0] ** 2 / info[0, 0] if info[0, 0] > 0 else 0.0
-                else:
-                    det = info[0, 0] * info[1, 1] - info[0, 1] ** 2
-                    stat = (info[1, 1] * g[0] ** 2 - 2 * info[0, 1] * g[0] * g[1] + info[0, 0] * g[1] ** 2) / det \
-                        if det > 1e-12 * max(info[0, 0] * info[1, 1], 1e-300) else 0.0
-                # a node on the x axis has one coordinate: its x, and the projection of its score
-                if stat > cfg.detect_chi2:
-                    # a formation starts and stops together: every moving node changes level
-                    for other in range(self.n_nodes):
-                        if self.mode[other] == HOVER and other not in self.static and other != self.gauge[0]:
-                            self._manoeuvre(other)
-                    changed = started = True
-                    break
-                if not self.frozen[node]:
-                    v = self.x[k + cols]
-                    if np.abs(v).max() < cfg.steady_speed_ms and self._mahalanobis(v, k + cols) < 2.0:
-                        self._freeze(node)
-                        changed = True
+        if not touched:
+            return False
+        nodes = np.fromiter(touched, np.intp, len(touched))
+        nodes = nodes[self._monitored[nodes]]
+        changed = started = False
+        hov = nodes[self.mode[nodes] == HOVER]
+        mov = nodes[self.mode[nodes] != HOVER]
+        xb, Pb = self._xb, self._Pb
+        if len(hov):
+            gx, gy, ixx, ixy, iyy = self.score5[hov].T
+            one = self._one_coord[hov]  # the x-axis node: its x only, the projection of its score
+            det = ixx * iyy - ixy * ixy
+            with np.errstate(divide="ignore", invalid="ignore"):
+                stat = np.where(one, np.where(ixx > 0, gx * gx / ixx, 0.0),
+                                np.where(det > 1e-12 * np.maximum(ixx * iyy, 1e-300),
+                                         (iyy * gx * gx - 2 * ixy * gx * gy + ixx * gy * gy) / det, 0.0))
+            if (stat > cfg.detect_chi2).any():
+                # a formation starts and stops together: every moving node changes level
+                for other in range(self.n_nodes):
+                    if self.mode[other] == HOVER and other not in self.static and other != self.gauge[0]:
+                        self._manoeuvre(other)
+                changed = started = True
+                mov = mov[:0]
             else:
-                # back to the steady level once the velocity has held still (any velocity) for hover_hold_s
-                v = self.x[k + cols]
-                spread = max(cfg.steady_sigmas * math.sqrt(float(self.P[k + cols, k + cols].sum())),
-                             cfg.steady_speed_ms)
-                if not math.isfinite(self.quiet_since[node]) or np.abs(v - self.v_ref[node, :len(cols)]).max() > spread:
-                    self.quiet_since[node] = t
-                    self.v_ref[node, :len(cols)] = v
-                elif t - self.quiet_since[node] >= cfg.hover_hold_s:
-                    self.mode[node] = HOVER
-                    self.score[node] = 0.0
-                    self.score_info[node] = 0.0
-                    changed = True
+                cand = hov[~self.frozen[hov]]
+                if len(cand):
+                    vi = self._vc[cand]
+                    v = xb[vi]
+                    B = Pb[vi[:, :, None], vi[:, None, :]]
+                    B[:, 1, 1] += self._one_coord[cand]  # the dummy's zero variance: v_y = 0 over 1
+                    a_, b_, d_ = B[:, 0, 0], B[:, 0, 1], B[:, 1, 1]
+                    det = a_ * d_ - b_ * b_
+                    with np.errstate(divide="ignore", invalid="ignore"):
+                        maha = np.where(det > 0, (d_ * v[:, 0] ** 2 - 2 * b_ * v[:, 0] * v[:, 1]
+                                                  + a_ * v[:, 1] ** 2) / det, np.inf)
+                    for node in cand[(np.abs(v).max(1) < cfg.steady_speed_ms) & (maha < 2.0)]:
+                        self._freeze(int(node))
+                        changed = True
+        if len(mov):
+            # back to the steady level once the velocity has held still (any velocity) for hover_hold_s
+            vi = self._vc[mov]
+            v = xb[vi]
+            spread = np.maximum(cfg.steady_sigmas * np.sqrt(Pb[vi, vi].sum(1)), cfg.steady_speed_ms)
+            moved = ~np.isfinite(self.quiet_since[mov]) | (np.abs(v - self.v_ref[mov]).max(1) > spread)
+            self.quiet_since[mov[moved]] = t
+            self.v_ref[mov[moved]] = v[moved]
+            for node in mov[~moved & (t - self.quiet_since[mov] >= cfg.hover_hold_s)]:
+                self.mode[node] = HOVER
+                self.score5[node] = 0.0
+                changed = True
         if changed:
             self._set_q()
         return started
@@ -629,12 +821,17 @@ class Tracker:
             return math.inf
         return (d * v[0] ** 2 - 2 * b * v[0] * v[1] + a * v[1] ** 2) / det
 
-    def _set_q(self) -> None:
-        cfg = self.config
-        psd = np.where(self.mode == MOVING, cfg.accel_psd_m2s3, cfg.hover_psd_m2s3)
-        psd[self.frozen] = 0.0
-        self._q = np.where(self.moves, psd[self.coord_node], 0.0)
-        self._active = np.flatnonzero(self._q > 0)
+    def _set_q(self, q: np.ndarray | None = None) -> None:
+        """Process noise per position coordinate (m^2/s^3, zero: no velocity state) from the
+        nodes' motion levels, or ``q``."""
+        if q is None:
+            cfg = self.config
+            psd = np.where(self.mode == MOVING, cfg.accel_psd_m2s3, cfg.hover_psd_m2s3)
+            psd[self.frozen] = 0.0
+            q = np.where(self.moves, psd[self.coord_node], 0.0)
+        self._q = q
+        self._qb[: self.k] = q
+        self._active = np.flatnonzero(q > 0)
 
     def _freeze(self, node: int) -> None:
         """A steady node whose velocity is indistinguishable from zero hovers: its velocity is
@@ -660,27 +857,22 @@ class Tracker:
     def estimate(self, t: float | None = None) -> TrackEstimate:
         """Positions, velocities and covariances predicted to ``t`` (default: the filter's time);
         the filter itself is left as it is."""
-        n, k = self.n_nodes, self.k
+        self.flush()
+        n = self.n_nodes
         t = self.t if t is None else t
-        x, P = self.x.copy(), self.P.copy()
-        if math.isfinite(self.t):
-            self._predict_into(x, P, t - self.t)
-        pos = np.zeros((n, 2))
-        vel = np.zeros((n, 2))
-        cov = np.zeros((n, 2, 2))
-        vcov = np.zeros((n, 2, 2))
-        for node in range(n):
-            for a in range(2):
-                ca = self.col[node, a]
-                if ca < 0:
-                    continue
-                pos[node, a] = x[ca]
-                vel[node, a] = x[k + ca]
-                for b in range(2):
-                    cb = self.col[node, b]
-                    if cb >= 0:
-                        cov[node, a, b] = P[ca, cb]
-                        vcov[node, a, b] = P[k + ca, k + cb]
+        dt = t - self.t if math.isfinite(self.t) and t > self.t else 0.0
+        # each node's blocks of the constant-velocity prediction F P F^T + Q, nothing else
+        xb, Pb, pc, vc = self._xb, self._Pb, self._pc, self._vc
+        vel = xb[vc]
+        pos = xb[pc] + dt * vel
+        A = Pb[pc[:, :, None], pc[:, None, :]]
+        B = Pb[pc[:, :, None], vc[:, None, :]]
+        vcov = Pb[vc[:, :, None], vc[:, None, :]]
+        cov = A + dt * (B + B.transpose(0, 2, 1)) + (dt * dt) * vcov
+        if dt:
+            q = self._qb[pc]
+            cov[:, (0, 1), (0, 1)] += q * (dt**3 / 3)
+            vcov[:, (0, 1), (0, 1)] += q * dt
         flags = np.zeros(n, dtype=int)
         converged = self.converged
         if not converged:
@@ -692,4 +884,6 @@ class Tracker:
         if not self.initialised:
             pos[:] = np.nan
             vel[:] = np.nan
-        return TrackEstimate(t, pos, vel, cov, vcov, flags, converged)
+        ages = np.maximum(t - self.node_last, 0.0)
+        ages[self.gauge[0]] = 0.0
+        return TrackEstimate(t, pos, vel, cov, vcov, flags, converged, ages)
