@@ -3,6 +3,10 @@ a bridge config wired to them.
 
 The world frame is the relative frame of the starting layout (node 0 at the origin, node
 1 on +x, z up); a vehicle's local NED is that frame with heading 0 (north = x, east = -y).
+Heights follow the bridge's rule (``Bridge.node_heights``): a node that is not a vehicle stands
+at its network-file height; a vehicle's antenna is at its node's network height (its take-off
+height) plus its altitude above where it took off (minus its NED down), so the simulated radios
+range the 3-D slant distances the bridge reduces with the vehicles' LOCAL_POSITION_NED.
 """
 
 from __future__ import annotations
@@ -28,13 +32,16 @@ class World:
     node_of_vehicle: dict[int, int]
     """system id -> node"""
     fixed_xyz: np.ndarray
-    """(N, 3) positions of nodes that are not vehicles (world frame, z up)."""
+    """(N, 3) positions of nodes that are not vehicles (world frame, z up); a vehicle's row holds
+    its take-off height."""
 
     def true_positions(self, _t: float = 0.0) -> np.ndarray:
-        """(N, 3) true positions in the world frame, z up."""
+        """(N, 3) true antenna positions in the world frame, z up, metres."""
         out = self.fixed_xyz.copy()
         for v in self.fleet.vehicles:
-            out[self.node_of_vehicle[v.system_id]] = ned_to_relative(*v.true_pos, 0.0)
+            k = self.node_of_vehicle[v.system_id]
+            x, y, up = ned_to_relative(*v.true_pos, 0.0)
+            out[k] = (x, y, self.fixed_xyz[k, 2] + up)
         return out
 
     def vehicle(self, node: int) -> MockVehicle:
@@ -62,7 +69,7 @@ def build_world(network: Network, layout_xy: np.ndarray, flavour: str = "ardupil
     EKF has a position ``ekf_start_s`` after the poses start."""
     nodes = [n for n in network.nodes if n.mavlink_system_id is not None]
     ports = free_udp_ports(len(nodes))
-    fixed = np.c_[np.asarray(layout_xy, dtype=float), np.zeros(network.n_nodes)]
+    fixed = np.c_[np.asarray(layout_xy, dtype=float)[:, :2], network.heights()]
     vehicles = []
     for node, port in zip(nodes, ports, strict=True):
         x, y = layout_xy[node.id]

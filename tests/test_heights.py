@@ -84,7 +84,7 @@ hovering vehicle's is exact; the climber's is off by the time between its latest
 LOCAL_POSITION_NED (10 Hz) and the frame's ranges (up to 0.15 s old), about +-0.05 s, at 1 m/s."""
 
 
-def _bound(xyz: np.ndarray, network, sigma: float, height_sigmas: list[float]) -> np.ndarray:
+def horizontal_bound(xyz: np.ndarray, network, sigma: float, height_sigmas: list[float]) -> np.ndarray:  # noqa: ANN001
     """The CRLB of the horizontal solve at the true 3-D layout, each edge's sigma reduced to
     horizontal with the true height difference and the heights' standard deviations."""
     from uwb2mav.solver.localization import crlb
@@ -138,7 +138,7 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
                 return
             flat = solve(bridge.assembler.node_ranges(frame, None), net.n_nodes)  # heights ignored
             rows.append((truth, sol.positions.copy(), sol.flags.copy(), flat.positions,
-                         _bound(truth, net, config.sigma_m, height_sigmas), bridge.node_heights()[0]))
+                         horizontal_bound(truth, net, config.sigma_m, height_sigmas), bridge.node_heights()[0]))
 
         bridge.listeners.append(sample)
         try:
@@ -277,7 +277,7 @@ def test_offline_path_reduces_with_the_network_heights(tmp_path) -> None:  # noq
     xyz = np.c_[GROUND_AND_VEHICLES_XY, heights]
     path = record_simulation(tmp_path / "masts.jsonl", net, static_positions(xyz[:, :2], heights),
                              ErrorModel(sigma_m=0.03, quantise=False), seed=12, duration_s=40.0)
-    bound = _bound(xyz, net, 0.03, [0.0] * 5)[1:]
+    bound = horizontal_bound(xyz, net, 0.03, [0.0] * 5)[1:]
     for network, at_bound in ((net, True), (compound_network(5), False)):
         sol = solve_recording(path, network, sigma=0.03).solution
         good = sol.flags == 0

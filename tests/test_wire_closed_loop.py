@@ -1,6 +1,8 @@
 """Closed loop with a frame heading of -50 degrees and noisy ranges: mock vehicles fuse the
-bridge's poses, one flies on them to a point given in the relative frame, and the simulated
-radios range between the vehicles' true positions. The world is built here with its own
+bridge's poses, one flies on them to a point given in the relative frame, holds there, climbs
+at 1 m/s and holds again, while the simulated radios range between the vehicles' true 3-D
+positions (ground modules at 0 m, the flier at its true height) and the bridge reduces the
+slant ranges with the flier's LOCAL_POSITION_NED. The world is built here with its own
 rotation (north = x cos h + y sin h, east = x sin h - y cos h, its own inverse), not the
 product's; expected positions are literal."""
 
@@ -10,6 +12,7 @@ import math
 import time
 
 import numpy as np
+import pytest
 
 from sitl.dwm_network import ErrorModel, SimulatedNetwork
 from sitl.source import SimulatedNotifications
@@ -19,15 +22,28 @@ from uwb2mav.bridge_config import BridgeConfig, VehicleLink
 from uwb2mav.io.sources import DecodedSource
 from uwb2mav.mavlink.mav import mavlink
 
+from .test_heights import horizontal_bound
+
 HEADING_DEG = -50.0
 START = np.array([[0.0, 0.0], [3.0, 0.0], [0.9, 2.7], [3.75, 3.45]])
 GOAL_3 = (3.0, 2.6)
-"""Where node 3 is sent, relative frame, metres."""
+"""Where node 3 is sent, relative frame, metres. It ranges to nodes 0 and 1 only (same_side)."""
 YAW = -0.4
 GUIDED = 4
 POS_ONLY = 0b110111111000
-FLIGHT_ALT_M = 0.4
-"""The flier's take-off altitude (the bridge reduces its slant ranges with its live height)."""
+POS_VEL = 0b110111000000
+FLIGHT_ALT_M = 1.0
+"""The flier's take-off altitude, metres above the ground modules."""
+CLIMB_MS = 1.0
+BRAKE_MS2 = 0.5
+SETTLE_S, HOLD_S = 1.0, 2.8
+"""At each hold the steady-state error is the mean over SETTLE_S..HOLD_S after arrival (the
+formation tests' window)."""
+STEADY_M = 0.10
+"""The formation tests' steady-state bound."""
+FLIER_HEIGHT_SIGMA_M = 0.01
+"""The flier's live-height standard deviation given to the bridge: the mock's LOCAL_POSITION_NED
+carries its true height (a perfect barometer); what is left is the time between it and the ranges."""
 
 
 def rot() -> np.ndarray:
@@ -35,65 +51,133 @@ def rot() -> np.ndarray:
     return np.array([[math.cos(h), math.sin(h)], [math.sin(h), -math.cos(h)]])
 
 
-def test_closed_loop_with_heading_flies_to_a_relative_point_and_reads_clean(paper_network) -> None:
+def fly(network, levels: tuple[float, ...]) -> dict:  # noqa: ANN001
+    """Take off to ``levels[0]`` m, fly node 3 to GOAL_3 and hold; then climb at CLIMB_MS to each
+    next level and hold. Returns per-frame samples and the vehicles."""
     r = rot()
     ports = free_udp_ports(4)
     vehicles = [MockVehicle(30 + k, ports[k], "ardupilot", position_ned=(*(r @ START[k]), 0.0), yaw_rad=YAW,
                             limits=Limits(max_speed_ms=0.6, max_accel_ms2=1.0)) for k in range(4)]
 
-    def truth(_t: float) -> np.ndarray:
-        return np.array([r @ v.true_pos[:2] for v in vehicles])  # r is its own inverse
+    def truth(_t: float) -> np.ndarray:  # r is its own inverse; z up, the ground modules' antennas at 0 m
+        return np.array([[*(r @ v.true_pos[:2]), -v.true_pos[2]] for v in vehicles])
 
-    links = tuple(VehicleLink(k, f"udpout:127.0.0.1:{v.port}", v.system_id, "ardupilot", "odometry")
+    links = tuple(VehicleLink(k, f"udpout:127.0.0.1:{v.port}", v.system_id, "ardupilot", "odometry",
+                              height_sigma_m=FLIER_HEIGHT_SIGMA_M if k == 3 else 0.1)
                   for k, v in enumerate(vehicles))
-    config = BridgeConfig(paper_network, None, "sim://", links, heading_rad=math.radians(HEADING_DEG))
-    sim = SimulatedNetwork(paper_network, truth, ErrorModel(), seed=5)
-    source = DecodedSource(SimulatedNotifications(sim, speed=1.0, duration_s=60.0), paper_network)
+    config = BridgeConfig(network, None, "sim://", links, heading_rad=math.radians(HEADING_DEG))
+    height_sigmas = [*network.height_sigmas()[:3], FLIER_HEIGHT_SIGMA_M]
+    sim = SimulatedNetwork(network, truth, ErrorModel(), seed=5)
+    source = DecodedSource(SimulatedNotifications(sim, speed=1.0, duration_s=90.0), network)
     hover_errors: list[list[float]] = []
+    samples: list[tuple] = []
+    holds: list[tuple[float, float]] = []
+    """(level, range-clock time of arrival)"""
+    flier = vehicles[3]
+    state = {"phase": "ground", "level": 0, "t0": 0.0, "z": 0.0}
+
+    def setpoint(xy: np.ndarray, up: float, climb: float) -> None:
+        flier.handle(flier.mav.set_position_target_local_ned_encode(
+            0, flier.system_id, 1, mavlink.MAV_FRAME_LOCAL_NED, POS_VEL if climb else POS_ONLY, xy[0], xy[1], -up,
+            0, 0, -climb, 0, 0, 0, 0, 0))
+
     with Fleet(vehicles):
         bridge = Bridge(config, source).start()
         deadline = time.monotonic() + 15.0
         while not all(bridge.vehicle_links[k].latest(v.system_id, "ATTITUDE") for k, v in enumerate(vehicles)):
             assert time.monotonic() < deadline
             time.sleep(0.05)
-        flier = vehicles[3]
-        state = {"sent": False, "took_off": False}
 
-        def on_frame(frame, _sol) -> None:  # noqa: ANN001
+        def on_frame(frame, sol) -> None:  # noqa: ANN001
             if frame.index > 10:
                 hover_errors.append([float(np.hypot(*(v.estimate[:2] - v.true_pos[:2]))) for v in vehicles[:3]])
+            xyz = truth(0.0)
+            target = r @ np.array(GOAL_3)
             with flier.lock:
+                phase, up = state["phase"], -flier.true_pos[2]
                 # ArduPilot's order: GUIDED and arming once the EKF has a position, takeoff, then the setpoint
-                if not state["took_off"] and flier.position_ok():
-                    state["took_off"] = True
-                    flier.handle(flier.mav.command_long_encode(flier.system_id, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
-                                                               1, GUIDED, 0, 0, 0, 0, 0))
-                    flier.handle(flier.mav.command_long_encode(flier.system_id, 1,
-                                                               mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0,
-                                                               0, 0, 0))
-                    flier.handle(flier.mav.command_long_encode(flier.system_id, 1, mavlink.MAV_CMD_NAV_TAKEOFF, 0,
-                                                               0, 0, 0, 0, 0, 0, FLIGHT_ALT_M))
-                elif state["took_off"] and not state["sent"] and flier.true_pos[2] < -0.8 * FLIGHT_ALT_M:
-                    state["sent"] = True
-                    target = r @ np.array(GOAL_3)
-                    flier.handle(flier.mav.set_position_target_local_ned_encode(
-                        0, flier.system_id, 1, mavlink.MAV_FRAME_LOCAL_NED, POS_ONLY, target[0], target[1],
-                        -FLIGHT_ALT_M, 0, 0, 0, 0, 0, 0, 0, 0))
+                if phase == "ground" and flier.position_ok():
+                    state["phase"] = "takeoff"
+                    for command, params in ((mavlink.MAV_CMD_DO_SET_MODE, (1, GUIDED, 0, 0, 0, 0, 0)),
+                                            (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0)),
+                                            (mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, levels[0]))):
+                        flier.handle(flier.mav.command_long_encode(flier.system_id, 1, command, 0, *params))
+                elif phase == "takeoff" and up > 0.8 * levels[0]:
+                    state["phase"] = "fly"
+                    setpoint(target, levels[0], 0.0)
+                elif phase == "fly" and math.dist(xyz[3, :2], GOAL_3) < 0.1:
+                    state["phase"] = "hold"
+                    holds.append((levels[0], frame.t))
+                elif phase == "hold" and frame.t - holds[-1][1] > HOLD_S and state["level"] + 1 < len(levels):
+                    state.update(phase="climb", level=state["level"] + 1, t0=frame.t, z=levels[state["level"]])
+                elif phase == "climb":  # 1 m/s, slowing at BRAKE_MS2 into the next level
+                    top = levels[state["level"]]
+                    speed = min(CLIMB_MS, math.sqrt(2 * BRAKE_MS2 * max(top - state["z"], 0.0)))
+                    state["z"] = min(top, state["z"] + speed * (frame.t - state["t0"]))
+                    state["t0"] = frame.t
+                    if state["z"] >= top - 1e-3:
+                        state["phase"] = "level"
+                        setpoint(target, top, 0.0)
+                    else:
+                        setpoint(target, state["z"], speed)
+                elif phase == "level" and abs(up - levels[state["level"]]) < 0.05:
+                    state["phase"] = "hold"
+                    holds.append((levels[state["level"]], frame.t))
+            if state["phase"] in ("hold", "climb", "level"):
+                bound = horizontal_bound(xyz, network, config.sigma_m, height_sigmas)[3]
+                samples.append((frame.t, state["phase"], xyz[3].copy(), sol.positions[3].copy(), int(sol.flags[3]),
+                                bound, bridge.node_heights()[0][3]))
 
         bridge.listeners.append(on_frame)
 
-        def arrived() -> bool:
-            final = r @ flier.true_pos[:2]
-            return math.hypot(final[0] - GOAL_3[0], final[1] - GOAL_3[1]) < 0.1 and len(hover_errors) >= 80
+        def done() -> bool:
+            return (len(holds) == len(levels) and frame_t(samples) - holds[-1][1] > HOLD_S
+                    and len(hover_errors) >= 80)
 
         try:
-            bridge.run(arrived)  # the source's 60 s is the deadline; a loaded machine only slows the loop
+            bridge.run(done)  # the source's 90 s is the deadline; a loaded machine only slows the loop
         finally:
             bridge.close()
-    assert state["sent"] and flier.armed, "the flier never armed (external navigation unhealthy or yaw off)"
-    final = r @ flier.true_pos[:2]
-    assert math.hypot(final[0] - GOAL_3[0], final[1] - GOAL_3[1]) < 0.15, final
-    rms = np.sqrt(np.mean(np.square(hover_errors), axis=0))
+    return {"vehicles": vehicles, "holds": holds, "samples": samples, "hover_errors": hover_errors}
+
+
+def frame_t(samples: list[tuple]) -> float:
+    return samples[-1][0] if samples else -math.inf
+
+
+def check(flown: dict, levels: tuple[float, ...]) -> None:
+    vehicles, holds, samples = flown["vehicles"], flown["holds"], flown["samples"]
+    flier = vehicles[3]
+    assert flier.armed, "the flier never armed (external navigation unhealthy or yaw off)"
+    assert [level for level, _ in holds] == list(levels), holds
+    t = np.array([s[0] for s in samples])
+    xyz = np.array([s[2] for s in samples])
+    pos = np.array([s[3] for s in samples])
+    flags = np.array([s[4] for s in samples])
+    bound = np.array([s[5] for s in samples])
+    used = np.array([s[6] for s in samples])
+    # the bridge reduced with the flier's height from its LOCAL_POSITION_NED (climbing: up to a
+    # telemetry period and a frame behind)
+    assert np.abs(used - xyz[:, 2]).max() < 0.25, np.abs(used - xyz[:, 2]).max()
+    for level, arrived in holds:
+        window = (t > arrived + SETTLE_S) & (t < arrived + HOLD_S)
+        assert window.sum() >= 10, (level, window.sum())
+        assert np.allclose(xyz[window, 2], level, atol=0.1), (level, xyz[window, 2].mean())
+        steady = np.linalg.norm(xyz[window, :2] - np.array(GOAL_3), axis=1).mean()
+        assert steady <= STEADY_M, (level, steady)
+    good = flags == 0
+    assert good.mean() > 0.95, good.mean()
+    err = np.linalg.norm(pos - xyz[:, :2], axis=1)
+    gross = good & (err > np.maximum(0.3, 6 * bound))
+    assert not gross.any(), err[gross]
+    climbing = np.array([s[1] == "climb" for s in samples])
+    if len(levels) > 1:
+        assert climbing.sum() >= 10 and np.ptp(xyz[climbing, 2]) > 0.8 * (levels[-1] - levels[0]) - 0.5
+    ratio = math.sqrt(np.sum(err[good] ** 2) / np.sum(bound[good] ** 2))
+    print(f"flier at {levels} m: horizontal RMSE/CRLB {ratio:.3f} over {good.sum()} frames "
+          f"({(good & climbing).sum()} climbing)")
+    assert ratio <= 1.1
+    rms = np.sqrt(np.mean(np.square(flown["hover_errors"]), axis=0))
     assert rms[0] < 0.005 and rms[1] < 0.06 and rms[2] < 0.11, rms  # twice the CRLB (3.0, 5.6 cm) of nodes 1, 2
     for k, v in enumerate(vehicles):
         counts = v.ekf_checks.counts
@@ -104,3 +188,21 @@ def test_closed_loop_with_heading_flies_to_a_relative_point_and_reads_clean(pape
         assert counts["time_not_monotonic"] == 0 and counts["heartbeat_late"] <= 1, (k, dict(counts))  # one stall
         if k < 3:  # hovering: each pose's covariance covers its true error
             assert counts["covariance_inconsistent"] <= 0.05 * poses, (k, dict(counts))
+
+
+def test_closed_loop_with_heading_flies_to_a_relative_point_at_1_m_and_climbs_to_5_m(paper_network) -> None:
+    levels = (FLIGHT_ALT_M, 5.0)
+    check(fly(paper_network, levels), levels)
+
+
+@pytest.mark.soak
+def test_closed_loop_holds_its_setpoint_at_every_metre_up_to_5_m(paper_network) -> None:
+    levels = (FLIGHT_ALT_M, 2.0, 3.0, 4.0, 5.0)
+    check(fly(paper_network, levels), levels)
+
+
+def test_paper_network_ground_modules_stand_at_0_m(paper_network) -> None:
+    """The world above puts nodes 0-2 at 0 m and the flier's antenna at its altitude: the bridge
+    must agree (no height_m in the file, the take-off height defaults to the node's)."""
+    assert paper_network.heights() == [0.0] * 4
+    assert VehicleLink(3, "udpout:127.0.0.1:1", 4, "ardupilot", "odometry").takeoff_height_m is None
