@@ -76,32 +76,51 @@ def test_bad_inputs_raise_project_errors() -> None:
 # --- closed loop: ground modules at 0 m, vehicles hovering and climbing --------------------------
 
 GROUND_AND_VEHICLES_XY = np.array([[0.0, 0.0], [7.0, 0.0], [1.0, 6.0], [5.5, 4.5], [3.0, 2.0]])
-"""Nodes 0-2 ground modules (the gauge), 3 and 4 vehicles; metres, relative frame."""
-HOVER_M = 4.0
-HEIGHT_SIGMA_M = {3: 0.005, 4: 0.03}
-"""Live-height standard deviations, metres. The mock autopilot reports its true height, so the
-hovering vehicle's is exact; the climber's is off by the time between its latest
-LOCAL_POSITION_NED (10 Hz) and the frame's ranges (up to 0.15 s old), about +-0.05 s, at 1 m/s."""
+"""Nodes 0-2 ground modules (the gauge), 3 and 4 vehicles; metres, relative frame (the offline test)."""
+CLOSED_LOOP_XY = np.array([[0.0, 0.0], [7.0, 0.0], [1.0, 6.0], [5.5, 4.5], [3.0, 2.0], [4.5, 1.0]])
+"""Nodes 0-2 ground modules at 0 m (the gauge); 3-5 vehicles; metres, relative frame."""
+HOVER_M = {3: 5.0, 5: 1.0}
+"""The static vehicles' heights, metres above the ground modules; vehicle 4 climbs from 0 m to CLIMB_TOP_M."""
+CLIMB_MS, CLIMB_TOP_M = 1.0, 5.0
+HEIGHT_SIGMA_M = 0.01
+"""The vehicles' live-height standard deviation given to the bridge. The mock autopilot reports
+its true height (a perfect barometer) with vz; the climber's is then off by what a range's time
+and the reduction's disagree (the bridge carries heights to each range's time with vz)."""
 
 
-def horizontal_bound(xyz: np.ndarray, network, sigma: float, height_sigmas: list[float]) -> np.ndarray:  # noqa: ANN001
+def horizontal_bound(xyz: np.ndarray, network, sigma: float, height_sigmas: list[float],  # noqa: ANN001
+                     counts: dict[tuple[int, int], int] | None = None) -> np.ndarray:
     """The CRLB of the horizontal solve at the true 3-D layout, each edge's sigma reduced to
-    horizontal with the true height difference and the heights' standard deviations."""
+    horizontal with the true height difference and the heights' standard deviations. ``counts``:
+    how many tag-anchor pairs really range each node pair (default: the network's every pair)."""
     from uwb2mav.solver.localization import crlb
 
-    edges = network.measurable_edges()
+    counts = counts or network.edge_counts()
+    edges = sorted(counts)
     sigmas = []
-    for (i, j), s in zip(edges, network.edge_sigmas(sigma), strict=True):
+    for i, j in edges:
         dz = xyz[i, 2] - xyz[j, 2]
-        sigmas.append(horizontal_sigma(float(np.linalg.norm(xyz[i] - xyz[j])), dz, s,
+        sigmas.append(horizontal_sigma(float(np.linalg.norm(xyz[i] - xyz[j])), dz, sigma / math.sqrt(counts[(i, j)]),
                                        height_sigmas[i] ** 2 + height_sigmas[j] ** 2))
     return crlb(xyz[:, :2], edges, sigmas)
 
 
+def ranged_pairs(notifications) -> dict[tuple[int, int], int]:  # noqa: ANN001
+    """Per node pair, how many tag-anchor pairs the simulated network ranges (a PANS tag ranges
+    to at most four anchors)."""
+    counts: dict[tuple[int, int], int] = {}
+    for tag in notifications.sim.tags.values():
+        for anchor in tag.anchors:
+            e = (min(tag.device.node, anchor.node), max(tag.device.node, anchor.node))
+            counts[e] = counts.get(e, 0) + 1
+    return counts
+
+
 def test_closed_loop_heights_from_local_position_ned() -> None:
-    """Vehicle 3 hovers at 4 m, vehicle 4 climbs from the ground at 1 m/s to 5 m; the bridge takes
-    their heights from LOCAL_POSITION_NED. Horizontal errors against the CRLB, and no gross
-    error unflagged; the same slant ranges solved as if horizontal are far off."""
+    """Vehicles 3 and 5 hover at 5 m and 1 m, vehicle 4 climbs from the ground at 1 m/s to 5 m;
+    the bridge takes their heights from LOCAL_POSITION_NED while they fly on its poses.
+    Horizontal errors against the CRLB, all nodes and the vehicles alone, no gross error
+    unflagged; the same slant ranges solved as if horizontal are far off."""
     from sitl.closed_loop import build_world
     from sitl.networks import compound_network
     from uwb2mav.bridge import Bridge
@@ -109,36 +128,41 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     from uwb2mav.network import load_network_dict
     from uwb2mav.solver.localization import solve
 
-    data = compound_network(5, vehicles={3, 4}).to_dict()
+    data = compound_network(6, vehicles={3, 4, 5}).to_dict()
     for node in data["nodes"][:3]:
         node.update(height_m=0.0, height_sigma_m=0.0)  # ground modules, exactly at 0 m in the simulation
     net = load_network_dict(data)
-    world = build_world(net, GROUND_AND_VEHICLES_XY, flavour="px4")
-    hover, climber = world.vehicle(3), world.vehicle(4)
-    with hover.lock:
-        hover.true_pos[2] = -HOVER_M
-        hover.armed, hover.target_pos = True, hover.true_pos.copy()
+    world = build_world(net, CLOSED_LOOP_XY, flavour="px4")
+    climber = world.vehicle(4)
+    for node, up in HOVER_M.items():
+        v = world.vehicle(node)
+        with v.lock:
+            v.true_pos[2] = -up
+            v.armed, v.target_pos = True, v.true_pos.copy()
     with climber.lock:
-        climber.armed, climber.target_vel = True, np.array([0.0, 0.0, -1.0])
+        climber.armed, climber.target_vel = True, np.array([0.0, 0.0, -CLIMB_MS])
     config = world.bridge_config(profile="px4")
-    config = dataclasses.replace(config, vehicles=tuple(dataclasses.replace(v, height_sigma_m=HEIGHT_SIGMA_M[v.node])
+    config = dataclasses.replace(config, vehicles=tuple(dataclasses.replace(v, height_sigma_m=HEIGHT_SIGMA_M)
                                                         for v in config.vehicles))
-    height_sigmas = [*net.height_sigmas()[:3], HEIGHT_SIGMA_M[3], HEIGHT_SIGMA_M[4]]
+    height_sigmas = [*net.height_sigmas()[:3], *[HEIGHT_SIGMA_M] * 3]
     rows = []
     with world.fleet:
-        bridge = Bridge(config, DecodedSource(world.simulated_notifications(seed=5, duration_s=10.0), net)).start()
+        notifications = world.simulated_notifications(seed=5, duration_s=10.0)
+        counts = ranged_pairs(notifications)
+        assert sorted(set(counts.values())) == [1, 2]  # neighbours round the ring range each other once
+        bridge = Bridge(config, DecodedSource(notifications, net)).start()
 
         def sample(frame, sol) -> None:  # noqa: ANN001
             truth = world.true_positions()
             with climber.lock:
-                if climber.true_pos[2] <= -5.0 and climber.target_pos is None:
+                if climber.true_pos[2] <= -CLIMB_TOP_M and climber.target_pos is None:
                     climber.target_vel = np.zeros(3)
                     climber.target_pos = climber.true_pos.copy()
             if frame.index < 5:
                 return
             flat = solve(bridge.assembler.node_ranges(frame, None), net.n_nodes)  # heights ignored
             rows.append((truth, sol.positions.copy(), sol.flags.copy(), flat.positions,
-                         horizontal_bound(truth, net, config.sigma_m, height_sigmas), bridge.node_heights()[0]))
+                         horizontal_bound(truth, net, config.sigma_m, height_sigmas, counts), bridge.node_heights()[0]))
 
         bridge.listeners.append(sample)
         try:
@@ -146,11 +170,14 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
         finally:
             bridge.close()
     heights = np.array([r[0][:, 2] for r in rows])
-    assert heights[:, 3].min() > HOVER_M - 0.05 and heights[:, 4].max() > 4.5 and heights[:, 4].min() < 1.5
-    assert bridge.stats.live_heights[3] >= bridge.stats.frames - 5
+    assert np.allclose(heights[:, :3], 0.0) and np.allclose(heights[:, [3, 5]], [5.0, 1.0], atol=0.05)
+    assert heights[:, 4].max() > 4.5 and heights[:, 4].min() < 1.0
+    climbing = (heights[:, 4] > 0.3) & (heights[:, 4] < CLIMB_TOP_M - 0.3)
+    assert climbing.sum() >= 30
+    assert all(bridge.stats.live_heights[k] >= bridge.stats.frames - 5 for k in (3, 4, 5))
     used = np.array([r[5] for r in rows])
-    assert np.allclose(used[:, :3], 0.0) and np.allclose(used[:, 3], heights[:, 3], atol=0.01)
-    assert np.abs(used[:, 4] - heights[:, 4]).max() < 0.3  # the climber's telemetry lags a little
+    assert np.allclose(used[:, :3], 0.0) and np.allclose(used[:, [3, 5]], heights[:, [3, 5]], atol=0.01)
+    assert np.abs(used[:, 4] - heights[:, 4]).max() < 0.3  # the climber's LOCAL_POSITION_NED, carried by its vz
     err = np.array([np.linalg.norm(r[1] - r[0][:, :2], axis=1) for r in rows])
     flags = np.array([r[2] for r in rows])
     bound = np.array([r[4] for r in rows])
@@ -158,9 +185,18 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     assert good[:, 1:].mean() > 0.9, "most frames published"
     gross = good & (err > np.maximum(0.3, 6 * bound))
     assert not gross.any(), err[gross]
-    ratio = np.sqrt(np.sum(np.where(good, err, 0.0)[:, 1:] ** 2) / np.sum(np.where(good, bound, 0.0)[:, 1:] ** 2))
-    print(f"heights closed loop: horizontal RMSE/CRLB {ratio:.3f} over {good[:, 1:].sum()} node-frames")
-    assert ratio <= 1.1
+
+    def ratio(nodes: list[int], frames: np.ndarray) -> float:
+        g = good[frames][:, nodes]
+        return float(np.sqrt(np.sum(np.where(g, err[frames][:, nodes], 0.0) ** 2)
+                             / np.sum(np.where(g, bound[frames][:, nodes], 0.0) ** 2)))
+
+    every = np.ones(len(rows), bool)
+    print(f"heights closed loop: horizontal RMSE/CRLB {ratio([1, 2, 3, 4, 5], every):.3f} (vehicles "
+          f"{ratio([3, 4, 5], every):.3f}; the climber while climbing {ratio([4], climbing):.3f}) over "
+          f"{good[:, 1:].sum()} node-frames")
+    assert ratio([1, 2, 3, 4, 5], every) <= 1.1
+    assert ratio([3, 4, 5], every) <= 1.1
     flat_err = np.array([np.linalg.norm(r[3] - r[0][:, :2], axis=1) for r in rows])
     flat_ratio = np.sqrt(np.nanmean(flat_err[:, 1:] ** 2) / np.mean(bound[:, 1:] ** 2))
     assert flat_ratio > 3.0, flat_ratio  # the test can tell heights from none

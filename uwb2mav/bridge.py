@@ -173,9 +173,15 @@ class Bridge:
         """Every node's height and its standard deviation now, metres (z up), and the vehicle
         nodes whose height is live: the network file's height, or for a vehicle with
         ``height_source = "vehicle"`` its take-off height minus its latest LOCAL_POSITION_NED z
-        (its take-off height until the first one arrives; NaN when the latest is older than
-        ``LIVE_HEIGHT_TIMEOUT_S``)."""
+        carried forward to now with that message's vz (its take-off height until the first one
+        arrives; NaN when the latest is older than ``LIVE_HEIGHT_TIMEOUT_S``)."""
+        heights, sigmas, live, _ = self._heights_now()
+        return heights, sigmas, live
+
+    def _heights_now(self) -> tuple[list[float], list[float], set[int], list[float]]:
+        """``node_heights`` and each node's climb rate (m/s, up; 0 unless live)."""
         heights, sigmas = self.network.heights(), self.network.height_sigmas()
+        rates = [0.0] * len(heights)
         live = set()
         now = time.time()
         for v in self.config.vehicles:
@@ -187,17 +193,38 @@ class Bridge:
             if lpn is None:
                 heights[v.node] = base
                 continue
-            z = float(lpn.z)
-            fresh = now - float(getattr(lpn, "_timestamp", now)) <= LIVE_HEIGHT_TIMEOUT_S
-            heights[v.node] = base - z if fresh and math.isfinite(z) else math.nan
-            if math.isfinite(heights[v.node]):
-                live.add(v.node)
-        return heights, sigmas, live
+            z, vz = float(lpn.z), float(lpn.vz)
+            age = now - float(getattr(lpn, "_timestamp", now))
+            if not (age <= LIVE_HEIGHT_TIMEOUT_S and math.isfinite(z)):
+                heights[v.node] = math.nan
+                continue
+            if not math.isfinite(vz):
+                vz = 0.0
+            heights[v.node] = base - z - vz * max(age, 0.0)
+            rates[v.node] = -vz
+            live.add(v.node)
+        return heights, sigmas, live, rates
 
-    def horizontal(self, edges: dict[Pair, float]) -> HorizontalRanges:
-        """A frame's slant ranges reduced to horizontal with the nodes' heights now; the ranges
+    def _edge_ages(self, frame: Frame) -> dict[Pair, float]:
+        """Per node pair, how long before now its frame range was measured (seconds): the mean
+        age of its device pairs at the frame's time, plus the time since the frame's time when the
+        range clock is this machine's monotonic clock (live sources)."""
+        lag = time.monotonic() - frame.t
+        lag = lag if 0.0 <= lag <= self.config.staleness_s + self.config.period_s else 0.0
+        sums: dict[Pair, list[float]] = {}
+        for key, age in frame.ages.items():
+            edge = self.assembler.edge(key)
+            if edge is not None:
+                acc = sums.setdefault(edge, [0.0, 0])
+                acc[0] += age
+                acc[1] += 1
+        return {e: lag + total / count for e, (total, count) in sums.items()}
+
+    def horizontal(self, edges: dict[Pair, float], frame: Frame | None = None) -> HorizontalRanges:
+        """A frame's slant ranges reduced to horizontal with the nodes' heights now, or with
+        ``frame`` at each range's own time (a climbing vehicle's height moved since); the ranges
         of a vehicle whose height is unknown (stale telemetry) are left out."""
-        heights, sigmas, live = self.node_heights()
+        heights, sigmas, live, rates = self._heights_now()
         for node in live:
             self.stats.live_heights[node] = self.stats.live_heights.get(node, 0) + 1
         unknown = {k for k, h in enumerate(heights) if not math.isfinite(h)}
@@ -206,8 +233,9 @@ class Bridge:
         if unknown:
             edges = {e: d for e, d in edges.items() if e[0] not in unknown and e[1] not in unknown}
             heights = [0.0 if k in unknown else h for k, h in enumerate(heights)]
+        ages = self._edge_ages(frame) if frame is not None and any(rates) else None
         flat = horizontal_ranges(edges, heights, sigmas, {e: self.pair_sigma.get(e, self.config.sigma_m)
-                                                          for e in edges})
+                                                          for e in edges}, rates, ages)
         for e in flat.inconsistent:
             self.stats.inconsistent[e] = self.stats.inconsistent.get(e, 0) + 1
         self._unknown_heights = unknown
@@ -219,7 +247,7 @@ class Bridge:
     def handle_frame(self, frame: Frame) -> Solution:
         self.stats.frames += 1
         edges = self.assembler.node_ranges(frame, self.correct)
-        solution = self._solve(self.horizontal(edges))
+        solution = self._solve(self.horizontal(edges, frame))
         if self.stats.flags is not None:
             self.stats.flags.add(solution.flags, solution.positions)
             for node in self._unknown_heights:

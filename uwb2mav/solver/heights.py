@@ -14,6 +14,11 @@ is known to about 2 sqrt(v) with v = s^2 sigma^2 + dz^2 (s_i^2 + s_j^2): the den
 is floored at sqrt(v) (so sigma_h never exceeds v^(1/4)), which is where the linearisation
 stops holding.
 
+Heights change while a vehicle climbs: at 1 m/s the 0.05-0.1 s between a range and the
+height it is reduced with is 5-10 cm of dz, which a steep edge (dz/h = 2) doubles in h. With
+``climb_rates`` (m/s, up) and each edge's ``ages`` (seconds before the heights' time), each
+range is reduced with the heights at its own time, z_k - rate_k * age.
+
 A slant range shorter than |dz| has no horizontal distance: it is an inconsistent edge (the
 range or a height is wrong), dropped from the frame and reported, never turned into a NaN.
 """
@@ -56,17 +61,24 @@ def horizontal_sigma(slant_m: float, dz_m: float, sigma_m: float, height_var_m2:
 
 
 def horizontal_ranges(ranges: Mapping[Pair, float], heights: Sequence[float], height_sigmas: Sequence[float],
-                      sigma: float | Mapping[Pair, float]) -> HorizontalRanges:
+                      sigma: float | Mapping[Pair, float], climb_rates: Sequence[float] | None = None,
+                      ages: Mapping[Pair, float] | None = None) -> HorizontalRanges:
     """Reduce slant ``ranges`` {(i, j): metres} with per-node ``heights`` (metres, z up) and
     their standard deviations ``height_sigmas`` (metres).
 
     ``sigma`` is the slant ranges' standard deviation (metres): one value, or one per pair
-    (pairs ranged from both ends average to less). Returns the horizontal distances, their
-    per-edge standard deviations, and the edges dropped as inconsistent.
+    (pairs ranged from both ends average to less). With ``climb_rates`` (per node, m/s, up
+    positive) and ``ages`` ({(i, j): seconds}, how long before the heights' time each range was
+    measured; missing pairs 0), each edge uses the heights at its range's time. Returns the
+    horizontal distances, their per-edge standard deviations, and the edges dropped as inconsistent.
     """
     n = len(heights)
     if len(height_sigmas) != n:
         raise LocalizationError(f"height_sigmas: one per node ({n}), got {len(height_sigmas)}")
+    if climb_rates is not None and len(climb_rates) != n:
+        raise LocalizationError(f"climb_rates: one per node ({n}), got {len(climb_rates)}")
+    rates = list(climb_rates) if climb_rates is not None and ages and any(climb_rates) else None
+    age_of = ages or {}
     out: dict[Pair, float] = {}
     sigmas: dict[Pair, float] = {}
     bad: list[Pair] = []
@@ -75,6 +87,8 @@ def horizontal_ranges(ranges: Mapping[Pair, float], heights: Sequence[float], he
             raise LocalizationError(f"ranges: pair ({i}, {j}) names a node outside 0..{n - 1}")
         s_e = sigma[(i, j)] if isinstance(sigma, Mapping) else sigma
         dz = heights[i] - heights[j]
+        if rates is not None:
+            dz -= (rates[i] - rates[j]) * age_of.get((i, j), 0.0)
         if dz == 0.0 and height_sigmas[i] == 0.0 and height_sigmas[j] == 0.0:
             out[(i, j)], sigmas[(i, j)] = slant, s_e
             continue
