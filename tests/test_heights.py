@@ -66,6 +66,67 @@ def test_a_range_shorter_than_the_height_difference_is_an_inconsistent_edge() ->
     assert all(math.isfinite(v) for v in [*out.ranges.values(), *out.sigmas.values()])
 
 
+def test_a_climbing_node_is_reduced_with_its_height_at_each_range_time() -> None:
+    """Heights given at one time, node 1 climbing at 1 m/s: a range 0.5 s old was measured 0.5 m
+    lower. Slants of the true layout then reduce to the true horizontal distances."""
+    # at the heights' time node 1 is at 3.0 m; edge (0, 1) was ranged at 2.5 m, edge (1, 2) at 2.9 m
+    ranges = {(0, 1): math.hypot(4.0, 2.5), (1, 2): math.hypot(2.0, 2.9 - 0.5), (0, 2): math.hypot(3.0, 0.5)}
+    heights, rates, ages = [0.0, 3.0, 0.5], [0.0, 1.0, 0.0], {(0, 1): 0.5, (1, 2): 0.1}
+    out = horizontal_ranges(ranges, heights, [0.0, 0.01, 0.0], 0.03, rates, ages)
+    assert out.ranges == pytest.approx({(0, 1): 4.0, (1, 2): 2.0, (0, 2): 3.0}, abs=1e-12)
+    assert out.sigmas[(0, 1)] == pytest.approx(horizontal_sigma(ranges[(0, 1)], -2.5, 0.03, 0.01**2))
+    stale = horizontal_ranges(ranges, heights, [0.0, 0.01, 0.0], 0.03)  # the heights' time for every range
+    assert stale.ranges[(0, 1)] == pytest.approx(math.sqrt(4.0**2 + 2.5**2 - 3.0**2))  # 3.64 m, 36 cm short
+    assert stale.ranges[(0, 2)] == pytest.approx(3.0)
+    with pytest.raises(LocalizationError, match="climb_rates: one per node"):
+        horizontal_ranges(ranges, heights, [0.0] * 3, 0.03, [1.0], ages)
+
+
+def test_bridge_reduces_with_the_height_at_each_range_time_and_the_pairs_that_ranged(tmp_path) -> None:  # noqa: ANN001
+    """A vehicle climbing at 1 m/s (LOCAL_POSITION_NED z = -3, vz = -1): a range measured 0.5 s
+    before now is reduced with its height then; an edge ranged from one end only (a PANS tag
+    ranges at most four anchors) keeps one range's sigma, one ranged from both ends gets 1/sqrt(2)."""
+    import time
+
+    from sitl.networks import compound_network
+    from sitl.vehicle import free_udp_ports
+    from uwb2mav.bridge import Bridge
+    from uwb2mav.bridge_config import BridgeConfig, VehicleLink
+    from uwb2mav.io.sources import open_source
+    from uwb2mav.mavlink.mav import mavutil
+    from uwb2mav.solver.assembler import Frame
+
+    net = compound_network(3, vehicles={2})
+    (port,) = free_udp_ports(1)
+    config = BridgeConfig(net, None, "csv://", (VehicleLink(2, f"udpout:127.0.0.1:{port}", 3, "ardupilot", "odometry",
+                                                            height_sigma_m=0.05),))
+    fc = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=3, source_component=1)
+    empty = tmp_path / "none.csv"
+    empty.write_text("t,tag,anchor,distance_m,quality\n")
+    bridge = Bridge(config, open_source(f"csv://{empty}", net)).start()
+    try:
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and 2 not in bridge.node_heights()[2]:
+            fc.recv_match(blocking=True, timeout=0.1)
+            fc.mav.local_position_ned_send(0, 1.0, 2.0, -3.0, 0.0, 0.0, -1.0)
+        lpn = bridge.vehicle_links[2].latest(3, "LOCAL_POSITION_NED")
+        tag, anchor = {d.node: d.uwb_address for d in net.tags}, {d.node: d.uwb_address for d in net.anchors}
+        up = 3.0 + (time.time() - lpn._timestamp) - 0.5  # where it was 0.5 s ago
+        slant = {(0, 1): 5.0, (0, 2): math.hypot(4.0, up)}
+        frame = Frame(time.monotonic(), 0, {(tag[0], anchor[1]): 5.0, (tag[1], anchor[0]): 5.0,
+                                            (tag[2], anchor[0]): slant[(0, 2)]},
+                      {(tag[0], anchor[1]): 0.0, (tag[1], anchor[0]): 0.0, (tag[2], anchor[0]): 0.5})
+        flat = bridge.horizontal(slant, frame)
+        assert flat.ranges[(0, 2)] == pytest.approx(4.0, abs=0.005)
+        assert flat.sigmas[(0, 1)] == pytest.approx(0.03 / math.sqrt(2))
+        assert flat.sigmas[(0, 2)] == pytest.approx(horizontal_sigma(slant[(0, 2)], up, 0.03, 0.05**2 + 0.02**2),
+                                                    rel=1e-3)
+        assert bridge.horizontal(slant).ranges[(0, 2)] < 3.8  # without the frame: the height now, 0.5 m higher
+    finally:
+        bridge.close()
+        fc.close()
+
+
 def test_bad_inputs_raise_project_errors() -> None:
     with pytest.raises(LocalizationError, match="one per node"):
         horizontal_ranges({(0, 1): 2.0}, [0.0, 1.0], [0.1], 0.03)

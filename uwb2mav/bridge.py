@@ -17,6 +17,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import IO
 
@@ -205,10 +206,17 @@ class Bridge:
             live.add(v.node)
         return heights, sigmas, live, rates
 
-    def _edge_ages(self, frame: Frame) -> dict[Pair, float]:
-        """Per node pair, how long before now its frame range was measured (seconds): the mean
-        age of its device pairs at the frame's time, plus the time since the frame's time when the
-        range clock is this machine's monotonic clock (live sources)."""
+    @cached_property
+    def _edge_counts(self) -> dict[Pair, int]:
+        return self.network.edge_counts()
+
+    def _frame_edges(self, frame: Frame) -> tuple[dict[Pair, float], dict[Pair, float]]:
+        """Per node pair of ``frame``: how long before now its range was measured (seconds: the
+        mean age of its device pairs at the frame's time, plus the time since the frame's time
+        when the range clock is this machine's monotonic clock, as for live sources), and the
+        factor on its network sigma for the device pairs that really ranged it in this frame
+        (a PANS tag ranges at most four anchors, so a pair the network could range from both
+        ends may have been ranged from one: sqrt(network count / frame count))."""
         lag = time.monotonic() - frame.t
         lag = lag if 0.0 <= lag <= self.config.staleness_s + self.config.period_s else 0.0
         sums: dict[Pair, list[float]] = {}
@@ -218,12 +226,16 @@ class Bridge:
                 acc = sums.setdefault(edge, [0.0, 0])
                 acc[0] += age
                 acc[1] += 1
-        return {e: lag + total / count for e, (total, count) in sums.items()}
+        counts = self._edge_counts
+        ages = {e: lag + total / n for e, (total, n) in sums.items()}
+        scale = {e: math.sqrt(counts[e] / n) for e, (_, n) in sums.items() if counts.get(e, n) > n}
+        return ages, scale
 
     def horizontal(self, edges: dict[Pair, float], frame: Frame | None = None) -> HorizontalRanges:
         """A frame's slant ranges reduced to horizontal with the nodes' heights now, or with
-        ``frame`` at each range's own time (a climbing vehicle's height moved since); the ranges
-        of a vehicle whose height is unknown (stale telemetry) are left out."""
+        ``frame`` at each range's own time (a climbing vehicle's height moved since) and with
+        each edge's sigma for the device pairs that ranged it; the ranges of a vehicle whose
+        height is unknown (stale telemetry) are left out."""
         heights, sigmas, live, rates = self._heights_now()
         for node in live:
             self.stats.live_heights[node] = self.stats.live_heights.get(node, 0) + 1
@@ -233,9 +245,9 @@ class Bridge:
         if unknown:
             edges = {e: d for e, d in edges.items() if e[0] not in unknown and e[1] not in unknown}
             heights = [0.0 if k in unknown else h for k, h in enumerate(heights)]
-        ages = self._edge_ages(frame) if frame is not None and any(rates) else None
-        flat = horizontal_ranges(edges, heights, sigmas, {e: self.pair_sigma.get(e, self.config.sigma_m)
-                                                          for e in edges}, rates, ages)
+        ages, scale = self._frame_edges(frame) if frame is not None else (None, {})
+        edge_sigma = {e: self.pair_sigma.get(e, self.config.sigma_m) * scale.get(e, 1.0) for e in edges}
+        flat = horizontal_ranges(edges, heights, sigmas, edge_sigma, rates, ages)
         for e in flat.inconsistent:
             self.stats.inconsistent[e] = self.stats.inconsistent.get(e, 0) + 1
         self._unknown_heights = unknown
