@@ -138,15 +138,18 @@ def test_bad_inputs_raise_project_errors() -> None:
 
 GROUND_AND_VEHICLES_XY = np.array([[0.0, 0.0], [7.0, 0.0], [1.0, 6.0], [5.5, 4.5], [3.0, 2.0]])
 """Nodes 0-2 ground modules (the gauge), 3 and 4 vehicles; metres, relative frame (the offline test)."""
-CLOSED_LOOP_XY = np.array([[0.0, 0.0], [7.0, 0.0], [1.0, 6.0], [5.5, 4.5], [3.0, 2.0], [4.5, 1.0]])
-"""Nodes 0-2 ground modules at 0 m (the gauge); 3-5 vehicles; metres, relative frame."""
+CLOSED_LOOP_XY = np.array([[0.0, 0.0], [7.0, 0.0], [1.0, 6.0], [5.5, 4.5], [3.0, 2.0], [4.5, 1.0], [2.0, 4.0],
+                           [6.0, 2.5]])
+"""Nodes 0-2 ground modules at 0 m (the gauge); 3-7 vehicles; metres, relative frame."""
 HOVER_M = {3: 5.0, 5: 1.0}
-"""The static vehicles' heights, metres above the ground modules; vehicle 4 climbs from 0 m to CLIMB_TOP_M."""
-CLIMB_MS, CLIMB_TOP_M = 1.0, 5.0
+"""The static vehicles' heights, metres above the ground modules."""
+CLIMBERS = (4, 6, 7)
+"""Vehicles that climb from the ground at CLIMB_MS to CLIMB_TOP_M, then descend at CLIMB_MS."""
+CLIMB_MS, CLIMB_TOP_M, CLIMB_BOTTOM_M = 1.0, 5.0, 0.5
 HEIGHT_SIGMA_M = 0.01
 """The vehicles' live-height standard deviation given to the bridge. The mock autopilot reports
-its true height (a perfect barometer) with vz; the climber's is then off by what a range's time
-and the reduction's disagree (the bridge carries heights to each range's time with vz)."""
+its true height (a perfect barometer) with vz; a climber's is then off by what the bridge's
+carrying of it to each range's time misses."""
 
 
 def horizontal_bound(xyz: np.ndarray, network, sigma: float, height_sigmas: list[float],  # noqa: ANN001
@@ -178,10 +181,11 @@ def ranged_pairs(notifications) -> dict[tuple[int, int], int]:  # noqa: ANN001
 
 
 def test_closed_loop_heights_from_local_position_ned() -> None:
-    """Vehicles 3 and 5 hover at 5 m and 1 m, vehicle 4 climbs from the ground at 1 m/s to 5 m;
-    the bridge takes their heights from LOCAL_POSITION_NED while they fly on its poses.
-    Horizontal errors against the CRLB, all nodes and the vehicles alone, no gross error
-    unflagged; the same slant ranges solved as if horizontal are far off."""
+    """Vehicles 3 and 5 hover at 5 m and 1 m; vehicles 4, 6 and 7 climb from the ground at 1 m/s
+    to 5 m and come down at 1 m/s; the bridge takes their heights from LOCAL_POSITION_NED while
+    they fly on its poses. Horizontal RMSE against the CRLB (all nodes, the vehicles, the
+    climbers while climbing), no gross error unflagged; the same slant ranges solved as if
+    horizontal are far off."""
     from sitl.closed_loop import build_world
     from sitl.networks import compound_network
     from uwb2mav.bridge import Bridge
@@ -189,41 +193,46 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     from uwb2mav.network import load_network_dict
     from uwb2mav.solver.localization import solve
 
-    data = compound_network(6, vehicles={3, 4, 5}).to_dict()
+    vehicles = (3, 4, 5, 6, 7)
+    data = compound_network(8, vehicles=set(vehicles)).to_dict()
     for node in data["nodes"][:3]:
         node.update(height_m=0.0, height_sigma_m=0.0)  # ground modules, exactly at 0 m in the simulation
     net = load_network_dict(data)
     world = build_world(net, CLOSED_LOOP_XY, flavour="px4")
-    climber = world.vehicle(4)
     for node, up in HOVER_M.items():
         v = world.vehicle(node)
         with v.lock:
             v.true_pos[2] = -up
             v.armed, v.target_pos = True, v.true_pos.copy()
-    with climber.lock:
-        climber.armed, climber.target_vel = True, np.array([0.0, 0.0, -CLIMB_MS])
+    climbers = {node: world.vehicle(node) for node in CLIMBERS}
+    for v in climbers.values():
+        with v.lock:
+            v.armed, v.target_vel = True, np.array([0.0, 0.0, -CLIMB_MS])
     config = world.bridge_config(profile="px4")
     config = dataclasses.replace(config, vehicles=tuple(dataclasses.replace(v, height_sigma_m=HEIGHT_SIGMA_M)
                                                         for v in config.vehicles))
-    height_sigmas = [*net.height_sigmas()[:3], *[HEIGHT_SIGMA_M] * 3]
+    height_sigmas = [*net.height_sigmas()[:3], *[HEIGHT_SIGMA_M] * len(vehicles)]
     rows = []
     with world.fleet:
-        notifications = world.simulated_notifications(seed=5, duration_s=10.0)
+        notifications = world.simulated_notifications(seed=5, duration_s=12.0)
         counts = ranged_pairs(notifications)
-        assert sorted(set(counts.values())) == [1, 2]  # neighbours round the ring range each other once
+        assert sorted(set(counts.values())) == [1, 2]  # a tag ranges four anchors: some pairs only from one end
         bridge = Bridge(config, DecodedSource(notifications, net)).start()
 
         def sample(frame, sol) -> None:  # noqa: ANN001
             truth = world.true_positions()
-            with climber.lock:
-                if climber.true_pos[2] <= -CLIMB_TOP_M and climber.target_pos is None:
-                    climber.target_vel = np.zeros(3)
-                    climber.target_pos = climber.true_pos.copy()
+            for v in climbers.values():
+                with v.lock:
+                    if v.true_pos[2] <= -CLIMB_TOP_M and v.target_vel[2] < 0:
+                        v.target_vel = np.array([0.0, 0.0, CLIMB_MS])
+                    elif v.true_pos[2] >= -CLIMB_BOTTOM_M and v.target_vel[2] > 0:
+                        v.target_vel, v.target_pos = np.zeros(3), v.true_pos.copy()
             if frame.index < 5:
                 return
             flat = solve(bridge.assembler.node_ranges(frame, None), net.n_nodes)  # heights ignored
             rows.append((truth, sol.positions.copy(), sol.flags.copy(), flat.positions,
-                         horizontal_bound(truth, net, config.sigma_m, height_sigmas, counts), bridge.node_heights()[0]))
+                         horizontal_bound(truth, net, config.sigma_m, height_sigmas, counts), bridge.node_heights()[0],
+                         [climbers[k].true_vel[2] for k in CLIMBERS]))
 
         bridge.listeners.append(sample)
         try:
@@ -232,13 +241,15 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
             bridge.close()
     heights = np.array([r[0][:, 2] for r in rows])
     assert np.allclose(heights[:, :3], 0.0) and np.allclose(heights[:, [3, 5]], [5.0, 1.0], atol=0.05)
-    assert heights[:, 4].max() > 4.5 and heights[:, 4].min() < 1.0
-    climbing = (heights[:, 4] > 0.3) & (heights[:, 4] < CLIMB_TOP_M - 0.3)
-    assert climbing.sum() >= 30
-    assert all(bridge.stats.live_heights[k] >= bridge.stats.frames - 5 for k in (3, 4, 5))
+    climbs = list(CLIMBERS)
+    assert (heights[:, climbs].max(axis=0) > 4.5).all() and (heights[:, climbs].min(axis=0) < 1.0).all()
+    rate = np.abs(np.array([r[6] for r in rows]))
+    climbing = (np.abs(rate - CLIMB_MS) < 0.05) & (heights[:, climbs] > 0.3)  # (frames, climbers) at 1 m/s
+    assert climbing.any(axis=0).all() and climbing.sum() >= 150, climbing.sum(axis=0)
+    assert all(bridge.stats.live_heights[k] >= bridge.stats.frames - 5 for k in vehicles)
     used = np.array([r[5] for r in rows])
     assert np.allclose(used[:, :3], 0.0) and np.allclose(used[:, [3, 5]], heights[:, [3, 5]], atol=0.01)
-    assert np.abs(used[:, 4] - heights[:, 4]).max() < 0.3  # the climber's LOCAL_POSITION_NED, carried by its vz
+    assert np.abs(used[:, climbs] - heights[:, climbs]).max() < 0.3  # LOCAL_POSITION_NED, carried by its vz
     err = np.array([np.linalg.norm(r[1] - r[0][:, :2], axis=1) for r in rows])
     flags = np.array([r[2] for r in rows])
     bound = np.array([r[4] for r in rows])
@@ -248,16 +259,21 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     assert not gross.any(), err[gross]
 
     def ratio(nodes: list[int], frames: np.ndarray) -> float:
-        g = good[frames][:, nodes]
-        return float(np.sqrt(np.sum(np.where(g, err[frames][:, nodes], 0.0) ** 2)
-                             / np.sum(np.where(g, bound[frames][:, nodes], 0.0) ** 2)))
+        frames = np.broadcast_to(frames.reshape(len(rows), -1), (len(rows), len(nodes)))
+        g = good[:, nodes] & frames
+        return float(np.sqrt(np.sum(np.where(g, err[:, nodes], 0.0) ** 2)
+                             / np.sum(np.where(g, bound[:, nodes], 0.0) ** 2)))
 
     every = np.ones(len(rows), bool)
-    print(f"heights closed loop: horizontal RMSE/CRLB {ratio([1, 2, 3, 4, 5], every):.3f} (vehicles "
-          f"{ratio([3, 4, 5], every):.3f}; the climber while climbing {ratio([4], climbing):.3f}) over "
-          f"{good[:, 1:].sum()} node-frames")
-    assert ratio([1, 2, 3, 4, 5], every) <= 1.1
-    assert ratio([3, 4, 5], every) <= 1.1
+    others = list(range(1, net.n_nodes))
+    print(f"heights closed loop: horizontal RMSE/CRLB {ratio(others, every):.3f} (vehicles "
+          f"{ratio(list(vehicles), every):.3f}; climbers at 1 m/s {ratio(climbs, climbing):.3f} over "
+          f"{climbing.sum()} node-frames) over {good[:, 1:].sum()} node-frames")
+    assert ratio(others, every) <= 1.1
+    assert ratio(list(vehicles), every) <= 1.1
+    # the climbing frames alone (about 240 node-frames, correlated: 1.00-1.12 over five runs, 1.25 with the
+    # heights of the solve's time instead of each range's): a looser bound, the acceptance's is the one above
+    assert ratio(climbs, climbing) <= 1.2
     flat_err = np.array([np.linalg.norm(r[3] - r[0][:, :2], axis=1) for r in rows])
     flat_ratio = np.sqrt(np.nanmean(flat_err[:, 1:] ** 2) / np.mean(bound[:, 1:] ** 2))
     assert flat_ratio > 3.0, flat_ratio  # the test can tell heights from none
