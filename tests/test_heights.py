@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import numpy as np
 import pytest
@@ -86,8 +87,6 @@ def test_bridge_reduces_with_the_height_at_each_range_time_and_the_pairs_that_ra
     """A vehicle climbing at 1 m/s (LOCAL_POSITION_NED z = -3, vz = -1): a range measured 0.5 s
     before now is reduced with its height then; an edge ranged from one end only (a PANS tag
     ranges at most four anchors) keeps one range's sigma, one ranged from both ends gets 1/sqrt(2)."""
-    import time
-
     from sitl.networks import compound_network
     from sitl.vehicle import free_udp_ports
     from uwb2mav.bridge import Bridge
@@ -220,7 +219,8 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
         bridge = Bridge(config, DecodedSource(notifications, net)).start()
 
         def sample(frame, sol) -> None:  # noqa: ANN001
-            truth = world.true_positions()
+            truth, used = world.true_positions(), bridge.node_heights()[0]
+            slip = time.monotonic() - climbers[CLIMBERS[0]].t  # the fleet's clock against the wall's
             for v in climbers.values():
                 with v.lock:
                     if v.true_pos[2] <= -CLIMB_TOP_M and v.target_vel[2] < 0:
@@ -231,14 +231,24 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
                 return
             flat = solve(bridge.assembler.node_ranges(frame, None), net.n_nodes)  # heights ignored
             rows.append((truth, sol.positions.copy(), sol.flags.copy(), flat.positions,
-                         horizontal_bound(truth, net, config.sigma_m, height_sigmas, counts), bridge.node_heights()[0],
-                         [climbers[k].true_vel[2] for k in CLIMBERS]))
+                         horizontal_bound(truth, net, config.sigma_m, height_sigmas, counts), used,
+                         [climbers[k].true_vel[2] for k in CLIMBERS],
+                         max(time.time() - bridge.vehicle_links[k].latest(k + 1, "LOCAL_POSITION_NED")._timestamp
+                             for k in vehicles), slip))
 
         bridge.listeners.append(sample)
         try:
             bridge.run(lambda: False)
         finally:
             bridge.close()
+    # a loaded machine can starve the fleet's thread: its vehicles stop moving and reporting while
+    # the radios range on, so the world froze (a real vehicle flies on): frames within a second of
+    # the fleet's clock slipping from the wall's, or with telemetry 1.5 periods old, are left out
+    slip = np.array([r[8] for r in rows])
+    steady = np.array([abs(slip[k] - slip[max(k - 10, 0)]) < 0.02 for k in range(len(rows))])
+    live = (np.array([r[7] for r in rows]) < 0.15) & steady
+    assert live.mean() > 0.7, live.mean()
+    rows = [r for r, keep in zip(rows, live, strict=True) if keep]
     heights = np.array([r[0][:, 2] for r in rows])
     assert np.allclose(heights[:, :3], 0.0) and np.allclose(heights[:, [3, 5]], [5.0, 1.0], atol=0.05)
     climbs = list(CLIMBERS)
@@ -249,7 +259,7 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     assert all(bridge.stats.live_heights[k] >= bridge.stats.frames - 5 for k in vehicles)
     used = np.array([r[5] for r in rows])
     assert np.allclose(used[:, :3], 0.0) and np.allclose(used[:, [3, 5]], heights[:, [3, 5]], atol=0.01)
-    assert np.abs(used[:, climbs] - heights[:, climbs]).max() < 0.3  # LOCAL_POSITION_NED, carried by its vz
+    assert np.abs(used[:, climbs] - heights[:, climbs]).max() < 0.05  # LOCAL_POSITION_NED, carried by its vz
     err = np.array([np.linalg.norm(r[1] - r[0][:, :2], axis=1) for r in rows])
     flags = np.array([r[2] for r in rows])
     bound = np.array([r[4] for r in rows])
@@ -271,9 +281,9 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
           f"{climbing.sum()} node-frames) over {good[:, 1:].sum()} node-frames")
     assert ratio(others, every) <= 1.1
     assert ratio(list(vehicles), every) <= 1.1
-    # the climbing frames alone (about 240 node-frames, correlated: 1.00-1.12 over five runs, 1.25 with the
-    # heights of the solve's time instead of each range's): a looser bound, the acceptance's is the one above
-    assert ratio(climbs, climbing) <= 1.2
+    # the climbing frames alone (about 240 node-frames, correlated): 0.97-1.01 over five runs, 1.25 with
+    # the heights of the solve's time instead of each range's
+    assert ratio(climbs, climbing) <= 1.15
     flat_err = np.array([np.linalg.norm(r[3] - r[0][:, :2], axis=1) for r in rows])
     flat_ratio = np.sqrt(np.nanmean(flat_err[:, 1:] ** 2) / np.mean(bound[:, 1:] ** 2))
     assert flat_ratio > 3.0, flat_ratio  # the test can tell heights from none
@@ -310,8 +320,6 @@ def test_bridge_heights_live_from_local_position_ned_plus_takeoff_height(tmp_pat
     """A vehicle at LOCAL_POSITION_NED z = -2.5 (2.5 m above where it took off, on a 0.4 m
     stand): its node is at 2.9 m; the other vehicle, silent, stands at its network height;
     when the first one's telemetry goes stale its height is unknown."""
-    import time
-
     from sitl.vehicle import free_udp_ports
     from uwb2mav.bridge import LIVE_HEIGHT_TIMEOUT_S, Bridge
     from uwb2mav.bridge_config import load_bridge_config

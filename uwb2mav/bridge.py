@@ -38,6 +38,11 @@ LIVE_HEIGHT_TIMEOUT_S = 1.0
 """A vehicle whose last LOCAL_POSITION_NED is older than this (seconds) has no known height:
 its ranges are left out of the frame (so its pose is withheld) until telemetry returns."""
 
+LIVE_HEIGHT_CARRY_S = 0.25
+"""A live height is carried with its LOCAL_POSITION_NED's vz over at most this long (seconds:
+a little over two periods of the 10 Hz stream the bridge asks for); beyond that the vehicle
+may have stopped, and the height stays where the carry ended."""
+
 log = logging.getLogger(__name__)
 
 ATTITUDE_MAX_AGE_S = 0.5
@@ -174,8 +179,9 @@ class Bridge:
         """Every node's height and its standard deviation now, metres (z up), and the vehicle
         nodes whose height is live: the network file's height, or for a vehicle with
         ``height_source = "vehicle"`` its take-off height minus its latest LOCAL_POSITION_NED z
-        carried forward to now with that message's vz (its take-off height until the first one
-        arrives; NaN when the latest is older than ``LIVE_HEIGHT_TIMEOUT_S``)."""
+        carried forward to now with that message's vz for up to ``LIVE_HEIGHT_CARRY_S`` (its
+        take-off height until the first one arrives; NaN when the latest is older than
+        ``LIVE_HEIGHT_TIMEOUT_S``)."""
         heights, sigmas, live, _ = self._heights_now()
         return heights, sigmas, live
 
@@ -201,8 +207,8 @@ class Bridge:
                 continue
             if not math.isfinite(vz):
                 vz = 0.0
-            heights[v.node] = base - z - vz * max(age, 0.0)
-            rates[v.node] = -vz
+            heights[v.node] = base - z - vz * min(max(age, 0.0), LIVE_HEIGHT_CARRY_S)
+            rates[v.node] = -vz if age < LIVE_HEIGHT_CARRY_S else 0.0
             live.add(v.node)
         return heights, sigmas, live, rates
 
