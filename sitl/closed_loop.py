@@ -11,6 +11,7 @@ range the 3-D slant distances the bridge reduces with the vehicles' LOCAL_POSITI
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,12 +36,13 @@ class World:
     """(N, 3) positions of nodes that are not vehicles (world frame, z up); a vehicle's row holds
     its take-off height."""
 
-    def true_positions(self, _t: float = 0.0) -> np.ndarray:
-        """(N, 3) true antenna positions in the world frame, z up, metres."""
+    def true_positions(self, _t: float = 0.0, ago_s: float = 0.0) -> np.ndarray:
+        """(N, 3) true antenna positions in the world frame, z up, metres; ``ago_s`` seconds ago
+        (the vehicles carried back along their velocity)."""
         out = self.fixed_xyz.copy()
         for v in self.fleet.vehicles:
             k = self.node_of_vehicle[v.system_id]
-            x, y, up = ned_to_relative(*v.true_pos, 0.0)
+            x, y, up = ned_to_relative(*(v.true_pos - v.true_vel * ago_s), 0.0)
             out[k] = (x, y, self.fixed_xyz[k, 2] + up)
         return out
 
@@ -50,8 +52,17 @@ class World:
 
     def simulated_notifications(self, errors: ErrorModel | None = None, seed: int = 0, speed: float | None = 1.0,
                                 duration_s: float | None = None) -> SimulatedNotifications:
-        sim = SimulatedNetwork(self.network, self.true_positions, errors or ErrorModel(), seed=seed)
-        return SimulatedNotifications(sim, speed=speed, duration_s=duration_s)
+        notes: SimulatedNotifications | None = None
+
+        def at(t: float) -> np.ndarray:
+            # a range is stamped at its simulated time; a busy loop may compute it later, after
+            # the vehicles moved on: take them back to that time
+            late = time.monotonic() - notes._start - t if notes is not None and speed == 1.0 else 0.0
+            return self.true_positions(t, min(max(late, 0.0), 0.5))
+
+        sim = SimulatedNetwork(self.network, at, errors or ErrorModel(), seed=seed)
+        notes = SimulatedNotifications(sim, speed=speed, duration_s=duration_s)
+        return notes
 
     def bridge_config(self, source: str = "sim://", profile: str = "ardupilot", calibration: Calibration | None = None,
                       ground_stations: tuple[GroundStation, ...] = (), **kwargs: object) -> BridgeConfig:

@@ -168,6 +168,17 @@ def horizontal_bound(xyz: np.ndarray, network, sigma: float, height_sigmas: list
     return crlb(xyz[:, :2], edges, sigmas)
 
 
+def frame_pairs(frame, network) -> dict[tuple[int, int], int]:  # noqa: ANN001
+    """Per node pair, how many tag-anchor pairs ranged it in ``frame`` (the bound of that frame:
+    on a loaded machine some ranges arrive too late for their frame)."""
+    counts: dict[tuple[int, int], int] = {}
+    for tag, anchor in frame.ranges:
+        e = network.edge(tag, anchor)
+        if e is not None:
+            counts[e] = counts.get(e, 0) + 1
+    return counts
+
+
 def ranged_pairs(notifications) -> dict[tuple[int, int], int]:  # noqa: ANN001
     """Per node pair, how many tag-anchor pairs the simulated network ranges (a PANS tag ranges
     to at most four anchors)."""
@@ -231,7 +242,7 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
                 return
             flat = solve(bridge.assembler.node_ranges(frame, None), net.n_nodes)  # heights ignored
             rows.append((truth, sol.positions.copy(), sol.flags.copy(), flat.positions,
-                         horizontal_bound(truth, net, config.sigma_m, height_sigmas, counts), used,
+                         horizontal_bound(truth, net, config.sigma_m, height_sigmas, frame_pairs(frame, net)), used,
                          [climbers[k].true_vel[2] for k in CLIMBERS],
                          max(time.time() - bridge.vehicle_links[k].latest(k + 1, "LOCAL_POSITION_NED")._timestamp
                              for k in vehicles), slip))
@@ -259,12 +270,16 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     assert all(bridge.stats.live_heights[k] >= bridge.stats.frames - 5 for k in vehicles)
     used = np.array([r[5] for r in rows])
     assert np.allclose(used[:, :3], 0.0) and np.allclose(used[:, [3, 5]], heights[:, [3, 5]], atol=0.01)
-    assert np.abs(used[:, climbs] - heights[:, climbs]).max() < 0.05  # LOCAL_POSITION_NED, carried by its vz
+    # the climbers' LOCAL_POSITION_NED carried by its vz: the frozen height of the latest message would be
+    # 5 cm behind at the median (a telemetry period at 1 m/s); a late telemetry thread may leave a few behind
+    off = np.abs(used[:, climbs] - heights[:, climbs])
+    assert np.median(off) < 0.02 and off.max() < 0.3, (np.median(off), off.max())
     err = np.array([np.linalg.norm(r[1] - r[0][:, :2], axis=1) for r in rows])
     flags = np.array([r[2] for r in rows])
     bound = np.array([r[4] for r in rows])
     good = flags == 0
     assert good[:, 1:].mean() > 0.9, "most frames published"
+    assert np.isfinite(bound[good]).all()  # nothing published that its frame's ranges cannot place
     gross = good & (err > np.maximum(0.3, 6 * bound))
     assert not gross.any(), err[gross]
 
@@ -281,9 +296,7 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
           f"{climbing.sum()} node-frames) over {good[:, 1:].sum()} node-frames")
     assert ratio(others, every) <= 1.1
     assert ratio(list(vehicles), every) <= 1.1
-    # the climbing frames alone (about 240 node-frames, correlated): 0.97-1.01 over five runs, 1.25 with
-    # the heights of the solve's time instead of each range's
-    assert ratio(climbs, climbing) <= 1.15
+    assert ratio(climbs, climbing) <= 1.1  # about 240 node-frames: 0.95-0.98 here
     flat_err = np.array([np.linalg.norm(r[3] - r[0][:, :2], axis=1) for r in rows])
     flat_ratio = np.sqrt(np.nanmean(flat_err[:, 1:] ** 2) / np.mean(bound[:, 1:] ** 2))
     assert flat_ratio > 3.0, flat_ratio  # the test can tell heights from none

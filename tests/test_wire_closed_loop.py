@@ -59,8 +59,11 @@ def fly(network, levels: tuple[float, ...]) -> dict:  # noqa: ANN001
     vehicles = [MockVehicle(30 + k, ports[k], "ardupilot", position_ned=(*(r @ START[k]), 0.0), yaw_rad=YAW,
                             limits=Limits(max_speed_ms=0.6, max_accel_ms2=1.0)) for k in range(4)]
 
-    def truth(_t: float) -> np.ndarray:  # r is its own inverse; z up, the ground modules' antennas at 0 m
-        return np.array([[*(r @ v.true_pos[:2]), -v.true_pos[2]] for v in vehicles])
+    def truth(t: float) -> np.ndarray:  # r is its own inverse; z up, the ground modules' antennas at 0 m
+        # at the range's time: a busy loop computes it late, the vehicles carried back along their velocity
+        late = min(max(time.monotonic() - notes._start - t, 0.0), 0.5) if t > 0 else 0.0
+        return np.array([[*(r @ (v.true_pos[:2] - late * v.true_vel[:2])), -(v.true_pos[2] - late * v.true_vel[2])]
+                         for v in vehicles])
 
     links = tuple(VehicleLink(k, f"udpout:127.0.0.1:{v.port}", v.system_id, "ardupilot", "odometry",
                               height_sigma_m=FLIER_HEIGHT_SIGMA_M if k == 3 else 0.1)
@@ -68,7 +71,8 @@ def fly(network, levels: tuple[float, ...]) -> dict:  # noqa: ANN001
     config = BridgeConfig(network, None, "sim://", links, heading_rad=math.radians(HEADING_DEG))
     height_sigmas = [*network.height_sigmas()[:3], FLIER_HEIGHT_SIGMA_M]
     sim = SimulatedNetwork(network, truth, ErrorModel(), seed=5)
-    source = DecodedSource(SimulatedNotifications(sim, speed=1.0, duration_s=90.0), network)
+    notes = SimulatedNotifications(sim, speed=1.0, duration_s=90.0)
+    source = DecodedSource(notes, network)
     hover_errors: list[list[float]] = []
     samples: list[tuple] = []
     holds: list[tuple[float, float]] = []
@@ -91,7 +95,7 @@ def fly(network, levels: tuple[float, ...]) -> dict:  # noqa: ANN001
         def on_frame(frame, sol) -> None:  # noqa: ANN001
             if frame.index > 10:
                 hover_errors.append([float(np.hypot(*(v.estimate[:2] - v.true_pos[:2]))) for v in vehicles[:3]])
-            xyz = truth(0.0)
+            xyz = truth(0.0)  # now
             target = r @ np.array(GOAL_3)
             with flier.lock:
                 phase, up = state["phase"], -flier.true_pos[2]
