@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import numpy as np
 import pytest
@@ -66,6 +67,65 @@ def test_a_range_shorter_than_the_height_difference_is_an_inconsistent_edge() ->
     assert all(math.isfinite(v) for v in [*out.ranges.values(), *out.sigmas.values()])
 
 
+def test_a_climbing_node_is_reduced_with_its_height_at_each_range_time() -> None:
+    """Heights given at one time, node 1 climbing at 1 m/s: a range 0.5 s old was measured 0.5 m
+    lower. Slants of the true layout then reduce to the true horizontal distances."""
+    # at the heights' time node 1 is at 3.0 m; edge (0, 1) was ranged at 2.5 m, edge (1, 2) at 2.9 m
+    ranges = {(0, 1): math.hypot(4.0, 2.5), (1, 2): math.hypot(2.0, 2.9 - 0.5), (0, 2): math.hypot(3.0, 0.5)}
+    heights, rates, ages = [0.0, 3.0, 0.5], [0.0, 1.0, 0.0], {(0, 1): 0.5, (1, 2): 0.1}
+    out = horizontal_ranges(ranges, heights, [0.0, 0.01, 0.0], 0.03, rates, ages)
+    assert out.ranges == pytest.approx({(0, 1): 4.0, (1, 2): 2.0, (0, 2): 3.0}, abs=1e-12)
+    assert out.sigmas[(0, 1)] == pytest.approx(horizontal_sigma(ranges[(0, 1)], -2.5, 0.03, 0.01**2))
+    stale = horizontal_ranges(ranges, heights, [0.0, 0.01, 0.0], 0.03)  # the heights' time for every range
+    assert stale.ranges[(0, 1)] == pytest.approx(math.sqrt(4.0**2 + 2.5**2 - 3.0**2))  # 3.64 m, 36 cm short
+    assert stale.ranges[(0, 2)] == pytest.approx(3.0)
+    with pytest.raises(LocalizationError, match="climb_rates: one per node"):
+        horizontal_ranges(ranges, heights, [0.0] * 3, 0.03, [1.0], ages)
+
+
+def test_bridge_reduces_with_the_height_at_each_range_time_and_the_pairs_that_ranged(tmp_path) -> None:  # noqa: ANN001
+    """A vehicle climbing at 1 m/s (LOCAL_POSITION_NED z = -3, vz = -1): a range measured 0.5 s
+    before now is reduced with its height then; an edge ranged from one end only (a PANS tag
+    ranges at most four anchors) keeps one range's sigma, one ranged from both ends gets 1/sqrt(2)."""
+    from sitl.networks import compound_network
+    from sitl.vehicle import free_udp_ports
+    from uwb2mav.bridge import Bridge
+    from uwb2mav.bridge_config import BridgeConfig, VehicleLink
+    from uwb2mav.io.sources import open_source
+    from uwb2mav.mavlink.mav import mavutil
+    from uwb2mav.solver.assembler import Frame
+
+    net = compound_network(3, vehicles={2})
+    (port,) = free_udp_ports(1)
+    config = BridgeConfig(net, None, "csv://", (VehicleLink(2, f"udpout:127.0.0.1:{port}", 3, "ardupilot", "odometry",
+                                                            height_sigma_m=0.05),))
+    fc = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=3, source_component=1)
+    empty = tmp_path / "none.csv"
+    empty.write_text("t,tag,anchor,distance_m,quality\n")
+    bridge = Bridge(config, open_source(f"csv://{empty}", net)).start()
+    try:
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline and 2 not in bridge.node_heights()[2]:
+            fc.recv_match(blocking=True, timeout=0.1)
+            fc.mav.local_position_ned_send(0, 1.0, 2.0, -3.0, 0.0, 0.0, -1.0)
+        lpn = bridge.vehicle_links[2].latest(3, "LOCAL_POSITION_NED")
+        tag, anchor = {d.node: d.uwb_address for d in net.tags}, {d.node: d.uwb_address for d in net.anchors}
+        up = 3.0 + (time.time() - lpn._timestamp) - 0.5  # where it was 0.5 s ago
+        slant = {(0, 1): 5.0, (0, 2): math.hypot(4.0, up)}
+        frame = Frame(time.monotonic(), 0, {(tag[0], anchor[1]): 5.0, (tag[1], anchor[0]): 5.0,
+                                            (tag[2], anchor[0]): slant[(0, 2)]},
+                      {(tag[0], anchor[1]): 0.0, (tag[1], anchor[0]): 0.0, (tag[2], anchor[0]): 0.5})
+        flat = bridge.horizontal(slant, frame)
+        assert flat.ranges[(0, 2)] == pytest.approx(4.0, abs=0.005)
+        assert flat.sigmas[(0, 1)] == pytest.approx(0.03 / math.sqrt(2))
+        assert flat.sigmas[(0, 2)] == pytest.approx(horizontal_sigma(slant[(0, 2)], up, 0.03, 0.05**2 + 0.02**2),
+                                                    rel=1e-3)
+        assert bridge.horizontal(slant).ranges[(0, 2)] < 3.8  # without the frame: the height now, 0.5 m higher
+    finally:
+        bridge.close()
+        fc.close()
+
+
 def test_bad_inputs_raise_project_errors() -> None:
     with pytest.raises(LocalizationError, match="one per node"):
         horizontal_ranges({(0, 1): 2.0}, [0.0, 1.0], [0.1], 0.03)
@@ -76,32 +136,66 @@ def test_bad_inputs_raise_project_errors() -> None:
 # --- closed loop: ground modules at 0 m, vehicles hovering and climbing --------------------------
 
 GROUND_AND_VEHICLES_XY = np.array([[0.0, 0.0], [7.0, 0.0], [1.0, 6.0], [5.5, 4.5], [3.0, 2.0]])
-"""Nodes 0-2 ground modules (the gauge), 3 and 4 vehicles; metres, relative frame."""
-HOVER_M = 4.0
-HEIGHT_SIGMA_M = {3: 0.005, 4: 0.03}
-"""Live-height standard deviations, metres. The mock autopilot reports its true height, so the
-hovering vehicle's is exact; the climber's is off by the time between its latest
-LOCAL_POSITION_NED (10 Hz) and the frame's ranges (up to 0.15 s old), about +-0.05 s, at 1 m/s."""
+"""Nodes 0-2 ground modules (the gauge), 3 and 4 vehicles; metres, relative frame (the offline test)."""
+CLOSED_LOOP_XY = np.array([[0.0, 0.0], [7.0, 0.0], [1.0, 6.0], [5.5, 4.5], [3.0, 2.0], [4.5, 1.0], [2.0, 4.0],
+                           [6.0, 2.5]])
+"""Nodes 0-2 ground modules at 0 m (the gauge); 3-7 vehicles; metres, relative frame."""
+HOVER_M = {3: 5.0, 5: 1.0}
+"""The static vehicles' heights, metres above the ground modules."""
+CLIMBERS = (4, 6, 7)
+"""Vehicles that climb from the ground at CLIMB_MS to CLIMB_TOP_M, then descend at CLIMB_MS."""
+CLIMB_MS, CLIMB_TOP_M, CLIMB_BOTTOM_M = 1.0, 5.0, 0.5
+HEIGHT_SIGMA_M = 0.01
+"""The vehicles' live-height standard deviation given to the bridge. The mock autopilot reports
+its true height (a perfect barometer) with vz; a climber's is then off by what the bridge's
+carrying of it to each range's time misses."""
 
 
-def _bound(xyz: np.ndarray, network, sigma: float, height_sigmas: list[float]) -> np.ndarray:
+def horizontal_bound(xyz: np.ndarray, network, sigma: float, height_sigmas: list[float],  # noqa: ANN001
+                     counts: dict[tuple[int, int], int] | None = None) -> np.ndarray:
     """The CRLB of the horizontal solve at the true 3-D layout, each edge's sigma reduced to
-    horizontal with the true height difference and the heights' standard deviations."""
+    horizontal with the true height difference and the heights' standard deviations. ``counts``:
+    how many tag-anchor pairs really range each node pair (default: the network's every pair)."""
     from uwb2mav.solver.localization import crlb
 
-    edges = network.measurable_edges()
+    counts = counts or network.edge_counts()
+    edges = sorted(counts)
     sigmas = []
-    for (i, j), s in zip(edges, network.edge_sigmas(sigma), strict=True):
+    for i, j in edges:
         dz = xyz[i, 2] - xyz[j, 2]
-        sigmas.append(horizontal_sigma(float(np.linalg.norm(xyz[i] - xyz[j])), dz, s,
+        sigmas.append(horizontal_sigma(float(np.linalg.norm(xyz[i] - xyz[j])), dz, sigma / math.sqrt(counts[(i, j)]),
                                        height_sigmas[i] ** 2 + height_sigmas[j] ** 2))
     return crlb(xyz[:, :2], edges, sigmas)
 
 
+def frame_pairs(frame, network) -> dict[tuple[int, int], int]:  # noqa: ANN001
+    """Per node pair, how many tag-anchor pairs ranged it in ``frame`` (the bound of that frame:
+    on a loaded machine some ranges arrive too late for their frame)."""
+    counts: dict[tuple[int, int], int] = {}
+    for tag, anchor in frame.ranges:
+        e = network.edge(tag, anchor)
+        if e is not None:
+            counts[e] = counts.get(e, 0) + 1
+    return counts
+
+
+def ranged_pairs(notifications) -> dict[tuple[int, int], int]:  # noqa: ANN001
+    """Per node pair, how many tag-anchor pairs the simulated network ranges (a PANS tag ranges
+    to at most four anchors)."""
+    counts: dict[tuple[int, int], int] = {}
+    for tag in notifications.sim.tags.values():
+        for anchor in tag.anchors:
+            e = (min(tag.device.node, anchor.node), max(tag.device.node, anchor.node))
+            counts[e] = counts.get(e, 0) + 1
+    return counts
+
+
 def test_closed_loop_heights_from_local_position_ned() -> None:
-    """Vehicle 3 hovers at 4 m, vehicle 4 climbs from the ground at 1 m/s to 5 m; the bridge takes
-    their heights from LOCAL_POSITION_NED. Horizontal errors against the CRLB, and no gross
-    error unflagged; the same slant ranges solved as if horizontal are far off."""
+    """Vehicles 3 and 5 hover at 5 m and 1 m; vehicles 4, 6 and 7 climb from the ground at 1 m/s
+    to 5 m and come down at 1 m/s; the bridge takes their heights from LOCAL_POSITION_NED while
+    they fly on its poses. Horizontal RMSE against the CRLB (all nodes, the vehicles, the
+    climbers while climbing), no gross error unflagged; the same slant ranges solved as if
+    horizontal are far off."""
     from sitl.closed_loop import build_world
     from sitl.networks import compound_network
     from uwb2mav.bridge import Bridge
@@ -109,58 +203,100 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     from uwb2mav.network import load_network_dict
     from uwb2mav.solver.localization import solve
 
-    data = compound_network(5, vehicles={3, 4}).to_dict()
+    vehicles = (3, 4, 5, 6, 7)
+    data = compound_network(8, vehicles=set(vehicles)).to_dict()
     for node in data["nodes"][:3]:
         node.update(height_m=0.0, height_sigma_m=0.0)  # ground modules, exactly at 0 m in the simulation
     net = load_network_dict(data)
-    world = build_world(net, GROUND_AND_VEHICLES_XY, flavour="px4")
-    hover, climber = world.vehicle(3), world.vehicle(4)
-    with hover.lock:
-        hover.true_pos[2] = -HOVER_M
-        hover.armed, hover.target_pos = True, hover.true_pos.copy()
-    with climber.lock:
-        climber.armed, climber.target_vel = True, np.array([0.0, 0.0, -1.0])
+    world = build_world(net, CLOSED_LOOP_XY, flavour="px4")
+    for node, up in HOVER_M.items():
+        v = world.vehicle(node)
+        with v.lock:
+            v.true_pos[2] = -up
+            v.armed, v.target_pos = True, v.true_pos.copy()
+    climbers = {node: world.vehicle(node) for node in CLIMBERS}
+    for v in climbers.values():
+        with v.lock:
+            v.armed, v.target_vel = True, np.array([0.0, 0.0, -CLIMB_MS])
     config = world.bridge_config(profile="px4")
-    config = dataclasses.replace(config, vehicles=tuple(dataclasses.replace(v, height_sigma_m=HEIGHT_SIGMA_M[v.node])
+    config = dataclasses.replace(config, vehicles=tuple(dataclasses.replace(v, height_sigma_m=HEIGHT_SIGMA_M)
                                                         for v in config.vehicles))
-    height_sigmas = [*net.height_sigmas()[:3], HEIGHT_SIGMA_M[3], HEIGHT_SIGMA_M[4]]
+    height_sigmas = [*net.height_sigmas()[:3], *[HEIGHT_SIGMA_M] * len(vehicles)]
     rows = []
     with world.fleet:
-        bridge = Bridge(config, DecodedSource(world.simulated_notifications(seed=5, duration_s=10.0), net)).start()
+        notifications = world.simulated_notifications(seed=5, duration_s=12.0)
+        counts = ranged_pairs(notifications)
+        assert sorted(set(counts.values())) == [1, 2]  # a tag ranges four anchors: some pairs only from one end
+        bridge = Bridge(config, DecodedSource(notifications, net)).start()
 
         def sample(frame, sol) -> None:  # noqa: ANN001
-            truth = world.true_positions()
-            with climber.lock:
-                if climber.true_pos[2] <= -5.0 and climber.target_pos is None:
-                    climber.target_vel = np.zeros(3)
-                    climber.target_pos = climber.true_pos.copy()
+            truth, used = world.true_positions(), bridge.node_heights()[0]
+            slip = time.monotonic() - climbers[CLIMBERS[0]].t  # the fleet's clock against the wall's
+            for v in climbers.values():
+                with v.lock:
+                    if v.true_pos[2] <= -CLIMB_TOP_M and v.target_vel[2] < 0:
+                        v.target_vel = np.array([0.0, 0.0, CLIMB_MS])
+                    elif v.true_pos[2] >= -CLIMB_BOTTOM_M and v.target_vel[2] > 0:
+                        v.target_vel, v.target_pos = np.zeros(3), v.true_pos.copy()
             if frame.index < 5:
                 return
             flat = solve(bridge.assembler.node_ranges(frame, None), net.n_nodes)  # heights ignored
             rows.append((truth, sol.positions.copy(), sol.flags.copy(), flat.positions,
-                         _bound(truth, net, config.sigma_m, height_sigmas), bridge.node_heights()[0]))
+                         horizontal_bound(truth, net, config.sigma_m, height_sigmas, frame_pairs(frame, net)), used,
+                         [climbers[k].true_vel[2] for k in CLIMBERS],
+                         max(time.time() - bridge.vehicle_links[k].latest(k + 1, "LOCAL_POSITION_NED")._timestamp
+                             for k in vehicles), slip))
 
         bridge.listeners.append(sample)
         try:
             bridge.run(lambda: False)
         finally:
             bridge.close()
+    # a loaded machine can starve the fleet's thread: its vehicles stop moving and reporting while
+    # the radios range on, so the world froze (a real vehicle flies on): frames within a second of
+    # the fleet's clock slipping from the wall's, or with telemetry 1.5 periods old, are left out
+    slip = np.array([r[8] for r in rows])
+    steady = np.array([abs(slip[k] - slip[max(k - 10, 0)]) < 0.02 for k in range(len(rows))])
+    live = (np.array([r[7] for r in rows]) < 0.15) & steady
+    assert live.mean() > 0.7, live.mean()
+    rows = [r for r, keep in zip(rows, live, strict=True) if keep]
     heights = np.array([r[0][:, 2] for r in rows])
-    assert heights[:, 3].min() > HOVER_M - 0.05 and heights[:, 4].max() > 4.5 and heights[:, 4].min() < 1.5
-    assert bridge.stats.live_heights[3] >= bridge.stats.frames - 5
+    assert np.allclose(heights[:, :3], 0.0) and np.allclose(heights[:, [3, 5]], [5.0, 1.0], atol=0.05)
+    climbs = list(CLIMBERS)
+    assert (heights[:, climbs].max(axis=0) > 4.5).all() and (heights[:, climbs].min(axis=0) < 1.0).all()
+    rate = np.abs(np.array([r[6] for r in rows]))
+    climbing = (np.abs(rate - CLIMB_MS) < 0.05) & (heights[:, climbs] > 0.3)  # (frames, climbers) at 1 m/s
+    assert climbing.any(axis=0).all() and climbing.sum() >= 150, climbing.sum(axis=0)
+    assert all(bridge.stats.live_heights[k] >= bridge.stats.frames - 5 for k in vehicles)
     used = np.array([r[5] for r in rows])
-    assert np.allclose(used[:, :3], 0.0) and np.allclose(used[:, 3], heights[:, 3], atol=0.01)
-    assert np.abs(used[:, 4] - heights[:, 4]).max() < 0.3  # the climber's telemetry lags a little
+    assert np.allclose(used[:, :3], 0.0) and np.allclose(used[:, [3, 5]], heights[:, [3, 5]], atol=0.01)
+    # the climbers' LOCAL_POSITION_NED carried by its vz: the frozen height of the latest message would be
+    # 5 cm behind at the median (a telemetry period at 1 m/s); a late telemetry thread may leave a few behind
+    off = np.abs(used[:, climbs] - heights[:, climbs])
+    assert np.median(off) < 0.02 and off.max() < 0.3, (np.median(off), off.max())
     err = np.array([np.linalg.norm(r[1] - r[0][:, :2], axis=1) for r in rows])
     flags = np.array([r[2] for r in rows])
     bound = np.array([r[4] for r in rows])
     good = flags == 0
     assert good[:, 1:].mean() > 0.9, "most frames published"
+    assert np.isfinite(bound[good]).all()  # nothing published that its frame's ranges cannot place
     gross = good & (err > np.maximum(0.3, 6 * bound))
     assert not gross.any(), err[gross]
-    ratio = np.sqrt(np.sum(np.where(good, err, 0.0)[:, 1:] ** 2) / np.sum(np.where(good, bound, 0.0)[:, 1:] ** 2))
-    print(f"heights closed loop: horizontal RMSE/CRLB {ratio:.3f} over {good[:, 1:].sum()} node-frames")
-    assert ratio <= 1.1
+
+    def ratio(nodes: list[int], frames: np.ndarray) -> float:
+        frames = np.broadcast_to(frames.reshape(len(rows), -1), (len(rows), len(nodes)))
+        g = good[:, nodes] & frames
+        return float(np.sqrt(np.sum(np.where(g, err[:, nodes], 0.0) ** 2)
+                             / np.sum(np.where(g, bound[:, nodes], 0.0) ** 2)))
+
+    every = np.ones(len(rows), bool)
+    others = list(range(1, net.n_nodes))
+    print(f"heights closed loop: horizontal RMSE/CRLB {ratio(others, every):.3f} (vehicles "
+          f"{ratio(list(vehicles), every):.3f}; climbers at 1 m/s {ratio(climbs, climbing):.3f} over "
+          f"{climbing.sum()} node-frames) over {good[:, 1:].sum()} node-frames")
+    assert ratio(others, every) <= 1.1
+    assert ratio(list(vehicles), every) <= 1.1
+    assert ratio(climbs, climbing) <= 1.1  # about 240 node-frames: 0.95-0.98 here
     flat_err = np.array([np.linalg.norm(r[3] - r[0][:, :2], axis=1) for r in rows])
     flat_ratio = np.sqrt(np.nanmean(flat_err[:, 1:] ** 2) / np.mean(bound[:, 1:] ** 2))
     assert flat_ratio > 3.0, flat_ratio  # the test can tell heights from none
@@ -197,8 +333,6 @@ def test_bridge_heights_live_from_local_position_ned_plus_takeoff_height(tmp_pat
     """A vehicle at LOCAL_POSITION_NED z = -2.5 (2.5 m above where it took off, on a 0.4 m
     stand): its node is at 2.9 m; the other vehicle, silent, stands at its network height;
     when the first one's telemetry goes stale its height is unknown."""
-    import time
-
     from sitl.vehicle import free_udp_ports
     from uwb2mav.bridge import LIVE_HEIGHT_TIMEOUT_S, Bridge
     from uwb2mav.bridge_config import load_bridge_config
@@ -277,7 +411,7 @@ def test_offline_path_reduces_with_the_network_heights(tmp_path) -> None:  # noq
     xyz = np.c_[GROUND_AND_VEHICLES_XY, heights]
     path = record_simulation(tmp_path / "masts.jsonl", net, static_positions(xyz[:, :2], heights),
                              ErrorModel(sigma_m=0.03, quantise=False), seed=12, duration_s=40.0)
-    bound = _bound(xyz, net, 0.03, [0.0] * 5)[1:]
+    bound = horizontal_bound(xyz, net, 0.03, [0.0] * 5)[1:]
     for network, at_bound in ((net, True), (compound_network(5), False)):
         sol = solve_recording(path, network, sigma=0.03).solution
         good = sol.flags == 0

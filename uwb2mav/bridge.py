@@ -18,6 +18,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import IO
 
@@ -38,6 +39,11 @@ from uwb2mav.solver.tracking import Tracker, TrackEstimate
 LIVE_HEIGHT_TIMEOUT_S = 1.0
 """A vehicle whose last LOCAL_POSITION_NED is older than this (seconds) has no known height:
 its ranges are left out of the frame (so its pose is withheld) until telemetry returns."""
+
+LIVE_HEIGHT_CARRY_S = 0.25
+"""A live height is carried with its LOCAL_POSITION_NED's vz over at most this long (seconds:
+a little over two periods of the 10 Hz stream the bridge asks for); beyond that the vehicle
+may have stopped, and the height stays where the carry ended."""
 
 log = logging.getLogger(__name__)
 
@@ -181,9 +187,16 @@ class Bridge:
         """Every node's height and its standard deviation now, metres (z up), and the vehicle
         nodes whose height is live: the network file's height, or for a vehicle with
         ``height_source = "vehicle"`` its take-off height minus its latest LOCAL_POSITION_NED z
-        (its take-off height until the first one arrives; NaN when the latest is older than
+        carried forward to now with that message's vz for up to ``LIVE_HEIGHT_CARRY_S`` (its
+        take-off height until the first one arrives; NaN when the latest is older than
         ``LIVE_HEIGHT_TIMEOUT_S``)."""
+        heights, sigmas, live, _ = self._heights_now()
+        return heights, sigmas, live
+
+    def _heights_now(self) -> tuple[list[float], list[float], set[int], list[float]]:
+        """``node_heights`` and each node's climb rate (m/s, up; 0 unless live)."""
         heights, sigmas = self.network.heights(), self.network.height_sigmas()
+        rates = [0.0] * len(heights)
         live = set()
         now = time.time()
         for v in self.config.vehicles:
@@ -195,17 +208,49 @@ class Bridge:
             if lpn is None:
                 heights[v.node] = base
                 continue
-            z = float(lpn.z)
-            fresh = now - float(getattr(lpn, "_timestamp", now)) <= LIVE_HEIGHT_TIMEOUT_S
-            heights[v.node] = base - z if fresh and math.isfinite(z) else math.nan
-            if math.isfinite(heights[v.node]):
-                live.add(v.node)
-        return heights, sigmas, live
+            z, vz = float(lpn.z), float(lpn.vz)
+            age = now - float(getattr(lpn, "_timestamp", now))
+            if not (age <= LIVE_HEIGHT_TIMEOUT_S and math.isfinite(z)):
+                heights[v.node] = math.nan
+                continue
+            if not math.isfinite(vz):
+                vz = 0.0
+            heights[v.node] = base - z - vz * min(max(age, 0.0), LIVE_HEIGHT_CARRY_S)
+            rates[v.node] = -vz if age < LIVE_HEIGHT_CARRY_S else 0.0
+            live.add(v.node)
+        return heights, sigmas, live, rates
 
-    def horizontal(self, edges: dict[Pair, float]) -> HorizontalRanges:
-        """A frame's slant ranges reduced to horizontal with the nodes' heights now; the ranges
-        of a vehicle whose height is unknown (stale telemetry) are left out."""
-        heights, sigmas, live = self.node_heights()
+    @cached_property
+    def _edge_counts(self) -> dict[Pair, int]:
+        return self.network.edge_counts()
+
+    def _frame_edges(self, frame: Frame) -> tuple[dict[Pair, float], dict[Pair, float]]:
+        """Per node pair of ``frame``: how long before now its range was measured (seconds: the
+        mean age of its device pairs at the frame's time, plus the time since the frame's time
+        when the range clock is this machine's monotonic clock, as for live sources), and the
+        factor on its network sigma for the device pairs that really ranged it in this frame
+        (a PANS tag ranges at most four anchors, so a pair the network could range from both
+        ends may have been ranged from one: sqrt(network count / frame count))."""
+        lag = time.monotonic() - frame.t
+        lag = lag if 0.0 <= lag <= self.config.staleness_s + self.config.period_s else 0.0
+        sums: dict[Pair, list[float]] = {}
+        for key, age in frame.ages.items():
+            edge = self.assembler.edge(key)
+            if edge is not None:
+                acc = sums.setdefault(edge, [0.0, 0])
+                acc[0] += age
+                acc[1] += 1
+        counts = self._edge_counts
+        ages = {e: lag + total / n for e, (total, n) in sums.items()}
+        scale = {e: math.sqrt(counts[e] / n) for e, (_, n) in sums.items() if counts.get(e, n) > n}
+        return ages, scale
+
+    def horizontal(self, edges: dict[Pair, float], frame: Frame | None = None) -> HorizontalRanges:
+        """A frame's slant ranges reduced to horizontal with the nodes' heights now, or with
+        ``frame`` at each range's own time (a climbing vehicle's height moved since) and with
+        each edge's sigma for the device pairs that ranged it; the ranges of a vehicle whose
+        height is unknown (stale telemetry) are left out."""
+        heights, sigmas, live, rates = self._heights_now()
         for node in live:
             self.stats.live_heights[node] = self.stats.live_heights.get(node, 0) + 1
         unknown = {k for k, h in enumerate(heights) if not math.isfinite(h)}
@@ -214,8 +259,9 @@ class Bridge:
         if unknown:
             edges = {e: d for e, d in edges.items() if e[0] not in unknown and e[1] not in unknown}
             heights = [0.0 if k in unknown else h for k, h in enumerate(heights)]
-        flat = horizontal_ranges(edges, heights, sigmas, {e: self.pair_sigma.get(e, self.config.sigma_m)
-                                                          for e in edges})
+        ages, scale = self._frame_edges(frame) if frame is not None else (None, {})
+        edge_sigma = {e: self.pair_sigma.get(e, self.config.sigma_m) * scale.get(e, 1.0) for e in edges}
+        flat = horizontal_ranges(edges, heights, sigmas, edge_sigma, rates, ages)
         for e in flat.inconsistent:
             self.stats.inconsistent[e] = self.stats.inconsistent.get(e, 0) + 1
         self._unknown_heights = unknown
@@ -227,7 +273,7 @@ class Bridge:
     def handle_frame(self, frame: Frame) -> Solution:
         self.stats.frames += 1
         edges = self.assembler.node_ranges(frame, self.correct)
-        solution = self._solve(self.horizontal(edges))
+        solution = self._solve(self.horizontal(edges, frame))
         if self.stats.flags is not None:
             self.stats.flags.add(solution.flags, solution.positions)
             for node in self._unknown_heights:
