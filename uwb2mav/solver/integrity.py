@@ -30,7 +30,7 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf
 from scipy.special import chdtri
 
-from uwb2mav.solver.problem import Layout
+from uwb2mav.solver.problem import LARGE_PARAMS, Layout, spd_factor
 
 P_FALSE_ALARM = 1e-3
 """Probability that a frame of fault-free Gaussian ranges fails the test."""
@@ -102,7 +102,13 @@ def unobservable(layout: Layout, normal: np.ndarray) -> np.ndarray | None:
     if k == 0:
         return None
     diag = np.diag(normal).copy()
-    if (diag > 0).all():
+    if k >= LARGE_PARAMS:  # the factor is kept for the covariance and the next frame's steps
+        factor = spd_factor(normal, layout)
+        if factor.ok and factor.min_pivot() > RANK_TOL:
+            return None
+        d = factor.d
+        unit = normal * d[:, None] * d[None, :]
+    elif (diag > 0).all():
         d = 1.0 / np.sqrt(diag)
         unit = normal * d[:, None] * d[None, :]
         chol, status = dpotrf(unit)

@@ -33,7 +33,19 @@ from uwb2mav.solver.geometry import (
     trilaterate,
 )
 from uwb2mav.solver.losses import irls_weights, robust_cost
-from uwb2mav.solver.problem import Gauge, Layout, Objective, inverse_spd, node_blocks, normal_equations, problem_for
+from uwb2mav.solver.problem import (
+    LARGE_PARAMS,
+    Gauge,
+    Layout,
+    Objective,
+    SpdFactor,
+    gradient,
+    inverse_spd,
+    node_blocks,
+    normal_equations,
+    problem_for,
+    recent_factor,
+)
 
 GTOL = 1e-8
 """trf's gradient tolerance: it stops at once where the (weighted) gradient J^T rho' r is below it."""
@@ -121,9 +133,13 @@ def predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
 
     From the previous frame's solution a few steps bring the gradient below trf's gtol, so
     trf confirms convergence on its first check instead of iterating itself. A step is
-    halved until it lowers the cost; four halvings without that end the prediction.
+    halved until it lowers the cost (or leaves it equal within rounding, ``COST_ROUNDING``);
+    four halvings without that end the prediction. Large problems (``LARGE_PARAMS``) reuse
+    one factor over several steps (``_predict_chord``).
     Returns the point, J^T W J at it when it converged there (else None), and its cost.
     """
+    if objective.layout.n_params >= LARGE_PARAMS:
+        return _predict_chord(objective, x, loss, scale, steps)
     r, u, _ = objective.geometry(x)
     cost = _cost(r, loss, scale)
     for _ in range(steps):
@@ -145,12 +161,79 @@ def predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
             trial = x + step
             r_trial, u_trial, _ = objective.geometry(trial)
             cost_trial = _cost(r_trial, loss, scale)
-            if cost_trial < cost:
+            if cost_trial <= cost * (1 + COST_ROUNDING):
                 break
             step = step / 2
         else:
             break
         x, r, u, cost = trial, r_trial, u_trial, cost_trial
+    return x, None, cost
+
+
+COST_ROUNDING = 1e-12
+"""A step whose cost is within this fraction of the current one is not worse: near the minimum
+the cost's rounding (edges times the machine epsilon) hides a decrease of the last digits."""
+
+CHORD_GAIN = 0.1
+"""A step from a kept factor must shrink the gradient's norm at least by this factor, else the
+next step refactors at the current point."""
+
+
+def _predict_chord(objective: Objective, x: np.ndarray, loss: str, scale: float,
+                   steps: int) -> tuple[np.ndarray, np.ndarray | None, float]:
+    """``predict`` for large problems: the Cholesky factor of J^T W J is kept over steps (the
+    chord method; Gauss-Newton itself converges linearly, at the residuals' size over the
+    edges' length), starting from this layout's last factor (``recent_factor``: the previous
+    frame's solution, which is this frame's warm start) and made again where a step gains
+    less than CHORD_GAIN or fails to lower the cost. At most ``steps`` factorisations."""
+    layout = objective.layout
+    r, u, _ = objective.geometry(x)
+    cost = _cost(r, loss, scale)
+    factor = recent_factor(layout)
+    here = False  # the factor is J^T W J at x
+    made = 0
+    last = math.inf
+    for _ in range(3 * steps):
+        weights = None if loss == "linear" else irls_weights(r, loss, scale)
+        grad = gradient(layout, u, r, weights)
+        size = float(grad @ grad)
+        if size < (GTOL / 2) ** 2:
+            objective.keep(x, r, u)
+            return x, normal_equations(layout, u, r, weights)[0], cost
+        for _attempt in range(2):
+            if factor is None or (not here and size > CHORD_GAIN**2 * last):
+                if made == steps:
+                    return x, None, cost
+                factor = SpdFactor(normal_equations(layout, u, r, weights)[0])
+                made += 1
+                here = True
+                if not factor.ok:
+                    return x, None, cost
+            step = factor.solve(-grad)
+            if not np.isfinite(step).all():
+                return x, None, cost
+            if here and np.abs(step).max() < STEP_DONE:
+                x = x + step
+                r, u, _ = objective.geometry(x)
+                objective.keep(x, r, u)
+                weights = None if loss == "linear" else irls_weights(r, loss, scale)
+                return x, normal_equations(layout, u, r, weights)[0], _cost(r, loss, scale)
+            for _halving in range(4 if here else 1):
+                trial = x + step
+                r_trial, u_trial, _ = objective.geometry(trial)
+                cost_trial = _cost(r_trial, loss, scale)
+                if cost_trial <= cost * (1 + COST_ROUNDING):
+                    break
+                step = step / 2
+            else:
+                if here:
+                    return x, None, cost
+                factor = None  # a kept factor's step failed: refactor here and try again
+                continue
+            break
+        x, r, u, cost = trial, r_trial, u_trial, cost_trial
+        last = size
+        here = False
     return x, None, cost
 
 

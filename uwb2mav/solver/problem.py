@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf, dpotri
+from scipy.linalg.lapack import dpotrf, dpotri, dpotrs
 from scipy.optimize import Bounds
 
 from uwb2mav.errors import LocalizationError
@@ -487,11 +487,99 @@ def normal_equations(layout: Layout, u: np.ndarray, r: np.ndarray,
     return normal, grad[:-1]
 
 
+def gradient(layout: Layout, u: np.ndarray, r: np.ndarray, w: np.ndarray | None) -> np.ndarray:
+    """J^T W r alone (``normal_equations`` without the matrix)."""
+    wr = r if w is None else w * r
+    if layout.edge_blocks is not None:
+        return layout.jacobian(u).T @ wr  # type: ignore[no-any-return]
+    k = layout.n_params + 1
+    wu = (wr[:, None] * u).reshape(-1)
+    grad = np.bincount(layout.ci.reshape(-1), weights=wu, minlength=k)
+    grad -= np.bincount(layout.cj.reshape(-1), weights=wu, minlength=k)
+    return grad[:-1]
+
+
+LARGE_PARAMS = 100
+"""Problems with at least this many parameters share one Cholesky factor of J^T W J between the
+rank test, the covariance and the next frame's Gauss-Newton steps (``SpdFactor``)."""
+
+
+class SpdFactor:
+    """Cholesky factor of a symmetric J^T W J scaled to unit diagonal, D N D = U^T U with
+    D = diag(N)^-1/2: the rank test reads U's diagonal, and N^-1 = D (U^T U)^-1 D."""
+
+    __slots__ = ("d", "chol", "ok")
+
+    def __init__(self, normal: np.ndarray) -> None:
+        diag = np.diag(normal).copy()
+        self.ok = bool((diag > 0).all())
+        self.d = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))
+        self.chol = None
+        if self.ok:
+            unit = normal * self.d[:, None]
+            unit *= self.d
+            chol, status = dpotrf(unit, overwrite_a=1)
+            self.ok = status == 0
+            self.chol = chol
+
+    def min_pivot(self) -> float:
+        """Smallest pivot, diag(U)^2, of the unit-diagonal matrix (an upper bound on its smallest
+        eigenvalue); 0 when the factorisation failed."""
+        return float(np.diag(self.chol).min() ** 2) if self.ok else 0.0
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """N^-1 b."""
+        return self.d * dpotrs(self.chol, self.d * b)[0]  # type: ignore[no-any-return]
+
+    def inverse(self) -> np.ndarray | None:
+        """N^-1, valid in its upper triangle; None when the factorisation failed."""
+        if not self.ok:
+            return None
+        inv, status = dpotri(self.chol)
+        if status != 0:
+            return None
+        inv *= self.d[:, None]
+        inv *= self.d
+        return inv  # type: ignore[no-any-return]
+
+
+_recent: tuple[np.ndarray, SpdFactor] | None = None
+_by_layout: dict[int, tuple[Layout, SpdFactor]] = {}
+_BY_LAYOUT_KEPT = 8
+
+
+def spd_factor(normal: np.ndarray, layout: Layout | None = None) -> SpdFactor:
+    """The ``SpdFactor`` of ``normal``, reused when the last call factored the same array object;
+    with ``layout``, also remembered as that layout's most recent factor (``recent_factor``)."""
+    global _recent
+    hit = _recent
+    if hit is not None and hit[0] is normal:
+        factor = hit[1]
+    else:
+        factor = SpdFactor(normal)
+        _recent = (normal, factor)
+    if layout is not None and factor.ok:
+        if len(_by_layout) >= _BY_LAYOUT_KEPT and id(layout) not in _by_layout:
+            _by_layout.clear()
+        _by_layout[id(layout)] = (layout, factor)
+    return factor
+
+
+def recent_factor(layout: Layout) -> SpdFactor | None:
+    """The last ``SpdFactor`` made for a J^T W J of ``layout`` (at the last solution), or None."""
+    hit = _by_layout.get(id(layout))
+    return hit[1] if hit is not None and hit[0] is layout else None
+
+
 def inverse_spd(info: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric positive-definite matrix, valid in its upper triangle (the lower
-    one may hold anything); the pseudo-inverse when the matrix is singular."""
+    one may hold anything); the pseudo-inverse when the matrix is singular. Large matrices
+    (``LARGE_PARAMS``) reuse the ``SpdFactor`` of the rank test."""
     if info.size == 0:
         return info.copy()
+    if info.shape[0] >= LARGE_PARAMS:
+        inv = spd_factor(info).inverse()
+        return inv if inv is not None else np.linalg.pinv(info)
     chol, status = dpotrf(info)
     if status == 0:
         inv, status = dpotri(chol)
@@ -504,11 +592,14 @@ def node_blocks(layout: Layout, param_cov: np.ndarray) -> np.ndarray:
     """(..., N, 2, 2) per-node blocks of (..., K, K) parameter covariances, read from their upper
     triangles; zero for fixed gauge coordinates, NaN for nodes outside the layout."""
     k = layout.n_params
-    flat = np.empty(param_cov.shape[:-2] + (k * k + 2,))
-    flat[..., : k * k] = param_cov.reshape(param_cov.shape[:-2] + (k * k,))
-    flat[..., k * k] = 0.0
-    flat[..., k * k + 1] = np.nan
-    return flat[..., layout.block_index]
+    flat = param_cov.reshape(param_cov.shape[:-2] + (k * k,))
+    index = layout.block_index
+    inside = index < k * k
+    if k == 0 or not inside.all():
+        out = flat[..., np.where(inside, index, 0)] if k else np.zeros(param_cov.shape[:-2] + index.shape)
+        out[..., ~inside] = np.where(index[~inside] == k * k, 0.0, np.nan)
+        return out
+    return flat[..., index]
 
 
 def covariances(layout: Layout, normal: np.ndarray, sigma: float) -> np.ndarray:
