@@ -7,6 +7,7 @@ at y > 0. Right-handed, metres.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from functools import lru_cache
 
 import numpy as np
 
@@ -68,32 +69,52 @@ def neighbour_map(ranges: Mapping[Pair, float], usable: np.ndarray) -> dict[int,
 def grow(pos: np.ndarray, neighbours: dict[int, dict[int, float]], usable: np.ndarray) -> np.ndarray:
     """Place usable nodes outward from the located rows of ``pos`` (N, 2; NaN: not yet), one
     circle intersection at a time: each from its two best-spread located neighbours, on the
-    side a third neighbour prefers, else on the +y side. Unplaceable nodes stay NaN."""
+    side a third neighbour prefers, else on the +y side. Unplaceable nodes stay NaN.
+
+    The next node is the lowest-numbered one with the most located neighbours; its pair is
+    the first farthest-apart one in its neighbours' order; the side, the smaller sum of
+    squared misfits to the others, summed in that order."""
     pos = pos.copy()
-    located = {k for k in range(len(pos)) if not np.isnan(pos[k, 0])}
+    n = len(pos)
+    order = [np.fromiter(neighbours[k], dtype=int, count=len(neighbours[k])) for k in range(n)]
+    dist = [np.fromiter(neighbours[k].values(), dtype=float, count=len(neighbours[k])) for k in range(n)]
+    located = ~np.isnan(pos[:, 0])
+    sizes = [len(o) for o in order]
+    src = np.repeat(np.arange(n), sizes)
+    dst = np.concatenate(order) if n else np.zeros(0, dtype=int)
+    count = np.bincount(src[located[dst]], minlength=n)
+    open_ = np.asarray(usable, dtype=bool) & ~located
     while True:
-        best = None
-        for k in range(len(pos)):
-            if k in located or not usable[k]:
-                continue
-            known = [j for j in neighbours[k] if j in located]
-            if len(known) >= 2 and (best is None or len(known) > len(best[1])):
-                best = (k, known)
-        if best is None:
+        score = np.where(open_, count, -1)
+        k = int(np.argmax(score)) if n else 0
+        if not n or score[k] < 2:
             return pos
-        k, known = best
-        # the neighbour pair whose centres are farthest apart gives the best-conditioned fix
-        a, b = max(((a, b) for ai, a in enumerate(known) for b in known[ai + 1:]),
-                   key=lambda ab: float(np.hypot(*(pos[ab[0]] - pos[ab[1]]))))
-        c1, c2 = circle_intersections(pos[a], neighbours[k][a], pos[b], neighbours[k][b])
-        others = [j for j in known if j not in (a, b)]
-        if others:
-            ranges_k = neighbours[k]
-            misfit = [sum((np.hypot(*(c - pos[j])) - ranges_k[j]) ** 2 for j in others) for c in (c1, c2)]
+        nb = order[k]
+        seen = located[nb]
+        known = nb[seen]
+        pts = pos[known]
+        first, second = _pairs(len(known))
+        spread = np.hypot(pts[first, 0] - pts[second, 0], pts[first, 1] - pts[second, 1])
+        best = int(np.argmax(spread))
+        ai, bi = int(first[best]), int(second[best])
+        a, b = int(known[ai]), int(known[bi])
+        ranges_k = neighbours[k]
+        c1, c2 = circle_intersections(pos[a], ranges_k[a], pos[b], ranges_k[b])
+        if len(known) > 2:
+            rest = np.ones(len(known), dtype=bool)
+            rest[[ai, bi]] = False
+            others = known[rest]
+            radii = dist[k][seen][rest]
+            ends = pos[others]
+            sides = np.array([c1, c2])
+            misfit = np.add.accumulate((np.hypot(sides[:, :1] - ends[:, 0], sides[:, 1:] - ends[:, 1]) - radii) ** 2,
+                                       axis=1)[:, -1]
             pos[k] = c1 if misfit[0] <= misfit[1] else c2
         else:
             pos[k] = c1 if c1[1] >= c2[1] else c2
-        located.add(k)
+        located[k] = True
+        open_[k] = False
+        count[nb] += 1
 
 
 def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
@@ -113,9 +134,7 @@ def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis:
     if x_axis in neighbours[origin]:
         seeds.append((origin, x_axis))
     # other seeds: edges in the most triangles first
-    tri = sorted(((len(set(neighbours[a]) & set(neighbours[b])), (a, b)) for a in range(n_nodes)
-                  for b in neighbours[a] if a < b), reverse=True)
-    seeds += [e for _, e in tri[:max(3, 2 * seeds_wanted)] if e not in seeds]
+    seeds += [e for e in _most_triangles(neighbours, n_nodes, max(3, 2 * seeds_wanted)) if e not in seeds]
     for a, b in seeds:
         pos = np.full((n_nodes, 2), np.nan)
         pos[a] = 0.0
@@ -139,6 +158,23 @@ def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis:
             break
     full = np.isfinite(best[:, 0]).sum()
     return [best] + [o for o in others if np.isfinite(o[:, 0]).sum() == full][: seeds_wanted - 1]
+
+
+@lru_cache(maxsize=128)
+def _pairs(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i < j) of m items in row-major order."""
+    return np.triu_indices(m, 1)
+
+
+def _most_triangles(neighbours: dict[int, dict[int, float]], n_nodes: int, count: int) -> list[Pair]:
+    """The ``count`` edges (a < b) in the most triangles, ties by (a, b) descending."""
+    adjacency = np.zeros((n_nodes, n_nodes), dtype=bool)
+    for a, row in neighbours.items():
+        adjacency[a, list(row)] = True
+    first, second = np.nonzero(np.triu(adjacency, 1))
+    shared = np.count_nonzero(adjacency[first] & adjacency[second], axis=1)
+    order = np.lexsort((-second, -first, -shared))[:count]
+    return [(int(first[i]), int(second[i])) for i in order]
 
 
 def _index_in(mask: np.ndarray, node: int) -> int:

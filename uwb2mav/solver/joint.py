@@ -552,11 +552,11 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     not located). ``tracked`` (N,): nodes
     whose side a prior holds (``apply_side``)."""
     g = problem.gauge
-    keys = tuple(e for e in problem.ranges if e[0] not in drop and e[1] not in drop)
+    keys = tuple(e for e in problem.ranges if e[0] not in drop and e[1] not in drop) if drop else tuple(problem.ranges)
     layout, usable, edges = problem_for(keys, g)
     if layout is None:
         return None
-    measured = np.array([problem.ranges[e] for e in edges])
+    measured = np.fromiter(map(problem.ranges.__getitem__, edges), dtype=float, count=len(edges))
     scale = problem.scale_of(edges)
     objective = Objective(layout, measured, scale)
     f_scale = ROBUST_SCALE[problem.loss] * problem.sigma

@@ -476,6 +476,8 @@ def normal_equations(layout: Layout, u: np.ndarray, r: np.ndarray,
         jac = layout.jacobian(u)
         jw = jac.T if w is None else jac.T * w
         return jw @ jac, jw @ r
+    if layout.n_params >= LARGE_PARAMS:
+        return _normal_assigned(layout, u, r, w)
     k = layout.n_params + 1
     w = np.ones_like(r) if w is None else w
     outer = (u[:, :, None] * u[:, None, :] * w[:, None, None]).reshape(-1, 4)
@@ -569,6 +571,36 @@ def recent_factor(layout: Layout) -> SpdFactor | None:
     """The last ``SpdFactor`` made for a J^T W J of ``layout`` (at the last solution), or None."""
     hit = _by_layout.get(id(layout))
     return hit[1] if hit is not None and hit[0] is layout else None
+
+
+@lru_cache(maxsize=64)
+def _assembly(layout: Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Flat (K+1)^2 positions for ``_normal_assigned``: each node's diagonal block (M, 4), read
+    from its incidences (edge indices sorted by node, run starts); each edge's two cross
+    blocks (E, 2, 4)."""
+    k = layout.n_params + 1
+    ci, cj = layout.ci, layout.cj
+    cross = np.stack([(ci[:, :, None] * k + cj[:, None, :]).reshape(-1, 4),
+                      (ci[:, :, None] + cj[:, None, :] * k).reshape(-1, 4)], axis=1)
+    cols = layout.colmap.reshape(-1, 2)[layout.inc_owner]
+    diag = (cols[:, :, None] * k + cols[:, None, :]).reshape(-1, 4)
+    return diag, layout.inc_edge, layout.inc_start, cross
+
+
+def _normal_assigned(layout: Layout, u: np.ndarray, r: np.ndarray,
+                     w: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """``normal_equations`` of large problems: a node's diagonal block is the sum of w u u^T over
+    its edges, an edge's cross blocks are its own -w u u^T alone, so both are written in place
+    (no scatter-add over every entry)."""
+    k = layout.n_params + 1
+    diag, inc_edge, inc_start, cross = _assembly(layout)
+    outer = (u[:, :, None] * u[:, None, :]).reshape(-1, 4)
+    if w is not None:
+        outer *= w[:, None]
+    full = np.zeros(k * k)
+    full[cross] = -outer[:, None, :]
+    full[diag] = np.add.reduceat(outer[inc_edge], inc_start, axis=0)
+    return full.reshape(k, k)[:-1, :-1], gradient(layout, u, r, w)
 
 
 def inverse_spd(info: np.ndarray) -> np.ndarray:
