@@ -11,7 +11,11 @@
 3. Batch throughput (solve_batch) against the per-frame seed loop. Target: >= 50x.
 4. Per-frame joint time for 8, 16, 32, 64 fully connected nodes (target < 10 ms at 64) and a
    256-node range-limited mesh (edges < 8 m, density as the 32-node one below), warm
-   (target < 10 ms) and cold (target < 200 ms).
+   (target < 10 ms) and cold (target < 200 ms). Warm: the Localizer's steady state, every
+   frame started from the previous one's solution (the start-up frame is not timed: it is
+   the cold case). Cold: ``solve`` without a start (all fresh starts), in a process that
+   has solved the same edge set before (its layout is cached, its last factor is not). Wall time and CPU time: on
+   a shared machine the CPU time is the one that says what the solver costs.
 5. Long runs, 10 000 frames each (solve_batch, the Localizer's path): near-collinear 5 nodes
    (full mesh), 6 nodes with 40 % of the edges missing, 32 nodes with edges < 8 m in a 20 m
    square. Unflagged gross errors (error > max(0.3 m, 6x CRLB)), RMSE/CRLB of the published
@@ -30,7 +34,7 @@ from threadpoolctl import threadpool_limits
 
 from benchmarks.timing import best_of
 from sitl.layouts import layout
-from uwb2mav.solver import integrity, joint
+from uwb2mav.solver import integrity, joint, problem
 from uwb2mav.solver.batch import solve_batch
 from uwb2mav.solver.localization import Localizer, crlb, solve
 
@@ -69,14 +73,18 @@ def per_frame_time(frames: list, fn: Callable[[dict], object]) -> float:
     return best_of(run, repeat=3) / len(frames)
 
 
-def joint_time(frames: list, n: int, truth: np.ndarray) -> float:
-    def run() -> None:
+def joint_time(frames: list, n: int, truth: np.ndarray, clock: Callable[[], float] = time.perf_counter) -> float:
+    """Per-frame time of the Localizer on ``frames`` after a start-up solve of the first one
+    (not timed: its cost is the cold one, reported apart), best of three runs, seconds."""
+    best = float("inf")
+    for _ in range(3):
         loc = Localizer(n)
         loc.solve(frames[0])
+        t0 = clock()
         for f in frames:
             loc.solve(f)
-
-    return best_of(run, repeat=3) / (len(frames) + 1)
+        best = min(best, clock() - t0)
+    return best / len(frames)
 
 
 def rmse(est: np.ndarray, truth: np.ndarray) -> float:
@@ -130,25 +138,36 @@ def range_limited(n: int, size: float, reach: float, seed: int) -> tuple[np.ndar
 
 
 def size_section() -> None:
-    print("\nper frame, joint, warm (Localizer):")
-    print(f"  {'nodes':>5} {'edges':>6} {'time ms':>8}")
+    print("\nper frame, joint (Localizer): warm (steady state, from the previous frame's solution) and cold")
+    print("(solve() without a start: every fresh start); wall best of 3, and CPU time (process_time) best of 3:")
+    print(f"  {'nodes':>5} {'edges':>6} {'warm ms':>8} {'cpu ms':>7} {'cold ms':>8} {'cpu ms':>7}")
     for n in (8, 16, 32, 64):
         truth_n = layout("random", n, size_m=2.0 * np.sqrt(n), seed=n)
         frames_n, edges_n = frames_for(truth_n, 30 if n < 64 else 12, n)
-        t = joint_time(frames_n, n, truth_n)
-        print(f"  {n:>5} {len(edges_n):>6} {t * 1e3:8.2f}" + ("   (target < 10 ms)" if n == 64 else ""))
+        _size_row(str(n), frames_n, n, truth_n, len(edges_n), "   (target: warm < 10 ms)" if n == 64 else "")
     truth, edges = range_limited(256, 40.0, 8.0, 256)
     frames, _ = frames_for(truth, 10, 7, edges)
-    warm = joint_time(frames, 256, truth)
-    cold = min(_timed(lambda f=f: solve(f, 256)) for f in frames[:3])
-    print(f"  256-node mesh, edges < 8 m in 40 m ({len(edges)} edges): warm {warm * 1e3:.1f} ms (target < 10), "
-          f"cold {cold * 1e3:.0f} ms (target < 200)")
+    _size_row("256", frames, 256, truth, len(edges), "   (mesh, edges < 8 m in 40 m; targets: warm < 10, cold < 200)")
 
 
-def _timed(fn: Callable[[], object]) -> float:
-    t0 = time.perf_counter()
+def _size_row(label: str, frames: list, n: int, truth: np.ndarray, edges: int, note: str) -> None:
+    warm = joint_time(frames, n, truth)
+    warm_cpu = joint_time(frames, n, truth, time.process_time)
+    cold = min(_cold(f, n, time.perf_counter) for f in frames[:3])
+    cold_cpu = min(_cold(f, n, time.process_time) for f in frames[:3])
+    print(f"  {label:>5} {edges:>6} {warm * 1e3:8.2f} {warm_cpu * 1e3:7.2f} {cold * 1e3:8.1f} {cold_cpu * 1e3:7.1f}"
+          + note)
+
+
+def _cold(frame: dict, n: int, clock: Callable[[], float]) -> float:
+    problem.clear_factor_cache()  # no factor kept from an earlier solve of these edges
+    return _timed(lambda: solve(frame, n), clock)
+
+
+def _timed(fn: Callable[[], object], clock: Callable[[], float] = time.perf_counter) -> float:
+    t0 = clock()
     fn()
-    return time.perf_counter() - t0
+    return clock() - t0
 
 
 def long_run(name: str, truth: np.ndarray, edges: list, frames: int = 10_000) -> None:

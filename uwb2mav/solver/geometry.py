@@ -6,6 +6,7 @@ at y > 0. Right-handed, metres.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from functools import lru_cache
 
@@ -44,16 +45,17 @@ def circle_intersections(pa: np.ndarray, ra: float, pb: np.ndarray, rb: float) -
     When the circles do not meet (noisy ranges) the radii are treated as best they can: the
     point on the line between the centres, returned twice.
     """
-    d_vec = pb - pa
-    d = float(np.hypot(*d_vec))
+    ax, ay = float(pa[0]), float(pa[1])
+    dx, dy = float(pb[0]) - ax, float(pb[1]) - ay
+    d = float(np.hypot(dx, dy))
     if d < 1e-9:
         return pa + np.array([ra, 0.0]), pa + np.array([ra, 0.0])
     a = (ra**2 - rb**2 + d**2) / (2 * d)
     h2 = ra**2 - a**2
-    h = np.sqrt(h2) if h2 > 0 else 0.0
-    base = pa + a * d_vec / d
-    perp = np.array([-d_vec[1], d_vec[0]]) / d
-    return base + h * perp, base - h * perp
+    h = math.sqrt(h2) if h2 > 0 else 0.0
+    bx, by = ax + a * dx / d, ay + a * dy / d
+    px, py = -dy / d, dx / d
+    return np.array([bx + h * px, by + h * py]), np.array([bx - h * px, by - h * py])
 
 
 def neighbour_map(ranges: Mapping[Pair, float], usable: np.ndarray) -> dict[int, dict[int, float]]:
@@ -82,10 +84,10 @@ def grow(pos: np.ndarray, neighbours: dict[int, dict[int, float]], usable: np.nd
     sizes = [len(o) for o in order]
     src = np.repeat(np.arange(n), sizes)
     dst = np.concatenate(order) if n else np.zeros(0, dtype=int)
-    count = np.bincount(src[located[dst]], minlength=n)
-    open_ = np.asarray(usable, dtype=bool) & ~located
+    # located neighbours of each open node; closed nodes far below any count
+    score = np.bincount(src[located[dst]], minlength=n)
+    score[~(np.asarray(usable, dtype=bool) & ~located)] = -2 * n - 2
     while True:
-        score = np.where(open_, count, -1)
         k = int(np.argmax(score)) if n else 0
         if not n or score[k] < 2:
             return pos
@@ -101,20 +103,16 @@ def grow(pos: np.ndarray, neighbours: dict[int, dict[int, float]], usable: np.nd
         ranges_k = neighbours[k]
         c1, c2 = circle_intersections(pos[a], ranges_k[a], pos[b], ranges_k[b])
         if len(known) > 2:
-            rest = np.ones(len(known), dtype=bool)
-            rest[[ai, bi]] = False
-            others = known[rest]
-            radii = dist[k][seen][rest]
-            ends = pos[others]
             sides = np.array([c1, c2])
-            misfit = np.add.accumulate((np.hypot(sides[:, :1] - ends[:, 0], sides[:, 1:] - ends[:, 1]) - radii) ** 2,
-                                       axis=1)[:, -1]
+            terms = (np.hypot(sides[:, :1] - pts[:, 0], sides[:, 1:] - pts[:, 1]) - dist[k][seen]) ** 2
+            terms[:, [ai, bi]] = 0.0  # adds nothing: the sums run over the other neighbours, in order
+            misfit = np.add.accumulate(terms, axis=1)[:, -1]
             pos[k] = c1 if misfit[0] <= misfit[1] else c2
         else:
             pos[k] = c1 if c1[1] >= c2[1] else c2
         located[k] = True
-        open_[k] = False
-        count[nb] += 1
+        score[k] = -2 * n - 2
+        score[nb] += 1
 
 
 def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,

@@ -38,13 +38,13 @@ from uwb2mav.solver.problem import (
     Gauge,
     Layout,
     Objective,
-    SpdFactor,
     gradient,
     inverse_spd,
     node_blocks,
     normal_equations,
     problem_for,
     recent_factor,
+    spd_factor,
 )
 
 GTOL = 1e-8
@@ -184,8 +184,9 @@ def _predict_chord(objective: Objective, x: np.ndarray, loss: str, scale: float,
     """``predict`` for large problems: the Cholesky factor of J^T W J is kept over steps (the
     chord method; Gauss-Newton itself converges linearly, at the residuals' size over the
     edges' length), starting from this layout's last factor (``recent_factor``: the previous
-    frame's solution, which is this frame's warm start) and made again where a step gains
-    less than CHORD_GAIN or fails to lower the cost. At most ``steps`` factorisations."""
+    frame's solution, which is this frame's warm start; or another start's) and made again
+    where a step gains less than CHORD_GAIN or fails to lower the cost (and kept as the
+    layout's). At most ``steps`` factorisations."""
     layout = objective.layout
     r, u, _ = objective.geometry(x)
     cost = _cost(r, loss, scale)
@@ -204,7 +205,7 @@ def _predict_chord(objective: Objective, x: np.ndarray, loss: str, scale: float,
             if factor is None or (not here and size > CHORD_GAIN**2 * last):
                 if made == steps:
                     return x, None, cost
-                factor = SpdFactor(normal_equations(layout, u, r, weights)[0])
+                factor = spd_factor(normal_equations(layout, u, r, weights)[0], layout)  # the next start's too
                 made += 1
                 here = True
                 if not factor.ok:

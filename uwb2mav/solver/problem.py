@@ -567,6 +567,11 @@ def spd_factor(normal: np.ndarray, layout: Layout | None = None) -> SpdFactor:
     return factor
 
 
+def clear_factor_cache() -> None:
+    """Forget every layout's last factor (``recent_factor``): the next solve starts as in a new process."""
+    _by_layout.clear()
+
+
 def recent_factor(layout: Layout) -> SpdFactor | None:
     """The last ``SpdFactor`` made for a J^T W J of ``layout`` (at the last solution), or None."""
     hit = _by_layout.get(id(layout))
@@ -620,18 +625,33 @@ def inverse_spd(info: np.ndarray) -> np.ndarray:
     return np.linalg.pinv(info)
 
 
+@lru_cache(maxsize=64)
+def _block_entries(layout: Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """``Layout.block_index`` as (row, column) of the upper triangle, the entries that are
+    parameters, and the others' values (0 fixed, NaN not located; None when there are none)."""
+    k = layout.n_params
+    index = layout.block_index
+    inside = index < k * k
+    safe = np.where(inside, index, 0)
+    fill = None if inside.all() else np.where(index[~inside] == k * k, 0.0, np.nan)
+    return safe // k, safe % k, inside, fill
+
+
 def node_blocks(layout: Layout, param_cov: np.ndarray) -> np.ndarray:
     """(..., N, 2, 2) per-node blocks of (..., K, K) parameter covariances, read from their upper
     triangles; zero for fixed gauge coordinates, NaN for nodes outside the layout."""
     k = layout.n_params
-    flat = param_cov.reshape(param_cov.shape[:-2] + (k * k,))
-    index = layout.block_index
-    inside = index < k * k
-    if k == 0 or not inside.all():
-        out = flat[..., np.where(inside, index, 0)] if k else np.zeros(param_cov.shape[:-2] + index.shape)
-        out[..., ~inside] = np.where(index[~inside] == k * k, 0.0, np.nan)
+    if k >= LARGE_PARAMS:  # gather without copying the whole matrix (in whatever memory order)
+        rows, cols, inside, fill = _block_entries(layout)
+        out = param_cov[..., rows, cols]
+        if fill is not None:
+            out[..., ~inside] = fill
         return out
-    return flat[..., index]
+    flat = np.empty(param_cov.shape[:-2] + (k * k + 2,))
+    flat[..., : k * k] = param_cov.reshape(param_cov.shape[:-2] + (k * k,))
+    flat[..., k * k] = 0.0
+    flat[..., k * k + 1] = np.nan
+    return flat[..., layout.block_index]
 
 
 def covariances(layout: Layout, normal: np.ndarray, sigma: float) -> np.ndarray:
