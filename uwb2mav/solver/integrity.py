@@ -101,7 +101,7 @@ def unobservable(layout: Layout, normal: np.ndarray) -> np.ndarray | None:
     k = layout.n_params
     if k == 0:
         return None
-    diag = np.diag(normal).copy()
+    diag = normal.diagonal().copy()
     if k >= LARGE_PARAMS:  # the factor is kept for the covariance and the next frame's steps
         factor = spd_factor(normal, layout)
         if factor.ok and factor.min_pivot() > RANK_TOL:
@@ -112,7 +112,7 @@ def unobservable(layout: Layout, normal: np.ndarray) -> np.ndarray | None:
         d = 1.0 / np.sqrt(diag)
         unit = normal * d[:, None] * d[None, :]
         chol, status = dpotrf(unit)
-        if status == 0 and np.diag(chol).min() ** 2 > RANK_TOL:
+        if status == 0 and chol.diagonal().min() ** 2 > RANK_TOL:
             return None
     else:
         d = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))

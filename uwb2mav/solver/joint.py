@@ -140,33 +140,34 @@ def predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
     """
     if objective.layout.n_params >= LARGE_PARAMS:
         return _predict_chord(objective, x, loss, scale, steps)
-    r, u, _ = objective.geometry(x)
+    r, u, lengths = objective.geometry(x)
     cost = _cost(r, loss, scale)
     for _ in range(steps):
         normal, grad = normal_equations(objective.layout, u, r,
                                          None if loss == "linear" else irls_weights(r, loss, scale))
         if grad @ grad < (GTOL / 2) ** 2:  # the 2-norm bounds trf's infinity norm
-            objective.keep(x, r, u)
+            objective.keep(x, r, u, lengths)
             return x, normal, cost
         _, step, info = dposv(normal, -grad)
-        if info != 0 or not np.isfinite(step).all():
+        size = np.abs(step).max()  # NaN when any is
+        if info != 0 or not math.isfinite(size):
             break
-        if np.abs(step).max() < STEP_DONE:
+        if size < STEP_DONE:
             # quadratic convergence: the gradient after this step is far below gtol
             x = x + step
-            r, u, _ = objective.geometry(x)
-            objective.keep(x, r, u)
+            r, u, lengths = objective.geometry(x)
+            objective.keep(x, r, u, lengths)
             return x, normal, _cost(r, loss, scale)
         for _halving in range(4):
             trial = x + step
-            r_trial, u_trial, _ = objective.geometry(trial)
+            r_trial, u_trial, lengths_trial = objective.geometry(trial)
             cost_trial = _cost(r_trial, loss, scale)
             if cost_trial <= cost * (1 + COST_ROUNDING):
                 break
             step = step / 2
         else:
             break
-        x, r, u, cost = trial, r_trial, u_trial, cost_trial
+        x, r, u, lengths, cost = trial, r_trial, u_trial, lengths_trial, cost_trial
     return x, None, cost
 
 
@@ -188,7 +189,7 @@ def _predict_chord(objective: Objective, x: np.ndarray, loss: str, scale: float,
     where a step gains less than CHORD_GAIN or fails to lower the cost (and kept as the
     layout's). At most ``steps`` factorisations."""
     layout = objective.layout
-    r, u, _ = objective.geometry(x)
+    r, u, lengths = objective.geometry(x)
     cost = _cost(r, loss, scale)
     factor = recent_factor(layout)
     here = False  # the factor is J^T W J at x
@@ -199,7 +200,7 @@ def _predict_chord(objective: Objective, x: np.ndarray, loss: str, scale: float,
         grad = gradient(layout, u, r, weights)
         size = float(grad @ grad)
         if size < (GTOL / 2) ** 2:
-            objective.keep(x, r, u)
+            objective.keep(x, r, u, lengths)
             return x, normal_equations(layout, u, r, weights)[0], cost
         for _attempt in range(2):
             if factor is None or (not here and size > CHORD_GAIN**2 * last):
@@ -215,13 +216,13 @@ def _predict_chord(objective: Objective, x: np.ndarray, loss: str, scale: float,
                 return x, None, cost
             if here and np.abs(step).max() < STEP_DONE:
                 x = x + step
-                r, u, _ = objective.geometry(x)
-                objective.keep(x, r, u)
+                r, u, lengths = objective.geometry(x)
+                objective.keep(x, r, u, lengths)
                 weights = None if loss == "linear" else irls_weights(r, loss, scale)
                 return x, normal_equations(layout, u, r, weights)[0], _cost(r, loss, scale)
             for _halving in range(4 if here else 1):
                 trial = x + step
-                r_trial, u_trial, _ = objective.geometry(trial)
+                r_trial, u_trial, lengths_trial = objective.geometry(trial)
                 cost_trial = _cost(r_trial, loss, scale)
                 if cost_trial <= cost * (1 + COST_ROUNDING):
                     break
@@ -232,7 +233,7 @@ def _predict_chord(objective: Objective, x: np.ndarray, loss: str, scale: float,
                 factor = None  # a kept factor's step failed: refactor here and try again
                 continue
             break
-        x, r, u, cost = trial, r_trial, u_trial, cost_trial
+        x, r, u, lengths, cost = trial, r_trial, u_trial, lengths_trial, cost_trial
         last = size
         here = False
     return x, None, cost
@@ -620,7 +621,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
             x = result.x
         else:
             status, message, nfev = 1, "`gtol` termination condition is satisfied.", 1
-    scaled, u, lengths = objective.geometry(x)
+    scaled, u, lengths = objective.final_geometry(x)
     weights = None if problem.loss == "linear" else irls_weights(scaled, problem.loss, f_scale)
     if normal is None and layout.n_params:
         normal = normal_equations(layout, u, scaled, weights)[0]

@@ -293,7 +293,7 @@ class Layout:
                 flat += self.edge_offset
             return flat.reshape(x.shape[:-1] + (-1, 2))
         p = self.unpack(x)
-        return p[..., self.ei, :] - p[..., self.ej, :]
+        return p.take(self.ei, axis=-2) - p.take(self.ej, axis=-2)
 
     def jacobian(self, u: np.ndarray) -> np.ndarray:
         """(..., E, K) derivative of the edge lengths from the edges' (..., E, 2) unit vectors.
@@ -397,6 +397,7 @@ class Objective:
         multiplied by it, which weights the normal equations by its square."""
         self._x: np.ndarray | None = None
         self._r = self._u = self._jac = measured
+        self._lengths: np.ndarray | None = None
 
     def geometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(residuals, unit vectors from j to i, lengths) of every edge at ``x``; residuals and
@@ -408,9 +409,15 @@ class Objective:
             return norm - self.measured, u, norm
         return (norm - self.measured) * self.scale, u * self.scale[:, None], norm
 
-    def keep(self, x: np.ndarray, r: np.ndarray, u: np.ndarray) -> None:
+    def keep(self, x: np.ndarray, r: np.ndarray, u: np.ndarray, lengths: np.ndarray | None = None) -> None:
         """Remember the geometry at ``x`` (not copied: the caller no longer changes it)."""
-        self._x, self._r, self._u, self._jac = x, r, u, None
+        self._x, self._r, self._u, self._jac, self._lengths = x, r, u, None, lengths
+
+    def final_geometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``geometry(x)``, taken from ``keep`` when it was given this very array with its lengths."""
+        if x is self._x and self._lengths is not None:
+            return self._r, self._u, self._lengths
+        return self.geometry(x)
 
     def _at(self, x: np.ndarray) -> None:
         if self._x is None or not np.array_equal(x, self._x):
@@ -604,7 +611,7 @@ def _normal_assigned(layout: Layout, u: np.ndarray, r: np.ndarray,
         outer *= w[:, None]
     full = np.zeros(k * k)
     full[cross] = -outer[:, None, :]
-    full[diag] = np.add.reduceat(outer[inc_edge], inc_start, axis=0)
+    full[diag] = np.add.reduceat(outer.take(inc_edge, axis=0), inc_start, axis=0)
     return full.reshape(k, k)[:-1, :-1], gradient(layout, u, r, w)
 
 

@@ -10,8 +10,6 @@ once): about a microsecond a frame, where threadpoolctl's ``limit()`` context co
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 from threadpoolctl import ThreadpoolController
 
@@ -30,27 +28,74 @@ def controller() -> ThreadpoolController:
     return _controller
 
 
-@contextmanager
-def single_thread() -> Iterator[None]:
+class _SingleThread:
+    """The context manager of ``single_thread`` (a class: a generator's frames cost more per use)."""
+
+    __slots__ = ("saved",)
+
+    def __enter__(self) -> None:
+        depth = getattr(_depth, "n", 0)
+        _depth.n = depth + 1
+        if depth:
+            self.saved = None
+            return
+        saved = []
+        for lib, get, put in _calls():
+            n = get()
+            if n != 1:
+                put(lib, 1)
+                saved.append((lib, put, n))
+        self.saved = saved
+
+    def __exit__(self, *exc: object) -> None:
+        _depth.n -= 1
+        if self.saved:
+            for lib, put, n in self.saved:
+                put(lib, n)
+
+
+_call_cache: list | None = None
+
+_RAW = {"openblas": ("openblas_get_num_threads", "openblas_set_num_threads"),
+        "blis": ("bli_thread_get_num_threads", "bli_thread_set_num_threads")}
+
+
+def _calls() -> list:
+    """(library controller, thread-count getter, setter) per library: the library's own calls
+    where threadpoolctl exposes them (microseconds less per frame than its wrappers), else the
+    wrappers. A raw setter is used only while this thread controls the library's shared pool
+    (threadpoolctl's rule for OpenBLAS and BLIS: one Python thread sets it at a time)."""
+    global _call_cache
+    if _call_cache is None:
+        found = []
+        for lib in controller().lib_controllers:
+            names = _RAW.get(getattr(lib, "internal_api", ""))
+            get_symbol = getattr(lib, "_get_symbol", None)
+            raw_get = raw_set = None
+            if names is not None and get_symbol is not None and getattr(lib, "threading_layer", "") != "openmp":
+                raw_get, raw_set = get_symbol(names[0]), get_symbol(names[1])
+            if raw_get is None or raw_set is None or getattr(lib, "_SHARED_STATE", None) is None:
+                found.append((lib, lib.get_num_threads, _wrapped_set))
+            else:
+                found.append((lib, raw_get, _raw_setter(raw_set)))
+        _call_cache = found
+    return _call_cache
+
+
+def _wrapped_set(lib: object, n: int) -> None:
+    lib.set_num_threads(n)  # type: ignore[attr-defined]
+
+
+def _raw_setter(raw: object):  # noqa: ANN202
+    def put(lib: object, n: int) -> None:
+        if lib._SHARED_STATE.controlling_thread is threading.current_thread():  # type: ignore[attr-defined]
+            raw(n)  # type: ignore[operator]
+        else:
+            lib.set_num_threads(n)  # type: ignore[attr-defined]  (takes control, or leaves it to its owner)
+
+    return put
+
+
+def single_thread() -> _SingleThread:
     """BLAS and OpenMP pools limited to one thread within; nested uses cost nothing."""
-    if getattr(_depth, "n", 0):
-        _depth.n += 1
-        try:
-            yield
-        finally:
-            _depth.n -= 1
-        return
-    libs = controller().lib_controllers
-    saved = []
-    for lib in libs:
-        n = lib.get_num_threads()
-        if n != 1:
-            lib.set_num_threads(1)
-            saved.append((lib, n))
-    _depth.n = 1
-    try:
-        yield
-    finally:
-        _depth.n = 0
-        for lib, n in saved:
-            lib.set_num_threads(n)
+    return _SingleThread()
