@@ -525,7 +525,7 @@ class SpdFactor:
         self.d = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))
         self.chol = None
         if self.ok:
-            unit = normal * self.d[:, None]
+            unit = np.multiply(normal, self.d[:, None], order="F")  # LAPACK's order: no copy on the way in
             unit *= self.d
             chol, status = dpotrf(unit, overwrite_a=1)
             self.ok = status == 0
