@@ -4,6 +4,10 @@ are parameters, the edge vectors, Jacobian and normal equations, and covariance 
 Parameters: every located node's x and y, except the gauge's fixed ones (the origin's x and
 y, the x-axis node's y), which are zero. A ``Layout`` is built once per (node count, edge
 set, gauge, located nodes) and cached; the per-frame and batch paths share it.
+
+Large problems (``LARGE_PARAMS`` parameters and more) write J^T W J block by block and
+factor it once per frame (``SpdFactor``): the rank test, the covariance and the next frame's
+Gauss-Newton steps use that one Cholesky factor.
 """
 
 from __future__ import annotations
