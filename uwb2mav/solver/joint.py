@@ -199,7 +199,7 @@ def _predict_chord(objective: Objective, x: np.ndarray, loss: str, scale: float,
         weights = None if loss == "linear" else irls_weights(r, loss, scale)
         grad = gradient(layout, u, r, weights)
         size = float(grad @ grad)
-        if size < (GTOL / 2) ** 2:
+        if np.abs(grad).max() < GTOL / 2:  # trf's own test (the infinity norm), with the same margin
             objective.keep(x, r, u, lengths)
             return x, normal_equations(layout, u, r, weights)[0], cost
         for _attempt in range(2):
