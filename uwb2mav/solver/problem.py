@@ -559,6 +559,8 @@ class SpdFactor:
 _recent: tuple[np.ndarray, SpdFactor] | None = None
 _by_layout: dict[int, tuple[Layout, SpdFactor]] = {}
 _BY_LAYOUT_KEPT = 8
+_BY_LAYOUT_BYTES = 64_000_000
+"""At most this many layouts' factors, and this many bytes of them, are kept."""
 
 
 def spd_factor(normal: np.ndarray, layout: Layout | None = None) -> SpdFactor:
@@ -572,7 +574,9 @@ def spd_factor(normal: np.ndarray, layout: Layout | None = None) -> SpdFactor:
         factor = SpdFactor(normal)
         _recent = (normal, factor)
     if layout is not None and factor.ok:
-        if len(_by_layout) >= _BY_LAYOUT_KEPT and id(layout) not in _by_layout:
+        if id(layout) not in _by_layout and (
+                len(_by_layout) >= _BY_LAYOUT_KEPT
+                or sum(f.chol.nbytes for _, f in _by_layout.values()) + factor.chol.nbytes > _BY_LAYOUT_BYTES):
             _by_layout.clear()
         _by_layout[id(layout)] = (layout, factor)
     return factor
