@@ -407,7 +407,7 @@ class Objective:
         """(residuals, unit vectors from j to i, lengths) of every edge at ``x``; residuals and
         unit vectors times ``scale``."""
         diff = self.layout.edge_vectors(x)
-        norm = np.sqrt(np.einsum("...i,...i->...", diff, diff))
+        norm = np.sqrt(np.add.reduce(diff * diff, axis=-1))
         u = diff / np.maximum(norm, 1e-9)[..., None]
         if self.scale is None:
             return norm - self.measured, u, norm
