@@ -4,10 +4,12 @@
    frame, as the bridge runs it) against the paper's seed method, both as ``mode="seed"``
    and as a plain implementation written here (one ``least_squares(method="trf")`` per
    node from its two ranges, nothing else); the ratio is against the faster of the two.
+   The three run in interleaved rounds, each method's best round counting.
    Target: >= 5x. Run with the default environment and again with every BLAS pool limited
    to one thread (threadpoolctl), the baselines included.
 2. The integrity checks' share of the per-frame time (chi-square test, observability, flip
-   search): the same frames with them replaced by no-ops. Target: <= 30 %.
+   search): the same frames with them replaced by no-ops, in interleaved rounds. Target:
+   <= 30 %.
 3. Batch throughput (solve_batch) against the per-frame seed loop. Target: >= 50x.
 4. Per-frame joint time for 8, 16, 32, 64 fully connected nodes (target < 10 ms at 64) and a
    256-node range-limited mesh (edges < 8 m, density as the 32-node one below), warm
@@ -65,19 +67,20 @@ def plain_seed(frame: dict, n: int) -> np.ndarray:
     return out
 
 
-def per_frame_time(frames: list, fn: Callable[[dict], object]) -> float:
+def per_frame_time(frames: list, fn: Callable[[dict], object], rounds: int = 3) -> float:
     def run() -> None:
         for f in frames:
             fn(f)
 
-    return best_of(run, repeat=3) / len(frames)
+    return best_of(run, repeat=rounds) / len(frames)
 
 
-def joint_time(frames: list, n: int, truth: np.ndarray, clock: Callable[[], float] = time.perf_counter) -> float:
+def joint_time(frames: list, n: int, truth: np.ndarray, clock: Callable[[], float] = time.perf_counter,
+               rounds: int = 3) -> float:
     """Per-frame time of the Localizer on ``frames`` after a start-up solve of the first one
-    (not timed: its cost is the cold one, reported apart), best of three runs, seconds."""
+    (not timed: its cost is the cold one, reported apart), best of ``rounds`` runs, seconds."""
     best = float("inf")
-    for _ in range(3):
+    for _ in range(rounds):
         loc = Localizer(n)
         loc.solve(frames[0])
         t0 = clock()
@@ -91,18 +94,31 @@ def rmse(est: np.ndarray, truth: np.ndarray) -> float:
     return float(np.sqrt(((est - truth) ** 2).sum(-1).mean(0))[1:].mean())
 
 
+ROUNDS = 5
+"""Interleaved rounds of the per-frame comparison: each method's best round counts, so a load
+spike on the shared machine in one method's run does not decide the ratio."""
+
+
 def per_frame_section(label: str) -> float:
     truth = layout("square", 4)
     frames, edges = frames_for(truth, 400, 0)
-    joint_t = joint_time(frames, 4, truth)
-    seed_t = per_frame_time(frames, lambda f: solve(f, 4, "seed"))
-    plain_t = per_frame_time(frames, lambda f: plain_seed(f, 4))
+    methods: dict[str, Callable[[], float]] = {
+        "joint": lambda: joint_time(frames, 4, truth, rounds=1),
+        "seed": lambda: per_frame_time(frames, lambda f: solve(f, 4, "seed"), rounds=1),
+        "plain": lambda: per_frame_time(frames, lambda f: plain_seed(f, 4), rounds=1),
+    }
+    best = dict.fromkeys(methods, float("inf"))
+    for _ in range(ROUNDS):
+        for name, run in methods.items():
+            best[name] = min(best[name], run())
+    joint_t, seed_t, plain_t = best["joint"], best["seed"], best["plain"]
     loc = Localizer(4)
     est = np.array([loc.solve(f).positions for f in frames])
     plain = np.array([plain_seed(f, 4) for f in frames])
     bound = float(crlb(truth, edges, SIGMA)[1:].mean())
     base = min(seed_t, plain_t)
-    print(f"per frame, 4 nodes, 6 edges, {label} (CRLB mean {bound * 100:.2f} cm):")
+    print(f"per frame, 4 nodes, 6 edges, {label} (CRLB mean {bound * 100:.2f} cm; best of {ROUNDS} interleaved "
+          "rounds):")
     print(f"  joint (Localizer)     {joint_t * 1e6:8.0f} us   RMSE {rmse(est, truth) * 100:.2f} cm")
     print(f"  seed, mode='seed'     {seed_t * 1e6:8.0f} us")
     print(f"  seed, plain           {plain_t * 1e6:8.0f} us   RMSE {rmse(plain, truth) * 100:.2f} cm")
@@ -113,11 +129,13 @@ def per_frame_section(label: str) -> float:
 def integrity_share() -> None:
     truth = layout("square", 4)
     frames, _ = frames_for(truth, 400, 3)
-    full = joint_time(frames, 4, truth)
-    with mock.patch.object(integrity, "passes", lambda *a: None), \
-            mock.patch.object(integrity, "unobservable", lambda *a: None), \
-            mock.patch.object(joint, "not_unique", lambda layout: np.zeros(layout.n_nodes, dtype=bool)):
-        bare = joint_time(frames, 4, truth)
+    full = bare = float("inf")
+    for _ in range(ROUNDS):  # interleaved, as the per-frame comparison
+        full = min(full, joint_time(frames, 4, truth, rounds=1))
+        with mock.patch.object(integrity, "passes", lambda *a: None), \
+                mock.patch.object(integrity, "unobservable", lambda *a: None), \
+                mock.patch.object(joint, "not_unique", lambda layout: np.zeros(layout.n_nodes, dtype=bool)):
+            bare = min(bare, joint_time(frames, 4, truth, rounds=1))
     print(f"\nintegrity checks: {full * 1e6:.0f} us a frame with, {bare * 1e6:.0f} us without: "
           f"{100 * (full - bare) / full:.0f} % of the per-frame time (target <= 30 %)")
 
