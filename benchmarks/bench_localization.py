@@ -67,12 +67,15 @@ def plain_seed(frame: dict, n: int) -> np.ndarray:
     return out
 
 
-def per_frame_time(frames: list, fn: Callable[[dict], object], rounds: int = 3) -> float:
-    def run() -> None:
+def per_frame_time(frames: list, fn: Callable[[dict], object], rounds: int = 3,
+                   clock: Callable[[], float] = time.perf_counter) -> float:
+    best = float("inf")
+    for _ in range(rounds):
+        t0 = clock()
         for f in frames:
             fn(f)
-
-    return best_of(run, repeat=rounds) / len(frames)
+        best = min(best, clock() - t0)
+    return best / len(frames)
 
 
 def joint_time(frames: list, n: int, truth: np.ndarray, clock: Callable[[], float] = time.perf_counter,
@@ -102,16 +105,21 @@ spike on the shared machine in one method's run does not decide the ratio."""
 def per_frame_section(label: str) -> float:
     truth = layout("square", 4)
     frames, edges = frames_for(truth, 400, 0)
-    methods: dict[str, Callable[[], float]] = {
-        "joint": lambda: joint_time(frames, 4, truth, rounds=1),
-        "seed": lambda: per_frame_time(frames, lambda f: solve(f, 4, "seed"), rounds=1),
-        "plain": lambda: per_frame_time(frames, lambda f: plain_seed(f, 4), rounds=1),
-    }
-    best = dict.fromkeys(methods, float("inf"))
+    def methods(clock: Callable[[], float]) -> dict[str, Callable[[], float]]:
+        return {
+            "joint": lambda: joint_time(frames, 4, truth, clock, rounds=1),
+            "seed": lambda: per_frame_time(frames, lambda f: solve(f, 4, "seed"), rounds=1, clock=clock),
+            "plain": lambda: per_frame_time(frames, lambda f: plain_seed(f, 4), rounds=1, clock=clock),
+        }
+
+    best = {(clock, name): float("inf") for clock in (time.perf_counter, time.process_time) for name in methods(clock)}
     for _ in range(ROUNDS):
-        for name, run in methods.items():
-            best[name] = min(best[name], run())
-    joint_t, seed_t, plain_t = best["joint"], best["seed"], best["plain"]
+        for clock in (time.perf_counter, time.process_time):
+            for name, run in methods(clock).items():
+                best[clock, name] = min(best[clock, name], run())
+    joint_t, seed_t, plain_t = (best[time.perf_counter, name] for name in ("joint", "seed", "plain"))
+    cpu_joint = best[time.process_time, "joint"]
+    cpu_base = min(best[time.process_time, "seed"], best[time.process_time, "plain"])
     loc = Localizer(4)
     est = np.array([loc.solve(f).positions for f in frames])
     plain = np.array([plain_seed(f, 4) for f in frames])
@@ -123,6 +131,8 @@ def per_frame_section(label: str) -> float:
     print(f"  seed, mode='seed'     {seed_t * 1e6:8.0f} us")
     print(f"  seed, plain           {plain_t * 1e6:8.0f} us   RMSE {rmse(plain, truth) * 100:.2f} cm")
     print(f"  faster seed / joint   {base / joint_t:.1f}x  (target >= 5x)")
+    print(f"  by CPU time (process_time, every thread): joint {cpu_joint * 1e6:.0f} us, faster seed "
+          f"{cpu_base * 1e6:.0f} us, {cpu_base / cpu_joint:.1f}x")
     return joint_t
 
 
