@@ -153,8 +153,10 @@ def integrity_share() -> None:
 def batch_section() -> None:
     truth = layout("square", 4)
     many, _ = frames_for(truth, 3000, 1)
-    batch_t = best_of(lambda: solve_batch(many, 4), repeat=3) / len(many)
-    seed_t = per_frame_time(many[:300], lambda f: solve(f, 4, "seed"))
+    batch_t = seed_t = float("inf")
+    for _ in range(3):  # interleaved rounds, best of each
+        batch_t = min(batch_t, best_of(lambda: solve_batch(many, 4), repeat=1) / len(many))
+        seed_t = min(seed_t, per_frame_time(many[:300], lambda f: solve(f, 4, "seed"), rounds=1))
     print(f"\nbatch, 4 nodes: {batch_t * 1e6:.1f} us/frame, {seed_t / batch_t:.0f}x the per-frame seed loop "
           "(target >= 50x)")
 
