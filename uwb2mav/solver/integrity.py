@@ -30,7 +30,7 @@ import numpy as np
 from scipy.linalg.lapack import dpotrf
 from scipy.special import chdtri
 
-from uwb2mav.solver.problem import Layout
+from uwb2mav.solver.problem import LARGE_PARAMS, Layout, spd_factor
 
 P_FALSE_ALARM = 1e-3
 """Probability that a frame of fault-free Gaussian ranges fails the test."""
@@ -101,12 +101,18 @@ def unobservable(layout: Layout, normal: np.ndarray) -> np.ndarray | None:
     k = layout.n_params
     if k == 0:
         return None
-    diag = np.diag(normal).copy()
-    if (diag > 0).all():
+    diag = normal.diagonal().copy()
+    if k >= LARGE_PARAMS:  # the factor is kept for the covariance and the next frame's steps
+        factor = spd_factor(normal, layout)
+        if factor.ok and factor.min_pivot() > RANK_TOL:
+            return None
+        d = factor.d
+        unit = normal * d[:, None] * d[None, :]
+    elif (diag > 0).all():
         d = 1.0 / np.sqrt(diag)
         unit = normal * d[:, None] * d[None, :]
         chol, status = dpotrf(unit)
-        if status == 0 and np.diag(chol).min() ** 2 > RANK_TOL:
+        if status == 0 and chol.diagonal().min() ** 2 > RANK_TOL:
             return None
     else:
         d = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))

@@ -4,6 +4,10 @@ are parameters, the edge vectors, Jacobian and normal equations, and covariance 
 Parameters: every located node's x and y, except the gauge's fixed ones (the origin's x and
 y, the x-axis node's y), which are zero. A ``Layout`` is built once per (node count, edge
 set, gauge, located nodes) and cached; the per-frame and batch paths share it.
+
+Large problems (``LARGE_PARAMS`` parameters and more) write J^T W J block by block and
+factor it once per frame (``SpdFactor``): the rank test, the covariance and the next frame's
+Gauss-Newton steps use that one Cholesky factor.
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf, dpotri
+from scipy.linalg.lapack import dpotrf, dpotri, dpotrs
 from scipy.optimize import Bounds
 
 from uwb2mav.errors import LocalizationError
@@ -293,7 +297,7 @@ class Layout:
                 flat += self.edge_offset
             return flat.reshape(x.shape[:-1] + (-1, 2))
         p = self.unpack(x)
-        return p[..., self.ei, :] - p[..., self.ej, :]
+        return p.take(self.ei, axis=-2) - p.take(self.ej, axis=-2)
 
     def jacobian(self, u: np.ndarray) -> np.ndarray:
         """(..., E, K) derivative of the edge lengths from the edges' (..., E, 2) unit vectors.
@@ -397,20 +401,27 @@ class Objective:
         multiplied by it, which weights the normal equations by its square."""
         self._x: np.ndarray | None = None
         self._r = self._u = self._jac = measured
+        self._lengths: np.ndarray | None = None
 
     def geometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(residuals, unit vectors from j to i, lengths) of every edge at ``x``; residuals and
         unit vectors times ``scale``."""
         diff = self.layout.edge_vectors(x)
-        norm = np.sqrt(np.einsum("...i,...i->...", diff, diff))
+        norm = np.sqrt(np.add.reduce(diff * diff, axis=-1))
         u = diff / np.maximum(norm, 1e-9)[..., None]
         if self.scale is None:
             return norm - self.measured, u, norm
         return (norm - self.measured) * self.scale, u * self.scale[:, None], norm
 
-    def keep(self, x: np.ndarray, r: np.ndarray, u: np.ndarray) -> None:
+    def keep(self, x: np.ndarray, r: np.ndarray, u: np.ndarray, lengths: np.ndarray | None = None) -> None:
         """Remember the geometry at ``x`` (not copied: the caller no longer changes it)."""
-        self._x, self._r, self._u, self._jac = x, r, u, None
+        self._x, self._r, self._u, self._jac, self._lengths = x, r, u, None, lengths
+
+    def final_geometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``geometry(x)``, taken from ``keep`` when it was given this very array with its lengths."""
+        if x is self._x and self._lengths is not None:
+            return self._r, self._u, self._lengths
+        return self.geometry(x)
 
     def _at(self, x: np.ndarray) -> None:
         if self._x is None or not np.array_equal(x, self._x):
@@ -476,6 +487,8 @@ def normal_equations(layout: Layout, u: np.ndarray, r: np.ndarray,
         jac = layout.jacobian(u)
         jw = jac.T if w is None else jac.T * w
         return jw @ jac, jw @ r
+    if layout.n_params >= LARGE_PARAMS:
+        return _normal_assigned(layout, u, r, w)
     k = layout.n_params + 1
     w = np.ones_like(r) if w is None else w
     outer = (u[:, :, None] * u[:, None, :] * w[:, None, None]).reshape(-1, 4)
@@ -487,11 +500,138 @@ def normal_equations(layout: Layout, u: np.ndarray, r: np.ndarray,
     return normal, grad[:-1]
 
 
+def gradient(layout: Layout, u: np.ndarray, r: np.ndarray, w: np.ndarray | None) -> np.ndarray:
+    """J^T W r alone (``normal_equations`` without the matrix)."""
+    wr = r if w is None else w * r
+    if layout.edge_blocks is not None:
+        return layout.jacobian(u).T @ wr  # type: ignore[no-any-return]
+    k = layout.n_params + 1
+    wu = (wr[:, None] * u).reshape(-1)
+    grad = np.bincount(layout.ci.reshape(-1), weights=wu, minlength=k)
+    grad -= np.bincount(layout.cj.reshape(-1), weights=wu, minlength=k)
+    return grad[:-1]
+
+
+LARGE_PARAMS = 100
+"""Problems with at least this many parameters share one Cholesky factor of J^T W J between the
+rank test, the covariance and the next frame's Gauss-Newton steps (``SpdFactor``)."""
+
+
+class SpdFactor:
+    """Cholesky factor of a symmetric J^T W J scaled to unit diagonal, D N D = U^T U with
+    D = diag(N)^-1/2: the rank test reads U's diagonal, and N^-1 = D (U^T U)^-1 D."""
+
+    __slots__ = ("d", "chol", "ok")
+
+    def __init__(self, normal: np.ndarray) -> None:
+        diag = np.diag(normal).copy()
+        self.ok = bool((diag > 0).all())
+        self.d = 1.0 / np.sqrt(np.where(diag > 0, diag, 1.0))
+        self.chol = None
+        if self.ok:
+            unit = np.multiply(normal, self.d[:, None], order="F")  # LAPACK's order: no copy on the way in
+            unit *= self.d
+            chol, status = dpotrf(unit, overwrite_a=1)
+            self.ok = status == 0
+            self.chol = chol
+
+    def min_pivot(self) -> float:
+        """Smallest pivot, diag(U)^2, of the unit-diagonal matrix (an upper bound on its smallest
+        eigenvalue); 0 when the factorisation failed."""
+        return float(np.diag(self.chol).min() ** 2) if self.ok else 0.0
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """N^-1 b."""
+        return self.d * dpotrs(self.chol, self.d * b)[0]  # type: ignore[no-any-return]
+
+    def inverse(self) -> np.ndarray | None:
+        """N^-1, valid in its upper triangle; None when the factorisation failed."""
+        if not self.ok:
+            return None
+        inv, status = dpotri(self.chol)
+        if status != 0:
+            return None
+        inv *= self.d[:, None]
+        inv *= self.d
+        return inv  # type: ignore[no-any-return]
+
+
+_recent: tuple[np.ndarray, SpdFactor] | None = None
+_by_layout: dict[int, tuple[Layout, SpdFactor]] = {}
+_BY_LAYOUT_KEPT = 8
+_BY_LAYOUT_BYTES = 64_000_000
+"""At most this many layouts' factors, and this many bytes of them, are kept."""
+
+
+def spd_factor(normal: np.ndarray, layout: Layout | None = None) -> SpdFactor:
+    """The ``SpdFactor`` of ``normal``, reused when the last call factored the same array object;
+    with ``layout``, also remembered as that layout's most recent factor (``recent_factor``)."""
+    global _recent
+    hit = _recent
+    if hit is not None and hit[0] is normal:
+        factor = hit[1]
+    else:
+        factor = SpdFactor(normal)
+        _recent = (normal, factor)
+    if layout is not None and factor.ok:
+        if id(layout) not in _by_layout and (
+                len(_by_layout) >= _BY_LAYOUT_KEPT
+                or sum(f.chol.nbytes for _, f in _by_layout.values()) + factor.chol.nbytes > _BY_LAYOUT_BYTES):
+            _by_layout.clear()
+        _by_layout[id(layout)] = (layout, factor)
+    return factor
+
+
+def clear_factor_cache() -> None:
+    """Forget every layout's last factor (``recent_factor``): the next solve starts as in a new process."""
+    _by_layout.clear()
+
+
+def recent_factor(layout: Layout) -> SpdFactor | None:
+    """The last ``SpdFactor`` made for a J^T W J of ``layout`` (at the last solution), or None."""
+    hit = _by_layout.get(id(layout))
+    return hit[1] if hit is not None and hit[0] is layout else None
+
+
+@lru_cache(maxsize=64)
+def _assembly(layout: Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Flat (K+1)^2 positions for ``_normal_assigned``: each node's diagonal block (M, 4), read
+    from its incidences (edge indices sorted by node, run starts); each edge's two cross
+    blocks (E, 2, 4)."""
+    k = layout.n_params + 1
+    ci, cj = layout.ci, layout.cj
+    cross = np.stack([(ci[:, :, None] * k + cj[:, None, :]).reshape(-1, 4),
+                      (ci[:, :, None] + cj[:, None, :] * k).reshape(-1, 4)], axis=1)
+    cols = layout.colmap.reshape(-1, 2)[layout.inc_owner]
+    diag = (cols[:, :, None] * k + cols[:, None, :]).reshape(-1, 4)
+    return diag, layout.inc_edge, layout.inc_start, cross
+
+
+def _normal_assigned(layout: Layout, u: np.ndarray, r: np.ndarray,
+                     w: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """``normal_equations`` of large problems: a node's diagonal block is the sum of w u u^T over
+    its edges, an edge's cross blocks are its own -w u u^T alone, so both are written in place
+    (no scatter-add over every entry)."""
+    k = layout.n_params + 1
+    diag, inc_edge, inc_start, cross = _assembly(layout)
+    outer = (u[:, :, None] * u[:, None, :]).reshape(-1, 4)
+    if w is not None:
+        outer *= w[:, None]
+    full = np.zeros(k * k)
+    full[cross] = -outer[:, None, :]
+    full[diag] = np.add.reduceat(outer.take(inc_edge, axis=0), inc_start, axis=0)
+    return full.reshape(k, k)[:-1, :-1], gradient(layout, u, r, w)
+
+
 def inverse_spd(info: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric positive-definite matrix, valid in its upper triangle (the lower
-    one may hold anything); the pseudo-inverse when the matrix is singular."""
+    one may hold anything); the pseudo-inverse when the matrix is singular. Large matrices
+    (``LARGE_PARAMS``) reuse the ``SpdFactor`` of the rank test."""
     if info.size == 0:
         return info.copy()
+    if info.shape[0] >= LARGE_PARAMS:
+        inv = spd_factor(info).inverse()
+        return inv if inv is not None else np.linalg.pinv(info)
     chol, status = dpotrf(info)
     if status == 0:
         inv, status = dpotri(chol)
@@ -500,10 +640,28 @@ def inverse_spd(info: np.ndarray) -> np.ndarray:
     return np.linalg.pinv(info)
 
 
+@lru_cache(maxsize=64)
+def _block_entries(layout: Layout) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """``Layout.block_index`` as (row, column) of the upper triangle, the entries that are
+    parameters, and the others' values (0 fixed, NaN not located; None when there are none)."""
+    k = layout.n_params
+    index = layout.block_index
+    inside = index < k * k
+    safe = np.where(inside, index, 0)
+    fill = None if inside.all() else np.where(index[~inside] == k * k, 0.0, np.nan)
+    return safe // k, safe % k, inside, fill
+
+
 def node_blocks(layout: Layout, param_cov: np.ndarray) -> np.ndarray:
     """(..., N, 2, 2) per-node blocks of (..., K, K) parameter covariances, read from their upper
     triangles; zero for fixed gauge coordinates, NaN for nodes outside the layout."""
     k = layout.n_params
+    if k >= LARGE_PARAMS:  # gather without copying the whole matrix (in whatever memory order)
+        rows, cols, inside, fill = _block_entries(layout)
+        out = param_cov[..., rows, cols]
+        if fill is not None:
+            out[..., ~inside] = fill
+        return out
     flat = np.empty(param_cov.shape[:-2] + (k * k + 2,))
     flat[..., : k * k] = param_cov.reshape(param_cov.shape[:-2] + (k * k,))
     flat[..., k * k] = 0.0
