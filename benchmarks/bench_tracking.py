@@ -25,7 +25,6 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from dataclasses import replace
 
 import numpy as np
 
@@ -37,8 +36,7 @@ from sitl.networks import compound_network
 from sitl.source import SimulatedNotifications
 from uwb2mav.io.sources import DecodedSource
 from uwb2mav.solver.assembler import FrameAssembler
-from uwb2mav.solver.flags import NodeFlag
-from uwb2mav.solver.localization import Localizer, Solution, crlb
+from uwb2mav.solver.localization import Localizer, crlb
 from uwb2mav.solver.tracking import Tracker
 
 NODES = slice(1, None)
@@ -113,15 +111,6 @@ def _batches(net, positions, seconds: float) -> list:  # noqa: ANN001
     return [b for b in DecodedSource(SimulatedNotifications(sim, speed=None, duration_s=seconds), net) if b]
 
 
-def _inconsistency_cleared(sol: Solution) -> Solution:
-    """The frame with its INCONSISTENT flags cleared: on the 32-node random layout the frame
-    solver flags most still frames INCONSISTENT while their residual RMS equals the range sigma
-    (the integrity test's false alarm, localization's business), which would keep the tracker
-    from ever starting; the cost run only needs it started."""
-    flags = sol.flags & ~int(NodeFlag.INCONSISTENT)
-    return replace(sol, flags=flags)
-
-
 def cost(n: int, moving: bool = False) -> tuple[float, float, int, float]:
     """(tracker s per range, frame solve s per frame, ranges per frame, tracker s per frame);
     ``moving``: every node but the origin circles at 0.5 m/s (no node hovers)."""
@@ -146,10 +135,11 @@ def cost(n: int, moving: bool = False) -> tuple[float, float, int, float]:
         for r in batch:
             for frame in assembler.push(r):
                 edges = assembler.node_ranges(frame)
+                counts = assembler.node_counts(frame)
                 t0 = time.process_time()
-                sol = localizer.solve(edges)
+                sol = localizer.solve(edges, sigma={e: 0.03 / math.sqrt(counts[e]) for e in edges})
                 t1 = time.process_time()
-                tracker.observe_frame(frame.t, _inconsistency_cleared(sol))
+                tracker.observe_frame(frame.t, sol)
                 solve_t += t1 - t0
                 frames += 1
                 if ranges:

@@ -146,16 +146,17 @@ def fly(network: Network, positions: PositionsFn, duration_s: float, errors: Err
                           network.frame_sigma(sigma_m))
     tracker = Tracker(network, config or TrackerConfig(sigma_m=sigma_m), static=static)
     n = network.n_nodes
-    pair_sigma = {e: sigma_m / math.sqrt(c) for e, c in network.edge_counts().items()}
     if heights is not None:
         height_sigmas = list(height_sigmas) if height_sigmas is not None else [0.0] * n
         tracker.set_heights(list(heights), height_sigmas)
 
     def solve(frame: Frame) -> Solution:
         edges = assembler.node_ranges(frame)
+        counts = assembler.node_counts(frame)
+        edge_sigma = {e: sigma_m / math.sqrt(counts[e]) for e in edges}
         if heights is None:
-            return localizer.solve(edges)
-        flat = horizontal_ranges(edges, list(heights), height_sigmas, pair_sigma)  # type: ignore[arg-type]
+            return localizer.solve(edges, sigma=edge_sigma)
+        flat = horizontal_ranges(edges, list(heights), height_sigmas, edge_sigma)  # type: ignore[arg-type]
         return localizer.solve(flat.ranges, sigma=flat.sigmas)
 
     frame_t, frame_err, frame_pos = [], [], []

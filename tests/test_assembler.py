@@ -40,3 +40,21 @@ def test_long_silence_skips_ahead(paper_network) -> None:
     assert len(frames) <= 101
     assert frames[-1].t <= 1000.0 and frames[-1].index > 9000
     assert all(not f.ranges for f in frames)
+
+
+def test_node_counts_say_which_pairs_were_ranged_from_one_end() -> None:
+    from sitl.networks import compound_network
+    from uwb2mav.ranges import Range
+
+    net = compound_network(3)
+    assembler = FrameAssembler(net)
+    tags = [next(d.uwb_address for d in n.devices if d.role == "tag") for n in net.nodes]
+    anchors = [next(d.uwb_address for d in n.devices if d.role == "anchor") for n in net.nodes]
+    # node 0's tag ranges nodes 1 and 2; node 1's tag ranges node 0 only: (0, 1) twice, (0, 2) once
+    frames = []
+    for t in (0.0, 0.2):
+        for tag, anchor in ((tags[0], anchors[1]), (tags[0], anchors[2]), (tags[1], anchors[0])):
+            frames += assembler.push(Range(t, tag, anchor, 3.0, 100))
+    frames += assembler.push(Range(0.45, tags[0], anchors[1], 3.0, 100))
+    counts = assembler.node_counts(next(f for f in frames if abs(f.t - 0.3) < 1e-9))
+    assert counts == {(0, 1): 2, (0, 2): 1}

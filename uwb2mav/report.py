@@ -37,7 +37,7 @@ from uwb2mav.io.offline import (
     recording_ranges,
     solver_options,
 )
-from uwb2mav.network import Network
+from uwb2mav.network import Network, Pair
 from uwb2mav.solver.batch import solve_batch
 from uwb2mav.solver.calibration import Calibration
 from uwb2mav.solver.geometry import to_gauge
@@ -141,10 +141,11 @@ def solve_run(path: Path, network: Network, calibration: Calibration | None,
     """Frame times, good positions of a recording (slant ranges reduced with the network's
     heights), and the frames withheld per node."""
     ranges, _ = recording_ranges(path, network)
-    times, slant = assemble(ranges, network, calibration)
+    counts: list[dict[Pair, int]] = []
+    times, slant = assemble(ranges, network, calibration, counts=counts)
     if not slant:
         raise RecordingError(f"{path}: no frames (no ranges of this network's tag-anchor pairs)")
-    flat = horizontal_frames(slant, network, sigma)
+    flat = horizontal_frames(slant, network, sigma, counts)
     frames = flat.frames
     options = solver_options(network, flat.sigmas, network.frame_sigma(sigma))
     g = network.gauge

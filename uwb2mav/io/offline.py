@@ -8,7 +8,7 @@ before the solve, and nodes with surveyed positions are held there.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,8 +38,11 @@ def recording_ranges(path: str | Path, network: Network) -> tuple[list[Range], N
 
 
 def assemble(ranges: Iterable[Range], network: Network, calibration: Calibration | None = None,
-             period_s: float = 0.1, staleness_s: float = 0.15) -> tuple[np.ndarray, list[dict[Pair, float]]]:
-    """Frame times (s) and the calibrated node-pair (slant) distances of every frame."""
+             period_s: float = 0.1, staleness_s: float = 0.15,
+             counts: list[dict[Pair, int]] | None = None) -> tuple[np.ndarray, list[dict[Pair, float]]]:
+    """Frame times (s) and the calibrated node-pair (slant) distances of every frame; with
+    ``counts``, each frame's device pairs per node pair are appended to it
+    (``FrameAssembler.node_counts``)."""
     assembler = FrameAssembler(network, period_s, staleness_s)
     correct = calibration.correct if calibration is not None else None
     times, frames = [], []
@@ -47,6 +50,8 @@ def assemble(ranges: Iterable[Range], network: Network, calibration: Calibration
         for frame in assembler.push(r):
             times.append(frame.t)
             frames.append(assembler.node_ranges(frame, correct))
+            if counts is not None:
+                counts.append(assembler.node_counts(frame))
     return np.asarray(times), frames
 
 
@@ -62,15 +67,21 @@ class HorizontalFrames:
     """Per pair, how many frames dropped it (slant range shorter than the height difference)."""
 
 
-def horizontal_frames(frames: Iterable[Mapping[Pair, float]], network: Network, sigma: float) -> HorizontalFrames:
+def horizontal_frames(frames: Iterable[Mapping[Pair, float]], network: Network, sigma: float,
+                      counts: Sequence[Mapping[Pair, int]] | None = None) -> HorizontalFrames:
     """Every frame's slant ranges to horizontal with the network's heights; ``sigma`` is one
-    range's standard deviation (metres), divided by sqrt(count) for pairs ranged from both ends."""
-    counts = network.edge_counts()
-    pair_sigma = {e: sigma / math.sqrt(c) for e, c in counts.items()}
+    range's standard deviation (metres), divided by sqrt(count) for pairs ranged from both ends:
+    with ``counts`` (per frame, ``assemble``) the device pairs that ranged it in that frame,
+    else every pair the network file lets range it."""
+    pair_sigma = {e: sigma / math.sqrt(c) for e, c in network.edge_counts().items()}
     heights, height_sigmas = network.heights(), network.height_sigmas()
-    out, worst, bad = [], dict(pair_sigma), {}
-    for f in frames:
-        reduced = horizontal_ranges(f, heights, height_sigmas, {e: pair_sigma.get(e, sigma) for e in f})
+    out, worst, bad = [], {}, {}
+    for k, f in enumerate(frames):
+        if counts is None:
+            edge_sigma = {e: pair_sigma.get(e, sigma) for e in f}
+        else:
+            edge_sigma = {e: sigma / math.sqrt(counts[k].get(e, 1)) for e in f}
+        reduced = horizontal_ranges(f, heights, height_sigmas, edge_sigma)
         out.append(reduced.ranges)
         for e, s in reduced.sigmas.items():
             worst[e] = max(worst.get(e, 0.0), s)
@@ -102,8 +113,9 @@ def solve_recording(path: str | Path, network: Network, calibration: Calibration
                     loss: str = "linear", sigma: float = 0.03) -> Track:
     """Every frame of a recording solved; ``sigma`` is one range's standard deviation, metres."""
     ranges, _ = recording_ranges(path, network)
-    times, frames = assemble(ranges, network, calibration)
-    flat = horizontal_frames(frames, network, sigma)
+    counts: list[dict[Pair, int]] = []
+    times, frames = assemble(ranges, network, calibration, counts=counts)
+    flat = horizontal_frames(frames, network, sigma, counts)
     g = network.gauge
     options = solver_options(network, flat.sigmas, network.frame_sigma(sigma))
     return Track(times, solve_batch(flat.frames, network.n_nodes, g.origin, g.x_axis, g.positive_y, loss,

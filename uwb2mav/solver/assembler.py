@@ -91,6 +91,18 @@ class FrameAssembler:
             self._next_t = ft + self.period_s
         return frames
 
+    def node_counts(self, frame: Frame) -> dict[Pair, int]:
+        """Per node pair of ``frame``, how many device pairs ranged it (1 or 2 for compound
+        nodes: a PANS tag ranges at most four anchors, so a pair the network could range from
+        both ends may have been ranged from one). The frame's averaged distance has standard
+        deviation sigma / sqrt(count) for one range's sigma."""
+        counts: dict[Pair, int] = {}
+        for key in frame.ranges:
+            edge = self.edge(key)
+            if edge is not None:
+                counts[edge] = counts.get(edge, 0) + 1
+        return counts
+
     def node_ranges(self, frame: Frame, correct: Callable[[int, int, float], float] | None = None) -> dict[Pair, float]:
         """Node-pair distances of a frame, each device pair corrected by ``correct``
         (tag, anchor, metres) -> metres; several device pairs on one node pair are averaged."""
