@@ -212,7 +212,7 @@ def _solve_batch(frames: Sequence[Mapping[Pair, float]], gauge: Gauge, loss: str
             prior_x = x[-1] if ok[-1] else layout.pack(np.nan_to_num(positions[index[-1]]))
             start = prior_x
         previous = positions[members[-1]]
-    _flag_all(positions, flags, own, groups, group_data, gauge, initial)
+    _flag_all(positions, flags, own, groups, group_data, gauge, initial, covariances)
     return BatchSolution(positions, covariances, flags, rms, fallbacks, refused, excluded)
 
 
@@ -266,7 +266,7 @@ def _side(pos: np.ndarray, cov: np.ndarray, layout: Layout, convention: bool) ->
 
 
 def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups: dict, group_data: dict,
-              gauge: Gauge, initial: np.ndarray | None) -> None:
+              gauge: Gauge, initial: np.ndarray | None, covariances: np.ndarray) -> None:
     """Flags of every frame not solved per frame, and MIRROR following tracked sides."""
     count, n = flags.shape
     priors = _tracked_priors(positions, initial)
@@ -287,7 +287,8 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
         fitted = np.linalg.norm(pos[:, layout.ei] - pos[:, layout.ej], axis=-1)
         weights = None if scale is None else scale**2
         base = np.where(layout.located, 0, int(NodeFlag.UNDERDETERMINED))[None].repeat(len(idx), axis=0)
-        alone = geometry_flags(pos, layout, fitted, measured, gauge.positive_y, sigma, None, weights)
+        alone = geometry_flags(pos, layout, fitted, measured, gauge.positive_y, sigma, None, weights,
+                               covariances[idx])
         with_prior = geometry_flags(pos, layout, fitted, measured, gauge.positive_y, sigma, priors[idx], weights)
         flags[idx] = base | (alone & ~mirror) | np.where(ambiguous, mirror, 0)[None]
         intrinsic[idx] = (alone & mirror) != 0

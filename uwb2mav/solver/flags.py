@@ -1,5 +1,12 @@
 """Per-node flags: a node that is not located, may be mirrored, or sits in near-collinear
-geometry is marked, never passed on as good."""
+geometry is marked, never passed on as good.
+
+Near-collinear geometry is judged two ways (``geometry_flags``): the shape of a node's range
+directions alone (``DEGENERATE_RATIO``), and whether its linearised covariance can be
+trusted at all (``nonlinearity``): where the ranges' curvature over the node's own
+uncertainty is large, the estimate is in the nonlinear regime, the Cramer-Rao bound is not
+reached and the published sigma would not cover the error.
+"""
 
 from __future__ import annotations
 
@@ -19,7 +26,9 @@ class NodeFlag(IntFlag):
     MIRROR = 2
     """Its reflection across the line of its neighbours fits nearly as well, and no prior picks the side."""
     DEGENERATE = 4
-    """Its ranges come from nearly one direction (near-collinear geometry)."""
+    """Its ranges come from nearly one direction (near-collinear geometry), or its linearised
+    covariance is not to be trusted: the ranges' curvature over its sigma is too large
+    (``flags.nonlinearity`` above ``CURVATURE_LIMIT``)."""
     NOT_CONVERGED = 8
     """The solver stopped without converging."""
     INCONSISTENT = 16
@@ -33,6 +42,21 @@ MIRROR_CHI2 = 9.0
 
 DEGENERATE_RATIO = 0.02
 """Smallest/largest eigenvalue of a node's range information below this: near-collinear."""
+
+SIGMA_TOLERANCE = 0.1
+"""Relative change of a node's linearised sigma tolerated across its confidence region: the
+integrity target (RMSE within 1.1 of the Cramer-Rao bound on what is published)."""
+
+REGION = 2.448
+"""Radius of the 95 % confidence region of a 2-D position, in sigmas (sqrt of chi-square(2)'s
+0.95 quantile, 5.991)."""
+
+CURVATURE_LIMIT = SIGMA_TOLERANCE / REGION
+"""Largest ``nonlinearity`` (dimensionless, ~0.041) of a node that is published: its
+linearised sigma then changes by at most SIGMA_TOLERANCE within its 95 % region."""
+
+CURVATURE_CHUNK = 2048
+"""Frames per block of the vectorised curvature sums (bounds their memory)."""
 
 _COMPLEX = np.array([1.0, 1.0j])
 """(2,) positions @ _COMPLEX: x + iy."""
@@ -82,12 +106,15 @@ def _flag_candidates(layout: Layout, positive_y: int) -> tuple[np.ndarray, np.nd
 
 def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, measured: np.ndarray,
                     positive_y: int, sigma: float, initial: np.ndarray | None,
-                    weights: np.ndarray | None = None) -> np.ndarray:
+                    weights: np.ndarray | None = None, covariances: np.ndarray | None = None) -> np.ndarray:
     """MIRROR and DEGENERATE bits per node, from its own edges, for F frames at once.
 
     ``positions`` (F, N, 2); ``fitted`` and ``measured`` (F, E) edge lengths; ``initial``
-    (F, N, 2) or None. DEGENERATE: the eigenvalues of the sum of u u^T over a node's edges
-    differ by more than 1/DEGENERATE_RATIO. MIRROR: reflecting the node across the line
+    (F, N, 2) or None; ``covariances`` (F, N, 2, 2) the published ones, m^2 (None: no
+    curvature test). DEGENERATE: the eigenvalues of the sum of u u^T over a node's edges
+    differ by more than 1/DEGENERATE_RATIO, or the node's ``nonlinearity`` exceeds
+    CURVATURE_LIMIT (its linearised sigma would change by more than SIGMA_TOLERANCE within
+    its 95 % region). MIRROR: reflecting the node across the line
     that best fits its neighbours raises its cost by less than MIRROR_CHI2 sigma^2, and
     neither the gauge nor a prior in ``initial`` picks the side (the prior's side: the one
     whose point, the node or its reflection, is nearer to it; NaN rows: no prior).
@@ -113,6 +140,9 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
     np.multiply(zn, zn, out=sums[:, 2])
     spread, total, moment = layout.incidence_sum(sums)
     degenerate = may_degenerate & (np.abs(spread) > threshold)
+    if covariances is not None:
+        degenerate |= may_degenerate & (nonlinearity(positions, covariances, layout, fitted, weights)
+                                        > CURVATURE_LIMIT)
     centre = total / layout.safe_degree
     scatter = moment - layout.degree * centre**2
     length = np.abs(scatter)
@@ -139,6 +169,57 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
     return np.where(degenerate, int(NodeFlag.DEGENERATE), 0) | np.where(ambiguous, int(NodeFlag.MIRROR), 0)
 
 
+def nonlinearity(positions: np.ndarray, covariances: np.ndarray, layout: Layout, fitted: np.ndarray,
+                 weights: np.ndarray | None = None) -> np.ndarray:
+    """(F, N) curvature of each node's range model over its own sigma (dimensionless); 0 for
+    nodes without a free coordinate or edges.
+
+    ``positions`` (F, N, 2) and ``covariances`` (F, N, 2, 2) in metres and m^2 (NaN blocks:
+    not located); ``fitted`` (F, E) edge lengths, metres; ``weights`` (E,) each edge's
+    (sigma / sigma_e)^2, None for all ones.
+
+    Moving node k by delta (metres, its neighbours held) changes edge e's length by
+    u_e.delta + (n_e.delta)^2 / (2 d_e) + ..., u_e the unit vector from the neighbour, n_e its
+    normal, d_e the length. In range sigmas, velocity b_e = u_e.delta / sigma_e and
+    acceleration a_e = (n_e.delta)^2 / (d_e sigma_e). For delta the node's 1-sigma
+    displacement along a direction of its covariance ellipse (both principal axes and the
+    two diagonals between them), kappa = max ||a|| / ||b||: Bates and Watts' curvature
+    (1980, intrinsic and parameter-effects together) of the node's ranges, measured in the
+    node's own sigmas. Walking t sigmas along that direction changes the sensitivity ||b||,
+    and with it the linearised sigma, by a factor within 1 +- t kappa (a.b <= ||a|| ||b||).
+    A node at distance h from the line of its neighbours, with sigma s across the line, has
+    kappa ~ s / h: its covariance ellipse relative to the distance to the line. A direction
+    no range sees (b = 0, a > 0) has infinite curvature.
+    """
+    frames, n = positions.shape[:2]
+    k, other, edge = layout.inc_node, layout.inc_other, layout.inc_edge
+    out = np.zeros((frames, n))
+    if not len(k):
+        return out
+    w = np.ones(len(layout.edges)) if weights is None else np.asarray(weights, dtype=float)
+    w_inc = w[edge]
+    angles = np.exp(1j * np.pi * np.arange(4) / 4)  # eigenbasis: minor axis, diagonal, major axis, diagonal
+    for lo in range(0, frames, CURVATURE_CHUNK):
+        hi = min(lo + CURVATURE_CHUNK, frames)
+        vals, vecs = np.linalg.eigh(np.nan_to_num(covariances[lo:hi]))
+        # the two principal axes scaled to 1 sigma, as x + iy: (f, N, 2)
+        axes = (vecs[..., 0, :] + 1j * vecs[..., 1, :]) * np.sqrt(np.clip(vals, 0.0, None))
+        delta = axes[..., :1] * angles.real + axes[..., 1:] * angles.imag  # (f, N, 4)
+        z = positions[lo:hi] @ _COMPLEX
+        length = np.maximum(fitted[lo:hi], 1e-9)[:, edge]  # (f, 2E)
+        local = (delta[:, k] * np.conj((z[:, k] - z[:, other]) / length)[..., None]).transpose(0, 2, 1)
+        # local (f, 4, 2E): u.delta + i n.delta
+        sums = np.empty((hi - lo, 8, len(k)))
+        np.multiply(local.real**2, w_inc, out=sums[:, :4])
+        np.multiply(local.imag**4, w_inc / length[:, None, :] ** 2, out=sums[:, 4:])
+        totals = layout.incidence_sum(sums)  # (8, f, N)
+        speed, accel = totals[:4], totals[4:]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(accel > 0, np.sqrt(accel / speed), 0.0)
+        out[lo:hi] = ratio.max(axis=0)
+    return out
+
+
 @lru_cache(maxsize=256)
 def unsided(layout: Layout, positive_y: int) -> np.ndarray:
     """(N,) every located node off the side line when ``positive_y`` is not located: nothing
@@ -153,16 +234,30 @@ def unsided(layout: Layout, positive_y: int) -> np.ndarray:
 
 
 def spread_gauge_mirror(flags: np.ndarray, gauge_nodes: tuple[int, ...], located: np.ndarray) -> np.ndarray:
-    """``located``: the nodes that can move (located, with a free coordinate)."""
-    """(..., N) flags with MIRROR on every located node where a gauge node is MIRROR or
-    DEGENERATE: the other place that node fits (nearly) as well defines another frame, which
-    moves every node."""
+    """(..., N) flags with MIRROR on every node of ``located`` (the nodes that can move:
+    located, with a free coordinate) where a node of ``gauge_nodes`` (``Gauge.defining``) is
+    MIRROR or DEGENERATE: the other place that node fits (nearly) as well defines another
+    frame, which moves every node.
+
+    When the last of them alone is hit (``positive_y``, the side rule's node), the other
+    frame is this one reflected across the side line, the line of the others (the relative
+    frame's origin and x_axis; with a survey they are fixed): the nodes on that line stay
+    where they are and keep their flags.
+    """
     if not gauge_nodes:
         return flags
-    hit = (flags[..., list(gauge_nodes)] & int(NodeFlag.MIRROR | NodeFlag.DEGENERATE)).any(axis=-1)
+    bits = int(NodeFlag.MIRROR | NodeFlag.DEGENERATE)
+    hit = (flags[..., list(gauge_nodes)] & bits) != 0
     if not hit.any():
         return flags
-    return flags | np.where(hit[..., None] & located, int(NodeFlag.MIRROR), 0)
+    anywhere = hit.any(axis=-1)
+    moved = np.broadcast_to(located, flags.shape) & anywhere[..., None]
+    if len(gauge_nodes) > 1:
+        side_only = anywhere & ~hit[..., :-1].any(axis=-1)
+        line = np.zeros(flags.shape[-1], dtype=bool)
+        line[list(gauge_nodes[:-1])] = True
+        moved = moved & ~(side_only[..., None] & line)
+    return flags | np.where(moved, int(NodeFlag.MIRROR), 0)
 
 
 def _congruent(positions: np.ndarray, layout: Layout, centre: np.ndarray, scatter: np.ndarray,

@@ -582,7 +582,8 @@ def flags_of(problem: Problem, result: Fit, prior: np.ndarray | None) -> np.ndar
     fitted = result.lengths
     weights = None if result.scale is None else result.scale**2
     flags = geometry_flags(pos[None], layout, fitted[None], result.measured[None], problem.gauge.positive_y,
-                           problem.sigma, None if prior is None else prior[None], weights)[0]
+                           problem.sigma, None if prior is None else prior[None], weights,
+                           result.covariances[None])[0]
     if result.mirror.any():
         flags |= np.where(result.mirror, int(NodeFlag.MIRROR), 0)
     if result.dropped.any():
