@@ -24,7 +24,7 @@ import numpy as np
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
 from uwb2mav.solver import integrity
-from uwb2mav.solver.flags import NodeFlag, geometry_flags, side_nodes, spread_gauge_mirror
+from uwb2mav.solver.flags import NodeFlag, geometry_flags, side_nodes, spread_gauge_mirror, steady_nodes
 from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Problem, solve_checked
 from uwb2mav.solver.localization import Fixed, _check_loss, edge_sigmas, solution_of, unlocated
 from uwb2mav.solver.losses import irls_weights, robust_cost
@@ -273,6 +273,7 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
     priors[:, list(gauge.defining)] = np.nan
     intrinsic = np.zeros((count, n), dtype=bool)
     tracked = np.zeros((count, n), dtype=bool)
+    steady = np.zeros((count, n), dtype=bool)
     mirror = int(NodeFlag.MIRROR)
     for edges_all, members in groups.items():
         if edges_all not in group_data:
@@ -293,6 +294,7 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
         flags[idx] = base | (alone & ~mirror) | np.where(ambiguous, mirror, 0)[None]
         intrinsic[idx] = (alone & mirror) != 0
         tracked[idx] = (with_prior & mirror) != 0
+        steady[idx] = steady_nodes(layout, pos, measured, sigma if scale is None else sigma / scale)
     intrinsic[own] = (flags[own] & mirror) != 0
     tracked[own] = intrinsic[own]
     located = np.isfinite(positions).all(axis=-1)
@@ -308,7 +310,7 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
         final = intrinsic[f] & ~(confirmed & ~tracked[f])
         if not own[f]:
             flags[f] |= np.where(final, mirror, 0)
-            flags[f] = spread_gauge_mirror(flags[f], gauge.defining, located[f] & movable)
+            flags[f] = spread_gauge_mirror(flags[f], gauge.defining, located[f] & movable, steady[f])
         ambiguous = (flags[f] & int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)) != 0
         confirmed = np.where(located[f], ~ambiguous, confirmed)
 

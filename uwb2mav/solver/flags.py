@@ -117,7 +117,8 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
     its 95 % region). MIRROR: reflecting the node across the line
     that best fits its neighbours raises its cost by less than MIRROR_CHI2 sigma^2, and
     neither the gauge nor a prior in ``initial`` picks the side (the prior's side: the one
-    whose point, the node or its reflection, is nearer to it; NaN rows: no prior).
+    whose point, the node or its reflection, is nearer to it; NaN rows: no prior), and it is
+    not one of the ``steady_nodes`` (which its reflection does not move).
     ``weights`` (E,): each edge's (sigma / sigma_e)^2, None for all ones. Returns (F, N).
 
     Points are complex, z = x + iy: with unit edge vectors w, sum w^2 = (a - c) + 2ib of the
@@ -166,6 +167,9 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
     elif convention.any():
         ambiguous &= ~convention
     ambiguous |= unsided(layout, positive_y)
+    if ambiguous.any():
+        sigma_e = sigma if weights is None else sigma / np.sqrt(weights)
+        ambiguous &= ~steady_nodes(layout, positions, measured, sigma_e)
     return np.where(degenerate, int(NodeFlag.DEGENERATE), 0) | np.where(ambiguous, int(NodeFlag.MIRROR), 0)
 
 
@@ -233,7 +237,8 @@ def unsided(layout: Layout, positive_y: int) -> np.ndarray:
     return out
 
 
-def spread_gauge_mirror(flags: np.ndarray, gauge_nodes: tuple[int, ...], located: np.ndarray) -> np.ndarray:
+def spread_gauge_mirror(flags: np.ndarray, gauge_nodes: tuple[int, ...], located: np.ndarray,
+                        steady: np.ndarray | None = None) -> np.ndarray:
     """(..., N) flags with MIRROR on every node of ``located`` (the nodes that can move:
     located, with a free coordinate) where a node of ``gauge_nodes`` (``Gauge.defining``) is
     MIRROR or DEGENERATE: the other place that node fits (nearly) as well defines another
@@ -242,7 +247,8 @@ def spread_gauge_mirror(flags: np.ndarray, gauge_nodes: tuple[int, ...], located
     When the last of them alone is hit (``positive_y``, the side rule's node), the other
     frame is this one reflected across the side line, the line of the others (the relative
     frame's origin and x_axis; with a survey they are fixed): the nodes on that line stay
-    where they are and keep their flags.
+    where they are and keep their flags. Nor does another frame move the ``steady_nodes``
+    (``steady``, (..., N) or None).
     """
     if not gauge_nodes:
         return flags
@@ -257,7 +263,38 @@ def spread_gauge_mirror(flags: np.ndarray, gauge_nodes: tuple[int, ...], located
         line = np.zeros(flags.shape[-1], dtype=bool)
         line[list(gauge_nodes[:-1])] = True
         moved = moved & ~(side_only[..., None] & line)
+    if steady is not None:
+        moved = moved & ~steady
     return flags | np.where(moved, int(NodeFlag.MIRROR), 0)
+
+
+def steady_nodes(layout: Layout, positions: np.ndarray, measured: np.ndarray,
+                 sigma_e: float | np.ndarray) -> np.ndarray:
+    """(..., N) the x_axis node of a frame the gauge fixes (no survey) when its range to the
+    origin is measured and fitted within REGION sigma_e: its coordinate is that range, so
+    every other frame that fits the ranges keeps it there (within the fit's band, far below
+    a gross error) whatever the gauge's other nodes do.
+
+    ``positions`` (..., N, 2) metres; ``measured`` (..., E) ranges in ``layout.edges`` order;
+    ``sigma_e`` one sigma or (E,), metres."""
+    out = np.zeros(positions.shape[:-2] + (layout.n_nodes,), dtype=bool)
+    g = layout.gauge
+    index = _edge_index(layout)
+    if g.surveyed or index < 0:
+        return out
+    sig = np.broadcast_to(np.asarray(sigma_e, dtype=float), (len(layout.edges),))[index]
+    fitted = np.linalg.norm(positions[..., g.x_axis, :] - positions[..., g.origin, :], axis=-1)
+    with np.errstate(invalid="ignore"):
+        out[..., g.x_axis] = np.abs(fitted - measured[..., index]) <= REGION * sig
+    return out
+
+
+@lru_cache(maxsize=256)
+def _edge_index(layout: Layout) -> int:
+    """Index of the origin-x_axis edge in ``layout.edges``; -1 when not measured."""
+    g = layout.gauge
+    pair = (min(g.origin, g.x_axis), max(g.origin, g.x_axis))
+    return layout.edges.index(pair) if pair in layout.edges else -1
 
 
 def _congruent(positions: np.ndarray, layout: Layout, centre: np.ndarray, scatter: np.ndarray,

@@ -30,7 +30,7 @@ from scipy.optimize import least_squares
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
-from uwb2mav.solver.flags import NodeFlag, geometry_flags, spread_gauge_mirror
+from uwb2mav.solver.flags import NodeFlag, geometry_flags, spread_gauge_mirror, steady_nodes
 from uwb2mav.solver.integrity import unobservable
 from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Checked, Problem, flags_of, solve_checked
 from uwb2mav.solver.problem import (
@@ -252,8 +252,10 @@ def solution_of(problem: Problem, checked: Checked, prior: np.ndarray | None,
     result = checked.fit
     flags = flags_of(problem, result, prior)
     flags |= np.where(checked.inconsistent, int(NodeFlag.INCONSISTENT), 0)
+    sigma_e = problem.sigma if result.scale is None else problem.sigma / result.scale
     flags = spread_gauge_mirror(flags, problem.gauge.defining,
-                                result.layout.located & result.layout.free.reshape(-1, 2).any(axis=1))
+                                result.layout.located & result.layout.free.reshape(-1, 2).any(axis=1),
+                                steady_nodes(result.layout, result.positions, result.measured, sigma_e))
     residuals = result.residuals
     rms = math.sqrt(float(residuals @ residuals) / len(residuals)) if len(residuals) else float("nan")
     cov = result.covariances
