@@ -55,6 +55,9 @@ CURVATURE_LIMIT = SIGMA_TOLERANCE / REGION
 """Largest ``nonlinearity`` (dimensionless, ~0.041) of a node that is published: its
 linearised sigma then changes by at most SIGMA_TOLERANCE within its 95 % region."""
 
+_DIRECTIONS = np.exp(0.5j * np.pi * np.array([0.0, 0.5, 1.0, 1.5]))
+"""cos + i sin of the angles from the major axis at which ``nonlinearity`` looks: 0, 45, 90, 135 deg."""
+
 CURVATURE_CHUNK = 2048
 """Frames per block of the vectorised curvature sums (bounds their memory)."""
 
@@ -200,27 +203,37 @@ def nonlinearity(positions: np.ndarray, covariances: np.ndarray, layout: Layout,
     out = np.zeros((frames, n))
     if not len(k):
         return out
-    w = np.ones(len(layout.edges)) if weights is None else np.asarray(weights, dtype=float)
-    w_inc = w[edge]
-    angles = np.exp(1j * np.pi * np.arange(4) / 4)  # eigenbasis: minor axis, diagonal, major axis, diagonal
+    w_inc = None if weights is None else np.asarray(weights, dtype=float)[edge]
     for lo in range(0, frames, CURVATURE_CHUNK):
         hi = min(lo + CURVATURE_CHUNK, frames)
-        vals, vecs = np.linalg.eigh(np.nan_to_num(covariances[lo:hi]))
-        # the two principal axes scaled to 1 sigma, as x + iy: (f, N, 2)
-        axes = (vecs[..., 0, :] + 1j * vecs[..., 1, :]) * np.sqrt(np.clip(vals, 0.0, None))
-        delta = axes[..., :1] * angles.real + axes[..., 1:] * angles.imag  # (f, N, 4)
+        block = covariances[lo:hi].reshape(hi - lo, n, 4)
+        c = np.where(np.isnan(block), 0.0, block)  # not located: no displacement
+        # principal axes in closed form: e^(2i theta) = (half + i c01) / radius, theta the major
+        # axis; variances mean +- radius
+        half = (c[..., 0] - c[..., 3]) / 2
+        mean = c[..., 0] - half
+        rot = half + 1j * c[..., 1]
+        radius = np.abs(rot)
+        flat = radius == 0  # round or zero: any axes
+        turn = np.sqrt((rot + flat) / (radius + flat))
+        major, minor = np.sqrt(mean + radius), np.sqrt(np.maximum(mean - radius, 0.0))
+        # 1-sigma displacements, x + iy: major axis, diagonal, minor axis, diagonal: (f, N, 4)
+        delta = (major * turn)[..., None] * _DIRECTIONS.real + (1j * minor * turn)[..., None] * _DIRECTIONS.imag
         z = positions[lo:hi] @ _COMPLEX
         length = np.maximum(fitted[lo:hi], 1e-9)[:, edge]  # (f, 2E)
-        local = (delta[:, k] * np.conj((z[:, k] - z[:, other]) / length)[..., None]).transpose(0, 2, 1)
-        # local (f, 4, 2E): u.delta + i n.delta
+        local = delta[:, k].transpose(0, 2, 1) * np.conj((z[:, k] - z[:, other]) / length)[:, None, :]
+        # local (f, 4, 2E): u.delta + i n.delta, metres
         sums = np.empty((hi - lo, 8, len(k)))
-        np.multiply(local.real**2, w_inc, out=sums[:, :4])
-        np.multiply(local.imag**4, w_inc / length[:, None, :] ** 2, out=sums[:, 4:])
+        np.square(local.real, out=sums[:, :4])
+        across = np.square(local.imag)
+        np.divide(across * across, (length * length)[:, None, :], out=sums[:, 4:])
+        if w_inc is not None:
+            sums *= w_inc
         totals = layout.incidence_sum(sums)  # (8, f, N)
         speed, accel = totals[:4], totals[4:]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(accel > 0, np.sqrt(accel / speed), 0.0)
-        out[lo:hi] = ratio.max(axis=0)
+        ratio = np.divide(accel, speed, out=np.full_like(accel, np.inf), where=speed > 0)
+        ratio[accel <= 0] = 0.0
+        out[lo:hi] = np.sqrt(ratio.max(axis=0))
     return out
 
 
