@@ -242,3 +242,82 @@ def test_covariances_are_honest_on_a_sparse_network() -> None:
     maha = np.einsum("fni,fnij,fnj->fn", err, np.linalg.inv(cov), err)
     inside = (maha[good] < CHI2_2D_95).mean()
     assert 0.93 < inside < 0.97, inside
+
+
+def _range_curvature(node: np.ndarray, neighbours: np.ndarray, cov: np.ndarray, sigma: float) -> float:
+    """Max over the covariance ellipse's principal axes and diagonals of |second difference|
+    over |first difference| of the node's ranges (in range sigmas), by finite differences of
+    the distances themselves."""
+    vals, vecs = np.linalg.eigh(cov)
+    axes = vecs * np.sqrt(vals)
+    step = 1e-3
+    best = 0.0
+    for angle in np.radians([0.0, 45.0, 90.0, 135.0]):
+        delta = axes @ np.array([np.cos(angle), np.sin(angle)])
+        dist = [np.hypot(*(node + t * step * delta - neighbours).T) for t in (-1, 0, 1)]
+        first = (dist[2] - dist[0]) / (2 * step) / sigma
+        second = (dist[2] - 2 * dist[1] + dist[0]) / step**2 / sigma
+        best = max(best, float(np.linalg.norm(second) / np.linalg.norm(first)))
+    return best
+
+
+def test_curvature_is_the_ranges_second_order_term_over_the_first() -> None:
+    from uwb2mav.solver.flags import nonlinearity
+    from uwb2mav.solver.problem import make_gauge, problem_for
+
+    anchors = {0: (0.0, 0.0), 1: (4.0, 1.0), 2: (10.0, 0.0)}
+    neighbours = np.array(list(anchors.values()))
+    gauge = make_gauge(4, 0, 1, 3, anchors)
+    layout_, _, edges = problem_for(((0, 3), (1, 3), (2, 3)), gauge)
+    for h in (1.2, 3.0, 6.0):
+        node = np.array([5.0, h])
+        unit = (node - neighbours) / np.hypot(*(node - neighbours).T)[:, None]
+        cov = np.linalg.inv(unit.T @ unit) * SIGMA**2
+        positions = np.vstack([neighbours, node])[None]
+        covariances = np.zeros((1, 4, 2, 2))
+        covariances[0, 3] = cov
+        fitted = np.hypot(*(node - neighbours).T)[None]
+        kappa = nonlinearity(positions, covariances, layout_, fitted)[0]
+        assert kappa[:3].tolist() == [0.0, 0.0, 0.0]  # fixed: no displacement
+        assert kappa[3] == pytest.approx(_range_curvature(node, neighbours, cov, SIGMA), rel=1e-4)
+    # near a line of neighbours (symmetric about the node): the sigma across the line over
+    # the distance to it
+    line = np.array([[0.0, 0.0], [2.0, 0.0], [8.0, 0.0], [10.0, 0.0]])
+    node = np.array([5.0, 0.2])
+    unit = (node - line) / np.hypot(*(node - line).T)[:, None]
+    cov = np.linalg.inv(unit.T @ unit) * SIGMA**2
+    positions = np.vstack([line, node])[None]
+    covariances = np.zeros((1, 5, 2, 2))
+    covariances[0, 4] = cov
+    gauge = make_gauge(5, 0, 1, 4, {k: tuple(p) for k, p in enumerate(line)})
+    layout_, _, _ = problem_for(tuple((k, 4) for k in range(4)), gauge)
+    kappa = nonlinearity(positions, covariances, layout_, np.hypot(*(node - line).T)[None])[0, 4]
+    assert kappa == pytest.approx(np.sqrt(cov[1, 1]) / 0.2, rel=0.03)
+
+
+def test_a_node_in_the_ranges_nonlinear_regime_is_withheld() -> None:
+    """A tag ranging to three anchors spread along x, 1.2 m off their line: its ranges' curvature
+    over its sigma is beyond the limit, DEGENERATE on every frame (batch and Localizer alike);
+    3 m off, published at the bound."""
+    from uwb2mav.solver.flags import CURVATURE_LIMIT
+
+    anchors = {0: (0.0, 0.0), 1: (4.0, 1.0), 2: (10.0, 0.0)}
+    edges = [(0, 3), (1, 3), (2, 3)]
+    for h, withheld in ((1.2, True), (3.0, False)):
+        truth = np.array([*anchors.values(), (5.0, h)])
+        data = noisy(truth, edges, 400, 7)
+        sol = solve_batch(data, 4, positive_y=3, fixed=anchors)
+        loc = Localizer(4, positive_y=3, fixed=anchors)
+        per_frame = np.array([loc.solve(frame).flags for frame in data[:40]])
+        np.testing.assert_array_equal(per_frame[:, 3], sol.flags[:40, 3])
+        bound = crlb(truth, edges, SIGMA, fixed=anchors)[3]
+        err = np.hypot(*(sol.positions[:, 3] - truth[3]).T)
+        # the curvature at the truth, over the bound's ellipse, decides (finite differences)
+        unit = (truth[3] - truth[:3]) / np.hypot(*(truth[3] - truth[:3]).T)[:, None]
+        at_truth = _range_curvature(truth[3], truth[:3], np.linalg.inv(unit.T @ unit) * SIGMA**2, SIGMA)
+        assert (at_truth > 1.5 * CURVATURE_LIMIT) if withheld else (at_truth < CURVATURE_LIMIT / 2), at_truth
+        if withheld:
+            assert (sol.flags[:, 3] & NodeFlag.DEGENERATE).all()
+        else:
+            assert sol.good_mask[:, 3].mean() > 0.99
+            assert np.sqrt(np.mean(err[sol.good_mask[:, 3]] ** 2)) / bound <= 1.1
