@@ -43,17 +43,18 @@ MIRROR_CHI2 = 9.0
 DEGENERATE_RATIO = 0.02
 """Smallest/largest eigenvalue of a node's range information below this: near-collinear."""
 
-SIGMA_TOLERANCE = 0.1
-"""Relative change of a node's linearised sigma tolerated across its confidence region: the
-integrity target (RMSE within 1.1 of the Cramer-Rao bound on what is published)."""
+TAYLOR_TOLERANCE = 0.1
+"""Largest size of the second-order term of a node's ranges relative to their first-order
+term, anywhere within its 95 % confidence region, for its linearised covariance to be
+trusted."""
 
 REGION = 2.448
 """Radius of the 95 % confidence region of a 2-D position, in sigmas (sqrt of chi-square(2)'s
 0.95 quantile, 5.991)."""
 
-CURVATURE_LIMIT = SIGMA_TOLERANCE / REGION
-"""Largest ``nonlinearity`` (dimensionless, ~0.041) of a node that is published: its
-linearised sigma then changes by at most SIGMA_TOLERANCE within its 95 % region."""
+CURVATURE_LIMIT = 2 * TAYLOR_TOLERANCE / REGION
+"""Largest ``nonlinearity`` (dimensionless, ~0.082) of a node that is published: t sigmas
+along a direction, the second-order term is t * kappa / 2 of the first-order one."""
 
 _DIRECTIONS = np.exp(0.5j * np.pi * np.array([0.0, 0.5, 1.0, 1.5]))
 """cos + i sin of the angles from the major axis at which ``nonlinearity`` looks: 0, 45, 90, 135 deg."""
@@ -116,8 +117,8 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
     (F, N, 2) or None; ``covariances`` (F, N, 2, 2) the published ones, m^2 (None: no
     curvature test). DEGENERATE: the eigenvalues of the sum of u u^T over a node's edges
     differ by more than 1/DEGENERATE_RATIO, or the node's ``nonlinearity`` exceeds
-    CURVATURE_LIMIT (its linearised sigma would change by more than SIGMA_TOLERANCE within
-    its 95 % region). MIRROR: reflecting the node across the line
+    CURVATURE_LIMIT (within its 95 % region, its ranges' second-order term would exceed
+    TAYLOR_TOLERANCE of the first-order one). MIRROR: reflecting the node across the line
     that best fits its neighbours raises its cost by less than MIRROR_CHI2 sigma^2, and
     neither the gauge nor a prior in ``initial`` picks the side (the prior's side: the one
     whose point, the node or its reflection, is nearer to it; NaN rows: no prior), and it is
@@ -192,8 +193,9 @@ def nonlinearity(positions: np.ndarray, covariances: np.ndarray, layout: Layout,
     displacement along a direction of its covariance ellipse (both principal axes and the
     two diagonals between them), kappa = max ||a|| / ||b||: Bates and Watts' curvature
     (1980, intrinsic and parameter-effects together) of the node's ranges, measured in the
-    node's own sigmas. Walking t sigmas along that direction changes the sensitivity ||b||,
-    and with it the linearised sigma, by a factor within 1 +- t kappa (a.b <= ||a|| ||b||).
+    node's own sigmas. t sigmas along that direction the ranges change by t b + t^2 a / 2:
+    the second-order term is t kappa / 2 of the first-order one, and the sensitivity ||b||,
+    with it the linearised sigma, changes by a factor within 1 +- t kappa (a.b <= ||a|| ||b||).
     A node at distance h from the line of its neighbours, with sigma s across the line, has
     kappa ~ s / h: its covariance ellipse relative to the distance to the line. A direction
     no range sees (b = 0, a > 0) has infinite curvature.
