@@ -43,18 +43,18 @@ MIRROR_CHI2 = 9.0
 DEGENERATE_RATIO = 0.02
 """Smallest/largest eigenvalue of a node's range information below this: near-collinear."""
 
-TAYLOR_TOLERANCE = 0.1
-"""Largest size of the second-order term of a node's ranges relative to their first-order
-term, anywhere within its 95 % confidence region, for its linearised covariance to be
-trusted."""
+SIGMA_TOLERANCE = 0.1
+"""Relative change of a node's linearised sigma tolerated across its confidence region: the
+integrity target (RMSE within 1.1 of the Cramer-Rao bound on what is published)."""
 
 REGION = 2.448
 """Radius of the 95 % confidence region of a 2-D position, in sigmas (sqrt of chi-square(2)'s
 0.95 quantile, 5.991)."""
 
-CURVATURE_LIMIT = 2 * TAYLOR_TOLERANCE / REGION
-"""Largest ``nonlinearity`` (dimensionless, ~0.082) of a node that is published: t sigmas
-along a direction, the second-order term is t * kappa / 2 of the first-order one."""
+CURVATURE_LIMIT = SIGMA_TOLERANCE / REGION
+"""Largest ``nonlinearity`` (dimensionless, ~0.041) of a node with redundant ranges that is
+published: its linearised sigma then changes by at most SIGMA_TOLERANCE within its 95 %
+region (and its ranges' second-order term stays below 5 % of the first-order one there)."""
 
 _DIRECTIONS = np.exp(0.5j * np.pi * np.array([0.0, 0.5, 1.0, 1.5]))
 """cos + i sin of the angles from the major axis at which ``nonlinearity`` looks: 0, 45, 90, 135 deg."""
@@ -116,10 +116,15 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
     ``positions`` (F, N, 2); ``fitted`` and ``measured`` (F, E) edge lengths; ``initial``
     (F, N, 2) or None; ``covariances`` (F, N, 2, 2) the published ones, m^2 (None: no
     curvature test). DEGENERATE: the eigenvalues of the sum of u u^T over a node's edges
-    differ by more than 1/DEGENERATE_RATIO, or the node's ``nonlinearity`` exceeds
-    CURVATURE_LIMIT (within its 95 % region, its ranges' second-order term would exceed
-    TAYLOR_TOLERANCE of the first-order one). MIRROR: reflecting the node across the line
-    that best fits its neighbours raises its cost by less than MIRROR_CHI2 sigma^2, and
+    differ by more than 1/DEGENERATE_RATIO, or the node has more ranges than coordinates and
+    its ``nonlinearity`` exceeds CURVATURE_LIMIT (its linearised sigma would change by more
+    than SIGMA_TOLERANCE within its 95 % region). A node with exactly two ranges is their
+    circles' intersection: no fit pulls it along a near-line of neighbours (the fold where
+    that intersection turns grazing is the eigenvalue test's, its reflection MIRROR's), and
+    its curvature is that of sigma over its ranges' length (their intrinsic curvature is
+    zero), which a vehicle well above the modules it ranges to reaches without harm.
+    MIRROR: reflecting the node across the line that best fits its neighbours raises its
+    cost by less than MIRROR_CHI2 sigma^2, and
     neither the gauge nor a prior in ``initial`` picks the side (the prior's side: the one
     whose point, the node or its reflection, is nearer to it; NaN rows: no prior), and it is
     not one of the ``steady_nodes`` (which its reflection does not move).
@@ -146,8 +151,10 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
     spread, total, moment = layout.incidence_sum(sums)
     degenerate = may_degenerate & (np.abs(spread) > threshold)
     if covariances is not None:
-        degenerate |= may_degenerate & (nonlinearity(positions, covariances, layout, fitted, weights)
-                                        > CURVATURE_LIMIT)
+        redundant = may_degenerate & (layout.degree > 2)
+        if redundant.any():
+            degenerate |= redundant & (nonlinearity(positions, covariances, layout, fitted, weights)
+                                       > CURVATURE_LIMIT)
     centre = total / layout.safe_degree
     scatter = moment - layout.degree * centre**2
     length = np.abs(scatter)
