@@ -24,7 +24,7 @@ import numpy as np
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
 from uwb2mav.solver import integrity
-from uwb2mav.solver.flags import NodeFlag, geometry_flags, side_nodes, spread_gauge_mirror
+from uwb2mav.solver.flags import NodeFlag, geometry_flags, side_nodes, spread_gauge_mirror, steady_nodes
 from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Problem, solve_checked
 from uwb2mav.solver.localization import Fixed, _check_loss, edge_sigmas, solution_of, unlocated
 from uwb2mav.solver.losses import irls_weights, robust_cost
@@ -212,7 +212,7 @@ def _solve_batch(frames: Sequence[Mapping[Pair, float]], gauge: Gauge, loss: str
             prior_x = x[-1] if ok[-1] else layout.pack(np.nan_to_num(positions[index[-1]]))
             start = prior_x
         previous = positions[members[-1]]
-    _flag_all(positions, flags, own, groups, group_data, gauge, initial)
+    _flag_all(positions, flags, own, groups, group_data, gauge, initial, covariances)
     return BatchSolution(positions, covariances, flags, rms, fallbacks, refused, excluded)
 
 
@@ -266,13 +266,14 @@ def _side(pos: np.ndarray, cov: np.ndarray, layout: Layout, convention: bool) ->
 
 
 def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups: dict, group_data: dict,
-              gauge: Gauge, initial: np.ndarray | None) -> None:
+              gauge: Gauge, initial: np.ndarray | None, covariances: np.ndarray) -> None:
     """Flags of every frame not solved per frame, and MIRROR following tracked sides."""
     count, n = flags.shape
     priors = _tracked_priors(positions, initial)
     priors[:, list(gauge.defining)] = np.nan
     intrinsic = np.zeros((count, n), dtype=bool)
     tracked = np.zeros((count, n), dtype=bool)
+    steady = np.zeros((count, n), dtype=bool)
     mirror = int(NodeFlag.MIRROR)
     for edges_all, members in groups.items():
         if edges_all not in group_data:
@@ -287,11 +288,13 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
         fitted = np.linalg.norm(pos[:, layout.ei] - pos[:, layout.ej], axis=-1)
         weights = None if scale is None else scale**2
         base = np.where(layout.located, 0, int(NodeFlag.UNDERDETERMINED))[None].repeat(len(idx), axis=0)
-        alone = geometry_flags(pos, layout, fitted, measured, gauge.positive_y, sigma, None, weights)
+        alone = geometry_flags(pos, layout, fitted, measured, gauge.positive_y, sigma, None, weights,
+                               covariances[idx])
         with_prior = geometry_flags(pos, layout, fitted, measured, gauge.positive_y, sigma, priors[idx], weights)
         flags[idx] = base | (alone & ~mirror) | np.where(ambiguous, mirror, 0)[None]
         intrinsic[idx] = (alone & mirror) != 0
         tracked[idx] = (with_prior & mirror) != 0
+        steady[idx] = steady_nodes(layout, pos, measured, sigma if scale is None else sigma / scale)
     intrinsic[own] = (flags[own] & mirror) != 0
     tracked[own] = intrinsic[own]
     located = np.isfinite(positions).all(axis=-1)
@@ -307,7 +310,7 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
         final = intrinsic[f] & ~(confirmed & ~tracked[f])
         if not own[f]:
             flags[f] |= np.where(final, mirror, 0)
-            flags[f] = spread_gauge_mirror(flags[f], gauge.defining, located[f] & movable)
+            flags[f] = spread_gauge_mirror(flags[f], gauge.defining, located[f] & movable, steady[f])
         ambiguous = (flags[f] & int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)) != 0
         confirmed = np.where(located[f], ~ambiguous, confirmed)
 
