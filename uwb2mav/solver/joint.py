@@ -21,7 +21,7 @@ from scipy.linalg.lapack import dposv
 from scipy.optimize import least_squares
 
 from uwb2mav.network import Pair
-from uwb2mav.solver import integrity
+from uwb2mav.solver import flips, integrity
 from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags, side_nodes
 from uwb2mav.solver.geometry import (
     align,
@@ -460,6 +460,31 @@ def _grow_unique(unique: np.ndarray, adjacency: list[set[int]], located: np.ndar
                 queue.append(m)
 
 
+FLIP_ROUNDS = 3
+"""Most rounds of flips (``flips``) from the best fit so far, while one fits better."""
+
+
+def _flip_results(objective: Objective, layout: Layout, results: list, loss: str,
+                  f_scale: float) -> list[tuple[np.ndarray, np.ndarray | None, float, bool]]:
+    """The predictor from each flip of the best result, repeated from a flip that fits
+    better (a local minimum left); every flip's result, for the equal-fit comparison."""
+    movable = layout.located & ~layout.pinned
+    out: list[tuple[np.ndarray, np.ndarray | None, float, bool]] = []
+    x, cost = min(((r[0], r[2]) for r in results), key=lambda r: r[1])
+    for _round in range(FLIP_ROUNDS):
+        found = []
+        for alt in flips.candidates(layout.unpack(x), layout, movable, objective.measured,
+                                    None if objective.scale is None else objective.scale**2):
+            xa, normal, ca = predict(objective, layout.pack(alt), loss, f_scale)
+            found.append((xa, normal, ca, False))
+        out += found
+        better = min(found, key=lambda r: r[2], default=None)
+        if better is None or not better[2] < cost * (1 - 1e-9) - 1e-12:
+            break
+        x, cost = better[0], better[2]
+    return out
+
+
 def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         drop: frozenset[int] = frozenset(), tracked: np.ndarray | None = None,
         thorough: bool | None = None) -> Fit | None:
@@ -515,6 +540,8 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         x, normal, cost = predict(objective, x0, problem.loss, f_scale)
         results.append((x, normal, cost, is_warm))
     band = MIRROR_CHI2 * problem.sigma**2
+    if fresh and layout.n_params:
+        results += _flip_results(objective, layout, results, problem.loss, f_scale)
     best = min(range(len(results)), key=lambda i: results[i][2])
     chosen = best
     if results[0][3] and results[0][2] <= results[best][2] + band:
@@ -665,6 +692,12 @@ def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Check
                 for i, j in (*excluded, edge):
                     inconsistent[[i, j]] = True
                 inconsistent &= chosen.layout.free.reshape(-1, 2).any(axis=1)
+            # the trials started where the fault had pulled the frame: fresh starts and flips
+            refined = fit(base.without({edge}), chosen.positions, True, tracked=tracked, thorough=False)
+            if refined is not None and refined.layout is chosen.layout and refined.cost <= chosen.cost \
+                    and _test(refined, problem.sigma) is not False:
+                refined.mirror |= chosen.mirror
+                chosen = refined
             return Checked(chosen, (*excluded, edge), inconsistent, True)
         # no single exclusion clears it: take out the worst suspect and try again
         suspects = _suspects(current, problem.sigma)

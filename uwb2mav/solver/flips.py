@@ -1,0 +1,108 @@
+"""Discrete flips of a solved frame: the other placements a sparse graph can fold into.
+
+A frame solved from a few starts can land in a local minimum where part of the graph is
+folded over a line, or it can find one of two placements that fit equally well. Both come
+from reflections: a node of few neighbours reflected across the line of two of them, or the
+connected piece of the graph on one side of the line through two nodes (``a``, ``b``)
+reflected across it (a part held by nodes on or near that line: exactly so when ``a`` and
+``b`` separate it from the rest, Hendrickson 1992; within the noise when the rest of its
+anchors are near-collinear with them). Each such move, re-solved, is either a better fit
+(the frame was in a local minimum), one that fits as well (the nodes it moves are
+ambiguous), or a worse one.
+
+``candidates`` lists the moves from a solved frame, cheapest first; the solver re-solves
+each (``joint.fit``). Only fresh solves (cold frames, a changed edge set, a failed test) run
+them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from uwb2mav.solver.geometry import reflect_across
+from uwb2mav.solver.problem import Layout
+
+FEW_NEIGHBOURS = 4
+"""Nodes with up to this many neighbours are reflected alone across each pair of them."""
+
+FOLD_NODES = 40
+"""Layouts with up to this many located nodes are also tried folded over lines through two
+nodes; larger ones only with single-node flips."""
+
+MAX_FLIPS = 64
+"""Most moves tried per solve."""
+
+ON_LINE = 1e-9
+"""Two nodes closer than this (metres) define no line."""
+
+
+def _adjacency(layout: Layout) -> list[set[int]]:
+    adjacency: list[set[int]] = [set() for _ in range(layout.n_nodes)]
+    for i, j in layout.edges:
+        adjacency[i].add(j)
+        adjacency[j].add(i)
+    return adjacency
+
+
+def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measured: np.ndarray,
+               weights: np.ndarray | None = None, limit: int = MAX_FLIPS) -> list[np.ndarray]:
+    """Reflected copies of ``positions`` (N, 2, metres): each node with 3 to FEW_NEIGHBOURS
+    neighbours across each pair of them, and (small layouts) each connected piece of movable
+    nodes on one side of the line through two neighbours of a node, across that line. Up to
+    ``limit``, those that break the ranges least first (sum of squared residuals against
+    ``measured`` (E,) metres, times ``weights`` (E,) when given, before any re-solve).
+    ``movable`` (N,): nodes a move may reflect (located, no coordinate held by the gauge)."""
+    adjacency = _adjacency(layout)
+    n = layout.n_nodes
+    moves: list[tuple[int, tuple[int, ...], int, int]] = []
+    seen: set[tuple[tuple[int, ...], int, int]] = set()
+
+    def add(nodes: tuple[int, ...], a: int, b: int) -> None:
+        key = (nodes, min(a, b), max(a, b))
+        if key not in seen:
+            seen.add(key)
+            moves.append((len(nodes), nodes, a, b))
+
+    pairs: set[tuple[int, int]] = set()
+    for k in range(n):
+        near = sorted(adjacency[k])
+        if len(near) < 2:
+            continue
+        for ai, a in enumerate(near):
+            for b in near[ai + 1:]:
+                if np.hypot(*(positions[a] - positions[b])) > ON_LINE:
+                    pairs.add((a, b))
+                    if movable[k] and 3 <= len(near) <= FEW_NEIGHBOURS:
+                        add((k,), a, b)
+    located = int(layout.located.sum())
+    if located <= FOLD_NODES:
+        everything = set(np.flatnonzero(layout.located).tolist())
+        for a, b in sorted(pairs):
+            d = positions[b] - positions[a]
+            rel = positions - positions[a]
+            side = np.sign(d[0] * rel[:, 1] - d[1] * rel[:, 0])
+            for sign in (1.0, -1.0):
+                members = {int(k) for k in np.flatnonzero(movable & (side == sign))} - {a, b}
+                while members:
+                    start = members.pop()
+                    piece, stack = {start}, [start]
+                    while stack:
+                        for m in adjacency[stack.pop()]:
+                            if m in members:
+                                members.discard(m)
+                                piece.add(m)
+                                stack.append(m)
+                    if len(piece) > 1 and len(piece) + 2 < len(everything):
+                        add(tuple(sorted(piece)), a, b)
+    if not moves:
+        return []
+    alts = np.repeat(positions[None], len(moves), axis=0)
+    for m, (_, nodes, a, b) in enumerate(moves):
+        idx = list(nodes)
+        alts[m, idx] = reflect_across(positions[idx], positions[a], positions[b])
+    vec = alts[:, layout.ei] - alts[:, layout.ej]
+    miss = (np.sqrt((vec**2).sum(axis=-1)) - measured) ** 2
+    if weights is not None:
+        miss = miss * weights
+    order = np.argsort(np.nan_to_num(miss.sum(axis=1), nan=np.inf), kind="stable")
+    return list(alts[order[:limit]])
