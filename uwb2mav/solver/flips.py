@@ -45,13 +45,15 @@ def _adjacency(layout: Layout) -> list[set[int]]:
 
 
 def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measured: np.ndarray,
-               weights: np.ndarray | None = None, limit: int = MAX_FLIPS) -> list[np.ndarray]:
+               weights: np.ndarray | None = None, limit: int = MAX_FLIPS,
+               wanted: np.ndarray | None = None) -> list[np.ndarray]:
     """Reflected copies of ``positions`` (N, 2, metres): each node with 3 to FEW_NEIGHBOURS
     neighbours across each pair of them, and (small layouts) each connected piece of movable
     nodes on one side of the line through two neighbours of a node, across that line. Up to
     ``limit``, those that break the ranges least first (sum of squared residuals against
     ``measured`` (E,) metres, times ``weights`` (E,) when given, before any re-solve).
-    ``movable`` (N,): nodes a move may reflect (located, no coordinate held by the gauge)."""
+    ``movable`` (N,): nodes a move may reflect (located, no coordinate held by the gauge);
+    ``wanted`` (N,): only moves that reflect one of these (None: any)."""
     adjacency = _adjacency(layout)
     n = layout.n_nodes
     moves: list[tuple[int, tuple[int, ...], int, int]] = []
@@ -59,7 +61,7 @@ def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measu
 
     def add(nodes: tuple[int, ...], a: int, b: int) -> None:
         key = (nodes, min(a, b), max(a, b))
-        if key not in seen:
+        if key not in seen and (wanted is None or wanted[list(nodes)].any()):
             seen.add(key)
             moves.append((len(nodes), nodes, a, b))
 

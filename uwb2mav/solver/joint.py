@@ -460,21 +460,43 @@ def _grow_unique(unique: np.ndarray, adjacency: list[set[int]], located: np.ndar
                 queue.append(m)
 
 
+def _side_within_noise(positions: np.ndarray, cov: np.ndarray, layout: Layout) -> bool:
+    """Whether ``positive_y``, where it picks the frame's side (``Gauge.side_line``), is
+    within the noise of that line: its distance from it below sqrt(MIRROR_CHI2) sigma along
+    the line's normal, so that the frame and its mirror image fit alike."""
+    g = layout.gauge
+    line, py = g.side_line, g.positive_y
+    if line is None or not 0 <= py < g.n_nodes or not layout.located[py] or layout.pinned[py]:
+        return False
+    a, b = positions[line[0]], positions[line[1]]
+    d = b - a
+    length = math.hypot(float(d[0]), float(d[1]))
+    if not length > 0:
+        return False
+    normal = np.array([-d[1], d[0]]) / length
+    height = float((positions[py] - a) @ normal)
+    var = float(normal @ cov[py] @ normal)
+    return bool(height * height < MIRROR_CHI2 * var)
+
+
 FLIP_ROUNDS = 3
 """Most rounds of flips (``flips``) from the best fit so far, while one fits better."""
 
 
-def _flip_results(objective: Objective, layout: Layout, results: list, loss: str,
-                  f_scale: float) -> list[tuple[np.ndarray, np.ndarray | None, float, bool]]:
+def _flip_results(objective: Objective, layout: Layout, results: list, loss: str, f_scale: float,
+                  wanted: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray | None, float, bool]]:
     """The predictor from each flip of the best result, repeated from a flip that fits
-    better (a local minimum left); every flip's result, for the equal-fit comparison."""
+    better (a local minimum left); every flip's result, for the equal-fit comparison.
+    ``wanted`` (N,): only flips that move one of these nodes (None: any)."""
     movable = layout.located & ~layout.pinned
     out: list[tuple[np.ndarray, np.ndarray | None, float, bool]] = []
+    if wanted is not None and not (wanted & movable).any():
+        return out
     x, cost = min(((r[0], r[2]) for r in results), key=lambda r: r[1])
     for _round in range(FLIP_ROUNDS):
         found = []
         for alt in flips.candidates(layout.unpack(x), layout, movable, objective.measured,
-                                    None if objective.scale is None else objective.scale**2):
+                                    None if objective.scale is None else objective.scale**2, wanted=wanted):
             xa, normal, ca = predict(objective, layout.pack(alt), loss, f_scale)
             found.append((xa, normal, ca, False))
         out += found
@@ -541,7 +563,9 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         results.append((x, normal, cost, is_warm))
     band = MIRROR_CHI2 * problem.sigma**2
     if fresh and layout.n_params:
-        results += _flip_results(objective, layout, results, problem.loss, f_scale)
+        # a light solve (the warm start holds the tracked sides) flips only the untracked nodes
+        wanted = None if thorough or tracked is None else ~tracked
+        results += _flip_results(objective, layout, results, problem.loss, f_scale, wanted)
     best = min(range(len(results)), key=lambda i: results[i][2])
     chosen = best
     if results[0][3] and results[0][2] <= results[best][2] + band:
@@ -577,6 +601,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     param_inv = inverse_spd(normal) if layout.n_params else normal
     cov = node_blocks(layout, param_inv) * problem.sigma**2
     apply_side(positions, cov, layout, tracked)
+    mirror_side = _side_within_noise(positions, cov, layout)
     mirror = np.zeros(g.n_nodes, dtype=bool)
     parts = ambiguous_nodes(layout, u, param_inv, weights) if layout.n_params else not_unique(layout)
     if parts.any():
@@ -593,6 +618,8 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
             mirror |= layout.located & (dist > np.maximum(0.05, 3 * spread))
         if from_warm and tracked is not None:
             mirror &= ~tracked  # the tracked side holds
+    if mirror_side:
+        mirror[g.positive_y] = True  # the frame's side: ``flags.spread_gauge_mirror`` spreads it
     dropped = np.zeros(g.n_nodes, dtype=bool)
     dropped[list(drop)] = True
     dropped |= ~layout.located
@@ -666,6 +693,26 @@ def _suspects(result: Fit, sigma: float) -> np.ndarray:
     return order[std[order] > 0][: integrity.CANDIDATES]
 
 
+def _spread_inconsistent(layout: Layout, inconsistent: np.ndarray) -> np.ndarray:
+    """(N,) ``inconsistent`` and, repeatedly, every free node that ranges to one of them and
+    to fewer than three others: its place (its side of the line of two) rests on theirs."""
+    out = inconsistent.copy()
+    free = layout.located & layout.free.reshape(-1, 2).any(axis=1)
+    adjacency: list[list[int]] = [[] for _ in range(layout.n_nodes)]
+    for i, j in layout.edges:
+        adjacency[i].append(j)
+        adjacency[j].append(i)
+    changed = True
+    while changed:
+        changed = False
+        for k in np.flatnonzero(free & ~out):
+            near = adjacency[k]
+            if any(out[m] for m in near) and sum(1 for m in near if not out[m]) < 3:
+                out[k] = True
+                changed = True
+    return out
+
+
 def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Checked:
     n = problem.gauge.n_nodes
     excluded: list[Pair] = []
@@ -692,6 +739,8 @@ def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Check
                 for i, j in (*excluded, edge):
                     inconsistent[[i, j]] = True
                 inconsistent &= chosen.layout.free.reshape(-1, 2).any(axis=1)
+            if inconsistent.any():
+                inconsistent = _spread_inconsistent(chosen.layout, inconsistent)
             # the trials started where the fault had pulled the frame: fresh starts and flips
             refined = fit(base.without({edge}), chosen.positions, True, tracked=tracked, thorough=False)
             if refined is not None and refined.layout is chosen.layout and refined.cost <= chosen.cost \
