@@ -12,7 +12,11 @@ across the line passes.
 
 A gross error on an edge that no other range checks (its redundancy is nil, a node's only
 two ranges say) cannot be seen by any estimator; gross corruptions go only on edges between
-nodes with four or more ranges each, where the test has redundancy to work with.
+nodes with four or more ranges each, where the test has redundancy to work with, and whose
+redundancy number in the frame (1 - h_e, the share of an error on the edge that shows in its
+own residual, from the true geometry) is at least MIN_REDUNDANCY: below it the ranges are as
+consistent with the fault as with the truth (a 1 m error on an edge of redundancy 0.005 leaves
+a 0.15 sigma residual), and the frame fits equally well with the error spread over its nodes.
 
 UWB2MAV_PROPERTY_EXAMPLES sets the number of examples (40 by default).
 """
@@ -22,7 +26,6 @@ from __future__ import annotations
 import os
 
 import numpy as np
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -32,6 +35,23 @@ from uwb2mav.solver.localization import Localizer, crlb, solve
 
 SIGMA = 0.03
 BAD_VALUES = (float("nan"), float("inf"), 0.0, -1.5, 1e6)
+MIN_REDUNDANCY = 0.2
+
+
+def _redundancy(points: np.ndarray, edges: list, held: list[int]) -> np.ndarray:
+    """(E,) 1 - diag(J J^+) of the range Jacobian at ``points``, without the ``held`` nodes'
+    coordinates (the projection onto J's column space does not depend on the gauge)."""
+    n = len(points)
+    jac = np.zeros((len(edges), 2 * n))
+    for k, (i, j) in enumerate(edges):
+        d = points[i] - points[j]
+        u = d / np.linalg.norm(d)
+        jac[k, 2 * i:2 * i + 2] = u
+        jac[k, 2 * j:2 * j + 2] = -u
+    keep = [c for c in range(2 * n) if c // 2 not in held]
+    jac = jac[:, keep]
+    hat = jac @ np.linalg.pinv(jac, rcond=1e-9)
+    return 1.0 - np.diag(hat)
 
 
 def _reflect(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -127,8 +147,11 @@ def _frames(sc: dict) -> tuple[list[dict], np.ndarray, dict | None, tuple[int, i
                 valid.append((i, j))
             frame[(i, j)] = d
         degree = np.bincount(np.array(valid, dtype=int).reshape(-1), minlength=n) if valid else np.zeros(n, int)
-        for i, j in valid:
-            if degree[i] >= 4 and degree[j] >= 4 and rng.random() < sc["corrupt_p"] / 2:
+        held = fixed_nodes if len(fixed_nodes) >= 2 else []
+        redundancy = _redundancy(frame_truth, valid, held) if valid and sc["corrupt_p"] else None
+        for k, (i, j) in enumerate(valid):
+            if degree[i] >= 4 and degree[j] >= 4 and rng.random() < sc["corrupt_p"] / 2 \
+                    and redundancy[k] >= MIN_REDUNDANCY:
                 frame[(i, j)] += float(rng.uniform(0.5, 3.0))
         frames.append({((j, i) if rng.random() < 0.3 else (i, j)): d for (i, j), d in frame.items()})
     return frames, frame_truth, fixed, (origin, x_axis, positive_y), line
@@ -180,9 +203,6 @@ def test_never_raises(sc: dict) -> None:
     assert batch.positions.shape == (len(frames), n, 2)
 
 
-@pytest.mark.xfail(strict=False, reason="a cold solve of a sparse frame can miss a second placement that fits "
-                   "as well (near-collinear neighbours, flips the cut-pair and trilateration tests do not see): "
-                   "about 2 % of random examples")
 @settings(max_examples=int(os.environ.get("UWB2MAV_PROPERTY_EXAMPLES", "40")), deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(scenarios())

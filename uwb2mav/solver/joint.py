@@ -460,25 +460,6 @@ def _grow_unique(unique: np.ndarray, adjacency: list[set[int]], located: np.ndar
                 queue.append(m)
 
 
-def _side_within_noise(positions: np.ndarray, cov: np.ndarray, layout: Layout) -> bool:
-    """Whether ``positive_y``, where it picks the frame's side (``Gauge.side_line``), is
-    within the noise of that line: its distance from it below sqrt(MIRROR_CHI2) sigma along
-    the line's normal, so that the frame and its mirror image fit alike."""
-    g = layout.gauge
-    line, py = g.side_line, g.positive_y
-    if line is None or not 0 <= py < g.n_nodes or not layout.located[py] or layout.pinned[py]:
-        return False
-    a, b = positions[line[0]], positions[line[1]]
-    d = b - a
-    length = math.hypot(float(d[0]), float(d[1]))
-    if not length > 0:
-        return False
-    normal = np.array([-d[1], d[0]]) / length
-    height = float((positions[py] - a) @ normal)
-    var = float(normal @ cov[py] @ normal)
-    return bool(height * height < MIRROR_CHI2 * var)
-
-
 FLIP_ROUNDS = 3
 """Most rounds of flips (``flips``) from the best fit so far, while one fits better."""
 
@@ -509,12 +490,13 @@ def _flip_results(objective: Objective, layout: Layout, results: list, loss: str
 
 def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         drop: frozenset[int] = frozenset(), tracked: np.ndarray | None = None,
-        thorough: bool | None = None) -> Fit | None:
+        thorough: bool | None = None, flip: bool = True) -> Fit | None:
     """Solve ``problem`` from the warm start and (``fresh`` or no warm start) fresh starts:
     one, or with ``thorough`` (default: when there is no warm start) all of them (other
     growth orders, MDS-MAP, reflected nodes); None when no frame can be fixed (a gauge node
     not located). ``tracked`` (N,): nodes
-    whose side a prior holds (``apply_side``)."""
+    whose side a prior holds (``apply_side``). ``flip``: on fresh solves, also re-solve the
+    best fit's flips (``flips``)."""
     g = problem.gauge
     keys = tuple(e for e in problem.ranges if e[0] not in drop and e[1] not in drop)
     layout, usable, edges = problem_for(keys, g)
@@ -551,7 +533,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     unplaced = usable & np.isnan(starts[0][0]).any(axis=1)
     if unplaced.any():
         return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)), tracked,
-                   thorough)
+                   thorough, flip)
     starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
     results = []
     for start, is_warm in starts:
@@ -562,7 +544,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         x, normal, cost = predict(objective, x0, problem.loss, f_scale)
         results.append((x, normal, cost, is_warm))
     band = MIRROR_CHI2 * problem.sigma**2
-    if fresh and layout.n_params:
+    if fresh and flip and layout.n_params:
         # a light solve (the warm start holds the tracked sides) flips only the untracked nodes
         wanted = None if thorough or tracked is None else ~tracked
         results += _flip_results(objective, layout, results, problem.loss, f_scale, wanted)
@@ -595,13 +577,13 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         normal = np.zeros((0, 0))
     weak = integrity.unobservable(layout, normal)
     if weak is not None:
-        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked, thorough)
+        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked, thorough,
+                   flip)
     positions = layout.unpack(x)
     positions[~layout.located] = np.nan
     param_inv = inverse_spd(normal) if layout.n_params else normal
     cov = node_blocks(layout, param_inv) * problem.sigma**2
     apply_side(positions, cov, layout, tracked)
-    mirror_side = _side_within_noise(positions, cov, layout)
     mirror = np.zeros(g.n_nodes, dtype=bool)
     parts = ambiguous_nodes(layout, u, param_inv, weights) if layout.n_params else not_unique(layout)
     if parts.any():
@@ -618,8 +600,6 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
             mirror |= layout.located & (dist > np.maximum(0.05, 3 * spread))
         if from_warm and tracked is not None:
             mirror &= ~tracked  # the tracked side holds
-    if mirror_side:
-        mirror[g.positive_y] = True  # the frame's side: ``flags.spread_gauge_mirror`` spreads it
     dropped = np.zeros(g.n_nodes, dtype=bool)
     dropped[list(drop)] = True
     dropped |= ~layout.located
@@ -723,7 +703,8 @@ def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Check
         passing: list[tuple[Pair, Fit]] = []
         for e in _suspects(current, problem.sigma):
             edge = current.edges[int(e)]
-            trial = fit(base.without({edge}), current.positions, False, tracked=tracked)
+            # from where the fault had pulled the frame, and from the ranges without the edge
+            trial = fit(base.without({edge}), current.positions, True, tracked=tracked, thorough=False, flip=False)
             if trial is not None and _test(trial, problem.sigma) is not False:
                 passing.append((edge, trial))
         if passing:
