@@ -6,8 +6,11 @@ when asked for (cold frames, a changed edge set, a failed test) fresh ones: clas
 trilateration from the current ranges, and that start with each node of two neighbours
 reflected across their line. Each start runs the Gauss-Newton predictor; the lowest cost
 wins, except that the warm start is kept while it fits within MIRROR_CHI2 sigma^2 of the
-best (its side of an ambiguity is the tracked one). Where a fresh start wins, nodes that
-another start within that band puts elsewhere are MIRROR.
+best (its side of an ambiguity is the tracked one). Fresh solves then re-solve the best
+fit's flips (``flips``: nodes of few neighbours, and pieces of the graph on one side of the
+line of two nodes, reflected across it), again from a flip that fits better; a light solve
+(warm start, changed edge set) flips only the nodes no prior holds. Where a fresh start
+wins, nodes that another start or flip within that band puts elsewhere are MIRROR.
 """
 
 from __future__ import annotations
@@ -724,10 +727,12 @@ def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Check
                 inconsistent = _spread_inconsistent(chosen.layout, inconsistent)
             # the trials started where the fault had pulled the frame: fresh starts and flips
             refined = fit(base.without({edge}), chosen.positions, True, tracked=tracked, thorough=False)
-            if refined is not None and refined.layout is chosen.layout and refined.cost <= chosen.cost \
-                    and _test(refined, problem.sigma) is not False:
-                refined.mirror |= chosen.mirror
-                chosen = refined
+            if refined is not None and refined.layout is chosen.layout:
+                if refined.cost < chosen.cost and _test(refined, problem.sigma) is not False:
+                    refined.mirror |= chosen.mirror
+                    chosen = refined
+                else:
+                    chosen.mirror |= refined.mirror
             return Checked(chosen, (*excluded, edge), inconsistent, True)
         # no single exclusion clears it: take out the worst suspect and try again
         suspects = _suspects(current, problem.sigma)
