@@ -32,6 +32,9 @@ nodes; larger ones only with single-node flips."""
 MAX_FLIPS = 64
 """Most moves tried per solve."""
 
+SCREEN_STEPS = 5
+"""Gauss-Newton steps of a node re-placed alone (``_screen``)."""
+
 ON_LINE = 1e-9
 """Two nodes closer than this (metres) define no line."""
 
@@ -44,16 +47,61 @@ def _adjacency(layout: Layout) -> list[set[int]]:
     return adjacency
 
 
+def _screen(positions: np.ndarray, layout: Layout, adjacency: list[set[int]], moves: list,
+            measured: np.ndarray, weights: np.ndarray | None, band: float) -> list[np.ndarray]:
+    """Single-node moves of a large layout, each node re-placed alone against its neighbours
+    (held), a few Gauss-Newton steps for all at once: those whose own ranges then fit within
+    ``band`` (metres^2, weighted) of where it was, as starts (N, 2) with the node there."""
+    index = {e: i for i, e in enumerate(layout.edges)}
+    width = FEW_NEIGHBOURS
+    count = len(moves)
+    near = np.zeros((count, width), dtype=int)
+    dist = np.zeros((count, width))
+    w = np.zeros((count, width))
+    for m, (_, nodes, _a, _b) in enumerate(moves):
+        k = nodes[0]
+        for c, other in enumerate(sorted(adjacency[k])):
+            e = index[(min(k, other), max(k, other))]
+            near[m, c], dist[m, c] = other, measured[e]
+            w[m, c] = 1.0 if weights is None else weights[e]
+    nodes = np.array([mv[1][0] for mv in moves])
+    lines = np.array([[mv[2], mv[3]] for mv in moves])
+    anchors = positions[near]
+
+    def misfit(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        diff = p[:, None, :] - anchors
+        length = np.sqrt((diff**2).sum(axis=-1))
+        return length - dist, diff / np.maximum(length, 1e-9)[..., None]
+
+    before = (w * misfit(positions[nodes])[0] ** 2).sum(axis=1)
+    p = np.array([reflect_across(positions[k], positions[a], positions[b]) for k, (a, b) in zip(nodes, lines,
+                                                                                                strict=True)])
+    for _ in range(SCREEN_STEPS):
+        r, u = misfit(p)
+        normal = np.einsum("md,mdi,mdj->mij", w, u, u) + 1e-12 * np.eye(2)
+        grad = np.einsum("md,mdi,md->mi", w, u, r)
+        p = p - np.linalg.solve(normal, grad[..., None])[..., 0]
+    after = (w * misfit(p)[0] ** 2).sum(axis=1)
+    out = []
+    for m in np.flatnonzero(after < before + band):
+        alt = positions.copy()
+        alt[nodes[m]] = p[m]
+        out.append(alt)
+    return out
+
+
 def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measured: np.ndarray,
                weights: np.ndarray | None = None, limit: int = MAX_FLIPS,
-               wanted: np.ndarray | None = None) -> list[np.ndarray]:
+               wanted: np.ndarray | None = None, band: float | None = None) -> list[np.ndarray]:
     """Reflected copies of ``positions`` (N, 2, metres): each node with 3 to FEW_NEIGHBOURS
     neighbours across each pair of them, and (small layouts) each connected piece of movable
     nodes on one side of the line through two neighbours of a node, across that line. Up to
     ``limit``, those that break the ranges least first (sum of squared residuals against
     ``measured`` (E,) metres, times ``weights`` (E,) when given, before any re-solve).
     ``movable`` (N,): nodes a move may reflect (located, no coordinate held by the gauge);
-    ``wanted`` (N,): only moves that reflect one of these (None: any)."""
+    ``wanted`` (N,): only moves that reflect one of these (None: any). Layouts of more than
+    FOLD_NODES located nodes try single-node moves only, and with ``band`` (metres^2) only
+    those whose node, re-placed alone, fits its own ranges within it (``_screen``)."""
     adjacency = _adjacency(layout)
     n = layout.n_nodes
     moves: list[tuple[int, tuple[int, ...], int, int]] = []
@@ -98,6 +146,8 @@ def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measu
                         add(tuple(sorted(piece)), a, b)
     if not moves:
         return []
+    if located > FOLD_NODES and band is not None:
+        return _screen(positions, layout, adjacency, moves, measured, weights, band)[:limit]
     alts = np.repeat(positions[None], len(moves), axis=0)
     for m, (_, nodes, a, b) in enumerate(moves):
         idx = list(nodes)

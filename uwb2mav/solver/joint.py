@@ -468,10 +468,12 @@ FLIP_ROUNDS = 3
 
 
 def _flip_results(objective: Objective, layout: Layout, results: list, loss: str, f_scale: float,
-                  wanted: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray | None, float, bool]]:
+                  wanted: np.ndarray | None = None,
+                  band: float | None = None) -> list[tuple[np.ndarray, np.ndarray | None, float, bool]]:
     """The predictor from each flip of the best result, repeated from a flip that fits
     better (a local minimum left); every flip's result, for the equal-fit comparison.
-    ``wanted`` (N,): only flips that move one of these nodes (None: any)."""
+    ``wanted`` (N,): only flips that move one of these nodes (None: any); ``band``: the
+    screen of a large layout's single-node flips (``flips.candidates``)."""
     movable = layout.located & ~layout.pinned
     out: list[tuple[np.ndarray, np.ndarray | None, float, bool]] = []
     if wanted is not None and not (wanted & movable).any():
@@ -480,7 +482,8 @@ def _flip_results(objective: Objective, layout: Layout, results: list, loss: str
     for _round in range(FLIP_ROUNDS):
         found = []
         for alt in flips.candidates(layout.unpack(x), layout, movable, objective.measured,
-                                    None if objective.scale is None else objective.scale**2, wanted=wanted):
+                                    None if objective.scale is None else objective.scale**2, wanted=wanted,
+                                    band=band):
             xa, normal, ca = predict(objective, layout.pack(alt), loss, f_scale)
             found.append((xa, normal, ca, False))
         out += found
@@ -550,7 +553,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     if fresh and flip and layout.n_params:
         # a light solve (the warm start holds the tracked sides) flips only the untracked nodes
         wanted = None if thorough or tracked is None else ~tracked
-        results += _flip_results(objective, layout, results, problem.loss, f_scale, wanted)
+        results += _flip_results(objective, layout, results, problem.loss, f_scale, wanted, band)
     best = min(range(len(results)), key=lambda i: results[i][2])
     chosen = best
     if results[0][3] and results[0][2] <= results[best][2] + band:
