@@ -463,20 +463,6 @@ def _grow_unique(unique: np.ndarray, adjacency: list[set[int]], located: np.ndar
                 queue.append(m)
 
 
-def _regauge(positions: np.ndarray, layout: Layout) -> np.ndarray:
-    """Located ``positions`` (N, 2) moved into the relative gauge (``problem.Gauge``): origin
-    at its place, x_axis on the +x ray from it, positive_y above when located."""
-    g = layout.gauge
-    offset = np.array(g.fixed[0][1:]) if g.fixed else np.zeros(2)
-    located = layout.located
-    side = g.positive_y if located[g.positive_y] else g.n_nodes
-    out = np.full_like(positions, np.nan)
-    out[located] = 0.0
-    moved = to_gauge(np.where(located[:, None], positions - offset, 0.0), g.origin, g.x_axis, side)
-    out[located] = moved[located] + offset
-    return out
-
-
 FLIP_ROUNDS = 3
 """Most rounds of flips (``flips``) from the best fit so far, while one fits better."""
 
@@ -488,9 +474,7 @@ def _flip_results(objective: Objective, layout: Layout, results: list, loss: str
     better (a local minimum left); every flip's result, for the equal-fit comparison.
     ``wanted`` (N,): only flips that move one of these nodes (None: any); ``band``: the
     screen of a large layout's single-node flips (``flips.candidates``)."""
-    g = layout.gauge
-    # in the relative frame the frame's own nodes fold too: the result is put back in the gauge
-    movable = layout.located & ~layout.pinned if g.surveyed else layout.located.copy()
+    movable = layout.located & ~layout.pinned
     out: list[tuple[np.ndarray, np.ndarray | None, float, bool]] = []
     if wanted is not None and not (wanted & movable).any():
         return out
@@ -500,8 +484,6 @@ def _flip_results(objective: Objective, layout: Layout, results: list, loss: str
         for alt in flips.candidates(layout.unpack(x), layout, movable, objective.measured,
                                     None if objective.scale is None else objective.scale**2, wanted=wanted,
                                     band=band):
-            if not g.surveyed:
-                alt = _regauge(alt, layout)
             xa, normal, ca = predict(objective, layout.pack(alt), loss, f_scale)
             found.append((xa, normal, ca, False))
         out += found
