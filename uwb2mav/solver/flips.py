@@ -113,10 +113,11 @@ def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measu
             seen.add(key)
             moves.append((len(nodes), nodes, a, b))
 
+    located = int(layout.located.sum())
     pairs: set[tuple[int, int]] = set()
     for k in range(n):
         near = sorted(adjacency[k])
-        if len(near) < 2:
+        if len(near) < 2 or (located > FOLD_NODES and not (movable[k] and 3 <= len(near) <= FEW_NEIGHBOURS)):
             continue
         for ai, a in enumerate(near):
             for b in near[ai + 1:]:
@@ -124,7 +125,6 @@ def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measu
                     pairs.add((a, b))
                     if movable[k] and 3 <= len(near) <= FEW_NEIGHBOURS:
                         add((k,), a, b)
-    located = int(layout.located.sum())
     if located <= FOLD_NODES:
         everything = set(np.flatnonzero(layout.located).tolist())
         for a, b in sorted(pairs):
