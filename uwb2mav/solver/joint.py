@@ -6,8 +6,11 @@ when asked for (cold frames, a changed edge set, a failed test) fresh ones: clas
 trilateration from the current ranges, and that start with each node of two neighbours
 reflected across their line. Each start runs the Gauss-Newton predictor; the lowest cost
 wins, except that the warm start is kept while it fits within MIRROR_CHI2 sigma^2 of the
-best (its side of an ambiguity is the tracked one). Where a fresh start wins, nodes that
-another start within that band puts elsewhere are MIRROR.
+best (its side of an ambiguity is the tracked one). Fresh solves then re-solve the best
+fit's flips (``flips``: nodes of few neighbours, and pieces of the graph on one side of the
+line of two nodes, reflected across it), again from a flip that fits better; a light solve
+(warm start, changed edge set) flips only the nodes no prior holds. Where a fresh start
+wins, nodes that another start or flip within that band puts elsewhere are MIRROR.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from scipy.linalg.lapack import dposv
 from scipy.optimize import least_squares
 
 from uwb2mav.network import Pair
-from uwb2mav.solver import integrity
+from uwb2mav.solver import flips, integrity
 from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags, side_nodes
 from uwb2mav.solver.geometry import (
     align,
@@ -545,14 +548,46 @@ def _grow_unique(unique: np.ndarray, adjacency: list[set[int]], located: np.ndar
                 queue.append(m)
 
 
+FLIP_ROUNDS = 3
+"""Most rounds of flips (``flips``) from the best fit so far, while one fits better."""
+
+
+def _flip_results(objective: Objective, layout: Layout, results: list, loss: str, f_scale: float,
+                  wanted: np.ndarray | None = None,
+                  band: float | None = None) -> list[tuple[np.ndarray, np.ndarray | None, float, bool]]:
+    """The predictor from each flip of the best result, repeated from a flip that fits
+    better (a local minimum left); every flip's result, for the equal-fit comparison.
+    ``wanted`` (N,): only flips that move one of these nodes (None: any); ``band``: the
+    screen of a large layout's single-node flips (``flips.candidates``)."""
+    movable = layout.located & ~layout.pinned
+    out: list[tuple[np.ndarray, np.ndarray | None, float, bool]] = []
+    if wanted is not None and not (wanted & movable).any():
+        return out
+    x, cost = min(((r[0], r[2]) for r in results), key=lambda r: r[1])
+    for _round in range(FLIP_ROUNDS):
+        found = []
+        for alt in flips.candidates(layout.unpack(x), layout, movable, objective.measured,
+                                    None if objective.scale is None else objective.scale**2, wanted=wanted,
+                                    band=band):
+            xa, normal, ca = predict(objective, layout.pack(alt), loss, f_scale)
+            found.append((xa, normal, ca, False))
+        out += found
+        better = min(found, key=lambda r: r[2], default=None)
+        if better is None or not better[2] < cost * (1 - 1e-9) - 1e-12:
+            break
+        x, cost = better[0], better[2]
+    return out
+
+
 def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         drop: frozenset[int] = frozenset(), tracked: np.ndarray | None = None,
-        thorough: bool | None = None) -> Fit | None:
+        thorough: bool | None = None, flip: bool = True) -> Fit | None:
     """Solve ``problem`` from the warm start and (``fresh`` or no warm start) fresh starts:
     one, or with ``thorough`` (default: when there is no warm start) all of them (other
     growth orders, MDS-MAP, reflected nodes); None when no frame can be fixed (a gauge node
     not located). ``tracked`` (N,): nodes
-    whose side a prior holds (``apply_side``)."""
+    whose side a prior holds (``apply_side``). ``flip``: on fresh solves, also re-solve the
+    best fit's flips (``flips``)."""
     g = problem.gauge
     keys = tuple(e for e in problem.ranges if e[0] not in drop and e[1] not in drop) if drop else tuple(problem.ranges)
     layout, usable, edges = problem_for(keys, g)
@@ -589,7 +624,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     unplaced = usable & np.isnan(starts[0][0]).any(axis=1)
     if unplaced.any():
         return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)), tracked,
-                   thorough)
+                   thorough, flip)
     starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
     results = []
     for start, is_warm in starts:
@@ -600,6 +635,10 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         x, normal, cost = predict(objective, x0, problem.loss, f_scale)
         results.append((x, normal, cost, is_warm))
     band = MIRROR_CHI2 * problem.sigma**2
+    if fresh and flip and layout.n_params:
+        # a light solve (the warm start holds the tracked sides) flips only the untracked nodes
+        wanted = None if thorough or tracked is None else ~tracked
+        results += _flip_results(objective, layout, results, problem.loss, f_scale, wanted, band)
     best = min(range(len(results)), key=lambda i: results[i][2])
     chosen = best
     if results[0][3] and results[0][2] <= results[best][2] + band:
@@ -629,7 +668,8 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         normal = np.zeros((0, 0))
     weak = integrity.unobservable(layout, normal)
     if weak is not None:
-        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked, thorough)
+        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked, thorough,
+                   flip)
     positions = layout.unpack(x)
     positions[~layout.located] = np.nan
     param_inv = inverse_spd(normal) if layout.n_params else normal
@@ -725,6 +765,26 @@ def _suspects(result: Fit, sigma: float) -> np.ndarray:
     return order[std[order] > 0][: integrity.CANDIDATES]
 
 
+def _spread_inconsistent(layout: Layout, inconsistent: np.ndarray) -> np.ndarray:
+    """(N,) ``inconsistent`` and, repeatedly, every free node that ranges to one of them and
+    to fewer than three others: its place (its side of the line of two) rests on theirs."""
+    out = inconsistent.copy()
+    free = layout.located & layout.free.reshape(-1, 2).any(axis=1)
+    adjacency: list[list[int]] = [[] for _ in range(layout.n_nodes)]
+    for i, j in layout.edges:
+        adjacency[i].append(j)
+        adjacency[j].append(i)
+    changed = True
+    while changed:
+        changed = False
+        for k in np.flatnonzero(free & ~out):
+            near = adjacency[k]
+            if any(out[m] for m in near) and sum(1 for m in near if not out[m]) < 3:
+                out[k] = True
+                changed = True
+    return out
+
+
 def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Checked:
     n = problem.gauge.n_nodes
     excluded: list[Pair] = []
@@ -735,7 +795,8 @@ def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Check
         passing: list[tuple[Pair, Fit]] = []
         for e in _suspects(current, problem.sigma):
             edge = current.edges[int(e)]
-            trial = fit(base.without({edge}), current.positions, False, tracked=tracked)
+            # from where the fault had pulled the frame, and from the ranges without the edge
+            trial = fit(base.without({edge}), current.positions, True, tracked=tracked, thorough=False, flip=False)
             if trial is not None and _test(trial, problem.sigma) is not False:
                 passing.append((edge, trial))
         if passing:
@@ -751,6 +812,16 @@ def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Check
                 for i, j in (*excluded, edge):
                     inconsistent[[i, j]] = True
                 inconsistent &= chosen.layout.free.reshape(-1, 2).any(axis=1)
+            if inconsistent.any():
+                inconsistent = _spread_inconsistent(chosen.layout, inconsistent)
+            # the trials started where the fault had pulled the frame: fresh starts and flips
+            refined = fit(base.without({edge}), chosen.positions, True, tracked=tracked, thorough=False)
+            if refined is not None and refined.layout is chosen.layout:
+                if refined.cost < chosen.cost and _test(refined, problem.sigma) is not False:
+                    refined.mirror |= chosen.mirror
+                    chosen = refined
+                else:
+                    chosen.mirror |= refined.mirror
             return Checked(chosen, (*excluded, edge), inconsistent, True)
         # no single exclusion clears it: take out the worst suspect and try again
         suspects = _suspects(current, problem.sigma)
