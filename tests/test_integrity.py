@@ -321,3 +321,40 @@ def test_a_node_in_the_ranges_nonlinear_regime_is_withheld() -> None:
         else:
             assert sol.good_mask[:, 3].mean() > 0.99
             assert np.sqrt(np.mean(err[sol.good_mask[:, 3]] ** 2)) / bound <= 1.1
+
+
+def test_the_curvature_screen_never_passes_a_node_beyond_the_limit() -> None:
+    """``_surely_linear`` skips the direction search only when its bound is below the limit:
+    over random layouts, edge subsets, weights and covariance scales (some far into the
+    nonlinear regime), it never passes a frame where ``nonlinearity`` exceeds CURVATURE_LIMIT,
+    and it does pass well-conditioned frames (the screen is worth having)."""
+    from uwb2mav.solver.flags import _COMPLEX, CURVATURE_LIMIT, _surely_linear, nonlinearity
+    from uwb2mav.solver.problem import make_gauge, problem_for
+
+    rng = np.random.default_rng(5)
+    passed = 0
+    for trial in range(300):
+        n = int(rng.integers(4, 9))
+        truth = rng.uniform(0, 8, (n, 2))
+        pairs = [(i, j) for i in range(n) for j in range(i + 1, n) if rng.random() < 0.7]
+        gauge = make_gauge(n, 0, 1, 2, None)
+        lay, _, edges = problem_for(tuple(pairs), gauge)
+        if lay is None or not len(lay.inc_node):
+            continue
+        fitted = np.array([np.hypot(*(truth[i] - truth[j])) for i, j in edges])[None]
+        a = rng.normal(size=(n, 2, 2))
+        cov = (a @ a.transpose(0, 2, 1) + 0.1 * np.eye(2)) * (10.0 ** rng.uniform(-7, -1))
+        weights = rng.uniform(0.25, 4.0, len(edges)) if trial % 2 else None
+        z = truth @ _COMPLEX
+        k, other = lay.inc_node, lay.inc_other
+        u2 = ((z[k] - z[other]) / fitted[0, lay.inc_edge]) ** 2
+        spread = lay.incidence_sum(u2[None, None])[0]
+        nodes = lay.degree > 2
+        if not nodes.any():
+            continue
+        screen = _surely_linear(cov[None], lay, spread, fitted, weights, nodes)
+        kappa = nonlinearity(truth[None], cov[None], lay, fitted, weights)[0]
+        if screen:
+            passed += 1
+            assert kappa[nodes].max() < CURVATURE_LIMIT, (trial, kappa[nodes].max())
+    assert passed > 30

@@ -152,7 +152,7 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
     degenerate = may_degenerate & (np.abs(spread) > threshold)
     if covariances is not None:
         redundant = may_degenerate & (layout.degree > 2)
-        if redundant.any():
+        if redundant.any() and not _surely_linear(covariances, layout, spread, fitted, weights, redundant):
             degenerate |= redundant & (nonlinearity(positions, covariances, layout, fitted, weights)
                                        > CURVATURE_LIMIT)
     centre = total / layout.safe_degree
@@ -182,6 +182,24 @@ def geometry_flags(positions: np.ndarray, layout: Layout, fitted: np.ndarray, me
         sigma_e = sigma if weights is None else sigma / np.sqrt(weights)
         ambiguous &= ~steady_nodes(layout, positions, measured, sigma_e)
     return np.where(degenerate, int(NodeFlag.DEGENERATE), 0) | np.where(ambiguous, int(NodeFlag.MIRROR), 0)
+
+
+def _surely_linear(covariances: np.ndarray, layout: Layout, spread: np.ndarray, fitted: np.ndarray,
+                   weights: np.ndarray | None, nodes: np.ndarray) -> bool:
+    """True when every node of ``nodes`` has ``nonlinearity`` below CURVATURE_LIMIT in every
+    frame by a bound that needs no direction search: with a 1-sigma displacement delta,
+    |delta|^2 <= trace(C), sum w a^2 <= |delta|^4 w_max deg / d_min^2 and sum w b^2 >= w_min
+    |delta|^2 lambda_min (lambda_min of the node's sum u u^T: (deg - |spread|) / 2), so
+    kappa^2 <= trace(C) (w_max / w_min) deg / (d_min^2 lambda_min). False when the bound
+    cannot tell (then ``nonlinearity`` decides)."""
+    low = (layout.degree - np.abs(spread)) / 2
+    d_min = np.min(fitted, axis=-1, keepdims=True)
+    denom = (d_min * d_min * low)[:, nodes]
+    if not (denom > 0).all():
+        return False
+    ratio = 1.0 if weights is None else float(np.max(weights) / np.min(weights))
+    trace = (covariances[..., 0, 0] + covariances[..., 1, 1])[:, nodes]
+    return bool((trace * (ratio * layout.degree[nodes]) < CURVATURE_LIMIT**2 * denom).all())
 
 
 def nonlinearity(positions: np.ndarray, covariances: np.ndarray, layout: Layout, fitted: np.ndarray,
@@ -304,10 +322,11 @@ def steady_nodes(layout: Layout, positions: np.ndarray, measured: np.ndarray,
     index = _edge_index(layout)
     if g.surveyed or index < 0:
         return out
-    sig = np.broadcast_to(np.asarray(sigma_e, dtype=float), (len(layout.edges),))[index]
-    fitted = np.linalg.norm(positions[..., g.x_axis, :] - positions[..., g.origin, :], axis=-1)
-    with np.errstate(invalid="ignore"):
-        out[..., g.x_axis] = np.abs(fitted - measured[..., index]) <= REGION * sig
+    sig = np.asarray(sigma_e, dtype=float)
+    if sig.ndim:
+        sig = sig[index]
+    d = positions[..., g.x_axis, :] - positions[..., g.origin, :]
+    out[..., g.x_axis] = np.abs(np.hypot(d[..., 0], d[..., 1]) - measured[..., index]) <= REGION * sig
     return out
 
 

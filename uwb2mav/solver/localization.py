@@ -252,10 +252,12 @@ def solution_of(problem: Problem, checked: Checked, prior: np.ndarray | None,
     result = checked.fit
     flags = flags_of(problem, result, prior)
     flags |= np.where(checked.inconsistent, int(NodeFlag.INCONSISTENT), 0)
-    sigma_e = problem.sigma if result.scale is None else problem.sigma / result.scale
-    flags = spread_gauge_mirror(flags, problem.gauge.defining,
-                                result.layout.located & result.layout.free.reshape(-1, 2).any(axis=1),
-                                steady_nodes(result.layout, result.positions, result.measured, sigma_e))
+    defining = problem.gauge.defining
+    if defining and (flags[list(defining)] & int(NodeFlag.MIRROR | NodeFlag.DEGENERATE)).any():
+        sigma_e = problem.sigma if result.scale is None else problem.sigma / result.scale
+        flags = spread_gauge_mirror(flags, defining,
+                                    result.layout.located & result.layout.free.reshape(-1, 2).any(axis=1),
+                                    steady_nodes(result.layout, result.positions, result.measured, sigma_e))
     residuals = result.residuals
     rms = math.sqrt(float(residuals @ residuals) / len(residuals)) if len(residuals) else float("nan")
     cov = result.covariances
