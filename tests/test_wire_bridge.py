@@ -81,7 +81,9 @@ class Rig:
                                              yaw_rad=YAW)
                          for k, port in zip(nodes, ports, strict=True)}
         self.fleet = Fleet(list(self.vehicles.values())).start()
-        links = tuple(VehicleLink(k, f"udpout:127.0.0.1:{v.port}", v.system_id, flavour, message)
+        # the vehicles stand at their take-off points, which are at the layout's heights
+        links = tuple(VehicleLink(k, f"udpout:127.0.0.1:{v.port}", v.system_id, flavour, message,
+                                  takeoff_height_m=float(xyz[k, 2]))
                       for k, v in self.vehicles.items())
         self.config = BridgeConfig(network, None, "sim://", links, heading_rad=math.radians(heading_deg), z_m=z_m,
                                    z_variance_m2=0.0004)
@@ -230,11 +232,11 @@ def test_companion_heartbeat_at_1_hz_and_lost_when_the_bridge_stops(paper_networ
     assert v.ekf_checks.counts["heartbeat_lost"] == 1
 
 
-@pytest.mark.xfail(strict=True, reason="product bug: UWB ranges are 3-D slant distances, but the 2-D solve takes "
-                   "them as horizontal; vehicles at z_m over ground nodes at 0 m are placed too far out "
-                   "(DESIGN.md: reduce them with the nodes' heights before a 2-D solve)")
 def test_mixed_heights_ground_nodes_at_0_vehicles_at_z_m(paper_network) -> None:
-    """Nodes 0 and 1 stand on the ground; nodes 2 and 3 are vehicles at 1.5 m, the bridge's z_m."""
+    """Nodes 0 and 1 stand on the ground; nodes 2 and 3 are vehicles standing on 1.5 m
+    platforms (``takeoff_height_m``, their LOCAL_POSITION_NED z 0), the bridge's z_m: their
+    slant ranges to the ground nodes are reduced with those heights, so they are placed at
+    their horizontal positions (taken as horizontal, node 2 was 0.39 m out)."""
     xyz = np.c_[LAYOUT, [0.0, 0.0, 1.5, 1.5]]
     rig = Rig(paper_network, 30.0, nodes=(2, 3), z_m=1.5, layout_xyz=xyz, seconds=1.5)
     try:
