@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from uwb2mav.errors import LocalizationError
+from uwb2mav.solver.flags import NodeFlag
 from uwb2mav.solver.heights import horizontal_ranges, horizontal_sigma
 
 from .conftest import EXAMPLES
@@ -278,7 +279,9 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     flags = np.array([r[2] for r in rows])
     bound = np.array([r[4] for r in rows])
     good = flags == 0
-    assert good[:, 1:].mean() > 0.9, "most frames published"
+    withheld = {f.name: int(((flags[:, 1:] & f.value) != 0).sum()) for f in NodeFlag if f.value}
+    assert good[:, 1:].mean() > 0.9, ("most frames published", good[:, 1:].mean(), withheld,
+                                      dict(bridge.stats.stale_heights))
     assert np.isfinite(bound[good]).all()  # nothing published that its frame's ranges cannot place
     gross = good & (err > np.maximum(0.3, 6 * bound))
     assert not gross.any(), err[gross]
