@@ -184,8 +184,12 @@ def _used(frame: dict, excluded: tuple = ()) -> tuple:
     return tuple(sorted(out))
 
 
-@settings(max_examples=int(os.environ.get("UWB2MAV_PROPERTY_EXAMPLES", "40")), deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow])
+PROPERTY_SETTINGS = settings(max_examples=int(os.environ.get("UWB2MAV_PROPERTY_EXAMPLES", "40")), deadline=None,
+                             derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+"""Examples per property (UWB2MAV_PROPERTY_EXAMPLES, 40 in make test), the same on every run."""
+
+
+@PROPERTY_SETTINGS
 @given(scenarios())
 def test_never_raises(sc: dict) -> None:
     frames, _, fixed, _, _ = _frames(sc)
@@ -203,8 +207,7 @@ def test_never_raises(sc: dict) -> None:
     assert batch.positions.shape == (len(frames), n, 2)
 
 
-@settings(max_examples=int(os.environ.get("UWB2MAV_PROPERTY_EXAMPLES", "40")), deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow])
+@PROPERTY_SETTINGS
 @given(scenarios())
 def test_never_an_unflagged_gross_error(sc: dict) -> None:
     frames, truth, fixed, gauge, line = _frames(sc)

@@ -161,17 +161,25 @@ def predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
             r, u, lengths = objective.geometry(x)
             objective.keep(x, r, u, lengths)
             return x, normal, _cost(r, loss, scale)
-        for _halving in range(4):
-            trial = x + step
-            r_trial, u_trial, lengths_trial = objective.geometry(trial)
-            cost_trial = _cost(r_trial, loss, scale)
-            if cost_trial <= cost * (1 + COST_ROUNDING):
-                break
-            step = step / 2
-        else:
+        lowered = _descend(objective, x, step, cost, loss, scale, 4)
+        if lowered is None:
             break
-        x, r, u, lengths, cost = trial, r_trial, u_trial, lengths_trial, cost_trial
+        x, r, u, lengths, cost = lowered
     return x, None, cost
+
+
+def _descend(objective: Objective, x: np.ndarray, step: np.ndarray, cost: float, loss: str, scale: float,
+             halvings: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None:
+    """x + step, the step halved up to ``halvings`` - 1 times until the cost is not worse (within
+    COST_ROUNDING): (point, scaled residuals, unit vectors, lengths, cost), None when none is."""
+    for _halving in range(halvings):
+        trial = x + step
+        r, u, lengths = objective.geometry(trial)
+        cost_trial = _cost(r, loss, scale)
+        if cost_trial <= cost * (1 + COST_ROUNDING):
+            return trial, r, u, lengths, cost_trial
+        step = step / 2
+    return None
 
 
 COST_ROUNDING = 1e-12
@@ -223,20 +231,13 @@ def _predict_chord(objective: Objective, x: np.ndarray, loss: str, scale: float,
                 objective.keep(x, r, u, lengths)
                 weights = None if loss == "linear" else irls_weights(r, loss, scale)
                 return x, normal_equations(layout, u, r, weights)[0], _cost(r, loss, scale)
-            for _halving in range(4 if here else 1):
-                trial = x + step
-                r_trial, u_trial, lengths_trial = objective.geometry(trial)
-                cost_trial = _cost(r_trial, loss, scale)
-                if cost_trial <= cost * (1 + COST_ROUNDING):
-                    break
-                step = step / 2
-            else:
-                if here:
-                    return x, None, cost
-                factor = None  # a kept factor's step failed: refactor here and try again
-                continue
-            break
-        x, r, u, lengths, cost = trial, r_trial, u_trial, lengths_trial, cost_trial
+            lowered = _descend(objective, x, step, cost, loss, scale, 4 if here else 1)
+            if lowered is not None:
+                break
+            if here:
+                return x, None, cost
+            factor = None  # a kept factor's step failed: refactor here and try again
+        x, r, u, lengths, cost = lowered  # type: ignore[misc]
         last = size
         here = False
     return x, None, cost
