@@ -13,11 +13,14 @@ the bridge publishes them). Velocity of the frame path: consecutive frames diffe
 3. The demo mission's manoeuvres (square, rectangle, square; 1 m/s, 1 m/s^2, 2 m/s^3; 3 s
    holds): RMSE per phase (<= 5 cm).
 4. 5 % NLOS outliers (+0.3 m): RMSE against the clean run (within 20 %), hovering and at 1 m/s.
-5. Cost: per range update at 4 nodes (<= 0.2 ms), per frame of ranges at 32 nodes (<= 2 ms),
+5. The 32-node network circling: tracker against frames (the batched updates' accuracy).
+6. Cost: per range update at 4 nodes (<= 0.2 ms), per 100 ms frame at 32 nodes (<= 2 ms),
    each with the frame solve's per-frame time in the same run. The tracker's cost is all its
-   work once started (ranges, frame checks, one estimate per 20 Hz publication tick), CPU
+   work once converged (ranges, frame checks, one estimate per 20 Hz publication tick), CPU
    time (``time.process_time``: the machine's other load does not count, its cache effects
-   do). Set OPENBLAS_NUM_THREADS=1 for the frame solve's figure on a busy machine.
+   do); per frame, over the range time it covers, so that it holds every range the network
+   delivered (about 128 a frame at 32 nodes: 32 tags, 4 ranges each). Set
+   OPENBLAS_NUM_THREADS=1 for the frame solve's figure on a busy machine.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -111,54 +115,93 @@ def _batches(net, positions, seconds: float) -> list:  # noqa: ANN001
     return [b for b in DecodedSource(SimulatedNotifications(sim, speed=None, duration_s=seconds), net) if b]
 
 
-def cost(n: int, moving: bool = False) -> tuple[float, float, int, float]:
-    """(tracker s per range, frame solve s per frame, ranges per frame, tracker s per frame);
-    ``moving``: every node but the origin circles at 0.5 m/s (no node hovers)."""
-    net = compound_network(n)
-    xy = SQUARE if n == 4 else layout("random", n, size_m=2.0 * np.sqrt(n), seed=n)
-    phase = np.arange(n)[:, None] * 0.7
+def _xy(n: int) -> np.ndarray:
+    return SQUARE if n == 4 else layout("random", n, size_m=2.0 * np.sqrt(n), seed=n)
 
-    def circling(t: float) -> np.ndarray:
+
+def _circling(xy: np.ndarray):  # noqa: ANN202
+    """Every node but the origin circles at 0.5 m/s (radius 0.5 m, 1 rad/s), each at its own phase."""
+    phase = np.arange(len(xy))[:, None] * 0.7
+
+    def positions(t: float) -> np.ndarray:
         offset = 0.5 * np.c_[np.cos(t + phase), np.sin(t + phase)]
         offset[0] = 0.0
         return xy + offset
 
-    batches = _batches(net, circling if moving else static_positions(xy), 3.0 if n == 4 else 2.0)
+    return positions
+
+
+@dataclass(frozen=True)
+class Cost:
+    per_range_s: float
+    """The tracker's CPU time per range while it ran converged."""
+    per_frame_s: float
+    """Its CPU time per 100 ms of range time while converged: the ranges of one frame, the
+    frame's check and two 20 Hz estimates."""
+    ranges_per_frame: float
+    """Ranges the network delivered per 100 ms over that time (every one pushed)."""
+    network_ranges_per_frame: float
+    """Ranges per 100 ms over the whole run (the simulated network's rate, a cross-check)."""
+    solve_s: float
+    """The frame solve's CPU time per frame."""
+    resets: int
+
+
+def cost(n: int, moving: bool = False) -> Cost:
+    """The tracker's cost, all its work as the bridge asks for it once it has converged: each
+    frame checked (``observe_frame``), every notification pushed, an estimate at every 20 Hz
+    publication tick. Per frame: that CPU time over the range time it covers (each batch
+    counts until the next one arrives), divided into 100 ms frames, so that every range the
+    network produced in that time is in the figure. ``moving``: ``_circling``."""
+    net = compound_network(n)
+    xy = _xy(n)
+    batches = _batches(net, _circling(xy) if moving else static_positions(xy), 3.0 if n == 4 else 4.0)
     g = net.gauge
     assembler = FrameAssembler(net)
     localizer = Localizer(n, g.origin, g.x_axis, g.positive_y, sigma=net.frame_sigma(0.03))
     tracker = Tracker(net)
-    solve_t = push_t = 0.0
+    solve_t = track_t = live_s = 0.0
     frames = ranges = 0
     tick = -math.inf
-    for batch in batches:
+    for batch, after in zip(batches, [*batches[1:], None], strict=True):
+        solved = []
         for r in batch:
             for frame in assembler.push(r):
                 edges = assembler.node_ranges(frame)
                 counts = assembler.node_counts(frame)
                 t0 = time.process_time()
-                sol = localizer.solve(edges, sigma={e: 0.03 / math.sqrt(counts[e]) for e in edges})
-                t1 = time.process_time()
-                tracker.observe_frame(frame.t, sol)
-                solve_t += t1 - t0
+                solved.append((frame.t, localizer.solve(edges, sigma={e: 0.03 / math.sqrt(counts[e]) for e in edges})))
+                solve_t += time.process_time() - t0
                 frames += 1
-                if ranges:
-                    push_t += time.process_time() - t1
-        if tracker.converged:
-            # all the tracker's work as the bridge asks for it: ranges, frames, and an estimate
-            # at every 20 Hz publication tick
-            t0 = time.process_time()
-            tracker.push(batch)
-            if batch[0].t >= tick:
-                tracker.estimate(batch[0].t)
-                tick = batch[0].t + 0.05
-            push_t += time.process_time() - t0
+        live = tracker.converged and after is not None
+        t0 = time.process_time()
+        for t, sol in solved:
+            tracker.observe_frame(t, sol)
+        tracker.push(batch)
+        if live and batch[0].t >= tick:
+            tracker.estimate(batch[0].t)
+            tick = batch[0].t + 0.05
+        if live:
+            track_t += time.process_time() - t0
             ranges += len(batch)
-        else:
-            tracker.push(batch)
-    span = batches[-1][0].t - tracker.t_init
-    per_frame = ranges / span * 0.1
-    return push_t / ranges, solve_t / frames, int(round(per_frame)), push_t / ranges * per_frame
+            live_s += after[0].t - batch[0].t
+    total = sum(len(b) for b in batches)
+    network_rate = total / (batches[-1][0].t - batches[0][0].t) * 0.1
+    return Cost(track_t / ranges, track_t / live_s * 0.1, ranges / live_s * 0.1, network_rate, solve_t / frames,
+                tracker.stats.resets)
+
+
+def accuracy32() -> None:
+    """The 32-node network circling (``_circling``), tracker against frames: the batched updates
+    (``TrackerConfig.batch_s``) must not cost accuracy."""
+    net = compound_network(32)
+    xy = _xy(32)
+    flights = [fly(net, _circling(xy), 4.0, seed=s) for s in (1, 2)]
+    tr = rms([Flight.rmse(f.track_err, f.track_t > 1.5, NODES) for f in flights])
+    fr = rms([Flight.rmse(f.frame_err, f.frame_t > 1.5, NODES) for f in flights])
+    vel = rms([Flight.rmse(f.track_vel_err, f.track_t > 1.5, NODES) for f in flights])
+    print(f"\n32 nodes circling at 0.5 m/s (2 seeds, after 1.5 s): tracker {tr * 100:.2f} cm, frames {fr * 100:.2f} cm "
+          f"({fr / tr:.1f}x), tracker velocity {vel:.3f} m/s")
 
 
 def main() -> None:
@@ -166,14 +209,15 @@ def main() -> None:
     hover(net)
     moving(net)
     mission(net)
-    print("\ncost (same run, frame solve = joint Localizer per 100 ms frame):")
+    accuracy32()
+    print("\ncost (same run, CPU time; frame solve = joint Localizer per 100 ms frame):")
     for (n, target), flying in itertools.product(((4, "<= 0.2 ms per range"), (32, "<= 2 ms per frame")),
                                                  (False, True)):
-        per_range, per_solve, per_frame_ranges, per_frame = cost(n, flying)
-        print(f"  {n:>2} nodes {'moving' if flying else 'still':>6}: tracker {per_range * 1e6:6.1f} us per range, "
-              f"{per_frame * 1e3:6.2f} ms per frame ({per_frame_ranges} ranges); "
-              f"frame solve {per_solve * 1e3:6.2f} ms per frame; "
-              f"tracker/frame {per_frame / per_solve:.2f}x  (target {target})")
+        c = cost(n, flying)
+        print(f"  {n:>2} nodes {'moving' if flying else 'still':>6}: tracker {c.per_range_s * 1e6:6.1f} us per range, "
+              f"{c.per_frame_s * 1e3:6.2f} ms per frame ({c.ranges_per_frame:.0f} ranges a frame, network "
+              f"{c.network_ranges_per_frame:.0f}); frame solve {c.solve_s * 1e3:6.2f} ms per frame; "
+              f"tracker/frame {c.per_frame_s / c.solve_s:.2f}x; resets {c.resets}  (target {target})")
 
 
 if __name__ == "__main__":
