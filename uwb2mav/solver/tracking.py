@@ -86,8 +86,15 @@ from uwb2mav.solver.threads import single_thread
 __all__ = ["TrackerConfig", "TrackEstimate", "Tracker", "TrackerStats"]
 
 HOVER, MOVING = 0, 1
+_UNSEEN = object()
 BATCH_TAGS = 8
 """Networks with more tags than this fuse their ranges in batches (``TrackerConfig.batch_s``)."""
+BATCH_S = 0.06
+"""Their default batch span, seconds: a little over a 20 Hz publication interval, so that
+the publisher's ``estimate`` calls close the batches and no batch of a few ranges follows a
+full one (each update has a fixed cost besides its cost per range)."""
+REFILTER_STEP_S = 0.05
+"""A refilter (``Tracker._refilter``) fuses the history in batches of at most this span."""
 
 
 @dataclass(frozen=True)
@@ -128,12 +135,13 @@ class TrackerConfig:
     snapshot_s: float = 0.1
     batch_s: float | None = None
     """Ranges are held back and fused as one update per batch of this span (range time; each
-    ``estimate`` and frame fuses those held): the state is predicted to the batch's first
-    range, the later ones are fused as p + (t - t_state) v with the process noise over that
-    interval added to their variance, and the motion-level and integrity checks run once a
-    batch. None: 0.02 s with more than ``BATCH_TAGS`` tags (at 32 tags six or seven
-    notifications), else 0 (one update per notification: few tags, 25 ms apart at 4, gain
-    nothing from batching)."""
+    ``estimate`` fuses those held; a frame's check does not wait for them): the state is
+    predicted to the batch's first range, the later ones are fused as p + (t - t_state) v
+    with the process noise over that interval added to their variance, and the motion-level
+    and integrity checks run once a batch. None: ``BATCH_S`` with more than ``BATCH_TAGS``
+    tags (at 32 tags and 20 Hz publication, one batch per publication, about 64 ranges),
+    else 0 (one update per notification: few tags, 25 ms apart at 4, gain nothing from
+    batching)."""
     window_s: float = 2.0
     divergence_nis: float = 4.0
     max_reject_fraction: float = 0.3
@@ -228,7 +236,7 @@ class Tracker:
         self.static = frozenset(int(k) for k in static)
         self.stats = TrackerStats()
         batch = self.config.batch_s
-        self._batch_s = batch if batch is not None else (0.02 if len(network.tags) > BATCH_TAGS else 0.0)
+        self._batch_s = batch if batch is not None else (BATCH_S if len(network.tags) > BATCH_TAGS else 0.0)
         # coordinate index of (node, axis): -1 for the gauge's fixed ones
         col = np.full((n, 2), -1)
         k = 0
@@ -273,7 +281,17 @@ class Tracker:
         self._zl = [0.0] * n
         self._zs = [0.0] * n
         self._flat = True
-        self._pow5 = np.array([1, 1, 2, 2, 2])
+        # per node pair (i, j) the state indices of p_i, p_j, v_i, v_j: one gather per range
+        pair = np.empty((n, n, 8), dtype=np.intp)
+        pair[:, :, 0:2] = self._pc[:, None, :]
+        pair[:, :, 2:4] = self._pc[None, :, :]
+        pair[:, :, 4:6] = self._vc[:, None, :]
+        pair[:, :, 6:8] = self._vc[None, :, :]
+        self._pair_idx = pair
+        self._uu_a, self._uu_b = np.array([0, 0, 1]), np.array([0, 1, 1])
+        self._fast_nis = min(self.config.huber_k**2, self.config.gate_chi2)
+        self._r0 = np.full(4 * len(network.tags), self.config.sigma_m**2)
+        self._row_base = np.arange(len(self._r0))[:, None] * (2 * k + 1)
         self._reset_monitors()
 
     # --- bookkeeping ----------------------------------------------------------------------
@@ -290,7 +308,8 @@ class Tracker:
         self._nis_sum = self._nis_weight = self._reject_weight = self._total_weight = 0.0
         self._t_window = self.t
         self._disagree = np.zeros(n, dtype=int)
-        self._touched: set[int] = set()
+        self._touched = np.zeros(n, dtype=bool)
+        """Nodes with ranges fused since the last ``_monitor``."""
         self._snapshots: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, int]] = []
         self._history: list[tuple[float, list[tuple[int, int, float]]]] = []
         self._snap_t = -math.inf
@@ -324,10 +343,14 @@ class Tracker:
 
     # --- starting from a frame ------------------------------------------------------------
     def observe_frame(self, t: float, solution: Solution) -> None:
-        """A frame solution at ``t``: starts the filter, or checks it against the frame."""
-        self.flush()
+        """A frame solution at ``t``: starts the filter, or checks it against the frame. When the
+        filter batches its ranges (``batch_s``), the check leaves those held back for their
+        batch (a gross check over ``confirm_frames`` frames needs none of the last batch's
+        ranges, and one more update a frame would cost as much as the batch)."""
+        if not self._batch_s:
+            self.flush()
         good = bool(solution.success) and bool(solution.good_mask.all())
-        if self.initialised and t - self.t_last > self.config.gap_s:
+        if self.initialised and t - max(self.t_last, self._t_pending) > self.config.gap_s:
             self._stop("gap")
         if not self.initialised:
             self._frames = [f for f in self._frames if t - f[0] <= self.config.init_span_s] if good else []
@@ -336,7 +359,7 @@ class Tracker:
                 if len(self._frames) >= self.config.init_frames:
                     self._start()
             return
-        est = self.estimate(t)
+        est = self._estimate(t)
         good = solution.good_mask
         speed2 = (est.velocities**2).sum(-1)
         tol = speed2 * 0.1**2 + 1e-8  # a frame mixes 100 ms of motion
@@ -448,51 +471,58 @@ class Tracker:
     def push(self, ranges: Iterable[Range]) -> None:
         """Fuse ranges (time-ordered by receive time); one notification's share one update."""
         group: list[Range] = []
-        with single_thread():  # small matrices: BLAS threads only wait for each other
-            for r in ranges:
-                if group and (r.t != group[0].t or r.tag != group[0].tag):
+        t0 = tag0 = None
+        for r in ranges:
+            if r.t != t0 or r.tag != tag0:
+                if group:
                     self._fuse(group)
-                    group = []
-                group.append(r)
-            if group:
-                self._fuse(group)
+                group = []
+                t0, tag0 = r.t, r.tag
+            group.append(r)
+        if group:
+            self._fuse(group)
 
     def _fuse(self, group: list[Range]) -> None:
         cfg = self.config
         tag = group[0].tag
         t_meas = group[0].t - cfg.latency(tag)
         rows = []
+        edges, zl, correct, stats = self._edges, self._zl, self.correct, self.stats
         for r in group:
-            e = self._edge(r.tag, r.anchor)
+            e = edges.get((r.tag, r.anchor), _UNSEEN)
+            if e is _UNSEEN:
+                e = self._edge(r.tag, r.anchor)
             d = r.distance_m
-            if e is None or not (math.isfinite(d) and d > 0):
-                self.stats.skipped += 1
+            if e is None or not (d > 0 and d < math.inf):
+                stats.skipped += 1
                 continue
-            if self.correct is not None:
-                d = self.correct(r.tag, r.anchor, d)
-            dz = self._zl[e[0]] - self._zl[e[1]]
+            if correct is not None:
+                d = correct(r.tag, r.anchor, d)
+            i, j = e
+            dz = zl[i] - zl[j]
             if dz:
                 if not math.isfinite(dz):
-                    self.stats.skipped += 1
+                    stats.skipped += 1
                     continue
                 if d < abs(dz):
-                    self.stats.inconsistent += 1
+                    stats.inconsistent += 1
                     continue
-            rows.append((e[0], e[1], d))
+            rows.append((i, j, d))
         if not rows:
             return
         if not self.initialised:
-            self.stats.skipped += len(rows)
+            stats.skipped += len(rows)
             return
         if t_meas - max(self.t_last, self._t_pending) > cfg.gap_s:
             self.flush()
             self._stop("gap")
-            self.stats.skipped += len(rows)
+            stats.skipped += len(rows)
             return
         if self._pending and t_meas - self._pending[0][0] > self._batch_s:
             self.flush()
         self._pending.append((t_meas, rows))
-        self._t_pending = max(self._t_pending, t_meas)
+        if t_meas > self._t_pending:
+            self._t_pending = t_meas
 
     def flush(self) -> None:
         """Fuse the ranges held back (at most batch_s of them: ``push`` defers them to fuse
@@ -519,9 +549,10 @@ class Tracker:
         else:
             rows = [row for _, group in pending for row in group]
             times = np.array([t for t, group in pending for _ in group])
-        self._apply(t_meas, rows, times)
-        if self._monitor(float(times.max())):
-            self._refilter()
+        with single_thread():  # small matrices: BLAS threads only wait for each other
+            self._apply(t_meas, rows, times)
+            if self._monitor(float(times.max())):
+                self._refilter()
 
     def _apply(self, t_meas: float, rows: list[tuple[int, int, float]], times: np.ndarray,
                replay: bool = False) -> None:
@@ -550,7 +581,7 @@ class Tracker:
         # the stretch is fused again in batches of 2.5 batch_s (one update each, every range at
         # its own time through the velocity), not notification by notification
         hist = self._history[start:]
-        step = 2.5 * self._batch_s
+        step = min(2.5 * self._batch_s, REFILTER_STEP_S)
         i = 0
         while i < len(hist):
             t0 = hist[i][0]
@@ -569,145 +600,157 @@ class Tracker:
 
     def _update(self, rows: list[tuple[int, int, float]], times: np.ndarray, replay: bool = False) -> None:
         """Ranges (i, j, metres) measured at ``times`` (seconds, in time order) fused as the
-        sequence of scalar updates they equal (each gated on its innovation given the ranges
-        before it; beyond huber_k sigma down-weighted, its variance inflated so that it pulls as
-        one at huber_k sigma would: an NLOS range inside the gate moves the state little), but
-        carried out in the space of the m ranges (``_gains``): the whitened innovations
-        e = L^-1 nu are those sequential ones, so the ranges up to the first one the gate or
-        the Huber weight must treat are fused at once (x += e^T W, P -= W^T W, one BLAS call:
-        P stays symmetric), that one is decided, and the rest go on conditioned on those fused
-        (``_one_by_one``)."""
+        sequence of scalar updates they equal, each gated on its innovation given the ranges
+        before it and beyond huber_k sigma down-weighted (its variance inflated so that it pulls
+        as one at huber_k sigma would: an NLOS range inside the gate moves the state little),
+        but carried out in the space of the m ranges. With L L^T = S = H P H^T + R, the
+        whitened innovations e = L^-1 nu are those sequential ones (row a of L^-1 depends on
+        the ranges up to a only), and the sequence equals one update with the variances it
+        chose: so the first range beyond huber_k sigma is decided (its R inflated, or its row
+        dropped when gated), S factorised again (``_decide``), and so on; then one update,
+        x += e^T W and P -= W^T W (W = L^-1 H P, one BLAS call: P stays symmetric)."""
         cfg = self.config
         m = len(rows)
         arr = np.array(rows)
         ij = arr[:, :2].astype(np.intp)
-        dist = arr[:, 2]
-        xb, Pb = self._xb, self._Pb
-        got = self._gains(ij, dist, times)
-        if got is not None and float(np.abs(got[2]).max()) ** 2 <= min(cfg.huber_k**2, cfg.gate_chi2):
-            # every range within huber_k sigma: all at once (the common case)
-            u, sd, e, W, _, _ = got
-            xb += e @ W
-            dgemm(-1.0, W, W, 1.0, Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
-            rejected, nis_acc = 0, e * e
+        u, G, S, nu = self._gains(ij, arr[:, 2], times)
+        L, info = dpotrf(S, lower=1, clean=1)
+        Linv, info2 = dtrtri(L, lower=1) if info == 0 else (L, 1)
+        rejected, scores, nis_acc = 0, None, np.zeros(0)
+        if info == 0 and info2 == 0:
+            e = Linv @ nu
+            sd = L.diagonal().copy()
+            if float((e * e).max()) <= self._fast_nis:  # every range within huber_k sigma (the common case)
+                W = Linv @ G
+                kept = slice(None)
+                nis_acc = e * e
+            else:
+                kept, e, sd, W, nis_acc, rejected, scores, decided = self._decide(S, nu, G, Linv, e, sd, u, replay)
+            self._xb += e @ W
+            dgemm(-1.0, W, W, 1.0, self._Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
             if not replay:
-                inv_s = 1.0 / (sd * sd)
-                c = cfg.score_clip * sd
-                scores = np.empty((m, 5))
-                scores[:, :2] = (np.clip(e * sd, -c, c) * inv_s)[:, None] * u
-                scores[:, 2:] = u[:, (0, 0, 1)] * u[:, (0, 1, 1)] * inv_s[:, None]
-        else:
-            rejected, nis_acc, scores = self._one_by_one(got, replay) if got is not None else \
-                (0, np.zeros(0), np.zeros((m, 5)))
-        nodes = ij.T.ravel()
-        self.node_last[nodes] = np.concatenate((times, times))
+                # score terms: the clipped innovation over its variance along u, and the information
+                inv_s = 1.0 / sd
+                uk = u[kept]
+                terms = np.empty((len(e), 5))
+                np.multiply((np.clip(e, -cfg.score_clip, cfg.score_clip) * inv_s)[:, None], uk, out=terms[:, :2])
+                np.multiply(uk[:, self._uu_a] * uk[:, self._uu_b], (inv_s * inv_s)[:, None], out=terms[:, 2:])
+                if scores is None:
+                    scores = terms
+                else:  # the decided ranges keep the terms of their innovation before the decision
+                    scores[kept] = np.where(decided[kept][:, None], scores[kept], terms)
+        i, j = ij[:, 0], ij[:, 1]
+        np.maximum.at(self.node_last, i, times)
+        np.maximum.at(self.node_last, j, times)
         if not replay:
+            if scores is None:
+                scores = np.zeros((m, 5))
             t_meas = float(times.max())
             if times[0] != t_meas:  # each range's terms decayed from its own time to t_meas
                 age = np.exp((times - t_meas) / cfg.detect_tau_s)
                 scores[:, :2] *= age[:, None]
                 scores[:, 2:] *= (age * age)[:, None]
-            decay = np.exp((self.t_score[nodes] - t_meas) / cfg.detect_tau_s)
-            self.score5[nodes] *= decay[:, None] ** self._pow5
-            self.t_score[nodes] = t_meas
-            terms = np.concatenate((scores, scores))
-            terms[m:, :2] *= -1.0
-            np.add.at(self.score5, nodes, terms)
-            self._touched.update(nodes.tolist())
+            # every node's score decayed to t_meas (decays compose: a node's score is only read
+            # right after its own ranges, so decaying the others early changes nothing)
+            decay = np.exp((self.t_score - t_meas) / cfg.detect_tau_s)
+            self.t_score[:] = t_meas
+            self.score5[:, :2] *= decay[:, None]
+            self.score5[:, 2:] *= (decay * decay)[:, None]
+            np.add.at(self.score5, i, scores)
+            scores[:, :2] *= -1.0
+            np.add.at(self.score5, j, scores)
+            self._touched[i] = True
+            self._touched[j] = True
             self.stats.ranges += m
             self.stats.accepted += m - rejected
             self.stats.rejected += rejected
             self._window(t_meas, nis_acc, rejected, m)
 
-    def _one_by_one(self, got: tuple[np.ndarray, ...], replay: bool) -> tuple[int, np.ndarray, np.ndarray]:
-        """Some range is beyond huber_k sigma: the ranges up to the first such one are fused at
-        once, that one is gated or Huber-weighted, and the rest go again, conditioned on those
-        fused, in the space of the ranges: with L the Cholesky factor, the rest's H P and
-        innovation given the ones fused are L_rr W_r and L_rr e_r, and their S is L_rr L_rr^T
-        (plus the Huber-weighted range's extra variance). ``got`` is ``_gains``' answer.
-        Returns the count rejected, the accepted ranges' NIS and the score terms."""
+    def _decide(self, S: np.ndarray, nu: np.ndarray, G: np.ndarray, Linv: np.ndarray,
+                e: np.ndarray, sd: np.ndarray, u: np.ndarray, replay: bool) -> tuple:
+        """Some range is beyond huber_k sigma. In range order, the first one not yet decided is
+        Huber-weighted (its variance S_aa raised by s (|e_a| / huber_k - 1), s its conditional
+        variance, the sequential update's inflation) or, beyond the gate, cut out (its row and
+        column of S made those of a unit-variance range independent of the others, its
+        innovation and H P row zero: it then moves nothing); S is then factorised again, which
+        leaves the ranges before it as they were. Returns the rows kept, their final e, sd and
+        W, the accepted ranges' NIS, the count rejected, the decided ranges' score terms
+        (m, 5) (those of their innovation before the decision; zero rows for the others) and
+        which ranges were decided (m,)."""
         cfg = self.config
-        u, sd, e, W, _, L = got
-        m = len(e)
+        m = len(nu)
         huber2 = cfg.huber_k**2
-        sel = np.arange(m)  # the rows of e, W, L: ranges neither fused nor rejected
-        decided = np.zeros(m, dtype=bool)  # Huber-weighted, its score taken
-        nis_rec = np.zeros(m)
-        accepted = np.zeros(m, dtype=bool)
+        decided = np.zeros(m, dtype=bool)
+        gated = np.zeros(m, dtype=bool)
+        nis_dec: list[float] = []
         scores = np.zeros((m, 5))
-        rejected = 0
-        xb, Pb = self._xb, self._Pb
-        while len(sel):
-            nis = e * e
-            bad = np.flatnonzero((nis > huber2) & ~decided[sel])
-            f = int(bad[0]) if len(bad) else len(sel)
-            if f:
-                rows_f = sel[:f]
-                new = ~decided[rows_f]
-                nis_rec[rows_f[new]] = nis[:f][new]
-                accepted[rows_f] = True
-                if not replay and new.any():
-                    sdn, en, un = sd[:f][new], e[:f][new], u[rows_f[new]]
-                    inv_s = 1.0 / (sdn * sdn)
-                    c = cfg.score_clip * sdn
-                    scores[rows_f[new], :2] = (np.clip(en * sdn, -c, c) * inv_s)[:, None] * un
-                    scores[rows_f[new], 2:] = un[:, (0, 0, 1)] * un[:, (0, 1, 1)] * inv_s[:, None]
-                xb += e[:f] @ W[:f]
-                dgemm(-1.0, W[:f], W[:f], 1.0, Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
-            if f == len(sel):
+        S = S.copy()
+        nu = nu.copy()
+        n_ok = m  # ranges fused: all, or those before a factorisation that failed
+        while True:
+            bad = np.flatnonzero((e * e > huber2) & ~decided)
+            if not len(bad):
                 break
-            a = sel[f]
-            s_row, nu_a = float(sd[f] ** 2), float(e[f] * sd[f])
-            ok = nis[f] <= cfg.gate_chi2
-            c = (cfg.score_clip if ok else cfg.gated_clip) * float(sd[f])
-            w = min(max(nu_a, -c), c) / s_row
-            scores[a, :2] = w * u[a]
-            scores[a, 2:] = u[a, (0, 0, 1)] * u[a, (0, 1, 1)] / s_row
+            a = int(bad[0])
+            nis, s_a = float(e[a] ** 2), float(sd[a])
+            ok = nis <= cfg.gate_chi2
+            if not replay:
+                clip = cfg.score_clip if ok else cfg.gated_clip
+                w = min(max(float(e[a]), -clip), clip) / s_a
+                scores[a, :2] = w * u[a]
+                scores[a, 2:] = u[a, self._uu_a] * u[a, self._uu_b] / (s_a * s_a)
             decided[a] = True
-            Lr = L[f:, f:]
-            G, nu, S = Lr @ W[f:], Lr @ e[f:], Lr @ Lr.T
-            if ok:  # its innovation's variance s_row scaled by z / huber_k
-                S[0, 0] += s_row * (math.sqrt(float(nis[f])) / cfg.huber_k - 1.0)
-                nis_rec[a] = nis[f]
-                sel = sel[f:]
+            if ok:
+                S[a, a] += s_a * s_a * (math.sqrt(nis) / cfg.huber_k - 1.0)
+                nis_dec.append(nis)
             else:
-                G, nu, S = G[1:], nu[1:], S[1:, 1:]
-                rejected += 1
-                sel = sel[f + 1:]
-            if not len(sel):
-                break
+                gated[a] = True
+                S[a, :] = 0.0
+                S[:, a] = 0.0
+                S[a, a] = 1.0
+                nu[a] = 0.0
             L, info = dpotrf(S, lower=1, clean=1)
-            if info != 0:
+            Lri, info2 = dtrtri(L, lower=1) if info == 0 else (L, 1)
+            if info != 0 or info2 != 0:  # the ranges before this one only, as they were
+                n_ok = a
+                if ok:
+                    nis_dec.pop()
+                decided[a] = False
                 break
-            Linv, info = dtrtri(L, lower=1)
-            if info != 0:
-                break
-            sd, e, W = np.diag(L).copy(), Linv @ nu, Linv @ G
-        return rejected, nis_rec[accepted], scores
+            Linv = Lri
+            e, sd = Linv @ nu, L.diagonal().copy()
+        kept = np.flatnonzero(~gated[:n_ok])
+        if len(kept) < m:  # a cut range's column of Linv is zero but for its own row
+            Linv, e, sd = Linv[kept], e[kept], sd[kept]
+        W = Linv @ G
+        plain = ~decided[kept]
+        nis_acc = np.concatenate(((e * e)[plain], nis_dec))
+        return kept, e, sd, W, nis_acc, int(gated.sum()), scores, decided
 
     def _gains(self, ij: np.ndarray, dist: np.ndarray, times: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For ranges between nodes ij (m, 2), ``dist`` metres at ``times``: the measurement
-        gradients u (m, 2) of range over the first node's position,
-        the conditional standard deviations sd (m,), the whitened innovations e (m,) and the
-        whitened gains W (m, N) = L^-1 H P, with L L^T = H P H^T + R. A range at time t sees
-        p + (t - t_state) v, and the process noise over |t - t_state| adds to its variance;
-        a height difference dz makes it a slant range, with (dz / r)^2 of the heights'
-        variance added; R (m,), the ranges' own variances; and L. None when S is not positive
-        definite."""
-        cfg = self.config
+        gradients u (m, 2) of range over the first node's position, H P (m, N), the
+        innovations' covariance S = H P H^T + R (m, m) and the innovations nu (m,). A range at
+        time t sees p + (t - t_state) v, and the process noise over |t - t_state| adds to its
+        variance; a height difference dz makes it a slant range, with (dz / r)^2 of the
+        heights' variance added. Each row of H has 4 nonzeros (both positions), 8 when the
+        ranges are not at the state's time and some node moves (both velocities too)."""
         m = len(dist)
         xb, Pb = self._xb, self._Pb
         back = times - self.t
-        moving = bool(len(self._active)) and bool(back.any())
-        idx = self._pc[ij].reshape(m, 4)  # state indices of the two nodes' positions
-        xp = xb[idx]
-        dx = xp[:, :2] - xp[:, 2:]
+        moving = self._moving and bool(back.any())
+        idx = self._pair_idx[ij[:, 0], ij[:, 1]]  # (m, 8): p_i, p_j, v_i, v_j
+        xs = xb[idx]
+        dx = xs[:, :2] - xs[:, 2:4]
         if moving:
-            vidx = self._vc[ij].reshape(m, 4)
-            xv = xb[vidx]
-            dx += back[:, None] * (xv[:, :2] - xv[:, 2:])
-        R = np.full(m, cfg.sigma_m**2)
+            dx += back[:, None] * (xs[:, 4:6] - xs[:, 6:])
+        else:
+            idx = idx[:, :4]
+        if m > len(self._r0):
+            self._r0 = np.full(2 * m, self.config.sigma_m**2)
+            self._row_base = np.arange(2 * m)[:, None] * len(xb)
+        R = self._r0[:m]
         if self._flat:
             r = np.hypot(dx[:, 0], dx[:, 1])
         else:
@@ -716,21 +759,22 @@ class Tracker:
             r = np.sqrt((dx * dx).sum(1) + dz * dz)  # slant range predicted, metres
             R = R + (dz / r) ** 2 * self._zvar[ij].sum(1)
         u = dx / r[:, None]
-        hv = np.concatenate((u, -u), axis=1)
+        hv = np.empty((m, 8 if moving else 4))
+        hv[:, :2] = u
+        np.negative(u, out=hv[:, 2:4])
         if moving:
-            R = R + (np.abs(back) ** 3 / 3.0) * (self._qb[idx] * hv * hv).sum(1)
-            idx = np.concatenate((idx, vidx), axis=1)
-            hv = np.concatenate((hv, back[:, None] * hv), axis=1)
-        G = np.matmul(hv[:, None, :], Pb[idx])[:, 0, :]  # (m, N) = H P
-        S = np.einsum("abs,bs->ab", G[:, idx], hv)  # (m, m) = H P H^T
+            np.multiply(hv[:, :4], back[:, None], out=hv[:, 4:])
+            h4 = hv[:, :4]
+            R = R + (np.abs(back) ** 3 / 3.0) * (self._qb[idx[:, :4]] * h4 * h4).sum(1)
+        # H dense (m, N): its dummy column may hold several of a row's entries (the gauge's
+        # fixed coordinates; one is kept), which meet the dummy's zero row of P
+        nb = len(xb)
+        H = np.zeros((m, nb))
+        H.ravel()[(self._row_base[:m, :idx.shape[1]] + idx).ravel()] = hv.ravel()
+        G = H @ Pb  # (m, N) = H P
+        S = G @ H.T  # (m, m) = H P H^T
         S.flat[:: m + 1] += R
-        L, info = dpotrf(S, lower=1, clean=1)
-        if info != 0:
-            return None
-        Linv, info = dtrtri(L, lower=1)
-        if info != 0:
-            return None
-        return u, np.diag(L).copy(), Linv @ (dist - r), Linv @ G, R, L
+        return u, G, S, dist - r
 
     def _window(self, t: float, nis: list[float] | np.ndarray, rejected: int, total: int) -> None:
         decay = math.exp(-(t - self._t_window) / self.config.window_s)
@@ -754,11 +798,10 @@ class Tracker:
         if self.x[cy] < 0:
             self._stop("mirror")
             return False
-        touched, self._touched = self._touched, set()
-        if not touched:
+        nodes = np.flatnonzero(self._touched & self._monitored)
+        self._touched[:] = False
+        if not len(nodes):
             return False
-        nodes = np.fromiter(touched, np.intp, len(touched))
-        nodes = nodes[self._monitored[nodes]]
         changed = started = False
         hov = nodes[self.mode[nodes] == HOVER]
         mov = nodes[self.mode[nodes] != HOVER]
@@ -832,6 +875,7 @@ class Tracker:
         self._q = q
         self._qb[: self.k] = q
         self._active = np.flatnonzero(q > 0)
+        self._moving = bool(len(self._active))
 
     def _freeze(self, node: int) -> None:
         """A steady node whose velocity is indistinguishable from zero hovers: its velocity is
@@ -856,8 +900,11 @@ class Tracker:
     # --- output ---------------------------------------------------------------------------
     def estimate(self, t: float | None = None) -> TrackEstimate:
         """Positions, velocities and covariances predicted to ``t`` (default: the filter's time);
-        the filter itself is left as it is."""
+        the filter itself is left as it is (the ranges held back for a batch are fused first)."""
         self.flush()
+        return self._estimate(t)
+
+    def _estimate(self, t: float | None) -> TrackEstimate:
         n = self.n_nodes
         t = self.t if t is None else t
         dt = t - self.t if math.isfinite(self.t) and t > self.t else 0.0
