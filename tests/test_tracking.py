@@ -375,6 +375,65 @@ def test_flight_judges_staleness_by_the_published_tracker_estimates() -> None:
             bridge.close()
     assert world.vehicle(3).counters.received.get("ODOMETRY", 0) > 0
 
+def test_flight_plans_from_the_published_tracker_estimate() -> None:
+    """estimator = "tracker": the flight plans (``current_positions``) from what the vehicles
+    are told: the fall-back frames before the tracker converges, then the tracker's latest
+    published estimate, predicted to now with its velocity. Mock ArduPilot for node 3, ranges
+    fed in simulated time; in the last stretch node 3 is ranged to node 0 only, so every frame
+    leaves it unlocated (NaN) while the tracker keeps it within 5 cm of the truth."""
+    from dataclasses import replace
+
+    from sitl.closed_loop import build_world
+    from uwb2mav.flight import FormationFlight, load_mission
+
+    from .conftest import EXAMPLES
+
+    net = compound_network(4, vehicles=[3])
+    world = build_world(net, SQUARE, "ardupilot", ekf_start_s=0.5)
+    mission = load_mission(EXAMPLES / "demo-mission.toml")
+    batches = _ranges(net, static_positions(SQUARE), 3.2, seed=8)
+    t0 = batches[0][0].t
+    with world.fleet:
+        bridge = Bridge(world.bridge_config(estimator="tracker"), DecodedSource(
+            SimulatedNotifications(SimulatedNetwork(net, static_positions(SQUARE), ErrorModel()), speed=None,
+                                   duration_s=0.0), net)).start()
+        flight = FormationFlight(bridge, mission)
+        published: list = []
+        bridge.estimate_listeners.append(published.append)
+        k = flight.nodes.index(3)
+
+        def feed(t_from: float, t_to: float, keep=lambda i, j: True) -> None:  # noqa: ANN001
+            for batch in batches:
+                if t_from <= batch[0].t - t0 < t_to:
+                    kept = [r for r in batch if (e := net.edge(r.tag, r.anchor)) is not None and keep(*e)]
+                    if kept:
+                        bridge.feed(kept)
+
+        try:
+            assert np.isnan(flight.current_positions()[k, :2]).all()  # nothing published yet
+            feed(0.0, 0.25)
+            assert not bridge.tracker.converged and bridge.last_solution.good(3)
+            assert np.array_equal(flight.current_positions()[k, :2], bridge.last_solution.positions[3])
+            feed(0.25, 2.0)
+            assert bridge.tracker.converged and published
+            feed(2.0, 3.2, lambda i, j: 3 not in (i, j) or {i, j} == {0, 3})
+            assert not bridge.last_solution.good(3) and published[-1].good(3)
+            planned = flight.current_positions()[k, :2]
+            assert np.linalg.norm(planned - published[-1].positions[3]) < 0.01  # hovering: little to predict
+            assert np.linalg.norm(planned - SQUARE[3]) < 0.05
+            # predicted to now: an estimate of node 3 at 1 m/s along +x, then 0.2 s or more of
+            # wall clock (the prediction stops at stale_s, beyond which the pose is stale)
+            est = published[-1]
+            velocities = est.velocities.copy()
+            velocities[3] = (1.0, 0.0)
+            flight._on_estimate(replace(est, velocities=velocities))
+            time.sleep(0.2)
+            moved = flight.current_positions()[k, :2] - est.positions[3]
+            assert 0.2 <= moved[0] <= mission.stale_s + 1e-9 and abs(moved[1]) < 1e-9
+        finally:
+            bridge.close()
+
+
 def test_bridge_config_keys(tmp_path) -> None:
     from .conftest import EXAMPLES
 

@@ -120,6 +120,9 @@ class FormationFlight:
         self._thread = threading.Thread(target=self._run, name="flight", daemon=True)
         self._last_good: dict[int, float] = {}
         self._last_pose_ned: dict[int, np.ndarray] = {}
+        self._published_estimate: tuple[Any, float] | None = None
+        """estimator = "tracker": the latest estimate the bridge published and when it arrived
+        (monotonic seconds); None while the bridge publishes frames (the fall-back)."""
         self.flying: set[int] = set()
         """Vehicles that completed their start and are not landing: the ones watched."""
         self._reboots: dict[int, int] = {}
@@ -138,6 +141,7 @@ class FormationFlight:
         tracker = self.bridge.tracker
         if tracker is not None and tracker.converged:
             return
+        self._published_estimate = None
         now = time.monotonic()
         for node in self.nodes:
             if solution.success and solution.good(node):
@@ -150,6 +154,7 @@ class FormationFlight:
         its latest range fused (an estimate predicted beyond it is that much older), so a
         tracker that predicts without ranges for more than stale_s makes the pose stale."""
         now = time.monotonic()
+        self._published_estimate = (est, now)
         for node in self.nodes:
             if est.good(node):
                 self._last_good[node] = now - float(est.range_ages[node])
@@ -172,15 +177,32 @@ class FormationFlight:
                    <= self.mission.link_timeout_s for n in self.nodes)
 
     def current_positions(self) -> np.ndarray:
-        """(N, 3) vehicles in the relative frame (x, y from localization, z from the vehicle)."""
-        sol = self.bridge.last_solution
+        """(N, 3) vehicles in the relative frame, metres: x, y as the bridge publishes them to
+        the vehicles (``published_xy``), z from the vehicle's LOCAL_POSITION_NED."""
+        xy = self.published_xy()
         out = []
         for node in self.nodes:
             lpn = self._lpn(node)
             z = -float(lpn.z) if lpn is not None else 0.0
-            xy = sol.positions[node] if sol is not None else np.full(2, np.nan)
-            out.append([xy[0], xy[1], z])
+            out.append([xy[node, 0], xy[node, 1], z])
         return np.array(out)
+
+    def published_xy(self) -> np.ndarray:
+        """(network nodes, 2) relative-frame positions (metres) the vehicles are being told:
+        with estimator = "tracker" and the tracker converged, its latest published estimate
+        predicted to now with its velocity (by the time since it arrived, at most stale_s),
+        the latest frame solution for a node the estimate flags; otherwise (frame mode, the
+        tracker's fall-back) the latest frame solution. NaN where there is none."""
+        sol = self.bridge.last_solution
+        n = self.config.network.n_nodes
+        frame = sol.positions if sol is not None else np.full((n, 2), np.nan)
+        published = self._published_estimate
+        if self.bridge.tracker is None or published is None:
+            return frame
+        est, arrived = published
+        dt = min(max(time.monotonic() - arrived, 0.0), self.mission.stale_s)
+        good = (est.flags == 0)[:, None]
+        return np.where(good, est.positions + dt * est.velocities, frame)
 
     def measured_position(self, node: int) -> np.ndarray | None:
         """Where ``node`` is now (relative frame): its LOCAL_POSITION_NED moved by the pose offset."""
