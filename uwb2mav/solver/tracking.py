@@ -288,6 +288,8 @@ class Tracker:
         pair[:, :, 4:6] = self._vc[:, None, :]
         pair[:, :, 6:8] = self._vc[None, :, :]
         self._pair_idx = pair
+        four = np.concatenate((self._pc, self._vc), axis=1)  # (n, 4): p_x, p_y, v_x, v_y
+        self._blk_rows, self._blk_cols = four[:, :, None], four[:, None, :]
         self._uu_a, self._uu_b = np.array([0, 0, 1]), np.array([0, 1, 1])
         self._fast_nis = min(self.config.huber_k**2, self.config.gate_chi2)
         self._r0 = np.full(4 * len(network.tags), self.config.sigma_m**2)
@@ -311,9 +313,15 @@ class Tracker:
         self._touched = np.zeros(n, dtype=bool)
         """Nodes with ranges fused since the last ``_monitor``."""
         self._snapshots: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, int]] = []
-        self._history: list[tuple[float, list[tuple[int, int, float]]]] = []
+        self._history: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        """The batches fused since the oldest snapshot: (first time, i, j, metres, times)."""
         self._snap_t = -math.inf
-        self._pending: list[tuple[float, list[tuple[int, int, float]]]] = []
+        self._pi: list[int] = []
+        self._pj: list[int] = []
+        self._pd: list[float] = []
+        self._pt: list[float] = []
+        """The ranges held back for the next batch: nodes i, j, metres, time."""
+        self._t_first = -math.inf
         self._t_pending = -math.inf
         self._set_q(np.where(self.moves, self.config.hover_psd_m2s3, 0.0))
 
@@ -340,6 +348,8 @@ class Tracker:
         if self.initialised:
             self.stats.reset_reasons[reason] = self.stats.reset_reasons.get(reason, 0) + 1
         self.initialised = False
+        self.stats.skipped += len(self._pd)
+        self._pi, self._pj, self._pd, self._pt = [], [], [], []
 
     # --- starting from a frame ------------------------------------------------------------
     def observe_frame(self, t: float, solution: Solution) -> None:
@@ -444,8 +454,7 @@ class Tracker:
         xb[:k] += dt * xb[k: 2 * k]
         Pb[:k] += dt * Pb[k: 2 * k]
         Pb[:, :k] += dt * Pb[:, k: 2 * k]
-        q = self._q
-        Pb.flat[self._q_index] += np.concatenate((q * (dt**3 / 3), q * (dt**2 / 2), q * (dt**2 / 2), q * dt))
+        Pb.flat[self._q_index] += (self._q4 * np.array([[dt**3], [dt**2], [dt**2], [dt]])).ravel()
 
     def set_heights(self, heights_m: Sequence[float], sigmas_m: Sequence[float]) -> None:
         """Every node's height (metres, z up, one datum) and its standard deviation, for the
@@ -486,7 +495,9 @@ class Tracker:
         cfg = self.config
         tag = group[0].tag
         t_meas = group[0].t - cfg.latency(tag)
-        rows = []
+        ii: list[int] = []
+        jj: list[int] = []
+        dd: list[float] = []
         edges, zl, correct, stats = self._edges, self._zl, self.correct, self.stats
         for r in group:
             e = edges.get((r.tag, r.anchor), _UNSEEN)
@@ -507,32 +518,41 @@ class Tracker:
                 if d < abs(dz):
                     stats.inconsistent += 1
                     continue
-            rows.append((i, j, d))
-        if not rows:
+            ii.append(i)
+            jj.append(j)
+            dd.append(d)
+        if not dd:
             return
         if not self.initialised:
-            stats.skipped += len(rows)
+            stats.skipped += len(dd)
             return
         if t_meas - max(self.t_last, self._t_pending) > cfg.gap_s:
             self.flush()
             self._stop("gap")
-            stats.skipped += len(rows)
+            stats.skipped += len(dd)
             return
-        if self._pending and t_meas - self._pending[0][0] > self._batch_s:
+        if not self._pd:
+            self._t_first = t_meas
+        elif t_meas - self._t_first > self._batch_s:
             self.flush()
-        self._pending.append((t_meas, rows))
+            self._t_first = t_meas
+        self._pi.extend(ii)
+        self._pj.extend(jj)
+        self._pd.extend(dd)
+        self._pt.extend([t_meas] * len(dd))
         if t_meas > self._t_pending:
             self._t_pending = t_meas
 
     def flush(self) -> None:
         """Fuse the ranges held back (at most batch_s of them: ``push`` defers them to fuse
         them as one update); ``estimate`` and ``observe_frame`` call it."""
-        pending = self._pending
-        if not pending:
+        if not self._pd:
             return
-        self._pending = []
+        i, j = np.array(self._pi, dtype=np.intp), np.array(self._pj, dtype=np.intp)
+        dist, times = np.array(self._pd), np.array(self._pt)
+        self._pi, self._pj, self._pd, self._pt = [], [], [], []
         cfg = self.config
-        t_meas = pending[0][0]
+        t_meas = self._t_first
         if t_meas - self._snap_t >= cfg.snapshot_s:
             self._snapshots.append((self.t, self.x.copy(), self.P.copy(), np.stack([self.mode, self.frozen]),
                                     len(self._history)))
@@ -542,27 +562,21 @@ class Tracker:
                 del self._snapshots[0]
                 del self._history[:drop]
                 self._snapshots = [(a, b, c, d, i - drop) for a, b, c, d, i in self._snapshots]
-        self._history.extend(pending)
-        if len(pending) == 1:
-            rows = pending[0][1]
-            times = np.full(len(rows), t_meas)
-        else:
-            rows = [row for _, group in pending for row in group]
-            times = np.array([t for t, group in pending for _ in group])
+        self._history.append((t_meas, i, j, dist, times))
         with single_thread():  # small matrices: BLAS threads only wait for each other
-            self._apply(t_meas, rows, times)
+            self._apply(t_meas, i, j, dist, times)
             if self._monitor(float(times.max())):
                 self._refilter()
 
-    def _apply(self, t_meas: float, rows: list[tuple[int, int, float]], times: np.ndarray,
+    def _apply(self, t_meas: float, i: np.ndarray, j: np.ndarray, dist: np.ndarray, times: np.ndarray,
                replay: bool = False) -> None:
-        """Fuse ``rows`` measured at ``times`` (seconds, the first ``t_meas``), the state
-        predicted to t_meas first."""
+        """Fuse the ranges between nodes i and j, ``dist`` metres, measured at ``times``
+        (seconds, the first ``t_meas``), the state predicted to t_meas first."""
         if t_meas > self.t:
             self._predict(t_meas - self.t)
             self.t = t_meas
         self.t_last = max(self.t_last, float(times.max()))
-        self._update(rows, times, replay)
+        self._update(i, j, dist, times, replay)
 
     def _refilter(self) -> None:
         """A manoeuvre began inside the last lookback_s: fuse that stretch again from the
@@ -578,28 +592,30 @@ class Tracker:
             if self.mode[node] != MOVING:
                 self._manoeuvre(int(node), count=False)
         self._set_q()
-        # the stretch is fused again in batches of 2.5 batch_s (one update each, every range at
-        # its own time through the velocity), not notification by notification
+        # the stretch is fused again in batches of min(2.5 batch_s, REFILTER_STEP_S) (one update
+        # each, every range at its own time through the velocity), batches merged, never split
         hist = self._history[start:]
         step = min(2.5 * self._batch_s, REFILTER_STEP_S)
-        i = 0
-        while i < len(hist):
-            t0 = hist[i][0]
-            j = i
-            rows: list[tuple[int, int, float]] = []
-            times: list[float] = []
-            while j < len(hist) and hist[j][0] - t0 <= step:
-                rows.extend(hist[j][1])
-                times.extend([hist[j][0]] * len(hist[j][1]))
-                j += 1
-            self._apply(t0, rows, np.array(times), replay=True)
-            i = j
+        a = 0
+        while a < len(hist):
+            t0 = hist[a][0]
+            b = a + 1
+            while b < len(hist) and hist[b][0] - t0 <= step:
+                b += 1
+            if b == a + 1:
+                _, i, j, dist, times = hist[a]
+            else:
+                i, j, dist, times = (np.concatenate([h[c] for h in hist[a:b]]) for c in (1, 2, 3, 4))
+            self._apply(t0, i, j, dist, times, replay=True)
+            a = b
         self._snapshots = []
         self._history = []
         self._snap_t = -math.inf
 
-    def _update(self, rows: list[tuple[int, int, float]], times: np.ndarray, replay: bool = False) -> None:
-        """Ranges (i, j, metres) measured at ``times`` (seconds, in time order) fused as the
+    def _update(self, i: np.ndarray, j: np.ndarray, dist: np.ndarray, times: np.ndarray,
+                replay: bool = False) -> None:
+        """Ranges between nodes i and j, ``dist`` metres, measured at ``times`` (seconds, in
+        time order) fused as the
         sequence of scalar updates they equal, each gated on its innovation given the ranges
         before it and beyond huber_k sigma down-weighted (its variance inflated so that it pulls
         as one at huber_k sigma would: an NLOS range inside the gate moves the state little),
@@ -610,10 +626,8 @@ class Tracker:
         dropped when gated), S factorised again (``_decide``), and so on; then one update,
         x += e^T W and P -= W^T W (W = L^-1 H P, one BLAS call: P stays symmetric)."""
         cfg = self.config
-        m = len(rows)
-        arr = np.array(rows)
-        ij = arr[:, :2].astype(np.intp)
-        u, G, S, nu = self._gains(ij, arr[:, 2], times)
+        m = len(dist)
+        u, G, S, nu = self._gains(i, j, dist, times)
         L, info = dpotrf(S, lower=1, clean=1)
         Linv, info2 = dtrtri(L, lower=1) if info == 0 else (L, 1)
         rejected, scores, nis_acc = 0, None, np.zeros(0)
@@ -639,7 +653,6 @@ class Tracker:
                     scores = terms
                 else:  # the decided ranges keep the terms of their innovation before the decision
                     scores[kept] = np.where(decided[kept][:, None], scores[kept], terms)
-        i, j = ij[:, 0], ij[:, 1]
         np.maximum.at(self.node_last, i, times)
         np.maximum.at(self.node_last, j, times)
         if not replay:
@@ -727,9 +740,9 @@ class Tracker:
         nis_acc = np.concatenate(((e * e)[plain], nis_dec))
         return kept, e, sd, W, nis_acc, int(gated.sum()), scores, decided
 
-    def _gains(self, ij: np.ndarray, dist: np.ndarray, times: np.ndarray
+    def _gains(self, i: np.ndarray, j: np.ndarray, dist: np.ndarray, times: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """For ranges between nodes ij (m, 2), ``dist`` metres at ``times``: the measurement
+        """For ranges between nodes i and j (m,), ``dist`` metres at ``times``: the measurement
         gradients u (m, 2) of range over the first node's position, H P (m, N), the
         innovations' covariance S = H P H^T + R (m, m) and the innovations nu (m,). A range at
         time t sees p + (t - t_state) v, and the process noise over |t - t_state| adds to its
@@ -740,7 +753,7 @@ class Tracker:
         xb, Pb = self._xb, self._Pb
         back = times - self.t
         moving = self._moving and bool(back.any())
-        idx = self._pair_idx[ij[:, 0], ij[:, 1]]  # (m, 8): p_i, p_j, v_i, v_j
+        idx = self._pair_idx[i, j]  # (m, 8): p_i, p_j, v_i, v_j
         xs = xb[idx]
         dx = xs[:, :2] - xs[:, 2:4]
         if moving:
@@ -754,10 +767,9 @@ class Tracker:
         if self._flat:
             r = np.hypot(dx[:, 0], dx[:, 1])
         else:
-            zz = self._z[ij]
-            dz = zz[:, 0] - zz[:, 1]
+            dz = self._z[i] - self._z[j]
             r = np.sqrt((dx * dx).sum(1) + dz * dz)  # slant range predicted, metres
-            R = R + (dz / r) ** 2 * self._zvar[ij].sum(1)
+            R = R + (dz / r) ** 2 * (self._zvar[i] + self._zvar[j])
         u = dx / r[:, None]
         hv = np.empty((m, 8 if moving else 4))
         hv[:, :2] = u
@@ -765,7 +777,8 @@ class Tracker:
         if moving:
             np.multiply(hv[:, :4], back[:, None], out=hv[:, 4:])
             h4 = hv[:, :4]
-            R = R + (np.abs(back) ** 3 / 3.0) * (self._qb[idx[:, :4]] * h4 * h4).sum(1)
+            ab = np.abs(back)
+            R = R + (ab * ab * ab / 3.0) * (self._qb[idx[:, :4]] * h4 * h4).sum(1)
         # H dense (m, N): its dummy column may hold several of a row's entries (the gauge's
         # fixed coordinates; one is kept), which meet the dummy's zero row of P
         nb = len(xb)
@@ -873,6 +886,8 @@ class Tracker:
             psd[self.frozen] = 0.0
             q = np.where(self.moves, psd[self.coord_node], 0.0)
         self._q = q
+        self._q4 = np.stack((q / 3, q / 2, q / 2, q))
+        """Process noise over dt: rows times dt^3, dt^2, dt^2, dt (position, cross, cross, velocity)."""
         self._qb[: self.k] = q
         self._active = np.flatnonzero(q > 0)
         self._moving = bool(len(self._active))
@@ -905,32 +920,35 @@ class Tracker:
         return self._estimate(t)
 
     def _estimate(self, t: float | None) -> TrackEstimate:
-        n = self.n_nodes
         t = self.t if t is None else t
         dt = t - self.t if math.isfinite(self.t) and t > self.t else 0.0
-        # each node's blocks of the constant-velocity prediction F P F^T + Q, nothing else
-        xb, Pb, pc, vc = self._xb, self._Pb, self._pc, self._vc
-        vel = xb[vc]
-        pos = xb[pc] + dt * vel
-        A = Pb[pc[:, :, None], pc[:, None, :]]
-        B = Pb[pc[:, :, None], vc[:, None, :]]
-        vcov = Pb[vc[:, :, None], vc[:, None, :]]
-        cov = A + dt * (B + B.transpose(0, 2, 1)) + (dt * dt) * vcov
+        # each node's blocks of the constant-velocity prediction F P F^T + Q, nothing else:
+        # one gather of every node's 4 x 4 block (position, velocity)
+        xb = self._xb
+        blk = self._Pb[self._blk_rows, self._blk_cols]
+        vel = xb[self._vc]
+        pos = xb[self._pc]
+        vcov = blk[:, 2:, 2:]
         if dt:
-            q = self._qb[pc]
+            pos += dt * vel
+            B = blk[:, :2, 2:]
+            cov = blk[:, :2, :2] + dt * (B + B.transpose(0, 2, 1)) + (dt * dt) * vcov
+            q = self._qb[self._pc]
             cov[:, (0, 1), (0, 1)] += q * (dt**3 / 3)
             vcov[:, (0, 1), (0, 1)] += q * dt
-        flags = np.zeros(n, dtype=int)
+        else:
+            cov = blk[:, :2, :2]
         converged = self.converged
+        ages = t - self.node_last
+        bad = ages > self.config.gap_s  # no recent range (the origin needs none)
+        bad[self.gauge[0]] = False
+        bad |= cov[:, 0, 0] + cov[:, 1, 1] > self.config.max_position_sigma_m**2
+        flags = np.where(bad, int(NodeFlag.UNDERDETERMINED), 0)
         if not converged:
-            flags[:] = int(NodeFlag.NOT_CONVERGED)
-        stale = (t - self.node_last) > self.config.gap_s
-        stale[self.gauge[0]] = False
-        big = np.trace(cov, axis1=1, axis2=2) > self.config.max_position_sigma_m**2
-        flags[stale | big] |= int(NodeFlag.UNDERDETERMINED)
+            flags |= int(NodeFlag.NOT_CONVERGED)
         if not self.initialised:
             pos[:] = np.nan
             vel[:] = np.nan
-        ages = np.maximum(t - self.node_last, 0.0)
+        np.maximum(ages, 0.0, out=ages)
         ages[self.gauge[0]] = 0.0
         return TrackEstimate(t, pos, vel, cov, vcov, flags, converged, ages)
