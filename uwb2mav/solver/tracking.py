@@ -72,7 +72,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.blas import dgemm
+from scipy.linalg.blas import dgemm, dtrsv
 from scipy.linalg.lapack import dpotrf, dtrtri
 
 from uwb2mav.errors import LocalizationError
@@ -639,7 +639,8 @@ class Tracker:
                 kept = slice(None)
                 nis_acc = e * e
             else:
-                kept, e, sd, W, nis_acc, rejected, scores, decided = self._decide(S, nu, G, Linv, e, sd, u, replay)
+                kept, e, sd, W, nis_acc, rejected, scores, decided = self._decide(S, nu, G, L, Linv, e, sd, u,
+                                                                                  replay)
             self._xb += e @ W
             dgemm(-1.0, W, W, 1.0, self._Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
             if not replay:
@@ -679,14 +680,15 @@ class Tracker:
             self.stats.rejected += rejected
             self._window(t_meas, nis_acc, rejected, m)
 
-    def _decide(self, S: np.ndarray, nu: np.ndarray, G: np.ndarray, Linv: np.ndarray,
+    def _decide(self, S: np.ndarray, nu: np.ndarray, G: np.ndarray, L: np.ndarray, Linv: np.ndarray,
                 e: np.ndarray, sd: np.ndarray, u: np.ndarray, replay: bool) -> tuple:
         """Some range is beyond huber_k sigma. In range order, the first one not yet decided is
         Huber-weighted (its variance S_aa raised by s (|e_a| / huber_k - 1), s its conditional
         variance, the sequential update's inflation) or, beyond the gate, cut out (its row and
         column of S made those of a unit-variance range independent of the others, its
         innovation and H P row zero: it then moves nothing); S is then factorised again, which
-        leaves the ranges before it as they were. Returns the rows kept, their final e, sd and
+        leaves the ranges before it as they were (e by a triangular solve; L inverted once, at
+        the end, for W). Returns the rows kept, their final e, sd and
         W, the accepted ranges' NIS, the count rejected, the decided ranges' score terms
         (m, 5) (those of their innovation before the decision; zero rows for the others) and
         which ranges were decided (m,)."""
@@ -722,16 +724,19 @@ class Tracker:
                 S[:, a] = 0.0
                 S[a, a] = 1.0
                 nu[a] = 0.0
-            L, info = dpotrf(S, lower=1, clean=1)
-            Lri, info2 = dtrtri(L, lower=1) if info == 0 else (L, 1)
-            if info != 0 or info2 != 0:  # the ranges before this one only, as they were
+            Lr, info = dpotrf(S, lower=1, clean=1)
+            if info != 0:  # the ranges before this one only, as they were
                 n_ok = a
                 if ok:
                     nis_dec.pop()
                 decided[a] = False
                 break
-            Linv = Lri
-            e, sd = Linv @ nu, L.diagonal().copy()
+            L, Linv = Lr, None
+            e, sd = dtrsv(L, nu, lower=1), L.diagonal().copy()
+        if Linv is None:
+            Linv, info = dtrtri(L, lower=1)
+            if info != 0:
+                return np.zeros(0, dtype=np.intp), e[:0], sd[:0], G[:0], np.zeros(0), int(gated.sum()), scores, decided
         kept = np.flatnonzero(~gated[:n_ok])
         if len(kept) < m:  # a cut range's column of Linv is zero but for its own row
             Linv, e, sd = Linv[kept], e[kept], sd[kept]
