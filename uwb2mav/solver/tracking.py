@@ -571,11 +571,15 @@ class Tracker:
     def _apply(self, t_meas: float, i: np.ndarray, j: np.ndarray, dist: np.ndarray, times: np.ndarray,
                replay: bool = False) -> None:
         """Fuse the ranges between nodes i and j, ``dist`` metres, measured at ``times``
-        (seconds, the first ``t_meas``), the state predicted to t_meas first."""
-        if t_meas > self.t:
-            self._predict(t_meas - self.t)
-            self.t = t_meas
-        self.t_last = max(self.t_last, float(times.max()))
+        (seconds, the first ``t_meas``), the state predicted first to the middle of their span
+        (a batch's ranges on either side of the state's time: half the span to bridge through
+        the velocity, at most)."""
+        t_last = float(times.max())
+        t_mid = 0.5 * (t_meas + t_last)
+        if t_mid > self.t:
+            self._predict(t_mid - self.t)
+            self.t = t_mid
+        self.t_last = max(self.t_last, t_last)
         self._update(i, j, dist, times, replay)
 
     def _refilter(self) -> None:
