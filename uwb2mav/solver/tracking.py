@@ -36,9 +36,13 @@ fused as the sequence of scalar updates they equal, each gated by its chi-square
 (``gate_chi2``, one dof; rejected ranges, NLOS and outliers, are counted) and beyond
 ``huber_k`` sigma down-weighted (a Huber update, so an NLOS range inside the gate moves the
 state little), but computed for a notification (on networks of more than ``BATCH_TAGS``
-tags, for ``batch_s`` of them) at once in the space of its m ranges: H has at most 8
-nonzeros a row, so H P is a gather of rows of P, and the covariance takes one rank-m BLAS
-update (``_update``).
+tags, for ``batch_s`` of them, about one 20 Hz publication interval) at once in the space
+of its m ranges: H has at most 8 nonzeros a row, so H P is a gather of rows of P; the
+ranges up to the first one beyond huber_k sigma are exact as they stand, that one's variance
+is chosen (or its row cut) and S factorised again; then the state takes one update and the
+covariance one rank-m BLAS update (``_update``, ``_decide``). The cost per update is
+mostly fixed (tens of numpy and LAPACK calls), so large networks fuse few large batches:
+the publisher's ``estimate`` calls close them, and a frame's check does not.
 
 Starting and falling back: the filter starts from ``init_frames`` good frame solutions
 (``observe_frame``, every node flags 0) within ``init_span_s``: a straight-line fit per
@@ -293,7 +297,6 @@ class Tracker:
         self._uu_a, self._uu_b = np.array([0, 0, 1]), np.array([0, 1, 1])
         self._fast_nis = min(self.config.huber_k**2, self.config.gate_chi2)
         self._r0 = np.full(4 * len(network.tags), self.config.sigma_m**2)
-        self._row_base = np.arange(len(self._r0))[:, None] * (2 * k + 1)
         self._reset_monitors()
 
     # --- bookkeeping ----------------------------------------------------------------------
@@ -638,10 +641,10 @@ class Tracker:
         if info == 0 and info2 == 0:
             e = Linv @ nu
             sd = L.diagonal().copy()
-            if float((e * e).max()) <= self._fast_nis:  # every range within huber_k sigma (the common case)
+            nis_acc = e * e
+            if float(nis_acc.max()) <= self._fast_nis:  # every range within huber_k sigma (the common case)
                 W = Linv @ G
                 kept = slice(None)
-                nis_acc = e * e
             else:
                 kept, e, sd, W, nis_acc, rejected, scores, decided = self._decide(S, nu, G, L, Linv, e, sd, u,
                                                                                   replay)
@@ -652,7 +655,8 @@ class Tracker:
                 inv_s = 1.0 / sd
                 uk = u[kept]
                 terms = np.empty((len(e), 5))
-                np.multiply((np.clip(e, -cfg.score_clip, cfg.score_clip) * inv_s)[:, None], uk, out=terms[:, :2])
+                clip = cfg.score_clip
+                np.multiply((np.maximum(np.minimum(e, clip), -clip) * inv_s)[:, None], uk, out=terms[:, :2])
                 np.multiply(uk[:, self._uu_a] * uk[:, self._uu_b], (inv_s * inv_s)[:, None], out=terms[:, 2:])
                 if scores is None:
                     scores = terms
@@ -771,7 +775,6 @@ class Tracker:
             idx = idx[:, :4]
         if m > len(self._r0):
             self._r0 = np.full(2 * m, self.config.sigma_m**2)
-            self._row_base = np.arange(2 * m)[:, None] * len(xb)
         R = self._r0[:m]
         if self._flat:
             r = np.hypot(dx[:, 0], dx[:, 1])
@@ -788,13 +791,8 @@ class Tracker:
             h4 = hv[:, :4]
             ab = np.abs(back)
             R = R + (ab * ab * ab / 3.0) * (self._qb[idx[:, :4]] * h4 * h4).sum(1)
-        # H dense (m, N): its dummy column may hold several of a row's entries (the gauge's
-        # fixed coordinates; one is kept), which meet the dummy's zero row of P
-        nb = len(xb)
-        H = np.zeros((m, nb))
-        H.ravel()[(self._row_base[:m, :idx.shape[1]] + idx).ravel()] = hv.ravel()
-        G = H @ Pb  # (m, N) = H P
-        S = G @ H.T  # (m, m) = H P H^T
+        G = np.matmul(hv[:, None, :], Pb[idx])[:, 0, :]  # (m, N) = H P: a gather of 4 or 8 rows of P a range
+        S = np.einsum("abs,bs->ab", G[:, idx], hv)  # (m, m) = H P H^T
         S.flat[:: m + 1] += R
         return u, G, S, dist - r
 
