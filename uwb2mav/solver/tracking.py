@@ -447,16 +447,18 @@ class Tracker:
     # --- the filter -----------------------------------------------------------------------
     def _predict(self, dt: float) -> None:
         """Constant-velocity prediction by ``dt`` >= 0 seconds, in place: x = F x,
-        P = F P F^T + Q, F = [[I, dt I], [0, I]], done as a row and a column operation on the
-        whole matrix. Coordinates without a velocity (hovering, static) have zero velocity and
-        zero velocity rows, so they do not change, and no process noise."""
+        P = F P F^T + Q, F = [[I, dt I], [0, I]], done as a row operation on the whole matrix
+        and a column operation on its position block (the rest of those columns is the
+        transpose of rows already done). Coordinates without a velocity (hovering, static)
+        have zero velocity and zero velocity rows, so they do not change, and no process noise."""
         if dt <= 0 or not len(self._active):
             return
         k = self.k
         xb, Pb = self._xb, self._Pb
         xb[:k] += dt * xb[k: 2 * k]
-        Pb[:k] += dt * Pb[k: 2 * k]
-        Pb[:, :k] += dt * Pb[:, k: 2 * k]
+        Pb[:k] += dt * Pb[k: 2 * k]  # F P, then (F P) F^T: its first k columns, by symmetry
+        Pb[:k, :k] += dt * Pb[:k, k: 2 * k]
+        Pb[k:, :k] = Pb[:k, k:].T
         Pb.flat[self._q_index] += (self._q4 * np.array([[dt**3], [dt**2], [dt**2], [dt]])).ravel()
 
     def set_heights(self, heights_m: Sequence[float], sigmas_m: Sequence[float]) -> None:
