@@ -150,6 +150,59 @@ def _drive(net, batches, config: TrackerConfig | None = None, shift=None) -> Tra
     return tracker
 
 
+def _sequential(x: np.ndarray, P: np.ndarray, rows: list, cfg: TrackerConfig) -> tuple[np.ndarray, np.ndarray, int]:
+    """Reference: ranges (H row, predicted range, measured range) fused one scalar update at a
+    time, linearised at the prior (as one batch is), each gated on its chi-square and beyond
+    huber_k sigma down-weighted (its innovation variance scaled by |z| / huber_k)."""
+    x, P, x0 = x.copy(), P.copy(), x.copy()
+    rejected = 0
+    for h, predicted, measured in rows:
+        nu = measured - predicted - h @ (x - x0)
+        s = float(h @ P @ h) + cfg.sigma_m**2
+        z2 = nu * nu / s
+        if z2 > cfg.gate_chi2:
+            rejected += 1
+            continue
+        if z2 > cfg.huber_k**2:
+            s *= math.sqrt(z2) / cfg.huber_k
+        k = P @ h / s
+        x = x + k * nu
+        P = P - np.outer(k, h @ P)
+    return x, P, rejected
+
+
+def test_a_notification_is_fused_as_its_sequence_of_scalar_updates(net) -> None:
+    """One notification with a range 3.3 sigma out (Huber-weighted), one on the estimate and one
+    1 m out (gated), in that order: the filter's one update in the space of the ranges (the
+    decided range's variance chosen, S factorised again) equals three scalar updates."""
+    config = TrackerConfig(detect_chi2=1e9)  # no manoeuvre (a refilter) to blur the comparison
+    tracker = _drive(net, _ranges(net, static_positions(SQUARE), 1.5), config)
+    assert tracker.converged
+    tag = next(d for d in net.tags if d.node == 1)
+    anchors = [next(d for d in net.anchors if d.node == node) for node in (2, 0, 3)]
+    est = tracker.estimate()
+    x, P = tracker.x.copy(), tracker.P.copy()
+    rows, ranges = [], []
+    for anchor, offset in zip(anchors, (0.1, 0.0, 1.0), strict=True):
+        d = est.positions[1] - est.positions[anchor.node]
+        predicted = float(np.hypot(*d))
+        h = np.zeros(len(x))
+        for node, sign in ((1, 1.0), (anchor.node, -1.0)):
+            for axis in range(2):
+                if tracker.col[node, axis] >= 0:
+                    h[tracker.col[node, axis]] = sign * d[axis] / predicted
+        rows.append((h, predicted, predicted + offset))
+        ranges.append(Range(tracker.t, tag.uwb_address, anchor.uwb_address, predicted + offset, 100))
+    want_x, want_P, want_rejected = _sequential(x, P, rows, config)
+    rejected = tracker.stats.rejected
+    tracker.push(ranges)
+    tracker.flush()
+    assert tracker.stats.rejected - rejected == want_rejected == 1
+    assert np.abs(tracker.x - want_x).max() < 1e-9
+    assert np.abs(tracker.P - want_P).max() < 1e-12
+    assert np.abs(tracker.x - x).max() > 1e-4  # the two ranges kept did move it
+
+
 def test_gauge_holds_and_estimate_does_not_change_the_filter(net) -> None:
     tracker = _drive(net, _ranges(net, static_positions(SQUARE), 2.0))
     assert tracker.converged
