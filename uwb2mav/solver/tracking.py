@@ -624,16 +624,16 @@ class Tracker:
     def _update(self, i: np.ndarray, j: np.ndarray, dist: np.ndarray, times: np.ndarray,
                 replay: bool = False) -> None:
         """Ranges between nodes i and j, ``dist`` metres, measured at ``times`` (seconds, in
-        time order) fused as the
-        sequence of scalar updates they equal, each gated on its innovation given the ranges
-        before it and beyond huber_k sigma down-weighted (its variance inflated so that it pulls
-        as one at huber_k sigma would: an NLOS range inside the gate moves the state little),
-        but carried out in the space of the m ranges. With L L^T = S = H P H^T + R, the
-        whitened innovations e = L^-1 nu are those sequential ones (row a of L^-1 depends on
-        the ranges up to a only), and the sequence equals one update with the variances it
-        chose: so the first range beyond huber_k sigma is decided (its R inflated, or its row
-        dropped when gated), S factorised again (``_decide``), and so on; then one update,
-        x += e^T W and P -= W^T W (W = L^-1 H P, one BLAS call: P stays symmetric)."""
+        time order) fused as the sequence of scalar updates they equal, each gated on its
+        innovation given the ranges before it and beyond huber_k sigma down-weighted (its
+        variance inflated so that it pulls as one at huber_k sigma would: an NLOS range inside
+        the gate moves the state little), but carried out in the space of the m ranges. With
+        L L^T = S = H P H^T + R, the whitened innovations e = L^-1 nu are those sequential
+        ones (row a of L^-1 depends on the ranges up to a only), and the sequence equals one
+        update with the variances it chose: so the first range beyond huber_k sigma is
+        decided (its R inflated, or its row cut when gated), S factorised again
+        (``_decide``), and so on; then one update, x += e^T W and P -= W^T W (W = L^-1 H P,
+        one BLAS call: P stays symmetric)."""
         cfg = self.config
         m = len(dist)
         u, G, S, nu = self._gains(i, j, dist, times)
