@@ -37,7 +37,7 @@ fused as the sequence of scalar updates they equal, each gated by its chi-square
 ``huber_k`` sigma down-weighted (a Huber update, so an NLOS range inside the gate moves the
 state little), but computed for a notification (on networks of more than ``BATCH_TAGS``
 tags, for ``batch_s`` of them, about one 20 Hz publication interval) at once in the space
-of its m ranges: H has at most 8 nonzeros a row, so H P is a gather of rows of P; the
+of its m ranges (H has at most 8 nonzeros a row); the
 ranges up to the first one beyond huber_k sigma are exact as they stand, that one's variance
 is chosen (or its row cut) and S factorised again; then the state takes one update and the
 covariance one rank-m BLAS update (``_update``, ``_decide``). The cost per update is
@@ -297,6 +297,7 @@ class Tracker:
         self._uu_a, self._uu_b = np.array([0, 0, 1]), np.array([0, 1, 1])
         self._fast_nis = min(self.config.huber_k**2, self.config.gate_chi2)
         self._r0 = np.full(4 * len(network.tags), self.config.sigma_m**2)
+        self._row_base = np.arange(len(self._r0))[:, None] * (2 * k + 1)
         self._reset_monitors()
 
     # --- bookkeeping ----------------------------------------------------------------------
@@ -777,6 +778,7 @@ class Tracker:
             idx = idx[:, :4]
         if m > len(self._r0):
             self._r0 = np.full(2 * m, self.config.sigma_m**2)
+            self._row_base = np.arange(2 * m)[:, None] * len(xb)
         R = self._r0[:m]
         if self._flat:
             r = np.hypot(dx[:, 0], dx[:, 1])
@@ -793,8 +795,14 @@ class Tracker:
             h4 = hv[:, :4]
             ab = np.abs(back)
             R = R + (ab * ab * ab / 3.0) * (self._qb[idx[:, :4]] * h4 * h4).sum(1)
-        G = np.matmul(hv[:, None, :], Pb[idx])[:, 0, :]  # (m, N) = H P: a gather of 4 or 8 rows of P a range
-        S = np.einsum("abs,bs->ab", G[:, idx], hv)  # (m, m) = H P H^T
+        # H dense (m, N), 4 or 8 nonzeros a row (its dummy column may hold several of a row's
+        # entries, the gauge's fixed coordinates: one is kept, and meets the dummy's zero row
+        # of P); BLAS products, cheaper under load than gathering 4 or 8 rows of P a range
+        nb = len(xb)
+        H = np.zeros((m, nb))
+        H.ravel()[(self._row_base[:m, :idx.shape[1]] + idx).ravel()] = hv.ravel()
+        G = H @ Pb  # (m, N) = H P
+        S = G @ H.T  # (m, m) = H P H^T
         S.flat[:: m + 1] += R
         return u, G, S, dist - r
 
