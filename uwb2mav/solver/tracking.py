@@ -551,7 +551,8 @@ class Tracker:
 
     def flush(self) -> None:
         """Fuse the ranges held back (at most batch_s of them: ``push`` defers them to fuse
-        them as one update); ``estimate`` and ``observe_frame`` call it."""
+        them as one update); ``estimate`` calls it, and ``observe_frame`` when the filter does
+        not batch."""
         if not self._pd:
             return
         i, j = np.array(self._pi, dtype=np.intp), np.array(self._pj, dtype=np.intp)
