@@ -652,8 +652,13 @@ class Tracker:
             else:
                 kept, e, sd, W, nis_acc, rejected, scores, decided = self._decide(S, nu, G, L, Linv, e, sd, u,
                                                                                   replay)
-            self._xb += e @ W
-            dgemm(-1.0, W, W, 1.0, self._Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
+            if W.shape[1] == len(self._xb):
+                self._xb += e @ W
+                dgemm(-1.0, W, W, 1.0, self._Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
+            else:  # no velocity state anywhere: the position block only (``_gains``)
+                k = W.shape[1]
+                self._xb[:k] += e @ W
+                self._Pb[:k, :k] -= W.T @ W
             if not replay:
                 # score terms: the clipped innovation over its variance along u, and the information
                 inv_s = 1.0 / sd
@@ -765,7 +770,9 @@ class Tracker:
         time t sees p + (t - t_state) v, and the process noise over |t - t_state| adds to its
         variance; a height difference dz makes it a slant range, with (dz / r)^2 of the
         heights' variance added. Each row of H has 4 nonzeros (both positions), 8 when the
-        ranges are not at the state's time and some node moves (both velocities too)."""
+        ranges are not at the state's time and some node moves (both velocities too). With no
+        velocity state anywhere (every node hovering or static: their velocity rows of P are
+        zero), H P has nonzero columns for the positions only, and G holds those (m, k)."""
         m = len(dist)
         xb, Pb = self._xb, self._Pb
         back = times - self.t
@@ -802,8 +809,14 @@ class Tracker:
         nb = len(xb)
         H = np.zeros((m, nb))
         H.ravel()[(self._row_base[:m, :idx.shape[1]] + idx).ravel()] = hv.ravel()
-        G = H @ Pb  # (m, N) = H P
-        S = G @ H.T  # (m, m) = H P H^T
+        if self._moving:
+            G = H @ Pb  # (m, N) = H P
+            S = G @ H.T  # (m, m) = H P H^T
+        else:  # every velocity held at zero (rows and columns of P zero): the positions' block
+            k = self.k
+            Hk = H[:, :k]
+            G = Hk @ Pb[:k, :k]  # (m, k): H P's only nonzero columns
+            S = G @ Hk.T
         S.flat[:: m + 1] += R
         return u, G, S, dist - r
 
