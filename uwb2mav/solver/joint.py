@@ -43,8 +43,8 @@ from uwb2mav.solver.problem import (
     Objective,
     gradient,
     inverse_spd,
-    node_blocks,
     normal_equations,
+    parameter_covariance,
     problem_for,
     recent_factor,
     spd_factor,
@@ -673,8 +673,10 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
                    flip)
     positions = layout.unpack(x)
     positions[~layout.located] = np.nan
-    param_inv = inverse_spd(normal) if layout.n_params else normal
-    cov = node_blocks(layout, param_inv) * problem.sigma**2
+    param_inv, cov = parameter_covariance(layout, normal)
+    cov *= problem.sigma**2
+    if param_inv is None and np.count_nonzero(layout.located) <= GLOBAL_TEST_NODES:
+        param_inv = inverse_spd(normal)  # the global-rigidity test's redundancy numbers
     apply_side(positions, cov, layout, tracked)
     mirror = np.zeros(g.n_nodes, dtype=bool)
     parts = ambiguous_nodes(layout, u, param_inv, weights) if layout.n_params else not_unique(layout)

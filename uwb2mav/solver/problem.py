@@ -7,7 +7,9 @@ set, gauge, located nodes) and cached; the per-frame and batch paths share it.
 
 Large problems (``LARGE_PARAMS`` parameters and more) write J^T W J block by block and
 factor it once per frame (``SpdFactor``): the rank test, the covariance and the next frame's
-Gauss-Newton steps use that one Cholesky factor.
+Gauss-Newton steps use that one Cholesky factor. Where the mesh is range-limited, that factor
+is banded (``banded.BandFactor``: reverse Cuthill-McKee order) and the covariance blocks come
+from its selected inverse, not the whole inverse.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from scipy.optimize import Bounds
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
+from uwb2mav.solver import banded
 
 MAX_RANGE_M = 300.0
 """Default upper limit of a usable range, metres (the DWM1001 reaches far less)."""
@@ -556,22 +559,24 @@ class SpdFactor:
         return inv  # type: ignore[no-any-return]
 
 
-_recent: tuple[np.ndarray, SpdFactor] | None = None
-_by_layout: dict[int, tuple[Layout, SpdFactor]] = {}
+_recent: tuple[np.ndarray, SpdFactor | banded.BandFactor] | None = None
+_by_layout: dict[int, tuple[Layout, SpdFactor | banded.BandFactor]] = {}
 _BY_LAYOUT_KEPT = 8
 _BY_LAYOUT_BYTES = 64_000_000
 """At most this many layouts' factors, and this many bytes of them, are kept."""
 
 
-def spd_factor(normal: np.ndarray, layout: Layout | None = None) -> SpdFactor:
+def spd_factor(normal: np.ndarray, layout: Layout | None = None) -> SpdFactor | banded.BandFactor:
     """The ``SpdFactor`` of ``normal``, reused when the last call factored the same array object;
-    with ``layout``, also remembered as that layout's most recent factor (``recent_factor``)."""
+    with ``layout``, also remembered as that layout's most recent factor (``recent_factor``), and
+    banded (``banded.BandFactor``) where the layout's ordered band is narrow."""
     global _recent
     hit = _recent
     if hit is not None and hit[0] is normal:
         factor = hit[1]
     else:
-        factor = SpdFactor(normal)
+        shape = banded.structure(layout) if layout is not None and layout.n_params >= LARGE_PARAMS else None
+        factor = SpdFactor(normal) if shape is None else banded.BandFactor(normal, shape)
         _recent = (normal, factor)
     if layout is not None and factor.ok:
         if id(layout) not in _by_layout and (
@@ -587,7 +592,7 @@ def clear_factor_cache() -> None:
     _by_layout.clear()
 
 
-def recent_factor(layout: Layout) -> SpdFactor | None:
+def recent_factor(layout: Layout) -> SpdFactor | banded.BandFactor | None:
     """The last ``SpdFactor`` made for a J^T W J of ``layout`` (at the last solution), or None."""
     hit = _by_layout.get(id(layout))
     return hit[1] if hit is not None and hit[0] is layout else None
@@ -667,6 +672,22 @@ def node_blocks(layout: Layout, param_cov: np.ndarray) -> np.ndarray:
     flat[..., k * k] = 0.0
     flat[..., k * k + 1] = np.nan
     return flat[..., layout.block_index]
+
+
+def parameter_covariance(layout: Layout, normal: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+    """(J^T W J)^-1 (valid in its upper triangle) and its per-node blocks (``node_blocks``).
+    Where the layout's factor is banded, only the blocks, from the selected inverse: the
+    matrix is then None."""
+    if layout.n_params == 0:
+        return normal, node_blocks(layout, np.zeros((0, 0)))
+    if layout.n_params >= LARGE_PARAMS:
+        factor = spd_factor(normal, layout)
+        if isinstance(factor, banded.BandFactor):
+            blocks = factor.node_blocks()
+            if blocks is not None:
+                return None, blocks
+    inv = inverse_spd(normal)
+    return inv, node_blocks(layout, inv)
 
 
 def covariances(layout: Layout, normal: np.ndarray, sigma: float) -> np.ndarray:
