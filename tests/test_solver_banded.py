@@ -91,6 +91,8 @@ def test_factor_solve_and_selected_inverse_equal_dense_algebra(strip: tuple[np.n
     jac = jacobian(pos, list(sorted_edges), lay.free)
     dense = np.linalg.inv(jac.T * weights @ jac)
 
+    # only the upper triangle is read, as LAPACK's dense factor does
+    normal = np.triu(normal) + np.tril(rng.normal(size=normal.shape), -1)
     factor = spd_factor(normal, lay)
     assert isinstance(factor, banded.BandFactor) and factor.ok
     b = rng.normal(size=lay.n_params)

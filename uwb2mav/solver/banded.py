@@ -58,7 +58,8 @@ class Structure:
     """(K,) original parameter index at each ordered position."""
     rows: np.ndarray
     cols: np.ndarray
-    """Lower-triangle pattern of J^T W J (ordered rows >= columns), as original (row, column)."""
+    """Lower-triangle pattern of the ordered J^T W J (ordered row >= column), as (row, column)
+    of the original matrix's upper triangle (row <= column), where it is valid."""
     band_flat: np.ndarray
     """Flat position of each pattern entry in the (band + 1, K) lower band storage (F order)."""
     env_band: np.ndarray
@@ -76,8 +77,9 @@ class Structure:
 
 
 def _pattern(layout: Layout) -> tuple[np.ndarray, np.ndarray]:
-    """Every structural nonzero (row, column) of J^T W J, original parameter indices: each
-    located node's own 2x2 block and each edge's cross blocks."""
+    """Every structural nonzero (row, column) of J^T W J, original parameter indices, once:
+    each located node's own 2x2 block and each edge's cross blocks (an edge's two nodes never
+    share a parameter)."""
     k = layout.n_params
     cols = layout.colmap.reshape(-1, 2)
     own = cols[layout.located]
@@ -86,7 +88,6 @@ def _pattern(layout: Layout) -> tuple[np.ndarray, np.ndarray]:
         pairs.append(np.stack(np.broadcast_arrays(a[:, :, None], b[:, None, :]), axis=-1).reshape(-1, 2))
     both = np.concatenate(pairs)
     both = both[(both < k).all(axis=1)]
-    both = np.unique(both, axis=0)
     return both[:, 0], both[:, 1]
 
 
@@ -98,8 +99,9 @@ def structure(layout: Layout) -> Structure | None:
     n = layout.n_nodes
     if not len(layout.edges):
         return None
-    graph = csr_matrix((np.ones(len(layout.edges)), (layout.ei, layout.ej)), shape=(n, n))
-    order = reverse_cuthill_mckee(graph, symmetric_mode=False)  # symmetric pattern given as upper
+    ends = (np.concatenate([layout.ei, layout.ej]), np.concatenate([layout.ej, layout.ei]))
+    graph = csr_matrix((np.ones(2 * len(layout.edges)), ends), shape=(n, n))
+    order = reverse_cuthill_mckee(graph, symmetric_mode=True)
     cols = layout.colmap.reshape(-1, 2)[order].reshape(-1)
     perm = cols[cols < k]
     iperm = np.empty(k, dtype=int)
@@ -128,7 +130,7 @@ def structure(layout: Layout) -> Structure | None:
     brows, bcols, inside, fill = _block_entries(layout)
     prow, pcol = iperm[np.where(inside, brows, 0)], iperm[np.where(inside, bcols, 0)]
     return Structure(
-        n_params=k, band=band, perm=perm, rows=r, cols=c,
+        n_params=k, band=band, perm=perm, rows=np.minimum(r, c), cols=np.maximum(r, c),
         band_flat=(pr - pc) + pc * (band + 1),
         env_band=(env_r - env_c) + env_c * (band + 1), env_dense=env_r + env_c * k,
         steps=tuple(steps), block_flat=np.where(inside, prow + pcol * k, 0),
