@@ -37,10 +37,12 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 if TYPE_CHECKING:
     from uwb2mav.solver.problem import Layout
 
-BAND_FRACTION = 1 / 3
+BAND_FRACTION = 0.5
 """The banded path is taken when the ordered band (below the diagonal) is at most this
-fraction of the parameters: below it, banded factor plus selected inverse cost a fraction of
-the dense factor plus inverse (a full mesh has no band and stays dense)."""
+fraction of the parameters. Banded factor plus selected inverse against dense factor plus
+inverse, one thread: 0.2 against 0.26 ms at 117 parameters and a band of 0.48 of them, 0.4
+against 1.0 ms at 197 and 0.33, 4.6 against 11.7 ms at 509 and 0.33; even near 0.7 at 125
+parameters. A full mesh has no band and stays dense."""
 
 SELINV_BLOCK = 32
 """Columns per step of the selected inverse (fewer: more Python steps; more: more of each
