@@ -17,7 +17,9 @@
    frame started from the previous one's solution (the start-up frame is not timed: it is
    the cold case). Cold: ``solve`` without a start (all fresh starts), in a process that
    has solved the same edge set before (its layout is cached, its last factor is not). Wall time and CPU time: on
-   a shared machine the CPU time is the one that says what the solver costs.
+   a shared machine the CPU time is the one that says what the solver costs. The 256-node mesh takes the banded
+   path (``solver.banded``: banded Cholesky, covariance blocks from the selected inverse); the 64-node full
+   mesh has no band and stays dense.
 5. Long runs, 10 000 frames each (solve_batch, the Localizer's path): near-collinear 5 nodes
    (full mesh), 6 nodes with 40 % of the edges missing, 32 nodes with edges < 8 m in a 20 m
    square. Unflagged gross errors (error > max(0.3 m, 6x CRLB)), RMSE/CRLB of the published
