@@ -455,11 +455,13 @@ GLOBAL_TEST_NODES = 40
 _unique_cache: dict[int, tuple[Layout, np.ndarray]] = {}
 
 
-def ambiguous_nodes(layout: Layout, u: np.ndarray, param_inv: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+def ambiguous_nodes(layout: Layout, u: np.ndarray, param_inv: np.ndarray | None,
+                    weights: np.ndarray | None) -> np.ndarray:
     """(N,) nodes whose placement may not be unique: ``not_unique``, unless the whole graph
     is globally rigid (Jackson and Jordan 2005: in the plane, 3-connected and redundantly
     rigid; redundantly rigid when every edge's redundancy number is positive). Judged once
-    per layout (the answer is the graph's, for generic positions)."""
+    per layout (the answer is the graph's, for generic positions). ``param_inv`` (J^T W J)^-1
+    is read only up to GLOBAL_TEST_NODES located nodes (None above)."""
     hit = _unique_cache.get(id(layout))
     if hit is not None and hit[0] is layout:
         return hit[1]
