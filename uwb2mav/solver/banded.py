@@ -27,15 +27,27 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 from scipy.linalg.lapack import dpbtrf, dpbtrs, dpotri, dtrtri
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-if TYPE_CHECKING:
-    from uwb2mav.solver.problem import Layout
+
+class Layout(Protocol):
+    """What this module reads of ``problem.Layout`` (not imported: problem imports this)."""
+
+    n_nodes: int
+    n_params: int
+    edges: tuple[tuple[int, int], ...]
+    ei: np.ndarray
+    ej: np.ndarray
+    colmap: np.ndarray
+    located: np.ndarray
+    ci: np.ndarray
+    cj: np.ndarray
+    block_index: np.ndarray
 
 BAND_FRACTION = 0.5
 """The banded path is taken when the ordered band (below the diagonal) is at most this
@@ -127,9 +139,13 @@ def structure(layout: Layout) -> Structure | None:
     for start in range(0, k, SELINV_BLOCK):
         end = min(start + SELINV_BLOCK, k)
         steps.append((start, end, max(end, int(last_row[end - 1]) + 1)))
-    from uwb2mav.solver.problem import _block_entries  # the covariance blocks' entries
-
-    brows, bcols, inside, fill = _block_entries(layout)
+    # the covariance blocks' entries (``problem.node_blocks``): upper triangle, then k * k for
+    # a fixed coordinate (0) and k * k + 1 for a node not located (NaN)
+    index = layout.block_index
+    inside = index < k * k
+    safe = np.where(inside, index, 0)
+    brows, bcols = safe // k, safe % k
+    fill = None if inside.all() else np.where(index[~inside] == k * k, 0.0, np.nan)
     prow, pcol = iperm[np.where(inside, brows, 0)], iperm[np.where(inside, bcols, 0)]
     return Structure(
         n_params=k, band=band, perm=perm, rows=np.minimum(r, c), cols=np.maximum(r, c),
