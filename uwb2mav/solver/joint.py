@@ -43,8 +43,8 @@ from uwb2mav.solver.problem import (
     Objective,
     gradient,
     inverse_spd,
-    node_blocks,
     normal_equations,
+    parameter_covariance,
     problem_for,
     recent_factor,
     spd_factor,
@@ -455,11 +455,13 @@ GLOBAL_TEST_NODES = 40
 _unique_cache: dict[int, tuple[Layout, np.ndarray]] = {}
 
 
-def ambiguous_nodes(layout: Layout, u: np.ndarray, param_inv: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+def ambiguous_nodes(layout: Layout, u: np.ndarray, param_inv: np.ndarray | None,
+                    weights: np.ndarray | None) -> np.ndarray:
     """(N,) nodes whose placement may not be unique: ``not_unique``, unless the whole graph
     is globally rigid (Jackson and Jordan 2005: in the plane, 3-connected and redundantly
     rigid; redundantly rigid when every edge's redundancy number is positive). Judged once
-    per layout (the answer is the graph's, for generic positions)."""
+    per layout (the answer is the graph's, for generic positions). ``param_inv`` (J^T W J)^-1
+    is read only up to GLOBAL_TEST_NODES located nodes (None above)."""
     hit = _unique_cache.get(id(layout))
     if hit is not None and hit[0] is layout:
         return hit[1]
@@ -673,8 +675,10 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
                    flip)
     positions = layout.unpack(x)
     positions[~layout.located] = np.nan
-    param_inv = inverse_spd(normal) if layout.n_params else normal
-    cov = node_blocks(layout, param_inv) * problem.sigma**2
+    param_inv, cov = parameter_covariance(layout, normal)
+    cov *= problem.sigma**2
+    if param_inv is None and np.count_nonzero(layout.located) <= GLOBAL_TEST_NODES:
+        param_inv = inverse_spd(normal)  # the global-rigidity test's redundancy numbers
     apply_side(positions, cov, layout, tracked)
     mirror = np.zeros(g.n_nodes, dtype=bool)
     parts = ambiguous_nodes(layout, u, param_inv, weights) if layout.n_params else not_unique(layout)
