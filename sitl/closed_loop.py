@@ -7,6 +7,10 @@ Heights follow the bridge's rule (``Bridge.node_heights``): a node that is not a
 at its network-file height; a vehicle's antenna is at its node's network height (its take-off
 height) plus its altitude above where it took off (minus its NED down), so the simulated radios
 range the 3-D slant distances the bridge reduces with the vehicles' LOCAL_POSITION_NED.
+
+``build_world(..., process=True)`` steps the vehicles in a child process (``sitl.fleet_process``),
+as a flight controller runs on its own processor: a loaded machine then cannot freeze the world
+by starving a fleet thread that shares the bridge's GIL.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from uwb2mav.network import Network
 from uwb2mav.solver.calibration import Calibration
 
 from .dwm_network import ErrorModel, SimulatedNetwork
+from .fleet_process import ProcessFleet, RemoteVehicle, VehicleSpec
 from .source import SimulatedNotifications
 from .vehicle import Faults, Fleet, MockVehicle, free_udp_ports
 
@@ -29,7 +34,7 @@ from .vehicle import Faults, Fleet, MockVehicle, free_udp_ports
 @dataclass
 class World:
     network: Network
-    fleet: Fleet
+    fleet: Fleet | ProcessFleet
     node_of_vehicle: dict[int, int]
     """system id -> node"""
     fixed_xyz: np.ndarray
@@ -40,13 +45,19 @@ class World:
         """(N, 3) true antenna positions in the world frame, z up, metres; ``ago_s`` seconds ago
         (the vehicles carried back along their velocity)."""
         out = self.fixed_xyz.copy()
+        now = time.monotonic()
         for v in self.fleet.vehicles:
             k = self.node_of_vehicle[v.system_id]
-            x, y, up = ned_to_relative(*(v.true_pos - v.true_vel * ago_s), 0.0)
+            if isinstance(v, RemoteVehicle):  # its last step's state, carried to ago_s before now
+                _, stepped, pos, vel = v.kinematics()
+                ned = pos + vel * (now - ago_s - stepped)
+            else:
+                ned = v.true_pos - v.true_vel * ago_s
+            x, y, up = ned_to_relative(*ned, 0.0)
             out[k] = (x, y, self.fixed_xyz[k, 2] + up)
         return out
 
-    def vehicle(self, node: int) -> MockVehicle:
+    def vehicle(self, node: int) -> MockVehicle | RemoteVehicle:
         sysid = next(s for s, n in self.node_of_vehicle.items() if n == node)
         return self.fleet.by_sysid(sysid)
 
@@ -75,16 +86,18 @@ class World:
 
 def build_world(network: Network, layout_xy: np.ndarray, flavour: str = "ardupilot", altitude_m: float = 0.0,
                 faults: dict[int, Faults] | None = None, rate_hz: float = 100.0, ekf_start_s: float = 3.0,
-                stream_on_request: bool = False) -> World:
+                stream_on_request: bool = False, process: bool = False) -> World:
     """A mock vehicle for every node with a MAVLink system id, at its layout position; its
-    EKF has a position ``ekf_start_s`` after the poses start."""
+    EKF has a position ``ekf_start_s`` after the poses start. ``process``: the fleet runs in a
+    child process (``ProcessFleet``), else in a thread of this one (``Fleet``)."""
     nodes = [n for n in network.nodes if n.mavlink_system_id is not None]
     ports = free_udp_ports(len(nodes))
     fixed = np.c_[np.asarray(layout_xy, dtype=float)[:, :2], network.heights()]
-    vehicles = []
+    specs = []
     for node, port in zip(nodes, ports, strict=True):
         x, y = layout_xy[node.id]
-        vehicles.append(MockVehicle(node.mavlink_system_id, port, flavour, (float(x), float(-y), -altitude_m),  # type: ignore[arg-type]
-                                    faults=(faults or {}).get(node.id), ekf_start_s=ekf_start_s,
-                                    stream_on_request=stream_on_request))
-    return World(network, Fleet(vehicles, rate_hz), {n.mavlink_system_id: n.id for n in nodes}, fixed)  # type: ignore[misc]
+        specs.append(VehicleSpec(node.mavlink_system_id, port, flavour, (float(x), float(-y), -altitude_m),  # type: ignore[arg-type]
+                                 faults=(faults or {}).get(node.id), ekf_start_s=ekf_start_s,
+                                 stream_on_request=stream_on_request))
+    fleet = ProcessFleet(specs, rate_hz) if process else Fleet([s.build() for s in specs], rate_hz)
+    return World(network, fleet, {n.mavlink_system_id: n.id for n in nodes}, fixed)  # type: ignore[misc]

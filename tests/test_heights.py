@@ -198,6 +198,7 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     climbers while climbing), no gross error unflagged; the same slant ranges solved as if
     horizontal are far off."""
     from sitl.closed_loop import build_world
+    from sitl.fleet_process import ClimbAndDescend
     from sitl.networks import compound_network
     from uwb2mav.bridge import Bridge
     from uwb2mav.io.sources import DecodedSource
@@ -209,58 +210,59 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     for node in data["nodes"][:3]:
         node.update(height_m=0.0, height_sigma_m=0.0)  # ground modules, exactly at 0 m in the simulation
     net = load_network_dict(data)
-    world = build_world(net, CLOSED_LOOP_XY, flavour="px4")
+    world = build_world(net, CLOSED_LOOP_XY, flavour="px4", process=True)  # the autopilots on their own processor
     for node, up in HOVER_M.items():
         v = world.vehicle(node)
-        with v.lock:
-            v.true_pos[2] = -up
-            v.armed, v.target_pos = True, v.true_pos.copy()
+        at = v.true_pos * [1.0, 1.0, 0.0] - [0.0, 0.0, up]
+        v.update(true_pos=at, armed=True, target_pos=at.copy())
     climbers = {node: world.vehicle(node) for node in CLIMBERS}
-    for v in climbers.values():
-        with v.lock:
-            v.armed, v.target_vel = True, np.array([0.0, 0.0, -CLIMB_MS])
+    for v in climbers.values():  # flown on the vehicle's own clock, in the fleet's process, once poses arrive
+        world.fleet.programs[v.system_id] = ClimbAndDescend(CLIMB_MS, CLIMB_TOP_M, CLIMB_BOTTOM_M,
+                                                            start_after_poses=5)
     config = world.bridge_config(profile="px4")
     config = dataclasses.replace(config, vehicles=tuple(dataclasses.replace(v, height_sigma_m=HEIGHT_SIGMA_M)
                                                         for v in config.vehicles))
     height_sigmas = [*net.height_sigmas()[:3], *[HEIGHT_SIGMA_M] * len(vehicles)]
     rows = []
     with world.fleet:
-        notifications = world.simulated_notifications(seed=5, duration_s=12.0)
+        notifications = world.simulated_notifications(seed=5)
         counts = ranged_pairs(notifications)
         assert sorted(set(counts.values())) == [1, 2]  # a tag ranges four anchors: some pairs only from one end
         bridge = Bridge(config, DecodedSource(notifications, net)).start()
 
         def sample(frame, sol) -> None:  # noqa: ANN001
+            # in the bridge's thread: record only; the checks' own solves wait until the run is over
             truth, used = world.true_positions(), bridge.node_heights()[0]
-            slip = time.monotonic() - climbers[CLIMBERS[0]].t  # the fleet's clock against the wall's
-            for v in climbers.values():
-                with v.lock:
-                    if v.true_pos[2] <= -CLIMB_TOP_M and v.target_vel[2] < 0:
-                        v.target_vel = np.array([0.0, 0.0, CLIMB_MS])
-                    elif v.true_pos[2] >= -CLIMB_BOTTOM_M and v.target_vel[2] > 0:
-                        v.target_vel, v.target_pos = np.zeros(3), v.true_pos.copy()
+            fleet_t, stepped, _, _ = climbers[CLIMBERS[0]].kinematics()
+            for k, up in enumerate(truth[list(CLIMBERS), 2]):
+                topped[k] |= up > CLIMB_TOP_M - 0.1
+                landed[k] |= topped[k] and up < CLIMB_BOTTOM_M + 0.05
             if frame.index < 5:
                 return
-            flat = solve(bridge.assembler.node_ranges(frame, None), net.n_nodes)  # heights ignored
-            rows.append((truth, sol.positions.copy(), sol.flags.copy(), flat.positions,
-                         horizontal_bound(truth, net, config.sigma_m, height_sigmas, frame_pairs(frame, net)), used,
-                         [climbers[k].true_vel[2] for k in CLIMBERS],
+            rows.append((truth, sol.positions.copy(), sol.flags.copy(), bridge.assembler.node_ranges(frame, None),
+                         frame_pairs(frame, net), used, [climbers[k].true_vel[2] for k in CLIMBERS],
                          max(time.time() - bridge.vehicle_links[k].latest(k + 1, "LOCAL_POSITION_NED")._timestamp
-                             for k in vehicles), slip))
+                             for k in vehicles), stepped - fleet_t, time.monotonic() - frame.t))
 
+        topped, landed = [False] * len(CLIMBERS), [False] * len(CLIMBERS)
         bridge.listeners.append(sample)
-        try:
-            bridge.run(lambda: False)
+        try:  # until the climbers are down again (about 12 s), however slowly a loaded machine gets there
+            bridge.run(lambda: all(landed), duration_s=90.0)
         finally:
             bridge.close()
-    # a loaded machine can starve the fleet's thread: its vehicles stop moving and reporting while
-    # the radios range on, so the world froze (a real vehicle flies on): frames within a second of
-    # the fleet's clock slipping from the wall's, or with telemetry 1.5 periods old, are left out
+    lag = np.array([r[9] for r in rows])
+    print(f"heights closed loop: {len(rows)} frames, handled {np.median(lag):.3f} s (median), "
+          f"{lag.max():.3f} s (max) after their time")
+    # the fleet's own process keeps its clock with the wall's (slip: its steps' wall time minus
+    # its vehicle time); were it starved, its vehicles would stop moving and reporting while the
+    # radios range on (a world a real vehicle never makes): frames within a second of a slip, or
+    # with telemetry 1.5 periods old, would be left out
     slip = np.array([r[8] for r in rows])
     steady = np.array([abs(slip[k] - slip[max(k - 10, 0)]) < 0.02 for k in range(len(rows))])
     live = (np.array([r[7] for r in rows]) < 0.15) & steady
     assert live.mean() > 0.7, live.mean()
     rows = [r for r, keep in zip(rows, live, strict=True) if keep]
+    bounds = [horizontal_bound(r[0], net, config.sigma_m, height_sigmas, r[4]) for r in rows]
     heights = np.array([r[0][:, 2] for r in rows])
     assert np.allclose(heights[:, :3], 0.0) and np.allclose(heights[:, [3, 5]], [5.0, 1.0], atol=0.05)
     climbs = list(CLIMBERS)
@@ -277,11 +279,14 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     assert np.median(off) < 0.02 and off.max() < 0.3, (np.median(off), off.max())
     err = np.array([np.linalg.norm(r[1] - r[0][:, :2], axis=1) for r in rows])
     flags = np.array([r[2] for r in rows])
-    bound = np.array([r[4] for r in rows])
+    bound = np.array(bounds)
     good = flags == 0
     withheld = {f.name: int(((flags[:, 1:] & f.value) != 0).sum()) for f in NodeFlag if f.value}
+    # a frame handled more than staleness_s + period_s after its time is reduced as if just ranged (the
+    # bridge's live-clock rule), a climber's height then off by that lag: INCONSISTENT (the checks above
+    # left the bridge's thread so that a loaded machine does not make it fall behind)
     assert good[:, 1:].mean() > 0.9, ("most frames published", good[:, 1:].mean(), withheld,
-                                      dict(bridge.stats.stale_heights))
+                                      dict(bridge.stats.stale_heights), "lag s", np.percentile(lag, [50, 90, 100]))
     assert np.isfinite(bound[good]).all()  # nothing published that its frame's ranges cannot place
     gross = good & (err > np.maximum(0.3, 6 * bound))
     assert not gross.any(), err[gross]
@@ -300,8 +305,10 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     assert ratio(others, every) <= 1.1
     assert ratio(list(vehicles), every) <= 1.1
     assert ratio(climbs, climbing) <= 1.1  # about 240 node-frames: 0.95-0.98 here
-    flat_err = np.array([np.linalg.norm(r[3] - r[0][:, :2], axis=1) for r in rows])
-    flat_ratio = np.sqrt(np.nanmean(flat_err[:, 1:] ** 2) / np.mean(bound[:, 1:] ** 2))
+    every4 = range(0, len(rows), 4)  # the slant ranges solved as if horizontal (a 40 ms solve) in every fourth frame
+    flat_err = np.array([np.linalg.norm(solve(rows[k][3], net.n_nodes).positions - rows[k][0][:, :2], axis=1)
+                         for k in every4])
+    flat_ratio = np.sqrt(np.nanmean(flat_err[:, 1:] ** 2) / np.mean(bound[every4, 1:] ** 2))
     assert flat_ratio > 3.0, flat_ratio  # the test can tell heights from none
 
 
