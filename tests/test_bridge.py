@@ -331,7 +331,7 @@ def test_monitor_decodes_the_ground_station_link(paper_network) -> None:
 
 
 def test_closed_loop_hover_fused_positions_within_three_crlb(paper_network) -> None:
-    world = build_world(paper_network, TRUTH)
+    world = build_world(paper_network, TRUTH, process=True)
     errors = []
     with world.fleet:
         bridge = Bridge(world.bridge_config(), DecodedSource(world.simulated_notifications(seed=2, duration_s=6.0),

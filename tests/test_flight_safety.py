@@ -19,6 +19,7 @@ import pytest
 
 from sitl.closed_loop import build_world
 from sitl.layouts import layout
+from sitl.vehicle import Faults
 from uwb2mav.bridge import Bridge
 from uwb2mav.errors import ConfigError, MissionError, MissionPlanError
 from uwb2mav.flight import FormationFlight, load_mission
@@ -66,7 +67,7 @@ BAD = {
 
 def test_unflyable_missions_are_refused_before_any_command(tmp_path: Path) -> None:
     net = load_network(EXAMPLES / "paper-square.toml")
-    world = build_world(net, layout("square", 4), ekf_start_s=0.5)
+    world = build_world(net, layout("square", 4), ekf_start_s=0.5, process=True)
     with world.fleet:
         for name, body in BAD.items():
             mission = load_mission(_mission(tmp_path, body, f"{name.replace(' ', '_')}.toml"))
@@ -117,7 +118,7 @@ def _one_vehicle_network():  # noqa: ANN202
 
 def test_one_vehicle_with_ground_nodes_takes_off_moves_and_lands(tmp_path: Path) -> None:
     net = _one_vehicle_network()
-    world = build_world(net, layout("square", 4), "ardupilot", ekf_start_s=2.0)
+    world = build_world(net, layout("square", 4), "ardupilot", ekf_start_s=2.0, process=True)
     square = load_mission(_mission(tmp_path, '[[formations]]\nshape = "square"\nside_m = 3.0\n', "sq.toml"))
     # 0.5 m up: the 2-D solve reads the slant ranges to the ground nodes as horizontal (a few cm here)
     mission = load_mission(_mission(tmp_path, '[[formations]]\nshape = "line"\nspacing_m = 1.0\n'
@@ -152,7 +153,7 @@ def test_one_vehicle_with_ground_nodes_takes_off_moves_and_lands(tmp_path: Path)
 @pytest.mark.parametrize("policy", ["land", "resume"])
 def test_vehicle_rebooted_mid_mission(tmp_path: Path, policy: str) -> None:
     net = load_network(EXAMPLES / "paper-square.toml")
-    world = build_world(net, layout("square", 4), "ardupilot", ekf_start_s=1.0)
+    world = build_world(net, layout("square", 4), "ardupilot", ekf_start_s=1.0, process=True)
     text = (EXAMPLES / "demo-mission.toml").read_text().replace('on_vehicle_loss = "land"',
                                                                 f'on_vehicle_loss = "{policy}"')
     assert f'on_vehicle_loss = "{policy}"' in text
@@ -268,7 +269,7 @@ def test_sigterm_sweep(flavour: str, seed: int) -> None:
 # --- vehicles that stream nothing until asked ------------------------------------------------
 def test_bridge_asks_for_streams_and_sends_no_pose_without_attitude() -> None:
     net = load_network(EXAMPLES / "paper-square.toml")
-    world = build_world(net, layout("square", 4), "ardupilot", stream_on_request=True)
+    world = build_world(net, layout("square", 4), "ardupilot", stream_on_request=True, process=True)
     for v in world.fleet.vehicles:
         v.yaw = 0.5  # 29 degrees: a pose with a zero attitude would show
     with world.fleet:
@@ -288,7 +289,7 @@ def test_bridge_asks_for_streams_and_sends_no_pose_without_attitude() -> None:
 
 def test_link_lost_in_flight_holds_everyone_and_resumes_when_it_is_back(tmp_path: Path) -> None:
     net = load_network(EXAMPLES / "paper-square.toml")
-    world = build_world(net, layout("square", 4), "ardupilot", ekf_start_s=1.0)
+    world = build_world(net, layout("square", 4), "ardupilot", ekf_start_s=1.0, process=True)
     mission = load_mission(EXAMPLES / "demo-mission.toml")
     cut: dict[str, float] = {}
 
@@ -297,9 +298,8 @@ def test_link_lost_in_flight_holds_everyone_and_resumes_when_it_is_back(tmp_path
             if flight.done.is_set():
                 return
             time.sleep(0.02)
-        v = world.vehicle(2)
-        with v.lock:
-            v.faults.down_from_s, v.faults.down_until_s = v.t, v.t + 2.5  # nothing in or out for 2.5 s
+        t = world.vehicle(2).t
+        world.vehicle(2).update(faults=Faults(down_from_s=t, down_until_s=t + 2.5))  # nothing in or out for 2.5 s
         cut["at"] = time.monotonic()
 
     with world.fleet:

@@ -332,7 +332,7 @@ def test_flight_judges_staleness_by_the_published_tracker_estimates() -> None:
     from .conftest import EXAMPLES
 
     net = compound_network(4, vehicles=[3])
-    world = build_world(net, SQUARE, "ardupilot", ekf_start_s=0.5)
+    world = build_world(net, SQUARE, "ardupilot", ekf_start_s=0.5, process=True)
     mission = load_mission(EXAMPLES / "demo-mission.toml")
     stale = mission.stale_s
     batches = _ranges(net, static_positions(SQUARE), 3.2, seed=8)
