@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import pickle
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -130,6 +131,9 @@ def _serve(vehicles: dict[int, MockVehicle], request: tuple[Any, ...]) -> Any:
 
 def _child(specs: list[VehicleSpec], rate_hz: float, programs: dict[int, Any], queued: list[tuple[Any, ...]],
            shared: Any, conn: Any) -> None:
+    # a terminal's Ctrl-C reaches the whole process group: the autopilots fly on while the parent
+    # lands them; the child ends on the parent's stop, or when the parent is gone (the pipe closes)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     vehicles = {s.system_id: s.build() for s in specs}
     order = [s.system_id for s in specs]
     width = len(_KIN)
@@ -144,7 +148,10 @@ def _child(specs: list[VehicleSpec], rate_hz: float, programs: dict[int, Any], q
     try:
         while True:
             while conn.poll(0):
-                request = conn.recv()
+                try:
+                    request = conn.recv()
+                except (EOFError, OSError):
+                    return
                 if request[0] == "stop":
                     conn.send(("state", {sysid: _state(v) for sysid, v in vehicles.items()}))
                     return
