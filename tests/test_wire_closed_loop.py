@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 from sitl.dwm_network import ErrorModel, SimulatedNetwork
+from sitl.fleet_process import ProcessFleet, VehicleSpec
 from sitl.source import SimulatedNotifications
-from sitl.vehicle import Fleet, Limits, MockVehicle, free_udp_ports
+from sitl.vehicle import Limits, free_udp_ports
 from uwb2mav.bridge import Bridge
 from uwb2mav.bridge_config import BridgeConfig, VehicleLink
 from uwb2mav.io.sources import DecodedSource
@@ -53,17 +54,24 @@ def rot() -> np.ndarray:
 
 def fly(network, levels: tuple[float, ...]) -> dict:  # noqa: ANN001
     """Take off to ``levels[0]`` m, fly node 3 to GOAL_3 and hold; then climb at CLIMB_MS to each
-    next level and hold. Returns per-frame samples and the vehicles."""
+    next level and hold. Returns per-frame samples and the vehicles. The autopilots run in a
+    child process (their own processor): a loaded machine does not freeze them."""
     r = rot()
     ports = free_udp_ports(4)
-    vehicles = [MockVehicle(30 + k, ports[k], "ardupilot", position_ned=(*(r @ START[k]), 0.0), yaw_rad=YAW,
-                            limits=Limits(max_speed_ms=0.6, max_accel_ms2=1.0)) for k in range(4)]
+    fleet = ProcessFleet([VehicleSpec(30 + k, ports[k], "ardupilot", position_ned=(*(r @ START[k]), 0.0), yaw_rad=YAW,
+                                      limits=Limits(max_speed_ms=0.6, max_accel_ms2=1.0)) for k in range(4)])
+    vehicles = fleet.vehicles
+    encoder = mavlink.MAVLink(None, 255, 190)
 
     def truth(t: float) -> np.ndarray:  # r is its own inverse; z up, the ground modules' antennas at 0 m
-        # at the range's time: a busy loop computes it late, the vehicles carried back along their velocity
-        late = min(max(time.monotonic() - notes._start - t, 0.0), 0.5) if t > 0 else 0.0
-        return np.array([[*(r @ (v.true_pos[:2] - late * v.true_vel[:2])), -(v.true_pos[2] - late * v.true_vel[2])]
-                         for v in vehicles])
+        # at the range's time (t > 0; else now): each vehicle's last step carried along its velocity
+        at = notes._start + t if t > 0 else time.monotonic()
+        out = []
+        for v in vehicles:
+            _, stepped, pos, vel = v.kinematics()
+            ned = pos + vel * min(max(at - stepped, -0.5), 0.5)
+            out.append([*(r @ ned[:2]), -ned[2]])
+        return np.array(out)
 
     links = tuple(VehicleLink(k, f"udpout:127.0.0.1:{v.port}", v.system_id, "ardupilot", "odometry",
                               height_sigma_m=FLIER_HEIGHT_SIGMA_M if k == 3 else 0.1)
@@ -81,11 +89,11 @@ def fly(network, levels: tuple[float, ...]) -> dict:  # noqa: ANN001
     state = {"phase": "ground", "level": 0, "t0": 0.0, "z": 0.0}
 
     def setpoint(xy: np.ndarray, up: float, climb: float) -> None:
-        flier.handle(flier.mav.set_position_target_local_ned_encode(
+        flier.call("handle", encoder.set_position_target_local_ned_encode(
             0, flier.system_id, 1, mavlink.MAV_FRAME_LOCAL_NED, POS_VEL if climb else POS_ONLY, xy[0], xy[1], -up,
             0, 0, -climb, 0, 0, 0, 0, 0))
 
-    with Fleet(vehicles):
+    with fleet:
         bridge = Bridge(config, source).start()
         deadline = time.monotonic() + 15.0
         while not all(bridge.vehicle_links[k].latest(v.system_id, "ATTITUDE") for k, v in enumerate(vehicles)):
@@ -97,36 +105,35 @@ def fly(network, levels: tuple[float, ...]) -> dict:  # noqa: ANN001
                 hover_errors.append([float(np.hypot(*(v.estimate[:2] - v.true_pos[:2]))) for v in vehicles[:3]])
             xyz = truth(0.0)  # now
             target = r @ np.array(GOAL_3)
-            with flier.lock:
-                phase, up = state["phase"], -flier.true_pos[2]
-                # ArduPilot's order: GUIDED and arming once the EKF has a position, takeoff, then the setpoint
-                if phase == "ground" and flier.position_ok():
-                    state["phase"] = "takeoff"
-                    for command, params in ((mavlink.MAV_CMD_DO_SET_MODE, (1, GUIDED, 0, 0, 0, 0, 0)),
-                                            (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0)),
-                                            (mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, levels[0]))):
-                        flier.handle(flier.mav.command_long_encode(flier.system_id, 1, command, 0, *params))
-                elif phase == "takeoff" and up > 0.8 * levels[0]:
-                    state["phase"] = "fly"
-                    setpoint(target, levels[0], 0.0)
-                elif phase == "fly" and math.dist(xyz[3, :2], GOAL_3) < 0.1:
-                    state["phase"] = "hold"
-                    holds.append((levels[0], frame.t))
-                elif phase == "hold" and frame.t - holds[-1][1] > HOLD_S and state["level"] + 1 < len(levels):
-                    state.update(phase="climb", level=state["level"] + 1, t0=frame.t, z=levels[state["level"]])
-                elif phase == "climb":  # 1 m/s, slowing at BRAKE_MS2 into the next level
-                    top = levels[state["level"]]
-                    speed = min(CLIMB_MS, math.sqrt(2 * BRAKE_MS2 * max(top - state["z"], 0.0)))
-                    state["z"] = min(top, state["z"] + speed * (frame.t - state["t0"]))
-                    state["t0"] = frame.t
-                    if state["z"] >= top - 1e-3:
-                        state["phase"] = "level"
-                        setpoint(target, top, 0.0)
-                    else:
-                        setpoint(target, state["z"], speed)
-                elif phase == "level" and abs(up - levels[state["level"]]) < 0.05:
-                    state["phase"] = "hold"
-                    holds.append((levels[state["level"]], frame.t))
+            phase, up = state["phase"], -flier.true_pos[2]
+            # ArduPilot's order: GUIDED and arming once the EKF has a position, takeoff, then the setpoint
+            if phase == "ground" and flier.call("position_ok"):
+                state["phase"] = "takeoff"
+                for command, params in ((mavlink.MAV_CMD_DO_SET_MODE, (1, GUIDED, 0, 0, 0, 0, 0)),
+                                        (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1, 0, 0, 0, 0, 0, 0)),
+                                        (mavlink.MAV_CMD_NAV_TAKEOFF, (0, 0, 0, 0, 0, 0, levels[0]))):
+                    flier.call("handle", encoder.command_long_encode(flier.system_id, 1, command, 0, *params))
+            elif phase == "takeoff" and up > 0.8 * levels[0]:
+                state["phase"] = "fly"
+                setpoint(target, levels[0], 0.0)
+            elif phase == "fly" and math.dist(xyz[3, :2], GOAL_3) < 0.1:
+                state["phase"] = "hold"
+                holds.append((levels[0], frame.t))
+            elif phase == "hold" and frame.t - holds[-1][1] > HOLD_S and state["level"] + 1 < len(levels):
+                state.update(phase="climb", level=state["level"] + 1, t0=frame.t, z=levels[state["level"]])
+            elif phase == "climb":  # 1 m/s, slowing at BRAKE_MS2 into the next level
+                top = levels[state["level"]]
+                speed = min(CLIMB_MS, math.sqrt(2 * BRAKE_MS2 * max(top - state["z"], 0.0)))
+                state["z"] = min(top, state["z"] + speed * (frame.t - state["t0"]))
+                state["t0"] = frame.t
+                if state["z"] >= top - 1e-3:
+                    state["phase"] = "level"
+                    setpoint(target, top, 0.0)
+                else:
+                    setpoint(target, state["z"], speed)
+            elif phase == "level" and abs(up - levels[state["level"]]) < 0.05:
+                state["phase"] = "hold"
+                holds.append((levels[state["level"]], frame.t))
             if state["phase"] in ("hold", "climb", "level"):
                 bound = horizontal_bound(xyz, network, config.sigma_m, height_sigmas)[3]
                 samples.append((frame.t, state["phase"], xyz[3].copy(), sol.positions[3].copy(), int(sol.flags[3]),
