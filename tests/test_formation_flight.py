@@ -30,7 +30,7 @@ def flown(request: pytest.FixtureRequest) -> dict:
     from uwb2mav.network import load_network
 
     net = load_network(EXAMPLES / "paper-square.toml")
-    world = build_world(net, layout("square", 4), request.param, ekf_start_s=5.0, process=True)
+    world = build_world(net, layout("square", 4), request.param, ekf_start_s=5.0)
     if request.param == "ardupilot":
         world.vehicle(1).arm_refusals = 1  # "Arm: Gyros inconsistent" once: the flight must try again
     mission = load_mission(EXAMPLES / "demo-mission.toml")
@@ -142,7 +142,7 @@ def test_bad_plans_are_refused_before_any_setpoint(tmp_path) -> None:  # noqa: A
     from uwb2mav.network import load_network
 
     net = load_network(EXAMPLES / "paper-square.toml")
-    world = build_world(net, layout("square", 4), process=True)
+    world = build_world(net, layout("square", 4))
     with world.fleet:
         source = DecodedSource(world.simulated_notifications(seed=8, duration_s=1.5), net)
         bridge = Bridge(world.bridge_config(), source).start()

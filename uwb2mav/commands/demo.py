@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     network = load_network(default_network_path()) if args.vehicles == 4 else compound_network(args.vehicles)
     xy = layout("square" if args.vehicles == 4 else "circle", args.vehicles, 3.0)
-    world = build_world(network, xy, args.flavour, ekf_start_s=args.ekf_start, process=True)
+    world = build_world(network, xy, args.flavour, ekf_start_s=args.ekf_start)
     g = network.gauge
     truth = to_gauge(xy, g.origin, g.x_axis, g.positive_y)
     errors: list[np.ndarray] = []
