@@ -196,7 +196,10 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     to 5 m and come down at 1 m/s; the bridge takes their heights from LOCAL_POSITION_NED while
     they fly on its poses. Horizontal RMSE against the CRLB (all nodes, the vehicles, the
     climbers while climbing), no gross error unflagged; the same slant ranges solved as if
-    horizontal are far off."""
+    horizontal are far off. The autopilots run in a child process and fly the climb on their own
+    clock once the bridge's poses arrive; the run lasts until the climbers are down (not a fixed
+    window); the checks' own solves wait until it is over, so a loaded machine does not make the
+    bridge fall behind its frames."""
     from sitl.closed_loop import build_world
     from sitl.fleet_process import ClimbAndDescend
     from sitl.networks import compound_network
