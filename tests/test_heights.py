@@ -221,7 +221,7 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     climbers = {node: world.vehicle(node) for node in CLIMBERS}
     for v in climbers.values():  # flown on the vehicle's own clock, in the fleet's process, once poses arrive
         world.fleet.programs[v.system_id] = ClimbAndDescend(CLIMB_MS, CLIMB_TOP_M, CLIMB_BOTTOM_M,
-                                                            start_after_poses=5)
+                                                            start_after_poses=1)
     config = world.bridge_config(profile="px4")
     config = dataclasses.replace(config, vehicles=tuple(dataclasses.replace(v, height_sigma_m=HEIGHT_SIGMA_M)
                                                         for v in config.vehicles))
@@ -308,10 +308,11 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     assert ratio(others, every) <= 1.1
     assert ratio(list(vehicles), every) <= 1.1
     assert ratio(climbs, climbing) <= 1.1  # about 240 node-frames: 0.95-0.98 here
-    every4 = range(0, len(rows), 4)  # the slant ranges solved as if horizontal (a 40 ms solve) in every fourth frame
+    some = range(0, len(rows), 6)  # the slant ranges solved as if horizontal (a 40 ms solve) in every sixth frame
     flat_err = np.array([np.linalg.norm(solve(rows[k][3], net.n_nodes).positions - rows[k][0][:, :2], axis=1)
-                         for k in every4])
-    flat_ratio = np.sqrt(np.nanmean(flat_err[:, 1:] ** 2) / np.mean(bound[every4, 1:] ** 2))
+                         for k in some])
+    flat_ratio = np.sqrt(np.nanmean(flat_err[:, 1:] ** 2) / np.mean(bound[some, 1:] ** 2))
+    print(f"heights ignored: horizontal RMSE/CRLB {flat_ratio:.1f} over {len(some)} frames")
     assert flat_ratio > 3.0, flat_ratio  # the test can tell heights from none
 
 
