@@ -239,7 +239,9 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
             fleet_t, stepped, _, _ = climbers[CLIMBERS[0]].kinematics()
             for k, up in enumerate(truth[list(CLIMBERS), 2]):
                 topped[k] |= up > CLIMB_TOP_M - 0.1
-                landed[k] |= topped[k] and up < CLIMB_BOTTOM_M + 0.05
+                if topped[k] and up < CLIMB_BOTTOM_M + 0.05 and k not in landed:
+                    landed[k] = stepped  # the wall time it was down
+            last["t"] = frame.t
             if frame.index < 5:
                 return
             rows.append((truth, sol.positions.copy(), sol.flags.copy(), bridge.assembler.node_ranges(frame, None),
@@ -247,10 +249,10 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
                          max(time.time() - bridge.vehicle_links[k].latest(k + 1, "LOCAL_POSITION_NED")._timestamp
                              for k in vehicles), stepped - fleet_t, time.monotonic() - frame.t))
 
-        topped, landed = [False] * len(CLIMBERS), [False] * len(CLIMBERS)
+        topped, landed, last = [False] * len(CLIMBERS), {}, {"t": -math.inf}
         bridge.listeners.append(sample)
-        try:  # until the climbers are down again (about 12 s), however slowly a loaded machine gets there
-            bridge.run(lambda: all(landed), duration_s=90.0)
+        try:  # until the frames reach the climbers' landing (about 12 s), however late a loaded machine gets there
+            bridge.run(lambda: len(landed) == len(CLIMBERS) and last["t"] >= max(landed.values()), duration_s=90.0)
         finally:
             bridge.close()
     lag = np.array([r[9] for r in rows])
@@ -262,8 +264,11 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     # with telemetry 1.5 periods old, would be left out
     slip = np.array([r[8] for r in rows])
     steady = np.array([abs(slip[k] - slip[max(k - 10, 0)]) < 0.02 for k in range(len(rows))])
-    live = (np.array([r[7] for r in rows]) < 0.15) & steady
-    assert live.mean() > 0.7, live.mean()
+    # a frame handled more than staleness_s + period_s after its time is reduced as if just ranged (the
+    # bridge's live-clock rule): a starved bridge process, outside what the heights reduction promises
+    in_time = lag <= config.staleness_s + config.period_s
+    live = (np.array([r[7] for r in rows]) < 0.15) & steady & in_time
+    assert live.mean() > 0.7, (live.mean(), "handled in time", in_time.mean())
     rows = [r for r, keep in zip(rows, live, strict=True) if keep]
     bounds = [horizontal_bound(r[0], net, config.sigma_m, height_sigmas, r[4]) for r in rows]
     heights = np.array([r[0][:, 2] for r in rows])
@@ -285,9 +290,6 @@ def test_closed_loop_heights_from_local_position_ned() -> None:
     bound = np.array(bounds)
     good = flags == 0
     withheld = {f.name: int(((flags[:, 1:] & f.value) != 0).sum()) for f in NodeFlag if f.value}
-    # a frame handled more than staleness_s + period_s after its time is reduced as if just ranged (the
-    # bridge's live-clock rule), a climber's height then off by that lag: INCONSISTENT (the checks above
-    # left the bridge's thread so that a loaded machine does not make it fall behind)
     assert good[:, 1:].mean() > 0.9, ("most frames published", good[:, 1:].mean(), withheld,
                                       dict(bridge.stats.stale_heights), "lag s", np.percentile(lag, [50, 90, 100]))
     assert np.isfinite(bound[good]).all()  # nothing published that its frame's ranges cannot place
