@@ -25,9 +25,15 @@ from typing import IO
 from uwb2mav.bridge_config import BridgeConfig
 from uwb2mav.io.offline import FlagCounts
 from uwb2mav.io.sources import RangeSource
-from uwb2mav.mavlink.mav import MavLink
+from uwb2mav.mavlink.mav import LinkHub, MavLink
 from uwb2mav.mavlink.publisher import ground_station_messages, pose_message, pose_of, with_velocity
-from uwb2mav.mavlink.telemetry import StreamKeeper, VehicleState, streams_for
+from uwb2mav.mavlink.telemetry import (
+    GROUND_STATION_MESSAGES,
+    VEHICLE_MESSAGES,
+    StreamKeeper,
+    VehicleState,
+    streams_for,
+)
 from uwb2mav.network import Pair
 from uwb2mav.ranges import Range
 from uwb2mav.solver.assembler import Frame, FrameAssembler
@@ -129,16 +135,22 @@ class Bridge:
         allow = set(config.allow_sysids) if config.allow_sysids is not None else None
         self.vehicle_links: dict[int, MavLink] = {
             v.node: MavLink(v.link, config.system_id, signing_key=config.signing_key, allow_sysids=allow,
-                            name=f"vehicle{v.node}")
+                            name=f"vehicle{v.node}", accept=VEHICLE_MESSAGES)
             for v in config.vehicles
         }
         self.vehicle_states: dict[int, VehicleState] = {
             v.node: VehicleState(self.vehicle_links[v.node], v.system_id, f"{v.node} (system {v.system_id})")
             for v in config.vehicles
         }
-        self.streams = StreamKeeper(self.vehicle_states, {v.node: streams_for(v.profile) for v in config.vehicles})
+        self.streams = StreamKeeper(self.vehicle_states, {v.node: streams_for(v.profile) for v in config.vehicles},
+                                    quiet={v.node: v.quiet_streams for v in config.vehicles})
         self.gcs_links = [MavLink(g.link, config.system_id, signing_key=config.signing_key, allow_sysids=allow,
-                                  name=f"gcs{i}") for i, g in enumerate(config.ground_stations)]
+                                  name=f"gcs{i}", accept=GROUND_STATION_MESSAGES)
+                          for i, g in enumerate(config.ground_stations)]
+        self.hub: LinkHub | None = None
+        self.shared_reader = True
+        """``start`` reads every link from one ``LinkHub`` thread (False: a reader and a heartbeat
+        thread per link)."""
         self._gcs_next = [0.0] * len(self.gcs_links)
         self.listeners: list[Callable[[Frame, Solution], None]] = []
         self.last_solution: Solution | None = None
@@ -155,11 +167,16 @@ class Bridge:
         self._next_publish: float | None = None
 
     def start(self) -> Bridge:
-        """Start the links' threads; everything alive now (modules, configuration, links) moves
-        out of the garbage collector's view (``gc.freeze``), so that a full collection in the
-        loop walks only what the loop made (about 20 ms per collection otherwise); ``close`` undoes it."""
-        for link in [*self.vehicle_links.values(), *self.gcs_links]:
-            link.start(self.config.heartbeat_hz)
+        """Start reading the links (one ``LinkHub`` thread for all, with their heartbeats); everything
+        alive now (modules, configuration, links) moves out of the garbage collector's view
+        (``gc.freeze``), so that a full collection in the loop walks only what the loop made
+        (about 20 ms per collection otherwise); ``close`` undoes it."""
+        links = [*self.vehicle_links.values(), *self.gcs_links]
+        if self.shared_reader:
+            self.hub = LinkHub(links, self.config.heartbeat_hz).start()
+        else:
+            for link in links:
+                link.start(self.config.heartbeat_hz)
         self.streams.start()
         gc.freeze()
         return self
@@ -450,6 +467,8 @@ class Bridge:
 
     def close(self) -> None:
         self.streams.stop()
+        if self.hub is not None:
+            self.hub.stop()
         if self.source is not None:
             self.source.close()
         for link in [*self.vehicle_links.values(), *self.gcs_links]:

@@ -37,6 +37,9 @@
     z_m = 0.0               # fixed altitude above the frame, metres (z up)
     z_variance_m2 = 0.01
     heartbeat_hz = 1.0
+    quiet_streams = false   # true: ask each vehicle to stop the messages the bridge does not read
+                            # (SET_MESSAGE_INTERVAL -1); only on a port of the bridge's own, not one
+                            # a router shares with a ground station; per vehicle overridable
     signing_key = "mav.key" # optional: 32 bytes or 64 hex digits; every link signs
     allow_sysids = [1, 2]   # optional: accept messages only from these system ids
 
@@ -101,6 +104,8 @@ class VehicleLink:
     node's height in the network file."""
     height_sigma_m: float = 0.1
     """Standard deviation of the live height, metres."""
+    quiet_streams: bool = False
+    """Ask the vehicle to stop the messages the bridge does not read (``StreamKeeper`` quiet)."""
 
 
 @dataclass(frozen=True)
@@ -219,6 +224,7 @@ def load_bridge_config(path: str | Path, source_override: str | None = None, lin
     z_m = mav.float("z_m", 0.0)
     z_var = mav.float("z_variance_m2", 0.01, lo=0.0)
     heartbeat = mav.float("heartbeat_hz", 1.0, lo=0.0, hi=50.0)
+    quiet = mav.bool("quiet_streams", False)
     key_name = mav.str("signing_key", None)
     key = load_signing_key(_path(base, key_name)) if key_name else None
     allow = mav.raw("allow_sysids", None)
@@ -251,7 +257,7 @@ def load_bridge_config(path: str | Path, source_override: str | None = None, lin
                            "no live-height key with height_source = 'network' (the network file gives the height)")
         vehicles.append(VehicleLink(node, with_baudrate(vt.str("link"), baudrate), sysid, v_profile, v_message,
                                     height_source, takeoff,
-                                    height_sigma))
+                                    height_sigma, vt.bool("quiet_streams", quiet)))
         vt.reject_unknown()
     station_tables = root.tables("ground_stations", optional=True)
     station_tables += [_OptionTable({"link": spec}, f"--gcs {spec}") for spec in ground_stations or []]

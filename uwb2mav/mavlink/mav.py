@@ -1,14 +1,24 @@
-"""MAVLink 2 links: one pymavlink connection, a reader thread, serialised sends, heartbeat.
+"""MAVLink 2 links: one pymavlink connection, a reader, serialised sends, heartbeat.
 
 MAVLINK20 is set before pymavlink is first imported, so every connection of the process
 speaks MAVLink 2 with the ardupilotmega dialect (which includes common). pymavlink is not
 thread-safe: one thread reads each connection and a lock serialises everything written.
+
+Reading: the link takes the transport's bytes itself (``conn.recv``) and cuts them into
+frames by their headers (MAVLink 1: 0xFE, length, seq, system, component, id: 6 + length + 2
+bytes; MAVLink 2: 0xFD, length, incompat flags, compat flags, seq, system, component, 3-byte
+id: 10 + length + 2 bytes, + 13 when incompat flag 0x01 says signed). Only the message ids in
+``accept`` are handed to pymavlink's ``decode`` (CRC, signature, unpacking); the rest an
+autopilot streams by default (PX4's onboard mode alone sends some 400 messages a second) are
+counted by id and dropped unread. ``LinkHub`` reads several links from one thread, waiting
+on all their descriptors at once (``select``), and sends their heartbeats.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -28,6 +38,20 @@ log = logging.getLogger(__name__)
 
 BRIDGE_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 MessageHandler = Callable[[Any], None]
+RECV_BYTES = 65535
+"""Bytes asked of the transport per read (one UDP datagram, or what a stream has buffered)."""
+_V1, _V2 = mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2
+
+
+def message_ids(names: Any) -> frozenset[int]:
+    """The MAVLink message ids of message names ("ATTITUDE", ...); ValueError for an unknown name."""
+    ids = set()
+    for name in names:
+        msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
+        if msg_id is None:
+            raise ValueError(f"no MAVLink message {name!r}")
+        ids.add(int(msg_id))
+    return frozenset(ids)
 
 
 def load_signing_key(path: str | Path) -> bytes:
@@ -67,6 +91,12 @@ class LinkStats:
     """Messages from system ids outside the allow-list, or failing the signature check."""
     last_rx: float = 0.0
     by_type: dict[str, int] = field(default_factory=dict)
+    skipped: int = 0
+    """Frames dropped undecoded: their message id is not in the link's ``accept``."""
+    skipped_ids: dict[int, int] = field(default_factory=dict)
+    """Per message id: frames skipped (what the peer streams that nobody here reads)."""
+    bad_bytes: int = 0
+    """Bytes between frames that start no frame (line noise, a resynchronisation)."""
 
 
 class MavLink:
@@ -75,18 +105,21 @@ class MavLink:
     ``url`` is a pymavlink connection string (udpout:host:port, udpin:host:port, tcp:host:port,
     /dev/ttyUSB0,57600 ...). Messages from system ids not in ``allow_sysids`` (when given) are
     dropped and counted. With ``signing_key``, outgoing messages are signed and unsigned or
-    badly signed incoming ones are rejected.
+    badly signed incoming ones are rejected. ``accept``: the message names decoded (None:
+    all); others are skipped unread, and so never checked for their signature or system id.
     """
 
     def __init__(self, url: str, source_system: int, source_component: int = BRIDGE_COMPONENT,
                  signing_key: bytes | None = None, allow_sysids: set[int] | None = None,
-                 name: str = "") -> None:
+                 name: str = "", accept: Any = None) -> None:
         self.url = url
         self.name = name or url
         self.source_system = source_system
         self.source_component = source_component
         self.allow_sysids = allow_sysids
         self.stats = LinkStats()
+        self.accept: frozenset[int] | None = None if accept is None else message_ids(accept)
+        self._rxbuf = bytearray()
         self._lock = threading.Lock()
         self._handlers: list[MessageHandler] = []
         self._latest: dict[tuple[int, str], Any] = {}
@@ -107,8 +140,12 @@ class MavLink:
     def mav(self) -> Any:
         return self.conn.mav
 
-    def start(self, heartbeat_hz: float = 1.0, heartbeat: Callable[[], None] | None = None) -> MavLink:
-        self._reader.start()
+    def start(self, heartbeat_hz: float = 1.0, heartbeat: Callable[[], None] | None = None,
+              reader: bool = True) -> MavLink:
+        """Start this link's own reader thread (unless ``reader`` is False: a ``LinkHub`` reads
+        it) and heartbeat thread (``heartbeat_hz`` 0: none)."""
+        if reader:
+            self._reader.start()
         if heartbeat_hz > 0:
             beat = heartbeat or self.send_heartbeat
             self._heartbeat = threading.Thread(target=self._beat, args=(beat, 1.0 / heartbeat_hz),
@@ -189,32 +226,95 @@ class MavLink:
 
     def _read_loop(self) -> None:
         while not self._stop.is_set():
+            if self.conn.fd is None:  # no descriptor to wait on (a serial port on Windows)
+                time.sleep(0.01)
+            else:
+                try:
+                    select.select([self.conn.fd], [], [], 0.2)
+                except (OSError, ValueError) as exc:
+                    log.debug("%s: wait failed: %s", self.name, exc)
+                    time.sleep(0.05)
+                    continue
+            self.poll()
+
+    def poll(self, max_reads: int = 64) -> int:
+        """Read what the transport has now (up to ``max_reads`` reads, without waiting) and handle
+        every complete frame in it; the reads made."""
+        reads = 0
+        while reads < max_reads:
             try:
-                msg = self.conn.recv_match(blocking=True, timeout=0.2)
+                data = self.conn.recv(RECV_BYTES)
             except (OSError, ValueError) as exc:
                 log.debug("%s: receive failed: %s", self.name, exc)
                 time.sleep(0.05)
+                break
+            if not data:
+                break
+            reads += 1
+            self._frames(data)
+        return reads
+
+    def _frames(self, data: bytes | bytearray | str) -> None:
+        buf = self._rxbuf
+        buf += data.encode("latin-1") if isinstance(data, str) else data
+        accept, stats = self.accept, self.stats
+        i, n = 0, len(buf)
+        while i < n:
+            magic = buf[i]
+            if magic == _V2:
+                if n - i < 10:
+                    break
+                total = 12 + buf[i + 1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if buf[i + 2] & 1 else 0)
+                msg_id = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+            elif magic == _V1:
+                if n - i < 6:
+                    break
+                total = 8 + buf[i + 1]
+                msg_id = buf[i + 5]
+            else:
+                nxt = min((k for k in (buf.find(_V2, i + 1), buf.find(_V1, i + 1)) if k >= 0), default=n)
+                stats.bad_bytes += nxt - i
+                i = nxt
                 continue
-            if msg is None:
-                continue
-            kind = msg.get_type()
-            if kind == "BAD_DATA":
-                self.stats.rejected += 1
-                continue
-            sysid = msg.get_srcSystem()
-            if self.allow_sysids is not None and sysid not in self.allow_sysids:
-                self.stats.rejected += 1
-                continue
-            self.stats.received += 1
-            self.stats.last_rx = time.monotonic()
-            self.stats.by_type[kind] = self.stats.by_type.get(kind, 0) + 1
-            self._latest[(sysid, kind)] = msg
-            if kind == "COMMAND_ACK":
-                with self._ack_cond:
-                    self._acks[(sysid, int(msg.command))] = msg
-                    self._ack_cond.notify_all()
-            for handler in self._handlers:
-                handler(msg)
+            if n - i < total:
+                break
+            if accept is None or msg_id in accept:
+                self._decoded(buf[i:i + total])
+            else:
+                stats.skipped += 1
+                stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
+            i += total
+        del buf[:i]
+
+    def _decoded(self, frame: bytearray) -> None:
+        try:
+            msg = self.conn.mav.decode(frame)
+        except mavlink.MAVError as exc:  # CRC, length, signature
+            self.stats.rejected += 1
+            log.debug("%s: bad frame: %s", self.name, exc)
+            return
+        msg._timestamp = time.time()
+        self._dispatch(msg)
+
+    def _dispatch(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.stats.rejected += 1
+            return
+        sysid = msg.get_srcSystem()
+        if self.allow_sysids is not None and sysid not in self.allow_sysids:
+            self.stats.rejected += 1
+            return
+        self.stats.received += 1
+        self.stats.last_rx = time.monotonic()
+        self.stats.by_type[kind] = self.stats.by_type.get(kind, 0) + 1
+        self._latest[(sysid, kind)] = msg
+        if kind == "COMMAND_ACK":
+            with self._ack_cond:
+                self._acks[(sysid, int(msg.command))] = msg
+                self._ack_cond.notify_all()
+        for handler in self._handlers:
+            handler(msg)
 
     @property
     def badsig_count(self) -> int:
@@ -231,3 +331,49 @@ class MavLink:
                 self.conn.close()
             except OSError:
                 pass
+
+
+class LinkHub:
+    """Reads several links from one thread (``select`` over their descriptors, each drained
+    when readable) and sends their heartbeats at ``heartbeat_hz``: one thread, and one wake-up
+    for everything that arrived together, instead of two threads a link. A link without a
+    descriptor (a serial port on Windows) gets its own reader thread."""
+
+    def __init__(self, links: list[MavLink], heartbeat_hz: float = 1.0) -> None:
+        self.links = list(links)
+        self.heartbeat_hz = heartbeat_hz
+        self.wakeups = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mav-hub", daemon=True)
+
+    def start(self) -> LinkHub:
+        for link in self.links:
+            link.start(heartbeat_hz=0, reader=link.conn.fd is None)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        period = 1.0 / self.heartbeat_hz if self.heartbeat_hz > 0 else None
+        next_beat = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if period is not None and now >= next_beat:
+                for link in self.links:
+                    link.send_heartbeat()
+                next_beat = max(next_beat + period, now)
+            wait = 0.2 if period is None else min(0.2, max(next_beat - time.monotonic(), 0.0))
+            by_fd = {link.conn.fd: link for link in self.links if link.conn.fd is not None}
+            try:
+                ready = select.select(list(by_fd), [], [], wait)[0]
+            except (OSError, ValueError) as exc:  # a descriptor closed under us (a TCP reconnect)
+                log.debug("mav-hub: wait failed: %s", exc)
+                ready = list(by_fd)
+                self._stop.wait(0.05)
+            self.wakeups += 1
+            for fd in ready:
+                by_fd[fd].poll()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)

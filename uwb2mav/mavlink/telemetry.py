@@ -6,10 +6,19 @@ mode, arming, estimator flags, landed state and pose, with the monotonic time ea
 A reboot shows as the boot time (``time_boot_ms``) running backwards. STATUSTEXT is logged
 with the vehicle's system id.
 
-``StreamKeeper`` asks every vehicle for the messages the bridge and the flight read
-(MAV_CMD_SET_MESSAGE_INTERVAL), because ArduPilot streams nothing on a port whose SRn_* /
-MAVn_* rates are 0 (the default on all but the first telemetry port); it asks again when
-one stops arriving or the vehicle rebooted.
+``StreamKeeper`` asks every vehicle for the messages the bridge and the flight read, at the
+rates they need (MAV_CMD_SET_MESSAGE_INTERVAL), once it hears the vehicle, because ArduPilot
+Copter streams nothing on a port whose MAVn_* / SRn_* rates are 0 (its default on every port,
+libraries/GCS_MAVLink/GCS_MAVLink_Parameters.cpp) and PX4 streams what its port's mode
+says (onboard mode: ATTITUDE at 100 Hz, LOCAL_POSITION_NED at 30 Hz among some 30 others,
+src/modules/mavlink/mavlink_main.cpp ``configure_streams_to_default``); it asks again when one
+stops arriving or the vehicle rebooted (neither autopilot keeps an interval over a reboot).
+With ``quiet`` it also asks the vehicle to stop (interval -1) every message its link skipped
+undecoded (``VEHICLE_MESSAGES``: nothing here reads it). Both autopilots honour -1 for a
+message they stream (ArduPilot ``GCS_MAVLINK::set_message_interval``: "minus-one is stop
+sending"; PX4 ``MavlinkReceiver::set_message_interval``: a negative interval stops the
+stream, HEARTBEAT refused). That is for a link of the bridge's own: a port shared with a
+ground station through a router loses those messages for the station too.
 """
 
 from __future__ import annotations
@@ -25,6 +34,13 @@ from typing import Any
 from uwb2mav.mavlink.mav import MavLink, mavlink
 
 log = logging.getLogger(__name__)
+
+VEHICLE_MESSAGES = frozenset({"HEARTBEAT", "EKF_STATUS_REPORT", "EXTENDED_SYS_STATE", "SYS_STATUS",
+                              "LOCAL_POSITION_NED", "ATTITUDE", "STATUSTEXT", "COMMAND_ACK"})
+"""The messages read from a vehicle's link (``VehicleState``, commands' ACKs); a vehicle's
+``MavLink`` decodes only these (``accept``)."""
+GROUND_STATION_MESSAGES = frozenset({"HEARTBEAT", "COMMAND_ACK"})
+"""The messages decoded from a ground station's link (nothing else is read from one)."""
 
 NEEDED_STREAMS: dict[str, float] = {"ATTITUDE": 20.0, "LOCAL_POSITION_NED": 10.0, "EKF_STATUS_REPORT": 2.0,
                                     "EXTENDED_SYS_STATE": 2.0, "SYS_STATUS": 1.0}
@@ -124,15 +140,22 @@ class VehicleState:
 
 
 class StreamKeeper:
-    """Asks each vehicle for ``streams`` until they arrive, and again when they stop or it reboots."""
+    """Asks each vehicle for ``streams`` at their rates once it is heard, again when one stops
+    or it reboots; with ``quiet`` (per vehicle key) asks it to stop what its link skips."""
+
+    QUIET_PER_ROUND = 8
+    """Stop requests sent per vehicle per round (the needed streams are asked first)."""
 
     def __init__(self, states: Mapping[int, VehicleState], streams: Mapping[int, Mapping[str, float]] | None = None,
-                 period_s: float = 0.5) -> None:
+                 period_s: float = 0.5, quiet: Mapping[int, bool] | None = None) -> None:
         self.states = states
         self.streams = {k: dict(NEEDED_STREAMS if streams is None else streams.get(k, {})) for k in states}
         self.period_s = period_s
+        self.quiet = {k: bool(quiet.get(k, False)) if quiet is not None else False for k in states}
         self.requests: dict[int, int] = dict.fromkeys(states, 0)
         self.refused: dict[int, list[str]] = {k: [] for k in states}
+        self.silenced: dict[int, dict[int, int | None]] = {k: {} for k in states}
+        """Per vehicle: message id -> the MAV_RESULT of the request to stop it (None: no ACK)."""
         self._asked: dict[tuple[int, str], float] = {}
         self._reboots: dict[int, int] = dict.fromkeys(states, 0)
         self._stop = threading.Event()
@@ -168,12 +191,14 @@ class StreamKeeper:
                     continue  # nobody there to ask yet
                 rebooted = state.reboots != self._reboots[key]
                 self._reboots[key] = state.reboots
+                if rebooted:
+                    self.silenced[key].clear()
                 for name, rate in self.streams[key].items():
                     if self._stop.is_set():
                         return
                     asked = self._asked.get((key, name), -math.inf)
                     stale = state.age(name) > self._allowed_gap(rate)
-                    if not (rebooted or (stale and time.monotonic() - asked > 2.0)):
+                    if not (rebooted or asked == -math.inf or (stale and time.monotonic() - asked > 2.0)):
                         continue
                     self._asked[(key, name)] = time.monotonic()
                     msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
@@ -181,3 +206,17 @@ class StreamKeeper:
                     result = state.link.request_interval(state.system_id, msg_id, rate, timeout_s=0.5)
                     if result is not None and result != mavlink.MAV_RESULT_ACCEPTED:
                         self.refused[key].append(name)
+                if self.quiet[key]:
+                    self._quieten(key, state)
+
+    def _quieten(self, key: int, state: VehicleState) -> None:
+        """Ask the vehicle to stop up to QUIET_PER_ROUND of the messages its link skipped (each
+        once per boot: a message it keeps sending after a refusal is not streamed, and costs
+        only its skipping)."""
+        done = self.silenced[key]
+        todo = [m for m in list(state.link.stats.skipped_ids) if m not in done][:self.QUIET_PER_ROUND]
+        for msg_id in todo:
+            if self._stop.is_set():
+                return
+            self.requests[key] += 1
+            done[msg_id] = state.link.request_interval(state.system_id, msg_id, 0.0, timeout_s=0.5)
