@@ -59,8 +59,17 @@ Commands, modes and the estimator's start (the rules the flight sequencing must 
   (``reboot()`` or MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN when disarmed) comes back disarmed in
   the boot mode with the estimator restarted, boot time from 0 and message intervals set
   by SET_MESSAGE_INTERVAL forgotten. With ``stream_on_request`` only HEARTBEAT goes out
-  until asked (ArduPilot's SRn_* / MAVn_* rates default to 0 on a port that is not the
-  first telemetry port).
+  until asked (ArduPilot Copter's MAVn_* / SRn_* rates all default to 0,
+  libraries/GCS_MAVLink/GCS_MAVLink_Parameters.cpp: ``ARDUPILOT_COPTER_STREAMS``). With
+  ``default_streams`` the vehicle streams those messages at those rates from boot, those it
+  does not model with zero fields: ``PX4_ONBOARD_STREAMS`` is what PX4 sends on a port in
+  onboard mode (the default of TELEM2), some 350 messages a second.
+- SET_MESSAGE_INTERVAL, as each autopilot handles it (``_set_interval``). ArduPilot
+  (GCS_Common.cpp ``set_message_interval``): param2 as an integer; -1 stops the message, 0
+  restores its default (FAILED when it has none), below 1000 us is 1 ms, above 60 s is 60 s,
+  else whole milliseconds; a message it has no sender for is DENIED. PX4
+  (mavlink_receiver.cpp ``set_message_interval``): HEARTBEAT and messages without a stream
+  FAILED; a negative interval stops the stream, 0 restores the mode's default rate.
 
 Every command is recorded (``commands``) with the vehicle's state when it arrived and the
 result it was answered with, so tests can check that no command came before its
@@ -101,6 +110,29 @@ EKF_NO_POSITION_FLAGS = mavlink.EKF_ATTITUDE | mavlink.EKF_POS_VERT_ABS | mavlin
 PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
 DEFAULT_RATES = {"LOCAL_POSITION_NED": 10.0, "ATTITUDE": 10.0, "SYS_STATUS": 1.0, "HEARTBEAT": 1.0,
                  "EKF_STATUS_REPORT": 2.0, "EXTENDED_SYS_STATE": 2.0}
+MODELLED = frozenset(DEFAULT_RATES)
+"""Messages the mock fills from its state; any other streamed message goes out with zero fields."""
+ARDUPILOT_COPTER_STREAMS = {"HEARTBEAT": 1.0}
+"""ArduPilot Copter's streams on any port before a request: every MAVn_* rate defaults to 0."""
+PX4_ONBOARD_STREAMS = {
+    "HEARTBEAT": 1.0, "TIMESYNC": 10.0, "HIGHRES_IMU": 50.0, "LOCAL_POSITION_NED": 30.0, "ATTITUDE": 100.0,
+    "ALTITUDE": 10.0, "ODOMETRY": 30.0, "ATTITUDE_QUATERNION": 50.0, "ATTITUDE_TARGET": 10.0,
+    "BATTERY_STATUS": 0.5, "ESTIMATOR_STATUS": 1.0, "EXTENDED_SYS_STATE": 5.0, "HOME_POSITION": 0.5,
+    "NAV_CONTROLLER_OUTPUT": 10.0, "PING": 1.0, "POSITION_TARGET_LOCAL_NED": 10.0, "SERVO_OUTPUT_RAW": 10.0,
+    "SYS_STATUS": 5.0, "SYSTEM_TIME": 1.0, "VFR_HUD": 10.0, "VIBRATION": 0.5}
+"""PX4's default streams in onboard mode (src/modules/mavlink/mavlink_main.cpp
+``configure_streams_to_default``, MAVLINK_MODE_ONBOARD) for a vehicle navigating on external
+vision: those that send only on an event or for a sensor it lacks (camera, ADS-B, collision,
+distance, optical flow, obstacle, ESC, mount, GPS, global position, RC, wind, debug) left out."""
+ARDUPILOT_SENDERS = frozenset({
+    "HEARTBEAT", "RAW_IMU", "SCALED_IMU2", "SCALED_IMU3", "SCALED_PRESSURE", "SCALED_PRESSURE2",
+    "SCALED_PRESSURE3", "SYS_STATUS", "POWER_STATUS", "MEMINFO", "MISSION_CURRENT", "GPS_RAW_INT",
+    "NAV_CONTROLLER_OUTPUT", "FENCE_STATUS", "POSITION_TARGET_GLOBAL_INT", "GLOBAL_POSITION_INT",
+    "LOCAL_POSITION_NED", "SERVO_OUTPUT_RAW", "RC_CHANNELS", "ATTITUDE", "AHRS2", "PID_TUNING", "VFR_HUD",
+    "AHRS", "WIND", "DISTANCE_SENSOR", "SYSTEM_TIME", "BATTERY_STATUS", "EKF_STATUS_REPORT", "VIBRATION",
+    "EXTENDED_SYS_STATE", "ATTITUDE_QUATERNION", "HOME_POSITION", "GPS_GLOBAL_ORIGIN", "TIMESYNC"})
+"""Messages ArduPilot has a sender for (its ap_message ids, the stream groups of
+GCS_MAVLink_Parameters.cpp and a few more): SET_MESSAGE_INTERVAL for any other is DENIED."""
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -163,7 +195,7 @@ class MockVehicle:
                  position_ned: tuple[float, float, float] = (0.0, 0.0, 0.0), yaw_rad: float = 0.0,
                  rates_hz: dict[str, float] | None = None, limits: Limits | None = None,
                  faults: Faults | None = None, seed: int = 0, ekf_start_s: float = 3.0,
-                 stream_on_request: bool = False) -> None:
+                 stream_on_request: bool = False, default_streams: dict[str, float] | None = None) -> None:
         if flavour not in ("ardupilot", "px4"):
             raise ValueError("flavour: 'ardupilot' or 'px4'")
         self.system_id = system_id
@@ -173,6 +205,8 @@ class MockVehicle:
         self.faults = faults or Faults()
         self.ekf_start_s = ekf_start_s
         self.stream_on_request = stream_on_request
+        self.default_streams = dict(default_streams) if default_streams is not None else None
+        self._fillers: dict[str, Any] = {}
         self.arm_refusals = 0
         """Refuse this many more arming attempts with "Arm: Gyros inconsistent" (a cold IMU)."""
         self.rng = random.Random(seed * 1000 + system_id)
@@ -201,8 +235,13 @@ class MockVehicle:
     def _boot(self) -> None:
         """Power-on state: disarmed in the boot mode, estimator restarting, default streams."""
         self.boot_t = self.t
-        self.rates = {"HEARTBEAT": 1.0} if self.stream_on_request else dict(DEFAULT_RATES)
+        if self.default_streams is not None:
+            self.rates = {"HEARTBEAT": 1.0, **self.default_streams}
+        else:
+            self.rates = {"HEARTBEAT": 1.0} if self.stream_on_request else dict(DEFAULT_RATES)
         self.rates.update(self._rates_override)
+        self.boot_rates = dict(self.rates)
+        """The streams after boot (what an interval of 0 restores)."""
         self._next_send = dict.fromkeys(self.rates, self.t)
         self.offset = np.zeros(3)
         """estimate minus truth"""
@@ -472,12 +511,7 @@ class MockVehicle:
                 self.text(mavlink.MAV_SEVERITY_INFO, "Landing at current position")
             return result
         if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            name = mavlink.mavlink_map[int(p[0])].msgname if int(p[0]) in mavlink.mavlink_map else None
-            if name is None:
-                return mavlink.MAV_RESULT_DENIED
-            self.rates[name] = 0.0 if p[1] < 0 else (1e6 / p[1] if p[1] > 0 else DEFAULT_RATES.get(name, 1.0))
-            self._next_send.setdefault(name, self.t)
-            return mavlink.MAV_RESULT_ACCEPTED
+            return self._set_interval(int(p[0]), float(p[1]))
         if command == mavlink.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
             if self.armed:
                 return mavlink.MAV_RESULT_FAILED
@@ -489,6 +523,47 @@ class MockVehicle:
                 return None
             return mavlink.MAV_RESULT_UNSUPPORTED
         return mavlink.MAV_RESULT_UNSUPPORTED
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL by the autopilot's rules (see the module docstring)."""
+        entry = mavlink.mavlink_map.get(msg_id)
+        name = entry.msgname if entry is not None else None
+        if self.flavour == "px4":
+            streams = PX4_ONBOARD_STREAMS.keys() | MODELLED | self.boot_rates.keys()
+            if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT or name is None or name not in streams:
+                return mavlink.MAV_RESULT_FAILED
+            if interval_us < -1e-5:
+                rate = 0.0
+            elif interval_us > 1e-5:
+                rate = 1e6 / interval_us
+            else:
+                rate = self.boot_rates.get(name, 0.0)
+        else:
+            if name is None or name not in ARDUPILOT_SENDERS | self.boot_rates.keys():
+                return mavlink.MAV_RESULT_DENIED
+            us = int(interval_us)
+            if us == 0:
+                if name not in self.boot_rates and name not in DEFAULT_RATES:
+                    return mavlink.MAV_RESULT_FAILED
+                rate = self.boot_rates.get(name, DEFAULT_RATES.get(name, 0.0))
+            elif us == -1:
+                rate = 0.0
+            else:
+                rate = 1000.0 / (1 if us < 1000 else 60000 if us > 60_000_000 else us // 1000)
+        self.rates[name] = rate
+        self._next_send.setdefault(name, self.t)
+        return mavlink.MAV_RESULT_ACCEPTED
+
+    def _filler(self, name: str) -> Any:
+        """A message ``name`` with every field zero (or empty), for a stream the mock does not model."""
+        msg = self._fillers.get(name)
+        if msg is None:
+            cls = mavlink.mavlink_map[getattr(mavlink, f"MAVLINK_MSG_ID_{name}")]
+            types = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
+            lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+            msg = self._fillers[name] = cls(**{f: b"" if types[f] == "char" else [0] * lengths[f] if lengths[f] else 0
+                                               for f in cls.fieldnames})
+        return msg
 
     def _takeoff(self, alt: float) -> int:
         if self.flavour == "px4":
@@ -649,12 +724,16 @@ class MockVehicle:
             self.true_pos[2] = 0.0
             self.true_vel[2] = min(self.true_vel[2], 0.0)
 
-    def _due(self, name: str) -> bool:
+    def _due(self, name: str) -> int:
+        """How many ``name`` messages are due now (more than one when its rate exceeds the step rate)."""
         rate = self.rates.get(name, 0.0)
-        if rate <= 0 or self.t < self._next_send.get(name, self.t):
-            return False
-        self._next_send[name] = self.t + 1.0 / rate
-        return True
+        due_at = self._next_send.get(name, self.t)
+        if rate <= 0 or self.t < due_at:
+            return 0
+        period = 1.0 / rate
+        count = 1 + int((self.t - due_at) / period)
+        self._next_send[name] = self.t + period if count == 1 or count > 10 else due_at + count * period
+        return min(count, 10)
 
     def heartbeat(self) -> Any:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
@@ -675,14 +754,16 @@ class MockVehicle:
         boot_ms = int((self.t - self.boot_t) * 1000)
         if self._due("HEARTBEAT"):
             self._send(self.heartbeat())
-        if self._due("LOCAL_POSITION_NED"):
+        if n := self._due("LOCAL_POSITION_NED"):
             e = self.estimate
             v = self.true_vel
-            self._send(self.mav.local_position_ned_encode(boot_ms, e[0], e[1], e[2], v[0], v[1], v[2]))
-        if self._due("ATTITUDE"):
+            for _ in range(n):
+                self._send(self.mav.local_position_ned_encode(boot_ms, e[0], e[1], e[2], v[0], v[1], v[2]))
+        if n := self._due("ATTITUDE"):
             roll = math.atan2(self.accel[1], 9.81)
             pitch = -math.atan2(self.accel[0], 9.81)
-            self._send(self.mav.attitude_encode(boot_ms, roll, pitch, self.yaw, 0.0, 0.0, 0.0))
+            for _ in range(n):
+                self._send(self.mav.attitude_encode(boot_ms, roll, pitch, self.yaw, 0.0, 0.0, 0.0))
         if self._due("SYS_STATUS"):
             health = PREARM if self.position_ok() and (self.flavour == "px4" or self.ev_healthy()) else 0
             self._send(self.mav.sys_status_encode(PREARM, PREARM, health, 500, 12600, -1, -1, 0, 0, 0, 0, 0, 0))
@@ -691,6 +772,10 @@ class MockVehicle:
             self._send(self.mav.ekf_status_report_encode(flags, 0.1, 0.1, 0.1, 0.1, 0.0))
         if self._due("EXTENDED_SYS_STATE"):
             self._send(self.mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state()))
+        for name in self.rates:
+            if name not in MODELLED:
+                for _ in range(self._due(name)):
+                    self._send(self._filler(name))
 
     def _send(self, msg: Any) -> None:
         self._outbox.append((self.t + self.faults.latency_s, msg))
