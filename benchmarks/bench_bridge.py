@@ -1,11 +1,25 @@
 """The bridge end to end, publishing to mock autopilots in another process over real UDP.
 
-Set-up: four compound nodes on the 3 m square, every node a vehicle; four mock ArduPilot
-vehicles (``sitl.vehicle``) run in a child process (as real autopilots are outside the
-bridge's process) and stream their ATTITUDE and LOCAL_POSITION_NED, so every solved frame
-really sends four ODOMETRY datagrams (a pose goes out only with a fresh ATTITUDE) and the
-bridge's reader and heartbeat threads run as in the field; one ground station link gets the
-node view and the health figures at 2 Hz; the positions CSV is written to a temporary file.
+Set-up: four compound nodes on the 3 m square, every node a vehicle; four mock vehicles
+(``sitl.vehicle``) run in a child process (as real autopilots are outside the bridge's
+process) and stream their ATTITUDE and LOCAL_POSITION_NED, so every solved frame really sends
+four ODOMETRY datagrams (a pose goes out only with a fresh ATTITUDE) and the bridge's link
+reader runs as in the field; one ground station link gets the node view and the health
+figures at 2 Hz; the positions CSV is written to a temporary file.
+
+What the vehicles stream decides the readers' cost, so each figure names it:
+- "mock": the mock's own defaults (``sitl.vehicle.DEFAULT_RATES``, 26 messages a second, the
+  streams the bridge reads and no others): what this benchmark used before; lighter than PX4.
+- "ArduPilot Copter": only HEARTBEAT until asked (every MAVn_* rate defaults to 0), then what
+  the bridge asks for (36 a second).
+- "PX4 onboard": PX4's default streams on an onboard-mode port (``PX4_ONBOARD_STREAMS``, some
+  350 a second: ATTITUDE at 100 Hz, HIGHRES_IMU and ATTITUDE_QUATERNION at 50 Hz, ODOMETRY
+  and LOCAL_POSITION_NED at 30 Hz ...), less what the bridge's rate requests lower; with
+  ``quiet_streams`` the bridge asks it to stop the rest.
+"before" runs the previous reader in the same process as the baseline: a pymavlink
+``recv_match`` thread and a heartbeat thread per link, every message decoded, and the rates
+asked only for a stream that is missing; "after" is the bridge as it is (``LinkHub``: one
+thread, only the messages read are decoded, the rates set once a vehicle is heard).
 
 1. Latency, notification bytes in to pose datagrams out: from handing the notification that
    closes a frame to the decoder until the last pose datagram of that frame has been written
@@ -57,11 +71,12 @@ from threadpoolctl import threadpool_limits
 from sitl.dwm_network import ErrorModel, SimulatedNetwork, static_positions
 from sitl.layouts import layout
 from sitl.networks import compound_network
-from sitl.vehicle import free_udp_ports
+from sitl.vehicle import ARDUPILOT_COPTER_STREAMS, PX4_ONBOARD_STREAMS, free_udp_ports
 from uwb2mav.ble.decoding import NotificationDecoder
 from uwb2mav.bridge import Bridge
 from uwb2mav.bridge_config import BridgeConfig, GroundStation, VehicleLink
 from uwb2mav.io.sources import RangeSource
+from uwb2mav.mavlink.mav import MavLink
 from uwb2mav.ranges import Notification, Range
 from uwb2mav.solver import joint, localization
 from uwb2mav.solver.threads import single_thread
@@ -72,9 +87,12 @@ LATENCY_S = 100.0
 """Simulated seconds replayed for the latency percentiles (1000 frames)."""
 BREAKDOWN_S = 40.0
 """Simulated seconds replayed, instrumented, for the stage breakdown."""
-REAL_TIME_S = 30.0
+REAL_TIME_S = 20.0
 """Seconds of the real-time run (CPU share, and latency with the caches as cold as live)."""
 SQUARE = layout("square", 4)
+STREAMS: dict[str, dict[str, float] | None] = {"mock": None, "ArduPilot Copter": ARDUPILOT_COPTER_STREAMS,
+                                               "PX4 onboard": PX4_ONBOARD_STREAMS}
+"""What the mock vehicles stream from boot (None: the mock's DEFAULT_RATES)."""
 
 
 class QueueSource(RangeSource):
@@ -96,13 +114,14 @@ class QueueSource(RangeSource):
         return None if note is None else self.decoder.decode(note)
 
 
-def _vehicles(ports: list[int], pipe: Any) -> None:
-    """Child process: mock ArduPilot vehicles at the layout's NED positions until told to stop;
-    sends back how many pose messages each received."""
+def _vehicles(ports: list[int], pipe: Any, flavour: str, streams: str) -> None:
+    """Child process: mock vehicles at the layout's NED positions until told to stop; sends
+    back how many pose messages each received."""
     from sitl.vehicle import Fleet, MockVehicle
 
     os.nice(10)  # the autopilots run on their own hardware: they must not take the bridge's core here
-    fleet = Fleet([MockVehicle(k + 1, p, "ardupilot", position_ned=(SQUARE[k, 0], -SQUARE[k, 1], 0.0))
+    fleet = Fleet([MockVehicle(k + 1, p, flavour, position_ned=(SQUARE[k, 0], -SQUARE[k, 1], 0.0),
+                               default_streams=STREAMS[streams])
                    for k, p in enumerate(ports)], rate_hz=50.0).start()
     pipe.recv()
     fleet.stop()
@@ -113,11 +132,12 @@ def _vehicles(ports: list[int], pipe: Any) -> None:
 class Vehicles:
     """Four mock vehicles in a child process, listening on free loopback ports."""
 
-    def __init__(self) -> None:
+    def __init__(self, flavour: str = "ardupilot", streams: str = "mock") -> None:
+        self.flavour = flavour
         self.ports = free_udp_ports(4)
         ctx = multiprocessing.get_context("spawn")
         self._pipe, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_vehicles, args=(self.ports, child), daemon=True)
+        self._proc = ctx.Process(target=_vehicles, args=(self.ports, child, flavour, streams), daemon=True)
         self._proc.start()
 
     def stop(self) -> list[int]:
@@ -130,18 +150,49 @@ class Vehicles:
         return received
 
 
-def _bridge(vehicles: Vehicles, gcs_port: int, csv: Path, source_of: Callable) -> Bridge:  # noqa: ANN001
+def _pymavlink_reader(link: MavLink) -> None:
+    """The baseline reader: pymavlink's own ``recv_match`` loop, every message decoded."""
+    while not link._stop.is_set():
+        try:
+            msg = link.conn.recv_match(blocking=True, timeout=0.2)
+        except (OSError, ValueError):
+            time.sleep(0.05)
+            continue
+        if msg is not None:
+            link._dispatch(msg)
+
+
+def _bridge(vehicles: Vehicles, gcs_port: int, csv: Path, source_of: Callable, reader: str = "after",
+            quiet: bool = False) -> Bridge:
     network = compound_network(4)
-    links = tuple(VehicleLink(k, f"udpout:127.0.0.1:{p}", k + 1, "ardupilot", "odometry")
+    links = tuple(VehicleLink(k, f"udpout:127.0.0.1:{p}", k + 1, vehicles.flavour, "odometry", quiet_streams=quiet)
                   for k, p in enumerate(vehicles.ports))
     config = BridgeConfig(network, None, "bench://", links, (GroundStation(f"udpout:127.0.0.1:{gcs_port}"),))
-    bridge = Bridge(config, source_of(network), positions_out=csv).start()
+    bridge = Bridge(config, source_of(network), positions_out=csv)
+    if reader == "after":
+        bridge.start()
+    else:  # the baseline: a reader and a heartbeat thread per link, rates asked only when missing
+        for link in [*bridge.vehicle_links.values(), *bridge.gcs_links]:
+            link.accept = None
+            link.start(config.heartbeat_hz, reader=False)
+            threading.Thread(target=_pymavlink_reader, args=(link,), daemon=True).start()
+        now = time.monotonic()
+        bridge.streams._asked = {(k, name): now for k, streams in bridge.streams.streams.items() for name in streams}
+        bridge.streams.start()
+        gc.freeze()
     deadline = time.monotonic() + 20.0
     while any(s.attitude_rpy(0.5) is None for s in bridge.vehicle_states.values()):
         if time.monotonic() > deadline:
             raise RuntimeError("bench_bridge: no ATTITUDE from the mock vehicles within 20 s")
         time.sleep(0.05)
     return bridge
+
+
+def _rx(bridge: Bridge) -> tuple[int, int]:
+    """Messages arrived on the bridge's vehicle links so far: (all, decoded)."""
+    links = bridge.vehicle_links.values()
+    decoded = sum(link.stats.received + link.stats.rejected for link in links)
+    return decoded + sum(link.stats.skipped for link in links), decoded
 
 
 def _pct(values: list[float] | np.ndarray, scale: float = 1e3) -> str:
@@ -296,18 +347,20 @@ def _replay(bridge: Bridge, decoder: NotificationDecoder, notes: list, stages: S
     return walls, cpus, multi, switches
 
 
-def latency(label: str, errors: ErrorModel | None = None) -> None:
+def latency(label: str, errors: ErrorModel | None = None, flavour: str = "ardupilot", streams: str = "mock",
+            reader: str = "after") -> None:
     network = compound_network(4)
     sim = SimulatedNetwork(network, static_positions(SQUARE), errors or ErrorModel(), seed=1)
     notes = sim.step(LATENCY_S + BREAKDOWN_S)
     split = next(i for i, n in enumerate(notes) if n[0] > LATENCY_S)
     decoder = NotificationDecoder(network)
-    vehicles = Vehicles()
+    vehicles = Vehicles(flavour, streams)
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
+    label = f"{label}; {streams} streams, {reader}"
     with tempfile.TemporaryDirectory() as tmp:
         bridge = _bridge(vehicles, gcs.getsockname()[1], Path(tmp) / "positions.csv",
-                         lambda net: QueueSource(net, decoder))
+                         lambda net: QueueSource(net, decoder), reader)
         pauses: list[float] = []
         gc_start: list[float] = []
 
@@ -374,16 +427,25 @@ def _print_stages(frames: list[dict[str, float]]) -> None:
               f"mean share {100 * col.mean() / total.mean():5.1f} %")
 
 
-def cpu_share(label: str, seconds: float = REAL_TIME_S) -> None:
+def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", reader: str = "after",
+              quiet: bool = False, seconds: float = REAL_TIME_S) -> None:
     network = compound_network(4)
     sim = SimulatedNetwork(network, static_positions(SQUARE), ErrorModel(), seed=2)
     decoder = NotificationDecoder(network)
-    vehicles = Vehicles()
+    vehicles = Vehicles(flavour, streams)
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
     with tempfile.TemporaryDirectory() as tmp:
         source = QueueSource(network, decoder)
-        bridge = _bridge(vehicles, gcs.getsockname()[1], Path(tmp) / "positions.csv", lambda net: source)
+        bridge = _bridge(vehicles, gcs.getsockname()[1], Path(tmp) / "positions.csv", lambda net: source, reader,
+                         quiet)
+        if quiet:  # let the stop requests go out before measuring
+            deadline = time.monotonic() + 15.0
+            while time.monotonic() < deadline and any(
+                    set(link.stats.skipped_ids) - set(bridge.streams.silenced[k])
+                    for k, link in bridge.vehicle_links.items()):
+                time.sleep(0.2)
+            time.sleep(1.0)
         radio_cpu = [0.0]
 
         def radios() -> None:
@@ -406,34 +468,43 @@ def cpu_share(label: str, seconds: float = REAL_TIME_S) -> None:
         bridge.publish = timed_publish  # type: ignore[method-assign]
         producer = threading.Thread(target=radios)
         sent0 = sum(bridge.stats.sent.values())
+        rx0 = _rx(bridge)
         cpu0, proc0, wall0 = time.thread_time(), time.process_time(), time.monotonic()
         producer.start()
         stats = bridge.run(lambda: False)
         cpu, wall = time.thread_time() - cpu0, time.monotonic() - wall0
         producer.join()
         proc = time.process_time() - proc0 - radio_cpu[0]
+        rx = [b - a for a, b in zip(rx0, _rx(bridge), strict=True)]
         sent = sum(stats.sent.values()) - sent0
         bridge.close()
     vehicles.stop()
     gcs.close()
-    print(f"[{label}] CPU, 4 tags x 10 Hz for {wall:.1f} s: {stats.frames} frames, {sent} poses sent; "
-          f"bridge loop thread {cpu:.3f} s = {100 * cpu / wall:.2f} % of a core (target < 3 %); whole bridge "
-          f"process (readers, heartbeats) {100 * proc / wall:.2f} %")
+    print(f"[{label}; {streams} streams, {reader}{', quiet_streams' if quiet else ''}] CPU, 4 tags x 10 Hz for "
+          f"{wall:.1f} s: {stats.frames} frames, {sent} poses sent; {rx[0] / wall:.0f} messages/s in from the "
+          f"vehicles, {rx[1] / wall:.0f}/s decoded")
+    print(f"    bridge loop thread {cpu:.3f} s = {100 * cpu / wall:.2f} % of a core (target < 3 %); whole bridge "
+          f"process (loop, readers, heartbeats) {100 * proc / wall:.2f} %")
     w, c = np.array(frames[5:]).T
     print(f"    latency in real time ({len(w)} frames; from the loop taking the notification): wall {_pct(w)}")
-    print(f"    latency in real time, thread CPU: {_pct(c)}")
+    print(f"    latency in real time, thread CPU: {_pct(c)}; {((w - c) > 1e-3).sum()} frames waited > 1 ms")
 
 
 def main() -> None:
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
-    latency("default environment")
+    for streams, flavour in (("mock", "ardupilot"), ("PX4 onboard", "px4")):
+        for reader in ("before", "after"):
+            latency("default environment", flavour=flavour, streams=streams, reader=reader)
     latency("default environment, field errors: 5 % of entries missing, 0.5 % outliers",
             ErrorModel(dropout_probability=0.05, outlier_probability=0.005))
-    cpu_share("default environment")
+    for streams, flavour in (("mock", "ardupilot"), ("ArduPilot Copter", "ardupilot"), ("PX4 onboard", "px4")):
+        for reader in ("before", "after"):
+            cpu_share("default environment", flavour, streams, reader)
+    cpu_share("default environment", "px4", "PX4 onboard", "after", quiet=True)
     with threadpool_limits(limits=1):
-        latency("BLAS 1 thread")
-        cpu_share("BLAS 1 thread")
+        latency("BLAS 1 thread", flavour="px4", streams="PX4 onboard")
+        cpu_share("BLAS 1 thread", "px4", "PX4 onboard")
 
 
 if __name__ == "__main__":

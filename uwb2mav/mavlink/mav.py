@@ -12,13 +12,28 @@ id: 10 + length + 2 bytes, + 13 when incompat flag 0x01 says signed). Only the m
 autopilot streams by default (PX4's onboard mode alone sends some 400 messages a second) are
 counted by id and dropped unread. ``LinkHub`` reads several links from one thread, waiting
 on all their descriptors at once (``select``), and sends their heartbeats.
+
+Unsigned frames of a message without arrays (ATTITUDE, LOCAL_POSITION_NED, HEARTBEAT ...) are
+decoded here on a short path that does what pymavlink's ``decode`` does for them (the X.25 CRC
+with the message's CRC extra, a payload trimmed of its trailing zeros padded back, the same
+message object and header) with less interpreted code; a link with a signing key, and every
+other message, goes through pymavlink's ``decode``.
+
+A message's ``_timestamp`` (time.time(), seconds) is when it arrived: on UDP the kernel's
+receive time of its datagram (SO_TIMESTAMP), so neither a reader that waits for a batch nor
+one that waits for the interpreter lock makes a height look fresher than it is; on other
+transports the time it was read.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import select
+import socket
+import struct
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -41,6 +56,28 @@ MessageHandler = Callable[[Any], None]
 RECV_BYTES = 65535
 """Bytes asked of the transport per read (one UDP datagram, or what a stream has buffered)."""
 _V1, _V2 = mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2
+_SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29 if sys.platform.startswith("linux") else None)
+"""Linux's SO_TIMESTAMP(_OLD), 29 on every architecture: a struct timeval of two C longs."""
+_TIMEVAL = struct.Struct("@ll")
+_Header = mavlink.MAVLink_header
+_CRC = getattr(mavlink, "mcrf4xx", None)
+"""fastcrc's CRC-16/MCRF4XX (MAVLink's X.25 CRC) as pymavlink uses it; None: pymavlink decodes."""
+_SHORT: dict[int, tuple[Any, bytes, Any, int, tuple[int, ...], tuple[str, ...], dict[str, Any]] | None] = {}
+
+
+def _short_entry(msg_id: int) -> tuple[Any, bytes, Any, int, tuple[int, ...], tuple[str, ...], dict[str, Any]] | None:
+    """(class, CRC extra byte, payload unpacker, payload size, field order, field names, the
+    attributes its ``__init__`` sets besides the fields) of a message the short path decodes;
+    None for one with arrays or strings, or unknown (pymavlink's decode)."""
+    if msg_id not in _SHORT:
+        cls = mavlink.mavlink_map.get(msg_id)
+        plain = cls is not None and all(n == 1 for n in cls.lengths) and "char" not in cls.fieldtypes
+        _SHORT[msg_id] = (cls, bytes((cls.crc_extra,)), cls.unpacker, cls.unpacker.size, tuple(cls.orders),
+                          tuple(cls.fieldnames),
+                          {"_fieldnames": cls.fieldnames, "_type": cls.msgname, "_signed": False, "_link_id": None,
+                           "_instances": None, "_instance_field": cls.instance_field,
+                           "_instance_offset": cls.instance_offset}) if plain else None
+    return _SHORT[msg_id]
 
 
 def message_ids(names: Any) -> frozenset[int]:
@@ -133,6 +170,14 @@ class MavLink:
             raise TransportError(f"MAVLink link {url}: cannot open ({exc})") from None
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+        self._udp = None
+        """The UDP socket read with its kernel receive times (None: read through pymavlink)."""
+        if isinstance(self.conn, mavutil.mavudp) and _SO_TIMESTAMP is not None and hasattr(self.conn.port, "recvmsg"):
+            try:
+                self.conn.port.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMP, 1)
+                self._udp = self.conn.port
+            except OSError:
+                pass
         self._reader = threading.Thread(target=self._read_loop, name=f"mav-{self.name}", daemon=True)
         self._heartbeat: threading.Thread | None = None
 
@@ -243,7 +288,10 @@ class MavLink:
         reads = 0
         while reads < max_reads:
             try:
-                data = self.conn.recv(RECV_BYTES)
+                if self._udp is not None:
+                    data, arrived = self._recv_udp()
+                else:
+                    data, arrived = self.conn.recv(RECV_BYTES), time.time()
             except (OSError, ValueError) as exc:
                 log.debug("%s: receive failed: %s", self.name, exc)
                 time.sleep(0.05)
@@ -251,10 +299,32 @@ class MavLink:
             if not data:
                 break
             reads += 1
-            self._frames(data)
+            self._frames(data, arrived)
         return reads
 
-    def _frames(self, data: bytes | bytearray | str) -> None:
+    def _recv_udp(self) -> tuple[bytes, float]:
+        """One datagram and its kernel receive time (b"" when none waits), keeping pymavlink's
+        record of its peers as ``mavudp.recv`` does (a udpin link answers whoever spoke last)."""
+        conn = self.conn
+        try:
+            data, anc, _, addr = self._udp.recvmsg(RECV_BYTES, 64)
+        except OSError as exc:
+            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                return b"", 0.0
+            raise
+        arrived = time.time()
+        for level, kind, value in anc:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP and len(value) >= _TIMEVAL.size:
+                sec, usec = _TIMEVAL.unpack_from(value)
+                arrived = sec + usec * 1e-6
+        if conn.udp_server:
+            conn.clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
+        elif conn.broadcast:
+            conn.last_address = addr
+        return data, arrived
+
+    def _frames(self, data: bytes | bytearray | str, arrived: float) -> None:
         buf = self._rxbuf
         buf += data.encode("latin-1") if isinstance(data, str) else data
         accept, stats = self.accept, self.stats
@@ -279,22 +349,57 @@ class MavLink:
             if n - i < total:
                 break
             if accept is None or msg_id in accept:
-                self._decoded(buf[i:i + total])
+                self._decoded(buf[i:i + total], arrived, msg_id)
             else:
                 stats.skipped += 1
                 stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
             i += total
         del buf[:i]
 
-    def _decoded(self, frame: bytearray) -> None:
-        try:
-            msg = self.conn.mav.decode(frame)
-        except mavlink.MAVError as exc:  # CRC, length, signature
-            self.stats.rejected += 1
-            log.debug("%s: bad frame: %s", self.name, exc)
+    def _decoded(self, frame: bytearray, arrived: float, msg_id: int) -> None:
+        short = _short_entry(msg_id) if _CRC is not None and self.conn.mav.signing.secret_key is None else None
+        if short is not None and not (frame[0] == _V2 and frame[2] & 1):
+            msg = self._decode_short(frame, short)
+        else:
+            try:
+                msg = self.conn.mav.decode(frame)
+            except mavlink.MAVError as exc:  # CRC, length, signature
+                self.stats.rejected += 1
+                log.debug("%s: bad frame: %s", self.name, exc)
+                return
+        if msg is None:
             return
-        msg._timestamp = time.time()
+        msg._timestamp = arrived
         self._dispatch(msg)
+
+    def _decode_short(self, frame: bytearray, entry: tuple) -> Any:
+        """An unsigned frame of a message without arrays, decoded as pymavlink would (the object
+        its ``decode`` makes, built without running ``__init__``); None, and counted as rejected,
+        when its CRC is wrong."""
+        cls, extra, unpacker, size, orders, names, attrs = entry
+        crc = frame[-2] | frame[-1] << 8
+        if _CRC(bytes(frame[1:-2]) + extra, 0xFFFF) != crc:
+            self.stats.rejected += 1
+            return None
+        header = _Header.__new__(_Header)
+        if frame[0] == _V2:
+            header.__dict__.update(msgId=frame[7] | frame[8] << 8 | frame[9] << 16, incompat_flags=frame[2],
+                                   compat_flags=frame[3], mlen=frame[1], seq=frame[4], srcSystem=frame[5],
+                                   srcComponent=frame[6])
+            payload = bytes(frame[10:-2])
+        else:
+            header.__dict__.update(msgId=frame[5], incompat_flags=0, compat_flags=0, mlen=frame[1], seq=frame[2],
+                                   srcSystem=frame[3], srcComponent=frame[4])
+            payload = bytes(frame[6:-2])
+        if len(payload) != size:  # MAVLink 2 trims trailing zeros; extensions may be missing
+            payload = (payload + bytes(size))[:size]
+        values = unpacker.unpack(payload)
+        msg = cls.__new__(cls)
+        fields = msg.__dict__
+        fields.update(attrs)
+        fields.update(zip(names, [values[k] for k in orders], strict=True))
+        fields.update(_msgbuf=frame, _payload=frame[6:-2], _crc=crc, _header=header)
+        return msg
 
     def _dispatch(self, msg: Any) -> None:
         kind = msg.get_type()
@@ -335,13 +440,17 @@ class MavLink:
 
 class LinkHub:
     """Reads several links from one thread (``select`` over their descriptors, each drained
-    when readable) and sends their heartbeats at ``heartbeat_hz``: one thread, and one wake-up
-    for everything that arrived together, instead of two threads a link. A link without a
-    descriptor (a serial port on Windows) gets its own reader thread."""
+    when readable) and sends their heartbeats at ``heartbeat_hz``: one thread instead of two
+    a link. It wakes at most once per ``batch_s`` (seconds) and then takes everything that
+    arrived meanwhile, so its cost follows that rate and not the vehicles' message rate (each
+    wake-up costs more than reading a message); a message waits at most ``batch_s`` to be
+    read, and keeps its arrival time (``MavLink`` docstring). A link without a descriptor (a
+    serial port on Windows) gets its own reader thread."""
 
-    def __init__(self, links: list[MavLink], heartbeat_hz: float = 1.0) -> None:
+    def __init__(self, links: list[MavLink], heartbeat_hz: float = 1.0, batch_s: float = 0.01) -> None:
         self.links = list(links)
         self.heartbeat_hz = heartbeat_hz
+        self.batch_s = batch_s
         self.wakeups = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mav-hub", daemon=True)
@@ -372,6 +481,8 @@ class LinkHub:
             self.wakeups += 1
             for fd in ready:
                 by_fd[fd].poll()
+            if ready and self.batch_s > 0:
+                self._stop.wait(self.batch_s)
 
     def stop(self) -> None:
         self._stop.set()
