@@ -195,6 +195,27 @@ def _rx(bridge: Bridge) -> tuple[int, int]:
     return decoded + sum(link.stats.skipped for link in links), decoded
 
 
+def _thread_cpu() -> dict[str, float]:
+    """CPU seconds so far of each thread of this process, by thread name (Linux; else empty)."""
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    out: dict[str, float] = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat", encoding="ascii") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        name = names.get(int(tid), tid)
+        name = "reader" if "_pymavlink_reader" in name else "heartbeat" if name.startswith("hb-") else name
+        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
 def _pct(values: list[float] | np.ndarray, scale: float = 1e3) -> str:
     v = np.asarray(values) * scale
     return (f"p50 {np.percentile(v, 50):.3f}, p99 {np.percentile(v, 99):.3f}, "
@@ -469,12 +490,14 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
         producer = threading.Thread(target=radios)
         sent0 = sum(bridge.stats.sent.values())
         rx0 = _rx(bridge)
+        threads0 = _thread_cpu()
         cpu0, proc0, wall0 = time.thread_time(), time.process_time(), time.monotonic()
         producer.start()
         stats = bridge.run(lambda: False)
         cpu, wall = time.thread_time() - cpu0, time.monotonic() - wall0
         producer.join()
         proc = time.process_time() - proc0 - radio_cpu[0]
+        threads = {k: v - threads0.get(k, 0.0) for k, v in _thread_cpu().items()}
         rx = [b - a for a, b in zip(rx0, _rx(bridge), strict=True)]
         sent = sum(stats.sent.values()) - sent0
         bridge.close()
@@ -485,6 +508,9 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
           f"vehicles, {rx[1] / wall:.0f}/s decoded")
     print(f"    bridge loop thread {cpu:.3f} s = {100 * cpu / wall:.2f} % of a core (target < 3 %); whole bridge "
           f"process (loop, readers, heartbeats) {100 * proc / wall:.2f} %")
+    others = ", ".join(f"{k} {100 * v / wall:.2f} %" for k, v in sorted(threads.items())
+                       if v > 0 and k not in ("MainThread", producer.name))
+    print(f"    other threads (all of each kind, 10 ms ticks): {others or 'none'}")
     w, c = np.array(frames[5:]).T
     print(f"    latency in real time ({len(w)} frames; from the loop taking the notification): wall {_pct(w)}")
     print(f"    latency in real time, thread CPU: {_pct(c)}; {((w - c) > 1e-3).sum()} frames waited > 1 ms")

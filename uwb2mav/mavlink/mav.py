@@ -283,8 +283,8 @@ class MavLink:
             self.poll()
 
     def poll(self, max_reads: int = 64) -> int:
-        """Read what the transport has now (up to ``max_reads`` reads, without waiting) and handle
-        every complete frame in it; the reads made."""
+        """Read what the transport has now (up to ``max_reads`` reads, without waiting for data)
+        and handle every complete frame in it; the reads made. One thread reads a link."""
         reads = 0
         while reads < max_reads:
             try:
@@ -442,12 +442,14 @@ class LinkHub:
     """Reads several links from one thread (``select`` over their descriptors, each drained
     when readable) and sends their heartbeats at ``heartbeat_hz``: one thread instead of two
     a link. It wakes at most once per ``batch_s`` (seconds) and then takes everything that
-    arrived meanwhile, so its cost follows that rate and not the vehicles' message rate (each
-    wake-up costs more than reading a message); a message waits at most ``batch_s`` to be
-    read, and keeps its arrival time (``MavLink`` docstring). A link without a descriptor (a
-    serial port on Windows) gets its own reader thread."""
+    arrived meanwhile, so its cost follows that rate and not the vehicles' message rate: on a
+    busy machine a wake-up costs several hundred microseconds of CPU (cold caches), far more
+    than the few messages it reads (4 vehicles at 36 messages a second: 2.2 % of a core at
+    10 ms, 0.8-1.0 % at 50 ms, ``bench_bridge``). A message waits at most ``batch_s`` to be
+    read and keeps its arrival time (``MavLink`` docstring), by which its age is judged
+    (``VehicleState``). A link without a descriptor (a serial port on Windows) gets its own reader thread."""
 
-    def __init__(self, links: list[MavLink], heartbeat_hz: float = 1.0, batch_s: float = 0.01) -> None:
+    def __init__(self, links: list[MavLink], heartbeat_hz: float = 1.0, batch_s: float = 0.05) -> None:
         self.links = list(links)
         self.heartbeat_hz = heartbeat_hz
         self.batch_s = batch_s

@@ -55,7 +55,8 @@ def streams_for(profile: str) -> dict[str, float]:
 
 
 class VehicleState:
-    """The latest of what system ``system_id`` sent on ``link`` (times: time.monotonic())."""
+    """The latest of what system ``system_id`` sent on ``link`` (times: time.monotonic() of each
+    message's arrival, from its ``_timestamp``, so a message read late is not taken for fresh)."""
 
     def __init__(self, link: MavLink, system_id: int, name: str = "") -> None:
         self.link = link
@@ -87,6 +88,9 @@ class VehicleState:
             return
         kind = msg.get_type()
         now = time.monotonic()
+        stamp = getattr(msg, "_timestamp", None)
+        if stamp is not None:  # arrived before it was read (a reader's batch): age it from its arrival
+            now -= min(max(time.time() - stamp, 0.0), 1.0)
         with self._lock:
             self.arrived[kind] = now
             if kind == "HEARTBEAT":
