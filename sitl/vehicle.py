@@ -66,8 +66,8 @@ Commands, modes and the estimator's start (the rules the flight sequencing must 
   onboard mode (the default of TELEM2), some 350 messages a second.
 - SET_MESSAGE_INTERVAL, as each autopilot handles it (``_set_interval``). ArduPilot
   (GCS_Common.cpp ``set_message_interval``): param2 as an integer; -1 stops the message, 0
-  restores its default (FAILED when it has none), below 1000 us is 1 ms, above 60 s is 60 s,
-  else whole milliseconds; a message it has no sender for is DENIED. PX4
+  restores its stream's rate (0 when its MAVn_* rate is), below 1000 us is 1 ms, above 60 s
+  is 60 s, else whole milliseconds; a message it has no sender for is DENIED. PX4
   (mavlink_receiver.cpp ``set_message_interval``): HEARTBEAT and messages without a stream
   FAILED; a negative interval stops the stream, 0 restores the mode's default rate.
 
@@ -543,9 +543,7 @@ class MockVehicle:
                 return mavlink.MAV_RESULT_DENIED
             us = int(interval_us)
             if us == 0:
-                if name not in self.boot_rates and name not in DEFAULT_RATES:
-                    return mavlink.MAV_RESULT_FAILED
-                rate = self.boot_rates.get(name, DEFAULT_RATES.get(name, 0.0))
+                rate = self.boot_rates.get(name, 0.0)
             elif us == -1:
                 rate = 0.0
             else:

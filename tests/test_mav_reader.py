@@ -1,0 +1,208 @@
+"""The link's own frame reader, its short decode path, arrival times, the LinkHub, and the
+stream requests (StreamKeeper) against mock autopilots that handle SET_MESSAGE_INTERVAL as
+ArduPilot and PX4 do."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sitl.vehicle import PX4_ONBOARD_STREAMS, Fleet, MockVehicle, free_udp_ports
+from tests.test_vehicle import Harness
+from uwb2mav.mavlink.mav import LinkHub, MavLink, mavlink, mavutil
+from uwb2mav.mavlink.telemetry import VEHICLE_MESSAGES, StreamKeeper, VehicleState, streams_for
+
+ACCEPT = frozenset({"ATTITUDE", "LOCAL_POSITION_NED", "HEARTBEAT", "STATUSTEXT", "COMMAND_ACK"})
+floats = st.floats(-1e6, 1e6, allow_nan=False, width=32)
+u32 = st.integers(0, 2**32 - 1)
+
+
+def _wait(cond, timeout_s: float = 10.0) -> bool:  # noqa: ANN001
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+@pytest.fixture
+def link():
+    out = MavLink("udpout:127.0.0.1:9", 245, name="t", accept=ACCEPT)
+    yield out
+    out.close()
+
+
+def _messages(mav, draw_values):  # noqa: ANN001
+    """Encoded messages of several kinds, some with arrays and strings, some skipped."""
+    boot, a, b, c = draw_values
+    return [mav.attitude_encode(boot, a, b, c, -a, -b, -c),
+            mav.local_position_ned_encode(boot, a, b, c, 0.0, 0.0, 0.0),  # trailing zeros trimmed (MAVLink 2)
+            mav.heartbeat_encode(2, 3, 81, boot, 4),
+            mav.statustext_encode(4, b"hello"),
+            mav.highres_imu_encode(boot, a, b, c, a, b, c, a, b, c, a, b, c, a, 3, 0),
+            mav.attitude_quaternion_encode(boot, a, b, c, a, 0.0, 0.0, 0.0, [0.0, 1.0, 2.0, 3.0])]
+
+
+@settings(max_examples=60, deadline=None)
+@given(values=st.tuples(u32, floats, floats, floats), cuts=st.lists(st.integers(1, 400), max_size=8),
+       junk=st.binary(max_size=6).filter(lambda b: 0xFD not in b and 0xFE not in b), v1=st.booleans())
+def test_frames_cut_anywhere_decode_as_pymavlink_does(values, cuts, junk, v1) -> None:  # noqa: ANN001
+    link = MavLink("udpout:127.0.0.1:9", 245, name="t", accept=ACCEPT)
+    try:
+        _check_frames(link, values, cuts, junk, v1)
+    finally:
+        link.close()
+
+
+def _check_frames(link: MavLink, values, cuts, junk, v1) -> None:  # noqa: ANN001
+    sender = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    msgs = _messages(sender, values)
+    stream = junk.join(bytes(m.pack(sender, force_mavlink1=v1)) for m in msgs)
+    got = []
+    link._handlers[:] = [got.append]
+    edges = sorted({0, len(stream), *(c for c in cuts if c < len(stream))})
+    for lo, hi in zip(edges, edges[1:], strict=False):  # a stream transport hands over arbitrary pieces
+        link._frames(stream[lo:hi], 123.0)
+    reference = mavlink.MAVLink(None)
+    want = [reference.decode(bytearray(m.get_msgbuf())) for m in msgs if m.get_type() in ACCEPT]
+    assert [m.get_type() for m in got] == [m.get_type() for m in want]
+    for mine, theirs in zip(got, want, strict=True):
+        assert mine.to_dict() == theirs.to_dict()
+        assert vars(mine.get_header()) == vars(theirs.get_header())
+        assert mine._timestamp == 123.0
+    assert set(link.stats.skipped_ids) == {mavlink.MAVLINK_MSG_ID_HIGHRES_IMU,
+                                           mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION}
+    assert link.stats.bad_bytes == len(junk) * (len(msgs) - 1)  # every junk run stepped over, no frame lost
+    assert not link._rxbuf  # nothing left half-read
+
+
+def test_a_corrupted_frame_is_rejected_and_the_next_one_still_read(link: MavLink) -> None:
+    sender = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    bad = bytearray(sender.attitude_encode(1, 0.1, 0.2, 0.3, 0, 0, 0).pack(sender))
+    bad[12] ^= 0x40  # a payload bit: the CRC no longer matches
+    good = sender.local_position_ned_encode(5, 1.0, 2.0, -3.0, 0, 0, 0.5).pack(sender)
+    got = []
+    link._handlers[:] = [got.append]
+    link._frames(bytes(bad) + good, 0.0)
+    assert [m.get_type() for m in got] == ["LOCAL_POSITION_NED"] and got[0].z == pytest.approx(-3.0)
+    assert link.stats.rejected == 1 and link.latest(7, "ATTITUDE") is None
+
+
+def test_a_datagram_read_late_keeps_its_arrival_time_and_its_age() -> None:
+    port = free_udp_ports(1)[0]
+    vehicle = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=3, source_component=1)
+    link = MavLink(f"udpout:127.0.0.1:{port}", 245, accept=VEHICLE_MESSAGES)
+    state = VehicleState(link, 3)
+    try:
+        link.send_heartbeat()
+        assert _wait(lambda: vehicle.recv_msg() is not None)
+        sent = time.time()
+        vehicle.mav.send(vehicle.mav.attitude_encode(10, 0.0, 0.0, 1.0, 0, 0, 0))
+        time.sleep(0.3)  # nobody reads meanwhile: the datagram waits in the socket
+        assert link.poll() == 1
+        msg = link.latest(3, "ATTITUDE")
+        assert msg is not None and abs(msg._timestamp - sent) < 0.1  # the kernel's receive time, not the read's
+        assert state.age("ATTITUDE") >= 0.25  # judged from its arrival: not fresh because it was read late
+        assert state.attitude_rpy(0.25) is None
+    finally:
+        link.close()
+        vehicle.close()
+
+
+def test_one_hub_thread_reads_every_link_and_sends_their_heartbeats() -> None:
+    ports = free_udp_ports(3)
+    peers = [mavutil.mavlink_connection(f"udpin:127.0.0.1:{p}", source_system=k + 1, source_component=1)
+             for k, p in enumerate(ports)]
+    links = [MavLink(f"udpout:127.0.0.1:{p}", 245, accept=VEHICLE_MESSAGES, name=f"l{k}") for k, p in enumerate(ports)]
+    hub = LinkHub(links, heartbeat_hz=5.0).start()
+    try:
+        beats = [0] * 3
+
+        def heard() -> bool:
+            for k, peer in enumerate(peers):
+                while (m := peer.recv_msg()) is not None:
+                    beats[k] += m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191
+            return min(beats) >= 2
+        assert _wait(heard)
+        for k, peer in enumerate(peers):
+            peer.mav.send(peer.mav.attitude_encode(k, 0.0, 0.0, float(k), 0, 0, 0))
+            peer.mav.send(peer.mav.highres_imu_encode(0, *[0.0] * 13, 0, 0))
+        assert _wait(lambda: all(link.latest(k + 1, "ATTITUDE") is not None and link.stats.skipped >= 1
+                                 for k, link in enumerate(links)))
+        assert [link.latest(k + 1, "ATTITUDE").yaw for k, link in enumerate(links)] == [0.0, 1.0, 2.0]
+        assert not any(link._reader.is_alive() or link._heartbeat for link in links)  # no thread of their own
+    finally:
+        hub.stop()
+        for link in links:
+            link.close()
+        for peer in peers:
+            peer.close()
+
+
+@pytest.mark.parametrize("flavour", ["ardupilot", "px4"])
+def test_message_interval_rules(flavour: str) -> None:
+    h = Harness(flavour, stream_on_request=True)
+    ack = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    try:
+        h.send(h.gcs.mav.heartbeat_encode(18, 8, 0, 0, 4))
+        h.command(ack, mavlink.MAVLINK_MSG_ID_ATTITUDE, 500)  # below 1 ms
+        h.command(ack, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 100_000)
+        if flavour == "px4":
+            h.command(ack, mavlink.MAVLINK_MSG_ID_HEARTBEAT, -1)
+        h.command(ack, mavlink.MAVLINK_MSG_ID_ODOMETRY, 100_000)
+        h.run(0.2)
+        assert h.v.rates["LOCAL_POSITION_NED"] == pytest.approx(10.0)
+        if flavour == "ardupilot":  # GCS_Common.cpp: below 1000 us is 1 ms; no sender for ODOMETRY
+            assert h.v.rates["ATTITUDE"] == pytest.approx(1000.0)
+            assert h.acks(ack) == [mavlink.MAV_RESULT_ACCEPTED] * 2 + [mavlink.MAV_RESULT_DENIED]
+        else:  # mavlink_receiver.cpp: HEARTBEAT refused; ODOMETRY is one of its streams
+            assert h.v.rates["ATTITUDE"] == pytest.approx(2000.0)
+            assert h.acks(ack) == [mavlink.MAV_RESULT_ACCEPTED] * 2 + [mavlink.MAV_RESULT_FAILED,
+                                                                       mavlink.MAV_RESULT_ACCEPTED]
+            assert h.v.rates["HEARTBEAT"] == 1.0
+        h.received.clear()
+        h.command(ack, mavlink.MAVLINK_MSG_ID_ATTITUDE, -1)
+        h.command(ack, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 0)  # back to the boot default: none here
+        h.run(0.1)
+        assert h.acks(ack) == [mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_ACCEPTED]
+        h.received.clear()
+        h.run(1.2)
+        kinds = {m.get_type() for m in h.received}
+        assert "ATTITUDE" not in kinds and "LOCAL_POSITION_NED" not in kinds and "HEARTBEAT" in kinds
+        assert h.v.rates["LOCAL_POSITION_NED"] == 0.0
+    finally:
+        h.close()
+
+
+def test_px4_onboard_streams_are_set_to_the_needed_rates_and_with_quiet_the_rest_stopped() -> None:
+    ports = free_udp_ports(2)
+    vehicles = [MockVehicle(k + 1, p, "px4", default_streams=PX4_ONBOARD_STREAMS) for k, p in enumerate(ports)]
+    fleet = Fleet(vehicles, rate_hz=50.0).start()
+    links = {k: MavLink(f"udpout:127.0.0.1:{p}", 245, accept=VEHICLE_MESSAGES, name=f"v{k}")
+             for k, p in enumerate(ports)}
+    states = {k: VehicleState(link, k + 1) for k, link in links.items()}
+    keeper = StreamKeeper(states, {k: streams_for("px4") for k in states}, period_s=0.2, quiet={0: True, 1: False})
+    hub = LinkHub(list(links.values())).start()
+    keeper.start()
+    try:
+        needed = streams_for("px4")
+        unneeded = set(PX4_ONBOARD_STREAMS) - set(needed) - {"HEARTBEAT"}
+        assert _wait(lambda: all(math.isclose(v.rates.get(n, 0.0), r) for v in vehicles for n, r in needed.items()),
+                     20.0), [v.rates for v in vehicles]
+        assert _wait(lambda: all(vehicles[0].rates[n] == 0.0 for n in unneeded), 30.0), vehicles[0].rates
+        assert all(vehicles[1].rates[n] == PX4_ONBOARD_STREAMS[n] for n in unneeded)  # not quiet: left alone
+        assert vehicles[0].rates["HEARTBEAT"] == 1.0
+        refused = {m for m, r in keeper.silenced[0].items() if r != mavlink.MAV_RESULT_ACCEPTED}
+        assert refused == set()  # every message it skipped was a stream PX4 could stop
+        assert links[0].stats.by_type.get("HIGHRES_IMU") is None  # skipped, never decoded
+    finally:
+        keeper.stop()
+        hub.stop()
+        fleet.stop()
+        for link in links.values():
+            link.close()
