@@ -287,14 +287,8 @@ class Bridge:
     def _solve(self, flat: HorizontalRanges) -> Solution:
         return self.localizer.solve(flat.ranges, sigma=flat.sigmas)
 
-    @cached_property
-    def _vehicle_link_list(self) -> list[MavLink]:
-        return list(self.vehicle_links.values())
-
     def handle_frame(self, frame: Frame) -> Solution:
         self.stats.frames += 1
-        if self.hub is not None:  # the vehicles' latest heights and attitudes, not the hub's last batch
-            self.hub.refresh(self._vehicle_link_list)
         edges = self.assembler.node_ranges(frame, self.correct)
         solution = self._solve(self.horizontal(edges, frame))
         if self.stats.flags is not None:
@@ -369,8 +363,6 @@ class Bridge:
         predicted to its own tick, from ranges received before it; and give the tracker the
         nodes' heights now (``node_heights``) for the ranges that follow."""
         assert self.tracker is not None
-        if self.hub is not None:
-            self.hub.refresh(self._vehicle_link_list)
         heights, sigmas, _ = self.node_heights()  # the ranges pushed next are slant ranges at these
         self.tracker.set_heights(heights, sigmas)
         period = 1.0 / self.config.publish_hz

@@ -157,8 +157,6 @@ class MavLink:
         self.stats = LinkStats()
         self.accept: frozenset[int] | None = None if accept is None else message_ids(accept)
         self._rxbuf = bytearray()
-        self._rx_lock = threading.Lock()
-        """Held while a thread reads this link (the hub's, or one calling ``LinkHub.refresh``)."""
         self._lock = threading.Lock()
         self._handlers: list[MessageHandler] = []
         self._latest: dict[tuple[int, str], Any] = {}
@@ -284,18 +282,9 @@ class MavLink:
                     continue
             self.poll()
 
-    def poll(self, max_reads: int = 64, wait: bool = True) -> int:
+    def poll(self, max_reads: int = 64) -> int:
         """Read what the transport has now (up to ``max_reads`` reads, without waiting for data)
-        and handle every complete frame in it; the reads made. ``wait`` False: read nothing
-        when another thread is reading this link at this moment."""
-        if not self._rx_lock.acquire(blocking=wait):
-            return 0
-        try:
-            return self._poll(max_reads)
-        finally:
-            self._rx_lock.release()
-
-    def _poll(self, max_reads: int) -> int:
+        and handle every complete frame in it; the reads made. One thread reads a link."""
         reads = 0
         while reads < max_reads:
             try:
@@ -458,9 +447,14 @@ class LinkHub:
     than the few messages it reads (4 vehicles at 36 messages a second: 2.2 % of a core at
     10 ms, 0.8-1.0 % at 50 ms, ``bench_bridge``). A message waits at most ``batch_s`` to be
     read and keeps its arrival time (``MavLink`` docstring), by which its age is judged
-    (``VehicleState``); a thread about to use the latest telemetry calls ``refresh`` first
-    (the bridge, once a frame), which reads what is waiting without blocking. A link without a
-    descriptor (a serial port on Windows) gets its own reader thread."""
+    (``VehicleState``) and a height carried (``Bridge.node_heights``). Reading what waits at
+    each frame instead would keep the attitudes up to 50 ms fresher but puts the decoding in
+    the frame's latency (CPU p50 +0.2 ms in ``bench_bridge``). A link without a descriptor (a
+    serial port on Windows) gets its own reader thread."""
+
+    STARTUP_S = 5.0
+    """Until every link has heard something, or for this long (seconds), the hub reads each
+    datagram as it comes: the vehicles are heard as soon as with a thread a link."""
 
     def __init__(self, links: list[MavLink], heartbeat_hz: float = 1.0, batch_s: float = 0.05) -> None:
         self.links = list(links)
@@ -470,6 +464,10 @@ class LinkHub:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mav-hub", daemon=True)
 
+    @property
+    def _all_heard(self) -> bool:
+        return all(link.stats.received for link in self.links)
+
     def start(self) -> LinkHub:
         for link in self.links:
             link.start(heartbeat_hz=0, reader=link.conn.fd is None)
@@ -478,7 +476,7 @@ class LinkHub:
 
     def _run(self) -> None:
         period = 1.0 / self.heartbeat_hz if self.heartbeat_hz > 0 else None
-        next_beat = time.monotonic()
+        started = next_beat = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
             if period is not None and now >= next_beat:
@@ -496,20 +494,8 @@ class LinkHub:
             self.wakeups += 1
             for fd in ready:
                 by_fd[fd].poll()
-            if ready and self.batch_s > 0:
+            if ready and self.batch_s > 0 and (self._all_heard or time.monotonic() - started > self.STARTUP_S):
                 self._stop.wait(self.batch_s)
-
-    def refresh(self, links: list[MavLink] | None = None) -> None:
-        """Read, from the calling thread and without waiting, what has arrived on ``links`` (default:
-        all): one ``select`` with a zero timeout, then the readable ones (one the hub is reading at
-        this moment is left to it)."""
-        by_fd = {link.conn.fd: link for link in (self.links if links is None else links) if link.conn.fd is not None}
-        try:
-            ready = select.select(list(by_fd), [], [], 0.0)[0]
-        except (OSError, ValueError):
-            return
-        for fd in ready:
-            by_fd[fd].poll(wait=False)
 
     def stop(self) -> None:
         self._stop.set()
