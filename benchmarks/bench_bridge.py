@@ -509,7 +509,7 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
     print(f"    bridge loop thread {cpu:.3f} s = {100 * cpu / wall:.2f} % of a core (target < 3 %); whole bridge "
           f"process (loop, readers, heartbeats) {100 * proc / wall:.2f} %")
     others = ", ".join(f"{k} {100 * v / wall:.2f} %" for k, v in sorted(threads.items())
-                       if v > 0 and k not in ("MainThread", producer.name))
+                       if v > 0 and k not in ("MainThread", producer.name) and not k.isdigit())  # digits: ended
     print(f"    other threads (all of each kind, 10 ms ticks): {others or 'none'}")
     w, c = np.array(frames[5:]).T
     print(f"    latency in real time ({len(w)} frames; from the loop taking the notification): wall {_pct(w)}")
