@@ -206,3 +206,24 @@ def test_px4_onboard_streams_are_set_to_the_needed_rates_and_with_quiet_the_rest
         fleet.stop()
         for link in links.values():
             link.close()
+
+
+def test_quiet_streams_from_the_config_file(tmp_path) -> None:  # noqa: ANN001
+    from tests.conftest import EXAMPLES
+    from uwb2mav.bridge_config import load_bridge_config
+    from uwb2mav.errors import ConfigError
+
+    net = (EXAMPLES / "paper-square.toml").resolve()
+    text = (f'format = "uwb2mav-bridge"\nversion = 1\nnetwork = "{net}"\nsource = "sim://square"\n'
+            '[mavlink]\nquiet_streams = true\n'
+            '[[vehicles]]\nnode = 0\nlink = "udpout:127.0.0.1:14551"\n'
+            '[[vehicles]]\nnode = 1\nlink = "udpout:127.0.0.1:14552"\nquiet_streams = false\n')
+    path = tmp_path / "bridge.toml"
+    path.write_text(text)
+    config = load_bridge_config(path)
+    assert [v.quiet_streams for v in config.vehicles] == [True, False]
+    path.write_text(text.replace("quiet_streams = true", 'quiet_streams = "yes"'))
+    with pytest.raises(ConfigError, match="quiet_streams"):
+        load_bridge_config(path)
+    path.write_text(text.replace("quiet_streams = true\n", ""))
+    assert [v.quiet_streams for v in load_bridge_config(path).vehicles] == [False, False]  # off unless asked
