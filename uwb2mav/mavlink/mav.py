@@ -1,14 +1,39 @@
-"""MAVLink 2 links: one pymavlink connection, a reader thread, serialised sends, heartbeat.
+"""MAVLink 2 links: one pymavlink connection, a reader, serialised sends, heartbeat.
 
 MAVLINK20 is set before pymavlink is first imported, so every connection of the process
 speaks MAVLink 2 with the ardupilotmega dialect (which includes common). pymavlink is not
 thread-safe: one thread reads each connection and a lock serialises everything written.
+
+Reading: the link takes the transport's bytes itself (``conn.recv``) and cuts them into
+frames by their headers (MAVLink 1: 0xFE, length, seq, system, component, id: 6 + length + 2
+bytes; MAVLink 2: 0xFD, length, incompat flags, compat flags, seq, system, component, 3-byte
+id: 10 + length + 2 bytes, + 13 when incompat flag 0x01 says signed). Only the message ids in
+``accept`` are handed to pymavlink's ``decode`` (CRC, signature, unpacking); the rest an
+autopilot streams by default (PX4's onboard mode alone sends some 400 messages a second) are
+counted by id and dropped unread. ``LinkHub`` reads several links from one thread, waiting
+on all their descriptors at once (``select``), and sends their heartbeats.
+
+Unsigned frames of a message without arrays (ATTITUDE, LOCAL_POSITION_NED, HEARTBEAT ...) are
+decoded here on a short path that does what pymavlink's ``decode`` does for them (the X.25 CRC
+with the message's CRC extra, a payload trimmed of its trailing zeros padded back, the same
+message object and header) with less interpreted code; a link with a signing key, and every
+other message, goes through pymavlink's ``decode``.
+
+A message's ``_timestamp`` (time.time(), seconds) is when it arrived: on UDP the kernel's
+receive time of its datagram (SO_TIMESTAMP), so neither a reader that waits for a batch nor
+one that waits for the interpreter lock makes a height look fresher than it is; on other
+transports the time it was read.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
+import select
+import socket
+import struct
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -28,6 +53,42 @@ log = logging.getLogger(__name__)
 
 BRIDGE_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 MessageHandler = Callable[[Any], None]
+RECV_BYTES = 65535
+"""Bytes asked of the transport per read (one UDP datagram, or what a stream has buffered)."""
+_V1, _V2 = mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2
+_SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29 if sys.platform.startswith("linux") else None)
+"""Linux's SO_TIMESTAMP(_OLD), 29 on every architecture: a struct timeval of two C longs."""
+_TIMEVAL = struct.Struct("@ll")
+_Header = mavlink.MAVLink_header
+_CRC = getattr(mavlink, "mcrf4xx", None)
+"""fastcrc's CRC-16/MCRF4XX (MAVLink's X.25 CRC) as pymavlink uses it; None: pymavlink decodes."""
+_SHORT: dict[int, tuple[Any, bytes, Any, int, tuple[int, ...], tuple[str, ...], dict[str, Any]] | None] = {}
+
+
+def _short_entry(msg_id: int) -> tuple[Any, bytes, Any, int, tuple[int, ...], tuple[str, ...], dict[str, Any]] | None:
+    """(class, CRC extra byte, payload unpacker, payload size, field order, field names, the
+    attributes its ``__init__`` sets besides the fields) of a message the short path decodes;
+    None for one with arrays or strings, or unknown (pymavlink's decode)."""
+    if msg_id not in _SHORT:
+        cls = mavlink.mavlink_map.get(msg_id)
+        plain = cls is not None and all(n == 1 for n in cls.lengths) and "char" not in cls.fieldtypes
+        _SHORT[msg_id] = (cls, bytes((cls.crc_extra,)), cls.unpacker, cls.unpacker.size, tuple(cls.orders),
+                          tuple(cls.fieldnames),
+                          {"_fieldnames": cls.fieldnames, "_type": cls.msgname, "_signed": False, "_link_id": None,
+                           "_instances": None, "_instance_field": cls.instance_field,
+                           "_instance_offset": cls.instance_offset}) if plain else None
+    return _SHORT[msg_id]
+
+
+def message_ids(names: Any) -> frozenset[int]:
+    """The MAVLink message ids of message names ("ATTITUDE", ...); ValueError for an unknown name."""
+    ids = set()
+    for name in names:
+        msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
+        if msg_id is None:
+            raise ValueError(f"no MAVLink message {name!r}")
+        ids.add(int(msg_id))
+    return frozenset(ids)
 
 
 def load_signing_key(path: str | Path) -> bytes:
@@ -67,6 +128,12 @@ class LinkStats:
     """Messages from system ids outside the allow-list, or failing the signature check."""
     last_rx: float = 0.0
     by_type: dict[str, int] = field(default_factory=dict)
+    skipped: int = 0
+    """Frames dropped undecoded: their message id is not in the link's ``accept``."""
+    skipped_ids: dict[int, int] = field(default_factory=dict)
+    """Per message id: frames skipped (what the peer streams that nobody here reads)."""
+    bad_bytes: int = 0
+    """Bytes between frames that start no frame (line noise, a resynchronisation)."""
 
 
 class MavLink:
@@ -75,18 +142,21 @@ class MavLink:
     ``url`` is a pymavlink connection string (udpout:host:port, udpin:host:port, tcp:host:port,
     /dev/ttyUSB0,57600 ...). Messages from system ids not in ``allow_sysids`` (when given) are
     dropped and counted. With ``signing_key``, outgoing messages are signed and unsigned or
-    badly signed incoming ones are rejected.
+    badly signed incoming ones are rejected. ``accept``: the message names decoded (None:
+    all); others are skipped unread, and so never checked for their signature or system id.
     """
 
     def __init__(self, url: str, source_system: int, source_component: int = BRIDGE_COMPONENT,
                  signing_key: bytes | None = None, allow_sysids: set[int] | None = None,
-                 name: str = "") -> None:
+                 name: str = "", accept: Any = None) -> None:
         self.url = url
         self.name = name or url
         self.source_system = source_system
         self.source_component = source_component
         self.allow_sysids = allow_sysids
         self.stats = LinkStats()
+        self.accept: frozenset[int] | None = None if accept is None else message_ids(accept)
+        self._rxbuf = bytearray()
         self._lock = threading.Lock()
         self._handlers: list[MessageHandler] = []
         self._latest: dict[tuple[int, str], Any] = {}
@@ -100,6 +170,14 @@ class MavLink:
             raise TransportError(f"MAVLink link {url}: cannot open ({exc})") from None
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+        self._udp = None
+        """The UDP socket read with its kernel receive times (None: read through pymavlink)."""
+        if isinstance(self.conn, mavutil.mavudp) and _SO_TIMESTAMP is not None and hasattr(self.conn.port, "recvmsg"):
+            try:
+                self.conn.port.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMP, 1)
+                self._udp = self.conn.port
+            except OSError:
+                pass
         self._reader = threading.Thread(target=self._read_loop, name=f"mav-{self.name}", daemon=True)
         self._heartbeat: threading.Thread | None = None
 
@@ -107,8 +185,12 @@ class MavLink:
     def mav(self) -> Any:
         return self.conn.mav
 
-    def start(self, heartbeat_hz: float = 1.0, heartbeat: Callable[[], None] | None = None) -> MavLink:
-        self._reader.start()
+    def start(self, heartbeat_hz: float = 1.0, heartbeat: Callable[[], None] | None = None,
+              reader: bool = True) -> MavLink:
+        """Start this link's own reader thread (unless ``reader`` is False: a ``LinkHub`` reads
+        it) and heartbeat thread (``heartbeat_hz`` 0: none)."""
+        if reader:
+            self._reader.start()
         if heartbeat_hz > 0:
             beat = heartbeat or self.send_heartbeat
             self._heartbeat = threading.Thread(target=self._beat, args=(beat, 1.0 / heartbeat_hz),
@@ -189,32 +271,155 @@ class MavLink:
 
     def _read_loop(self) -> None:
         while not self._stop.is_set():
+            if self.conn.fd is None:  # no descriptor to wait on (a serial port on Windows)
+                time.sleep(0.01)
+            else:
+                try:
+                    select.select([self.conn.fd], [], [], 0.2)
+                except (OSError, ValueError) as exc:
+                    log.debug("%s: wait failed: %s", self.name, exc)
+                    time.sleep(0.05)
+                    continue
+            self.poll()
+
+    def poll(self, max_reads: int = 64) -> int:
+        """Read what the transport has now (up to ``max_reads`` reads, without waiting for data)
+        and handle every complete frame in it; the reads made. One thread reads a link."""
+        reads = 0
+        while reads < max_reads:
             try:
-                msg = self.conn.recv_match(blocking=True, timeout=0.2)
+                if self._udp is not None:
+                    data, arrived = self._recv_udp()
+                else:
+                    data, arrived = self.conn.recv(RECV_BYTES), time.time()
             except (OSError, ValueError) as exc:
                 log.debug("%s: receive failed: %s", self.name, exc)
                 time.sleep(0.05)
+                break
+            if not data:
+                break
+            reads += 1
+            self._frames(data, arrived)
+        return reads
+
+    def _recv_udp(self) -> tuple[bytes, float]:
+        """One datagram and its kernel receive time (b"" when none waits), keeping pymavlink's
+        record of its peers as ``mavudp.recv`` does (a udpin link answers whoever spoke last)."""
+        conn = self.conn
+        try:
+            data, anc, _, addr = self._udp.recvmsg(RECV_BYTES, 64)
+        except OSError as exc:
+            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                return b"", 0.0
+            raise
+        arrived = time.time()
+        for level, kind, value in anc:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP and len(value) >= _TIMEVAL.size:
+                sec, usec = _TIMEVAL.unpack_from(value)
+                arrived = sec + usec * 1e-6
+        if conn.udp_server:
+            conn.clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
+        elif conn.broadcast:
+            conn.last_address = addr
+        return data, arrived
+
+    def _frames(self, data: bytes | bytearray | str, arrived: float) -> None:
+        buf = self._rxbuf
+        buf += data.encode("latin-1") if isinstance(data, str) else data
+        accept, stats = self.accept, self.stats
+        i, n = 0, len(buf)
+        while i < n:
+            magic = buf[i]
+            if magic == _V2:
+                if n - i < 10:
+                    break
+                total = 12 + buf[i + 1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if buf[i + 2] & 1 else 0)
+                msg_id = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
+            elif magic == _V1:
+                if n - i < 6:
+                    break
+                total = 8 + buf[i + 1]
+                msg_id = buf[i + 5]
+            else:
+                nxt = min((k for k in (buf.find(_V2, i + 1), buf.find(_V1, i + 1)) if k >= 0), default=n)
+                stats.bad_bytes += nxt - i
+                i = nxt
                 continue
-            if msg is None:
-                continue
-            kind = msg.get_type()
-            if kind == "BAD_DATA":
+            if n - i < total:
+                break
+            if accept is None or msg_id in accept:
+                self._decoded(buf[i:i + total], arrived, msg_id)
+            else:
+                stats.skipped += 1
+                stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
+            i += total
+        del buf[:i]
+
+    def _decoded(self, frame: bytearray, arrived: float, msg_id: int) -> None:
+        short = _short_entry(msg_id) if _CRC is not None and self.conn.mav.signing.secret_key is None else None
+        if short is not None and not (frame[0] == _V2 and frame[2] & 1):
+            msg = self._decode_short(frame, short)
+        else:
+            try:
+                msg = self.conn.mav.decode(frame)
+            except mavlink.MAVError as exc:  # CRC, length, signature
                 self.stats.rejected += 1
-                continue
-            sysid = msg.get_srcSystem()
-            if self.allow_sysids is not None and sysid not in self.allow_sysids:
-                self.stats.rejected += 1
-                continue
-            self.stats.received += 1
-            self.stats.last_rx = time.monotonic()
-            self.stats.by_type[kind] = self.stats.by_type.get(kind, 0) + 1
-            self._latest[(sysid, kind)] = msg
-            if kind == "COMMAND_ACK":
-                with self._ack_cond:
-                    self._acks[(sysid, int(msg.command))] = msg
-                    self._ack_cond.notify_all()
-            for handler in self._handlers:
-                handler(msg)
+                log.debug("%s: bad frame: %s", self.name, exc)
+                return
+        if msg is None:
+            return
+        msg._timestamp = arrived
+        self._dispatch(msg)
+
+    def _decode_short(self, frame: bytearray, entry: tuple) -> Any:
+        """An unsigned frame of a message without arrays, decoded as pymavlink would (the object
+        its ``decode`` makes, built without running ``__init__``); None, and counted as rejected,
+        when its CRC is wrong."""
+        cls, extra, unpacker, size, orders, names, attrs = entry
+        crc = frame[-2] | frame[-1] << 8
+        if _CRC(bytes(frame[1:-2]) + extra, 0xFFFF) != crc:
+            self.stats.rejected += 1
+            return None
+        header = _Header.__new__(_Header)
+        if frame[0] == _V2:
+            header.__dict__.update(msgId=frame[7] | frame[8] << 8 | frame[9] << 16, incompat_flags=frame[2],
+                                   compat_flags=frame[3], mlen=frame[1], seq=frame[4], srcSystem=frame[5],
+                                   srcComponent=frame[6])
+            payload = bytes(frame[10:-2])
+        else:
+            header.__dict__.update(msgId=frame[5], incompat_flags=0, compat_flags=0, mlen=frame[1], seq=frame[2],
+                                   srcSystem=frame[3], srcComponent=frame[4])
+            payload = bytes(frame[6:-2])
+        if len(payload) != size:  # MAVLink 2 trims trailing zeros; extensions may be missing
+            payload = (payload + bytes(size))[:size]
+        values = unpacker.unpack(payload)
+        msg = cls.__new__(cls)
+        fields = msg.__dict__
+        fields.update(attrs)
+        fields.update(zip(names, [values[k] for k in orders], strict=True))
+        fields.update(_msgbuf=frame, _payload=frame[6:-2], _crc=crc, _header=header)
+        return msg
+
+    def _dispatch(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.stats.rejected += 1
+            return
+        sysid = msg.get_srcSystem()
+        if self.allow_sysids is not None and sysid not in self.allow_sysids:
+            self.stats.rejected += 1
+            return
+        self.stats.received += 1
+        self.stats.last_rx = time.monotonic()
+        self.stats.by_type[kind] = self.stats.by_type.get(kind, 0) + 1
+        self._latest[(sysid, kind)] = msg
+        if kind == "COMMAND_ACK":
+            with self._ack_cond:
+                self._acks[(sysid, int(msg.command))] = msg
+                self._ack_cond.notify_all()
+        for handler in self._handlers:
+            handler(msg)
 
     @property
     def badsig_count(self) -> int:
@@ -231,3 +436,68 @@ class MavLink:
                 self.conn.close()
             except OSError:
                 pass
+
+
+class LinkHub:
+    """Reads several links from one thread (``select`` over their descriptors, each drained
+    when readable) and sends their heartbeats at ``heartbeat_hz``: one thread instead of two
+    a link. It wakes at most once per ``batch_s`` (seconds) and then takes everything that
+    arrived meanwhile, so its cost follows that rate and not the vehicles' message rate: on a
+    busy machine a wake-up costs several hundred microseconds of CPU (cold caches), far more
+    than the few messages it reads (4 vehicles at 36 messages a second: 2.2 % of a core at
+    10 ms, 0.8-1.0 % at 50 ms, ``bench_bridge``). A message waits at most ``batch_s`` to be
+    read and keeps its arrival time (``MavLink`` docstring), by which its age is judged
+    (``VehicleState``) and a height carried (``Bridge.node_heights``). Reading what waits at
+    each frame instead would keep the attitudes up to 50 ms fresher but puts the decoding in
+    the frame's latency (CPU p50 +0.2 ms in ``bench_bridge``). A link without a descriptor (a
+    serial port on Windows) gets its own reader thread."""
+
+    STARTUP_S = 5.0
+    """Until every link has heard something, or for this long (seconds), the hub reads each
+    datagram as it comes: the vehicles are heard as soon as with a thread a link."""
+
+    def __init__(self, links: list[MavLink], heartbeat_hz: float = 1.0, batch_s: float = 0.05) -> None:
+        self.links = list(links)
+        self.heartbeat_hz = heartbeat_hz
+        self.batch_s = batch_s
+        self.wakeups = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mav-hub", daemon=True)
+
+    @property
+    def _all_heard(self) -> bool:
+        return all(link.stats.received for link in self.links)
+
+    def start(self) -> LinkHub:
+        for link in self.links:
+            link.start(heartbeat_hz=0, reader=link.conn.fd is None)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        period = 1.0 / self.heartbeat_hz if self.heartbeat_hz > 0 else None
+        started = next_beat = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if period is not None and now >= next_beat:
+                for link in self.links:
+                    link.send_heartbeat()
+                next_beat = max(next_beat + period, now)
+            wait = 0.2 if period is None else min(0.2, max(next_beat - time.monotonic(), 0.0))
+            by_fd = {link.conn.fd: link for link in self.links if link.conn.fd is not None}
+            try:
+                ready = select.select(list(by_fd), [], [], wait)[0]
+            except (OSError, ValueError) as exc:  # a descriptor closed under us (a TCP reconnect)
+                log.debug("mav-hub: wait failed: %s", exc)
+                ready = list(by_fd)
+                self._stop.wait(0.05)
+            self.wakeups += 1
+            for fd in ready:
+                by_fd[fd].poll()
+            if ready and self.batch_s > 0 and (self._all_heard or time.monotonic() - started > self.STARTUP_S):
+                self._stop.wait(self.batch_s)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
