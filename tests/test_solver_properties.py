@@ -65,10 +65,9 @@ def _left(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> bool:
     return bool(d[0] * rel[1] - d[1] * rel[0] > 0)
 
 
-@st.composite
-def scenarios(draw: st.DrawFn) -> dict:
-    n = draw(st.integers(3, 16))
-    seed = draw(st.integers(0, 2**32 - 1))
+def scenario(n: int, seed: int, density: float, n_fixed: int, frames: int, corrupt_p: float,
+             same_side: bool) -> dict:
+    """One scenario from the strategy's draws (also used by ``benchmarks/property_failures.py``)."""
     rng = np.random.default_rng(seed)
     size = 2.0 + 1.5 * np.sqrt(n)
     pts: list[np.ndarray] = []
@@ -77,20 +76,27 @@ def scenarios(draw: st.DrawFn) -> dict:
         if all(np.hypot(*(p - q)) > 0.4 for q in pts):
             pts.append(p)
     truth = np.array(pts)
-    density = draw(st.floats(0.25, 1.0))
     all_edges = [(i, j) for i in range(n) for j in range(i + 1, n)]
     edges = [e for e in all_edges if rng.random() < density]
     origin, x_axis, positive_y = (int(k) for k in rng.permutation(n)[:3])
-    n_fixed = draw(st.sampled_from([0, 0, 1, 2, 3, 4]))
     fixed_nodes = sorted(int(k) for k in rng.permutation(n)[: min(n_fixed, n)])
-    frames = draw(st.integers(1, 5))
-    corrupt_p = draw(st.sampled_from([0.0, 0.05, 0.15]))
-    same_side = draw(st.booleans())
     return {"same_side": same_side, "n": n, "truth": truth, "edges": edges, "gauge": (origin, x_axis, positive_y),
             "fixed_nodes": fixed_nodes, "frames": frames, "corrupt_p": corrupt_p, "seed": seed}
 
 
-def _frames(sc: dict) -> tuple[list[dict], np.ndarray, dict | None, tuple[int, int, int], tuple | None]:
+@st.composite
+def scenarios(draw: st.DrawFn) -> dict:
+    n = draw(st.integers(3, 16))
+    seed = draw(st.integers(0, 2**32 - 1))
+    density = draw(st.floats(0.25, 1.0))
+    n_fixed = draw(st.sampled_from([0, 0, 1, 2, 3, 4]))
+    frames = draw(st.integers(1, 5))
+    corrupt_p = draw(st.sampled_from([0.0, 0.05, 0.15]))
+    same_side = draw(st.booleans())
+    return scenario(n, seed, density, n_fixed, frames, corrupt_p, same_side)
+
+
+def frames_of(sc: dict) -> tuple[list[dict], np.ndarray, dict | None, tuple[int, int, int], tuple | None]:
     """Frames, the truth in the solver's frame, the fixed positions, the gauge used and the
     side line."""
     n, truth, edges = sc["n"], sc["truth"].copy(), sc["edges"]
@@ -157,11 +163,12 @@ def _frames(sc: dict) -> tuple[list[dict], np.ndarray, dict | None, tuple[int, i
     return frames, frame_truth, fixed, (origin, x_axis, positive_y), line
 
 
-def _check(positions: np.ndarray, flags: np.ndarray, used: tuple, truth: np.ndarray, gauge: tuple,
-           fixed: dict | None, line: tuple | None) -> None:
+def gross_errors(positions: np.ndarray, flags: np.ndarray, used: tuple, truth: np.ndarray, gauge: tuple,
+                 fixed: dict | None, line: tuple | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(nodes with flags 0 and an error beyond the limit, their errors, their limits), metres."""
     good = (flags == 0) & np.isfinite(positions).all(axis=1)
     if not good.any():
-        return
+        return np.zeros(0, dtype=int), np.zeros(0), np.zeros(0)
     bound = crlb(truth, list(used), SIGMA, gauge[0], gauge[1], fixed=fixed) if used else np.full(len(truth), np.inf)
     err = np.hypot(*(positions - truth).T)
     if line is not None:
@@ -172,10 +179,16 @@ def _check(positions: np.ndarray, flags: np.ndarray, used: tuple, truth: np.ndar
                 err[k] = min(err[k], float(np.hypot(*(positions[k] - there))))
     limit = np.maximum(0.3, 6 * bound)
     bad = good & (err > limit)
-    assert not bad.any(), (np.flatnonzero(bad), err[bad], limit[bad])
+    return np.flatnonzero(bad), err[bad], limit[bad]
 
 
-def _used(frame: dict, excluded: tuple = ()) -> tuple:
+def _check(positions: np.ndarray, flags: np.ndarray, used: tuple, truth: np.ndarray, gauge: tuple,
+           fixed: dict | None, line: tuple | None) -> None:
+    bad, err, limit = gross_errors(positions, flags, used, truth, gauge, fixed, line)
+    assert not len(bad), (bad, err, limit)
+
+
+def used_edges(frame: dict, excluded: tuple = ()) -> tuple:
     out = []
     for (i, j), d in frame.items():
         key = (min(i, j), max(i, j))
@@ -192,7 +205,7 @@ PROPERTY_SETTINGS = settings(max_examples=int(os.environ.get("UWB2MAV_PROPERTY_E
 @PROPERTY_SETTINGS
 @given(scenarios())
 def test_never_raises(sc: dict) -> None:
-    frames, _, fixed, _, _ = _frames(sc)
+    frames, _, fixed, _, _ = frames_of(sc)
     n = sc["n"]
     origin, x_axis, positive_y = sc["gauge"]
     loc = Localizer(n, origin, x_axis, positive_y, fixed=fixed, same_side=sc["same_side"])
@@ -210,7 +223,7 @@ def test_never_raises(sc: dict) -> None:
 @PROPERTY_SETTINGS
 @given(scenarios())
 def test_never_an_unflagged_gross_error(sc: dict) -> None:
-    frames, truth, fixed, gauge, line = _frames(sc)
+    frames, truth, fixed, gauge, line = frames_of(sc)
     n = sc["n"]
     origin, x_axis, positive_y = sc["gauge"]
     same = sc["same_side"]
@@ -225,5 +238,5 @@ def test_never_an_unflagged_gross_error(sc: dict) -> None:
     batch = solve_batch(frames, n, origin, x_axis, positive_y, fixed=fixed, same_side=same)
     for k, frame in enumerate(frames):
         # the batch's per-frame edges are the valid ones, less any exclusion (counted, not listed)
-        used = _used(frame, tuple(batch.excluded))
+        used = used_edges(frame, tuple(batch.excluded))
         _check(batch.positions[k], batch.flags[k], used, truth, gauge, fixed, line)

@@ -24,8 +24,16 @@ import numpy as np
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
 from uwb2mav.solver import integrity
-from uwb2mav.solver.flags import NodeFlag, geometry_flags, side_nodes, spread_gauge_mirror, steady_nodes
-from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Problem, solve_checked
+from uwb2mav.solver.flags import (
+    NodeFlag,
+    geometry_flags,
+    side_nodes,
+    spread_gauge_mirror,
+    spread_mirror,
+    steady_nodes,
+    undecided_side,
+)
+from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Checked, Problem, solve_checked
 from uwb2mav.solver.localization import Fixed, _check_loss, edge_sigmas, solution_of, unlocated
 from uwb2mav.solver.losses import irls_weights, robust_cost
 from uwb2mav.solver.problem import MAX_RANGE_M, Gauge, Layout, make_gauge, node_blocks, normalise_ranges, problem_for
@@ -152,14 +160,34 @@ def _solve_batch(frames: Sequence[Mapping[Pair, float]], gauge: Gauge, loss: str
         ref, per = edge_sigmas(sigma, clean[index], clean[index])
         return Problem(clean[index], per, ref, gauge, loss)
 
-    def per_frame(index: int, warm: np.ndarray | None) -> None:
+    def per_frame(index: int, warm: np.ndarray | None, fresh: bool = False, ambiguous: np.ndarray | None = None,
+                  checked: Checked | None = None) -> Checked | None:
+        """Frame ``index`` the Localizer's way: ``fresh`` after a change of edge set; the
+        nodes the group's fresh solve found ambiguous (``ambiguous``) stay MIRROR."""
         problem = problem_of(index)
-        checked = solve_checked(problem, warm, warm is None)
-        sol = unlocated(gauge, "joint", "") if checked is None else solution_of(problem, checked, None, ())
+        if checked is None:
+            checked = solve_checked(problem, warm, fresh or warm is None)
+        if checked is None:
+            sol = unlocated(gauge, "joint", "")
+        else:
+            if ambiguous is not None and not checked.excluded:
+                checked.fit.mirror = checked.fit.mirror | ambiguous
+            sol = solution_of(problem, checked, None, ())
         positions[index], covariances[index], flags[index], rms[index] = (sol.positions, sol.covariances,
                                                                            sol.flags, sol.residual_rms)
         excluded.update(sol.excluded)
         own[index] = True
+        return checked
+
+    def carried(index: int) -> np.ndarray | None:
+        """The warm start after frame ``index``: its located nodes, the rest as before (None
+        when nothing is located)."""
+        located = np.isfinite(positions[index]).all(axis=1)
+        if previous is not None:
+            out = np.where(located[:, None], positions[index], previous)
+        else:
+            out = positions[index]
+        return out if np.isfinite(out).all(axis=1).any() else None
 
     group_data = {}
     for edges_all, members in groups.items():
@@ -171,16 +199,17 @@ def _solve_batch(frames: Sequence[Mapping[Pair, float]], gauge: Gauge, loss: str
         f_scale = ROBUST_SCALE[loss] * problem.sigma
         measured_all = np.array([[clean[i][e] for e in edges] for i in members])
         first = solve_checked(problem, previous, True)
-        group_data[edges_all] = (layout, measured_all, scale, problem.sigma,
-                                 first.fit.mirror if first is not None else np.zeros(n_nodes, dtype=bool))
+        ambiguous = first.fit.mirror if first is not None else np.zeros(n_nodes, dtype=bool)
+        group_data[edges_all] = (layout, measured_all, scale, problem.sigma, ambiguous)
         simple = (first is not None and first.fit.layout is layout and not first.excluded
                   and layout.n_params > 0)
         if not simple:
-            for index in members:
+            for m, index in enumerate(members):
                 fallbacks += 1
-                per_frame(index, previous)
-                previous = np.where(np.isfinite(positions[index]), positions[index], previous) \
-                    if previous is not None else positions[index]
+                checked = per_frame(index, previous, m == 0, ambiguous, first if m == 0 else None)
+                if m == 0 and checked is not None and not checked.excluded:
+                    ambiguous = checked.fit.mirror
+                previous = carried(index)
             continue
         start = layout.pack(first.fit.positions)  # after the side rule
         prior_x = start
@@ -208,10 +237,10 @@ def _solve_batch(frames: Sequence[Mapping[Pair, float]], gauge: Gauge, loss: str
             for k in np.flatnonzero(~ok):
                 fallbacks += 1
                 warm = layout.unpack(x[k - 1] if k else prior_x)
-                per_frame(int(index[k]), warm)
+                per_frame(int(index[k]), warm, False, ambiguous)
             prior_x = x[-1] if ok[-1] else layout.pack(np.nan_to_num(positions[index[-1]]))
             start = prior_x
-        previous = positions[members[-1]]
+        previous = carried(members[-1])
     _flag_all(positions, flags, own, groups, group_data, gauge, initial, covariances)
     return BatchSolution(positions, covariances, flags, rms, fallbacks, refused, excluded)
 
@@ -274,6 +303,9 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
     intrinsic = np.zeros((count, n), dtype=bool)
     tracked = np.zeros((count, n), dtype=bool)
     steady = np.zeros((count, n), dtype=bool)
+    side = np.zeros((count, n), dtype=bool)
+    layouts: list[Layout | None] = [None] * count
+    """Nodes of frames whose side the side rule picks by noise alone (per frame)."""
     mirror = int(NodeFlag.MIRROR)
     for edges_all, members in groups.items():
         if edges_all not in group_data:
@@ -295,6 +327,9 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
         intrinsic[idx] = (alone & mirror) != 0
         tracked[idx] = (with_prior & mirror) != 0
         steady[idx] = steady_nodes(layout, pos, measured, sigma if scale is None else sigma / scale)
+        side[idx] = undecided_side(pos, covariances[idx], layout)
+        for f in idx:
+            layouts[f] = layout
     intrinsic[own] = (flags[own] & mirror) != 0
     tracked[own] = intrinsic[own]
     located = np.isfinite(positions).all(axis=-1)
@@ -309,8 +344,10 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
     for f in range(count):
         final = intrinsic[f] & ~(confirmed & ~tracked[f])
         if not own[f]:
-            flags[f] |= np.where(final, mirror, 0)
+            flags[f] |= np.where(final | side[f], mirror, 0)
             flags[f] = spread_gauge_mirror(flags[f], gauge.defining, located[f] & movable, steady[f])
+            if layouts[f] is not None:
+                flags[f] = spread_mirror(flags[f], layouts[f], steady[f])
         ambiguous = (flags[f] & int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)) != 0
         confirmed = np.where(located[f], ~ambiguous, confirmed)
 

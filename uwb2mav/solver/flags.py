@@ -353,3 +353,81 @@ def _congruent(positions: np.ndarray, layout: Layout, centre: np.ndarray, scatte
         off = np.abs(((z[f, others] - centre[f, k]) * np.conj(direction)).imag)
         out[f, k] = off.size == 0 or off.max() < sigma
     return out
+
+
+SIDE_MOVE = 0.05
+"""A node that the reflection across the side line moves by less than this (metres), or than
+3 of its sigmas, is not moved beyond noise (``undecided_side``)."""
+
+
+def undecided_side(positions: np.ndarray, covariances: np.ndarray, layout: Layout) -> np.ndarray:
+    """(F, N) the nodes of frames whose side is not decided beyond noise: ``positive_y``'s
+    distance h from the gauge's side line (``Gauge.side_line``) within sqrt(MIRROR_CHI2) of
+    its sigma across that line (h^2 < MIRROR_CHI2 n^T C n, n the line's normal: the fit moved
+    onto the line costs less than that), so the frame's mirror image across the line, which
+    fits every range as well, is as likely as not a few sigma away. Flagged: the located
+    nodes that reflection moves by more than max(SIDE_MOVE, 3 sigma).
+
+    The side rule can then only pick a side by noise; no prior can tell, since the side rule
+    itself defines the frame. Not when ``positive_y`` ranges only to the line's two nodes
+    (its side is the convention's, and the rest's side relative to it is the fold flags').
+    ``positions`` (F, N, 2) metres; ``covariances`` (F, N, 2, 2) m^2, in the gauge's frame
+    (the side line's nodes exact in it)."""
+    frames, n = positions.shape[:2]
+    out = np.zeros((frames, n), dtype=bool)
+    gauge = layout.gauge
+    line = gauge.side_line
+    py = gauge.positive_y
+    if line is None or not 0 <= py < n or not layout.located[py] or not layout.located[list(line)].all():
+        return out
+    neighbours = layout.inc_other[layout.inc_node == py]
+    if set(neighbours.tolist()) <= set(line):
+        return out
+    a, b = positions[:, line[0]], positions[:, line[1]]
+    d = b - a
+    length = np.hypot(d[:, 0], d[:, 1])
+    ok = length > 0
+    unit = d / np.where(ok, length, 1.0)[:, None]
+    normal = np.stack([-unit[:, 1], unit[:, 0]], axis=1)
+    h = np.einsum("fi,fi->f", normal, positions[:, py] - a)
+    var = np.einsum("fi,fij,fj->f", normal, covariances[:, py], normal)
+    undecided = ok & (h * h < MIRROR_CHI2 * np.nan_to_num(var, nan=np.inf))
+    if not undecided.any():
+        return out
+    across = np.einsum("fi,fni->fn", normal, positions - a[:, None, :])
+    var_k = np.einsum("fi,fnij,fj->fn", normal, np.nan_to_num(covariances), normal)
+    moves = 2 * np.abs(across) > np.maximum(SIDE_MOVE, 3 * np.sqrt(np.clip(var_k, 0.0, None)))
+    out = undecided[:, None] & moves & layout.located & np.isfinite(positions).all(axis=-1)
+    return out
+
+
+def spread_mirror(flags: np.ndarray, layout: Layout, steady: np.ndarray | None = None) -> np.ndarray:
+    """(N,) ``flags`` with MIRROR also on every free node that ranges to a MIRROR or
+    INCONSISTENT node and to fewer unflagged located nodes than it needs to be placed
+    uniquely (one more than its free coordinates: three, or two for the x_axis node),
+    repeatedly: its place rests on nodes that may be elsewhere, so it may be too. Not the
+    ``steady_nodes`` (``steady`` (N,) or None), whose coordinate is their range to the
+    origin."""
+    bits = int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)
+    hit = (flags & bits) != 0
+    if not hit.any():
+        return flags
+    coords = layout.free.reshape(-1, 2).sum(axis=1)
+    candidates = layout.located & (coords > 0) & ~hit
+    if steady is not None:
+        candidates &= ~steady
+    if not candidates.any():
+        return flags
+    trusted = layout.located & (flags == 0)
+    nodes, others = layout.inc_node, layout.inc_other
+    out = flags.copy()
+    while True:
+        near_hit = np.bincount(nodes[hit[others]], minlength=layout.n_nodes) > 0
+        good = np.bincount(nodes[trusted[others]], minlength=layout.n_nodes)
+        new = candidates & near_hit & (good < coords + 1)
+        if not new.any():
+            return out
+        out[new] |= int(NodeFlag.MIRROR)
+        hit |= new
+        trusted &= ~new
+        candidates &= ~new

@@ -92,14 +92,16 @@ def _screen(positions: np.ndarray, layout: Layout, adjacency: list[set[int]], mo
 
 def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measured: np.ndarray,
                weights: np.ndarray | None = None, limit: int = MAX_FLIPS,
-               wanted: np.ndarray | None = None, band: float | None = None) -> list[np.ndarray]:
+               wanted: np.ndarray | None = None, band: float | None = None,
+               prior: np.ndarray | None = None) -> list[np.ndarray]:
     """Reflected copies of ``positions`` (N, 2, metres): each node with 3 to FEW_NEIGHBOURS
     neighbours across each pair of them, and (small layouts) each connected piece of movable
     nodes on one side of the line through two neighbours of a node, across that line. Up to
     ``limit``, those that break the ranges least first (sum of squared residuals against
     ``measured`` (E,) metres, times ``weights`` (E,) when given, before any re-solve).
     ``movable`` (N,): nodes a move may reflect (located, no coordinate held by the gauge);
-    ``wanted`` (N,): only moves that reflect one of these (None: any). Layouts of more than
+    ``wanted`` (N,): only moves that reflect one of these (None: any), or that bring a node
+    nearer to its ``prior`` (N, 2, metres; NaN rows: none). Layouts of more than
     FOLD_NODES located nodes try single-node moves only, and with ``band`` (metres^2) only
     those whose node, re-placed alone, fits its own ranges within it (``_screen``)."""
     adjacency = _adjacency(layout)
@@ -107,9 +109,21 @@ def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measu
     moves: list[tuple[int, tuple[int, ...], int, int]] = []
     seen: set[tuple[tuple[int, ...], int, int]] = set()
 
+    def toward_prior(nodes: tuple[int, ...], a: int, b: int) -> bool:
+        idx = list(nodes)
+        held = prior[idx]
+        known = np.isfinite(held).all(axis=1)
+        if not known.any():
+            return False
+        moved = reflect_across(positions[idx], positions[a], positions[b])
+        there = np.hypot(*(moved - held).T)
+        here = np.hypot(*(positions[idx] - held).T)
+        return bool((known & (there < here)).any())
+
     def add(nodes: tuple[int, ...], a: int, b: int) -> None:
         key = (nodes, min(a, b), max(a, b))
-        if key not in seen and (wanted is None or wanted[list(nodes)].any()):
+        if key not in seen and (wanted is None or wanted[list(nodes)].any()
+                                or (prior is not None and toward_prior(nodes, a, b))):
             seen.add(key)
             moves.append((len(nodes), nodes, a, b))
 

@@ -554,22 +554,23 @@ FLIP_ROUNDS = 3
 
 
 def _flip_results(objective: Objective, layout: Layout, results: list, loss: str, f_scale: float,
-                  wanted: np.ndarray | None = None,
-                  band: float | None = None) -> list[tuple[np.ndarray, np.ndarray | None, float, bool]]:
+                  wanted: np.ndarray | None = None, band: float | None = None,
+                  prior: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray | None, float, bool]]:
     """The predictor from each flip of the best result, repeated from a flip that fits
     better (a local minimum left); every flip's result, for the equal-fit comparison.
-    ``wanted`` (N,): only flips that move one of these nodes (None: any); ``band``: the
-    screen of a large layout's single-node flips (``flips.candidates``)."""
+    ``wanted`` (N,): only flips that move one of these nodes (None: any), or that bring a
+    node nearer to its ``prior`` (N, 2; NaN rows: none); ``band``: the screen of a large
+    layout's single-node flips (``flips.candidates``)."""
     movable = layout.located & ~layout.pinned
     out: list[tuple[np.ndarray, np.ndarray | None, float, bool]] = []
-    if wanted is not None and not (wanted & movable).any():
+    if wanted is not None and prior is None and not (wanted & movable).any():
         return out
     x, cost = min(((r[0], r[2]) for r in results), key=lambda r: r[1])
     for _round in range(FLIP_ROUNDS):
         found = []
         for alt in flips.candidates(layout.unpack(x), layout, movable, objective.measured,
                                     None if objective.scale is None else objective.scale**2, wanted=wanted,
-                                    band=band):
+                                    band=band, prior=prior):
             xa, normal, ca = predict(objective, layout.pack(alt), loss, f_scale)
             found.append((xa, normal, ca, False))
         out += found
@@ -582,13 +583,15 @@ def _flip_results(objective: Objective, layout: Layout, results: list, loss: str
 
 def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         drop: frozenset[int] = frozenset(), tracked: np.ndarray | None = None,
-        thorough: bool | None = None, flip: bool = True) -> Fit | None:
+        thorough: bool | None = None, flip: bool = True, prior: np.ndarray | None = None) -> Fit | None:
     """Solve ``problem`` from the warm start and (``fresh`` or no warm start) fresh starts:
     one, or with ``thorough`` (default: when there is no warm start) all of them (other
     growth orders, MDS-MAP, reflected nodes); None when no frame can be fixed (a gauge node
     not located). ``tracked`` (N,): nodes
     whose side a prior holds (``apply_side``). ``flip``: on fresh solves, also re-solve the
-    best fit's flips (``flips``)."""
+    best fit's flips (``flips``); a light one (not ``thorough``, with ``tracked``) only those
+    of untracked nodes, or that bring a node nearer to its ``prior`` (N, 2; the tracked
+    positions): a fit that left a node's tracked side no longer holds it there."""
     g = problem.gauge
     keys = tuple(e for e in problem.ranges if e[0] not in drop and e[1] not in drop) if drop else tuple(problem.ranges)
     layout, usable, edges = problem_for(keys, g)
@@ -625,7 +628,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     unplaced = usable & np.isnan(starts[0][0]).any(axis=1)
     if unplaced.any():
         return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)), tracked,
-                   thorough, flip)
+                   thorough, flip, prior)
     starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
     results = []
     for start, is_warm in starts:
@@ -639,7 +642,8 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     if fresh and flip and layout.n_params:
         # a light solve (the warm start holds the tracked sides) flips only the untracked nodes
         wanted = None if thorough or tracked is None else ~tracked
-        results += _flip_results(objective, layout, results, problem.loss, f_scale, wanted, band)
+        results += _flip_results(objective, layout, results, problem.loss, f_scale, wanted, band,
+                                 None if wanted is None else prior)
     best = min(range(len(results)), key=lambda i: results[i][2])
     chosen = best
     if results[0][3] and results[0][2] <= results[best][2] + band:
@@ -670,7 +674,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     weak = integrity.unobservable(layout, normal)
     if weak is not None:
         return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked, thorough,
-                   flip)
+                   flip, prior)
     positions = layout.unpack(x)
     positions[~layout.located] = np.nan
     param_inv = inverse_spd(normal) if layout.n_params else normal
@@ -689,8 +693,12 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
             apply_side(alt, None, layout, tracked)
             dist = np.hypot(*(alt - positions).T)
             spread = np.sqrt(np.clip(np.trace(cov, axis1=1, axis2=2), 0.0, None))
-            mirror |= layout.located & (dist > np.maximum(0.05, 3 * spread))
-        if from_warm and tracked is not None:
+            elsewhere = layout.located & (dist > np.maximum(0.05, 3 * spread))
+            if from_warm and prior is not None:
+                # the tracked side holds where the fit is the nearer of the two to the prior
+                elsewhere &= ~(tracked & (np.hypot(*(positions - prior).T) < np.hypot(*(alt - prior).T)))
+            mirror |= elsewhere
+        if from_warm and tracked is not None and prior is None:
             mirror &= ~tracked  # the tracked side holds
     dropped = np.zeros(g.n_nodes, dtype=bool)
     dropped[list(drop)] = True
@@ -738,23 +746,30 @@ def _test(result: Fit, sigma: float) -> bool | None:
 def solve_checked(problem: Problem, warm: np.ndarray | None, fresh: bool,
                   prior: np.ndarray | None = None) -> Checked | None:
     """``fit``, then the integrity test; on failure fresh starts, then exclusion. ``prior``
-    (N, 2; NaN rows: none) holds the tracked sides."""
+    (N, 2; NaN rows: none) holds the tracked sides. A light fresh solve (warm start, changed
+    edge set) where the warm start lost is done again with every start, as a cold frame is:
+    the frame's other realizations are then as unknown as on a cold one."""
     tracked = None if prior is None else np.isfinite(prior).all(axis=1)
-    result = fit(problem, warm, fresh, tracked=tracked)
+    result = fit(problem, warm, fresh, tracked=tracked, prior=prior)
     if result is None:
         return None
+    light = warm is not None  # the fit was not thorough
+    if light and fresh and not result.from_warm and result.layout.n_params:
+        again = fit(problem, warm, True, tracked=tracked, thorough=True, prior=prior)
+        if again is not None:
+            result, light = again, False
     n = problem.gauge.n_nodes
     verdict = _test(result, problem.sigma)
     if verdict is not False:
         return Checked(result, (), np.zeros(n, dtype=bool), verdict)
-    if warm is not None:  # the first fit was not thorough
-        again = fit(problem, warm, True, tracked=tracked, thorough=True)
+    if light:
+        again = fit(problem, warm, True, tracked=tracked, thorough=True, prior=prior)
         if again is not None:
             result = again
             verdict = _test(result, problem.sigma)
             if verdict is not False:
                 return Checked(result, (), np.zeros(n, dtype=bool), verdict)
-    return _exclude(problem, result, tracked)
+    return _exclude(problem, result, tracked, prior)
 
 
 def _suspects(result: Fit, sigma: float) -> np.ndarray:
@@ -786,7 +801,20 @@ def _spread_inconsistent(layout: Layout, inconsistent: np.ndarray) -> np.ndarray
     return out
 
 
-def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Checked:
+def _unchecked(layout: Layout, edge: Pair) -> np.ndarray:
+    """(N,) the ends of an excluded ``edge`` left with at most one range more than free
+    coordinates. The frame had a fault, so a second one is as live a hypothesis as the
+    first (``integrity.MAX_EXCLUDED``): without one more of its ranges such a node fits its
+    rest exactly at another place too (the other intersection of two range circles), and
+    the test after the exclusion cannot tell which."""
+    out = np.zeros(layout.n_nodes, dtype=bool)
+    coords = layout.free.reshape(-1, 2).sum(axis=1)
+    for k in edge:
+        out[k] = bool(layout.located[k] and coords[k] > 0 and layout.degree[k] <= coords[k] + 1)
+    return out
+
+
+def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None, prior: np.ndarray | None = None) -> Checked:
     n = problem.gauge.n_nodes
     excluded: list[Pair] = []
     current, base = failed, problem
@@ -797,7 +825,8 @@ def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Check
         for e in _suspects(current, problem.sigma):
             edge = current.edges[int(e)]
             # from where the fault had pulled the frame, and from the ranges without the edge
-            trial = fit(base.without({edge}), current.positions, True, tracked=tracked, thorough=False, flip=False)
+            trial = fit(base.without({edge}), current.positions, True, tracked=tracked, thorough=False, flip=False,
+                        prior=prior)
             if trial is not None and _test(trial, problem.sigma) is not False:
                 passing.append((edge, trial))
         if passing:
@@ -813,10 +842,12 @@ def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Check
                 for i, j in (*excluded, edge):
                     inconsistent[[i, j]] = True
                 inconsistent &= chosen.layout.free.reshape(-1, 2).any(axis=1)
+            else:
+                inconsistent |= _unchecked(chosen.layout, edge)
             if inconsistent.any():
                 inconsistent = _spread_inconsistent(chosen.layout, inconsistent)
             # the trials started where the fault had pulled the frame: fresh starts and flips
-            refined = fit(base.without({edge}), chosen.positions, True, tracked=tracked, thorough=False)
+            refined = fit(base.without({edge}), chosen.positions, True, tracked=tracked, thorough=False, prior=prior)
             if refined is not None and refined.layout is chosen.layout:
                 if refined.cost < chosen.cost and _test(refined, problem.sigma) is not False:
                     refined.mirror |= chosen.mirror
@@ -829,7 +860,7 @@ def _exclude(problem: Problem, failed: Fit, tracked: np.ndarray | None) -> Check
         if not len(suspects):
             break
         edge = current.edges[int(suspects[0])]
-        trial = fit(base.without({edge}), current.positions, False, tracked=tracked)
+        trial = fit(base.without({edge}), current.positions, False, tracked=tracked, prior=prior)
         if trial is None:
             break
         excluded.append(edge)

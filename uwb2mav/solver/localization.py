@@ -30,7 +30,14 @@ from scipy.optimize import least_squares
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
-from uwb2mav.solver.flags import NodeFlag, geometry_flags, spread_gauge_mirror, steady_nodes
+from uwb2mav.solver.flags import (
+    NodeFlag,
+    geometry_flags,
+    spread_gauge_mirror,
+    spread_mirror,
+    steady_nodes,
+    undecided_side,
+)
 from uwb2mav.solver.integrity import unobservable
 from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Checked, Problem, flags_of, solve_checked
 from uwb2mav.solver.problem import (
@@ -253,11 +260,17 @@ def solution_of(problem: Problem, checked: Checked, prior: np.ndarray | None,
     flags = flags_of(problem, result, prior)
     flags |= np.where(checked.inconsistent, int(NodeFlag.INCONSISTENT), 0)
     defining = problem.gauge.defining
-    if defining and (flags[list(defining)] & int(NodeFlag.MIRROR | NodeFlag.DEGENERATE)).any():
+    layout = result.layout
+    if layout.n_params:
+        flags |= np.where(undecided_side(result.positions[None], result.covariances[None], layout)[0],
+                          int(NodeFlag.MIRROR), 0)
+    if (flags & int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT | NodeFlag.DEGENERATE)).any():
         sigma_e = problem.sigma if result.scale is None else problem.sigma / result.scale
-        flags = spread_gauge_mirror(flags, defining,
-                                    result.layout.located & result.layout.free.reshape(-1, 2).any(axis=1),
-                                    steady_nodes(result.layout, result.positions, result.measured, sigma_e))
+        steady = steady_nodes(layout, result.positions, result.measured, sigma_e)
+        if defining and (flags[list(defining)] & int(NodeFlag.MIRROR | NodeFlag.DEGENERATE)).any():
+            flags = spread_gauge_mirror(flags, defining, layout.located & layout.free.reshape(-1, 2).any(axis=1),
+                                        steady)
+        flags = spread_mirror(flags, layout, steady)
     residuals = result.residuals
     rms = math.sqrt(float(residuals @ residuals) / len(residuals)) if len(residuals) else float("nan")
     cov = result.covariances
