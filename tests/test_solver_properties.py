@@ -17,6 +17,14 @@ redundancy number in the frame (1 - h_e, the share of an error on the edge that 
 own residual, from the true geometry) is at least MIN_REDUNDANCY: below it the ranges are as
 consistent with the fault as with the truth (a 1 m error on an edge of redundancy 0.005 leaves
 a 0.15 sigma residual), and the frame fits equally well with the error spread over its nodes.
+Nor does a corruption go where it turns the frame into a clean frame of another layout: where
+one end of the edge, reflected across the line of two of its neighbours, more than 0.3 m from
+its true place, leaves a frame that fits every range (the corrupted one included) once its
+nodes are re-placed, so closely that the integrity test at its false-alarm rate passes it at
+the expected noise (misfit plus degrees of freedom below its chi-square threshold; ``_absorbed``). The
+ranges are then those of a network with that node at the reflected place, measured without
+fault, and no test on them can tell (the redundancy number is the linear form of this; this
+is its nonlinear form, the other intersection of two range circles).
 
 UWB2MAV_PROPERTY_EXAMPLES sets the number of examples (40 by default).
 """
@@ -28,9 +36,13 @@ import os
 import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy.optimize import least_squares
+from scipy.special import chdtri
 
 from uwb2mav.solver.batch import solve_batch
+from uwb2mav.solver.flags import MIRROR_CHI2
 from uwb2mav.solver.geometry import to_gauge
+from uwb2mav.solver.integrity import P_FALSE_ALARM
 from uwb2mav.solver.localization import Localizer, crlb, solve
 
 SIGMA = 0.03
@@ -52,6 +64,51 @@ def _redundancy(points: np.ndarray, edges: list, held: list[int]) -> np.ndarray:
     jac = jac[:, keep]
     hat = jac @ np.linalg.pinv(jac, rcond=1e-9)
     return 1.0 - np.diag(hat)
+
+
+def _absorbed(points: np.ndarray, edges: list, edge: tuple, value: float, held: list[int]) -> bool:
+    """True when an end k of ``edge``, reflected across the line of two of its neighbours in
+    ``edges`` and re-placed, lands more than 0.3 m from its true place and the whole frame
+    then fits every range (``edge`` at ``value`` metres, the others their true lengths) so
+    well that the frame's chi-square test, at its false-alarm rate, misses it at the expected
+    noise (misfit / sigma^2 + dof below the test's threshold): first k alone against its
+    neighbours (Gauss-Newton), then, where that misfit is below 10 MIRROR_CHI2 sigma^2, every
+    node but the ``held`` ones (scipy's least_squares on the model written here)."""
+    true = {e: float(np.linalg.norm(points[e[0]] - points[e[1]])) for e in edges}
+    true[edge] = value
+    ei = np.array([e[0] for e in edges])
+    ej = np.array([e[1] for e in edges])
+    lengths = np.array([true[e] for e in edges])
+    free = np.ones(len(points), dtype=bool)
+    free[held] = False
+    for k in edge:
+        near = sorted({j for e in edges for j in e if k in e and j != k})
+        wanted = np.array([true[(min(k, j), max(k, j))] for j in near])
+        for ai, a in enumerate(near):
+            for b in near[ai + 1:]:
+                if np.linalg.norm(points[a] - points[b]) < 1e-9:
+                    continue
+                there = _reflect(points[k], points[a], points[b])
+                for _ in range(10):
+                    diff = there - points[near]
+                    length = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
+                    there = there - np.linalg.lstsq(diff / length[:, None], length - wanted, rcond=None)[0]
+                miss = np.linalg.norm(points[near] - there, axis=1) - wanted
+                if not (np.linalg.norm(there - points[k]) > 0.3 and miss @ miss < 10 * MIRROR_CHI2 * SIGMA**2):
+                    continue
+                start = points.copy()
+                start[k] = there
+
+                def residuals(x: np.ndarray, start: np.ndarray = start) -> np.ndarray:
+                    p = start.copy()
+                    p[free] = x.reshape(-1, 2)
+                    return np.linalg.norm(p[ei] - p[ej], axis=1) - lengths
+
+                fit = least_squares(residuals, start[free].reshape(-1))
+                dof = len(edges) - 2 * int(free.sum()) + (0 if held else 3)
+                if dof > 0 and 2 * fit.cost / SIGMA**2 + dof < chdtri(dof, P_FALSE_ALARM):
+                    return True
+    return False
 
 
 def _reflect(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -158,7 +215,10 @@ def frames_of(sc: dict) -> tuple[list[dict], np.ndarray, dict | None, tuple[int,
         for k, (i, j) in enumerate(valid):
             if degree[i] >= 4 and degree[j] >= 4 and rng.random() < sc["corrupt_p"] / 2 \
                     and redundancy[k] >= MIN_REDUNDANCY:
-                frame[(i, j)] += float(rng.uniform(0.5, 3.0))
+                fault = float(rng.uniform(0.5, 3.0))
+                if not _absorbed(frame_truth, valid, (i, j),
+                                 float(np.linalg.norm(frame_truth[i] - frame_truth[j])) + fault, held):
+                    frame[(i, j)] += fault
         frames.append({((j, i) if rng.random() < 0.3 else (i, j)): d for (i, j), d in frame.items()})
     return frames, frame_truth, fixed, (origin, x_axis, positive_y), line
 

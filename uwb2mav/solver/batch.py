@@ -10,7 +10,9 @@ minimiser, to about 1e-8 m. Every frame then takes the integrity test (``integri
 frame that fails it, or does not converge, is solved with the per-frame path (fresh starts,
 exclusion). Covariances and flags are computed for all frames at once with the same
 functions as the per-frame path; the MIRROR flag follows a node's tracked side as the
-Localizer does.
+Localizer does, and the gauge's side (``flags.undecided_side``) is tested on every frame.
+A group's first frame is a fresh solve (the edge set changed); the nodes it finds ambiguous
+stay MIRROR on the group's other frames, as on the Localizer's while the edge set stays.
 """
 
 from __future__ import annotations

@@ -360,6 +360,17 @@ SIDE_MOVE = 0.05
 3 of its sigmas, is not moved beyond noise (``undecided_side``)."""
 
 
+@lru_cache(maxsize=256)
+def _side_tested(layout: Layout) -> bool:
+    """Whether ``undecided_side`` applies to the layout: a side line, its nodes and
+    ``positive_y`` located, and ``positive_y`` ranging to some other node."""
+    line = layout.gauge.side_line
+    py = layout.gauge.positive_y
+    if line is None or not 0 <= py < layout.n_nodes or not layout.located[py] or not layout.located[list(line)].all():
+        return False
+    return not set(layout.inc_other[layout.inc_node == py].tolist()) <= set(line)
+
+
 def undecided_side(positions: np.ndarray, covariances: np.ndarray, layout: Layout) -> np.ndarray:
     """(F, N) the nodes of frames whose side is not decided beyond noise: ``positive_y``'s
     distance h from the gauge's side line (``Gauge.side_line``) within sqrt(MIRROR_CHI2) of
@@ -375,14 +386,21 @@ def undecided_side(positions: np.ndarray, covariances: np.ndarray, layout: Layou
     (the side line's nodes exact in it)."""
     frames, n = positions.shape[:2]
     out = np.zeros((frames, n), dtype=bool)
-    gauge = layout.gauge
-    line = gauge.side_line
-    py = gauge.positive_y
-    if line is None or not 0 <= py < n or not layout.located[py] or not layout.located[list(line)].all():
+    if not _side_tested(layout):
         return out
-    neighbours = layout.inc_other[layout.inc_node == py]
-    if set(neighbours.tolist()) <= set(line):
-        return out
+    line = layout.gauge.side_line
+    py = layout.gauge.positive_y
+    if frames == 1:  # one frame (the per-frame path): the test in plain floats
+        (ax, ay), (bx, by), (px, py_) = positions[0, line[0]], positions[0, line[1]], positions[0, py]
+        dx, dy = bx - ax, by - ay
+        ll = dx * dx + dy * dy
+        c = covariances[0, py]
+        if not ll > 0:
+            return out
+        h2 = (dx * (py_ - ay) - dy * (px - ax)) ** 2 / ll
+        var = (dy * dy * c[0, 0] - 2 * dx * dy * c[0, 1] + dx * dx * c[1, 1]) / ll
+        if not h2 < MIRROR_CHI2 * var:
+            return out
     a, b = positions[:, line[0]], positions[:, line[1]]
     d = b - a
     length = np.hypot(d[:, 0], d[:, 1])

@@ -10,6 +10,11 @@ anchors are near-collinear with them). Each such move, re-solved, is either a be
 (the frame was in a local minimum), one that fits as well (the nodes it moves are
 ambiguous), or a worse one.
 
+In the relative frame a piece may hold the gauge's origin or x_axis node: it is folded all
+the same and the frame put back on them (origin at its place, x_axis on the +x ray), the
+same shape in the gauge. A light solve (warm start) tries only the moves of nodes no prior
+holds, or that bring a node nearer to its prior (a fit that left its tracked side).
+
 ``candidates`` lists the moves from a solved frame, cheapest first; the solver re-solves
 each (``joint.fit``). Only fresh solves (cold frames, a changed edge set, a failed test) run
 them.
@@ -90,6 +95,22 @@ def _screen(positions: np.ndarray, layout: Layout, adjacency: list[set[int]], mo
     return out
 
 
+def _regauge(positions: np.ndarray, layout: Layout) -> None:
+    """Move (N, 2) positions rigidly, in place, so that the relative frame's origin is back at
+    its constant and the x_axis node on the +x ray from it (the same shape, in the gauge)."""
+    g = layout.gauge
+    o, x = g.origin, g.x_axis
+    home = layout.const.reshape(-1, 2)[o]
+    d = positions[x] - positions[o]
+    length = float(np.hypot(*d))
+    if not length > ON_LINE:
+        return
+    c, s = d / length
+    rot = np.array([[c, s], [-s, c]])
+    positions[:] = (positions - positions[o]) @ rot.T + home
+    positions[x, 1] = home[1]
+
+
 def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measured: np.ndarray,
                weights: np.ndarray | None = None, limit: int = MAX_FLIPS,
                wanted: np.ndarray | None = None, band: float | None = None,
@@ -141,23 +162,30 @@ def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measu
                         add((k,), a, b)
     if located <= FOLD_NODES:
         everything = set(np.flatnonzero(layout.located).tolist())
+        # the relative frame's held nodes fold too, the frame then put back on them (_regauge)
+        held = layout.located & layout.pinned & ~movable if not layout.gauge.surveyed else None
         for a, b in sorted(pairs):
             d = positions[b] - positions[a]
             rel = positions - positions[a]
             side = np.sign(d[0] * rel[:, 1] - d[1] * rel[:, 0])
             for sign in (1.0, -1.0):
-                members = {int(k) for k in np.flatnonzero(movable & (side == sign))} - {a, b}
-                while members:
-                    start = members.pop()
-                    piece, stack = {start}, [start]
-                    while stack:
-                        for m in adjacency[stack.pop()]:
-                            if m in members:
-                                members.discard(m)
-                                piece.add(m)
-                                stack.append(m)
-                    if len(piece) > 1 and len(piece) + 2 < len(everything):
-                        add(tuple(sorted(piece)), a, b)
+                for pool, with_held in ((movable, False), (held, True)):
+                    if pool is None or (with_held and not (held & (side == sign)).any()):
+                        continue
+                    members = {int(k) for k in np.flatnonzero((movable | pool) & (side == sign))} - {a, b}
+                    while members:
+                        start = members.pop()
+                        piece, stack = {start}, [start]
+                        while stack:
+                            for m in adjacency[stack.pop()]:
+                                if m in members:
+                                    members.discard(m)
+                                    piece.add(m)
+                                    stack.append(m)
+                        if with_held and not held[list(piece)].any():
+                            continue
+                        if len(piece) > 1 and len(piece) + 2 < len(everything):
+                            add(tuple(sorted(piece)), a, b)
     if not moves:
         return []
     if located > FOLD_NODES and band is not None:
@@ -166,6 +194,8 @@ def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measu
     for m, (_, nodes, a, b) in enumerate(moves):
         idx = list(nodes)
         alts[m, idx] = reflect_across(positions[idx], positions[a], positions[b])
+        if layout.pinned[idx].any():
+            _regauge(alts[m], layout)
     vec = alts[:, layout.ei] - alts[:, layout.ej]
     miss = (np.sqrt((vec**2).sum(axis=-1)) - measured) ** 2
     if weights is not None:

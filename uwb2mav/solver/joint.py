@@ -9,8 +9,10 @@ wins, except that the warm start is kept while it fits within MIRROR_CHI2 sigma^
 best (its side of an ambiguity is the tracked one). Fresh solves then re-solve the best
 fit's flips (``flips``: nodes of few neighbours, and pieces of the graph on one side of the
 line of two nodes, reflected across it), again from a flip that fits better; a light solve
-(warm start, changed edge set) flips only the nodes no prior holds. Where a fresh start
-wins, nodes that another start or flip within that band puts elsewhere are MIRROR.
+(warm start, changed edge set) flips only the nodes no prior holds, and is done again with
+every start where the warm start loses. Where a fresh start wins, nodes that another start
+or flip within that band puts elsewhere are MIRROR (a tracked node not, where the fit is
+the nearer of the two to its prior).
 """
 
 from __future__ import annotations
@@ -470,7 +472,8 @@ def ambiguous_nodes(layout: Layout, u: np.ndarray, param_inv: np.ndarray, weight
         if core is not None:
             red = integrity.redundancy_numbers(layout, u, param_inv, weights)
             inside = np.array([i in core and j in core for i, j in layout.edges])
-            if (red[inside] > 1e-6).all() and _three_connected(layout, sorted(core)):
+            if (red[inside] > 1e-6).all() and _three_connected(layout, sorted(core)) \
+                    and _spare_edge(layout, u, param_inv, weights, inside):
                 out = out.copy()
                 out[list(core)] = False
                 out.flags.writeable = False
@@ -478,6 +481,29 @@ def ambiguous_nodes(layout: Layout, u: np.ndarray, param_inv: np.ndarray, weight
         _unique_cache.clear()
     _unique_cache[id(layout)] = (layout, out)
     return out
+
+
+def _spare_edge(layout: Layout, u: np.ndarray, param_inv: np.ndarray, weights: np.ndarray | None,
+                inside: np.ndarray) -> bool:
+    """True when the core stays redundantly rigid without any one of its edges (``inside``):
+    every edge's redundancy number after the removal of edge e, r_f - M_ef^2 / M_ee (M = I - H,
+    H the weighted hat matrix), stays positive. Global rigidity (generic) makes the
+    realization unique for exact ranges; with noisy ones, another realization that fits
+    every range but one within noise is ruled out only if the graph is globally rigid
+    without that range too (else one coincidence in that range's length hides it)."""
+    jac = layout.jacobian(u)
+    sym = np.triu(param_inv) + np.triu(param_inv, 1).T
+    hat = jac @ sym @ jac.T
+    if weights is not None:
+        root = np.sqrt(weights)
+        hat = hat * root[:, None] * root[None, :]
+    m = (np.eye(len(hat)) - hat)[np.ix_(inside, inside)]
+    diag = np.diagonal(m)
+    if not (diag > 1e-6).all():
+        return False
+    after = diag[None, :] - m * m / diag[:, None]
+    np.fill_diagonal(after, np.inf)
+    return bool((after > 1e-6).all())
 
 
 def _core(layout: Layout, located: list[int]) -> set[int] | None:
