@@ -105,7 +105,8 @@ def run(index: int) -> list[tuple[str, str, str]]:
             check("localizer", k, tracked.positions, tracked.flags, tracked.edges)
         batch = solve_batch(frames, n, origin, x_axis, positive_y, fixed=fixed, same_side=same)
         for k, frame in enumerate(frames):
-            check("batch", k, batch.positions[k], batch.flags[k], used_edges(frame, tuple(batch.excluded)))
+            used = used_edges(frame, tuple(batch.excluded), batch.positions[k])
+            check("batch", k, batch.positions[k], batch.flags[k], used)
     except Exception:  # noqa: BLE001
         out.append(("any", "raise", traceback.format_exc(limit=-3)))
     return out

@@ -248,11 +248,14 @@ def _check(positions: np.ndarray, flags: np.ndarray, used: tuple, truth: np.ndar
     assert not len(bad), (bad, err, limit)
 
 
-def used_edges(frame: dict, excluded: tuple = ()) -> tuple:
+def used_edges(frame: dict, excluded: tuple = (), positions: np.ndarray | None = None) -> tuple:
+    """The frame's valid edges less ``excluded``; with ``positions`` (N, 2), only those between
+    located nodes (an edge to a node that is not located enters no solution)."""
     out = []
+    located = None if positions is None else np.isfinite(positions).all(axis=1)
     for (i, j), d in frame.items():
         key = (min(i, j), max(i, j))
-        if np.isfinite(d) and 0 < d <= 300 and key not in excluded:
+        if np.isfinite(d) and 0 < d <= 300 and key not in excluded and (located is None or located[[i, j]].all()):
             out.append(key)
     return tuple(sorted(out))
 
@@ -297,6 +300,7 @@ def test_never_an_unflagged_gross_error(sc: dict) -> None:
         _check(tracked.positions, tracked.flags, tracked.edges, truth, gauge, fixed, line)
     batch = solve_batch(frames, n, origin, x_axis, positive_y, fixed=fixed, same_side=same)
     for k, frame in enumerate(frames):
-        # the batch's per-frame edges are the valid ones, less any exclusion (counted, not listed)
-        used = used_edges(frame, tuple(batch.excluded))
+        # the batch's per-frame edges are the valid ones between located nodes, less any
+        # exclusion (counted, not listed)
+        used = used_edges(frame, tuple(batch.excluded), batch.positions[k])
         _check(batch.positions[k], batch.flags[k], used, truth, gauge, fixed, line)

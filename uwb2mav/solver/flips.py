@@ -173,8 +173,13 @@ def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measu
                     if pool is None or (with_held and not (held & (side == sign)).any()):
                         continue
                     members = {int(k) for k in np.flatnonzero((movable | pool) & (side == sign))} - {a, b}
-                    while members:
-                        start = members.pop()
+                    starts = [int(k) for k in np.flatnonzero(held & (side == sign)) if k not in (a, b)] \
+                        if with_held else None
+                    while members if starts is None else starts:
+                        start = members.pop() if starts is None else starts.pop()
+                        if start not in members and starts is not None:
+                            continue
+                        members.discard(start)
                         piece, stack = {start}, [start]
                         while stack:
                             for m in adjacency[stack.pop()]:
