@@ -10,6 +10,11 @@ anchors are near-collinear with them). Each such move, re-solved, is either a be
 (the frame was in a local minimum), one that fits as well (the nodes it moves are
 ambiguous), or a worse one.
 
+In the relative frame a piece may hold the gauge's origin or x_axis node: it is folded all
+the same and the frame put back on them (origin at its place, x_axis on the +x ray), the
+same shape in the gauge. A light solve (warm start) tries only the moves of nodes no prior
+holds, or that bring a node nearer to its prior (a fit that left its tracked side).
+
 ``candidates`` lists the moves from a solved frame, cheapest first; the solver re-solves
 each (``joint.fit``). Only fresh solves (cold frames, a changed edge set, a failed test) run
 them.
@@ -90,16 +95,34 @@ def _screen(positions: np.ndarray, layout: Layout, adjacency: list[set[int]], mo
     return out
 
 
+def _regauge(positions: np.ndarray, layout: Layout) -> None:
+    """Move (N, 2) positions rigidly, in place, so that the relative frame's origin is back at
+    its constant and the x_axis node on the +x ray from it (the same shape, in the gauge)."""
+    g = layout.gauge
+    o, x = g.origin, g.x_axis
+    home = layout.const.reshape(-1, 2)[o]
+    d = positions[x] - positions[o]
+    length = float(np.hypot(*d))
+    if not length > ON_LINE:
+        return
+    c, s = d / length
+    rot = np.array([[c, s], [-s, c]])
+    positions[:] = (positions - positions[o]) @ rot.T + home
+    positions[x, 1] = home[1]
+
+
 def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measured: np.ndarray,
                weights: np.ndarray | None = None, limit: int = MAX_FLIPS,
-               wanted: np.ndarray | None = None, band: float | None = None) -> list[np.ndarray]:
+               wanted: np.ndarray | None = None, band: float | None = None,
+               prior: np.ndarray | None = None) -> list[np.ndarray]:
     """Reflected copies of ``positions`` (N, 2, metres): each node with 3 to FEW_NEIGHBOURS
     neighbours across each pair of them, and (small layouts) each connected piece of movable
     nodes on one side of the line through two neighbours of a node, across that line. Up to
     ``limit``, those that break the ranges least first (sum of squared residuals against
     ``measured`` (E,) metres, times ``weights`` (E,) when given, before any re-solve).
     ``movable`` (N,): nodes a move may reflect (located, no coordinate held by the gauge);
-    ``wanted`` (N,): only moves that reflect one of these (None: any). Layouts of more than
+    ``wanted`` (N,): only moves that reflect one of these (None: any), or that bring a node
+    nearer to its ``prior`` (N, 2, metres; NaN rows: none). Layouts of more than
     FOLD_NODES located nodes try single-node moves only, and with ``band`` (metres^2) only
     those whose node, re-placed alone, fits its own ranges within it (``_screen``)."""
     adjacency = _adjacency(layout)
@@ -107,9 +130,21 @@ def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measu
     moves: list[tuple[int, tuple[int, ...], int, int]] = []
     seen: set[tuple[tuple[int, ...], int, int]] = set()
 
+    def toward_prior(nodes: tuple[int, ...], a: int, b: int) -> bool:
+        idx = list(nodes)
+        held = prior[idx]
+        known = np.isfinite(held).all(axis=1)
+        if not known.any():
+            return False
+        moved = reflect_across(positions[idx], positions[a], positions[b])
+        there = np.hypot(*(moved - held).T)
+        here = np.hypot(*(positions[idx] - held).T)
+        return bool((known & (there < here)).any())
+
     def add(nodes: tuple[int, ...], a: int, b: int) -> None:
         key = (nodes, min(a, b), max(a, b))
-        if key not in seen and (wanted is None or wanted[list(nodes)].any()):
+        if key not in seen and (wanted is None or wanted[list(nodes)].any()
+                                or (prior is not None and toward_prior(nodes, a, b))):
             seen.add(key)
             moves.append((len(nodes), nodes, a, b))
 
@@ -127,23 +162,35 @@ def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measu
                         add((k,), a, b)
     if located <= FOLD_NODES:
         everything = set(np.flatnonzero(layout.located).tolist())
+        # the relative frame's held nodes fold too, the frame then put back on them (_regauge)
+        held = layout.located & layout.pinned & ~movable if not layout.gauge.surveyed else None
         for a, b in sorted(pairs):
             d = positions[b] - positions[a]
             rel = positions - positions[a]
             side = np.sign(d[0] * rel[:, 1] - d[1] * rel[:, 0])
             for sign in (1.0, -1.0):
-                members = {int(k) for k in np.flatnonzero(movable & (side == sign))} - {a, b}
-                while members:
-                    start = members.pop()
-                    piece, stack = {start}, [start]
-                    while stack:
-                        for m in adjacency[stack.pop()]:
-                            if m in members:
-                                members.discard(m)
-                                piece.add(m)
-                                stack.append(m)
-                    if len(piece) > 1 and len(piece) + 2 < len(everything):
-                        add(tuple(sorted(piece)), a, b)
+                for pool, with_held in ((movable, False), (held, True)):
+                    if pool is None or (with_held and not (held & (side == sign)).any()):
+                        continue
+                    members = {int(k) for k in np.flatnonzero((movable | pool) & (side == sign))} - {a, b}
+                    starts = [int(k) for k in np.flatnonzero(held & (side == sign)) if k not in (a, b)] \
+                        if with_held else None
+                    while members if starts is None else starts:
+                        start = members.pop() if starts is None else starts.pop()
+                        if start not in members and starts is not None:
+                            continue
+                        members.discard(start)
+                        piece, stack = {start}, [start]
+                        while stack:
+                            for m in adjacency[stack.pop()]:
+                                if m in members:
+                                    members.discard(m)
+                                    piece.add(m)
+                                    stack.append(m)
+                        if with_held and not held[list(piece)].any():
+                            continue
+                        if len(piece) > 1 and len(piece) + 2 < len(everything):
+                            add(tuple(sorted(piece)), a, b)
     if not moves:
         return []
     if located > FOLD_NODES and band is not None:
@@ -152,6 +199,8 @@ def candidates(positions: np.ndarray, layout: Layout, movable: np.ndarray, measu
     for m, (_, nodes, a, b) in enumerate(moves):
         idx = list(nodes)
         alts[m, idx] = reflect_across(positions[idx], positions[a], positions[b])
+        if layout.pinned[idx].any():
+            _regauge(alts[m], layout)
     vec = alts[:, layout.ei] - alts[:, layout.ej]
     miss = (np.sqrt((vec**2).sum(axis=-1)) - measured) ** 2
     if weights is not None:
