@@ -343,14 +343,25 @@ def _flag_all(positions: np.ndarray, flags: np.ndarray, own: np.ndarray, groups:
     confirmed = np.zeros(n, dtype=bool)
     if initial is not None:
         confirmed = np.isfinite(np.asarray(initial, dtype=float)).all(axis=-1)
-    for f in range(count):
+    # frames with nothing ambiguous change no flag and only confirm their located nodes: a
+    # run of them is one OR; the per-frame rule runs on the others
+    defining = list(gauge.defining)
+    ambiguous_bits = int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)
+    hot = intrinsic.any(axis=1) | side.any(axis=1) | ((flags & ambiguous_bits) != 0).any(axis=1)
+    if defining:
+        hot |= ((flags[:, defining] & int(NodeFlag.MIRROR | NodeFlag.DEGENERATE)) != 0).any(axis=1)
+    quiet_from = 0
+    for f in np.flatnonzero(hot).tolist():
+        if f > quiet_from:
+            confirmed = confirmed | located[quiet_from:f].any(axis=0)
+        quiet_from = f + 1
         final = intrinsic[f] & ~(confirmed & ~tracked[f])
         if not own[f]:
             flags[f] |= np.where(final | side[f], mirror, 0)
             flags[f] = spread_gauge_mirror(flags[f], gauge.defining, located[f] & movable, steady[f])
             if layouts[f] is not None:
                 flags[f] = spread_mirror(flags[f], layouts[f], steady[f])
-        ambiguous = (flags[f] & int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)) != 0
+        ambiguous = (flags[f] & ambiguous_bits) != 0
         confirmed = np.where(located[f], ~ambiguous, confirmed)
 
 
