@@ -12,8 +12,10 @@ detection and exclusion), and the observability of the frame as a whole.
   elsewhere, the ranges cannot tell which edge is at fault and those nodes are flagged
   INCONSISTENT. When no single exclusion passes, the worst suspect goes and the search runs
   again (up to ``MAX_EXCLUDED`` edges); the nodes of the edges then excluded are flagged
-  INCONSISTENT too (two faults can mask each other). When nothing passes, every free node
-  of the frame is INCONSISTENT.
+  INCONSISTENT too (two faults can mask each other). An end of an excluded edge left with
+  at most one range more than its free coordinates is INCONSISTENT as well
+  (``joint._unchecked``): a second fault on its remaining ranges would fit as well. When
+  nothing passes, every free node of the frame is INCONSISTENT.
 - Observability: the rank of J^T W J with the gauge fixed. A node along the null space
   (it can move without changing any edge length) is not located.
 
