@@ -158,8 +158,12 @@ def test_watchdog_reconnects_a_hung_link(bench: Bench) -> None:
     decoder, _ = stream(bench, lambda st: streaming_after_gap(st[TAG2], 1, 1.0),
                         {TAG2: {"hang": (1.0, 6.0, True)}}, deadline_s=40.0, stall_timeout_s=stall)
     s = decoder.stats[TAG2]
-    assert len(s.gaps) == 1
-    start, duration = s.gaps[0]
+    # one gap is the hang; the resubscription the watchdog wrote during it is carried out when
+    # the link answers again (bumble writes the CCCD off, then on), which may pause the stream briefly
+    hangs = [g for g in s.gaps if g[1] > 1.0]
+    assert len(hangs) == 1, s.gaps
+    assert all(d < 0.5 for t, d in s.gaps if (t, d) not in hangs), s.gaps
+    start, duration = hangs[0]
     # the hang starts within one 10 Hz period after the last notification before the gap
     resub, reconn = (_first_after(s.events, what, start) - start for what in ("resubscribe", "reconnect"))
     print(f"{bench.kind}: resubscribe at {resub:.2f} s, reconnect at {reconn:.2f} s, streaming again "
