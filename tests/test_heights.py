@@ -432,9 +432,9 @@ def test_offline_path_reduces_with_the_network_heights(tmp_path) -> None:  # noq
         sol = solve_recording(path, network, sigma=0.03).solution
         good = sol.flags == 0
         err = np.linalg.norm(sol.positions - xyz[None, :, :2], axis=-1)
-        rmse = np.sqrt(np.array([np.mean(err[good[:, k], k] ** 2) for k in range(1, 5)]))
         if at_bound:
             assert good[:, 1:].mean() > 0.95
+            rmse = np.sqrt(np.array([np.mean(err[good[:, k], k] ** 2) for k in range(1, 5)]))
             assert np.all(rmse / bound <= 1.1), (rmse, bound)
             assert not (good & (err > 0.3)).any()
         else:  # slant ranges taken as horizontal: the integrity test withholds what would be wrong
