@@ -20,6 +20,8 @@ from uwb2mav.solver.problem import (
     spd_factor,
 )
 
+from .test_solver_large import to_relative
+
 SIGMA = 0.03
 N = 120
 
@@ -156,14 +158,3 @@ def test_localizer_covariance_on_the_band_is_that_of_the_current_frame(strip: tu
         assert good.mean() > (0.9 if surveyed else 0.0)  # the relative frame: far nodes DEGENERATE
         spread = np.sqrt(np.trace(sol.covariances, axis1=1, axis2=2))
         assert (np.hypot(*(sol.positions - expected).T)[good] < np.maximum(0.3, 6 * spread[good])).all()
-
-
-def to_relative(points: np.ndarray) -> np.ndarray:
-    """The gauge's frame written out: node 0 at the origin, node 1 on +x, node 2 above."""
-    p = points - points[0]
-    ang = np.arctan2(p[1, 1], p[1, 0])
-    c, s = np.cos(ang), np.sin(ang)
-    p = p @ np.array([[c, -s], [s, c]])
-    if p[2, 1] < 0:
-        p[:, 1] *= -1
-    return p
