@@ -78,6 +78,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg.blas import dgemm, dtrsv
 from scipy.linalg.lapack import dpotrf, dtrtri
+from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Network
@@ -296,9 +297,13 @@ class Tracker:
         self._blk_rows, self._blk_cols = four[:, :, None], four[:, None, :]
         self._uu_a, self._uu_b = np.array([0, 0, 1]), np.array([0, 1, 1])
         self._fast_nis = min(self.config.huber_k**2, self.config.gate_chi2)
-        self._r0 = np.full(4 * len(network.tags), self.config.sigma_m**2)
-        self._row_base = np.arange(len(self._r0))[:, None] * (2 * k + 1)
+        self._grow(4 * len(network.tags))
         self._reset_monitors()
+
+    def _grow(self, m: int) -> None:
+        """Room for batches of up to ``m`` ranges: their variances and H's row pointers."""
+        self._r0 = np.full(m, self.config.sigma_m**2)
+        self._ptr = {nnz: np.arange(0, (m + 1) * nnz, nnz, dtype=np.intp) for nnz in (4, 8)}
 
     # --- bookkeeping ----------------------------------------------------------------------
     def _reset_monitors(self) -> None:
@@ -485,40 +490,30 @@ class Tracker:
 
     def push(self, ranges: Iterable[Range]) -> None:
         """Fuse ranges (time-ordered by receive time); one notification's share one update."""
-        group: list[Range] = []
-        t0 = tag0 = None
-        for r in ranges:
-            if r.t != t0 or r.tag != tag0:
-                if group:
-                    self._fuse(group)
-                group = []
-                t0, tag0 = r.t, r.tag
-            group.append(r)
-        if group:
-            self._fuse(group)
-
-    def _fuse(self, group: list[Range]) -> None:
-        cfg = self.config
-        tag = group[0].tag
-        t_meas = group[0].t - cfg.latency(tag)
+        edges, correct, stats, zl = self._edges, self.correct, self.stats, self._zl
+        isfinite, inf = math.isfinite, math.inf
         ii: list[int] = []
         jj: list[int] = []
         dd: list[float] = []
-        edges, zl, correct, stats = self._edges, self._zl, self.correct, self.stats
-        for r in group:
-            e = edges.get((r.tag, r.anchor), _UNSEEN)
+        t0 = tag0 = None
+        for t, tag, anchor, d, _ in ranges:
+            if t != t0 or tag != tag0:
+                if dd:
+                    self._fuse(t0, tag0, ii, jj, dd)  # type: ignore[arg-type]
+                    ii, jj, dd = [], [], []
+                t0, tag0 = t, tag
+            e = edges.get((tag, anchor), _UNSEEN)
             if e is _UNSEEN:
-                e = self._edge(r.tag, r.anchor)
-            d = r.distance_m
-            if e is None or not (d > 0 and d < math.inf):
+                e = self._edge(tag, anchor)
+            if e is None or not (d > 0 and d < inf):
                 stats.skipped += 1
                 continue
             if correct is not None:
-                d = correct(r.tag, r.anchor, d)
-            i, j = e
+                d = correct(tag, anchor, d)
+            i, j = e  # type: ignore[misc]
             dz = zl[i] - zl[j]
             if dz:
-                if not math.isfinite(dz):
+                if not isfinite(dz):
                     stats.skipped += 1
                     continue
                 if d < abs(dz):
@@ -527,12 +522,20 @@ class Tracker:
             ii.append(i)
             jj.append(j)
             dd.append(d)
-        if not dd:
-            return
+        if dd:
+            self._fuse(t0, tag0, ii, jj, dd)  # type: ignore[arg-type]
+
+    def _fuse(self, t: float, tag: int, ii: list[int], jj: list[int], dd: list[float]) -> None:
+        """One notification's usable ranges (received at ``t`` from ``tag``): held back for the
+        next batch, which they may close first."""
+        cfg = self.config
+        stats = self.stats
+        t_meas = t - cfg.latency(tag)
         if not self.initialised:
             stats.skipped += len(dd)
             return
-        if t_meas - max(self.t_last, self._t_pending) > cfg.gap_s:
+        t_last = self.t_last if self.t_last > self._t_pending else self._t_pending
+        if t_meas - t_last > cfg.gap_s:
             self.flush()
             self._stop("gap")
             stats.skipped += len(dd)
@@ -542,10 +545,10 @@ class Tracker:
         elif t_meas - self._t_first > self._batch_s:
             self.flush()
             self._t_first = t_meas
-        self._pi.extend(ii)
-        self._pj.extend(jj)
-        self._pd.extend(dd)
-        self._pt.extend([t_meas] * len(dd))
+        self._pi += ii
+        self._pj += jj
+        self._pd += dd
+        self._pt += [t_meas] * len(dd)
         if t_meas > self._t_pending:
             self._t_pending = t_meas
 
@@ -640,18 +643,22 @@ class Tracker:
         m = len(dist)
         u, G, S, nu = self._gains(i, j, dist, times)
         L, info = dpotrf(S, lower=1, clean=1)
-        Linv, info2 = dtrtri(L, lower=1) if info == 0 else (L, 1)
         rejected, scores, nis_acc = 0, None, np.zeros(0)
-        if info == 0 and info2 == 0:
-            e = Linv @ nu
+        W = None
+        if info == 0:
+            e = dtrsv(L, nu, lower=1)
             sd = L.diagonal().copy()
             nis_acc = e * e
             if float(nis_acc.max()) <= self._fast_nis:  # every range within huber_k sigma (the common case)
-                W = Linv @ G
-                kept = slice(None)
+                Linv, info = dtrtri(L, lower=1)
+                if info == 0:
+                    W = Linv @ G
+                    kept = slice(None)
+                else:
+                    nis_acc = np.zeros(0)
             else:
-                kept, e, sd, W, nis_acc, rejected, scores, decided = self._decide(S, nu, G, L, Linv, e, sd, u,
-                                                                                  replay)
+                kept, e, sd, W, nis_acc, rejected, scores, decided = self._decide(S, nu, G, L, e, sd, u, replay)
+        if W is not None:
             if W.shape[1] == len(self._xb):
                 self._xb += e @ W
                 dgemm(-1.0, W, W, 1.0, self._Pb.T, trans_a=1, overwrite_c=1)  # Pb -= W^T W in place
@@ -697,8 +704,8 @@ class Tracker:
             self.stats.rejected += rejected
             self._window(t_meas, nis_acc, rejected, m)
 
-    def _decide(self, S: np.ndarray, nu: np.ndarray, G: np.ndarray, L: np.ndarray, Linv: np.ndarray,
-                e: np.ndarray, sd: np.ndarray, u: np.ndarray, replay: bool) -> tuple:
+    def _decide(self, S: np.ndarray, nu: np.ndarray, G: np.ndarray, L: np.ndarray, e: np.ndarray,
+                sd: np.ndarray, u: np.ndarray, replay: bool) -> tuple:
         """Some range is beyond huber_k sigma. In range order, the first one not yet decided is
         Huber-weighted (its variance S_aa raised by s (|e_a| / huber_k - 1), s its conditional
         variance, the sequential update's inflation) or, beyond the gate, cut out (its row and
@@ -748,12 +755,11 @@ class Tracker:
                     nis_dec.pop()
                 decided[a] = False
                 break
-            L, Linv = Lr, None
+            L = Lr
             e, sd = dtrsv(L, nu, lower=1), L.diagonal().copy()
-        if Linv is None:
-            Linv, info = dtrtri(L, lower=1)
-            if info != 0:
-                return np.zeros(0, dtype=np.intp), e[:0], sd[:0], G[:0], np.zeros(0), int(gated.sum()), scores, decided
+        Linv, info = dtrtri(L, lower=1)
+        if info != 0:
+            return np.zeros(0, dtype=np.intp), e[:0], sd[:0], G[:0], np.zeros(0), int(gated.sum()), scores, decided
         kept = np.flatnonzero(~gated[:n_ok])
         if len(kept) < m:  # a cut range's column of Linv is zero but for its own row
             Linv, e, sd = Linv[kept], e[kept], sd[kept]
@@ -785,8 +791,7 @@ class Tracker:
         else:
             idx = idx[:, :4]
         if m > len(self._r0):
-            self._r0 = np.full(2 * m, self.config.sigma_m**2)
-            self._row_base = np.arange(2 * m)[:, None] * len(xb)
+            self._grow(2 * m)
         R = self._r0[:m]
         if self._flat:
             r = np.hypot(dx[:, 0], dx[:, 1])
@@ -803,20 +808,19 @@ class Tracker:
             h4 = hv[:, :4]
             ab = np.abs(back)
             R = R + (ab * ab * ab / 3.0) * (self._qb[idx[:, :4]] * h4 * h4).sum(1)
-        # H dense (m, N), 4 or 8 nonzeros a row (its dummy column may hold several of a row's
-        # entries, the gauge's fixed coordinates: one is kept, and meets the dummy's zero row
-        # of P); BLAS products, cheaper under load than gathering 4 or 8 rows of P a range
+        # H sparse (m, N), 4 or 8 nonzeros a row (a row's entries at the gauge's fixed
+        # coordinates all index the dummy, whose row of P is zero): H P and H (H P)^T as
+        # sparse-dense products, 4 or 8 rows of P (of (H P)^T) a range
         nb = len(xb)
-        H = np.zeros((m, nb))
-        H.ravel()[(self._row_base[:m, :idx.shape[1]] + idx).ravel()] = hv.ravel()
-        if self._moving:
-            G = H @ Pb  # (m, N) = H P
-            S = G @ H.T  # (m, m) = H P H^T
-        else:  # every velocity held at zero (rows and columns of P zero): the positions' block
-            k = self.k
-            Hk = H[:, :k]
-            G = Hk @ Pb[:k, :k]  # (m, k): H P's only nonzero columns
-            S = G @ Hk.T
+        nnz = idx.shape[1]
+        ptr = self._ptr[nnz][: m + 1]
+        cols, vals = idx.ravel(), hv.ravel()
+        G = np.zeros((m, nb))
+        _csr_matvecs(m, nb, nb, ptr, cols, vals, Pb.ravel(), G.ravel())  # (m, N) = H P
+        S = np.zeros((m, m))
+        _csr_matvecs(m, nb, m, ptr, cols, vals, np.ascontiguousarray(G.T).ravel(), S.ravel())  # H P H^T
+        if not self._moving:  # every velocity held at zero (rows and columns of P zero): the positions' block
+            G = G[:, : self.k]  # (m, k): H P's only nonzero columns
         S.flat[:: m + 1] += R
         return u, G, S, dist - r
 
