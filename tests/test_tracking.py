@@ -181,7 +181,7 @@ def test_a_notification_is_fused_as_its_sequence_of_scalar_updates(net) -> None:
     tag = next(d for d in net.tags if d.node == 1)
     anchors = [next(d for d in net.anchors if d.node == node) for node in (2, 0, 3)]
     est = tracker.estimate()
-    x, P = tracker.x.copy(), tracker.P.copy()
+    x, P = tracker.state()
     rows, ranges = [], []
     for anchor, offset in zip(anchors, (0.1, 0.0, 1.0), strict=True):
         d = est.positions[1] - est.positions[anchor.node]
@@ -198,20 +198,22 @@ def test_a_notification_is_fused_as_its_sequence_of_scalar_updates(net) -> None:
     tracker.push(ranges)
     tracker.flush()
     assert tracker.stats.rejected - rejected == want_rejected == 1
-    assert np.abs(tracker.x - want_x).max() < 1e-9
-    assert np.abs(tracker.P - want_P).max() < 1e-12
-    assert np.abs(tracker.x - x).max() > 1e-4  # the two ranges kept did move it
+    got_x, got_P = tracker.state()
+    assert np.abs(got_x - want_x).max() < 1e-9
+    assert np.abs(got_P - want_P).max() < 1e-12
+    assert np.abs(got_x - x).max() > 1e-4  # the two ranges kept did move it
 
 
 def test_gauge_holds_and_estimate_does_not_change_the_filter(net) -> None:
     tracker = _drive(net, _ranges(net, static_positions(SQUARE), 2.0))
     assert tracker.converged
     tracker.flush()  # the ranges held back for the next update (estimate would fuse them first)
-    x, p, t = tracker.x.copy(), tracker.P.copy(), tracker.t
+    (x, p), t = tracker.state(), tracker.t
     ahead = tracker.estimate(t + 0.5)
     again = tracker.estimate(t + 0.5)
-    assert np.array_equal(ahead.positions, again.positions) and np.array_equal(tracker.x, x)
-    assert np.array_equal(tracker.P, p) and tracker.t == t
+    x_after, p_after = tracker.state()
+    assert np.array_equal(ahead.positions, again.positions) and np.array_equal(x_after, x)
+    assert np.array_equal(p_after, p) and tracker.t == t
     assert np.all(ahead.positions[0] == 0.0) and ahead.positions[1, 1] == 0.0 and ahead.positions[2, 1] > 0
     assert np.all(ahead.covariances[0] == 0.0) and ahead.covariances[1, 1, 1] == 0.0
     # a hovering node's uncertainty does not shrink ahead, and the truth sits inside it

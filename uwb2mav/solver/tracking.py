@@ -76,8 +76,8 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.blas import dgemm, dtrsv
-from scipy.linalg.lapack import dpotrf, dtrtri
+from scipy.linalg.blas import dgemm, dtrsm, dtrsv
+from scipy.linalg.lapack import dpotrf
 from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
 
 from uwb2mav.errors import LocalizationError
@@ -99,6 +99,9 @@ BATCH_S = 0.06
 the publisher's ``estimate`` calls close the batches and no batch of a few ranges follows a
 full one (each update has a fixed cost besides its cost per range)."""
 REFILTER_STEP_S = 0.05
+MATERIALIZE_S = 0.5
+"""A filter that batches its ranges brings its state to its time (``Tracker._materialize``)
+once it is held this far behind; one that does not, at every update (its state is small)."""
 """A refilter (``Tracker._refilter``) fuses the history in batches of at most this span."""
 
 
@@ -223,6 +226,12 @@ class TrackEstimate:
                         self.converged, "tracker", 0, "tracker")
 
 
+def _whiten(L: np.ndarray, G: np.ndarray) -> np.ndarray:
+    """W = L^-1 G for lower-triangular L (m, m) and G (m, N) C-ordered: the right-sided
+    triangular solve W^T = G^T L^-T on G's transpose, which BLAS reads in place."""
+    return dtrsm(1.0, L, G.T, side=1, lower=1, trans_a=1).T
+
+
 class Tracker:
     """The filter; feed it ranges (``push``) and frame solutions (``observe_frame``) in time order."""
 
@@ -242,6 +251,7 @@ class Tracker:
         self.stats = TrackerStats()
         batch = self.config.batch_s
         self._batch_s = batch if batch is not None else (BATCH_S if len(network.tags) > BATCH_TAGS else 0.0)
+        self._lag_s = MATERIALIZE_S if self._batch_s else 0.0
         # coordinate index of (node, axis): -1 for the gauge's fixed ones
         col = np.full((n, 2), -1)
         k = 0
@@ -265,6 +275,8 @@ class Tracker:
         self.initialised = False
         self._frames: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.t = -math.inf
+        self._t0 = -math.inf
+        """The time the state is held as of (``_predict``)."""
         self.t_init = -math.inf
         self.t_last = -math.inf
         # state and covariance live in buffers with one more entry, a state held at zero (its
@@ -437,7 +449,7 @@ class Tracker:
                     hovering.append(node)
             self.x[cols[used]] = p_here
             self.P[np.ix_(cols[used], cols[used])] = 2.0 * p_cov
-        self.t = self.t_init = self.t_last = t
+        self.t = self.t_init = self.t_last = self._t0 = t
         self.node_last[:] = t
         self.t_score[:] = t
         self._t_window = t
@@ -452,20 +464,41 @@ class Tracker:
 
     # --- the filter -----------------------------------------------------------------------
     def _predict(self, dt: float) -> None:
-        """Constant-velocity prediction by ``dt`` >= 0 seconds, in place: x = F x,
-        P = F P F^T + Q, F = [[I, dt I], [0, I]], done as a row operation on the whole matrix
-        and a column operation on its position block (the rest of those columns is the
-        transpose of rows already done). Coordinates without a velocity (hovering, static)
-        have zero velocity and zero velocity rows, so they do not change, and no process noise."""
+        """Constant-velocity prediction by ``dt`` >= 0 seconds from ``t``, in place: x = F x,
+        P = F P F^T + Q, F = F(dt) = [[I, dt I], [0, I]]. The state is held as of ``_t0``
+        (x~ = F(t0 - t) x, P~ = F(t0 - t) P F(t0 - t)^T: the positions moved back along the
+        velocities), where the prediction is P~ += F(t0 - t') Q F(t0 - t')^T, t' = t + dt: a
+        2 x 2 block per coordinate, no pass over P (``_materialize`` brings the state to t).
+        Coordinates without a velocity (hovering, static) have zero velocity and zero velocity
+        rows, so they do not change, and no process noise."""
         if dt <= 0 or not len(self._active):
+            return
+        T = self.t + dt - self._t0
+        c = T * dt
+        coef = np.array([[dt * (dt * dt / 3.0 - c + T * T)], [dt * (0.5 * dt - T)], [dt * (0.5 * dt - T)], [dt]])
+        self._Pb.flat[self._q_index] += (self._q * coef).ravel()
+
+    def _materialize(self) -> None:
+        """The state held as of ``_t0`` (``_predict``) brought to ``t``: x = F(T) x~,
+        P = F(T) P~ F(T)^T, T = t - t0, as a row operation on the whole matrix and a column
+        operation on its position block (the rest of those columns is the transpose of rows
+        already done). Needed before the state is changed other than by an update."""
+        T = self.t - self._t0
+        self._t0 = self.t
+        if not T or not math.isfinite(T):
             return
         k = self.k
         xb, Pb = self._xb, self._Pb
-        xb[:k] += dt * xb[k: 2 * k]
-        Pb[:k] += dt * Pb[k: 2 * k]  # F P, then (F P) F^T: its first k columns, by symmetry
-        Pb[:k, :k] += dt * Pb[:k, k: 2 * k]
+        xb[:k] += T * xb[k: 2 * k]
+        Pb[:k] += T * Pb[k: 2 * k]  # F P, then (F P) F^T: its first k columns, by symmetry
+        Pb[:k, :k] += T * Pb[:k, k: 2 * k]
         Pb[k:, :k] = Pb[:k, k:].T
-        Pb.flat[self._q_index] += (self._q4 * np.array([[dt**3], [dt**2], [dt**2], [dt]])).ravel()
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The state vector and covariance at ``t`` (copies; gauge-reduced coordinates, positions
+        then velocities: ``col``)."""
+        self._materialize()
+        return self.x.copy(), self.P.copy()
 
     def set_heights(self, heights_m: Sequence[float], sigmas_m: Sequence[float]) -> None:
         """Every node's height (metres, z up, one datum) and its standard deviation, for the
@@ -564,14 +597,14 @@ class Tracker:
         cfg = self.config
         t_meas = self._t_first
         if t_meas - self._snap_t >= cfg.snapshot_s:
-            self._snapshots.append((self.t, self.x.copy(), self.P.copy(), np.stack([self.mode, self.frozen]),
-                                    len(self._history)))
+            self._snapshots.append((self.t, self._t0, self.x.copy(), self.P.copy(),
+                                    np.stack([self.mode, self.frozen]), len(self._history)))
             self._snap_t = t_meas
             while len(self._snapshots) > 2 and self._snapshots[1][0] < t_meas - cfg.lookback_s:
-                drop = self._snapshots[1][4]
+                drop = self._snapshots[1][5]
                 del self._snapshots[0]
                 del self._history[:drop]
-                self._snapshots = [(a, b, c, d, i - drop) for a, b, c, d, i in self._snapshots]
+                self._snapshots = [(*a[:5], a[5] - drop) for a in self._snapshots]
         self._history.append((t_meas, i, j, dist, times))
         with single_thread():  # small matrices: BLAS threads only wait for each other
             self._apply(t_meas, i, j, dist, times)
@@ -589,6 +622,8 @@ class Tracker:
         if t_mid > self.t:
             self._predict(t_mid - self.t)
             self.t = t_mid
+            if self.t - self._t0 > self._lag_s:
+                self._materialize()
         self.t_last = max(self.t_last, t_last)
         self._update(i, j, dist, times, replay)
 
@@ -598,9 +633,9 @@ class Tracker:
         while the test gathered evidence does not stay in the state."""
         if not self._snapshots:
             return
-        t0, x0, P0, mode0, start = self._snapshots[0]
+        t0, t_ref, x0, P0, mode0, start = self._snapshots[0]
         mode_now = self.mode.copy()
-        self.x[:], self.P[:], self.t = x0, P0, t0
+        self.x[:], self.P[:], self.t, self._t0 = x0, P0, t0, t_ref
         self.mode, self.frozen = mode0[0].copy(), mode0[1].astype(bool)
         for node in np.flatnonzero(mode_now == MOVING):
             if self.mode[node] != MOVING:
@@ -650,12 +685,8 @@ class Tracker:
             sd = L.diagonal().copy()
             nis_acc = e * e
             if float(nis_acc.max()) <= self._fast_nis:  # every range within huber_k sigma (the common case)
-                Linv, info = dtrtri(L, lower=1)
-                if info == 0:
-                    W = Linv @ G
-                    kept = slice(None)
-                else:
-                    nis_acc = np.zeros(0)
+                W = _whiten(L, G)
+                kept = slice(None)
             else:
                 kept, e, sd, W, nis_acc, rejected, scores, decided = self._decide(S, nu, G, L, e, sd, u, replay)
         if W is not None:
@@ -757,13 +788,10 @@ class Tracker:
                 break
             L = Lr
             e, sd = dtrsv(L, nu, lower=1), L.diagonal().copy()
-        Linv, info = dtrtri(L, lower=1)
-        if info != 0:
-            return np.zeros(0, dtype=np.intp), e[:0], sd[:0], G[:0], np.zeros(0), int(gated.sum()), scores, decided
         kept = np.flatnonzero(~gated[:n_ok])
-        if len(kept) < m:  # a cut range's column of Linv is zero but for its own row
-            Linv, e, sd = Linv[kept], e[kept], sd[kept]
-        W = Linv @ G
+        W = _whiten(L, G)
+        if len(kept) < m:  # a cut range's column of L is zero but for its own row: its W row is its own
+            W, e, sd = W[kept], e[kept], sd[kept]
         plain = ~decided[kept]
         nis_acc = np.concatenate(((e * e)[plain], nis_dec))
         return kept, e, sd, W, nis_acc, int(gated.sum()), scores, decided
@@ -781,7 +809,7 @@ class Tracker:
         zero), H P has nonzero columns for the positions only, and G holds those (m, k)."""
         m = len(dist)
         xb, Pb = self._xb, self._Pb
-        back = times - self.t
+        back = times - self._t0  # the state is held as of t0 (``_predict``)
         moving = self._moving and bool(back.any())
         idx = self._pair_idx[i, j]  # (m, 8): p_i, p_j, v_i, v_j
         xs = xb[idx]
@@ -806,7 +834,7 @@ class Tracker:
         if moving:
             np.multiply(hv[:, :4], back[:, None], out=hv[:, 4:])
             h4 = hv[:, :4]
-            ab = np.abs(back)
+            ab = np.abs(times - self.t)  # the process noise from the state's time
             R = R + (ab * ab * ab / 3.0) * (self._qb[idx[:, :4]] * h4 * h4).sum(1)
         # H sparse (m, N), 4 or 8 nonzeros a row (a row's entries at the gauge's fixed
         # coordinates all index the dummy, whose row of P is zero): H P and H (H P)^T as
@@ -843,7 +871,7 @@ class Tracker:
             return False
         _, _, positive_y = self.gauge
         cy = self.col[positive_y, 1]
-        if self.x[cy] < 0:
+        if self.x[cy] + (self.t - self._t0) * self.x[self.k + cy] < 0:
             self._stop("mirror")
             return False
         nodes = np.flatnonzero(self._touched & self._monitored)
@@ -921,8 +949,6 @@ class Tracker:
             psd[self.frozen] = 0.0
             q = np.where(self.moves, psd[self.coord_node], 0.0)
         self._q = q
-        self._q4 = np.stack((q / 3, q / 2, q / 2, q))
-        """Process noise over dt: rows times dt^3, dt^2, dt^2, dt (position, cross, cross, velocity)."""
         self._qb[: self.k] = q
         self._active = np.flatnonzero(q > 0)
         self._moving = bool(len(self._active))
@@ -931,6 +957,7 @@ class Tracker:
         """A steady node whose velocity is indistinguishable from zero hovers: its velocity is
         held at zero (no velocity state, no process noise) until a manoeuvre starts, so that it
         averages its ranges as a still node would."""
+        self._materialize()
         vel = self.k + self.col[node][self.col[node] >= 0]
         self.frozen[node] = True
         self.x[vel] = 0.0
@@ -939,6 +966,7 @@ class Tracker:
 
     def _manoeuvre(self, node: int, count: bool = True) -> None:
         cfg = self.config
+        self._materialize()
         cols = self.col[node][self.col[node] >= 0]
         self.mode[node] = MOVING
         self.frozen[node] = False
@@ -957,6 +985,7 @@ class Tracker:
     def _estimate(self, t: float | None) -> TrackEstimate:
         t = self.t if t is None else t
         dt = t - self.t if math.isfinite(self.t) and t > self.t else 0.0
+        dF = dt + self.t - self._t0 if math.isfinite(self._t0) else 0.0  # the state is held as of t0
         # each node's blocks of the constant-velocity prediction F P F^T + Q, nothing else:
         # one gather of every node's 4 x 4 block (position, velocity)
         xb = self._xb
@@ -964,13 +993,14 @@ class Tracker:
         vel = xb[self._vc]
         pos = xb[self._pc]
         vcov = blk[:, 2:, 2:]
-        if dt:
-            pos += dt * vel
+        if dF:
+            pos += dF * vel
             B = blk[:, :2, 2:]
-            cov = blk[:, :2, :2] + dt * (B + B.transpose(0, 2, 1)) + (dt * dt) * vcov
-            q = self._qb[self._pc]
-            cov[:, (0, 1), (0, 1)] += q * (dt**3 / 3)
-            vcov[:, (0, 1), (0, 1)] += q * dt
+            cov = blk[:, :2, :2] + dF * (B + B.transpose(0, 2, 1)) + (dF * dF) * vcov
+            if dt:
+                q = self._qb[self._pc]
+                cov[:, (0, 1), (0, 1)] += q * (dt**3 / 3)
+                vcov[:, (0, 1), (0, 1)] += q * dt
         else:
             cov = blk[:, :2, :2]
         converged = self.converged
