@@ -268,6 +268,8 @@ class Tracker:
         self._pcols = [col[node][col[node] >= 0] for node in range(n)]
         self._one_coord = (col >= 0).sum(1) == 1
         self._monitored = ((col >= 0).sum(1) > 0) & ~np.isin(np.arange(n), list(self.static))
+        self._can_move = self._monitored.copy()
+        """Nodes that may manoeuvre: neither static nor the origin."""
         self._paxes = [np.flatnonzero(col[node] >= 0) for node in range(n)]
         self.coord_node = np.array([node for node in range(n) for a in range(2) if col[node, a] >= 0])
         self.moves = np.array([node not in self.static for node in self.coord_node])
@@ -308,6 +310,8 @@ class Tracker:
         four = np.concatenate((self._pc, self._vc), axis=1)  # (n, 4): p_x, p_y, v_x, v_y
         self._blk_rows, self._blk_cols = four[:, :, None], four[:, None, :]
         self._uu_a, self._uu_b = np.array([0, 0, 1]), np.array([0, 1, 1])
+        self._pow5 = np.array([1.0, 1.0, 2.0, 2.0, 2.0])
+        """The powers of a decay factor that a score row (g_x, g_y, i_xx, i_xy, i_yy) takes."""
         self._fast_nis = min(self.config.huber_k**2, self.config.gate_chi2)
         self._grow(4 * len(network.tags))
         self._reset_monitors()
@@ -390,12 +394,12 @@ class Tracker:
                 if len(self._frames) >= self.config.init_frames:
                     self._start()
             return
-        est = self._estimate(t)
+        pos, vel, cov, _ = self._predicted(t)
         good = solution.good_mask
-        speed2 = (est.velocities**2).sum(-1)
+        speed2 = (vel**2).sum(-1)
         tol = speed2 * 0.1**2 + 1e-8  # a frame mixes 100 ms of motion
-        d = np.where(good[:, None], est.positions - solution.positions, 0.0)
-        cov = est.covariances + np.where(good[:, None, None], solution.covariances, 0.0)
+        d = np.where(good[:, None], pos - solution.positions, 0.0)
+        cov = cov + np.where(good[:, None, None], solution.covariances, 0.0)
         a_, b_, c_ = cov[:, 0, 0] + tol, cov[:, 0, 1], cov[:, 1, 1] + tol
         chi2 = (c_ * d[:, 0] ** 2 - 2 * b_ * d[:, 0] * d[:, 1] + a_ * d[:, 1] ** 2) / (a_ * c_ - b_ * b_)
         bad = good & (chi2 > self.config.consistency_chi2)
@@ -453,8 +457,7 @@ class Tracker:
         self.node_last[:] = t
         self.t_score[:] = t
         self._t_window = t
-        for node in moving:
-            self._manoeuvre(node, count=False)
+        self._manoeuvre(np.array(moving, dtype=np.intp), count=False)
         for node in hovering:
             self._freeze(node)
         self._set_q()
@@ -637,9 +640,7 @@ class Tracker:
         mode_now = self.mode.copy()
         self.x[:], self.P[:], self.t, self._t0 = x0, P0, t0, t_ref
         self.mode, self.frozen = mode0[0].copy(), mode0[1].astype(bool)
-        for node in np.flatnonzero(mode_now == MOVING):
-            if self.mode[node] != MOVING:
-                self._manoeuvre(int(node), count=False)
+        self._manoeuvre(np.flatnonzero((mode_now == MOVING) & (self.mode != MOVING)), count=False)
         self._set_q()
         # the stretch is fused again in batches of min(2.5 batch_s, REFILTER_STEP_S) (one update
         # each, every range at its own time through the velocity), batches merged, never split
@@ -697,34 +698,37 @@ class Tracker:
                 k = W.shape[1]
                 self._xb[:k] += e @ W
                 self._Pb[:k, :k] -= W.T @ W
-            if not replay:
+        np.maximum.at(self.node_last, i, times)
+        np.maximum.at(self.node_last, j, times)
+        if not replay:
+            t_meas = float(times.max())
+            # each range's terms decayed from its own time to t_meas
+            age = np.exp((times - t_meas) / cfg.detect_tau_s) if times[0] != t_meas else None
+            if W is not None:
                 # score terms: the clipped innovation over its variance along u, and the information
                 inv_s = 1.0 / sd
                 uk = u[kept]
                 terms = np.empty((len(e), 5))
                 clip = cfg.score_clip
+                if scores is None:  # every range kept and none decided: the decay with the weights
+                    if age is not None:
+                        inv_s *= age
+                    age = None
                 np.multiply((np.maximum(np.minimum(e, clip), -clip) * inv_s)[:, None], uk, out=terms[:, :2])
                 np.multiply(uk[:, self._uu_a] * uk[:, self._uu_b], (inv_s * inv_s)[:, None], out=terms[:, 2:])
                 if scores is None:
                     scores = terms
                 else:  # the decided ranges keep the terms of their innovation before the decision
                     scores[kept] = np.where(decided[kept][:, None], scores[kept], terms)
-        np.maximum.at(self.node_last, i, times)
-        np.maximum.at(self.node_last, j, times)
-        if not replay:
             if scores is None:
                 scores = np.zeros((m, 5))
-            t_meas = float(times.max())
-            if times[0] != t_meas:  # each range's terms decayed from its own time to t_meas
-                age = np.exp((times - t_meas) / cfg.detect_tau_s)
-                scores[:, :2] *= age[:, None]
-                scores[:, 2:] *= (age * age)[:, None]
+            if age is not None:
+                scores *= age[:, None] ** self._pow5
             # every node's score decayed to t_meas (decays compose: a node's score is only read
             # right after its own ranges, so decaying the others early changes nothing)
             decay = np.exp((self.t_score - t_meas) / cfg.detect_tau_s)
             self.t_score[:] = t_meas
-            self.score5[:, :2] *= decay[:, None]
-            self.score5[:, 2:] *= (decay * decay)[:, None]
+            self.score5 *= decay[:, None] ** self._pow5
             np.add.at(self.score5, i, scores)
             scores[:, :2] *= -1.0
             np.add.at(self.score5, j, scores)
@@ -892,9 +896,7 @@ class Tracker:
                                          (iyy * gx * gx - 2 * ixy * gx * gy + ixx * gy * gy) / det, 0.0))
             if (stat > cfg.detect_chi2).any():
                 # a formation starts and stops together: every moving node changes level
-                for other in range(self.n_nodes):
-                    if self.mode[other] == HOVER and other not in self.static and other != self.gauge[0]:
-                        self._manoeuvre(other)
+                self._manoeuvre(np.flatnonzero((self.mode == HOVER) & self._can_move))
                 changed = started = True
                 mov = mov[:0]
             else:
@@ -964,14 +966,19 @@ class Tracker:
         self.P[vel, :] = 0.0
         self.P[:, vel] = 0.0
 
-    def _manoeuvre(self, node: int, count: bool = True) -> None:
-        cfg = self.config
+    def _manoeuvre(self, nodes: int | np.ndarray, count: bool = True) -> None:
+        """Node or nodes start to manoeuvre (the manoeuvre level, their uncertainty raised)."""
+        nodes = np.atleast_1d(nodes)
+        if not len(nodes):
+            return
         self._materialize()
-        cols = self.col[node][self.col[node] >= 0]
-        self.mode[node] = MOVING
-        self.frozen[node] = False
-        self.stats.manoeuvres += count
-        self.quiet_since[node] = math.inf
+        cfg = self.config
+        cols = self.col[nodes].ravel()
+        cols = cols[cols >= 0]
+        self.mode[nodes] = MOVING
+        self.frozen[nodes] = False
+        self.stats.manoeuvres += len(nodes) if count else 0
+        self.quiet_since[nodes] = math.inf
         self.P[self.k + cols, self.k + cols] += cfg.manoeuvre_velocity_sigma_ms**2
         self.P[cols, cols] += cfg.manoeuvre_position_sigma_m**2
 
@@ -982,27 +989,35 @@ class Tracker:
         self.flush()
         return self._estimate(t)
 
-    def _estimate(self, t: float | None) -> TrackEstimate:
-        t = self.t if t is None else t
+    def _predicted(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every node's position, velocity (N, 2) and their covariances (N, 2, 2) predicted to
+        ``t`` (no earlier than the filter's time): each node's blocks of the constant-velocity
+        prediction F P F^T + Q, nothing else, from one gather of every node's 4 x 4 block."""
         dt = t - self.t if math.isfinite(self.t) and t > self.t else 0.0
         dF = dt + self.t - self._t0 if math.isfinite(self._t0) else 0.0  # the state is held as of t0
-        # each node's blocks of the constant-velocity prediction F P F^T + Q, nothing else:
-        # one gather of every node's 4 x 4 block (position, velocity)
         xb = self._xb
         blk = self._Pb[self._blk_rows, self._blk_cols]
         vel = xb[self._vc]
         pos = xb[self._pc]
-        vcov = blk[:, 2:, 2:]
         if dF:
             pos += dF * vel
+            vcov = blk[:, 2:, 2:].copy()
             B = blk[:, :2, 2:]
-            cov = blk[:, :2, :2] + dF * (B + B.transpose(0, 2, 1)) + (dF * dF) * vcov
+            cov = B + B.transpose(0, 2, 1)
+            cov *= dF
+            cov += blk[:, :2, :2]
+            cov += (dF * dF) * vcov
             if dt:
                 q = self._qb[self._pc]
-                cov[:, (0, 1), (0, 1)] += q * (dt**3 / 3)
-                vcov[:, (0, 1), (0, 1)] += q * dt
+                cov.reshape(-1, 4)[:, ::3] += q * (dt**3 / 3)
+                vcov.reshape(-1, 4)[:, ::3] += q * dt
         else:
-            cov = blk[:, :2, :2]
+            cov, vcov = blk[:, :2, :2], blk[:, 2:, 2:]
+        return pos, vel, cov, vcov
+
+    def _estimate(self, t: float | None) -> TrackEstimate:
+        t = self.t if t is None else t
+        pos, vel, cov, vcov = self._predicted(t)
         converged = self.converged
         ages = t - self.node_last
         bad = ages > self.config.gap_s  # no recent range (the origin needs none)
