@@ -458,8 +458,7 @@ class Tracker:
         self.t_score[:] = t
         self._t_window = t
         self._manoeuvre(np.array(moving, dtype=np.intp), count=False)
-        for node in hovering:
-            self._freeze(node)
+        self._freeze(np.array(hovering, dtype=np.intp))
         self._set_q()
         self._frames = []
         self.initialised = True
@@ -878,29 +877,32 @@ class Tracker:
         if self.x[cy] + (self.t - self._t0) * self.x[self.k + cy] < 0:
             self._stop("mirror")
             return False
-        nodes = np.flatnonzero(self._touched & self._monitored)
+        touched = self._touched & self._monitored
         self._touched[:] = False
-        if not len(nodes):
+        if not touched.any():
             return False
         changed = started = False
-        hov = nodes[self.mode[nodes] == HOVER]
-        mov = nodes[self.mode[nodes] != HOVER]
+        steady = self.mode == HOVER
+        hov = touched & steady
+        mov = touched & ~steady
         xb, Pb = self._xb, self._Pb
-        if len(hov):
-            gx, gy, ixx, ixy, iyy = self.score5[hov].T
-            one = self._one_coord[hov]  # the x-axis node: its x only, the projection of its score
+        if hov.any():
+            # every node's score statistic (those not hovering are not read): the x-axis node has
+            # its x only, the projection of its score
+            gx, gy, ixx, ixy, iyy = self.score5.T
             det = ixx * iyy - ixy * ixy
-            with np.errstate(divide="ignore", invalid="ignore"):
-                stat = np.where(one, np.where(ixx > 0, gx * gx / ixx, 0.0),
-                                np.where(det > 1e-12 * np.maximum(ixx * iyy, 1e-300),
-                                         (iyy * gx * gx - 2 * ixy * gx * gy + ixx * gy * gy) / det, 0.0))
-            if (stat > cfg.detect_chi2).any():
+            n = self.n_nodes
+            two = np.divide(iyy * gx * gx - 2 * ixy * gx * gy + ixx * gy * gy, det, out=np.zeros(n),
+                            where=det > 1e-12 * np.maximum(ixx * iyy, 1e-300))
+            one = np.divide(gx * gx, ixx, out=np.zeros(n), where=ixx > 0)
+            stat = np.where(self._one_coord, one, two)
+            if (hov & (stat > cfg.detect_chi2)).any():
                 # a formation starts and stops together: every moving node changes level
-                self._manoeuvre(np.flatnonzero((self.mode == HOVER) & self._can_move))
+                self._manoeuvre(np.flatnonzero(steady & self._can_move))
                 changed = started = True
-                mov = mov[:0]
+                mov[:] = False
             else:
-                cand = hov[~self.frozen[hov]]
+                cand = np.flatnonzero(hov & ~self.frozen)
                 if len(cand):
                     vi = self._vc[cand]
                     v = xb[vi]
@@ -908,23 +910,28 @@ class Tracker:
                     B[:, 1, 1] += self._one_coord[cand]  # the dummy's zero variance: v_y = 0 over 1
                     a_, b_, d_ = B[:, 0, 0], B[:, 0, 1], B[:, 1, 1]
                     det = a_ * d_ - b_ * b_
-                    with np.errstate(divide="ignore", invalid="ignore"):
-                        maha = np.where(det > 0, (d_ * v[:, 0] ** 2 - 2 * b_ * v[:, 0] * v[:, 1]
-                                                  + a_ * v[:, 1] ** 2) / det, np.inf)
-                    for node in cand[(np.abs(v).max(1) < cfg.steady_speed_ms) & (maha < 2.0)]:
-                        self._freeze(int(node))
+                    maha = np.divide(d_ * v[:, 0] ** 2 - 2 * b_ * v[:, 0] * v[:, 1] + a_ * v[:, 1] ** 2, det,
+                                     out=np.full(len(cand), np.inf), where=det > 0)
+                    still = cand[(np.abs(v).max(1) < cfg.steady_speed_ms) & (maha < 2.0)]
+                    if len(still):
+                        self._freeze(still)
                         changed = True
-        if len(mov):
+        if mov.any():
             # back to the steady level once the velocity has held still (any velocity) for hover_hold_s
+            mov = np.flatnonzero(mov)
             vi = self._vc[mov]
             v = xb[vi]
             spread = np.maximum(cfg.steady_sigmas * np.sqrt(Pb[vi, vi].sum(1)), cfg.steady_speed_ms)
-            moved = ~np.isfinite(self.quiet_since[mov]) | (np.abs(v - self.v_ref[mov]).max(1) > spread)
-            self.quiet_since[mov[moved]] = t
-            self.v_ref[mov[moved]] = v[moved]
-            for node in mov[~moved & (t - self.quiet_since[mov] >= cfg.hover_hold_s)]:
-                self.mode[node] = HOVER
-                self.score5[node] = 0.0
+            quiet = self.quiet_since[mov]
+            moved = ~np.isfinite(quiet) | (np.abs(v - self.v_ref[mov]).max(1) > spread)
+            if moved.any():
+                self.quiet_since[mov[moved]] = t
+                self.v_ref[mov[moved]] = v[moved]
+                quiet = self.quiet_since[mov]
+            level = mov[~moved & (t - quiet >= cfg.hover_hold_s)]
+            if len(level):
+                self.mode[level] = HOVER
+                self.score5[level] = 0.0
                 changed = True
         if changed:
             self._set_q()
@@ -955,13 +962,14 @@ class Tracker:
         self._active = np.flatnonzero(q > 0)
         self._moving = bool(len(self._active))
 
-    def _freeze(self, node: int) -> None:
-        """A steady node whose velocity is indistinguishable from zero hovers: its velocity is
-        held at zero (no velocity state, no process noise) until a manoeuvre starts, so that it
-        averages its ranges as a still node would."""
+    def _freeze(self, nodes: int | np.ndarray) -> None:
+        """A steady node (or nodes) whose velocity is indistinguishable from zero hovers: its
+        velocity is held at zero (no velocity state, no process noise) until a manoeuvre starts,
+        so that it averages its ranges as a still node would."""
         self._materialize()
-        vel = self.k + self.col[node][self.col[node] >= 0]
-        self.frozen[node] = True
+        cols = self.col[nodes].ravel()
+        vel = self.k + cols[cols >= 0]
+        self.frozen[nodes] = True
         self.x[vel] = 0.0
         self.P[vel, :] = 0.0
         self.P[:, vel] = 0.0
