@@ -291,6 +291,7 @@ class Tracker:
         self._Pb = np.zeros((2 * k + 1, 2 * k + 1))
         self.x = self._xb[:dummy]
         self.P = self._Pb[:dummy, :dummy]
+        self._Pflat = self._Pb.reshape(-1)
         self._qb = np.zeros(2 * k + 1)
         c, nb = np.arange(k), 2 * k + 1
         self._q_index = np.concatenate((c * (nb + 1), c * nb + k + c, (k + c) * nb + c, (k + c) * (nb + 1)))
@@ -306,7 +307,7 @@ class Tracker:
         pair[:, :, 2:4] = self._pc[None, :, :]
         pair[:, :, 4:6] = self._vc[:, None, :]
         pair[:, :, 6:8] = self._vc[None, :, :]
-        self._pair_idx = pair
+        self._pair_flat = pair.reshape(n * n, 8)
         four = np.concatenate((self._pc, self._vc), axis=1)  # (n, 4): p_x, p_y, v_x, v_y
         self._blk_rows, self._blk_cols = four[:, :, None], four[:, None, :]
         self._uu_a, self._uu_b = np.array([0, 0, 1]), np.array([0, 1, 1])
@@ -476,9 +477,9 @@ class Tracker:
         if dt <= 0 or not len(self._active):
             return
         T = self.t + dt - self._t0
-        c = T * dt
-        coef = np.array([[dt * (dt * dt / 3.0 - c + T * T)], [dt * (0.5 * dt - T)], [dt * (0.5 * dt - T)], [dt]])
-        self._Pb.flat[self._q_index] += (self._q * coef).ravel()
+        cross = dt * (0.5 * dt - T)
+        coef = np.array((dt * (dt * dt / 3.0 - T * dt + T * T), cross, cross, dt))
+        self._Pflat[self._q_index] += np.multiply.outer(coef, self._q).ravel()
 
     def _materialize(self) -> None:
         """The state held as of ``_t0`` (``_predict``) brought to ``t``: x = F(T) x~,
@@ -733,10 +734,17 @@ class Tracker:
             np.add.at(self.score5, j, scores)
             self._touched[i] = True
             self._touched[j] = True
-            self.stats.ranges += m
-            self.stats.accepted += m - rejected
-            self.stats.rejected += rejected
-            self._window(t_meas, nis_acc, rejected, m)
+            stats = self.stats
+            stats.ranges += m
+            stats.accepted += m - rejected
+            stats.rejected += rejected
+            # the integrity window: decayed sums of the accepted ranges' NIS and of the gated
+            decay = math.exp(-(t_meas - self._t_window) / cfg.window_s)
+            self._t_window = t_meas
+            self._nis_sum = self._nis_sum * decay + float(nis_acc.sum())
+            self._nis_weight = self._nis_weight * decay + len(nis_acc)
+            self._reject_weight = self._reject_weight * decay + rejected
+            self._total_weight = self._total_weight * decay + m
 
     def _decide(self, S: np.ndarray, nu: np.ndarray, G: np.ndarray, L: np.ndarray, e: np.ndarray,
                 sd: np.ndarray, u: np.ndarray, replay: bool) -> tuple:
@@ -813,8 +821,8 @@ class Tracker:
         m = len(dist)
         xb, Pb = self._xb, self._Pb
         back = times - self._t0  # the state is held as of t0 (``_predict``)
-        moving = self._moving and bool(back.any())
-        idx = self._pair_idx[i, j]  # (m, 8): p_i, p_j, v_i, v_j
+        moving = self._moving and (back[0] != 0.0 or bool(back.any()))
+        idx = self._pair_flat.take(i * self.n_nodes + j, axis=0)  # (m, 8): p_i, p_j, v_i, v_j
         xs = xb[idx]
         dx = xs[:, :2] - xs[:, 2:4]
         if moving:
@@ -852,16 +860,8 @@ class Tracker:
         _csr_matvecs(m, nb, m, ptr, cols, vals, np.ascontiguousarray(G.T).ravel(), S.ravel())  # H P H^T
         if not self._moving:  # every velocity held at zero (rows and columns of P zero): the positions' block
             G = G[:, : self.k]  # (m, k): H P's only nonzero columns
-        S.flat[:: m + 1] += R
+        S.reshape(-1)[:: m + 1] += R
         return u, G, S, dist - r
-
-    def _window(self, t: float, nis: list[float] | np.ndarray, rejected: int, total: int) -> None:
-        decay = math.exp(-(t - self._t_window) / self.config.window_s)
-        self._t_window = t
-        self._nis_sum = self._nis_sum * decay + float(np.sum(nis))
-        self._nis_weight = self._nis_weight * decay + len(nis)
-        self._reject_weight = self._reject_weight * decay + rejected
-        self._total_weight = self._total_weight * decay + total
 
     def _monitor(self, t: float) -> bool:
         """Integrity and motion-level checks after an update; True when a manoeuvre began."""
