@@ -678,7 +678,7 @@ class Tracker:
         cfg = self.config
         m = len(dist)
         u, G, S, nu = self._gains(i, j, dist, times)
-        L, info = dpotrf(S, lower=1, clean=1)
+        L, info = dpotrf(S, lower=1, clean=0)  # L^-1 products read its lower triangle only
         rejected, scores, nis_acc = 0, None, np.zeros(0)
         W = None
         if info == 0:
@@ -790,7 +790,7 @@ class Tracker:
                 S[:, a] = 0.0
                 S[a, a] = 1.0
                 nu[a] = 0.0
-            Lr, info = dpotrf(S, lower=1, clean=1)
+            Lr, info = dpotrf(S, lower=1, clean=0)
             if info != 0:  # the ranges before this one only, as they were
                 n_ok = a
                 if ok:
