@@ -293,6 +293,7 @@ class Tracker:
         self.P = self._Pb[:dummy, :dummy]
         self._Pflat = self._Pb.reshape(-1)
         self._qb = np.zeros(2 * k + 1)
+        self._qb3 = np.zeros(2 * k + 1)
         c, nb = np.arange(k), 2 * k + 1
         self._q_index = np.concatenate((c * (nb + 1), c * nb + k + c, (k + c) * nb + c, (k + c) * (nb + 1)))
         """Flat indices in the buffer of P of the process noise: position, the two cross terms, velocity."""
@@ -698,9 +699,9 @@ class Tracker:
                 k = W.shape[1]
                 self._xb[:k] += e @ W
                 self._Pb[:k, :k] -= W.T @ W
-        np.maximum.at(self.node_last, i, times)
-        np.maximum.at(self.node_last, j, times)
-        if not replay:
+        if not replay:  # (a replay's ranges were fused before: node_last holds their times)
+            np.maximum.at(self.node_last, i, times)
+            np.maximum.at(self.node_last, j, times)
             t_meas = float(times.max())
             # each range's terms decayed from its own time to t_meas
             age = np.exp((times - t_meas) / cfg.detect_tau_s) if times[0] != t_meas else None
@@ -845,8 +846,8 @@ class Tracker:
         if moving:
             np.multiply(hv[:, :4], back[:, None], out=hv[:, 4:])
             h4 = hv[:, :4]
-            ab = np.abs(times - self.t)  # the process noise from the state's time
-            R = R + (ab * ab * ab / 3.0) * (self._qb[idx[:, :4]] * h4 * h4).sum(1)
+            ab3 = np.abs(times - self.t) ** 3  # the process noise from the state's time: q |dt|^3 / 3
+            R = R + ab3 * np.einsum("ij,ij,ij->i", self._qb3[idx[:, :4]], h4, h4)
         # H sparse (m, N), 4 or 8 nonzeros a row (a row's entries at the gauge's fixed
         # coordinates all index the dummy, whose row of P is zero): H P and H (H P)^T as
         # sparse-dense products, 4 or 8 rows of P (of (H P)^T) a range
@@ -959,6 +960,7 @@ class Tracker:
             q = np.where(self.moves, psd[self.coord_node], 0.0)
         self._q = q
         self._qb[: self.k] = q
+        self._qb3[: self.k] = q / 3.0
         self._active = np.flatnonzero(q > 0)
         self._moving = bool(len(self._active))
 
