@@ -147,48 +147,75 @@ class Cost:
     resets: int
 
 
-def cost(n: int, moving: bool = False) -> Cost:
-    """The tracker's cost, all its work as the bridge asks for it once it has converged: each
+class _Solved:
+    """The network's notifications of a run (``cost``'s: the 4-node one 3 s, the 32-node one
+    4 s; ``moving``: ``_circling``), each with the frame solutions it completed, solved when
+    the iteration reaches it (between the tracker's calls, as in the bridge); the solves' CPU
+    time and count add up in ``solve_s`` and ``frames``."""
+
+    def __init__(self, n: int, moving: bool) -> None:
+        self.net = compound_network(n)
+        xy = _xy(n)
+        self.batches = _batches(self.net, _circling(xy) if moving else static_positions(xy), 3.0 if n == 4 else 4.0)
+        self.solve_s = 0.0
+        self.frames = 0
+
+    def __iter__(self):  # noqa: ANN204
+        """(frame solutions (t, Solution), notification, the next notification or None)."""
+        g = self.net.gauge
+        assembler = FrameAssembler(self.net)
+        localizer = Localizer(self.net.n_nodes, g.origin, g.x_axis, g.positive_y, sigma=self.net.frame_sigma(0.03))
+        for batch, after in zip(self.batches, [*self.batches[1:], None], strict=True):
+            solved = []
+            for r in batch:
+                for frame in assembler.push(r):
+                    edges, counts = assembler.node_ranges(frame), assembler.node_counts(frame)
+                    t0 = time.process_time()
+                    sigma = {e: 0.03 / math.sqrt(counts[e]) for e in edges}
+                    solved.append((frame.t, localizer.solve(edges, sigma=sigma)))
+                    self.solve_s += time.process_time() - t0
+                    self.frames += 1
+            yield solved, batch, after
+
+
+def _drive(tracker: Tracker, steps) -> tuple[float, float, int, list]:  # noqa: ANN001
+    """The calls the bridge makes of the tracker, over ``steps`` (``_Solved``'s items): each
     frame checked (``observe_frame``), every notification pushed, an estimate at every 20 Hz
-    publication tick. Per frame: that CPU time over the range time it covers (each batch
-    counts until the next one arrives), divided into 100 ms frames, so that every range the
-    network produced in that time is in the figure. ``moving``: ``_circling``."""
-    net = compound_network(n)
-    xy = _xy(n)
-    batches = _batches(net, _circling(xy) if moving else static_positions(xy), 3.0 if n == 4 else 4.0)
-    g = net.gauge
-    assembler = FrameAssembler(net)
-    localizer = Localizer(n, g.origin, g.x_axis, g.positive_y, sigma=net.frame_sigma(0.03))
-    tracker = Tracker(net)
-    solve_t = track_t = live_s = 0.0
-    frames = ranges = 0
+    publication tick. Returns, once the tracker has converged, its CPU time, the range time it
+    covers (each notification counts until the next one arrives), the ranges pushed, and the
+    estimates given."""
+    spent = live_s = 0.0
+    ranges = 0
     tick = -math.inf
-    for batch, after in zip(batches, [*batches[1:], None], strict=True):
-        solved = []
-        for r in batch:
-            for frame in assembler.push(r):
-                edges = assembler.node_ranges(frame)
-                counts = assembler.node_counts(frame)
-                t0 = time.process_time()
-                solved.append((frame.t, localizer.solve(edges, sigma={e: 0.03 / math.sqrt(counts[e]) for e in edges})))
-                solve_t += time.process_time() - t0
-                frames += 1
+    estimates = []
+    for solved, batch, after in steps:
         live = tracker.converged and after is not None
         t0 = time.process_time()
         for t, sol in solved:
             tracker.observe_frame(t, sol)
         tracker.push(batch)
         if live and batch[0].t >= tick:
-            tracker.estimate(batch[0].t)
+            estimates.append(tracker.estimate(batch[0].t))
             tick = batch[0].t + 0.05
         if live:
-            track_t += time.process_time() - t0
+            spent += time.process_time() - t0
             ranges += len(batch)
             live_s += after[0].t - batch[0].t
-    total = sum(len(b) for b in batches)
-    network_rate = total / (batches[-1][0].t - batches[0][0].t) * 0.1
-    return Cost(track_t / ranges, track_t / live_s * 0.1, ranges / live_s * 0.1, network_rate, solve_t / frames,
-                tracker.stats.resets)
+    return spent, live_s, ranges, estimates
+
+
+def cost(n: int, moving: bool = False) -> Cost:
+    """The tracker's cost, all its work as the bridge asks for it once it has converged
+    (``_drive``), the frames solved in between. Per frame: that CPU time over the range time it
+    covers, divided into 100 ms frames, so that every range the network produced in that time
+    is in the figure. ``moving``: ``_circling``."""
+    run = _Solved(n, moving)
+    tracker = Tracker(run.net)
+    track_t, live_s, ranges, _ = _drive(tracker, run)
+    batches = run.batches
+    network_rate = sum(len(b) for b in batches) / (batches[-1][0].t - batches[0][0].t) * 0.1
+    return Cost(track_t / ranges, track_t / live_s * 0.1, ranges / live_s * 0.1, network_rate,
+                run.solve_s / run.frames, tracker.stats.resets)
 
 
 def accuracy32() -> None:
@@ -202,6 +229,53 @@ def accuracy32() -> None:
     vel = rms([Flight.rmse(f.track_vel_err, f.track_t > 1.5, NODES) for f in flights])
     print(f"\n32 nodes circling at 0.5 m/s (2 seeds, after 1.5 s): tracker {tr * 100:.2f} cm, frames {fr * 100:.2f} cm "
           f"({fr / tr:.1f}x), tracker velocity {vel:.3f} m/s")
+
+
+def ab(rev: str = "HEAD", reps: int = 7) -> None:
+    """Interleaved A/B: the tracker at git revision ``rev`` against the working tree's, on the
+    same recorded calls (``_drive``'s: every notification pushed, each frame checked, the 20 Hz
+    estimates; the frames solved once, before, not in between), alternated ``reps``
+    times; CPU time per 100 ms frame, best of each, and the median of the pairs' ratios. The
+    two trackers' estimates must agree to 1e-9 m and m/s, flags equal.
+    ``python -m benchmarks.bench_tracking ab [rev] [reps]``."""
+    import importlib.util
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    import uwb2mav.solver.tracking as tracking
+
+    source = subprocess.run(["git", "show", f"{rev}:uwb2mav/solver/tracking.py"], check=True, capture_output=True,
+                            text=True, cwd=Path(__file__).resolve().parents[1]).stdout
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "tracking_ab_old.py"
+        path.write_text(source)
+        spec = importlib.util.spec_from_file_location("tracking_ab_old", path)
+        old = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+        sys.modules["tracking_ab_old"] = old
+        spec.loader.exec_module(old)  # type: ignore[union-attr]
+    print(f"tracker at {rev} (old) against the working tree (new), CPU time per 100 ms frame, best of {reps}:")
+    for n, moving in ((32, True), (32, False), (4, True), (4, False)):
+        run = _Solved(n, moving)
+        steps = list(run)  # solved once, before any tracker runs
+        times: dict[str, list[float]] = {"old": [], "new": []}
+        given: dict[str, list] = {}
+        for _ in range(reps):
+            for name, module in (("old", old), ("new", tracking)):
+                spent, live_s, _, given[name] = _drive(module.Tracker(run.net), steps)
+                times[name].append(spent / live_s * 0.1)
+        ea, eb = given["old"], given["new"]
+        assert len(ea) == len(eb)
+        dp = max(float(np.nanmax(np.abs(x.positions - y.positions))) for x, y in zip(ea, eb, strict=True))
+        dv = max(float(np.nanmax(np.abs(x.velocities - y.velocities))) for x, y in zip(ea, eb, strict=True))
+        same = all(np.array_equal(x.flags, y.flags) for x, y in zip(ea, eb, strict=True))
+        assert dp < 1e-9 and dv < 1e-9 and same, (dp, dv, same)
+        to, tn = min(times["old"]), min(times["new"])
+        pairs = float(np.median(np.array(times["new"]) / np.array(times["old"])))
+        print(f"  {n:>2} nodes {'moving' if moving else 'still':>6}: old {to * 1e3:.3f} ms, new {tn * 1e3:.3f} ms, "
+              f"new/old {tn / to:.3f} (median of pairs {pairs:.3f}); estimates within {dp:.1e} m, {dv:.1e} m/s, "
+              "flags equal")
 
 
 def main() -> None:
@@ -221,4 +295,9 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    if sys.argv[1:2] == ["ab"]:
+        ab(*sys.argv[2:3], *(int(a) for a in sys.argv[3:4]))
+    else:
+        main()

@@ -40,9 +40,14 @@ tags, for ``batch_s`` of them, about one 20 Hz publication interval) at once in 
 of its m ranges (H has at most 8 nonzeros a row); the
 ranges up to the first one beyond huber_k sigma are exact as they stand, that one's variance
 is chosen (or its row cut) and S factorised again; then the state takes one update and the
-covariance one rank-m BLAS update (``_update``, ``_decide``). The cost per update is
-mostly fixed (tens of numpy and LAPACK calls), so large networks fuse few large batches:
-the publisher's ``estimate`` calls close them, and a frame's check does not.
+covariance one rank-m BLAS update (``_update``, ``_decide``). H stays sparse: H P and
+H P H^T are sparse-dense products (4 or 8 rows of P a range), W = L^-1 H P one triangular
+solve. A batching filter holds its state as of a reference time, the positions moved back
+along the velocities, so that a prediction only adds the process noise, moved back the same
+way (a 2 x 2 block per coordinate, no pass over P: ``_predict``, ``_materialize``). The cost
+per update is then mostly fixed (tens of numpy and LAPACK calls, and the rank-m update of P),
+so large networks fuse few large batches: the publisher's ``estimate`` calls close them, and a
+frame's check does not.
 
 Starting and falling back: the filter starts from ``init_frames`` good frame solutions
 (``observe_frame``, every node flags 0) within ``init_span_s``: a straight-line fit per
