@@ -29,6 +29,7 @@ from uwb2mav.io.sources import DecodedSource, open_source
 from uwb2mav.mavlink.mav import mavlink
 from uwb2mav.mavlink.publisher import odometry, pose_of, with_velocity
 from uwb2mav.ranges import Range
+from uwb2mav.solver import tracking
 from uwb2mav.solver.localization import Localizer
 from uwb2mav.solver.tracking import Tracker, TrackerConfig
 
@@ -202,6 +203,31 @@ def test_a_notification_is_fused_as_its_sequence_of_scalar_updates(net) -> None:
     assert np.abs(got_x - want_x).max() < 1e-9
     assert np.abs(got_P - want_P).max() < 1e-12
     assert np.abs(got_x - x).max() > 1e-4  # the two ranges kept did move it
+
+
+def test_sparse_products_match_dense_algebra() -> None:
+    """The kernel H P and H (H P)^T go through (scipy's CSR product, or the dense fallback),
+    with rows of 8 entries some of which repeat a column (the gauge's fixed coordinates all
+    index the dummy), against H built densely in the test."""
+    rng = np.random.default_rng(17)
+    m, nb = 9, 13
+    cols = rng.integers(0, nb, (m, 8))
+    cols[:, 3] = cols[:, 2]  # a repeated column: its two entries add up
+    vals = rng.standard_normal((m, 8))
+    a = rng.standard_normal((nb, nb))
+    p = a @ a.T
+    h = np.zeros((m, nb))
+    for row in range(m):
+        for c, v in zip(cols[row], vals[row], strict=True):
+            h[row, c] += v
+    ptr = np.arange(0, 8 * (m + 1), 8)
+    for kernel in (tracking._csr_matvecs, tracking._csr_matvecs_dense):
+        g = np.zeros((m, nb))
+        kernel(m, nb, nb, ptr, cols.ravel(), vals.ravel(), p.ravel(), g.ravel())
+        s = np.zeros((m, m))
+        kernel(m, nb, m, ptr, cols.ravel(), vals.ravel(), np.ascontiguousarray(g.T).ravel(), s.ravel())
+        assert np.abs(g - h @ p).max() < 1e-12
+        assert np.abs(s - h @ p @ h.T).max() < 1e-11
 
 
 def test_gauge_holds_and_estimate_does_not_change_the_filter(net) -> None:

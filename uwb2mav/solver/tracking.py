@@ -83,7 +83,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg.blas import dgemm, dtrsm, dtrsv
 from scipy.linalg.lapack import dpotrf
-from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Network
@@ -92,6 +91,21 @@ from uwb2mav.solver.flags import NodeFlag
 from uwb2mav.solver.localization import Solution
 from uwb2mav.solver.problem import check_gauge
 from uwb2mav.solver.threads import single_thread
+
+
+def _csr_matvecs_dense(n_row: int, n_col: int, n_vecs: int, ptr: np.ndarray, cols: np.ndarray, vals: np.ndarray,
+                       x: np.ndarray, y: np.ndarray) -> None:
+    """y += A x, A (n_row, n_col) in CSR (``ptr``, ``cols``, ``vals``; repeated columns add up),
+    x (n_col, n_vecs) and y (n_row, n_vecs) flat C-ordered: scipy's kernel, done densely."""
+    a = np.zeros((n_row, n_col))
+    np.add.at(a, (np.repeat(np.arange(n_row), np.diff(ptr)), cols), vals)
+    y.reshape(n_row, n_vecs)[:] += a @ x.reshape(n_col, n_vecs)
+
+
+try:  # scipy's own kernel of csr_matrix @ dense (scipy.sparse._sparsetools, in every scipy release)
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # pragma: no cover
+    _csr_matvecs = _csr_matvecs_dense
 
 __all__ = ["TrackerConfig", "TrackEstimate", "Tracker", "TrackerStats"]
 
