@@ -926,16 +926,19 @@ class Tracker:
                 if len(cand):
                     vi = self._vc[cand]
                     v = xb[vi]
-                    B = Pb[vi[:, :, None], vi[:, None, :]]
-                    B[:, 1, 1] += self._one_coord[cand]  # the dummy's zero variance: v_y = 0 over 1
-                    a_, b_, d_ = B[:, 0, 0], B[:, 0, 1], B[:, 1, 1]
-                    det = a_ * d_ - b_ * b_
-                    maha = np.divide(d_ * v[:, 0] ** 2 - 2 * b_ * v[:, 0] * v[:, 1] + a_ * v[:, 1] ** 2, det,
-                                     out=np.full(len(cand), np.inf), where=det > 0)
-                    still = cand[(np.abs(v).max(1) < cfg.steady_speed_ms) & (maha < 2.0)]
-                    if len(still):
-                        self._freeze(still)
-                        changed = True
+                    slow = np.abs(v).max(1) < cfg.steady_speed_ms  # (a faster one stays steady)
+                    if slow.any():
+                        cand, vi, v = cand[slow], vi[slow], v[slow]
+                        B = Pb[vi[:, :, None], vi[:, None, :]]
+                        B[:, 1, 1] += self._one_coord[cand]  # the dummy's zero variance: v_y = 0 over 1
+                        a_, b_, d_ = B[:, 0, 0], B[:, 0, 1], B[:, 1, 1]
+                        det = a_ * d_ - b_ * b_
+                        maha = np.divide(d_ * v[:, 0] ** 2 - 2 * b_ * v[:, 0] * v[:, 1] + a_ * v[:, 1] ** 2, det,
+                                         out=np.full(len(cand), np.inf), where=det > 0)
+                        still = cand[maha < 2.0]
+                        if len(still):
+                            self._freeze(still)
+                            changed = True
         if mov.any():
             # back to the steady level once the velocity has held still (any velocity) for hover_hold_s
             mov = np.flatnonzero(mov)
