@@ -349,7 +349,8 @@ class Tracker:
         self.frozen = np.zeros(n, dtype=bool)
         self.score5 = np.zeros((n, 5))
         """Per node the decayed score (g_x, g_y) and its information (i_xx, i_xy, i_yy)."""
-        self.t_score = np.full(n, self.t)
+        self.t_score = self.t
+        """The time every node's score is decayed to."""
         self.quiet_since = np.full(n, math.inf)
         self.v_ref = np.zeros((n, 2))
         self.node_last = np.full(n, self.t)
@@ -476,7 +477,7 @@ class Tracker:
             self.P[np.ix_(cols[used], cols[used])] = 2.0 * p_cov
         self.t = self.t_init = self.t_last = self._t0 = t
         self.node_last[:] = t
-        self.t_score[:] = t
+        self.t_score = t
         self._t_window = t
         self._manoeuvre(np.array(moving, dtype=np.intp), count=False)
         self._freeze(np.array(hovering, dtype=np.intp))
@@ -629,18 +630,20 @@ class Tracker:
                 del self._history[:drop]
                 self._snapshots = [(*a[:5], a[5] - drop) for a in self._snapshots]
         self._history.append((t_meas, i, j, dist, times))
+        t_last = float(times.max())
         with single_thread():  # small matrices: BLAS threads only wait for each other
-            self._apply(t_meas, i, j, dist, times)
-            if self._monitor(float(times.max())):
+            self._apply(t_meas, i, j, dist, times, t_last=t_last)
+            if self._monitor(t_last):
                 self._refilter()
 
     def _apply(self, t_meas: float, i: np.ndarray, j: np.ndarray, dist: np.ndarray, times: np.ndarray,
-               replay: bool = False) -> None:
+               replay: bool = False, t_last: float | None = None) -> None:
         """Fuse the ranges between nodes i and j, ``dist`` metres, measured at ``times``
-        (seconds, the first ``t_meas``), the state predicted first to the middle of their span
-        (a batch's ranges on either side of the state's time: half the span to bridge through
-        the velocity, at most)."""
-        t_last = float(times.max())
+        (seconds, the first ``t_meas``, the latest ``t_last``), the state predicted first to the
+        middle of their span (a batch's ranges on either side of the state's time: half the
+        span to bridge through the velocity, at most)."""
+        if t_last is None:
+            t_last = float(times.max())
         t_mid = 0.5 * (t_meas + t_last)
         if t_mid > self.t:
             self._predict(t_mid - self.t)
@@ -648,7 +651,7 @@ class Tracker:
             if self.t - self._t0 > self._lag_s:
                 self._materialize()
         self.t_last = max(self.t_last, t_last)
-        self._update(i, j, dist, times, replay)
+        self._update(i, j, dist, times, replay, t_last)
 
     def _refilter(self) -> None:
         """A manoeuvre began inside the last lookback_s: fuse that stretch again from the
@@ -683,9 +686,9 @@ class Tracker:
         self._snap_t = -math.inf
 
     def _update(self, i: np.ndarray, j: np.ndarray, dist: np.ndarray, times: np.ndarray,
-                replay: bool = False) -> None:
+                replay: bool = False, t_last: float | None = None) -> None:
         """Ranges between nodes i and j, ``dist`` metres, measured at ``times`` (seconds, in
-        time order) fused as the sequence of scalar updates they equal, each gated on its
+        time order, the latest ``t_last``) fused as the sequence of scalar updates they equal, each gated on its
         innovation given the ranges before it and beyond huber_k sigma down-weighted (its
         variance inflated so that it pulls as one at huber_k sigma would: an NLOS range inside
         the gate moves the state little), but carried out in the space of the m ranges. With
@@ -721,7 +724,7 @@ class Tracker:
         if not replay:  # (a replay's ranges were fused before: node_last holds their times)
             np.maximum.at(self.node_last, i, times)
             np.maximum.at(self.node_last, j, times)
-            t_meas = float(times.max())
+            t_meas = float(times.max()) if t_last is None else t_last
             # each range's terms decayed from its own time to t_meas
             age = np.exp((times - t_meas) / cfg.detect_tau_s) if times[0] != t_meas else None
             if W is not None:
@@ -746,9 +749,9 @@ class Tracker:
                 scores *= age[:, None] ** self._pow5
             # every node's score decayed to t_meas (decays compose: a node's score is only read
             # right after its own ranges, so decaying the others early changes nothing)
-            decay = np.exp((self.t_score - t_meas) / cfg.detect_tau_s)
-            self.t_score[:] = t_meas
-            self.score5 *= decay[:, None] ** self._pow5
+            decay = math.exp((self.t_score - t_meas) / cfg.detect_tau_s)
+            self.t_score = t_meas
+            self.score5 *= decay**self._pow5
             np.add.at(self.score5, i, scores)
             scores[:, :2] *= -1.0
             np.add.at(self.score5, j, scores)
@@ -858,9 +861,8 @@ class Tracker:
             dz = self._z[i] - self._z[j]
             r = np.sqrt((dx * dx).sum(1) + dz * dz)  # slant range predicted, metres
             R = R + (dz / r) ** 2 * (self._zvar[i] + self._zvar[j])
-        u = dx / r[:, None]
         hv = np.empty((m, 8 if moving else 4))
-        hv[:, :2] = u
+        u = np.divide(dx, r[:, None], out=hv[:, :2])
         np.negative(u, out=hv[:, 2:4])
         if moving:
             np.multiply(hv[:, :4], back[:, None], out=hv[:, 4:])
