@@ -21,6 +21,10 @@ the bridge publishes them). Velocity of the frame path: consecutive frames diffe
    do); per frame, over the range time it covers, so that it holds every range the network
    delivered (about 128 a frame at 32 nodes: 32 tags, 4 ranges each). Set
    OPENBLAS_NUM_THREADS=1 for the frame solve's figure on a busy machine.
+
+``python -m benchmarks.bench_tracking ab REV [REPS]``: the tracker at git revision REV against
+the working tree's on the same calls, alternated in one process (``ab``), for speed work that
+must not change an estimate.
 """
 
 from __future__ import annotations
