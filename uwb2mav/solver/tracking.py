@@ -801,8 +801,9 @@ class Tracker:
             if not replay:
                 clip = cfg.score_clip if ok else cfg.gated_clip
                 w = min(max(float(e[a]), -clip), clip) / s_a
-                scores[a, :2] = w * u[a]
-                scores[a, 2:] = u[a, self._uu_a] * u[a, self._uu_b] / (s_a * s_a)
+                ux, uy = u[a].tolist()
+                s2 = s_a * s_a
+                scores[a] = (w * ux, w * uy, ux * ux / s2, ux * uy / s2, uy * uy / s2)
             decided[a] = True
             if ok:
                 S[a, a] += s_a * s_a * (math.sqrt(nis) / cfg.huber_k - 1.0)
