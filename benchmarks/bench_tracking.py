@@ -19,7 +19,9 @@ the bridge publishes them). Velocity of the frame path: consecutive frames diffe
    work once converged (ranges, frame checks, one estimate per 20 Hz publication tick), CPU
    time (``time.process_time``: the machine's other load does not count, its cache effects
    do); per frame, over the range time it covers, so that it holds every range the network
-   delivered (about 128 a frame at 32 nodes: 32 tags, 4 ranges each). Set
+   delivered (about 128 a frame at 32 nodes: 32 tags, 4 ranges each). Each case runs
+   ``COST_RUNS`` times; the run where the tracker cost least is printed, with that run's frame
+   solve (the machine's other load slows both, unevenly across runs). Set
    OPENBLAS_NUM_THREADS=1 for the frame solve's figure on a busy machine.
 
 ``python -m benchmarks.bench_tracking ab REV [REPS]``: the tracker at git revision REV against
@@ -48,6 +50,8 @@ from uwb2mav.solver.localization import Localizer, crlb
 from uwb2mav.solver.tracking import Tracker
 
 NODES = slice(1, None)
+COST_RUNS = 3
+"""Runs of each cost case; the cheapest is printed."""
 SQUARE = layout("square", 4)
 NLOS = ErrorModel(nlos_probability=0.05, nlos_bias_m=0.3, nlos_burst_s=0.05)
 
@@ -288,10 +292,11 @@ def main() -> None:
     moving(net)
     mission(net)
     accuracy32()
-    print("\ncost (same run, CPU time; frame solve = joint Localizer per 100 ms frame):")
+    print(f"\ncost (same run, CPU time, the cheapest of {COST_RUNS} runs; frame solve = joint Localizer per 100 ms "
+          "frame):")
     for (n, target), flying in itertools.product(((4, "<= 0.2 ms per range"), (32, "<= 2 ms per frame")),
                                                  (False, True)):
-        c = cost(n, flying)
+        c = min((cost(n, flying) for _ in range(COST_RUNS)), key=lambda c: c.per_frame_s)
         print(f"  {n:>2} nodes {'moving' if flying else 'still':>6}: tracker {c.per_range_s * 1e6:6.1f} us per range, "
               f"{c.per_frame_s * 1e3:6.2f} ms per frame ({c.ranges_per_frame:.0f} ranges a frame, network "
               f"{c.network_ranges_per_frame:.0f}); frame solve {c.solve_s * 1e3:6.2f} ms per frame; "
