@@ -509,7 +509,7 @@ class Tracker:
         already done). Needed before the state is changed other than by an update."""
         T = self.t - self._t0
         self._t0 = self.t
-        if not T or not math.isfinite(T):
+        if not T or not math.isfinite(T) or not self._moving:  # (no velocity state: F is the identity)
             return
         k = self.k
         xb, Pb = self._xb, self._Pb
