@@ -52,6 +52,7 @@ from uwb2mav.solver.problem import (
     normal_equations,
     normalise_ranges,
 )
+from uwb2mav.solver.smallframe import SMALL_NODES, solution_flags
 from uwb2mav.solver.threads import single_thread
 
 __all__ = ["LOSSES", "ROBUST_SCALE", "GTOL", "MAX_RANGE_M", "NodeFlag", "Solution", "solve", "crlb", "Localizer"]
@@ -59,6 +60,8 @@ __all__ = ["LOSSES", "ROBUST_SCALE", "GTOL", "MAX_RANGE_M", "NodeFlag", "Solutio
 log = logging.getLogger(__name__)
 
 LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
+
+_AMBIGUOUS = int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)
 
 _SEED_GUESS = (0.5, 1.0)
 """Cold start of the seed method, as fractions of d(origin, x_axis): a point above the axis."""
@@ -113,6 +116,8 @@ class Solution:
 def edge_sigmas(sigma: SigmaSpec, ranges: Mapping[Pair, float],
                 clean: Mapping[Pair, float]) -> tuple[float, dict[Pair, float] | None]:
     """(reference sigma, per-edge sigma of the clean edges or None when one for all)."""
+    if type(sigma) is dict and len(clean) < 8:
+        return _few_sigmas(sigma, clean)
     if isinstance(sigma, (int, float, np.floating, np.integer)):
         value = float(sigma)
         if not (value > 0 and math.isfinite(value)):
@@ -142,6 +147,31 @@ def edge_sigmas(sigma: SigmaSpec, ranges: Mapping[Pair, float],
         return 1.0, None
     ref = float(np.sqrt(np.mean(np.square(list(per.values())))))
     return ref, per
+
+
+_ABSENT = object()
+
+
+def _few_sigmas(sigma: dict[Pair, float], clean: Mapping[Pair, float]) -> tuple[float, dict[Pair, float] | None]:
+    """``edge_sigmas`` of a {pair: metres} for fewer than 8 clean edges, in plain floats: the
+    same reference sigma to the bit (numpy's mean of fewer than 8 values is their sum in
+    order, divided by the count)."""
+    per: dict[Pair, float] = {}
+    for key in clean:
+        value = sigma.get(key, _ABSENT)
+        if value is _ABSENT:
+            value = sigma.get((key[1], key[0]))
+        if value is None:
+            raise LocalizationError(f"sigma: no standard deviation for pair {key}")
+        per[key] = float(value)  # type: ignore[arg-type]
+    total = 0.0
+    for key, value in per.items():
+        if not (value > 0 and math.isfinite(value)):
+            raise LocalizationError(f"sigma: positive standard deviations in metres, got {value} for {key}")
+        total += value * value
+    if not per:
+        return 1.0, None
+    return math.sqrt(total / len(per)), per
 
 
 def _check_loss(loss: str, calibrated: bool | None) -> None:
@@ -257,6 +287,23 @@ def solution_of(problem: Problem, checked: Checked, prior: np.ndarray | None,
                 refused: tuple[Pair, ...]) -> Solution:
     """The Solution of a checked fit; ``prior`` picks the side of mirror ambiguities."""
     result = checked.fit
+    layout = result.layout
+    if layout.n_nodes <= SMALL_NODES:
+        flags = solution_flags(result, problem.sigma, problem.gauge.positive_y, checked.inconsistent, prior)
+    else:
+        flags = _array_flags(problem, checked, prior)
+    residuals = result.residuals
+    rms = math.sqrt(float(residuals @ residuals) / len(residuals)) if len(residuals) else float("nan")
+    cov = result.covariances
+    if layout.missing:
+        cov[~layout.located] = np.nan
+    return Solution(result.positions, cov, flags, rms, result.edges, residuals, result.status > 0,
+                    result.message, result.nfev, "joint", refused, checked.excluded, checked.tested)
+
+
+def _array_flags(problem: Problem, checked: Checked, prior: np.ndarray | None) -> np.ndarray:
+    """``solution_of``'s flags on the array path (any number of nodes)."""
+    result = checked.fit
     flags = flags_of(problem, result, prior)
     flags |= np.where(checked.inconsistent, int(NodeFlag.INCONSISTENT), 0)
     defining = problem.gauge.defining
@@ -271,12 +318,7 @@ def solution_of(problem: Problem, checked: Checked, prior: np.ndarray | None,
             flags = spread_gauge_mirror(flags, defining, layout.located & layout.free.reshape(-1, 2).any(axis=1),
                                         steady)
         flags = spread_mirror(flags, layout, steady)
-    residuals = result.residuals
-    rms = math.sqrt(float(residuals @ residuals) / len(residuals)) if len(residuals) else float("nan")
-    cov = result.covariances
-    cov[~result.layout.located] = np.nan
-    return Solution(result.positions, cov, flags, rms, result.edges, residuals, result.status > 0,
-                    result.message, result.nfev, "joint", refused, checked.excluded, checked.tested)
+    return flags
 
 
 def _seed_node(d0: float, d1: float, x1: float, x0: np.ndarray) -> np.ndarray:
@@ -419,6 +461,9 @@ class Localizer:
         self.confirmed = np.zeros(n_nodes, dtype=bool)
         """Nodes whose tracked side came from an unambiguous frame."""
         self._edges: frozenset[Pair] | None = None
+        self._undefining = np.ones(n_nodes, dtype=bool)
+        """Nodes that do not define the frame: a prior can pick their side (``usable_prior``)."""
+        self._undefining[list(self.gauge.defining)] = False
         self._ambiguous = np.zeros(n_nodes, dtype=bool)
         """Nodes the last fresh solve found other equally good places for; MIRROR while the
         edge set stays."""
@@ -437,7 +482,8 @@ class Localizer:
                                                       self.loss, self.sigma if sigma is None else sigma, self.gauge,
                                                       self.max_range_m, None,
                                                       self.mode)
-        self.refused.update(refused)
+        if refused:
+            self.refused.update(refused)
         with single_thread():
             if self.mode == "seed":
                 sol = _solve_seed(clean, self.n_nodes, origin, x_axis, positive_y, self.previous, ref, refused)
@@ -446,8 +492,8 @@ class Localizer:
                 fresh = self.previous is None or edges != self._edges
                 self._edges = edges
                 prior = None
-                if self.previous is not None:
-                    prior = usable_prior(np.where(self.confirmed[:, None], self.previous, np.nan), gauge)
+                if self.previous is not None:  # usable_prior of the confirmed rows
+                    prior = np.where((self.confirmed & self._undefining)[:, None], self.previous, np.nan)
                 problem = Problem(clean, per, ref, gauge, self.loss)
                 checked = solve_checked(problem, self.previous, fresh, prior)
                 if checked is None:
@@ -457,13 +503,18 @@ class Localizer:
                         self._ambiguous = checked.fit.mirror
                     checked.fit.mirror = checked.fit.mirror | self._ambiguous
                     sol = solution_of(problem, checked, prior, refused)
-        self.excluded.update(sol.excluded)
+        if sol.excluded:
+            self.excluded.update(sol.excluded)
         if sol.success:
-            keep = np.isfinite(sol.positions).all(axis=1)
-            prev = self.previous if self.previous is not None else np.full((self.n_nodes, 2), np.nan)
-            self.previous = np.where(keep[:, None], sol.positions, prev)
-            ambiguous = (sol.flags & int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)) != 0
-            self.confirmed = np.where(keep, ~ambiguous, self.confirmed)
+            confirmed = (sol.flags & _AMBIGUOUS) == 0
+            if math.isfinite(sol.positions.sum()):  # every node located (a sum is finite only then)
+                self.previous = sol.positions.copy()
+                self.confirmed = confirmed
+            else:
+                keep = np.isfinite(sol.positions).all(axis=1)
+                prev = self.previous if self.previous is not None else np.full((self.n_nodes, 2), np.nan)
+                self.previous = np.where(keep[:, None], sol.positions, prev)
+                self.confirmed = np.where(keep, confirmed, self.confirmed)
         else:
             self.previous = None
             self._edges = None

@@ -1,0 +1,312 @@
+"""The flags of one small solved frame (at most ``SMALL_NODES`` nodes) in plain Python floats.
+
+On arrays of a few elements the array path's time (``flags.geometry_flags``,
+``flags.undecided_side``, ``joint.flags_of``) is numpy's cost per call, not arithmetic: a
+4-node frame spends some 70 us in about 80 calls. Here the same tests run over a plan of the
+layout (each node's incidences, candidate masks and thresholds, made once per layout, which
+is cached and stable from frame to frame while the edge set stays):
+
+- the DEGENERATE shape test and the curvature bound (``flags._surely_linear``), and the
+  MIRROR cost rise of each node's reflection across its neighbours' line, with the gauge's,
+  the prior's and the convention's rules that clear it;
+- the side test of ``flags.undecided_side``.
+
+What a quiet frame does not reach runs on the array path, with the array functions
+themselves: the curvature search (``flags.nonlinearity``) where the bound cannot clear a
+node, ``undecided_side`` past its scalar first test, the ``steady_nodes`` of a frame that
+still has a MIRROR candidate, and the spread rules (``spread_gauge_mirror``,
+``spread_mirror``) of a frame with a MIRROR, INCONSISTENT or DEGENERATE bit. The sums are
+the array path's, in Python complex arithmetic: they agree with numpy's to the last bit or
+two (numpy's SIMD loops fuse multiply-adds), so a decision could differ only where a
+statistic sits on its threshold to 1e-16 relative.
+"""
+
+from __future__ import annotations
+
+import cmath
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from uwb2mav.solver.flags import (
+    CURVATURE_LIMIT,
+    MIRROR_CHI2,
+    NodeFlag,
+    _flag_candidates,
+    _side_tested,
+    nonlinearity,
+    side_nodes,
+    spread_gauge_mirror,
+    spread_mirror,
+    steady_nodes,
+    undecided_side,
+    unsided,
+)
+from uwb2mav.solver.problem import Layout
+
+SMALL_NODES = 8
+"""Frames of at most this many nodes take the scalar path (``solution_flags``)."""
+
+_DEGENERATE = int(NodeFlag.DEGENERATE)
+_MIRROR = int(NodeFlag.MIRROR)
+_UNDERDETERMINED = int(NodeFlag.UNDERDETERMINED)
+_NOT_CONVERGED = int(NodeFlag.NOT_CONVERGED)
+_INCONSISTENT = int(NodeFlag.INCONSISTENT)
+_SPREAD = int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT | NodeFlag.DEGENERATE)
+_GAUGE_HIT = int(NodeFlag.MIRROR | NodeFlag.DEGENERATE)
+_LIMIT2 = CURVATURE_LIMIT**2
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A layout's per-node structure for the scalar tests."""
+
+    n: int
+    edges: tuple[tuple[int, int], ...]
+    """``Layout.edges``."""
+    runs: tuple[tuple[int, tuple[tuple[int, int], ...], int, bool, bool, float], ...]
+    """(node, its incidences (neighbour, edge) in the layout's order, degree, may be
+    DEGENERATE, may be MIRROR, DEGENERATE threshold on |sum w^2|) of every node with edges."""
+    redundant: tuple[tuple[int, int], ...]
+    """(node, degree) of the nodes the curvature test applies to: may be DEGENERATE, more than
+    two ranges."""
+    convention: frozenset[int]
+    """``flags.side_nodes``."""
+    unsided: tuple[int, ...]
+    """``flags.unsided``."""
+    surveyed: bool
+    located: tuple[int, ...]
+    side: tuple[int, int, int] | None
+    """(side line's two nodes, ``positive_y``) where ``undecided_side`` applies, else None."""
+    defining: tuple[int, ...]
+    """``Gauge.defining``."""
+
+
+@lru_cache(maxsize=256)
+def plan(layout: Layout, positive_y: int) -> Plan:
+    """The scalar tests' structure of ``layout`` with ``positive_y`` (cached with it)."""
+    may_degenerate, may_mirror, threshold = _flag_candidates(layout, positive_y)
+    node, other, edge = layout.inc_node.tolist(), layout.inc_other.tolist(), layout.inc_edge.tolist()
+    degree = layout.degree.tolist()
+    runs = []
+    for k in layout.inc_owner.tolist():
+        incidences = tuple((o, e) for kk, o, e in zip(node, other, edge, strict=True) if kk == k)
+        runs.append((k, incidences, degree[k], bool(may_degenerate[k]), bool(may_mirror[k]), float(threshold[k])))
+    redundant = tuple((k, degree[k]) for k in range(layout.n_nodes) if may_degenerate[k] and degree[k] > 2)
+    g = layout.gauge
+    side = None
+    if _side_tested(layout):
+        line = g.side_line
+        assert line is not None
+        side = (line[0], line[1], g.positive_y)
+    return Plan(layout.n_nodes, layout.edges, tuple(runs), redundant,
+                frozenset(np.flatnonzero(side_nodes(layout)).tolist()),
+                tuple(np.flatnonzero(unsided(layout, positive_y)).tolist()), g.surveyed,
+                tuple(np.flatnonzero(layout.located).tolist()), side, g.defining)
+
+
+def geometry_bits(layout: Layout, positions: np.ndarray, fitted: np.ndarray, measured: np.ndarray,
+                  positive_y: int, sigma: float, initial: np.ndarray | None, weights: np.ndarray | None = None,
+                  covariances: np.ndarray | None = None) -> list[int]:
+    """``flags.geometry_flags`` of one frame, as a list of N ints.
+
+    ``positions`` (N, 2) with finite rows for every located node, metres; ``fitted`` and
+    ``measured`` (E,) edge lengths; ``initial`` (N, 2) or None; ``weights`` (E,) or None;
+    ``covariances`` (N, 2, 2) m^2 or None."""
+    arrays = _Arrays(positions, fitted, measured, weights, covariances)
+    return _bits(layout, plan(layout, positive_y), positions.tolist(), fitted.tolist(), measured.tolist(),
+                 None if weights is None else weights.tolist(), sigma, initial,
+                 None if covariances is None else covariances.tolist(), arrays)
+
+
+@dataclass
+class _Arrays:
+    """A frame's arrays, for the tests that run on the array path."""
+
+    positions: np.ndarray
+    fitted: np.ndarray
+    measured: np.ndarray
+    weights: np.ndarray | None
+    covariances: np.ndarray | None
+
+
+def _bits(layout: Layout, p: Plan, pos: list, fit: list[float], meas: list[float], w: list[float] | None,
+          sigma: float, initial: np.ndarray | None, cov: list | None, arrays: _Arrays) -> list[int]:
+    """``geometry_bits`` from the frame's ``tolist()``s (``cov`` None: no curvature test)."""
+    out = [0] * p.n
+    if not p.runs:
+        return out
+    z = [complex(x, y) for x, y in pos]
+    squares = [c * c for c in z]
+    usq = []  # (u_e)^2 of every edge: the same from either end
+    for (i, j), d in zip(p.edges, fit, strict=True):
+        if d < 1e-9:
+            d = 1e-9
+        u = (z[i] - z[j]) / d
+        usq.append(u * u)
+    here = [(f - m) * (f - m) for f, m in zip(fit, meas, strict=True)]
+    band = MIRROR_CHI2 * sigma**2
+    sizes = [0.0] * p.n
+    candidates = []
+    for k, incidences, deg, may_degenerate, may_mirror, threshold in p.runs:
+        spread = total = moment = 0j
+        for o, e in incidences:
+            spread += usq[e]
+            total += z[o]
+            moment += squares[o]
+        if may_degenerate:
+            size = sizes[k] = abs(spread)
+            if size > threshold:
+                out[k] = _DEGENERATE
+        if may_mirror:
+            centre = total / deg
+            scatter = moment - deg * (centre * centre)
+            length = abs(scatter)
+            turn = scatter / length if length != 0 else 1.0  # no best-fit line: reflect across x
+            mirrored = centre + turn * (z[k] - centre).conjugate()
+            rise = 0.0
+            if w is None:
+                for o, e in incidences:
+                    there = abs(mirrored - z[o]) - meas[e]
+                    rise += there * there - here[e]
+            else:
+                for o, e in incidences:
+                    there = abs(mirrored - z[o]) - meas[e]
+                    rise += (there * there - here[e]) * w[e]
+            if rise < band:
+                candidates.append((k, centre, scatter, mirrored))
+    if cov is not None and p.redundant and not _surely_linear(cov, fit, w, p, sizes):
+        kappa = nonlinearity(arrays.positions[None], arrays.covariances[None], layout, arrays.fitted[None],
+                             arrays.weights)[0].tolist()
+        for k, _ in p.redundant:
+            if kappa[k] > CURVATURE_LIMIT:
+                out[k] |= _DEGENERATE
+    if candidates and not p.surveyed:
+        candidates = [c for c in candidates if not _congruent(z, p.located, c, sigma)]
+    if candidates:
+        prior = None if initial is None else _complex_rows(initial)
+        if prior is not None:
+            # stays on the side it was tracked on
+            candidates = [c for c in candidates
+                          if not (prior[c[0]] is not None and abs(prior[c[0]] - z[c[0]]) < abs(prior[c[0]] - c[3]))]
+            if p.convention:
+                candidates = [c for c in candidates if not (c[0] in p.convention and prior[c[0]] is None)]
+        elif p.convention:
+            candidates = [c for c in candidates if c[0] not in p.convention]
+    if candidates or p.unsided:
+        ambiguous = {c[0] for c in candidates}
+        ambiguous.update(p.unsided)
+        weights = arrays.weights
+        sigma_e = sigma if weights is None else sigma / np.sqrt(weights)
+        steady = steady_nodes(layout, arrays.positions, arrays.measured, sigma_e).tolist()
+        for k in ambiguous:
+            if not steady[k]:
+                out[k] |= _MIRROR
+    return out
+
+
+def _complex_rows(rows: np.ndarray) -> list[complex | None]:
+    """x + iy of each row of (N, 2); None where a coordinate is not finite (no prior)."""
+    out: list[complex | None] = []
+    for x, y in rows.tolist():
+        out.append(complex(x, y) if math.isfinite(x) and math.isfinite(y) else None)
+    return out
+
+
+def _surely_linear(cov: list, fit: list[float], w: list[float] | None, p: Plan, sizes: list[float]) -> bool:
+    """``flags._surely_linear`` of one frame for the plan's redundant nodes (``sizes``: each
+    node's |sum w^2|)."""
+    d_min = min(fit)
+    ratio = 1.0 if w is None else max(w) / min(w)
+    denoms = []
+    for k, deg in p.redundant:
+        denom = d_min * d_min * ((deg - sizes[k]) / 2)
+        if not denom > 0:
+            return False
+        denoms.append((k, deg, denom))
+    for k, deg, denom in denoms:
+        c = cov[k]
+        if not (c[0][0] + c[1][1]) * (ratio * deg) < _LIMIT2 * denom:
+            return False
+    return True
+
+
+def _congruent(z: list[complex], located: tuple[int, ...], candidate: tuple, sigma: float) -> bool:
+    """``flags._congruent`` of one candidate: every other located node within sigma of the
+    line its reflection is across."""
+    k, centre, scatter, _ = candidate
+    length = abs(scatter)
+    direction = cmath.sqrt(scatter / length).conjugate() if length > 0 else 1.0
+    off = [abs(((z[o] - centre) * direction).imag) for o in located if o != k]
+    return not off or max(off) < sigma
+
+
+def side_undecided(layout: Layout, positions: np.ndarray, pos: list, covariances: np.ndarray,
+                   cov: list) -> list[int] | None:
+    """Nodes ``flags.undecided_side`` flags in this frame (None: none); ``pos`` and ``cov``
+    the ``tolist()`` of ``positions`` (N, 2) and ``covariances`` (N, 2, 2)."""
+    p = plan(layout, layout.gauge.positive_y)
+    if p.side is None:
+        return None
+    a, b, py = p.side
+    (ax, ay), (bx, by), (px, py_) = pos[a], pos[b], pos[py]
+    dx, dy = bx - ax, by - ay
+    ll = dx * dx + dy * dy
+    c = cov[py]
+    if not ll > 0:
+        return None
+    h2 = (dx * (py_ - ay) - dy * (px - ax)) ** 2 / ll
+    var = (dy * dy * c[0][0] - 2 * dx * dy * c[0][1] + dx * dx * c[1][1]) / ll
+    if not h2 < MIRROR_CHI2 * var:
+        return None
+    hit = np.flatnonzero(undecided_side(positions[None], covariances[None], layout)[0]).tolist()
+    return hit or None
+
+
+def solution_flags(fit, sigma: float, positive_y: int, inconsistent: np.ndarray,  # noqa: ANN001
+                   prior: np.ndarray | None) -> np.ndarray:
+    """The (N,) flags ``localization.solution_of`` gives a checked fit (``joint.Fit``) of a
+    small frame: ``joint.flags_of``, INCONSISTENT from ``inconsistent`` (N,), the side test,
+    and the spread rules; ``sigma`` the frame's reference sigma, metres; ``prior`` (N, 2)
+    picks the sides of mirror ambiguities."""
+    layout = fit.layout
+    located = layout.located
+    positions = fit.positions
+    pos = np.where(located[:, None], positions, 0.0) if layout.missing else positions
+    rows = pos.tolist()
+    cov = fit.covariances.tolist()
+    scale = fit.scale
+    if scale is None:
+        weights = w = None
+    else:
+        w = [s * s for s in scale.tolist()]
+        weights = scale**2
+    arrays = _Arrays(pos, fit.lengths, fit.measured, weights, fit.covariances)
+    flags = _bits(layout, plan(layout, positive_y), rows, fit.lengths.tolist(), fit.measured.tolist(), w, sigma,
+                  prior, cov, arrays)
+    for mask, bit in ((fit.mirror, _MIRROR), (fit.dropped, _UNDERDETERMINED), (inconsistent, _INCONSISTENT)):
+        marked = mask.tolist()
+        if True in marked:
+            for k, on in enumerate(marked):
+                if on:
+                    flags[k] |= bit
+    if fit.status <= 0:
+        for k in np.flatnonzero(located).tolist():
+            flags[k] |= _NOT_CONVERGED
+    if layout.n_params:
+        side = side_undecided(layout, positions, rows, fit.covariances, cov)
+        if side is not None:
+            for k in side:
+                flags[k] |= _MIRROR
+    out = np.array(flags)
+    for f in flags:
+        if f & _SPREAD:
+            sigma_e = sigma if scale is None else sigma / scale
+            steady = steady_nodes(layout, positions, fit.measured, sigma_e)
+            defining = layout.gauge.defining
+            if defining and any(flags[k] & _GAUGE_HIT for k in defining):
+                out = spread_gauge_mirror(out, defining, located & layout.free.reshape(-1, 2).any(axis=1), steady)
+            return spread_mirror(out, layout, steady)
+    return out
