@@ -157,18 +157,20 @@ def _few_sigmas(sigma: dict[Pair, float], clean: Mapping[Pair, float]) -> tuple[
     same reference sigma to the bit (numpy's mean of fewer than 8 values is their sum in
     order, divided by the count)."""
     per: dict[Pair, float] = {}
+    total = 0.0
+    bad = None
     for key in clean:
         value = sigma.get(key, _ABSENT)
         if value is _ABSENT:
             value = sigma.get((key[1], key[0]))
         if value is None:
             raise LocalizationError(f"sigma: no standard deviation for pair {key}")
-        per[key] = float(value)  # type: ignore[arg-type]
-    total = 0.0
-    for key, value in per.items():
-        if not (value > 0 and math.isfinite(value)):
-            raise LocalizationError(f"sigma: positive standard deviations in metres, got {value} for {key}")
+        value = per[key] = float(value)  # type: ignore[arg-type]
+        if not (value > 0 and math.isfinite(value)) and bad is None:
+            bad = key
         total += value * value
+    if bad is not None:
+        raise LocalizationError(f"sigma: positive standard deviations in metres, got {per[bad]} for {bad}")
     if not per:
         return 1.0, None
     return math.sqrt(total / len(per)), per
@@ -465,6 +467,7 @@ class Localizer:
         """Nodes that do not define the frame: a prior can pick their side (``usable_prior``)."""
         self._undefining[list(self.gauge.defining)] = False
         self._ambiguous = np.zeros(n_nodes, dtype=bool)
+        self._any_ambiguous = False
         """Nodes the last fresh solve found other equally good places for; MIRROR while the
         edge set stays."""
         self.resets = 0
@@ -478,10 +481,12 @@ class Localizer:
         if self.previous is None:
             self.resets += 1
             self.confirmed[:] = False
-        gauge, clean, refused, ref, per, _ = _prepare(ranges, self.n_nodes, origin, x_axis, positive_y, None,
-                                                      self.loss, self.sigma if sigma is None else sigma, self.gauge,
-                                                      self.max_range_m, None,
-                                                      self.mode)
+        gauge = self.gauge
+        _check_loss(self.loss, None)
+        if not self.max_range_m > 0:
+            raise LocalizationError(f"max_range_m: a positive distance in metres, got {self.max_range_m}")
+        clean, refused = normalise_ranges(ranges, self.n_nodes, self.max_range_m)
+        ref, per = edge_sigmas(self.sigma if sigma is None else sigma, ranges, clean)
         if refused:
             self.refused.update(refused)
         with single_thread():
@@ -501,13 +506,15 @@ class Localizer:
                 else:
                     if fresh or checked.excluded:
                         self._ambiguous = checked.fit.mirror
-                    checked.fit.mirror = checked.fit.mirror | self._ambiguous
+                        self._any_ambiguous = bool(self._ambiguous.any())
+                    if self._any_ambiguous:
+                        checked.fit.mirror = checked.fit.mirror | self._ambiguous
                     sol = solution_of(problem, checked, prior, refused)
         if sol.excluded:
             self.excluded.update(sol.excluded)
         if sol.success:
             confirmed = (sol.flags & _AMBIGUOUS) == 0
-            if math.isfinite(sol.positions.sum()):  # every node located (a sum is finite only then)
+            if math.isfinite(np.add.reduce(sol.positions, axis=None)):  # every node located: the sum is finite
                 self.previous = sol.positions.copy()
                 self.confirmed = confirmed
             else:

@@ -15,16 +15,19 @@ What a quiet frame does not reach runs on the array path, with the array functio
 themselves: the curvature search (``flags.nonlinearity``) where the bound cannot clear a
 node, ``undecided_side`` past its scalar first test, the ``steady_nodes`` of a frame that
 still has a MIRROR candidate, and the spread rules (``spread_gauge_mirror``,
-``spread_mirror``) of a frame with a MIRROR, INCONSISTENT or DEGENERATE bit. The sums are
-the array path's, in Python complex arithmetic: they agree with numpy's to the last bit or
-two (numpy's SIMD loops fuse multiply-adds), so a decision could differ only where a
-statistic sits on its threshold to 1e-16 relative.
+``spread_mirror``) of a frame with a MIRROR, INCONSISTENT or DEGENERATE bit. The formulas
+are the array path's, in Python complex arithmetic (an edge's u^2 once for both its ends: it
+is the same from either); they agree with numpy's to the last bit or two (numpy's SIMD loops
+fuse multiply-adds and sum in another order), so a decision could differ only where a
+statistic sits on its threshold to about 1e-16 relative. ``benchmarks.ab_flags`` and
+``tests/test_smallframe.py`` compare the two paths.
 """
 
 from __future__ import annotations
 
 import cmath
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -115,10 +118,10 @@ def geometry_bits(layout: Layout, positions: np.ndarray, fitted: np.ndarray, mea
     ``positions`` (N, 2) with finite rows for every located node, metres; ``fitted`` and
     ``measured`` (E,) edge lengths; ``initial`` (N, 2) or None; ``weights`` (E,) or None;
     ``covariances`` (N, 2, 2) m^2 or None."""
-    arrays = _Arrays(positions, fitted, measured, weights, covariances)
     return _bits(layout, plan(layout, positive_y), positions.tolist(), fitted.tolist(), measured.tolist(),
                  None if weights is None else weights.tolist(), sigma, initial,
-                 None if covariances is None else covariances.tolist(), arrays)
+                 None if covariances is None else covariances.tolist(),
+                 lambda: _Arrays(positions, fitted, measured, weights, covariances))
 
 
 @dataclass
@@ -133,20 +136,22 @@ class _Arrays:
 
 
 def _bits(layout: Layout, p: Plan, pos: list, fit: list[float], meas: list[float], w: list[float] | None,
-          sigma: float, initial: np.ndarray | None, cov: list | None, arrays: _Arrays) -> list[int]:
-    """``geometry_bits`` from the frame's ``tolist()``s (``cov`` None: no curvature test)."""
+          sigma: float, initial: np.ndarray | None, cov: list | None,
+          arrays_of: Callable[[], _Arrays]) -> list[int]:
+    """``geometry_bits`` from the frame's ``tolist()``s (``cov`` None: no curvature test);
+    ``arrays_of`` gives the arrays where the array path takes over."""
     out = [0] * p.n
     if not p.runs:
         return out
     z = [complex(x, y) for x, y in pos]
     squares = [c * c for c in z]
     usq = []  # (u_e)^2 of every edge: the same from either end
-    for (i, j), d in zip(p.edges, fit, strict=True):
-        if d < 1e-9:
-            d = 1e-9
-        u = (z[i] - z[j]) / d
+    here = []  # squared residual of every edge
+    for (i, j), d, m in zip(p.edges, fit, meas, strict=False):
+        r = d - m
+        here.append(r * r)
+        u = (z[i] - z[j]) / (1e-9 if d < 1e-9 else d)
         usq.append(u * u)
-    here = [(f - m) * (f - m) for f, m in zip(fit, meas, strict=True)]
     band = MIRROR_CHI2 * sigma**2
     sizes = [0.0] * p.n
     candidates = []
@@ -178,6 +183,7 @@ def _bits(layout: Layout, p: Plan, pos: list, fit: list[float], meas: list[float
             if rise < band:
                 candidates.append((k, centre, scatter, mirrored))
     if cov is not None and p.redundant and not _surely_linear(cov, fit, w, p, sizes):
+        arrays = arrays_of()
         kappa = nonlinearity(arrays.positions[None], arrays.covariances[None], layout, arrays.fitted[None],
                              arrays.weights)[0].tolist()
         for k, _ in p.redundant:
@@ -198,6 +204,7 @@ def _bits(layout: Layout, p: Plan, pos: list, fit: list[float], meas: list[float
     if candidates or p.unsided:
         ambiguous = {c[0] for c in candidates}
         ambiguous.update(p.unsided)
+        arrays = arrays_of()
         weights = arrays.weights
         sigma_e = sigma if weights is None else sigma / np.sqrt(weights)
         steady = steady_nodes(layout, arrays.positions, arrays.measured, sigma_e).tolist()
@@ -278,14 +285,10 @@ def solution_flags(fit, sigma: float, positive_y: int, inconsistent: np.ndarray,
     rows = pos.tolist()
     cov = fit.covariances.tolist()
     scale = fit.scale
-    if scale is None:
-        weights = w = None
-    else:
-        w = [s * s for s in scale.tolist()]
-        weights = scale**2
-    arrays = _Arrays(pos, fit.lengths, fit.measured, weights, fit.covariances)
+    w = None if scale is None else [s * s for s in scale.tolist()]
     flags = _bits(layout, plan(layout, positive_y), rows, fit.lengths.tolist(), fit.measured.tolist(), w, sigma,
-                  prior, cov, arrays)
+                  prior, cov, lambda: _Arrays(pos, fit.lengths, fit.measured, None if scale is None else scale**2,
+                                              fit.covariances))
     for mask, bit in ((fit.mirror, _MIRROR), (fit.dropped, _UNDERDETERMINED), (inconsistent, _INCONSISTENT)):
         marked = mask.tolist()
         if True in marked:
