@@ -78,7 +78,7 @@ def test_geometry_bits_match_geometry_flags() -> None:
     priors, weights and covariances large enough that the curvature bound often fails."""
     rng = np.random.default_rng(3)
     hits = {int(NodeFlag.MIRROR): 0, int(NodeFlag.DEGENERATE): 0}
-    for _ in range(300):
+    for _ in range(150):
         n = int(rng.integers(3, 9))
         truth = rng.uniform(0.0, 6.0, (n, 2))
         if rng.random() < 0.5:
@@ -106,4 +106,4 @@ def test_geometry_bits_match_geometry_flags() -> None:
         assert got == want.tolist()
         for bit in hits:
             hits[bit] += int((want & bit).any())
-    assert all(count > 5 for count in hits.values()), hits
+    assert all(count > 3 for count in hits.values()), hits

@@ -467,9 +467,9 @@ class Localizer:
         """Nodes that do not define the frame: a prior can pick their side (``usable_prior``)."""
         self._undefining[list(self.gauge.defining)] = False
         self._ambiguous = np.zeros(n_nodes, dtype=bool)
-        self._any_ambiguous = False
         """Nodes the last fresh solve found other equally good places for; MIRROR while the
         edge set stays."""
+        self._any_ambiguous = False
         self.resets = 0
         self.refused: Counter[Pair] = Counter()
         self.excluded: Counter[Pair] = Counter()
