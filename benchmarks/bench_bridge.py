@@ -48,6 +48,9 @@ thread, only the messages read are decoded, the rates set once a vehicle is hear
 Both with the default environment (no thread variables: OpenBLAS's pool as it comes) and
 with every BLAS pool limited to one thread (threadpoolctl); the per-frame solve limits its
 own pools either way (uwb2mav/solver/threads.py).
+
+Parts can be run alone: ``BENCH_BRIDGE_PARTS=cpu BENCH_BRIDGE_STREAMS="ArduPilot Copter"
+python -m benchmarks bench_bridge`` (``_selected``).
 """
 
 from __future__ import annotations
@@ -516,21 +519,42 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
     print(f"    latency in real time, thread CPU: {_pct(c)}; {((w - c) > 1e-3).sum()} frames waited > 1 ms")
 
 
+def _selected() -> tuple[set[str], set[str] | None, set[str]]:
+    """What ``main`` runs: the parts (``BENCH_BRIDGE_PARTS``, comma-separated among latency,
+    errors, cpu, blas1; default all), the streams flavours (``BENCH_BRIDGE_STREAMS``, names of
+    ``STREAMS``; default all) and the readers (``BENCH_BRIDGE_READERS``: before, after)."""
+    parts = {p.strip() for p in os.environ.get("BENCH_BRIDGE_PARTS", "latency,errors,cpu,blas1").split(",")}
+    streams = os.environ.get("BENCH_BRIDGE_STREAMS")
+    readers = {r.strip() for r in os.environ.get("BENCH_BRIDGE_READERS", "before,after").split(",")}
+    return parts, None if streams is None else {s.strip() for s in streams.split(",")}, readers
+
+
 def main() -> None:
+    """Everything by default (some 9 minutes); ``_selected`` names the switches that run a part."""
+    parts, streams_on, readers = _selected()
+
+    def wanted(streams: str, reader: str = "after") -> bool:
+        return (streams_on is None or streams in streams_on) and reader in readers
+
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     for streams, flavour in (("mock", "ardupilot"), ("PX4 onboard", "px4")):
         for reader in ("before", "after"):
-            latency("default environment", flavour=flavour, streams=streams, reader=reader)
-    latency("default environment, field errors: 5 % of entries missing, 0.5 % outliers",
-            ErrorModel(dropout_probability=0.05, outlier_probability=0.005))
+            if "latency" in parts and wanted(streams, reader):
+                latency("default environment", flavour=flavour, streams=streams, reader=reader)
+    if "errors" in parts and wanted("mock"):
+        latency("default environment, field errors: 5 % of entries missing, 0.5 % outliers",
+                ErrorModel(dropout_probability=0.05, outlier_probability=0.005))
     for streams, flavour in (("mock", "ardupilot"), ("ArduPilot Copter", "ardupilot"), ("PX4 onboard", "px4")):
         for reader in ("before", "after"):
-            cpu_share("default environment", flavour, streams, reader)
-    cpu_share("default environment", "px4", "PX4 onboard", "after", quiet=True)
-    with threadpool_limits(limits=1):
-        latency("BLAS 1 thread", flavour="px4", streams="PX4 onboard")
-        cpu_share("BLAS 1 thread", "px4", "PX4 onboard")
+            if "cpu" in parts and wanted(streams, reader):
+                cpu_share("default environment", flavour, streams, reader)
+    if "cpu" in parts and wanted("PX4 onboard"):
+        cpu_share("default environment", "px4", "PX4 onboard", "after", quiet=True)
+    if "blas1" in parts and wanted("PX4 onboard"):
+        with threadpool_limits(limits=1):
+            latency("BLAS 1 thread", flavour="px4", streams="PX4 onboard")
+            cpu_share("BLAS 1 thread", "px4", "PX4 onboard")
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from uwb2mav.bridge_config import BridgeConfig
 from uwb2mav.io.offline import FlagCounts
 from uwb2mav.io.sources import RangeSource
 from uwb2mav.mavlink.mav import LinkHub, MavLink
-from uwb2mav.mavlink.publisher import ground_station_messages, pose_message, pose_of, with_velocity
+from uwb2mav.mavlink.publisher import ground_station_payloads, pose_of, pose_of_row, pose_payload, with_velocity
 from uwb2mav.mavlink.telemetry import (
     GROUND_STATION_MESSAGES,
     VEHICLE_MESSAGES,
@@ -315,6 +315,7 @@ class Bridge:
         cfg = self.config
         reset = self.localizer.resets
         good = solution.good_mask.tolist() if solution.success else [False] * self.network.n_nodes
+        rows: tuple[list, list] | None = None
         for v in cfg.vehicles:
             link = self.vehicle_links[v.node]
             if not good[v.node]:
@@ -331,8 +332,11 @@ class Bridge:
                     self._withhold(v.node, "no LOCAL_POSITION_NED")
                     continue
                 z_up = -float(lpn.z)
-            pose = pose_of(solution, v.node, cfg.heading_rad, z_up, cfg.z_variance_m2, attitude, reset)
-            if link.send(pose_message(link.mav, pose, v.profile, v.message)):
+            if rows is None:  # every vehicle's row from one tolist() each
+                rows = solution.positions.tolist(), solution.covariances.tolist()
+            pose = pose_of_row(rows[0][v.node], rows[1][v.node], cfg.heading_rad, z_up, cfg.z_variance_m2, attitude,
+                               reset)
+            if link.send_payload(*pose_payload(pose, v.profile, v.message)):
                 self.stats.sent[v.node] = self.stats.sent.get(v.node, 0) + 1
 
     def _withhold(self, node: int, why: str) -> None:
@@ -406,7 +410,7 @@ class Bridge:
                            self.tracker.resets if self.tracker is not None else 0)
             pose = with_velocity(pose, est.velocities[v.node], est.velocity_covariances[v.node], cfg.heading_rad,
                                  v_down)
-            if link.send(pose_message(link.mav, pose, v.profile, v.message)):
+            if link.send_payload(*pose_payload(pose, v.profile, v.message)):
                 self.stats.sent[v.node] = self.stats.sent.get(v.node, 0) + 1
 
     def health(self) -> dict[str, float]:
@@ -440,8 +444,8 @@ class Bridge:
                 continue
             self._gcs_next[i] = now + 1.0 / station.rate_hz
             health = health or self.health()
-            for msg in ground_station_messages(link.mav, solution, frame.t, health):
-                link.send(msg)
+            for message, payload in ground_station_payloads(solution, frame.t, health):
+                link.send_payload(message, payload)
 
     def run(self, should_stop: Callable[[], bool], duration_s: float | None = None,
             timeout_s: float = 0.05) -> BridgeStats:

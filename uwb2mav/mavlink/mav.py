@@ -48,6 +48,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from uwb2mav.errors import ConfigError, TransportError  # noqa: E402
+from uwb2mav.mavlink.frames import CRC, HEARTBEAT, Message, pack_frame, pymavlink_frame  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -63,17 +64,22 @@ _Header = mavlink.MAVLink_header
 _CRC = getattr(mavlink, "mcrf4xx", None)
 """fastcrc's CRC-16/MCRF4XX (MAVLink's X.25 CRC) as pymavlink uses it; None: pymavlink decodes."""
 _SHORT: dict[int, tuple[Any, bytes, Any, int, tuple[int, ...], tuple[str, ...], dict[str, Any]] | None] = {}
+_UNSEEN = object()
+_HEARTBEAT = HEARTBEAT.format.pack(0, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0,
+                                   mavlink.MAV_STATE_ACTIVE, 3)
+"""The bridge's HEARTBEAT payload (custom_mode 0, type, autopilot, base_mode 0, state, version 3)."""
 
 
 def _short_entry(msg_id: int) -> tuple[Any, bytes, Any, int, tuple[int, ...], tuple[str, ...], dict[str, Any]] | None:
-    """(class, CRC extra byte, payload unpacker, payload size, field order, field names, the
+    """(class, CRC extra byte, payload unpacker, payload size, field order (None: as on the wire), field names, the
     attributes its ``__init__`` sets besides the fields) of a message the short path decodes;
     None for one with arrays or strings, or unknown (pymavlink's decode)."""
     if msg_id not in _SHORT:
         cls = mavlink.mavlink_map.get(msg_id)
         plain = cls is not None and all(n == 1 for n in cls.lengths) and "char" not in cls.fieldtypes
-        _SHORT[msg_id] = (cls, bytes((cls.crc_extra,)), cls.unpacker, cls.unpacker.size, tuple(cls.orders),
-                          tuple(cls.fieldnames),
+        orders = tuple(cls.orders) if plain else ()
+        _SHORT[msg_id] = (cls, bytes((cls.crc_extra,)), cls.unpacker, cls.unpacker.size,
+                          None if orders == tuple(range(len(orders))) else orders, tuple(cls.fieldnames),
                           {"_fieldnames": cls.fieldnames, "_type": cls.msgname, "_signed": False, "_link_id": None,
                            "_instances": None, "_instance_field": cls.instance_field,
                            "_instance_offset": cls.instance_offset}) if plain else None
@@ -217,6 +223,29 @@ class MavLink:
         self.stats.sent += 1
         return True
 
+    def send_payload(self, message: Message, payload: bytes) -> bool:
+        """Send one message given as its packed payload (``frames``): the frame pymavlink's
+        ``send`` would write, built by ``frames.pack_frame`` (by pymavlink on a signed link),
+        with the link's sequence counted on as pymavlink counts it; a dead peer is counted, never
+        raised."""
+        with self._lock:
+            mav = self.conn.mav
+            try:
+                if CRC is None or mav.signing.sign_outgoing:
+                    buf = pymavlink_frame(mav, message, payload)
+                else:
+                    buf = pack_frame(message, payload, mav.seq, mav.srcSystem, mav.srcComponent)
+                mav.file.write(buf)
+            except OSError as exc:
+                self.stats.send_errors += 1
+                log.debug("%s: send failed: %s", self.name, exc)
+                return False
+            mav.seq = (mav.seq + 1) % 256
+            mav.total_packets_sent += 1
+            mav.total_bytes_sent += len(buf)
+        self.stats.sent += 1
+        return True
+
     def command(self, target_system: int, command: int, params: list[float] | tuple[float, ...] = (),
                 target_component: int = 1, timeout_s: float = 1.0, attempts: int = 3) -> int | None:
         """Send COMMAND_LONG ``command`` and wait for its COMMAND_ACK; return the MAV_RESULT.
@@ -261,8 +290,8 @@ class MavLink:
                             timeout_s=timeout_s)
 
     def send_heartbeat(self) -> None:
-        self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
-                                            0, 0, mavlink.MAV_STATE_ACTIVE))
+        """The bridge's HEARTBEAT (an onboard controller, no autopilot, active; MAVLink version 3)."""
+        self.send_payload(HEARTBEAT, _HEARTBEAT)
 
     def _beat(self, beat: Callable[[], None], period: float) -> None:
         while not self._stop.is_set():
@@ -285,13 +314,12 @@ class MavLink:
     def poll(self, max_reads: int = 64) -> int:
         """Read what the transport has now (up to ``max_reads`` reads, without waiting for data)
         and handle every complete frame in it; the reads made. One thread reads a link."""
+        if self._udp is not None:
+            return self._poll_udp(max_reads)
         reads = 0
         while reads < max_reads:
             try:
-                if self._udp is not None:
-                    data, arrived = self._recv_udp()
-                else:
-                    data, arrived = self.conn.recv(RECV_BYTES), time.time()
+                data, arrived = self.conn.recv(RECV_BYTES), time.time()
             except (OSError, ValueError) as exc:
                 log.debug("%s: receive failed: %s", self.name, exc)
                 time.sleep(0.05)
@@ -302,27 +330,59 @@ class MavLink:
             self._frames(data, arrived)
         return reads
 
-    def _recv_udp(self) -> tuple[bytes, float]:
-        """One datagram and its kernel receive time (b"" when none waits), keeping pymavlink's
-        record of its peers as ``mavudp.recv`` does (a udpin link answers whoever spoke last)."""
-        conn = self.conn
-        try:
-            data, anc, _, addr = self._udp.recvmsg(RECV_BYTES, 64)
-        except OSError as exc:
-            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
-                return b"", 0.0
-            raise
-        arrived = time.time()
-        for level, kind, value in anc:
-            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMP and len(value) >= _TIMEVAL.size:
-                sec, usec = _TIMEVAL.unpack_from(value)
-                arrived = sec + usec * 1e-6
-        if conn.udp_server:
-            conn.clients.add(addr)
-            conn.clients_last_alive[addr] = time.time()
-        elif conn.broadcast:
-            conn.last_address = addr
-        return data, arrived
+    def _poll_udp(self, max_reads: int) -> int:
+        """``poll`` of a UDP link: each datagram with its kernel receive time, keeping pymavlink's
+        record of its peers as ``mavudp.recv`` does (a udpin link answers whoever spoke last). A
+        datagram that is one whole frame (what autopilots send) is handled without the frame
+        cutter's buffer; anything else goes through ``_frames``."""
+        conn, recvmsg, stats = self.conn, self._udp.recvmsg, self.stats
+        reads = 0
+        while reads < max_reads:
+            try:
+                data, anc, _, addr = recvmsg(RECV_BYTES, 64)
+            except (BlockingIOError, ConnectionRefusedError):
+                break
+            except OSError as exc:
+                if exc.errno not in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                    log.debug("%s: receive failed: %s", self.name, exc)
+                    time.sleep(0.05)
+                break
+            if not data:
+                break
+            reads += 1
+            arrived = None
+            for level, kind, value in anc:
+                if kind == _SO_TIMESTAMP and level == socket.SOL_SOCKET and len(value) >= _TIMEVAL.size:
+                    sec, usec = _TIMEVAL.unpack_from(value)
+                    arrived = sec + usec * 1e-6
+            if arrived is None:
+                arrived = time.time()
+            if conn.udp_server:
+                conn.clients.add(addr)
+                conn.clients_last_alive[addr] = time.time()
+            elif conn.broadcast:
+                conn.last_address = addr
+            n = len(data)
+            magic = data[0]
+            if self._rxbuf or n < 12:
+                self._frames(data, arrived)
+                continue
+            if magic == _V2:
+                total = 12 + data[1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if data[2] & 1 else 0)
+                msg_id = data[7] | data[8] << 8 | data[9] << 16
+            elif magic == _V1:
+                total = 8 + data[1]
+                msg_id = data[5]
+            else:
+                total = -1
+            if total != n:
+                self._frames(data, arrived)
+            elif self.accept is None or msg_id in self.accept:
+                self._decoded(data, arrived, msg_id)
+            else:
+                stats.skipped += 1
+                stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
+        return reads
 
     def _frames(self, data: bytes | bytearray | str, arrived: float) -> None:
         buf = self._rxbuf
@@ -356,13 +416,16 @@ class MavLink:
             i += total
         del buf[:i]
 
-    def _decoded(self, frame: bytearray, arrived: float, msg_id: int) -> None:
-        short = _short_entry(msg_id) if _CRC is not None and self.conn.mav.signing.secret_key is None else None
-        if short is not None and not (frame[0] == _V2 and frame[2] & 1):
+    def _decoded(self, frame: bytes | bytearray, arrived: float, msg_id: int) -> None:
+        short = _SHORT.get(msg_id, _UNSEEN)
+        if short is _UNSEEN:
+            short = _short_entry(msg_id)
+        if short is not None and _CRC is not None and not (frame[0] == _V2 and frame[2] & 1) \
+                and self.conn.mav.signing.secret_key is None:
             msg = self._decode_short(frame, short)
         else:
             try:
-                msg = self.conn.mav.decode(frame)
+                msg = self.conn.mav.decode(bytearray(frame))
             except mavlink.MAVError as exc:  # CRC, length, signature
                 self.stats.rejected += 1
                 log.debug("%s: bad frame: %s", self.name, exc)
@@ -372,13 +435,13 @@ class MavLink:
         msg._timestamp = arrived
         self._dispatch(msg)
 
-    def _decode_short(self, frame: bytearray, entry: tuple) -> Any:
+    def _decode_short(self, frame: bytes | bytearray, entry: tuple) -> Any:
         """An unsigned frame of a message without arrays, decoded as pymavlink would (the object
         its ``decode`` makes, built without running ``__init__``); None, and counted as rejected,
         when its CRC is wrong."""
         cls, extra, unpacker, size, orders, names, attrs = entry
         crc = frame[-2] | frame[-1] << 8
-        if _CRC(bytes(frame[1:-2]) + extra, 0xFFFF) != crc:
+        if _CRC(extra, _CRC(frame[1:-2], 0xFFFF)) != crc:
             self.stats.rejected += 1
             return None
         header = _Header.__new__(_Header)
@@ -386,33 +449,36 @@ class MavLink:
             header.__dict__.update(msgId=frame[7] | frame[8] << 8 | frame[9] << 16, incompat_flags=frame[2],
                                    compat_flags=frame[3], mlen=frame[1], seq=frame[4], srcSystem=frame[5],
                                    srcComponent=frame[6])
-            payload = bytes(frame[10:-2])
+            payload = frame[10:-2]
         else:
             header.__dict__.update(msgId=frame[5], incompat_flags=0, compat_flags=0, mlen=frame[1], seq=frame[2],
                                    srcSystem=frame[3], srcComponent=frame[4])
-            payload = bytes(frame[6:-2])
+            payload = frame[6:-2]
         if len(payload) != size:  # MAVLink 2 trims trailing zeros; extensions may be missing
-            payload = (payload + bytes(size))[:size]
+            payload = (bytes(payload) + bytes(size))[:size]
         values = unpacker.unpack(payload)
         msg = cls.__new__(cls)
         fields = msg.__dict__
         fields.update(attrs)
-        fields.update(zip(names, [values[k] for k in orders], strict=True))
-        fields.update(_msgbuf=frame, _payload=frame[6:-2], _crc=crc, _header=header)
+        fields.update(zip(names, values if orders is None else [values[k] for k in orders], strict=True))
+        buf = frame if isinstance(frame, bytearray) else bytearray(frame)
+        fields.update(_msgbuf=buf, _payload=buf[6:-2], _crc=crc, _header=header)
         return msg
 
     def _dispatch(self, msg: Any) -> None:
-        kind = msg.get_type()
+        kind = msg._type  # get_type(), get_srcSystem() without the calls: this runs per message
+        stats = self.stats
         if kind == "BAD_DATA":
-            self.stats.rejected += 1
+            stats.rejected += 1
             return
-        sysid = msg.get_srcSystem()
+        sysid = msg._header.srcSystem
         if self.allow_sysids is not None and sysid not in self.allow_sysids:
-            self.stats.rejected += 1
+            stats.rejected += 1
             return
-        self.stats.received += 1
-        self.stats.last_rx = time.monotonic()
-        self.stats.by_type[kind] = self.stats.by_type.get(kind, 0) + 1
+        stats.received += 1
+        stats.last_rx = time.monotonic()
+        by_type = stats.by_type
+        by_type[kind] = by_type.get(kind, 0) + 1
         self._latest[(sysid, kind)] = msg
         if kind == "COMMAND_ACK":
             with self._ack_cond:
@@ -436,6 +502,29 @@ class MavLink:
                 self.conn.close()
             except OSError:
                 pass
+
+
+def _poll_waiter(fds: list[int]) -> Callable[[float], list[int]]:
+    """Wait up to ``timeout_s`` for any of ``fds`` to be readable; the readable ones (a closed
+    descriptor raises, as ``select`` does, so the hub takes the descriptors anew)."""
+    poller = select.poll()
+    for fd in fds:
+        poller.register(fd, select.POLLIN)
+    bad = select.POLLNVAL
+
+    def wait(timeout_s: float) -> list[int]:
+        ready = poller.poll(timeout_s * 1000.0)
+        if any(event & bad for _, event in ready):
+            raise OSError(errno.EBADF, "a descriptor was closed")
+        return [fd for fd, _ in ready]
+    return wait
+
+
+def _select_waiter(fds: list[int]) -> Callable[[float], list[int]]:
+    """``_poll_waiter`` on ``select.select`` (platforms without ``poll``)."""
+    def wait(timeout_s: float) -> list[int]:
+        return select.select(fds, [], [], timeout_s)[0]
+    return wait
 
 
 class LinkHub:
@@ -475,27 +564,39 @@ class LinkHub:
         return self
 
     def _run(self) -> None:
+        """Wait on every descriptor (a ``select.poll`` set kept while the descriptors stay the same),
+        drain the ready links, then sleep ``batch_s`` (a plain sleep: ``stop`` waits for it) so the
+        next wake-up takes what arrived meanwhile."""
         period = 1.0 / self.heartbeat_hz if self.heartbeat_hz > 0 else None
         started = next_beat = time.monotonic()
+        fds: tuple[int | None, ...] | None = None
+        by_fd: dict[int, MavLink] = {}
+        wait_on: Callable[[float], list[int]] = _select_waiter([])
         while not self._stop.is_set():
             now = time.monotonic()
             if period is not None and now >= next_beat:
                 for link in self.links:
                     link.send_heartbeat()
                 next_beat = max(next_beat + period, now)
-            wait = 0.2 if period is None else min(0.2, max(next_beat - time.monotonic(), 0.0))
-            by_fd = {link.conn.fd: link for link in self.links if link.conn.fd is not None}
+                now = time.monotonic()
+            wait = 0.2 if period is None else min(0.2, max(next_beat - now, 0.0))
+            current = tuple(link.conn.fd for link in self.links)
+            if current != fds:  # first, or a reconnect opened a new descriptor
+                fds = current
+                by_fd = {link.conn.fd: link for link in self.links if link.conn.fd is not None}
+                wait_on = _poll_waiter(list(by_fd)) if hasattr(select, "poll") else _select_waiter(list(by_fd))
             try:
-                ready = select.select(list(by_fd), [], [], wait)[0]
+                ready = wait_on(wait)
             except (OSError, ValueError) as exc:  # a descriptor closed under us (a TCP reconnect)
                 log.debug("mav-hub: wait failed: %s", exc)
                 ready = list(by_fd)
+                fds = None
                 self._stop.wait(0.05)
             self.wakeups += 1
             for fd in ready:
                 by_fd[fd].poll()
             if ready and self.batch_s > 0 and (self._all_heard or time.monotonic() - started > self.STARTUP_S):
-                self._stop.wait(self.batch_s)
+                time.sleep(self.batch_s)
 
     def stop(self) -> None:
         self._stop.set()

@@ -32,12 +32,21 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 import time
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
+from uwb2mav.mavlink.frames import (
+    DEBUG_FLOAT_ARRAY,
+    DEBUG_VECT,
+    NAMED_VALUE_FLOAT,
+    ODOMETRY,
+    VISION_POSITION_ESTIMATE,
+    Message,
+)
 from uwb2mav.mavlink.mav import mavlink
 from uwb2mav.mavlink.ned import covariance_to_ned, euler_to_quaternion, ned_rotation, relative_to_ned
 from uwb2mav.solver.localization import Solution
@@ -104,9 +113,17 @@ def pose_of(solution: Solution, node: int, heading_rad: float, z_up: float, z_va
             attitude: tuple[float, float, float], reset_counter: int) -> Pose:
     """The pose of ``node``: relative_to_ned and covariance_to_ned worked out in scalars (a
     2x2 numpy product costs more than the rest of the pose)."""
+    return pose_of_row(solution.positions[node].tolist(), solution.covariances[node].tolist(), heading_rad, z_up,
+                       z_variance, attitude, reset_counter)
+
+
+def pose_of_row(xy: list[float], cov_xy: list[list[float]], heading_rad: float, z_up: float, z_variance: float,
+                attitude: tuple[float, float, float], reset_counter: int) -> Pose:
+    """``pose_of`` from a node's row of ``Solution.positions`` and of ``Solution.covariances``
+    as lists (a frame's ``tolist()`` once for every vehicle)."""
     a, b, c, d = _rotation(heading_rad)
-    x, y = solution.positions[node].tolist()
-    (sxx, sxy), (syx, syy) = solution.covariances[node].tolist()
+    x, y = xy
+    (sxx, sxy), (syx, syy) = cov_xy
     north, east, down = a * x + b * y, c * x + d * y, -float(z_up)
     ax, ay = a * sxx + b * syx, a * sxy + b * syy  # first row of R S
     cov = [0.0] * 21
@@ -116,7 +133,8 @@ def pose_of(solution: Solution, node: int, heading_rad: float, z_up: float, z_va
     return Pose(north, east, down, cov, attitude, reset_counter % 256)
 
 
-def odometry(mav: Any, pose: Pose, profile: str, time_usec: int) -> Any:
+def _odometry_fields(pose: Pose, profile: str) -> tuple[int, tuple[float, float, float], list[float], list[float]]:
+    """ODOMETRY's child frame, velocity, quaternion and velocity covariance of ``pose``."""
     nan = float("nan")
     q = euler_to_quaternion(*pose.attitude)
     child = mavlink.MAV_FRAME_BODY_FRD
@@ -130,8 +148,14 @@ def odometry(mav: Any, pose: Pose, profile: str, time_usec: int) -> Any:
         else:
             rot = quaternion_matrix(q).T  # NED to body: ArduPilot turns it back with q
             v_out, c_out = rot @ v_ned, rot @ c_ned @ rot.T
-        v = tuple(float(c) for c in v_out)
+        v = (float(v_out[0]), float(v_out[1]), float(v_out[2]))
         v_cov = _upper(c_out)
+    return child, v, q, v_cov
+
+
+def odometry(mav: Any, pose: Pose, profile: str, time_usec: int) -> Any:
+    nan = float("nan")
+    child, v, q, v_cov = _odometry_fields(pose, profile)
     return mav.odometry_encode(
         time_usec, mavlink.MAV_FRAME_LOCAL_FRD, child,
         pose.north, pose.east, pose.down, q, v[0], v[1], v[2], nan, nan, nan,
@@ -140,10 +164,41 @@ def odometry(mav: Any, pose: Pose, profile: str, time_usec: int) -> Any:
     )
 
 
+def odometry_payload(pose: Pose, profile: str, time_usec: int) -> bytes:
+    """``odometry``'s message as its packed payload (``frames``; fields in wire order)."""
+    if pose.velocity is None or pose.velocity_covariance is None:  # the frame estimator's: no twist
+        return b"".join((_ODOMETRY_HEAD.pack(time_usec, pose.north, pose.east, pose.down,
+                                             *euler_to_quaternion(*pose.attitude)),
+                         _NO_TWIST, _COV21.pack(*pose.covariance), _NO_TWIST_COV,
+                         _ODOMETRY_TAIL.pack(mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_BODY_FRD,
+                                             pose.reset_counter, mavlink.MAV_ESTIMATOR_TYPE_VISION, 100)))
+    nan = float("nan")
+    child, v, q, v_cov = _odometry_fields(pose, profile)
+    return ODOMETRY.format.pack(time_usec, pose.north, pose.east, pose.down, *q, *v, nan, nan, nan,
+                                *pose.covariance, *v_cov, mavlink.MAV_FRAME_LOCAL_FRD, child, pose.reset_counter,
+                                mavlink.MAV_ESTIMATOR_TYPE_VISION, 100)
+
+
+_ODOMETRY_HEAD, _COV21, _ODOMETRY_TAIL = struct.Struct("<Qfff4f"), struct.Struct("<21f"), struct.Struct("<BBBBb")
+"""ODOMETRY's payload in three parts (``ODOMETRY.format`` is "<Qfff4fffffff21f21fBBBBb"): time,
+position and quaternion; ... the pose covariance ...; frame ids, reset counter, estimator, quality."""
+_NO_TWIST = struct.pack("<6f", *[float("nan")] * 6)
+"""Velocity and angular rates of a pose without velocity: NaN."""
+_NO_TWIST_COV = _COV21.pack(float("nan"), *[0.0] * 20)
+"""Velocity covariance of a pose without velocity: NaN first (unknown), zeros."""
+assert _ODOMETRY_HEAD.size + len(_NO_TWIST) + 2 * _COV21.size + _ODOMETRY_TAIL.size == ODOMETRY.size
+
+
 def vision_position_estimate(mav: Any, pose: Pose, time_usec: int) -> Any:
     roll, pitch, yaw = pose.attitude
     return mav.vision_position_estimate_encode(time_usec, pose.north, pose.east, pose.down, roll, pitch, yaw,
                                                pose.covariance, pose.reset_counter)
+
+
+def vision_position_estimate_payload(pose: Pose, time_usec: int) -> bytes:
+    """``vision_position_estimate``'s message as its packed payload (``frames``)."""
+    return VISION_POSITION_ESTIMATE.format.pack(time_usec, pose.north, pose.east, pose.down, *pose.attitude,
+                                                *pose.covariance, pose.reset_counter)
 
 
 def pose_message(mav: Any, pose: Pose, profile: str, message: str, time_usec: int | None = None) -> Any:
@@ -151,6 +206,15 @@ def pose_message(mav: Any, pose: Pose, profile: str, message: str, time_usec: in
     if profile == "ardupilot" and message == "vision_position_estimate":
         return vision_position_estimate(mav, pose, t)
     return odometry(mav, pose, profile, t)
+
+
+def pose_payload(pose: Pose, profile: str, message: str, time_usec: int | None = None) -> tuple[Message, bytes]:
+    """``pose_message`` as (message, packed payload) for ``MavLink.send_payload``: the same bytes
+    on the wire without pymavlink's message object."""
+    t = int(time.time() * 1e6) if time_usec is None else time_usec
+    if profile == "ardupilot" and message == "vision_position_estimate":
+        return VISION_POSITION_ESTIMATE, vision_position_estimate_payload(pose, t)
+    return ODOMETRY, odometry_payload(pose, profile, t)
 
 
 def attitude_of(msg: Any) -> tuple[float, float, float] | None:
@@ -176,6 +240,29 @@ def ground_station_messages(mav: Any, solution: Solution, frame_t: float, health
     for name, value in health.items():
         out.append(mav.named_value_float_encode(boot_ms, name.encode()[:10], float(value)))
     return out
+
+
+def ground_station_payloads(solution: Solution, frame_t: float,
+                            health: dict[str, float]) -> list[tuple[Message, bytes]]:
+    """``ground_station_messages`` as (message, packed payload) pairs for ``MavLink.send_payload``."""
+    t_usec = int(time.time() * 1e6)
+    out = []
+    vect, floats, named = DEBUG_VECT.format.pack, DEBUG_FLOAT_ARRAY.format.pack, NAMED_VALUE_FLOAT.format.pack
+    rms = float(solution.residual_rms)
+    for k, ((x, y), cov, flags) in enumerate(zip(solution.positions.tolist(), solution.covariances.tolist(),
+                                                 solution.flags.tolist(), strict=True)):
+        f = float(int(flags))
+        out.append((DEBUG_VECT, vect(t_usec, x, y, f, f"UWB{k}".encode())))
+        data = [cov[0][0], cov[0][1], cov[1][1], f, rms, float(frame_t)]
+        data = [v if math.isfinite(v) else float("nan") for v in data]
+        out.append((DEBUG_FLOAT_ARRAY, floats(t_usec, k, b"UWBCOV", *data, *_ZEROS52)))
+    boot_ms = int(time.monotonic() * 1000) & 0xFFFFFFFF
+    for name, value in health.items():
+        out.append((NAMED_VALUE_FLOAT, named(boot_ms, float(value), name.encode()[:10])))
+    return out
+
+
+_ZEROS52 = (0.0,) * 52
 
 
 def decode_ground_station(msg: Any, view: dict[str, Any]) -> None:

@@ -84,16 +84,28 @@ class VehicleState:
         return math.inf if t is None else (time.monotonic() if now is None else now) - t
 
     def _on_message(self, msg: Any) -> None:
-        if msg.get_srcSystem() != self.system_id or msg.get_srcComponent() not in (1, 0):
+        header = msg._header  # get_srcSystem(), get_srcComponent(), get_type() without the calls: per message
+        if header.srcSystem != self.system_id or header.srcComponent not in (1, 0):
             return
-        kind = msg.get_type()
+        kind = msg._type
         now = time.monotonic()
-        stamp = getattr(msg, "_timestamp", None)
+        stamp = msg.__dict__.get("_timestamp")
         if stamp is not None:  # arrived before it was read (a reader's batch): age it from its arrival
             now -= min(max(time.time() - stamp, 0.0), 1.0)
         with self._lock:
             self.arrived[kind] = now
-            if kind == "HEARTBEAT":
+            if kind == "ATTITUDE" or kind == "LOCAL_POSITION_NED":
+                if kind == "ATTITUDE":
+                    self.attitude = msg
+                else:
+                    self.lpn = msg
+                boot = float(msg.time_boot_ms)
+                if self._boot_ms is not None and boot < self._boot_ms - 1000.0:
+                    self.reboots += 1
+                    log.warning("vehicle %s: rebooted (boot time %.1f s after %.1f s)", self.name, boot / 1e3,
+                                self._boot_ms / 1e3)
+                self._boot_ms = boot
+            elif kind == "HEARTBEAT":
                 if msg.type in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
                     return
                 self.custom_mode = int(msg.custom_mode)
@@ -106,17 +118,6 @@ class VehicleState:
             elif kind == "SYS_STATUS":
                 self.sensors_present = int(msg.onboard_control_sensors_present)
                 self.sensors_health = int(msg.onboard_control_sensors_health)
-            elif kind in ("LOCAL_POSITION_NED", "ATTITUDE"):
-                if kind == "LOCAL_POSITION_NED":
-                    self.lpn = msg
-                else:
-                    self.attitude = msg
-                boot = float(msg.time_boot_ms)
-                if self._boot_ms is not None and boot < self._boot_ms - 1000.0:
-                    self.reboots += 1
-                    log.warning("vehicle %s: rebooted (boot time %.1f s after %.1f s)", self.name, boot / 1e3,
-                                self._boot_ms / 1e3)
-                self._boot_ms = boot
             elif kind == "STATUSTEXT":
                 text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
                 text = text.rstrip("\x00")
