@@ -288,6 +288,7 @@ def _instrument(bridge: Bridge, decoder: NotificationDecoder, stages: Stages) ->
 
     patch(decoder, "decode", "decode")
     patch(bridge.assembler, "push", "assemble")
+    patch(bridge.assembler, "push_all", "assemble")
     patch(bridge.assembler, "node_ranges", "assemble")
     patch(bridge, "horizontal", "horizontal")
     patch(bridge, "publish", "publish")

@@ -101,6 +101,14 @@ def test_a_datagram_read_late_keeps_its_arrival_time_and_its_age() -> None:
     try:
         link.send_heartbeat()
         assert _wait(lambda: vehicle.recv_msg() is not None)
+
+        def stamped() -> bool:  # Linux turns receive time stamps on for the system in a deferred work item
+            vehicle.mav.send(vehicle.mav.heartbeat_encode(2, 3, 0, 0, 4))
+            time.sleep(0.05)
+            link.poll()
+            beat = link.latest(3, "HEARTBEAT")
+            return beat is not None and time.time() - beat._timestamp > 0.04
+        assert _wait(stamped)
         sent = time.time()
         vehicle.mav.send(vehicle.mav.attitude_encode(10, 0.0, 0.0, 1.0, 0, 0, 0))
         time.sleep(0.3)  # nobody reads meanwhile: the datagram waits in the socket

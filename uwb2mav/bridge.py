@@ -56,6 +56,8 @@ log = logging.getLogger(__name__)
 ATTITUDE_MAX_AGE_S = 0.5
 """A pose goes out only with the vehicle's own ATTITUDE at most this old (seconds)."""
 POSITIONS_HEADER = "t,node,x,y,cov_xx,cov_xy,cov_yy,flags"
+_ROW = "%.6f,%d,%.6f,%.6f,%.3e,%.3e,%.3e,%d"
+"""One positions row (``POSITIONS_HEADER``), without the end of line."""
 
 _WITHHELD_REASONS = {"no LOCAL_POSITION_NED": "NO_LOCAL_POSITION"}
 """Publisher withholding reasons counted beside the flags in the per-node withheld-frame figures (the
@@ -97,14 +99,23 @@ class PositionsWriter:
 
     def __init__(self, path: str | Path, tracked: bool = False) -> None:
         self._fh: IO[str] = Path(path).open("w", encoding="utf-8", buffering=1)
+        self._formats: dict[tuple[int, str], str] = {}
         self._fh.write(POSITIONS_HEADER + (",tracked" if tracked else "") + "\n")
 
     def write(self, t: float, solution: Solution, tracked: bool | None = None) -> None:
+        """The frame's rows, in one write and flush (one ``%`` over the frame: as the per-value
+        f-string formats, in a single call)."""
         tail = "\n" if tracked is None else f",{int(tracked)}\n"
-        rows = [f"{t:.6f},{k},{x:.6f},{y:.6f},{c[0][0]:.3e},{c[0][1]:.3e},{c[1][1]:.3e},{int(f)}{tail}"
-                for k, ((x, y), c, f) in enumerate(zip(solution.positions.tolist(), solution.covariances.tolist(),
-                                                       solution.flags.tolist(), strict=True))]
-        self._fh.write("".join(rows))
+        flags = solution.flags.tolist()
+        fmt = self._formats.get((len(flags), tail))
+        if fmt is None:
+            fmt = self._formats[(len(flags), tail)] = (_ROW + tail) * len(flags)
+        values: list[float] = []
+        for k, ((x, y), ((cxx, cxy), (_, cyy)), f) in enumerate(zip(solution.positions.tolist(),
+                                                                      solution.covariances.tolist(), flags,
+                                                                      strict=True)):
+            values += (t, k, x, y, cxx, cxy, cyy, int(f))
+        self._fh.write(fmt % tuple(values))
         self._fh.flush()
 
     def close(self) -> None:
@@ -184,10 +195,7 @@ class Bridge:
     # --- the loop ----------------------------------------------------------------------
     def feed(self, ranges: list[Range]) -> list[tuple[Frame, Solution]]:
         """Push ranges through the pipeline; return the frames solved on the way."""
-        done = []
-        for r in ranges:
-            for frame in self.assembler.push(r):
-                done.append((frame, self.handle_frame(frame)))
+        done = [(frame, self.handle_frame(frame)) for frame in self.assembler.push_all(ranges)]
         if self.tracker is not None and ranges:
             self.publish_tracked(ranges[0].t)
             self.tracker.push(ranges)
@@ -467,6 +475,8 @@ class Bridge:
             self.feed(batch)
             if self.live_clock:
                 self.tick(time.monotonic())
+            if self.hub is not None:  # the links read on this thread's wake-ups, after the poses went out
+                self.hub.read_due()
         return self.stats
 
     def close(self) -> None:

@@ -82,4 +82,5 @@ class NotificationDecoder:
         self._empty_run[note.tag_ble] = 0
         t = note.t_mono
         columns = zip(data.addresses, data.distances_m, data.qualities, strict=True)  # type: ignore[arg-type]
-        return [Range(t, tag_uwb, a, d, q) for a, d, q in columns]
+        new = tuple.__new__  # Range's own __new__ is Python code: the same tuple without the call
+        return [new(Range, (t, tag_uwb, a, d, q)) for a, d, q in columns]

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import math
 import os
 import select
 import socket
@@ -532,26 +533,46 @@ class LinkHub:
     when readable) and sends their heartbeats at ``heartbeat_hz``: one thread instead of two
     a link. It wakes at most once per ``batch_s`` (seconds) and then takes everything that
     arrived meanwhile, so its cost follows that rate and not the vehicles' message rate: on a
-    busy machine a wake-up costs several hundred microseconds of CPU (cold caches), far more
-    than the few messages it reads (4 vehicles at 36 messages a second: 2.2 % of a core at
+    busy machine a wake-up costs several hundred microseconds of CPU (cold caches; a bare
+    50 ms sleep alone costs some 75 us of CPU a wake-up on the 2-core benchmark machine), far
+    more than the few messages it reads (4 vehicles at 36 messages a second: 2.2 % of a core at
     10 ms, 0.8-1.0 % at 50 ms, ``bench_bridge``). A message waits at most ``batch_s`` to be
     read and keeps its arrival time (``MavLink`` docstring), by which its age is judged
     (``VehicleState``) and a height carried (``Bridge.node_heights``). Reading what waits at
     each frame instead would keep the attitudes up to 50 ms fresher but puts the decoding in
     the frame's latency (CPU p50 +0.2 ms in ``bench_bridge``). A link without a descriptor (a
-    serial port on Windows) gets its own reader thread."""
+    serial port on Windows) gets its own reader thread.
+
+    A thread that wakes often anyway (the bridge's loop, after each batch of ranges and each
+    idle wait of its source, so at least every 50 ms) can lend its wake-ups: ``read_due`` drains
+    the links when ``batch_s`` has passed since the last drain, after the frame's poses went
+    out; while someone does, the hub's thread stands by (it wakes only for the heartbeats and
+    to check, every ``STANDBY_S``, that the help goes on), so the links cost no wake-ups of
+    their own. One lock keeps a link read by one thread at a time."""
 
     STARTUP_S = 5.0
     """Until every link has heard something, or for this long (seconds), the hub reads each
     datagram as it comes: the vehicles are heard as soon as with a thread a link."""
+    STANDBY_S = 0.25
+    """The hub's thread reads again itself when nobody called ``read_due`` for this long (seconds)."""
 
     def __init__(self, links: list[MavLink], heartbeat_hz: float = 1.0, batch_s: float = 0.05) -> None:
         self.links = list(links)
         self.heartbeat_hz = heartbeat_hz
         self.batch_s = batch_s
         self.wakeups = 0
+        """Wake-ups of the hub's own thread."""
+        self.lent = 0
+        """Drains done by ``read_due`` (another thread's wake-ups)."""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mav-hub", daemon=True)
+        self._read_lock = threading.Lock()
+        self._last_read = -math.inf
+        self._last_offer = -math.inf
+        self._fds: tuple[int | None, ...] | None = None
+        self._by_fd: dict[int, MavLink] = {}
+        self._wait_on: Callable[[float], list[int]] = _select_waiter([])
+        self._hub_wait_on: Callable[[float], list[int]] = _select_waiter([])
 
     @property
     def _all_heard(self) -> bool:
@@ -563,15 +584,53 @@ class LinkHub:
         self._thread.start()
         return self
 
+    def _descriptors(self) -> None:
+        """The wait sets (one for drains, one for the hub's own waits: a ``poll`` object serves
+        one thread at a time), taken anew when a link's descriptor changed (first, or a
+        reconnect). Under the read lock."""
+        current = tuple(link.conn.fd for link in self.links)
+        if current != self._fds:
+            self._fds = current
+            self._by_fd = {link.conn.fd: link for link in self.links if link.conn.fd is not None}
+            fds = list(self._by_fd)
+            waiter = _poll_waiter if hasattr(select, "poll") else _select_waiter
+            self._wait_on, self._hub_wait_on = waiter(fds), waiter(fds)
+
+    def _drain(self) -> None:
+        """Read every link that has something waiting (without waiting). Under the read lock."""
+        self._descriptors()
+        try:
+            ready = self._wait_on(0.0)
+        except (OSError, ValueError) as exc:  # a descriptor closed under us (a TCP reconnect)
+            log.debug("mav-hub: wait failed: %s", exc)
+            ready = list(self._by_fd)
+            self._fds = None
+        by_fd = self._by_fd
+        for fd in ready:
+            by_fd[fd].poll()
+        self._last_read = time.monotonic()
+
+    def read_due(self) -> bool:
+        """Drain the links now when ``batch_s`` has passed since the last drain (from a thread
+        that is awake anyway; never waits for data nor for the hub's thread), and tell the hub's
+        thread to stand by; whether it read."""
+        now = time.monotonic()
+        self._last_offer = now
+        if now - self._last_read < self.batch_s or not self._read_lock.acquire(blocking=False):
+            return False
+        try:
+            self.lent += 1
+            self._drain()
+        finally:
+            self._read_lock.release()
+        return True
+
     def _run(self) -> None:
         """Wait on every descriptor (a ``select.poll`` set kept while the descriptors stay the same),
         drain the ready links, then sleep ``batch_s`` (a plain sleep: ``stop`` waits for it) so the
-        next wake-up takes what arrived meanwhile."""
+        next wake-up takes what arrived meanwhile; stand by while ``read_due`` is called."""
         period = 1.0 / self.heartbeat_hz if self.heartbeat_hz > 0 else None
         started = next_beat = time.monotonic()
-        fds: tuple[int | None, ...] | None = None
-        by_fd: dict[int, MavLink] = {}
-        wait_on: Callable[[float], list[int]] = _select_waiter([])
         while not self._stop.is_set():
             now = time.monotonic()
             if period is not None and now >= next_beat:
@@ -579,24 +638,28 @@ class LinkHub:
                     link.send_heartbeat()
                 next_beat = max(next_beat + period, now)
                 now = time.monotonic()
+            self.wakeups += 1
+            if now - self._last_offer < self.STANDBY_S:  # another thread drains the links
+                until = self._last_offer + self.STANDBY_S
+                time.sleep(max(min(until, next_beat) - now, 0.001) if period is not None else until - now)
+                continue
             wait = 0.2 if period is None else min(0.2, max(next_beat - now, 0.0))
-            current = tuple(link.conn.fd for link in self.links)
-            if current != fds:  # first, or a reconnect opened a new descriptor
-                fds = current
-                by_fd = {link.conn.fd: link for link in self.links if link.conn.fd is not None}
-                wait_on = _poll_waiter(list(by_fd)) if hasattr(select, "poll") else _select_waiter(list(by_fd))
+            with self._read_lock:
+                self._descriptors()
+                wait_on = self._hub_wait_on
             try:
                 ready = wait_on(wait)
             except (OSError, ValueError) as exc:  # a descriptor closed under us (a TCP reconnect)
                 log.debug("mav-hub: wait failed: %s", exc)
-                ready = list(by_fd)
-                fds = None
+                with self._read_lock:
+                    self._fds = None
                 self._stop.wait(0.05)
-            self.wakeups += 1
-            for fd in ready:
-                by_fd[fd].poll()
-            if ready and self.batch_s > 0 and (self._all_heard or time.monotonic() - started > self.STARTUP_S):
-                time.sleep(self.batch_s)
+                continue
+            if ready:
+                with self._read_lock:
+                    self._drain()
+                if self.batch_s > 0 and (self._all_heard or time.monotonic() - started > self.STARTUP_S):
+                    time.sleep(self.batch_s)
 
     def stop(self) -> None:
         self._stop.set()

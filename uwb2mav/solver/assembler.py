@@ -68,6 +68,31 @@ class FrameAssembler:
             self._next_t = r.t + self.period_s
         return frames
 
+    def push_all(self, ranges: list[Range]) -> list[Frame]:
+        """``push`` of each of ``ranges`` in turn (one notification's, say); every frame closed on
+        the way, in order. The same as pushing them one by one, in one call."""
+        if not ranges:
+            return []
+        frames: list[Frame] = []
+        latest, pairs, edge = self._latest, self._pairs, self.edge
+        for r in ranges:
+            t = r[0]
+            if self._next_t is not None and t > self._next_t:
+                frames += self.advance(t)
+            key = (r[1], r[2])
+            e = pairs[key] if key in pairs else edge(key)
+            if e is None:
+                self.unknown_pairs += 1
+                continue
+            previous = latest.get(key)
+            if previous is not None and t < previous[0]:
+                self.late_ranges += 1
+                continue
+            latest[key] = (t, r[3])
+            if self._next_t is None:
+                self._next_t = t + self.period_s
+        return frames
+
     def advance(self, t: float) -> list[Frame]:
         """Close every frame due at or before ``t`` (frames strictly before the last range)."""
         frames: list[Frame] = []
