@@ -492,6 +492,7 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
 
         bridge.publish = timed_publish  # type: ignore[method-assign]
         producer = threading.Thread(target=radios)
+        hub0 = (bridge.hub.wakeups, bridge.hub.drains, bridge.hub.lent) if bridge.hub is not None else None
         sent0 = sum(bridge.stats.sent.values())
         rx0 = _rx(bridge)
         threads0 = _thread_cpu()
@@ -503,6 +504,8 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
         proc = time.process_time() - proc0 - radio_cpu[0]
         threads = {k: v - threads0.get(k, 0.0) for k, v in _thread_cpu().items()}
         rx = [b - a for a, b in zip(rx0, _rx(bridge), strict=True)]
+        hub = None if hub0 is None or bridge.hub is None else [
+            (b - a) / wall for a, b in zip(hub0, (bridge.hub.wakeups, bridge.hub.drains, bridge.hub.lent), strict=True)]
         sent = sum(stats.sent.values()) - sent0
         bridge.close()
     vehicles.stop()
@@ -515,6 +518,9 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
     others = ", ".join(f"{k} {100 * v / wall:.2f} %" for k, v in sorted(threads.items())
                        if v > 0 and k not in ("MainThread", producer.name) and not k.isdigit())  # digits: ended
     print(f"    other threads (all of each kind, 10 ms ticks): {others or 'none'}")
+    if hub is not None:
+        print(f"    LinkHub: its thread woke {hub[0]:.1f}/s and read {hub[1]:.1f}/s; the loop read for it "
+              f"(read_due) {hub[2]:.1f}/s")
     w, c = np.array(frames[5:]).T
     print(f"    latency in real time ({len(w)} frames; from the loop taking the notification): wall {_pct(w)}")
     print(f"    latency in real time, thread CPU: {_pct(c)}; {((w - c) > 1e-3).sum()} frames waited > 1 ms")

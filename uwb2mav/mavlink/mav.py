@@ -564,6 +564,8 @@ class LinkHub:
         """Wake-ups of the hub's own thread."""
         self.lent = 0
         """Drains done by ``read_due`` (another thread's wake-ups)."""
+        self.drains = 0
+        """Drains done by the hub's own thread."""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mav-hub", daemon=True)
         self._read_lock = threading.Lock()
@@ -657,6 +659,7 @@ class LinkHub:
                 continue
             if ready:
                 with self._read_lock:
+                    self.drains += 1
                     self._drain()
                 if self.batch_s > 0 and (self._all_heard or time.monotonic() - started > self.STARTUP_S):
                     time.sleep(self.batch_s)
