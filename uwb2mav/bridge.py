@@ -320,13 +320,18 @@ class Bridge:
         return solution
 
     def publish(self, solution: Solution) -> None:
+        """Each vehicle's pose (``good`` nodes only, with a fresh ATTITUDE); the frame's rows are
+        read from numpy once for all vehicles, and the poses carry one time stamp."""
         cfg = self.config
         reset = self.localizer.resets
-        good = solution.good_mask.tolist() if solution.success else [False] * self.network.n_nodes
-        rows: tuple[list, list] | None = None
+        positions, covariances = solution.positions.tolist(), solution.covariances.tolist()
+        flags = solution.flags.tolist()
+        isfinite = math.isfinite
+        time_usec = int(time.time() * 1e6)
         for v in cfg.vehicles:
             link = self.vehicle_links[v.node]
-            if not good[v.node]:
+            if not (solution.success and flags[v.node] == 0 and isfinite(positions[v.node][0])
+                    and isfinite(positions[v.node][1])):  # Solution.good_mask
                 self._withhold(v.node, "unlocated or flagged")
                 continue
             attitude = self.vehicle_states[v.node].attitude_rpy(ATTITUDE_MAX_AGE_S)
@@ -340,11 +345,9 @@ class Bridge:
                     self._withhold(v.node, "no LOCAL_POSITION_NED")
                     continue
                 z_up = -float(lpn.z)
-            if rows is None:  # every vehicle's row from one tolist() each
-                rows = solution.positions.tolist(), solution.covariances.tolist()
-            pose = pose_of_row(rows[0][v.node], rows[1][v.node], cfg.heading_rad, z_up, cfg.z_variance_m2, attitude,
-                               reset)
-            if link.send_payload(*pose_payload(pose, v.profile, v.message)):
+            pose = pose_of_row(positions[v.node], covariances[v.node], cfg.heading_rad, z_up, cfg.z_variance_m2,
+                               attitude, reset)
+            if link.send_payload(*pose_payload(pose, v.profile, v.message, time_usec)):
                 self.stats.sent[v.node] = self.stats.sent.get(v.node, 0) + 1
 
     def _withhold(self, node: int, why: str) -> None:
