@@ -19,7 +19,10 @@ What the vehicles stream decides the readers' cost, so each figure names it:
 "before" runs the previous reader in the same process as the baseline: a pymavlink
 ``recv_match`` thread and a heartbeat thread per link, every message decoded, and the rates
 asked only for a stream that is missing; "after" is the bridge as it is (``LinkHub``: one
-thread, only the messages read are decoded, the rates set once a vehicle is heard).
+thread, only the messages read are decoded, the rates set once a vehicle is heard; in the
+real-time run the loop reads the links on its own wake-ups, ``LinkHub.read_due``, and the
+hub's thread stands by; the replays call ``Bridge.feed`` directly, so there the hub's thread
+reads).
 
 1. Latency, notification bytes in to pose datagrams out: from handing the notification that
    closes a frame to the decoder until the last pose datagram of that frame has been written

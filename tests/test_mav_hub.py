@@ -77,3 +77,29 @@ def test_read_due_takes_over_the_reading_and_the_hub_resumes_when_it_stops() -> 
             link.close()
         for peer in peers:
             peer.close()
+
+
+def test_datagrams_whole_frames_or_not_read_as_the_frame_cutter_reads_them() -> None:
+    """A datagram of one frame takes the short path, anything else (two frames, junk before one,
+    a frame cut in two datagrams) the frame cutter: the same messages either way."""
+    port = free_udp_ports(1)[0]
+    peer = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=3, source_component=1)
+    link = MavLink(f"udpout:127.0.0.1:{port}", 245, accept=VEHICLE_MESSAGES)
+    try:
+        link.send_heartbeat()
+        assert _wait(lambda: peer.recv_msg() is not None)
+        mav = peer.mav
+        att = [bytes(mav.attitude_encode(k, 0.0, 0.0, 0.1 * k, 0, 0, 0).pack(mav)) for k in range(6)]
+        imu = bytes(mav.highres_imu_encode(0, *[0.0] * 13, 0, 0).pack(mav))  # not in VEHICLE_MESSAGES: skipped
+        target = link.conn.port.getsockname()
+        for datagram in (att[0], imu, att[1] + att[2], b"\x01\x02" + att[3], att[4][:7], att[4][7:], att[5] + imu):
+            peer.port.sendto(datagram, target)
+        got = []
+        link._handlers[:] = [got.append]
+        assert _wait(lambda: (link.poll(), len(got) == 6 and link.stats.skipped == 2)[1])
+        assert [round(m.yaw, 3) for m in got] == [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]
+        assert link.stats.bad_bytes == 2 and link.stats.rejected == 0 and not link._rxbuf
+        assert all(abs(time.time() - m._timestamp) < 5.0 for m in got)
+    finally:
+        link.close()
+        peer.close()

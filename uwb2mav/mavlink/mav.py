@@ -351,6 +351,25 @@ class MavLink:
             if not data:
                 break
             reads += 1
+            if conn.udp_server:
+                conn.clients.add(addr)
+                conn.clients_last_alive[addr] = time.time()
+            elif conn.broadcast:
+                conn.last_address = addr
+            n = len(data)
+            total, msg_id = -1, -1
+            if n >= 12 and not self._rxbuf:
+                magic = data[0]
+                if magic == _V2:
+                    total = 12 + data[1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if data[2] & 1 else 0)
+                    msg_id = data[7] | data[8] << 8 | data[9] << 16
+                elif magic == _V1:
+                    total = 8 + data[1]
+                    msg_id = data[5]
+            if total == n and self.accept is not None and msg_id not in self.accept:  # the common skip: no clock
+                stats.skipped += 1
+                stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
+                continue
             arrived = None
             for level, kind, value in anc:
                 if kind == _SO_TIMESTAMP and level == socket.SOL_SOCKET and len(value) >= _TIMEVAL.size:
@@ -358,31 +377,10 @@ class MavLink:
                     arrived = sec + usec * 1e-6
             if arrived is None:
                 arrived = time.time()
-            if conn.udp_server:
-                conn.clients.add(addr)
-                conn.clients_last_alive[addr] = time.time()
-            elif conn.broadcast:
-                conn.last_address = addr
-            n = len(data)
-            magic = data[0]
-            if self._rxbuf or n < 12:
-                self._frames(data, arrived)
-                continue
-            if magic == _V2:
-                total = 12 + data[1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if data[2] & 1 else 0)
-                msg_id = data[7] | data[8] << 8 | data[9] << 16
-            elif magic == _V1:
-                total = 8 + data[1]
-                msg_id = data[5]
-            else:
-                total = -1
-            if total != n:
-                self._frames(data, arrived)
-            elif self.accept is None or msg_id in self.accept:
+            if total == n:
                 self._decoded(data, arrived, msg_id)
             else:
-                stats.skipped += 1
-                stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
+                self._frames(data, arrived)
         return reads
 
     def _frames(self, data: bytes | bytearray | str, arrived: float) -> None:
@@ -548,7 +546,11 @@ class LinkHub:
     the links when ``batch_s`` has passed since the last drain, after the frame's poses went
     out; while someone does, the hub's thread stands by (it wakes only for the heartbeats and
     to check, every ``STANDBY_S``, that the help goes on), so the links cost no wake-ups of
-    their own. One lock keeps a link read by one thread at a time."""
+    their own: 4 vehicles at ArduPilot Copter's 124 messages a second in, the hub's thread
+    0.05 % of a core and the loop's reads some 0.5 %, against 1.2-1.5 % for the hub alone
+    (``bench_bridge``). A message then waits at most ``batch_s`` plus one of the loop's wake-ups
+    (some 25 ms at 4 tags x 10 Hz) to be read, and keeps its arrival time. One lock keeps a link
+    read by one thread at a time; ``read_due`` never waits for it."""
 
     STARTUP_S = 5.0
     """Until every link has heard something, or for this long (seconds), the hub reads each
