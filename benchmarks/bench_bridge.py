@@ -474,6 +474,8 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
                     for k, link in bridge.vehicle_links.items()):
                 time.sleep(0.2)
             time.sleep(1.0)
+        if bridge.hub is not None:  # past the hub's start-up reading (every datagram as it comes)
+            time.sleep(max(bridge.hub.started + bridge.hub.STARTUP_S + 0.5 - time.monotonic(), 0.0))
         radio_cpu = [0.0]
 
         def radios() -> None:

@@ -544,7 +544,7 @@ class LinkHub:
     A thread that wakes often anyway (the bridge's loop, after each batch of ranges and each
     idle wait of its source, so at least every 50 ms) can lend its wake-ups: ``read_due`` drains
     the links when ``batch_s`` has passed since the last drain, after the frame's poses went
-    out; while someone does, the hub's thread stands by (it wakes only for the heartbeats and
+    out; while someone does (after the start-up), the hub's thread stands by (it wakes only for the heartbeats and
     to check, every ``STANDBY_S``, that the help goes on), so the links cost no wake-ups of
     their own: 4 vehicles at ArduPilot Copter's 124 messages a second in, the hub's thread
     0.05 % of a core and the loop's reads some 0.5 %, against 1.2-1.5 % for the hub alone
@@ -568,6 +568,8 @@ class LinkHub:
         """Drains done by ``read_due`` (another thread's wake-ups)."""
         self.drains = 0
         """Drains done by the hub's own thread."""
+        self.started = math.inf
+        """time.monotonic() when the hub's thread started (``STARTUP_S`` counts from it)."""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mav-hub", daemon=True)
         self._read_lock = threading.Lock()
@@ -634,7 +636,7 @@ class LinkHub:
         drain the ready links, then sleep ``batch_s`` (a plain sleep: ``stop`` waits for it) so the
         next wake-up takes what arrived meanwhile; stand by while ``read_due`` is called."""
         period = 1.0 / self.heartbeat_hz if self.heartbeat_hz > 0 else None
-        started = next_beat = time.monotonic()
+        started = next_beat = self.started = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
             if period is not None and now >= next_beat:
@@ -643,7 +645,8 @@ class LinkHub:
                 next_beat = max(next_beat + period, now)
                 now = time.monotonic()
             self.wakeups += 1
-            if now - self._last_offer < self.STANDBY_S:  # another thread drains the links
+            settled = self._all_heard or now - started > self.STARTUP_S  # until then every datagram as it comes
+            if settled and now - self._last_offer < self.STANDBY_S:  # another thread drains the links
                 until = self._last_offer + self.STANDBY_S
                 time.sleep(max(min(until, next_beat) - now, 0.001) if period is not None else until - now)
                 continue
@@ -663,7 +666,7 @@ class LinkHub:
                 with self._read_lock:
                     self.drains += 1
                     self._drain()
-                if self.batch_s > 0 and (self._all_heard or time.monotonic() - started > self.STARTUP_S):
+                if self.batch_s > 0 and settled:
                     time.sleep(self.batch_s)
 
     def stop(self) -> None:
