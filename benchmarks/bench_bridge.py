@@ -24,6 +24,8 @@ real-time run the loop reads the links on its own wake-ups, ``LinkHub.read_due``
 hub's thread stands by; the replays call ``Bridge.feed`` directly, so there the hub's thread
 reads).
 
+0. The publish encoder (``encoder``): a frame's 4 ODOMETRY through pymavlink against the
+   bridge's own frames (``uwb2mav.mavlink.frames``, byte for byte the same), interleaved.
 1. Latency, notification bytes in to pose datagrams out: from handing the notification that
    closes a frame to the decoder until the last pose datagram of that frame has been written
    to its socket (frame assembly's own wait, up to one period, is by design and not counted).
@@ -531,11 +533,60 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
     print(f"    latency in real time, thread CPU: {_pct(c)}; {((w - c) > 1e-3).sum()} frames waited > 1 ms")
 
 
+def encoder(rounds: int = 3000) -> None:
+    """The 4 poses of a frame sent with pymavlink (``pose_message``, ``MavLink.send``) and with
+    the bridge's own frames (``pose_payload``, ``MavLink.send_payload``, ``Bridge.publish``'s
+    way), interleaved in one process over real UDP to a socket that is drained between rounds;
+    warm, and with a 10 ms sleep between rounds (caches as cold as between frames)."""
+    from uwb2mav.mavlink.publisher import pose_message, pose_of, pose_of_row, pose_payload
+    from uwb2mav.solver.localization import Solution
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    links = [MavLink(f"udpout:127.0.0.1:{rx.getsockname()[1]}", 255) for _ in range(4)]
+    sol = Solution(SQUARE.astype(float), np.tile(np.eye(2) * 0.01, (4, 1, 1)), np.zeros(4, dtype=int), 0.02, (),
+                   np.zeros(0))
+
+    def pymavlink_way() -> None:
+        for k, link in enumerate(links):
+            link.send(pose_message(link.mav, pose_of(sol, k, 0.3, 1.0, 0.01, (0.01, 0.02, 0.3), 0), "ardupilot",
+                                   "odometry"))
+
+    def own_frames() -> None:
+        rows, t = (sol.positions.tolist(), sol.covariances.tolist()), int(time.time() * 1e6)
+        for k, link in enumerate(links):
+            pose = pose_of_row(rows[0][k], rows[1][k], 0.3, 1.0, 0.01, (0.01, 0.02, 0.3), 0)
+            link.send_payload(*pose_payload(pose, "ardupilot", "odometry", t))
+
+    for pause in (0.0, 0.01):
+        times: dict[str, list[float]] = {"pymavlink": [], "own frames": []}
+        for r in range(rounds if pause == 0 else rounds // 10):
+            pair = (("pymavlink", pymavlink_way), ("own frames", own_frames))
+            for name, fn in pair if r % 2 else pair[::-1]:
+                t0 = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t0)
+            try:
+                while True:
+                    rx.recv(4096)
+            except BlockingIOError:
+                pass
+            if pause:
+                time.sleep(pause)
+        a, b = (np.percentile(times[n], 50) for n in ("pymavlink", "own frames"))
+        print(f"[publish encoder, 4 ODOMETRY, {'warm' if pause == 0 else 'a 10 ms sleep between'}] pymavlink p50 "
+              f"{a * 1e6:.1f} us, own frames p50 {b * 1e6:.1f} us: {a / b:.2f}x")
+    for link in links:
+        link.close()
+    rx.close()
+
+
 def _selected() -> tuple[set[str], set[str] | None, set[str]]:
     """What ``main`` runs: the parts (``BENCH_BRIDGE_PARTS``, comma-separated among latency,
-    errors, cpu, blas1; default all), the streams flavours (``BENCH_BRIDGE_STREAMS``, names of
+    errors, cpu, blas1, encoder; default all), the streams flavours (``BENCH_BRIDGE_STREAMS``, names of
     ``STREAMS``; default all) and the readers (``BENCH_BRIDGE_READERS``: before, after)."""
-    parts = {p.strip() for p in os.environ.get("BENCH_BRIDGE_PARTS", "latency,errors,cpu,blas1").split(",")}
+    parts = {p.strip() for p in os.environ.get("BENCH_BRIDGE_PARTS", "encoder,latency,errors,cpu,blas1").split(",")}
     streams = os.environ.get("BENCH_BRIDGE_STREAMS")
     readers = {r.strip() for r in os.environ.get("BENCH_BRIDGE_READERS", "before,after").split(",")}
     return parts, None if streams is None else {s.strip() for s in streams.split(",")}, readers
@@ -550,6 +601,8 @@ def main() -> None:
 
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    if "encoder" in parts:
+        encoder()
     for streams, flavour in (("mock", "ardupilot"), ("PX4 onboard", "px4")):
         for reader in ("before", "after"):
             if "latency" in parts and wanted(streams, reader):
