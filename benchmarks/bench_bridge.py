@@ -19,8 +19,13 @@ What the vehicles stream decides the readers' cost, so each figure names it:
 "before" runs the previous reader in the same process as the baseline: a pymavlink
 ``recv_match`` thread and a heartbeat thread per link, every message decoded, and the rates
 asked only for a stream that is missing; "after" is the bridge as it is (``LinkHub``: one
-thread, only the messages read are decoded, the rates set once a vehicle is heard).
+thread, only the messages read are decoded, the rates set once a vehicle is heard; in the
+real-time run the loop reads the links on its own wake-ups, ``LinkHub.read_due``, and the
+hub's thread stands by; the replays call ``Bridge.feed`` directly, so there the hub's thread
+reads).
 
+0. The publish encoder (``encoder``): a frame's 4 ODOMETRY through pymavlink against the
+   bridge's own frames (``uwb2mav.mavlink.frames``, byte for byte the same), interleaved.
 1. Latency, notification bytes in to pose datagrams out: from handing the notification that
    closes a frame to the decoder until the last pose datagram of that frame has been written
    to its socket (frame assembly's own wait, up to one period, is by design and not counted).
@@ -48,6 +53,9 @@ thread, only the messages read are decoded, the rates set once a vehicle is hear
 Both with the default environment (no thread variables: OpenBLAS's pool as it comes) and
 with every BLAS pool limited to one thread (threadpoolctl); the per-frame solve limits its
 own pools either way (uwb2mav/solver/threads.py).
+
+Parts can be run alone: ``BENCH_BRIDGE_PARTS=cpu BENCH_BRIDGE_STREAMS="ArduPilot Copter"
+python -m benchmarks bench_bridge`` (``_selected``).
 """
 
 from __future__ import annotations
@@ -285,6 +293,7 @@ def _instrument(bridge: Bridge, decoder: NotificationDecoder, stages: Stages) ->
 
     patch(decoder, "decode", "decode")
     patch(bridge.assembler, "push", "assemble")
+    patch(bridge.assembler, "push_all", "assemble")
     patch(bridge.assembler, "node_ranges", "assemble")
     patch(bridge, "horizontal", "horizontal")
     patch(bridge, "publish", "publish")
@@ -467,6 +476,8 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
                     for k, link in bridge.vehicle_links.items()):
                 time.sleep(0.2)
             time.sleep(1.0)
+        if bridge.hub is not None:  # past the hub's start-up reading (every datagram as it comes)
+            time.sleep(max(bridge.hub.started + bridge.hub.STARTUP_S + 0.5 - time.monotonic(), 0.0))
         radio_cpu = [0.0]
 
         def radios() -> None:
@@ -488,6 +499,7 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
 
         bridge.publish = timed_publish  # type: ignore[method-assign]
         producer = threading.Thread(target=radios)
+        hub0 = (bridge.hub.wakeups, bridge.hub.drains, bridge.hub.lent) if bridge.hub is not None else None
         sent0 = sum(bridge.stats.sent.values())
         rx0 = _rx(bridge)
         threads0 = _thread_cpu()
@@ -499,6 +511,8 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
         proc = time.process_time() - proc0 - radio_cpu[0]
         threads = {k: v - threads0.get(k, 0.0) for k, v in _thread_cpu().items()}
         rx = [b - a for a, b in zip(rx0, _rx(bridge), strict=True)]
+        hub = None if hub0 is None or bridge.hub is None else [
+            (b - a) / wall for a, b in zip(hub0, (bridge.hub.wakeups, bridge.hub.drains, bridge.hub.lent), strict=True)]
         sent = sum(stats.sent.values()) - sent0
         bridge.close()
     vehicles.stop()
@@ -511,26 +525,101 @@ def cpu_share(label: str, flavour: str = "ardupilot", streams: str = "mock", rea
     others = ", ".join(f"{k} {100 * v / wall:.2f} %" for k, v in sorted(threads.items())
                        if v > 0 and k not in ("MainThread", producer.name) and not k.isdigit())  # digits: ended
     print(f"    other threads (all of each kind, 10 ms ticks): {others or 'none'}")
+    if hub is not None:
+        print(f"    LinkHub: its thread woke {hub[0]:.1f}/s and read {hub[1]:.1f}/s; the loop read for it "
+              f"(read_due) {hub[2]:.1f}/s")
     w, c = np.array(frames[5:]).T
     print(f"    latency in real time ({len(w)} frames; from the loop taking the notification): wall {_pct(w)}")
     print(f"    latency in real time, thread CPU: {_pct(c)}; {((w - c) > 1e-3).sum()} frames waited > 1 ms")
 
 
+def encoder(rounds: int = 3000) -> None:
+    """The 4 poses of a frame sent with pymavlink (``pose_message``, ``MavLink.send``) and with
+    the bridge's own frames (``pose_payload``, ``MavLink.send_payload``, ``Bridge.publish``'s
+    way), interleaved in one process over real UDP to a socket that is drained between rounds;
+    warm, and with a 10 ms sleep between rounds (caches as cold as between frames)."""
+    from uwb2mav.mavlink.publisher import pose_message, pose_of, pose_of_row, pose_payload
+    from uwb2mav.solver.localization import Solution
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.setblocking(False)
+    links = [MavLink(f"udpout:127.0.0.1:{rx.getsockname()[1]}", 255) for _ in range(4)]
+    sol = Solution(SQUARE.astype(float), np.tile(np.eye(2) * 0.01, (4, 1, 1)), np.zeros(4, dtype=int), 0.02, (),
+                   np.zeros(0))
+
+    def pymavlink_way() -> None:
+        for k, link in enumerate(links):
+            link.send(pose_message(link.mav, pose_of(sol, k, 0.3, 1.0, 0.01, (0.01, 0.02, 0.3), 0), "ardupilot",
+                                   "odometry"))
+
+    def own_frames() -> None:
+        rows, t = (sol.positions.tolist(), sol.covariances.tolist()), int(time.time() * 1e6)
+        for k, link in enumerate(links):
+            pose = pose_of_row(rows[0][k], rows[1][k], 0.3, 1.0, 0.01, (0.01, 0.02, 0.3), 0)
+            link.send_payload(*pose_payload(pose, "ardupilot", "odometry", t))
+
+    for pause in (0.0, 0.01):
+        times: dict[str, list[float]] = {"pymavlink": [], "own frames": []}
+        for r in range(rounds if pause == 0 else rounds // 10):
+            pair = (("pymavlink", pymavlink_way), ("own frames", own_frames))
+            for name, fn in pair if r % 2 else pair[::-1]:
+                t0 = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t0)
+            try:
+                while True:
+                    rx.recv(4096)
+            except BlockingIOError:
+                pass
+            if pause:
+                time.sleep(pause)
+        a, b = (np.percentile(times[n], 50) for n in ("pymavlink", "own frames"))
+        print(f"[publish encoder, 4 ODOMETRY, {'warm' if pause == 0 else 'a 10 ms sleep between'}] pymavlink p50 "
+              f"{a * 1e6:.1f} us, own frames p50 {b * 1e6:.1f} us: {a / b:.2f}x")
+    for link in links:
+        link.close()
+    rx.close()
+
+
+def _selected() -> tuple[set[str], set[str] | None, set[str]]:
+    """What ``main`` runs: the parts (``BENCH_BRIDGE_PARTS``, comma-separated among latency,
+    errors, cpu, blas1, encoder; default all), the streams flavours (``BENCH_BRIDGE_STREAMS``, names of
+    ``STREAMS``; default all) and the readers (``BENCH_BRIDGE_READERS``: before, after)."""
+    parts = {p.strip() for p in os.environ.get("BENCH_BRIDGE_PARTS", "encoder,latency,errors,cpu,blas1").split(",")}
+    streams = os.environ.get("BENCH_BRIDGE_STREAMS")
+    readers = {r.strip() for r in os.environ.get("BENCH_BRIDGE_READERS", "before,after").split(",")}
+    return parts, None if streams is None else {s.strip() for s in streams.split(",")}, readers
+
+
 def main() -> None:
+    """Everything by default (some 9 minutes); ``_selected`` names the switches that run a part."""
+    parts, streams_on, readers = _selected()
+
+    def wanted(streams: str, reader: str = "after") -> bool:
+        return (streams_on is None or streams in streams_on) and reader in readers
+
     load = os.getloadavg()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    if "encoder" in parts:
+        encoder()
     for streams, flavour in (("mock", "ardupilot"), ("PX4 onboard", "px4")):
         for reader in ("before", "after"):
-            latency("default environment", flavour=flavour, streams=streams, reader=reader)
-    latency("default environment, field errors: 5 % of entries missing, 0.5 % outliers",
-            ErrorModel(dropout_probability=0.05, outlier_probability=0.005))
+            if "latency" in parts and wanted(streams, reader):
+                latency("default environment", flavour=flavour, streams=streams, reader=reader)
+    if "errors" in parts and wanted("mock"):
+        latency("default environment, field errors: 5 % of entries missing, 0.5 % outliers",
+                ErrorModel(dropout_probability=0.05, outlier_probability=0.005))
     for streams, flavour in (("mock", "ardupilot"), ("ArduPilot Copter", "ardupilot"), ("PX4 onboard", "px4")):
         for reader in ("before", "after"):
-            cpu_share("default environment", flavour, streams, reader)
-    cpu_share("default environment", "px4", "PX4 onboard", "after", quiet=True)
-    with threadpool_limits(limits=1):
-        latency("BLAS 1 thread", flavour="px4", streams="PX4 onboard")
-        cpu_share("BLAS 1 thread", "px4", "PX4 onboard")
+            if "cpu" in parts and wanted(streams, reader):
+                cpu_share("default environment", flavour, streams, reader)
+    if "cpu" in parts and wanted("PX4 onboard"):
+        cpu_share("default environment", "px4", "PX4 onboard", "after", quiet=True)
+    if "blas1" in parts and wanted("PX4 onboard"):
+        with threadpool_limits(limits=1):
+            latency("BLAS 1 thread", flavour="px4", streams="PX4 onboard")
+            cpu_share("BLAS 1 thread", "px4", "PX4 onboard")
 
 
 if __name__ == "__main__":

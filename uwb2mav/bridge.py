@@ -26,7 +26,7 @@ from uwb2mav.bridge_config import BridgeConfig
 from uwb2mav.io.offline import FlagCounts
 from uwb2mav.io.sources import RangeSource
 from uwb2mav.mavlink.mav import LinkHub, MavLink
-from uwb2mav.mavlink.publisher import ground_station_messages, pose_message, pose_of, with_velocity
+from uwb2mav.mavlink.publisher import ground_station_payloads, pose_of, pose_of_row, pose_payload, with_velocity
 from uwb2mav.mavlink.telemetry import (
     GROUND_STATION_MESSAGES,
     VEHICLE_MESSAGES,
@@ -56,6 +56,8 @@ log = logging.getLogger(__name__)
 ATTITUDE_MAX_AGE_S = 0.5
 """A pose goes out only with the vehicle's own ATTITUDE at most this old (seconds)."""
 POSITIONS_HEADER = "t,node,x,y,cov_xx,cov_xy,cov_yy,flags"
+_ROW = "%.6f,%d,%.6f,%.6f,%.3e,%.3e,%.3e,%d"
+"""One positions row (``POSITIONS_HEADER``), without the end of line."""
 
 _WITHHELD_REASONS = {"no LOCAL_POSITION_NED": "NO_LOCAL_POSITION"}
 """Publisher withholding reasons counted beside the flags in the per-node withheld-frame figures (the
@@ -97,14 +99,23 @@ class PositionsWriter:
 
     def __init__(self, path: str | Path, tracked: bool = False) -> None:
         self._fh: IO[str] = Path(path).open("w", encoding="utf-8", buffering=1)
+        self._formats: dict[tuple[int, str], str] = {}
         self._fh.write(POSITIONS_HEADER + (",tracked" if tracked else "") + "\n")
 
     def write(self, t: float, solution: Solution, tracked: bool | None = None) -> None:
+        """The frame's rows, in one write and flush (one ``%`` over the frame: as the per-value
+        f-string formats, in a single call)."""
         tail = "\n" if tracked is None else f",{int(tracked)}\n"
-        rows = [f"{t:.6f},{k},{x:.6f},{y:.6f},{c[0][0]:.3e},{c[0][1]:.3e},{c[1][1]:.3e},{int(f)}{tail}"
-                for k, ((x, y), c, f) in enumerate(zip(solution.positions.tolist(), solution.covariances.tolist(),
-                                                       solution.flags.tolist(), strict=True))]
-        self._fh.write("".join(rows))
+        flags = solution.flags.tolist()
+        fmt = self._formats.get((len(flags), tail))
+        if fmt is None:
+            fmt = self._formats[(len(flags), tail)] = (_ROW + tail) * len(flags)
+        values: list[float] = []
+        for k, ((x, y), ((cxx, cxy), (_, cyy)), f) in enumerate(zip(solution.positions.tolist(),
+                                                                      solution.covariances.tolist(), flags,
+                                                                      strict=True)):
+            values += (t, k, x, y, cxx, cxy, cyy, int(f))
+        self._fh.write(fmt % tuple(values))
         self._fh.flush()
 
     def close(self) -> None:
@@ -184,10 +195,7 @@ class Bridge:
     # --- the loop ----------------------------------------------------------------------
     def feed(self, ranges: list[Range]) -> list[tuple[Frame, Solution]]:
         """Push ranges through the pipeline; return the frames solved on the way."""
-        done = []
-        for r in ranges:
-            for frame in self.assembler.push(r):
-                done.append((frame, self.handle_frame(frame)))
+        done = [(frame, self.handle_frame(frame)) for frame in self.assembler.push_all(ranges)]
         if self.tracker is not None and ranges:
             self.publish_tracked(ranges[0].t)
             self.tracker.push(ranges)
@@ -312,12 +320,18 @@ class Bridge:
         return solution
 
     def publish(self, solution: Solution) -> None:
+        """Each vehicle's pose (``good`` nodes only, with a fresh ATTITUDE); the frame's rows are
+        read from numpy once for all vehicles, and the poses carry one time stamp."""
         cfg = self.config
         reset = self.localizer.resets
-        good = solution.good_mask.tolist() if solution.success else [False] * self.network.n_nodes
+        positions, covariances = solution.positions.tolist(), solution.covariances.tolist()
+        flags = solution.flags.tolist()
+        isfinite = math.isfinite
+        time_usec = int(time.time() * 1e6)
         for v in cfg.vehicles:
             link = self.vehicle_links[v.node]
-            if not good[v.node]:
+            if not (solution.success and flags[v.node] == 0 and isfinite(positions[v.node][0])
+                    and isfinite(positions[v.node][1])):  # Solution.good_mask
                 self._withhold(v.node, "unlocated or flagged")
                 continue
             attitude = self.vehicle_states[v.node].attitude_rpy(ATTITUDE_MAX_AGE_S)
@@ -331,8 +345,9 @@ class Bridge:
                     self._withhold(v.node, "no LOCAL_POSITION_NED")
                     continue
                 z_up = -float(lpn.z)
-            pose = pose_of(solution, v.node, cfg.heading_rad, z_up, cfg.z_variance_m2, attitude, reset)
-            if link.send(pose_message(link.mav, pose, v.profile, v.message)):
+            pose = pose_of_row(positions[v.node], covariances[v.node], cfg.heading_rad, z_up, cfg.z_variance_m2,
+                               attitude, reset)
+            if link.send_payload(*pose_payload(pose, v.profile, v.message, time_usec)):
                 self.stats.sent[v.node] = self.stats.sent.get(v.node, 0) + 1
 
     def _withhold(self, node: int, why: str) -> None:
@@ -406,7 +421,7 @@ class Bridge:
                            self.tracker.resets if self.tracker is not None else 0)
             pose = with_velocity(pose, est.velocities[v.node], est.velocity_covariances[v.node], cfg.heading_rad,
                                  v_down)
-            if link.send(pose_message(link.mav, pose, v.profile, v.message)):
+            if link.send_payload(*pose_payload(pose, v.profile, v.message)):
                 self.stats.sent[v.node] = self.stats.sent.get(v.node, 0) + 1
 
     def health(self) -> dict[str, float]:
@@ -440,8 +455,8 @@ class Bridge:
                 continue
             self._gcs_next[i] = now + 1.0 / station.rate_hz
             health = health or self.health()
-            for msg in ground_station_messages(link.mav, solution, frame.t, health):
-                link.send(msg)
+            for message, payload in ground_station_payloads(solution, frame.t, health):
+                link.send_payload(message, payload)
 
     def run(self, should_stop: Callable[[], bool], duration_s: float | None = None,
             timeout_s: float = 0.05) -> BridgeStats:
@@ -463,6 +478,8 @@ class Bridge:
             self.feed(batch)
             if self.live_clock:
                 self.tick(time.monotonic())
+            if self.hub is not None:  # the links read on this thread's wake-ups, after the poses went out
+                self.hub.read_due()
         return self.stats
 
     def close(self) -> None:
