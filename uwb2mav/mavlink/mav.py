@@ -543,13 +543,14 @@ class LinkHub:
 
     A thread that wakes often anyway (the bridge's loop, after each batch of ranges and each
     idle wait of its source, so at least every 50 ms) can lend its wake-ups: ``read_due`` drains
-    the links when ``batch_s`` has passed since the last drain, after the frame's poses went
-    out; while someone does (after the start-up), the hub's thread stands by (it wakes only for the heartbeats and
-    to check, every ``STANDBY_S``, that the help goes on), so the links cost no wake-ups of
-    their own: 4 vehicles at ArduPilot Copter's 124 messages a second in, the hub's thread
-    0.05 % of a core and the loop's reads some 0.5 %, against 1.2-1.5 % for the hub alone
-    (``bench_bridge``). A message then waits at most ``batch_s`` plus one of the loop's wake-ups
-    (some 25 ms at 4 tags x 10 Hz) to be read, and keeps its arrival time. One lock keeps a link
+    what waits on the links at every call, after the frame's poses went out; while someone does
+    (after the start-up), the hub's thread stands by (it wakes only for the heartbeats and to
+    check, every ``STANDBY_S``, that the help goes on), so the links cost no wake-ups of their
+    own (``bench_bridge``). A message then waits at most one of the loop's wake-ups (some 25 ms
+    at 4 tags x 10 Hz) to be read, and keeps its arrival time. Draining only every ``batch_s``
+    on the loop's wake-ups (up to 75 ms) doubled the demo mission's final formation error
+    (4.5 -> 9-15 cm, ``tests/test_demo.py``): the flight places each vehicle by its latest
+    LOCAL_POSITION_NED and that message's offset from the bridge's last pose. One lock keeps a link
     read by one thread at a time; ``read_due`` never waits for it."""
 
     STARTUP_S = 5.0
@@ -617,12 +618,11 @@ class LinkHub:
         self._last_read = time.monotonic()
 
     def read_due(self) -> bool:
-        """Drain the links now when ``batch_s`` has passed since the last drain (from a thread
-        that is awake anyway; never waits for data nor for the hub's thread), and tell the hub's
-        thread to stand by; whether it read."""
+        """Drain what waits on the links now (from a thread that is awake anyway; never waits
+        for data nor for the hub's thread), and tell the hub's thread to stand by; whether it read."""
         now = time.monotonic()
         self._last_offer = now
-        if now - self._last_read < self.batch_s or not self._read_lock.acquire(blocking=False):
+        if not self._read_lock.acquire(blocking=False):
             return False
         try:
             self.lent += 1
