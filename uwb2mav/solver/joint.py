@@ -22,11 +22,11 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from scipy.linalg.lapack import dposv
+from scipy.linalg.lapack import dposv, dpotrf, dpotrs
 from scipy.optimize import least_squares
 
 from uwb2mav.network import Pair
-from uwb2mav.solver import flips, integrity
+from uwb2mav.solver import flips, integrity, unrolled
 from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags, side_nodes
 from uwb2mav.solver.geometry import (
     align,
@@ -45,6 +45,7 @@ from uwb2mav.solver.problem import (
     Objective,
     gradient,
     inverse_spd,
+    node_blocks,
     normal_equations,
     parameter_covariance,
     problem_for,
@@ -145,6 +146,8 @@ def predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
     """
     if objective.layout.n_params >= LARGE_PARAMS:
         return _predict_chord(objective, x, loss, scale, steps)
+    if objective.kernels is not None and loss == "linear":
+        return unrolled.predict(objective, objective.kernels, x, GTOL, STEP_DONE, steps)  # type: ignore[arg-type]
     r, u, lengths = objective.geometry(x)
     cost = _cost(r, loss, scale)
     for _ in range(steps):
@@ -322,16 +325,20 @@ def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout,
         return
     located = layout.located
     ax, ay = positions[line[0]].tolist()
-    dx, dy = positions[line[1], 0] - ax, positions[line[1], 1] - ay
+    bx, by = positions[line[1]].tolist()
+    dx, dy = bx - ax, by - ay
     if not dx * dx + dy * dy > 0:
         return
     py = gauge.positive_y
-    swap = bool(0 <= py < gauge.n_nodes and located[py]
-                and dx * (positions[py, 1] - ay) - dy * (positions[py, 0] - ax) < 0)
-    others = side_nodes(layout)
-    if tracked is not None and others.any():
+    swap = False
+    if 0 <= py < gauge.n_nodes and located[py]:
+        px, pyy = positions[py].tolist()
+        swap = dx * (pyy - ay) - dy * (px - ax) < 0
+    others, some = _side_nodes(layout)
+    if some and tracked is not None:
         others = others & ~tracked
-    if not swap and not others.any():
+        some = bool(others.any())
+    if not swap and not some:
         return
     a = np.array([ax, ay])
     d = np.array([dx, dy])
@@ -347,6 +354,13 @@ def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout,
             positions[node] = reflect_across(positions[node], a, a + unit)
             if cov is not None:
                 cov[node] = flip @ cov[node] @ flip
+
+
+@lru_cache(maxsize=256)
+def _side_nodes(layout: Layout) -> tuple[np.ndarray, bool]:
+    """``side_nodes(layout)`` and whether it holds any node; once per layout."""
+    nodes = side_nodes(layout)
+    return nodes, bool(nodes.any())
 
 
 def _mirror_starts(start: np.ndarray, layout: Layout) -> list[np.ndarray]:
@@ -622,24 +636,30 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     positions): a fit that left a node's tracked side no longer holds it there."""
     g = problem.gauge
     keys = tuple(e for e in problem.ranges if e[0] not in drop and e[1] not in drop) if drop else tuple(problem.ranges)
-    layout, usable, edges = problem_for(keys, g)
+    layout, usable, edges = _problem_for(keys, g)
     if layout is None:
         return None
     measured = np.fromiter(map(problem.ranges.__getitem__, edges), dtype=float, count=len(edges))
     scale = problem.scale_of(edges)
     objective = Objective(layout, measured, scale)
+    if problem.loss == "linear":
+        objective.kernels = unrolled.kernels(layout, scale is not None)
     f_scale = ROBUST_SCALE[problem.loss] * problem.sigma
     starts: list[tuple[np.ndarray, bool]] = []
     cold = None
+    placed = False  # every start places every usable node
     if warm is not None:
         start = warm
-        if np.isnan(start[usable]).any():
+        if np.isnan(start[usable] if layout.missing else start).any():
             cold = fresh_start(problem, usable)[0]
             start = np.where(np.isnan(start), cold, start)
+        else:
+            placed = True
         starts.append((start, True))
     if thorough is None:
         thorough = warm is None
     if warm is None or fresh:
+        placed = False
         colds = fresh_start(problem, usable, FRESH_STARTS if fresh and thorough else 1)
         cold = colds[0]
         starts += [(c, False) for c in colds]
@@ -653,11 +673,12 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
                     free = layout.located & ~layout.pinned
                     alt[free] = reflect_across(start[free], start[line[0]], start[line[1]])
                     starts.append((alt, False))
-    unplaced = usable & np.isnan(starts[0][0]).any(axis=1)
-    if unplaced.any():
-        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)), tracked,
-                   thorough, flip, prior)
-    starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
+    if not placed:
+        unplaced = usable & np.isnan(starts[0][0]).any(axis=1)
+        if unplaced.any():
+            return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)), tracked,
+                       thorough, flip, prior)
+        starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
     results = []
     for start, is_warm in starts:
         x0 = layout.pack(start)
@@ -672,8 +693,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         wanted = None if thorough or tracked is None else ~tracked
         results += _flip_results(objective, layout, results, problem.loss, f_scale, wanted, band,
                                  None if wanted is None else prior)
-    best = min(range(len(results)), key=lambda i: results[i][2])
-    chosen = best
+    chosen = best = 0 if len(results) == 1 else min(range(len(results)), key=lambda i: results[i][2])
     if results[0][3] and results[0][2] <= results[best][2] + band:
         chosen = 0
     x, normal, _, from_warm = results[chosen]
@@ -699,13 +719,18 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         normal = normal_equations(layout, u, scaled, weights)[0]
     if normal is None:
         normal = np.zeros((0, 0))
-    weak = integrity.unobservable(layout, normal)
-    if weak is not None:
-        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked, thorough,
-                   flip, prior)
+    param_inv = _small_inverse(objective, layout, normal)
+    if param_inv is None:
+        weak = integrity.unobservable(layout, normal)
+        if weak is not None:
+            return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked,
+                       thorough, flip, prior)
+        param_inv, cov = parameter_covariance(layout, normal)
+    else:
+        cov = node_blocks(layout, param_inv)
     positions = layout.unpack(x)
-    positions[~layout.located] = np.nan
-    param_inv, cov = parameter_covariance(layout, normal)
+    if layout.missing:
+        positions[~layout.located] = np.nan
     cov *= problem.sigma**2
     if param_inv is None and np.count_nonzero(layout.located) <= GLOBAL_TEST_NODES:
         param_inv = inverse_spd(normal)  # the global-rigidity test's redundancy numbers
@@ -730,12 +755,54 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
             mirror |= elsewhere
         if from_warm and tracked is not None and prior is None:
             mirror &= ~tracked  # the tracked side holds
-    dropped = np.zeros(g.n_nodes, dtype=bool)
-    dropped[list(drop)] = True
-    dropped |= ~layout.located
+    dropped = ~layout.located
+    if drop:
+        dropped[list(drop)] = True
     out = Fit(layout, edges, measured, scale, x, positions, scaled, u, normal, weights,
               _cost(scaled, problem.loss, f_scale), status, message, nfev, dropped, from_warm, mirror, lengths)
     out.covariances = cov
+    return out
+
+
+RANK_MARGIN = 1.001
+"""``_small_inverse`` takes a matrix as of full rank where ``integrity.unobservable``'s test would
+with this margin (its own factorisation rounds differently; nearer the limit it decides)."""
+
+
+def _small_inverse(objective: Objective, layout: Layout, normal: np.ndarray) -> np.ndarray | None:
+    """Where the predictor ran on unrolled kernels, (J^T J)^-1 at the solution when J^T J is
+    clearly of full rank (every pivot of its unit-diagonal Cholesky factor, squared, above
+    ``integrity.RANK_TOL`` times RANK_MARGIN: then ``integrity.unobservable`` finds nothing);
+    None otherwise (the general path decides)."""
+    if objective.kernels is None:
+        return None
+    chol, status = dpotrf(normal)
+    if status != 0:
+        return None
+    # the unit-diagonal factor of D N D (D = diag(N)^-1/2) is U D: its pivots are U_ii^2 / N_ii
+    pivots = min(c * c / d for c, d in zip(chol.diagonal().tolist(), normal.diagonal().tolist(), strict=True))
+    if not pivots > integrity.RANK_TOL * RANK_MARGIN:
+        return None
+    return dpotrs(chol, _identity(layout.n_params))[0]  # type: ignore[no-any-return]
+
+
+@lru_cache(maxsize=64)
+def _identity(k: int) -> np.ndarray:
+    eye = np.eye(k)
+    eye.flags.writeable = False
+    return eye
+
+
+_last_problem: list = [None, None, None]
+
+
+def _problem_for(keys: tuple[Pair, ...], gauge: Gauge) -> tuple[Layout | None, np.ndarray, tuple[Pair, ...]]:
+    """``problem_for``, the last answer kept for the same keys and gauge object."""
+    last = _last_problem
+    if last[1] is gauge and last[0] == keys:
+        return last[2]  # type: ignore[no-any-return]
+    out = problem_for(keys, gauge)
+    _last_problem[:] = [keys, gauge, out]
     return out
 
 

@@ -405,6 +405,8 @@ class Objective:
         self._x: np.ndarray | None = None
         self._r = self._u = self._jac = measured
         self._lengths: np.ndarray | None = None
+        self.kernels: object | None = None
+        """The layout's ``unrolled.Kernels`` where the predictor runs on them (set by the caller)."""
 
     def geometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(residuals, unit vectors from j to i, lengths) of every edge at ``x``; residuals and
