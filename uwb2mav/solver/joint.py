@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from scipy.linalg.lapack import dposv, dpotrf, dpotrs
+from scipy.linalg.lapack import dposv
 from scipy.optimize import least_squares
 
 from uwb2mav.network import Pair
@@ -45,7 +45,6 @@ from uwb2mav.solver.problem import (
     Objective,
     gradient,
     inverse_spd,
-    node_blocks,
     normal_equations,
     parameter_covariance,
     problem_for,
@@ -719,20 +718,29 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         normal = normal_equations(layout, u, scaled, weights)[0]
     if normal is None:
         normal = np.zeros((0, 0))
-    param_inv = _small_inverse(objective, layout, normal)
-    if param_inv is None:
+    small = None
+    kept = objective.kernel_normal
+    if kept is not None and kept[0] is normal:
+        # full rank on the kernels' own factor: what integrity.unobservable would find
+        small = unrolled.covariance(objective.kernels, kept[1], problem.sigma,  # type: ignore[arg-type]
+                                    integrity.RANK_TOL * RANK_MARGIN)
+    if small is None:
         weak = integrity.unobservable(layout, normal)
         if weak is not None:
             return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked,
                        thorough, flip, prior)
         param_inv, cov = parameter_covariance(layout, normal)
+        cov *= problem.sigma**2
     else:
-        cov = node_blocks(layout, param_inv)
+        inverse, cov = small
+        hit = _unique_cache.get(id(layout))
+        # ambiguous_nodes reads it only on a layout's first solve
+        param_inv = None if hit is not None and hit[0] is layout \
+            else np.array(inverse).reshape(layout.n_params, layout.n_params)
     positions = layout.unpack(x)
     if layout.missing:
         positions[~layout.located] = np.nan
-    cov *= problem.sigma**2
-    if param_inv is None and np.count_nonzero(layout.located) <= GLOBAL_TEST_NODES:
+    if param_inv is None and small is None and np.count_nonzero(layout.located) <= GLOBAL_TEST_NODES:
         param_inv = inverse_spd(normal)  # the global-rigidity test's redundancy numbers
     apply_side(positions, cov, layout, tracked)
     mirror = np.zeros(g.n_nodes, dtype=bool)
@@ -768,29 +776,6 @@ RANK_MARGIN = 1.001
 """``_small_inverse`` takes a matrix as of full rank where ``integrity.unobservable``'s test would
 with this margin (its own factorisation rounds differently; nearer the limit it decides)."""
 
-
-def _small_inverse(objective: Objective, layout: Layout, normal: np.ndarray) -> np.ndarray | None:
-    """Where the predictor ran on unrolled kernels, (J^T J)^-1 at the solution when J^T J is
-    clearly of full rank (every pivot of its unit-diagonal Cholesky factor, squared, above
-    ``integrity.RANK_TOL`` times RANK_MARGIN: then ``integrity.unobservable`` finds nothing);
-    None otherwise (the general path decides)."""
-    if objective.kernels is None:
-        return None
-    chol, status = dpotrf(normal)
-    if status != 0:
-        return None
-    # the unit-diagonal factor of D N D (D = diag(N)^-1/2) is U D: its pivots are U_ii^2 / N_ii
-    pivots = min(c * c / d for c, d in zip(chol.diagonal().tolist(), normal.diagonal().tolist(), strict=True))
-    if not pivots > integrity.RANK_TOL * RANK_MARGIN:
-        return None
-    return dpotrs(chol, _identity(layout.n_params))[0]  # type: ignore[no-any-return]
-
-
-@lru_cache(maxsize=64)
-def _identity(k: int) -> np.ndarray:
-    eye = np.eye(k)
-    eye.flags.writeable = False
-    return eye
 
 
 _last_problem: list = [None, None, None]

@@ -407,6 +407,8 @@ class Objective:
         self._lengths: np.ndarray | None = None
         self.kernels: object | None = None
         """The layout's ``unrolled.Kernels`` where the predictor runs on them (set by the caller)."""
+        self.kernel_normal: tuple | None = None
+        """(J^T J, the same as the kernels' tuple) of the last point the kernels converged at."""
 
     def geometry(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(residuals, unit vectors from j to i, lengths) of every edge at ``x``; residuals and

@@ -24,7 +24,7 @@ import numpy as np
 
 from uwb2mav.solver.problem import Layout, Objective
 
-UNROLL_PARAMS = 24
+UNROLL_PARAMS = 10
 """Layouts with more parameters keep the numpy path (the code grows as parameters^3)."""
 
 UNROLL_AFTER = 2
@@ -42,16 +42,22 @@ COST_ROUNDING = 1e-12
 class Kernels:
     """A layout's compiled kernels.
 
-    ``point(x, m, s)`` -> (cost, gg, g, n, r, u, l): at parameters ``x`` (list of K floats)
-    with measured lengths ``m`` (E) and edge scales ``s`` (E, or None when the layout was
-    compiled unscaled): the cost r^T r, the gradient's squared norm, J^T r (K), J^T J
+    ``run(x, m, s, limit, step_done, steps)`` -> (status, values, cost): the predictor from
+    parameters ``x`` (K floats) with measured lengths ``m`` (E) and edge scales ``s`` (E;
+    None when compiled unscaled). Status 0: converged (the gradient's squared norm below
+    ``limit``); 1: converged by a last step below ``step_done`` (J^T J is then the one at the
+    point before it, as in ``joint.predict``); ``values`` the point reached (K), J^T J
     (K * K, row-major), scaled residuals (E), unit vectors times the scale (2E, x and y of
-    each edge in turn), lengths (E).
-    ``solve(n, g)`` -> (-N^-1 g as K floats, or None where N is not positive definite).
+    each edge in turn) and lengths (E), one flat tuple. Status 2: stopped, ``values`` the
+    point alone.
+    ``inverse(n, s2)`` -> (smallest pivot of the unit-diagonal Cholesky factor of N, squared;
+    N^-1 as K * K floats, row-major; each node's 2 x 2 block of s2 N^-1, N * 4 floats, zero
+    for fixed coordinates and NaN for nodes not located), None where N is not positive
+    definite.
     """
 
-    point: Callable[..., tuple]
-    solve: Callable[..., tuple | None]
+    run: Callable[..., tuple]
+    inverse: Callable[..., tuple | None]
 
 
 _uses: dict[int, tuple[Layout, int]] = {}
@@ -74,41 +80,43 @@ def kernels(layout: Layout, scaled: bool) -> Kernels | None:
 
 @lru_cache(maxsize=128)
 def _compiled(layout: Layout, scaled: bool) -> Kernels:
-    namespace: dict = {"sqrt": math.sqrt}
-    exec(compile(_point_source(layout, scaled) + _solve_source(layout.n_params), f"<unrolled {id(layout)}>", "exec"),
-         namespace)
-    return Kernels(namespace["point"], namespace["solve"])
+    namespace: dict = {"sqrt": math.sqrt, "inf": math.inf, "nan": math.nan}
+    k = layout.n_params
+    source = _run_source(layout, scaled) + _inverse_source(k, layout.block_index.reshape(-1).tolist())
+    exec(compile(source, f"<unrolled {id(layout)}>", "exec"), namespace)
+    return Kernels(namespace["run"], namespace["inverse"])
 
 
-def _point_source(layout: Layout, scaled: bool) -> str:
+def _run_source(layout: Layout, scaled: bool) -> str:
+    """``Kernels.run``: ``joint.predict``'s loop, every coordinate, edge and matrix entry a
+    local variable."""
     k = layout.n_params
     colmap = layout.colmap.tolist()
     const = layout.const.tolist()
     edges = layout.edges
+    e_all = range(len(edges))
 
-    def coord(c: int) -> str:
-        return f"x{colmap[c]}" if colmap[c] < k else repr(const[c])
+    def coord(c: int, point: str) -> str:
+        return f"{point}{colmap[c]}" if colmap[c] < k else repr(const[c])
 
-    xs = ", ".join(f"x{p}" for p in range(k))
-    ms = ", ".join(f"m{e}" for e in range(len(edges)))
-    lines = ["def point(x, m, s):", f"    {xs}, = x", f"    {ms}, = m"]
-    if scaled:
-        lines.append(f"    {', '.join(f's{e}' for e in range(len(edges)))}, = s")
+    def geometry(point: str, pad: str) -> list[str]:
+        out = []
+        for e, (i, j) in enumerate(edges):
+            out.append(f"{pad}dx = {coord(2 * i, point)} - {coord(2 * j, point)}")
+            out.append(f"{pad}dy = {coord(2 * i + 1, point)} - {coord(2 * j + 1, point)}")
+            out.append(f"{pad}l{e} = sqrt(dx * dx + dy * dy)")
+            out.append(f"{pad}q = l{e} if l{e} > {TINY!r} else {TINY!r}")
+            if scaled:
+                out += [f"{pad}ux{e} = dx / q * s{e}", f"{pad}uy{e} = dy / q * s{e}",
+                        f"{pad}r{e} = (l{e} - m{e}) * s{e}"]
+            else:
+                out += [f"{pad}ux{e} = dx / q", f"{pad}uy{e} = dy / q", f"{pad}r{e} = l{e} - m{e}"]
+        out.append(f"{pad}cost_t = {' + '.join(f'r{e} * r{e}' for e in e_all)}")
+        return out
+
     normal: dict[tuple[int, int], list[str]] = {}
     grad: dict[int, list[str]] = {}
     for e, (i, j) in enumerate(edges):
-        lines.append(f"    dx = {coord(2 * i)} - {coord(2 * j)}")
-        lines.append(f"    dy = {coord(2 * i + 1)} - {coord(2 * j + 1)}")
-        lines.append(f"    l{e} = sqrt(dx * dx + dy * dy)")
-        lines.append(f"    q = l{e} if l{e} > {TINY!r} else {TINY!r}")
-        if scaled:
-            lines.append(f"    ux{e} = dx / q * s{e}")
-            lines.append(f"    uy{e} = dy / q * s{e}")
-            lines.append(f"    r{e} = (l{e} - m{e}) * s{e}")
-        else:
-            lines.append(f"    ux{e} = dx / q")
-            lines.append(f"    uy{e} = dy / q")
-            lines.append(f"    r{e} = l{e} - m{e}")
         entries = [(colmap[c], name, sign) for c, name, sign in
                    ((2 * i, f"ux{e}", 1), (2 * i + 1, f"uy{e}", 1), (2 * j, f"ux{e}", -1), (2 * j + 1, f"uy{e}", -1))
                    if colmap[c] < k]
@@ -117,25 +125,49 @@ def _point_source(layout: Layout, scaled: bool) -> str:
             for q, b, sb in entries:
                 if q >= p:
                     normal.setdefault((p, q), []).append(f"{'+' if sa * sb > 0 else '-'} {a} * {b}")
-    for (p, q), terms in sorted(normal.items()):
-        lines.append(f"    n{p}_{q} = {_sum(terms)}")
-    for p in range(k):
-        lines.append(f"    g{p} = {_sum(grad.get(p, []))}")
-    flat = ", ".join(f"n{min(p, q)}_{max(p, q)}" if (min(p, q), max(p, q)) in normal else "0.0"
-                     for p in range(k) for q in range(k))
+    pad = " " * 8
+    xs = ", ".join(f"x{p}" for p in range(k))
+    ts = ", ".join(f"t{p}" for p in range(k))
+    n_flat = ", ".join(f"n{min(p, q)}_{max(p, q)}" for p in range(k) for q in range(k))
+    done = (f"({xs}, {n_flat}, {', '.join(f'r{e}' for e in e_all)}, {', '.join(f'ux{e}, uy{e}' for e in e_all)}, "
+            f"{', '.join(f'l{e}' for e in e_all)}), cost")
+    lines = ["def run(x, m, s, limit, step_done, steps):", f"    {xs}, = x",
+             f"    {', '.join(f'm{e}' for e in e_all)}, = m"]
+    if scaled:
+        lines.append(f"    {', '.join(f's{e}' for e in e_all)}, = s")
+    lines += geometry("x", "    ")
+    lines += ["    cost = cost_t", "    for _ in range(steps):"]
     for p in range(k):
         for q in range(p, k):
-            if (p, q) not in normal:
-                lines.append(f"    n{p}_{q} = 0.0")
-    e_all = range(len(edges))
-    lines += [
-        f"    cost = {' + '.join(f'r{e} * r{e}' for e in e_all)}",
-        f"    gg = {' + '.join(f'g{p} * g{p}' for p in range(k))}",
-        f"    return (cost, gg, ({', '.join(f'g{p}' for p in range(k))},), ({flat},),",
-        f"            ({', '.join(f'r{e}' for e in e_all)},), ({', '.join(f'ux{e}, uy{e}' for e in e_all)},),",
-        f"            ({', '.join(f'l{e}' for e in e_all)},))",
-        "",
-    ]
+            lines.append(f"{pad}n{p}_{q} = {_sum(normal.get((p, q), []))}")
+    for p in range(k):
+        lines.append(f"{pad}g{p} = {_sum(grad.get(p, []))}")
+    lines += [f"{pad}if {' + '.join(f'g{p} * g{p}' for p in range(k))} < limit:",
+              f"{pad}    return 0, {done}"]
+    # Cholesky N = C C^T (a NaN pivot fails too), then C C^T d = -g
+    for j in range(k):
+        lines.append(f"{pad}t = n{j}_{j}{''.join(f' - c{j}_{i} * c{j}_{i}' for i in range(j))}")
+        lines += [f"{pad}if not t > 0.0:", f"{pad}    return 2, ({xs},), cost"]
+        lines.append(f"{pad}c{j}_{j} = sqrt(t)")
+        for i in range(j + 1, k):
+            lines.append(f"{pad}c{i}_{j} = (n{j}_{i}{''.join(f' - c{i}_{m} * c{j}_{m}' for m in range(j))}) / c{j}_{j}")
+    for i in range(k):
+        lines.append(f"{pad}y{i} = (-g{i}{''.join(f' - c{i}_{m} * y{m}' for m in range(i))}) / c{i}_{i}")
+    for i in reversed(range(k)):
+        lines.append(f"{pad}d{i} = (y{i}{''.join(f' - c{m}_{i} * d{m}' for m in range(i + 1, k))}) / c{i}_{i}")
+    lines += [f"{pad}size = max({', '.join(f'abs(d{p})' for p in range(k))}{', 0.0' if k == 1 else ''})",
+              f"{pad}if not size < inf:",
+              f"{pad}    return 2, ({xs},), cost",
+              f"{pad}last = size < step_done",
+              f"{pad}for _halving in range(1 if last else 4):"]
+    lines += [f"{pad}    t{p} = x{p} + d{p}" for p in range(k)]
+    lines += geometry("t", pad + "    ")
+    lines += [f"{pad}    if last or cost_t <= cost * {1 + COST_ROUNDING!r}:", f"{pad}        break"]
+    lines += [f"{pad}    d{p} = d{p} / 2" for p in range(k)]
+    lines += [f"{pad}else:", f"{pad}    return 2, ({xs},), cost",
+              f"{pad}{xs}, = {ts},", f"{pad}cost = cost_t",
+              f"{pad}if last:", f"{pad}    return 1, {done}",
+              "    return 2, (" + xs + ",), cost", ""]
     return "\n".join(lines)
 
 
@@ -146,10 +178,8 @@ def _sum(terms: list[str]) -> str:
     return text[2:] if text.startswith("+ ") else text
 
 
-def _solve_source(k: int) -> str:
-    """-N^-1 g by Cholesky, N = L L^T; None where a pivot is not positive (or not a number)."""
-    lines = ["def solve(n, g):", f"    {', '.join(f'a{p}_{q}' for p in range(k) for q in range(k))}, = n",
-             f"    {', '.join(f'g{p}' for p in range(k))}, = g"]
+def _cholesky_lines(k: int) -> list[str]:
+    lines = [f"    {', '.join(f'a{p}_{q}' for p in range(k) for q in range(k))}, = n"]
     for j in range(k):
         lines.append(f"    t = a{j}_{j}{''.join(f' - c{j}_{i} * c{j}_{i}' for i in range(j))}")
         lines.append("    if not t > 0.0:")
@@ -157,55 +187,58 @@ def _solve_source(k: int) -> str:
         lines.append(f"    c{j}_{j} = sqrt(t)")
         for i in range(j + 1, k):
             lines.append(f"    c{i}_{j} = (a{j}_{i}{''.join(f' - c{i}_{m} * c{j}_{m}' for m in range(j))}) / c{j}_{j}")
+    return lines
+
+
+def _inverse_source(k: int, blocks: list[int]) -> str:
+    """N = L L^T; W = L^-1 (lower); N^-1 = W^T W; the unit-diagonal factor's pivots L_jj^2 / N_jj;
+    ``blocks`` the entries (upper triangle, flat) of each node's 2 x 2 block, K * K a zero and
+    K * K + 1 a NaN."""
+    lines = ["def inverse(n, s2):", *_cholesky_lines(k)]
+    lines.append(f"    low = min({', '.join(f'c{j}_{j} * c{j}_{j} / a{j}_{j}' for j in range(k))})" if k > 1
+                 else "    low = c0_0 * c0_0 / a0_0")
     for i in range(k):
-        lines.append(f"    y{i} = (-g{i}{''.join(f' - c{i}_{m} * y{m}' for m in range(i))}) / c{i}_{i}")
-    for i in reversed(range(k)):
-        lines.append(f"    z{i} = (y{i}{''.join(f' - c{m}_{i} * z{m}' for m in range(i + 1, k))}) / c{i}_{i}")
-    lines.append(f"    return ({', '.join(f'z{i}' for i in range(k))},)")
+        lines.append(f"    w{i}_{i} = 1.0 / c{i}_{i}")
+        for j in range(i):
+            lines.append(f"    w{i}_{j} = -({' + '.join(f'c{i}_{m} * w{m}_{j}' for m in range(j, i))}) * w{i}_{i}")
+    for p in range(k):
+        for q in range(p, k):
+            lines.append(f"    v{p}_{q} = {' + '.join(f'w{m}_{p} * w{m}_{q}' for m in range(q, k))}")
+    flat = ", ".join(f"v{min(p, q)}_{max(p, q)}" for p in range(k) for q in range(k))
+    picked = ", ".join("0.0" if i == k * k else "nan" if i == k * k + 1 else f"v{i // k}_{i % k} * s2" for i in blocks)
+    lines.append(f"    return low, ({flat},), ({picked},)")
     lines.append("")
     return "\n".join(lines)
+
+
+def covariance(kern: Kernels, normal: tuple, sigma: float, rank_tol: float) -> tuple[tuple, np.ndarray] | None:
+    """((J^T W J)^-1 as K * K floats, row-major; per-node covariance blocks sigma^2 (N, 2, 2),
+    m^2: zero for fixed coordinates, NaN for nodes not located) from the kernels' J^T J (a
+    tuple as ``run`` gives it), where the matrix is clearly of full rank: the smallest pivot
+    of its unit-diagonal Cholesky factor, squared, above ``rank_tol``; None otherwise."""
+    out = kern.inverse(normal, sigma * sigma)
+    if out is None or not out[0] > rank_tol:
+        return None
+    return out[1], np.array(out[2]).reshape(-1, 2, 2)
 
 
 def predict(objective: Objective, kern: Kernels, x: np.ndarray, gtol: float, step_done: float,
             steps: int = 20) -> tuple[np.ndarray, np.ndarray | None, float]:
     """``joint.predict`` (linear loss) on the layout's kernels: (point, J^T J there when it
-    converged else None, cost); the converged point's geometry kept on ``objective``."""
-    m = objective.measured.tolist()
-    s = None if objective.scale is None else objective.scale.tolist()
-    point, solve = kern.point, kern.solve
-    limit = (gtol / 2) ** 2  # the 2-norm bounds trf's infinity norm
-    xl = x.tolist()
-    here = point(xl, m, s)
-    cost = here[0]
-    for _ in range(steps):
-        if here[1] < limit:
-            return _finish(objective, xl, here, here[3], cost)
-        step = solve(here[3], here[2])
-        if step is None:
-            break
-        size = max(map(abs, step))
-        if not math.isfinite(size):
-            break
-        if size < step_done:
-            # quadratic convergence: the gradient after this step is far below gtol
-            xl = [a + b for a, b in zip(xl, step, strict=True)]
-            there = point(xl, m, s)
-            return _finish(objective, xl, there, here[3], there[0])
-        for _halving in range(4):
-            trial = [a + b for a, b in zip(xl, step, strict=True)]
-            there = point(trial, m, s)
-            if there[0] <= cost * (1 + COST_ROUNDING):
-                break
-            step = [v / 2 for v in step]
-        else:
-            break
-        xl, here, cost = trial, there, there[0]
-    return np.array(xl), None, cost
-
-
-def _finish(objective: Objective, xl: list[float], at: tuple, normal: tuple, cost: float
-            ) -> tuple[np.ndarray, np.ndarray, float]:
-    k = len(xl)
-    x = np.array(xl)
-    objective.keep(x, np.array(at[4]), np.array(at[5]).reshape(-1, 2), np.array(at[6]))
-    return x, np.array(normal).reshape(k, k), cost
+    converged else None, cost); the converged point's geometry kept on ``objective`` (and
+    J^T J as the kernels' tuple, ``Objective.kernel_normal``). The arrays are views of one."""
+    status, values, cost = kern.run(
+        x.tolist(), objective.measured.tolist(), None if objective.scale is None else objective.scale.tolist(),
+        (gtol / 2) ** 2, step_done, steps)  # the 2-norm bounds trf's infinity norm
+    if status == 2:
+        return np.array(values), None, cost
+    flat = np.array(values)
+    flat.flags.writeable = False
+    k = len(x)
+    e = len(objective.measured)
+    kk = k + k * k
+    point = flat[:k]
+    objective.keep(point, flat[kk:kk + e], flat[kk + e:kk + 3 * e].reshape(-1, 2), flat[kk + 3 * e:])
+    matrix = flat[k:kk].reshape(k, k)
+    objective.kernel_normal = (matrix, values[k:kk])
+    return point, matrix, cost
