@@ -1,7 +1,9 @@
 """Interleaved A/B of the solver's fit stage: this tree's ``uwb2mav.solver`` against the one of
 another git revision, in one process, on the same frames.
 
-``python -m benchmarks.fit_ab [REV] [FRAMES]`` (REV default ``HEAD``, FRAMES default 2000):
+``python -m benchmarks.fit_ab [REV] [FRAMES] [EXAMPLES]`` (REV default ``HEAD``, FRAMES
+default 2000, EXAMPLES default 0: also compare the property test's random networks,
+``random_networks``):
 the revision's ``uwb2mav`` package is exported (``git archive``) to a temporary directory
 under another name (``uwb2mav_ab``), and both Localizers are fed the same frame sequence,
 alternating which goes first. Per scenario it asserts the same results (flags and exclusions
@@ -115,25 +117,55 @@ def scenarios(frames: int) -> dict[str, tuple[dict[str, Any], list[dict], Any]]:
 
 
 POSITION_TOL = 3e-8
-"""Largest difference of a position, metres: both stop at trf's gtol, within ~1e-9 m of the minimum."""
+"""Largest difference of a position, metres, or ``NOISE_SHARE`` of the node's sigma where that
+is more: both stop at trf's gtol (a gradient below 5e-9), within ~1e-8 m of the minimum on
+well-conditioned frames, and within gtol over the smallest eigenvalue of J^T J on degenerate
+ones."""
 
-COVARIANCE_TOL = 1e-8
-"""Largest relative difference of a covariance entry."""
+NOISE_SHARE = 1e-4
+
+COVARIANCE_TOL = 1e-6
+"""Largest relative difference of a covariance entry (of the node's largest entry): the
+inverse of J^T J is as accurate as its condition allows (1e-7 relative on a node with a
+10 km sigma)."""
 
 
-def compare(a: Any, b: Any) -> tuple[float, float]:
-    """(largest position difference, largest relative covariance difference) of two Solutions;
-    AssertionError where flags, exclusions or NaN patterns differ, or beyond the tolerances."""
-    assert np.array_equal(a.flags, b.flags), (a.flags, b.flags)
+def compare(a: Any, b: Any) -> tuple[float, float, bool]:
+    """(largest position difference over the tolerance, largest relative covariance
+    difference, whether an exact tie went the other way) of two Solutions. A tie: both fit
+    equally well (residual RMS within 1e-12 relative) and the positions or flags that differ
+    are of nodes both flag MIRROR (the frame has two realizations that fit the ranges alike;
+    which one the search keeps depends on the last bits of their costs, and the DEGENERATE
+    bit on the one kept). AssertionError on any other difference of flags, exclusions or NaN
+    patterns, or beyond the tolerances."""
     assert a.excluded == b.excluded, (a.excluded, b.excluded)
     assert np.array_equal(np.isnan(a.positions), np.isnan(b.positions))
     assert np.array_equal(np.isnan(a.covariances), np.isnan(b.covariances))
-    dp = float(np.nan_to_num(np.abs(a.positions - b.positions)).max())
+    sigma = np.sqrt(np.clip(np.nan_to_num(np.trace(a.covariances, axis1=1, axis2=2)), 0.0, None))
+    limit = np.maximum(POSITION_TOL, NOISE_SHARE * sigma)
+    dp = np.nan_to_num(np.hypot(*(a.positions - b.positions).T))
+    over = dp > limit
+    if over.any() or not np.array_equal(a.flags, b.flags):
+        mirror = (a.flags & b.flags & 2) != 0
+        differ = over | (a.flags != b.flags)
+        assert (differ <= mirror).all() and abs(a.residual_rms - b.residual_rms) <= 1e-12 * a.residual_rms + 1e-15, \
+            (dp, a.flags, b.flags, a.positions, b.positions)
+        return float((dp / limit)[~differ].max(initial=0.0)), 0.0, True
     ca, cb = np.nan_to_num(a.covariances), np.nan_to_num(b.covariances)
     scale = np.abs(ca).max(axis=(-2, -1), keepdims=True) + 1e-300
     dc = float((np.abs(ca - cb) / scale).max())
-    assert dp <= POSITION_TOL and dc <= COVARIANCE_TOL, (dp, dc, a.positions, b.positions)
-    return dp, dc
+    assert dc <= COVARIANCE_TOL, (dc, a.covariances, b.covariances)
+    return float((dp / limit).max(initial=0.0)), dc, False
+
+
+def _worse(worst: list, found: tuple[float, float, bool]) -> list:
+    return [max(worst[0], found[0]), max(worst[1], found[1]), worst[2] + found[2]]
+
+
+def _same(worst: list) -> str:
+    return (f"same flags; positions within {worst[0]:.1e} of the tolerance (max({POSITION_TOL:g} m, "
+            f"{NOISE_SHARE:g} sigma)), covariances within {worst[1]:.1e} relative; {worst[2]} exact mirror ties "
+            "kept the other realization")
 
 
 def run(old: ModuleType, frames: int) -> None:
@@ -148,7 +180,7 @@ def run(old: ModuleType, frames: int) -> None:
         timers = [Timed(old_joint), Timed(new_joint)]
         fit_t: list[list[float]] = [[], []]
         solve_t: list[list[float]] = [[], []]
-        worst = [0.0, 0.0]
+        worst = [0.0, 0.0, 0]
         try:
             with single_thread():
                 for k, frame in enumerate(seq):
@@ -159,28 +191,65 @@ def run(old: ModuleType, frames: int) -> None:
                         sols[side] = locs[side].solve(frame, sigma=frame_sigma)
                         solve_t[side].append(time.thread_time() - t0)
                         fit_t[side].append(timers[side].spent)
-                    worst = [max(w, d) for w, d in zip(worst, compare(sols[0], sols[1]), strict=True)]
+                    worst = _worse(worst, compare(sols[0], sols[1]))
         finally:
             for t in timers:
                 t.restore()
         warm = slice(len(seq) // 10, None)
         fo, fn = (np.array(t[warm]) * 1e6 for t in fit_t)
         so, sn = (np.array(t[warm]) * 1e6 for t in solve_t)
-        print(f"{name}: {len(seq)} frames; same flags, positions within {worst[0]:.1e} m, covariances within "
-              f"{worst[1]:.1e}\n"
+        print(f"{name}: {len(seq)} frames; {_same(worst)}\n"
               f"  fit   p50 old {np.median(fo):6.1f} us, new {np.median(fn):6.1f} us; "
               f"mean old {fo.mean():6.1f}, new {fn.mean():6.1f}; paired ratio p50 {np.median(fo / fn):4.2f}\n"
               f"  solve p50 old {np.median(so):6.1f} us, new {np.median(sn):6.1f} us; "
               f"paired ratio p50 {np.median(so / sn):4.2f}")
 
 
+def random_networks(old: ModuleType, count: int) -> None:
+    """The property test's random networks (``benchmarks.property_failures.draw``: 3-16 nodes,
+    random edge subsets, gauges, fixed nodes, corruptions): ``solve`` and the Localizer fed
+    the frames in sequence, old and new, with every small layout on the unrolled kernels from
+    its first solve; AssertionError on any difference beyond the tolerances."""
+    from benchmarks.property_failures import draw
+    from tests.test_solver_properties import frames_of
+    from uwb2mav.solver import unrolled
+
+    new_loc = importlib.import_module("uwb2mav.solver.localization")
+    old_loc = importlib.import_module(f"{old.__name__}.solver.localization")
+    saved, unrolled.UNROLL_AFTER = unrolled.UNROLL_AFTER, 0
+    worst = [0.0, 0.0, 0]
+    solved = 0
+    try:
+        with single_thread():
+            for index in range(count):
+                sc = draw(index)
+                frames, _, fixed, _, _ = frames_of(sc)
+                n, (origin, x_axis, positive_y), same = sc["n"], sc["gauge"], sc["same_side"]
+                locs = [m.Localizer(n, origin, x_axis, positive_y, fixed=fixed, same_side=same)
+                        for m in (old_loc, new_loc)]
+                for frame in frames:
+                    pair = [m.solve(frame, n, origin=origin, x_axis=x_axis, positive_y=positive_y, fixed=fixed,
+                                    same_side=same) for m in (old_loc, new_loc)]
+                    tracked = [loc.solve(frame) for loc in locs]
+                    for a, b in (pair, tracked):
+                        worst = _worse(worst, compare(a, b))
+                        solved += 1
+    finally:
+        unrolled.UNROLL_AFTER = saved
+    print(f"random networks: {count} examples, {solved} solutions; {_same(worst)}")
+
+
 def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else argv
     rev = args[0] if args else "HEAD"
     frames = int(args[1]) if len(args) > 1 else 2000
+    examples = int(args[2]) if len(args) > 2 else 0
     with tempfile.TemporaryDirectory() as tmp:
         old = export(rev, Path(tmp))
-        run(old, frames)
+        if frames:
+            run(old, frames)
+        if examples:
+            random_networks(old, examples)
 
 
 if __name__ == "__main__":
