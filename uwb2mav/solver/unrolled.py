@@ -3,11 +3,14 @@
 On a problem of a few nodes each numpy call costs about a microsecond whatever its size, and
 one Gauss-Newton step takes a dozen of them; the same step written out for one layout, float
 by float (edge vectors, lengths, unit vectors, residuals, J^T J, J^T r, their Cholesky
-solve), runs in a few microseconds. ``kernels(layout, scaled)`` writes and compiles that code
-once per layout (``UNROLL_PARAMS`` parameters at most, and only once the layout has been
-solved ``UNROLL_AFTER`` times: a layout seen once is not worth its compilation); ``predict``
-runs ``joint.predict``'s algorithm on it, step for step (the same steps, halvings and
-stopping rules; the sums are taken in another order, so the iterates agree to rounding).
+solve, the halvings), runs in a few microseconds. ``kernels(layout, scaled)`` writes and
+compiles that code once per layout (``UNROLL_PARAMS`` parameters at most, and only once the
+layout has been solved ``UNROLL_AFTER`` times: a layout seen once is not worth its
+compilation). ``predict`` runs ``joint.predict``'s algorithm on it, step for step: the same
+steps, halvings and stopping rules, with the sums taken in another order, so that the
+iterates agree to rounding. ``covariance`` inverts the converged J^T J the same way and
+gives the nodes' covariance blocks, where the matrix is clearly of full rank (``joint.fit``
+then skips ``integrity.unobservable``, which would find nothing).
 
 The code is generated from the layout's index arrays only (which coordinate of which node
 each parameter is, the gauge's constants), never from data.
@@ -25,7 +28,8 @@ import numpy as np
 from uwb2mav.solver.problem import Layout, Objective
 
 UNROLL_PARAMS = 10
-"""Layouts with more parameters keep the numpy path (the code grows as parameters^3)."""
+"""Layouts with more parameters keep the numpy path: the Cholesky code grows as parameters^3,
+and a full mesh of seven nodes (11 parameters, 21 edges) is where the two cost the same."""
 
 UNROLL_AFTER = 2
 """A layout's kernels are compiled on its solve after this many (a one-off layout is not)."""
@@ -226,14 +230,13 @@ def predict(objective: Objective, kern: Kernels, x: np.ndarray, gtol: float, ste
             steps: int = 20) -> tuple[np.ndarray, np.ndarray | None, float]:
     """``joint.predict`` (linear loss) on the layout's kernels: (point, J^T J there when it
     converged else None, cost); the converged point's geometry kept on ``objective`` (and
-    J^T J as the kernels' tuple, ``Objective.kernel_normal``). The arrays are views of one."""
+    J^T J as the kernels' tuple, ``Objective.kernel_normal``). The arrays are disjoint views of one."""
     status, values, cost = kern.run(
         x.tolist(), objective.measured.tolist(), None if objective.scale is None else objective.scale.tolist(),
         (gtol / 2) ** 2, step_done, steps)  # the 2-norm bounds trf's infinity norm
     if status == 2:
         return np.array(values), None, cost
     flat = np.array(values)
-    flat.flags.writeable = False
     k = len(x)
     e = len(objective.measured)
     kk = k + k * k
