@@ -96,3 +96,21 @@ def test_kernels_only_for_small_layouts_seen_before() -> None:
     big, _, _ = problem_for(tuple((i, j) for i in range(n) for j in range(i + 1, n)), make_gauge(n, 0, 1, 2, None))
     assert big.n_params > unrolled.UNROLL_PARAMS
     assert all(unrolled.kernels(big, False) is None for _ in range(unrolled.UNROLL_AFTER + 2))
+
+
+@pytest.mark.parametrize("name", ["relative", "per-edge sigma"])
+def test_a_start_at_the_last_solution_reuses_its_geometry_exactly(name: str) -> None:
+    layout, measured, scale, x0 = _case(name)
+    kern = unrolled._compiled(layout, scale is not None)
+    first = Objective(layout, measured, scale)
+    first.kernels = kern
+    x1, _, _ = joint.predict(first, x0, "linear", 1.0)
+    assert kern.last[0] is not None and kern.last[0][0] == tuple(x1.tolist())
+    # the next frame's ranges, from the last solution: with the kept geometry and without
+    again = measured + np.random.default_rng(1).normal(0, 0.03, len(measured))
+    s = None if scale is None else tuple(scale.tolist())
+    args = (tuple(x1.tolist()), again.tolist(), s, (joint.GTOL / 2) ** 2, joint.STEP_DONE, 20)
+    with_prev = kern.run(*args, kern.last[0][2])
+    without = kern.run(*args, None)
+    assert with_prev == without
+    assert with_prev[0] == 0

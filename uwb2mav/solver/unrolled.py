@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -46,9 +46,10 @@ COST_ROUNDING = 1e-12
 class Kernels:
     """A layout's compiled kernels.
 
-    ``run(x, m, s, limit, step_done, steps)`` -> (status, values, cost): the predictor from
-    parameters ``x`` (K floats) with measured lengths ``m`` (E) and edge scales ``s`` (E;
-    None when compiled unscaled). Status 0: converged (the gradient's squared norm below
+    ``run(x, m, s, limit, step_done, steps, prev)`` -> (status, values, cost): the predictor
+    from parameters ``x`` (K floats) with measured lengths ``m`` (E) and edge scales ``s`` (E;
+    None when compiled unscaled); ``prev``: None, or the ``values`` of a run that converged
+    at this very ``x`` with these ``s`` (status 0). Status 0: converged (the gradient's squared norm below
     ``limit``); 1: converged by a last step below ``step_done`` (J^T J is then the one at the
     point before it, as in ``joint.predict``); ``values`` the point reached (K), J^T J
     (K * K, row-major), scaled residuals (E), unit vectors times the scale (2E, x and y of
@@ -62,6 +63,11 @@ class Kernels:
 
     run: Callable[..., tuple]
     inverse: Callable[..., tuple | None]
+    last: list = field(default_factory=lambda: [None])
+    """[(x, s, values)] of the last run that converged by the gradient test: a next start at
+    exactly that ``x`` (the previous frame's solution) with the same ``s`` passes ``values``
+    as ``run``'s ``prev``, and the run takes its geometry and J^T J from it (the same numbers
+    it would compute)."""
 
 
 _uses: dict[int, tuple[Layout, int]] = {}
@@ -135,15 +141,20 @@ def _run_source(layout: Layout, scaled: bool) -> str:
     n_flat = ", ".join(f"n{min(p, q)}_{max(p, q)}" for p in range(k) for q in range(k))
     done = (f"({xs}, {n_flat}, {', '.join(f'r{e}' for e in e_all)}, {', '.join(f'ux{e}, uy{e}' for e in e_all)}, "
             f"{', '.join(f'l{e}' for e in e_all)}), cost")
-    lines = ["def run(x, m, s, limit, step_done, steps):", f"    {xs}, = x",
+    lines = ["def run(x, m, s, limit, step_done, steps, prev):", f"    {xs}, = x",
              f"    {', '.join(f'm{e}' for e in e_all)}, = m"]
     if scaled:
         lines.append(f"    {', '.join(f's{e}' for e in e_all)}, = s")
-    lines += geometry("x", "    ")
-    lines += ["    cost = cost_t", "    for _ in range(steps):"]
+    # a start where the last run converged: its geometry and J^T J as they were
+    lines += ["    if prev is not None:", f"        {done.rsplit(', cost', 1)[0][1:-1]}, = prev"]
+    lines += [f"        r{e} = (l{e} - m{e}) * s{e}" if scaled else f"        r{e} = l{e} - m{e}" for e in e_all]
+    lines += [f"        cost_t = {' + '.join(f'r{e} * r{e}' for e in e_all)}", "        fresh = False", "    else:"]
+    lines += geometry("x", pad)
+    lines += [f"{pad}fresh = True", "    cost = cost_t", "    for _ in range(steps):", f"{pad}if fresh:"]
     for p in range(k):
         for q in range(p, k):
-            lines.append(f"{pad}n{p}_{q} = {_sum(normal.get((p, q), []))}")
+            lines.append(f"{pad}    n{p}_{q} = {_sum(normal.get((p, q), []))}")
+    lines.append(f"{pad}fresh = True")
     for p in range(k):
         lines.append(f"{pad}g{p} = {_sum(grad.get(p, []))}")
     lines += [f"{pad}if {' + '.join(f'g{p} * g{p}' for p in range(k))} < limit:",
@@ -231,13 +242,18 @@ def predict(objective: Objective, kern: Kernels, x: np.ndarray, gtol: float, ste
     """``joint.predict`` (linear loss) on the layout's kernels: (point, J^T J there when it
     converged else None, cost); the converged point's geometry kept on ``objective`` (and
     J^T J as the kernels' tuple, ``Objective.kernel_normal``). The arrays are disjoint views of one."""
-    status, values, cost = kern.run(
-        x.tolist(), objective.measured.tolist(), None if objective.scale is None else objective.scale.tolist(),
-        (gtol / 2) ** 2, step_done, steps)  # the 2-norm bounds trf's infinity norm
+    start = tuple(x.tolist())
+    s = None if objective.scale is None else tuple(objective.scale.tolist())
+    last = kern.last[0]
+    prev = last[2] if last is not None and last[0] == start and last[1] == s else None
+    status, values, cost = kern.run(start, objective.measured.tolist(), s, (gtol / 2) ** 2,  # bounds trf's inf-norm
+                                    step_done, steps, prev)
     if status == 2:
         return np.array(values), None, cost
-    flat = np.array(values)
     k = len(x)
+    if status == 0:
+        kern.last[0] = (values[:k], s, values)
+    flat = np.array(values)
     e = len(objective.measured)
     kk = k + k * k
     point = flat[:k]
