@@ -743,10 +743,8 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     if param_inv is None and small is None and np.count_nonzero(layout.located) <= GLOBAL_TEST_NODES:
         param_inv = inverse_spd(normal)  # the global-rigidity test's redundancy numbers
     apply_side(positions, cov, layout, tracked)
-    mirror = np.zeros(g.n_nodes, dtype=bool)
     parts = ambiguous_nodes(layout, u, param_inv, weights) if layout.n_params else not_unique(layout)
-    if parts.any():
-        mirror |= parts if tracked is None else parts & ~tracked
+    mirror = parts.copy() if tracked is None else parts & ~tracked
     if len(results) > 1:
         cost_chosen = results[chosen][2]
         for i, (xa, _, ca, _) in enumerate(results):
@@ -778,16 +776,17 @@ with this margin (its own factorisation rounds differently; nearer the limit it 
 
 
 
-_last_problem: list = [None, None, None]
+_last_problem: list = [None]
 
 
 def _problem_for(keys: tuple[Pair, ...], gauge: Gauge) -> tuple[Layout | None, np.ndarray, tuple[Pair, ...]]:
-    """``problem_for``, the last answer kept for the same keys and gauge object."""
-    last = _last_problem
-    if last[1] is gauge and last[0] == keys:
+    """``problem_for``, the last answer kept for the same keys and gauge object (one tuple,
+    read and replaced whole)."""
+    last = _last_problem[0]
+    if last is not None and last[1] is gauge and last[0] == keys:
         return last[2]  # type: ignore[no-any-return]
     out = problem_for(keys, gauge)
-    _last_problem[:] = [keys, gauge, out]
+    _last_problem[0] = (keys, gauge, out)
     return out
 
 
