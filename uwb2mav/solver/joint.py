@@ -140,7 +140,9 @@ def predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
     trf confirms convergence on its first check instead of iterating itself. A step is
     halved until it lowers the cost (or leaves it equal within rounding, ``COST_ROUNDING``);
     four halvings without that end the prediction. Large problems (``LARGE_PARAMS``) reuse
-    one factor over several steps (``_predict_chord``).
+    one factor over several steps (``_predict_chord``); small ones with the linear loss run
+    the same steps on the layout's straight-line kernels where ``fit`` set them
+    (``Objective.kernels``, ``unrolled``).
     Returns the point, J^T W J at it when it converged there (else None), and its cost.
     """
     if objective.layout.n_params >= LARGE_PARAMS:
