@@ -26,7 +26,7 @@ from scipy.linalg.lapack import dposv
 from scipy.optimize import least_squares
 
 from uwb2mav.network import Pair
-from uwb2mav.solver import flips, integrity
+from uwb2mav.solver import flips, integrity, unrolled
 from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags, side_nodes
 from uwb2mav.solver.geometry import (
     align,
@@ -140,11 +140,15 @@ def predict(objective: Objective, x: np.ndarray, loss: str, scale: float,
     trf confirms convergence on its first check instead of iterating itself. A step is
     halved until it lowers the cost (or leaves it equal within rounding, ``COST_ROUNDING``);
     four halvings without that end the prediction. Large problems (``LARGE_PARAMS``) reuse
-    one factor over several steps (``_predict_chord``).
+    one factor over several steps (``_predict_chord``); small ones with the linear loss run
+    the same steps on the layout's straight-line kernels where ``fit`` set them
+    (``Objective.kernels``, ``unrolled``).
     Returns the point, J^T W J at it when it converged there (else None), and its cost.
     """
     if objective.layout.n_params >= LARGE_PARAMS:
         return _predict_chord(objective, x, loss, scale, steps)
+    if objective.kernels is not None and loss == "linear":
+        return unrolled.predict(objective, objective.kernels, x, GTOL, STEP_DONE, steps)  # type: ignore[arg-type]
     r, u, lengths = objective.geometry(x)
     cost = _cost(r, loss, scale)
     for _ in range(steps):
@@ -322,16 +326,20 @@ def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout,
         return
     located = layout.located
     ax, ay = positions[line[0]].tolist()
-    dx, dy = positions[line[1], 0] - ax, positions[line[1], 1] - ay
+    bx, by = positions[line[1]].tolist()
+    dx, dy = bx - ax, by - ay
     if not dx * dx + dy * dy > 0:
         return
     py = gauge.positive_y
-    swap = bool(0 <= py < gauge.n_nodes and located[py]
-                and dx * (positions[py, 1] - ay) - dy * (positions[py, 0] - ax) < 0)
-    others = side_nodes(layout)
-    if tracked is not None and others.any():
+    swap = False
+    if 0 <= py < gauge.n_nodes and located[py]:
+        px, pyy = positions[py].tolist()
+        swap = dx * (pyy - ay) - dy * (px - ax) < 0
+    others, some = _side_nodes(layout)
+    if some and tracked is not None:
         others = others & ~tracked
-    if not swap and not others.any():
+        some = bool(others.any())
+    if not swap and not some:
         return
     a = np.array([ax, ay])
     d = np.array([dx, dy])
@@ -347,6 +355,13 @@ def apply_side(positions: np.ndarray, cov: np.ndarray | None, layout: Layout,
             positions[node] = reflect_across(positions[node], a, a + unit)
             if cov is not None:
                 cov[node] = flip @ cov[node] @ flip
+
+
+@lru_cache(maxsize=256)
+def _side_nodes(layout: Layout) -> tuple[np.ndarray, bool]:
+    """``side_nodes(layout)`` and whether it holds any node; once per layout."""
+    nodes = side_nodes(layout)
+    return nodes, bool(nodes.any())
 
 
 def _mirror_starts(start: np.ndarray, layout: Layout) -> list[np.ndarray]:
@@ -622,24 +637,30 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
     positions): a fit that left a node's tracked side no longer holds it there."""
     g = problem.gauge
     keys = tuple(e for e in problem.ranges if e[0] not in drop and e[1] not in drop) if drop else tuple(problem.ranges)
-    layout, usable, edges = problem_for(keys, g)
+    layout, usable, edges = _problem_for(keys, g)
     if layout is None:
         return None
     measured = np.fromiter(map(problem.ranges.__getitem__, edges), dtype=float, count=len(edges))
     scale = problem.scale_of(edges)
     objective = Objective(layout, measured, scale)
+    if problem.loss == "linear":
+        objective.kernels = unrolled.kernels(layout, scale is not None)
     f_scale = ROBUST_SCALE[problem.loss] * problem.sigma
     starts: list[tuple[np.ndarray, bool]] = []
     cold = None
+    placed = False  # every start places every usable node
     if warm is not None:
         start = warm
-        if np.isnan(start[usable]).any():
+        if np.isnan(start[usable] if layout.missing else start).any():
             cold = fresh_start(problem, usable)[0]
             start = np.where(np.isnan(start), cold, start)
+        else:
+            placed = True
         starts.append((start, True))
     if thorough is None:
         thorough = warm is None
     if warm is None or fresh:
+        placed = False
         colds = fresh_start(problem, usable, FRESH_STARTS if fresh and thorough else 1)
         cold = colds[0]
         starts += [(c, False) for c in colds]
@@ -653,11 +674,12 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
                     free = layout.located & ~layout.pinned
                     alt[free] = reflect_across(start[free], start[line[0]], start[line[1]])
                     starts.append((alt, False))
-    unplaced = usable & np.isnan(starts[0][0]).any(axis=1)
-    if unplaced.any():
-        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)), tracked,
-                   thorough, flip, prior)
-    starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
+    if not placed:
+        unplaced = usable & np.isnan(starts[0][0]).any(axis=1)
+        if unplaced.any():
+            return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(unplaced)), tracked,
+                       thorough, flip, prior)
+        starts = [s for s in starts if not np.isnan(s[0][usable]).any()]
     results = []
     for start, is_warm in starts:
         x0 = layout.pack(start)
@@ -672,8 +694,7 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         wanted = None if thorough or tracked is None else ~tracked
         results += _flip_results(objective, layout, results, problem.loss, f_scale, wanted, band,
                                  None if wanted is None else prior)
-    best = min(range(len(results)), key=lambda i: results[i][2])
-    chosen = best
+    chosen = best = 0 if len(results) == 1 else min(range(len(results)), key=lambda i: results[i][2])
     if results[0][3] and results[0][2] <= results[best][2] + band:
         chosen = 0
     x, normal, _, from_warm = results[chosen]
@@ -699,21 +720,33 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
         normal = normal_equations(layout, u, scaled, weights)[0]
     if normal is None:
         normal = np.zeros((0, 0))
-    weak = integrity.unobservable(layout, normal)
-    if weak is not None:
-        return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked, thorough,
-                   flip, prior)
+    small = None
+    kept = objective.kernel_normal
+    if kept is not None and kept[0] is normal:
+        # full rank on the kernels' own factor: what integrity.unobservable would find
+        small = unrolled.covariance(objective.kernels, kept[1], problem.sigma,  # type: ignore[arg-type]
+                                    integrity.RANK_TOL * RANK_MARGIN)
+    if small is None:
+        weak = integrity.unobservable(layout, normal)
+        if weak is not None:
+            return fit(problem, warm, fresh, drop | frozenset(int(k) for k in np.flatnonzero(weak)), tracked,
+                       thorough, flip, prior)
+        param_inv, cov = parameter_covariance(layout, normal)
+        cov *= problem.sigma**2
+    else:
+        inverse, cov = small
+        hit = _unique_cache.get(id(layout))
+        # ambiguous_nodes reads it only on a layout's first solve
+        param_inv = None if hit is not None and hit[0] is layout \
+            else np.array(inverse).reshape(layout.n_params, layout.n_params)
     positions = layout.unpack(x)
-    positions[~layout.located] = np.nan
-    param_inv, cov = parameter_covariance(layout, normal)
-    cov *= problem.sigma**2
-    if param_inv is None and np.count_nonzero(layout.located) <= GLOBAL_TEST_NODES:
+    if layout.missing:
+        positions[~layout.located] = np.nan
+    if param_inv is None and small is None and np.count_nonzero(layout.located) <= GLOBAL_TEST_NODES:
         param_inv = inverse_spd(normal)  # the global-rigidity test's redundancy numbers
     apply_side(positions, cov, layout, tracked)
-    mirror = np.zeros(g.n_nodes, dtype=bool)
     parts = ambiguous_nodes(layout, u, param_inv, weights) if layout.n_params else not_unique(layout)
-    if parts.any():
-        mirror |= parts if tracked is None else parts & ~tracked
+    mirror = parts.copy() if tracked is None else parts & ~tracked
     if len(results) > 1:
         cost_chosen = results[chosen][2]
         for i, (xa, _, ca, _) in enumerate(results):
@@ -730,12 +763,32 @@ def fit(problem: Problem, warm: np.ndarray | None, fresh: bool,
             mirror |= elsewhere
         if from_warm and tracked is not None and prior is None:
             mirror &= ~tracked  # the tracked side holds
-    dropped = np.zeros(g.n_nodes, dtype=bool)
-    dropped[list(drop)] = True
-    dropped |= ~layout.located
+    dropped = ~layout.located
+    if drop:
+        dropped[list(drop)] = True
     out = Fit(layout, edges, measured, scale, x, positions, scaled, u, normal, weights,
               _cost(scaled, problem.loss, f_scale), status, message, nfev, dropped, from_warm, mirror, lengths)
     out.covariances = cov
+    return out
+
+
+RANK_MARGIN = 1.001
+"""``_small_inverse`` takes a matrix as of full rank where ``integrity.unobservable``'s test would
+with this margin (its own factorisation rounds differently; nearer the limit it decides)."""
+
+
+
+_last_problem: list = [None]
+
+
+def _problem_for(keys: tuple[Pair, ...], gauge: Gauge) -> tuple[Layout | None, np.ndarray, tuple[Pair, ...]]:
+    """``problem_for``, the last answer kept for the same keys and gauge object (one tuple,
+    read and replaced whole)."""
+    last = _last_problem[0]
+    if last is not None and last[1] is gauge and last[0] == keys:
+        return last[2]  # type: ignore[no-any-return]
+    out = problem_for(keys, gauge)
+    _last_problem[0] = (keys, gauge, out)
     return out
 
 
