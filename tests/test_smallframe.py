@@ -57,7 +57,7 @@ def test_localizer_flags_match_the_array_path(monkeypatch: pytest.MonkeyPatch, n
         b = array.solve(frame)
         monkeypatch.setattr(localization, "SMALL_NODES", smallframe.SMALL_NODES)
         assert a.flags.tolist() == b.flags.tolist(), f"frame {k}"
-        np.testing.assert_array_equal(a.covariances, b.covariances)
+        np.testing.assert_allclose(a.covariances, b.covariances, rtol=1e-12, atol=1e-18)  # fits' rounding
         seen |= int(np.bitwise_or.reduce(a.flags))
     assert seen, f"{name}: no frame set a flag, so nothing was compared"
 
