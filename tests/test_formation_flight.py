@@ -25,19 +25,22 @@ from uwb2mav.solver.geometry import to_gauge
 from .conftest import EXAMPLES
 
 
-@pytest.fixture(scope="module", params=["ardupilot", "px4"])
+@pytest.fixture(scope="module", params=[("ardupilot", "frame"), ("px4", "frame"), ("ardupilot", "tracker")],
+                ids=["ardupilot", "px4", "ardupilot-tracker"])
 def flown(request: pytest.FixtureRequest) -> dict:
+    """One flight per autopilot publishing frame solutions, and one publishing from the tracker."""
     from uwb2mav.network import load_network
 
+    flavour, estimator = request.param
     net = load_network(EXAMPLES / "paper-square.toml")
-    world = build_world(net, layout("square", 4), request.param, ekf_start_s=5.0)
-    if request.param == "ardupilot":
+    world = build_world(net, layout("square", 4), flavour, ekf_start_s=5.0)
+    if flavour == "ardupilot":
         world.vehicle(1).arm_refusals = 1  # "Arm: Gyros inconsistent" once: the flight must try again
     mission = load_mission(EXAMPLES / "demo-mission.toml")
     samples: list[tuple[float, np.ndarray, np.ndarray]] = []
     with world.fleet:
         source = DecodedSource(world.simulated_notifications(seed=7, duration_s=120.0), net)
-        bridge = Bridge(world.bridge_config(profile=request.param), source).start()
+        bridge = Bridge(world.bridge_config(profile=flavour, estimator=estimator), source).start()
         flight = FormationFlight(bridge, mission).start()
 
         def sample() -> None:
@@ -55,7 +58,7 @@ def flown(request: pytest.FixtureRequest) -> dict:
             sampler.join(1.0)
     vehicles = {n: world.vehicle(n) for n in flight.nodes}
     return {"flight": flight, "mission": mission, "t": np.array([t for t, _, _ in samples]), "vehicles": vehicles,
-            "flavour": request.param,
+            "flavour": flavour, "estimator": estimator,
             "truth": np.array([p for _, p, _ in samples]), "yaw": np.array([y for _, _, y in samples])}
 
 
@@ -122,7 +125,9 @@ def test_separation_floor_never_broken(flown: dict) -> None:
     assert d.min() >= flown["mission"].separation_floor_m
 
 
-def test_steady_state_error_at_most_ten_centimetres(flown: dict) -> None:
+def test_steady_state_error_at_most_five_centimetres(flown: dict) -> None:
+    """Each hold's mean error over 1.0-2.8 s after arrival, from the true positions in the
+    gauge frame against the plan's goal: <= 5 cm (about 1 cm is usual, frames or tracker)."""
     t, truth = flown["t"], flown["truth"]
     flight = flown["flight"]
     holds = [(when, what) for when, what in flight.log.events if what.startswith("holding ")]
@@ -132,7 +137,7 @@ def test_steady_state_error_at_most_ten_centimetres(flown: dict) -> None:
         window = (t > when + 1.0) & (t < when + 2.8)
         rel = np.array([to_gauge(q[:, :2]) for q in truth[window]])
         err = np.linalg.norm(rel - p.goal[None, :, :2], axis=-1).mean(axis=0)
-        assert np.all(err <= 0.10), err
+        assert np.all(err <= 0.05), err
         alt = truth[window][:, :, 2].mean(axis=0)
         assert np.allclose(alt, flight.mission.altitude_m, atol=0.1)
 
