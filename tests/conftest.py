@@ -2,6 +2,8 @@ from __future__ import annotations
 
 import os
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -86,3 +88,13 @@ def emulated_ble(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> EmulatedBle
 
 def uwb2mav_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "uwb2mav.cli", *args]
+
+
+def wait_until(cond: Callable[[], object], timeout_s: float = 15.0) -> bool:
+    """Poll ``cond`` every 10 ms until it is true (True) or ``timeout_s`` has passed (False)."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True

@@ -11,14 +11,7 @@ from sitl.vehicle import free_udp_ports
 from uwb2mav.mavlink.mav import LinkHub, MavLink, mavutil
 from uwb2mav.mavlink.telemetry import VEHICLE_MESSAGES
 
-
-def _wait(cond, timeout_s: float = 15.0) -> bool:  # noqa: ANN001
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
+from .conftest import wait_until
 
 
 def test_read_due_takes_over_the_reading_and_the_hub_resumes_when_it_stops() -> None:
@@ -51,23 +44,23 @@ def test_read_due_takes_over_the_reading_and_the_hub_resumes_when_it_stops() -> 
     for t in threads:
         t.start()
     try:
-        assert _wait(lambda: all(link.latest(k + 1, "ATTITUDE") is not None for k, link in enumerate(links)))
+        assert wait_until(lambda: all(link.latest(k + 1, "ATTITUDE") is not None for k, link in enumerate(links)))
         assert hub.drains > 0 and hub.lent == 0  # alone, the hub's thread reads
         helping.set()
-        assert _wait(lambda: hub.lent >= 3)
+        assert wait_until(lambda: hub.lent >= 3)
         own = hub.drains
         newest = [link.latest(k + 1, "ATTITUDE").time_boot_ms for k, link in enumerate(links)]
-        assert _wait(lambda: hub.lent >= 30)
+        assert wait_until(lambda: hub.lent >= 30)
         assert hub.drains == own  # stood by: every read was lent
         assert all(link.latest(k + 1, "ATTITUDE").time_boot_ms > newest[k] for k, link in enumerate(links))
         assert all(abs(time.time() - link.latest(k + 1, "ATTITUDE")._timestamp) < 2.0 for k, link in enumerate(links))
         helping.clear()
         lent = hub.lent
-        assert _wait(lambda: hub.drains > own + 3)  # after STANDBY_S without help, the hub reads again
+        assert wait_until(lambda: hub.drains > own + 3)  # after STANDBY_S without help, the hub reads again
         assert hub.lent == lent
         newest = [link.latest(k + 1, "ATTITUDE").time_boot_ms for k, link in enumerate(links)]
-        assert _wait(lambda: all(link.latest(k + 1, "ATTITUDE").time_boot_ms > newest[k]
-                                 for k, link in enumerate(links)))
+        assert wait_until(lambda: all(link.latest(k + 1, "ATTITUDE").time_boot_ms > newest[k]
+                                      for k, link in enumerate(links)))
     finally:
         stop.set()
         for t in threads:
@@ -87,7 +80,7 @@ def test_datagrams_whole_frames_or_not_read_as_the_frame_cutter_reads_them() -> 
     link = MavLink(f"udpout:127.0.0.1:{port}", 245, accept=VEHICLE_MESSAGES)
     try:
         link.send_heartbeat()
-        assert _wait(lambda: peer.recv_msg() is not None)
+        assert wait_until(lambda: peer.recv_msg() is not None)
         mav = peer.mav
         att = [bytes(mav.attitude_encode(k, 0.0, 0.0, 0.1 * k, 0, 0, 0).pack(mav)) for k in range(6)]
         imu = bytes(mav.highres_imu_encode(0, *[0.0] * 13, 0, 0).pack(mav))  # not in VEHICLE_MESSAGES: skipped
@@ -96,7 +89,7 @@ def test_datagrams_whole_frames_or_not_read_as_the_frame_cutter_reads_them() -> 
             peer.port.sendto(datagram, target)
         got = []
         link._handlers[:] = [got.append]
-        assert _wait(lambda: (link.poll(), len(got) == 6 and link.stats.skipped == 2)[1])
+        assert wait_until(lambda: (link.poll(), len(got) == 6 and link.stats.skipped == 2)[1])
         assert [round(m.yaw, 3) for m in got] == [0.0, 0.1, 0.2, 0.3, 0.4, 0.5]
         assert link.stats.bad_bytes == 2 and link.stats.rejected == 0 and not link._rxbuf
         assert all(abs(time.time() - m._timestamp) < 5.0 for m in got)

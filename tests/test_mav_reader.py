@@ -16,18 +16,13 @@ from tests.test_vehicle import Harness
 from uwb2mav.mavlink.mav import LinkHub, MavLink, mavlink, mavutil
 from uwb2mav.mavlink.telemetry import VEHICLE_MESSAGES, StreamKeeper, VehicleState, streams_for
 
+from .conftest import wait_until
+
 ACCEPT = frozenset({"ATTITUDE", "LOCAL_POSITION_NED", "HEARTBEAT", "STATUSTEXT", "COMMAND_ACK"})
 floats = st.floats(-1e6, 1e6, allow_nan=False, width=32)
 u32 = st.integers(0, 2**32 - 1)
 
 
-def _wait(cond, timeout_s: float = 10.0) -> bool:  # noqa: ANN001
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
 
 
 @pytest.fixture
@@ -100,7 +95,7 @@ def test_a_datagram_read_late_keeps_its_arrival_time_and_its_age() -> None:
     state = VehicleState(link, 3)
     try:
         link.send_heartbeat()
-        assert _wait(lambda: vehicle.recv_msg() is not None)
+        assert wait_until(lambda: vehicle.recv_msg() is not None)
 
         def stamped() -> bool:  # Linux turns receive time stamps on for the system in a deferred work item
             vehicle.mav.send(vehicle.mav.heartbeat_encode(2, 3, 0, 0, 4))
@@ -108,7 +103,7 @@ def test_a_datagram_read_late_keeps_its_arrival_time_and_its_age() -> None:
             link.poll()
             beat = link.latest(3, "HEARTBEAT")
             return beat is not None and time.time() - beat._timestamp > 0.04
-        assert _wait(stamped)
+        assert wait_until(stamped)
         sent = time.time()
         vehicle.mav.send(vehicle.mav.attitude_encode(10, 0.0, 0.0, 1.0, 0, 0, 0))
         time.sleep(0.3)  # nobody reads meanwhile: the datagram waits in the socket
@@ -136,12 +131,12 @@ def test_one_hub_thread_reads_every_link_and_sends_their_heartbeats() -> None:
                 while (m := peer.recv_msg()) is not None:
                     beats[k] += m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191
             return min(beats) >= 2
-        assert _wait(heard)
+        assert wait_until(heard)
         for k, peer in enumerate(peers):
             peer.mav.send(peer.mav.attitude_encode(k, 0.0, 0.0, float(k), 0, 0, 0))
             peer.mav.send(peer.mav.highres_imu_encode(0, *[0.0] * 13, 0, 0))
-        assert _wait(lambda: all(link.latest(k + 1, "ATTITUDE") is not None and link.stats.skipped >= 1
-                                 for k, link in enumerate(links)))
+        assert wait_until(lambda: all(link.latest(k + 1, "ATTITUDE") is not None and link.stats.skipped >= 1
+                                      for k, link in enumerate(links)))
         assert [link.latest(k + 1, "ATTITUDE").yaw for k, link in enumerate(links)] == [0.0, 1.0, 2.0]
         assert not any(link._reader.is_alive() or link._heartbeat for link in links)  # no thread of their own
     finally:
@@ -200,9 +195,9 @@ def test_px4_onboard_streams_are_set_to_the_needed_rates_and_with_quiet_the_rest
     try:
         needed = streams_for("px4")
         unneeded = set(PX4_ONBOARD_STREAMS) - set(needed) - {"HEARTBEAT"}
-        assert _wait(lambda: all(math.isclose(v.rates.get(n, 0.0), r) for v in vehicles for n, r in needed.items()),
-                     20.0), [v.rates for v in vehicles]
-        assert _wait(lambda: all(vehicles[0].rates[n] == 0.0 for n in unneeded), 30.0), vehicles[0].rates
+        assert wait_until(lambda: all(math.isclose(v.rates.get(n, 0.0), r)
+                                      for v in vehicles for n, r in needed.items()), 20.0), [v.rates for v in vehicles]
+        assert wait_until(lambda: all(vehicles[0].rates[n] == 0.0 for n in unneeded), 30.0), vehicles[0].rates
         assert all(vehicles[1].rates[n] == PX4_ONBOARD_STREAMS[n] for n in unneeded)  # not quiet: left alone
         assert vehicles[0].rates["HEARTBEAT"] == 1.0
         refused = {m for m, r in keeper.silenced[0].items() if r != mavlink.MAV_RESULT_ACCEPTED}
