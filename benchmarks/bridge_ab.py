@@ -1,9 +1,10 @@
 """Interleaved A/B of the whole bridge: this tree's ``uwb2mav`` against another git revision's,
 in one process, on the same notifications, in real time.
 
-``python -m benchmarks.bridge_ab REV [SECONDS] [--repeat N] [--warmup S]`` (SECONDS default 20,
-the measured span; ``--repeat`` measures N such spans back to back and prints each one's
-ratios; ``--warmup`` the seconds fed first and left out of the figures, default 3).
+``python -m benchmarks.bridge_ab REV [SECONDS] [--repeat N] [--warmup S] [--gap MS]``
+(SECONDS default 20, the measured span; ``--repeat`` measures N such spans back to back and
+prints each one's loop ratio, a direct view of the noise; ``--warmup`` the seconds fed first and
+left out of the figures, default 3; ``--gap`` ``GAP_S``). A 20 s run takes about 30 s.
 
 Why interleaved: this machine's speed varies up to 2x between runs (other work on its 2
 cores, frequency, caches), so two ``bench_bridge`` runs, one per version, compare the
@@ -25,9 +26,11 @@ real time on the monotonic clock. Each notification is decoded by each version's
 clock: one ``time.monotonic()`` reading per notification for both, so both close the same
 frames even when this thread falls behind) and ``hub.read_due`` run, as ``Bridge._loop``
 does after each batch (and after an idle 50 ms wait without one), inside ``single_thread``
-as ``Bridge.run`` holds it. Which bridge goes first alternates: by the parity of the frames
-closed so far plus the notifications since the last close, so that the closing notifications
-(every fourth or so) alternate too, which plain alternation of notifications would not.
+as ``Bridge.run`` holds it. Which bridge goes first alternates separately for the notifications
+that close a frame (predicted from the new bridge's frame assembler) and for the others, so
+that each version goes first on half of each kind (plain alternation would lock onto the four
+notifications of a frame: every closing one would go to the same bridge first); the second
+turn comes ``GAP_S`` after the first, so that both start from a sleep as the loop does.
 
 Measured per bridge, thread CPU time of each call:
 - ``frame``: decode + feed of a notification that closed a frame (assembly, heights, solve,
@@ -40,8 +43,13 @@ Measured per bridge, thread CPU time of each call:
 - the bridge's own threads (the hub's, standing by while ``read_due`` is called, and the
   stream keeper's): CPU from ``/proc/self/task/<tid>/schedstat`` (nanoseconds; ``stat``'s
   10 ms ticks where it is missing), told apart by native thread id (both hubs have one name).
-p50 / p99 / p99.9 / mean per kind and bridge, and new/old ratios. Wall time of the calls is
-not reported.
+p50 / p99 / p99.9 / mean per kind and bridge, new/old ratios, and each version's p50 going
+first and second (what the order still does). Wall time of the calls is not reported.
+
+Noise floor (REV = HEAD, the same code twice; 2-core machine at load 1.5-2): the loop's
+new/old 0.98-1.04 per 20 s block, per-kind p50 ratios 0.97-1.07; the tree's package imported
+as ``uwb2mav`` measured 1-3 % slower than its own export on most runs (where each package's
+objects lie in memory, say), so read a gain under some 4 % as none.
 
 Asserted (after the figures, AssertionError otherwise): the same number of frames, each
 frame at the same time with identical flags, positions within ``POSITION_TOL`` and
@@ -92,6 +100,11 @@ CSV_TOL = 1.5e-6
 IDLE_S = 0.05
 """The loop's idle wait (``Bridge.run``'s ``timeout_s``): with no notification for this long it
 wakes and reads the links anyway."""
+GAP_S = 0.01
+"""Sleep between the first bridge's turn and the second's, seconds: back to back, the second
+runs on the caches the first just warmed (its frames cost some 35 % less CPU than the
+first's), while the bridge in the field wakes from a sleep (some 25 ms at 4 tags x 10 Hz) for
+each notification; with the sleep both turns start cold."""
 KINDS = ("frame", "notification", "read_due", "tick")
 
 
@@ -307,13 +320,14 @@ def _vehicle_pair() -> tuple[Vehicles, Vehicles]:
     raise RuntimeError("bridge_ab: no two distinct sets of free UDP ports")
 
 
-def run(rev: str, seconds: float, repeat: int, warmup: float) -> None:
+def run(rev: str, seconds: float, repeat: int, warmup: float, gap: float = GAP_S) -> None:
     load = os.getloadavg()
     wall_start = time.monotonic()
     print(f"machine: {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     print(f"bridge_ab: old = {rev} ({_rev(rev)}) as {ALIAS}, new = this tree ({_rev('HEAD')}"
           f"{' + uncommitted changes in uwb2mav/' if _dirty() else ''}); ArduPilot Copter streams, 4 tags x 10 Hz "
-          f"in real time; {repeat} x {seconds:g} s measured after {warmup:g} s of warm-up")
+          f"in real time; {repeat} x {seconds:g} s measured after {warmup:g} s of warm-up; {gap * 1e3:g} ms between "
+          f"the turns")
     with tempfile.TemporaryDirectory() as tmp:
         export(rev, Path(tmp) / "export")
         fleets = _vehicle_pair()
@@ -325,7 +339,7 @@ def run(rev: str, seconds: float, repeat: int, warmup: float) -> None:
             for side in sides:
                 for note in side.notes:
                     print(f"    {side.label}: {note}")
-            blocks, diff = _feed(sides, seconds, repeat, warmup)
+            blocks, diff = _feed(sides, seconds, repeat, warmup, gap)
         finally:
             for side in sides:
                 side.bridge.close()
@@ -338,7 +352,8 @@ def run(rev: str, seconds: float, repeat: int, warmup: float) -> None:
     _assert_same(sides, diff, csvs)
 
 
-def _feed(sides: list[Side], seconds: float, repeat: int, warmup: float) -> tuple[list[dict[str, Any]], dict]:
+def _feed(sides: list[Side], seconds: float, repeat: int, warmup: float,
+          gap: float) -> tuple[list[dict[str, Any]], dict]:
     """Feed both bridges in real time. Returns per measured block its wall span and, per side,
     the loop's CPU sum, the vehicle messages arrived and each bridge thread's CPU at its ends;
     and the largest differences of the solutions (``_check_pending``)."""
@@ -353,6 +368,7 @@ def _feed(sides: list[Side], seconds: float, repeat: int, warmup: float) -> tupl
                            f"threads{key}": [s.thread_cpu() for s in sides]})
 
     frames_closed = since = k = 0
+    turns = {"frame": 0, "notification": 0}
     t0 = last_wake = time.monotonic() + 0.2
     gcs_next = t0 + 1.0
     current: int | None = None
@@ -381,11 +397,19 @@ def _feed(sides: list[Side], seconds: float, repeat: int, warmup: float) -> tupl
             if now >= next_at:
                 value, k = notes[k], k + 1
             last_wake = now
-            order = sides if (frames_closed + since) % 2 == 0 else sides[::-1]
+            kind = _expected(sides[1], value, t0) if value is not None else None
+            if kind is None:
+                order = sides if (frames_closed + since) % 2 == 0 else sides[::-1]
+            else:
+                lead = sides[0].first[kind] - sides[1].first[kind]
+                order = sides[::-1] if lead > 0 or (lead == 0 and turns[kind] % 2) else sides
+                turns[kind] += 1
             for side in sides:
                 side.measuring, side.is_first = block, side is order[0]
             before = [s.spent for s in sides]
             closed = order[0].step(value, now, t0)
+            if gap > 0:
+                time.sleep(gap)
             order[1].step(value, now, t0)
             if block is not None:
                 for j, s in enumerate(sides):
@@ -399,6 +423,16 @@ def _feed(sides: list[Side], seconds: float, repeat: int, warmup: float) -> tupl
                     s.drain_gcs()
                 gcs_next = now + 1.0
     return blocks, diff
+
+
+def _expected(side: Side, value: tuple[float, str, bytes], t0: float) -> str | None:
+    """Whether the notification will close a frame ("frame") or not ("notification"), from the
+    new bridge's frame assembler (a range later than the next frame's time closes it); None
+    where the assembler keeps that elsewhere."""
+    next_t = getattr(side.bridge.assembler, "_next_t", False)
+    if next_t is False:
+        return None
+    return "frame" if next_t is not None and t0 + value[0] > next_t else "notification"
 
 
 def _check_pending(sides: list[Side], diff: dict[str, Any]) -> None:
@@ -511,8 +545,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("seconds", nargs="?", type=float, default=20.0, help="measured seconds per block (20)")
     parser.add_argument("--repeat", type=int, default=1, help="measured blocks, back to back (1)")
     parser.add_argument("--warmup", type=float, default=3.0, help="seconds fed first and not measured (3)")
+    parser.add_argument("--gap", type=float, default=GAP_S * 1e3,
+                        help=f"ms between the two bridges' turns ({GAP_S * 1e3:g}; 0: back to back)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
-    run(args.rev, args.seconds, max(args.repeat, 1), max(args.warmup, 0.0))
+    run(args.rev, args.seconds, max(args.repeat, 1), max(args.warmup, 0.0), max(args.gap, 0.0) / 1e3)
 
 
 if __name__ == "__main__":
