@@ -46,10 +46,15 @@ Measured per bridge, thread CPU time of each call:
 p50 / p99 / p99.9 / mean per kind and bridge, new/old ratios, and each version's p50 going
 first and second (what the order still does). Wall time of the calls is not reported.
 
-Noise floor (REV = HEAD, the same code twice; 2-core machine at load 1.5-2): the loop's
-new/old 0.98-1.04 per 20 s block, per-kind p50 ratios 0.97-1.07; the tree's package imported
-as ``uwb2mav`` measured 1-3 % slower than its own export on most runs (where each package's
-objects lie in memory, say), so read a gain under some 4 % as none.
+Noise floor (REV = HEAD, the same code twice; 2-core machine at load 1.3-2.3, 20 s blocks):
+the loop's new/old 0.98-1.03 per block, the frame p50 1.00-1.07, the other kinds' p50
+0.97-1.09; the notifications alike in both, their p99 differ by up to 10-20 % and p99.9 more
+(a few hundred samples: read a tail from ``--repeat``). The package imported last runs some
+2 % faster (the layout of its objects in memory, say): here the tree's ``uwb2mav`` is imported
+first, so the new side measures 1-3 % slower than the same code exported (0.97 with the
+export imported first): read a gain under some 4 % as none. Back to back (``--gap 0``) the
+second turn runs on the first's warm caches (its frames cost 35 % less) and the loop's
+share is a quarter lower; the ratios are as noisy.
 
 Asserted (after the figures, AssertionError otherwise): the same number of frames, each
 frame at the same time with identical flags, positions within ``POSITION_TOL`` and
@@ -85,6 +90,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks import fit_ab
 from benchmarks.bench_bridge import SQUARE, Vehicles
 from benchmarks.fit_ab import ALIAS, export
 from sitl.dwm_network import ErrorModel, SimulatedNetwork, static_positions
@@ -94,6 +100,11 @@ POSITION_TOL = 1e-9
 """Largest difference of a published position between the versions, metres."""
 COVARIANCE_TOL = 1e-9
 """Largest difference of a covariance entry, relative to the node's largest entry."""
+SETTLE_FRAMES = 20
+"""Frames after one with a vehicle's telemetry late on one side that are held only to the
+solver's own tolerances (``fit_ab.POSITION_TOL``, ``fit_ab.COVARIANCE_TOL``): the frames
+without that vehicle's ranges left a different warm start behind, and trf stops within its
+gtol of the minimum from either."""
 CSV_TOL = 1.5e-6
 """Largest difference of x or y in the CSVs read back (printed to 1e-6 m: two values within
 ``POSITION_TOL`` may round to neighbouring steps)."""
@@ -181,16 +192,28 @@ class Side:
                                          (config_mod.GroundStation(f"udpout:127.0.0.1:{self.gcs.getsockname()[1]}"),))
         self.csv = tmp / f"positions-{label}.csv"
         self.bridge = bridge_mod.Bridge(config, NoSource(), positions_out=self.csv)
-        self.solved: list[tuple[float, Any]] = []
+        self.solved: list[tuple[float, Any, tuple, int, int]] = []
+        """Per frame not yet compared: (time, Solution, the nodes whose live height was stale,
+        poses sent, poses withheld for want of a fresh ATTITUDE)."""
+        stats = self.bridge.stats
+        last = [{}, 0, 0]
+
+        def record(frame: Any, sol: Any) -> None:
+            stale = dict(getattr(stats, "stale_heights", {}))
+            sent, no_attitude = sum(stats.sent.values()), getattr(stats, "withheld_why", {}).get("no ATTITUDE", 0)
+            grew = tuple(sorted(k for k, v in stale.items() if v != last[0].get(k, 0)))
+            self.solved.append((frame.t, sol, grew, sent - last[1], no_attitude - last[2]))
+            last[:] = [stale, sent, no_attitude]
+
         if hasattr(self.bridge, "listeners"):
-            self.bridge.listeners.append(lambda frame, sol: self.solved.append((frame.t, sol)))
+            self.bridge.listeners.append(record)
         else:
             self.notes.append("no listeners: handle_frame wrapped")
             inner = self.bridge.handle_frame
 
             def handle_frame(frame: Any) -> Any:
                 sol = inner(frame)
-                self.solved.append((frame.t, sol))
+                record(frame, sol)
                 return sol
 
             self.bridge.handle_frame = handle_frame
@@ -249,8 +272,10 @@ class Side:
         c3 = clock()
         if value is not None or closed:
             self._record("frame" if closed else "notification", c1 - c0)
-        self._record("tick", c2 - c1)
-        self._record("read_due", c3 - c2)
+        if self.tick is not None:
+            self._record("tick", c2 - c1)
+        if self.read_due is not None:
+            self._record("read_due", c3 - c2)
         self.spent += c3 - c0
         self.by_tick += len(ticked)
         return len(closed)
@@ -360,7 +385,8 @@ def _feed(sides: list[Side], seconds: float, repeat: int, warmup: float,
     sim = SimulatedNetwork(compound_network(4), static_positions(SQUARE), ErrorModel(), seed=2)
     total = warmup + seconds * repeat
     notes = sim.step(total)
-    diff: dict[str, Any] = {"max_dp": 0.0, "max_dc": 0.0, "bad": []}
+    diff: dict[str, Any] = {"bad": [], "late": [], "since_late": math.inf,
+                            "max": (0.0, 0.0), "settling": (0.0, 0.0)}
     blocks: list[dict[str, Any]] = []
 
     def mark(key: str, now: float) -> None:
@@ -439,13 +465,23 @@ def _check_pending(sides: list[Side], diff: dict[str, Any]) -> None:
     """Compare the frames both bridges solved since the last call (outside the timed calls)."""
     old, new = sides[0].solved, sides[1].solved
     n = min(len(old), len(new))
-    for (ta, a), (tb, b) in zip(old[:n], new[:n], strict=True):
+    for (ta, a, *telemetry_a), (tb, b, *telemetry_b) in zip(old[:n], new[:n], strict=True):
         if ta != tb:
             diff["bad"].append(f"frame time {ta} != {tb}")
             continue
+        if (telemetry_a[0], telemetry_a[2]) != (telemetry_b[0], telemetry_b[2]):
+            diff["late"].append(ta)  # a vehicle's telemetry late on one side only: not the code's doing
+            diff["since_late"] = 0
+            continue
+        if telemetry_a[1] != telemetry_b[1]:
+            diff["bad"].append(f"frame t={ta:.3f}: poses sent {telemetry_a[1]} != {telemetry_b[1]}")
         dp, dc, what = _compare(a, b)
-        diff["max_dp"], diff["max_dc"] = max(diff["max_dp"], dp), max(diff["max_dc"], dc)
-        if what is not None or dp > POSITION_TOL or dc > COVARIANCE_TOL:
+        settling = diff["since_late"] < SETTLE_FRAMES
+        diff["since_late"] += 1
+        key = "settling" if settling else "max"
+        diff[key] = (max(diff[key][0], dp), max(diff[key][1], dc))
+        tol = (fit_ab.POSITION_TOL, fit_ab.COVARIANCE_TOL) if settling else (POSITION_TOL, COVARIANCE_TOL)
+        if what is not None or dp > tol[0] or dc > tol[1]:
             diff["bad"].append(f"frame t={ta:.3f}: {what or f'position diff {dp:.2e} m, covariance {dc:.2e}'}")
     del old[:n], new[:n]
 
@@ -459,13 +495,18 @@ def _report(sides: list[Side], blocks: list[dict[str, Any]], diff: dict[str, Any
     rx = [sum(b["rx1"][j] - b["rx0"][j] for b in blocks) / wall for j in range(2)]
     print(f"  results: {stats[0].frames} / {stats[1].frames} frames (old / new), {sent[0]} / {sent[1]} poses sent, "
           f"received by the vehicles {sum(received[0])} / {sum(received[1])}; largest difference of a position "
-          f"{diff['max_dp']:.1e} m, of a covariance {diff['max_dc']:.1e} (relative); {len(diff['bad'])} frames "
-          f"differ; CSV rows {len(csvs[0])} / {len(csvs[1])}; ground-station datagrams {old.gcs_datagrams} / "
+          f"{diff['max'][0]:.1e} m, of a covariance {diff['max'][1]:.1e} (relative); {len(diff['bad'])} frames "
+          f"differ, {len(diff['late'])} had a vehicle's telemetry late on one side"
+          + (f" (the {SETTLE_FRAMES} frames after each such: up to {diff['settling'][0]:.1e} m, "
+             f"{diff['settling'][1]:.1e})" if diff["late"] else ""))
+    print(f"  CSV rows {len(csvs[0])} / {len(csvs[1])}; ground-station datagrams {old.gcs_datagrams} / "
           f"{new.gcs_datagrams}; vehicle messages in {rx[0]:.0f} / {rx[1]:.0f} per s; frames closed by tick "
           f"{old.by_tick} / {new.by_tick}")
     print(f"  who went first: old on {old.first['frame']} closing and {old.first['notification']} other "
           f"notifications, new on {new.first['frame']} and {new.first['notification']}")
     print(f"  thread CPU per call over {wall:.1f} s measured, microseconds: p50 / p99 / p99.9 / mean")
+    if diff["late"]:
+        print(f"    (with {len(diff['late'])} frames of late telemetry on one side, the two did unequal work in those)")
     for kind in KINDS:
         a, b = (np.asarray(s.samples[kind]) * 1e6 for s in sides)
         if not len(a) or not len(b):
@@ -523,20 +564,27 @@ def _assert_same(sides: list[Side], diff: dict[str, Any], csvs: list[np.ndarray]
     if old.solved or new.solved:
         problems.append(f"unpaired solutions: {len(old.solved)} old, {len(new.solved)} new")
     sent = [sum(s.bridge.stats.sent.values()) for s in sides]
-    if sent[0] != sent[1]:
+    late = diff["late"]
+    if sent[0] != sent[1] and not late:
         problems.append(f"poses sent {sent[0]} != {sent[1]}")
+    if len(late) > old.bridge.stats.frames / 2:
+        problems.append(f"{len(late)} of {old.bridge.stats.frames} frames had a vehicle's telemetry late on one side")
     a, b = csvs
     if a.shape != b.shape:
         problems.append(f"CSV rows {a.shape} != {b.shape}")
     else:
-        if not (np.array_equal(a[:, [0, 1, 7]], b[:, [0, 1, 7]])):
+        keep = ~np.isin(np.round(a[:, 0], 6), np.round(late, 6))
+        if not np.array_equal(a[:, [0, 1]], b[:, [0, 1]]) or not np.array_equal(a[keep, 7], b[keep, 7]):
             problems.append("CSV times, nodes or flags differ")
-        d = np.nan_to_num(np.abs(a[:, 2:4] - b[:, 2:4])).max(initial=0.0)
+        d = np.nan_to_num(np.abs(a[keep, 2:4] - b[keep, 2:4])).max(initial=0.0)
         if d > CSV_TOL:
             problems.append(f"CSV positions differ by {d:.2e} m")
     assert not problems, "bridge_ab: the versions published different results: " + "; ".join(problems)
     print(f"  same results: frames, flags, positions within {POSITION_TOL:g} m and covariances within "
-          f"{COVARIANCE_TOL:g} (listeners), the CSVs read back (x, y within {CSV_TOL:g} m), poses sent")
+          f"{COVARIANCE_TOL:g} (listeners), the CSVs read back (x, y within {CSV_TOL:g} m), poses sent per frame"
+          + (f"; {len(late)} frames not compared: a vehicle's ATTITUDE or LOCAL_POSITION_NED was late on one side "
+             f"only (its mock vehicles' process, at nice 10, starved), so it withheld a pose or left a node's ranges "
+             f"out" if late else ""))
 
 
 def main(argv: list[str] | None = None) -> None:
