@@ -47,8 +47,8 @@ p50 / p99 / p99.9 / mean per kind and bridge, new/old ratios, and each version's
 first and second (what the order still does). Wall time of the calls is not reported.
 
 Noise floor (REV = HEAD, the same code twice; 2-core machine at load 1.3-2.3, 20 s blocks):
-the loop's new/old 0.98-1.03 per block, the frame p50 1.00-1.07, the other kinds' p50
-0.97-1.09; the notifications alike in both, their p99 differ by up to 10-20 % and p99.9 more
+the loop's new/old 0.98-1.04 per block, the frame p50 1.00-1.07, the other kinds' p50
+0.97-1.09; the notifications alike in both, their p99 differ by up to 40 % and p99.9 more
 (a few hundred samples: read a tail from ``--repeat``). The package imported last runs some
 2 % faster (the layout of its objects in memory, say): here the tree's ``uwb2mav`` is imported
 first, so the new side measures 1-3 % slower than the same code exported (0.97 with the
