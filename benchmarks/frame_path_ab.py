@@ -2,9 +2,9 @@
 this tree's ``uwb2mav`` against another git revision's, in one process, on the same notifications.
 
 ``python -m benchmarks.frame_path_ab [REV] [SECONDS] [PAUSE_MS]`` (REV default ``9422b4c``,
-SECONDS of simulated session per scenario, default 60; PAUSE_MS between notifications, default
-1.25, the 20x replay's spacing, so that each notification meets caches about as cold as in the
-replay): the revision's package is exported as ``benchmarks.fit_ab.export`` does
+SECONDS of simulated session per scenario, default 60; PAUSE_MS of sleep before each side's
+turn at each notification, default 1.25, the 20x replay's spacing, so that each notification
+meets caches about as cold as in the replay): the revision's package is exported as ``benchmarks.fit_ab.export`` does
 (``uwb2mav_ab``), and two bridges, old and new, get the same notifications; each notification
 goes through ``NotificationDecoder.decode`` and ``Bridge.feed`` on one side and then the other,
 alternating which goes first from frame to frame. Each side's thread CPU time (``time.thread_time``) is taken over
@@ -262,6 +262,8 @@ def run(old: ModuleType, new: ModuleType, scenario: str, seconds: float, pause_s
                     note = ranges_mod[s].Notification(when, when, addr, value)
                     before = len(side.solutions)
                     side.solve_cpu = 0.0
+                    if pause_s:  # each side after its own idle time, as the bridge meets each notification
+                        time.sleep(pause_s)
                     t0 = time.thread_time()
                     side.push(note)
                     spent = time.thread_time() - t0 - side.solve_cpu
@@ -288,8 +290,6 @@ def run(old: ModuleType, new: ModuleType, scenario: str, seconds: float, pause_s
                     del a.flats[:], b.flats[:], a.solutions[:-1], b.solutions[:-1]
                 da, db = sides[0].datagrams(), sides[1].datagrams()
                 assert da == db, (index, da, db)
-                if pause_s:
-                    time.sleep(pause_s)
         finally:
             gc.unfreeze()
         stats = [_stats(s.bridge) for s in sides]

@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 from uwb2mav.ble import dwm1001 as dwm
 from uwb2mav.ble.dwm1001 import Distance, LocationData, LocationDataMode, Position
 from uwb2mav.errors import CodecError, TruncatedNotification
+from uwb2mav.ranges import Range
 
 
 def test_distances_mode_by_hand() -> None:
@@ -142,3 +143,25 @@ def test_update_rate_and_device_info() -> None:
     raw = dwm.encode_device_info(info)
     assert len(raw) == 29
     assert dwm.decode_device_info(raw).uwb_address == 0x1A2B
+
+
+@settings(max_examples=300)
+@given(st.one_of(location_data.map(dwm.encode_location_data), st.binary(max_size=120),
+                 st.lists(st.tuples(st.integers(0, 0xFFFF), st.integers(-(2**31), 2**31 - 1), st.integers(0, 255)),
+                          min_size=1, max_size=15).map(
+                     lambda rows: bytes([1, len(rows)]) + b"".join(struct.pack("<HiB", *r) for r in rows))),
+       st.floats(0.0, 1e6), st.integers(0, 0xFFFF))
+def test_decode_ranges_gives_the_rows_of_the_general_decoder_or_leaves_the_value_to_it(
+        payload: bytes, t: float, tag: int) -> None:
+    rows = dwm.decode_ranges(payload, t, tag)
+    try:
+        data = dwm.decode_location_data(payload)
+    except CodecError:
+        assert rows is None  # the general decoder says what is wrong
+        return
+    if rows is None:  # left to the general decoder: anything but a plain distances value with entries
+        assert data.position is not None or not data.addresses
+        return
+    assert data.position is None and data.mode == LocationDataMode.DISTANCES
+    assert rows == [(t, tag, a, d, q) for a, d, q in zip(data.addresses, data.distances_m, data.qualities, strict=True)]
+    assert all(type(r) is Range for r in rows)

@@ -6,6 +6,7 @@ does, and a signed link still signs."""
 from __future__ import annotations
 
 import math
+import struct
 import time
 from types import SimpleNamespace
 
@@ -78,6 +79,39 @@ def test_a_pose_frame_is_pymavlinks_byte_for_byte_and_decodes(pose: Pose, which:
     reference = mavlink.MAVLink(None).decode(bytearray(want))
     assert _same(list(decoded.to_dict().values()), list(reference.to_dict().values()))
     assert _same(decoded.x, float(np.float32(pose.north)))
+
+
+def _outcome(fn: object, *args: object) -> object:
+    """``fn(*args)``, or the type of what it raised (a value beyond float32 stops both encoders)."""
+    try:
+        return fn(*args)  # type: ignore[operator]
+    except (OverflowError, struct.error) as exc:
+        return type(exc)
+
+
+@settings(max_examples=300, deadline=None)
+@given(xy=st.tuples(f32, f32), cov=st.lists(f32, min_size=4, max_size=4), heading=st.floats(-7.0, 7.0),
+       z_up=f32, z_variance=f32, attitude=st.tuples(angle, angle, angle), reset=st.integers(0, 100_000),
+       which=st.sampled_from([("ardupilot", "odometry"), ("px4", "odometry"),
+                              ("ardupilot", "vision_position_estimate"), ("px4", "vision_position_estimate")]),
+       t=st.integers(0, 2**64 - 1), header=ids)
+def test_a_frame_pose_packed_from_its_rows_is_pymavlinks(xy: tuple, cov: list, heading: float, z_up: float,
+                                                         z_variance: float, attitude: tuple, reset: int,
+                                                         which: tuple[str, str], t: int,
+                                                         header: tuple[int, int, int]) -> None:
+    """``frame_pose_payload`` (the bridge's per-vehicle packer) against the Pose path and pymavlink's
+    encoder of the same pose."""
+    profile, kind = which
+    rows = (list(xy), [cov[:2], cov[2:]])
+    pose = publisher.pose_of_row(*rows, heading, z_up, z_variance, attitude, reset)
+    message, packer = publisher.frame_pose_payload(profile, kind, heading, z_variance)
+    got = _outcome(packer, *rows, z_up, attitude, reset, t)
+    assert _same(got, _outcome(lambda: pose_payload(pose, profile, kind, time_usec=t)[1]))
+    if isinstance(got, type):
+        return
+    mav = _mav(*header)
+    want = _outcome(lambda: bytes(pose_message(mav, pose, profile, kind, time_usec=t).pack(mav)))
+    assert frames.pack_frame(message, got, *header) == want
 
 
 @settings(max_examples=150, deadline=None)

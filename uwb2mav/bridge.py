@@ -15,8 +15,9 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
@@ -26,7 +27,7 @@ from uwb2mav.bridge_config import BridgeConfig
 from uwb2mav.io.offline import FlagCounts
 from uwb2mav.io.sources import RangeSource
 from uwb2mav.mavlink.mav import LinkHub, MavLink
-from uwb2mav.mavlink.publisher import ground_station_payloads, pose_of, pose_of_row, pose_payload, with_velocity
+from uwb2mav.mavlink.publisher import frame_pose_payload, ground_station_payloads, pose_of, pose_payload, with_velocity
 from uwb2mav.mavlink.telemetry import (
     GROUND_STATION_MESSAGES,
     VEHICLE_MESSAGES,
@@ -56,8 +57,9 @@ log = logging.getLogger(__name__)
 ATTITUDE_MAX_AGE_S = 0.5
 """A pose goes out only with the vehicle's own ATTITUDE at most this old (seconds)."""
 POSITIONS_HEADER = "t,node,x,y,cov_xx,cov_xy,cov_yy,flags"
-_ROW = "%.6f,%d,%.6f,%.6f,%.3e,%.3e,%.3e,%d"
-"""One positions row (``POSITIONS_HEADER``), without the end of line."""
+_ROW_OF = "%%s,%d,%%.6f,%%.6f,%%.3e,%%.3e,%%.3e,%%d"
+"""The positions row (``POSITIONS_HEADER``) of node ``% k``, without the end of line: the time
+given already formatted (``%.6f``), x and y ``%.6f``, the covariances ``%.3e``, the flags ``%d``."""
 
 _WITHHELD_REASONS = {"no LOCAL_POSITION_NED": "NO_LOCAL_POSITION"}
 """Publisher withholding reasons counted beside the flags in the per-node withheld-frame figures (the
@@ -93,30 +95,40 @@ class BridgeStats:
 
 
 class PositionsWriter:
-    """``t,node,x,y,cov_xx,cov_xy,cov_yy,flags`` per node per frame, flushed per frame; with
-    ``tracked`` (estimator = "tracker") one more column, ``tracked``: 1 for the tracker's
-    estimate at a publication tick, 0 for a frame solution published as the fall-back."""
+    """``t,node,x,y,cov_xx,cov_xy,cov_yy,flags`` per node per frame, each frame's rows in one
+    write to the file (unbuffered: a crash loses at most the frame in flight); with ``tracked``
+    (estimator = "tracker") one more column, ``tracked``: 1 for the tracker's estimate at a
+    publication tick, 0 for a frame solution published as the fall-back. UTF-8, lines ended by
+    ``os.linesep`` (as a text file)."""
 
     def __init__(self, path: str | Path, tracked: bool = False) -> None:
-        self._fh: IO[str] = Path(path).open("w", encoding="utf-8", buffering=1)
+        self._fh: IO[bytes] = Path(path).open("wb", buffering=0)
         self._formats: dict[tuple[int, str], str] = {}
-        self._fh.write(POSITIONS_HEADER + (",tracked" if tracked else "") + "\n")
+        self._write_all((POSITIONS_HEADER + (",tracked" if tracked else "") + os.linesep).encode())
 
-    def write(self, t: float, solution: Solution, tracked: bool | None = None) -> None:
-        """The frame's rows, in one write and flush (one ``%`` over the frame: as the per-value
-        f-string formats, in a single call)."""
-        tail = "\n" if tracked is None else f",{int(tracked)}\n"
-        flags = solution.flags.tolist()
+    def write(self, t: float, solution: Solution, tracked: bool | None = None,
+              rows: tuple[list, list, list] | None = None) -> None:
+        """The frame's rows, in one write (one ``%`` over the frame, with the time formatted
+        once and the node numbers in the format: as the per-value f-string formats). ``rows``:
+        the solution's positions, covariances and flags as lists (``tolist()``), when the
+        caller has them already."""
+        tail = os.linesep if tracked is None else f",{int(tracked)}{os.linesep}"
+        positions, covariances, flags = rows if rows is not None else (
+            solution.positions.tolist(), solution.covariances.tolist(), solution.flags.tolist())
         fmt = self._formats.get((len(flags), tail))
         if fmt is None:
-            fmt = self._formats[(len(flags), tail)] = (_ROW + tail) * len(flags)
-        values: list[float] = []
-        for k, ((x, y), ((cxx, cxy), (_, cyy)), f) in enumerate(zip(solution.positions.tolist(),
-                                                                      solution.covariances.tolist(), flags,
-                                                                      strict=True)):
-            values += (t, k, x, y, cxx, cxy, cyy, int(f))
-        self._fh.write(fmt % tuple(values))
-        self._fh.flush()
+            fmt = self._formats[(len(flags), tail)] = "".join(_ROW_OF % k + tail for k in range(len(flags)))
+        values: list[object] = []
+        add = values.extend
+        stamp = f"{t:.6f}"
+        for (x, y), ((cxx, cxy), (_, cyy)), f in zip(positions, covariances, flags, strict=True):
+            add((stamp, x, y, cxx, cxy, cyy, int(f)))
+        self._write_all((fmt % tuple(values)).encode())
+
+    def _write_all(self, data: bytes) -> None:
+        done = self._fh.write(data) or 0
+        while done < len(data):  # a raw write may take less than it was given
+            done += self._fh.write(data[done:]) or 0
 
     def close(self) -> None:
         self._fh.close()
@@ -163,6 +175,8 @@ class Bridge:
         """``start`` reads every link from one ``LinkHub`` thread (False: a reader and a heartbeat
         thread per link)."""
         self._gcs_next = [0.0] * len(self.gcs_links)
+        self._gcs_due = 0.0
+        """The earliest of ``_gcs_next``: no ground station is due before it."""
         self.listeners: list[Callable[[Frame, Solution], None]] = []
         self.last_solution: Solution | None = None
         self.last_frame: Frame | None = None
@@ -176,6 +190,21 @@ class Bridge:
             self.tracker = Tracker(self.network, replace(config.tracking, sigma_m=config.sigma_m), self.correct,
                                    config.static_nodes)
         self._next_publish: float | None = None
+        self._network_heights = self.network.heights()
+        self._network_sigmas = self.network.height_sigmas()
+        self._live_vehicles = [(v.node, v.takeoff_height_m, v.height_sigma_m, self.vehicle_links[v.node].latest,
+                                v.system_id) for v in config.vehicles if v.height_source == "vehicle"]
+        """Per vehicle with a live height: node, take-off height, its sigma, its link's ``latest``, system id."""
+        live_nodes = {v[0] for v in self._live_vehicles}
+        self._fixed_unknown = {k for k, h in enumerate(self._network_heights)
+                               if k not in live_nodes and not math.isfinite(h)}
+        """Nodes whose network height is not finite (and never live): their ranges are always left out."""
+        self._senders = [(v.node, self.vehicle_links[v.node], self.vehicle_states[v.node], v.system_id,
+                          *frame_pose_payload(v.profile, v.message, config.heading_rad, config.z_variance_m2))
+                         for v in config.vehicles]
+        """Per vehicle: node, link, state, system id, pose message and its payload packer."""
+        self._rows_of: Solution | None = None
+        self._rows: tuple[list, list, list] = ([], [], [])
 
     def start(self) -> Bridge:
         """Start reading the links (one ``LinkHub`` thread for all, with their heartbeats); everything
@@ -203,7 +232,9 @@ class Bridge:
 
     def tick(self, now: float) -> list[tuple[Frame, Solution]]:
         """Close frames due by ``now`` on the range clock (live sources, when ranges pause)."""
-        done = [(f, self.handle_frame(f)) for f in self.assembler.advance(now - self.config.staleness_s)]
+        due = self.assembler.next_t
+        t = now - self.config.staleness_s
+        done = [] if due is None or t < due else [(f, self.handle_frame(f)) for f in self.assembler.advance(t)]
         if self.tracker is not None:
             self.publish_tracked(now)
         return done
@@ -220,30 +251,41 @@ class Bridge:
 
     def _heights_now(self) -> tuple[list[float], list[float], set[int], list[float]]:
         """``node_heights`` and each node's climb rate (m/s, up; 0 unless live)."""
-        heights, sigmas = self.network.heights(), self.network.height_sigmas()
+        heights, sigmas, unknown, rates = self._heights_unknown()
+        return heights, sigmas, unknown[1], rates
+
+    def _heights_unknown(self) -> tuple[list[float], list[float], tuple[set[int], set[int]], list[float]]:
+        """``_heights_now`` with the nodes whose height is unknown (not finite), as
+        (unknown, live) in the heights' tuple."""
+        heights, sigmas = self._network_heights.copy(), self._network_sigmas.copy()
         rates = [0.0] * len(heights)
-        live = set()
+        live: set[int] = set()
+        unknown: set[int] = set()
+        isfinite = math.isfinite
         now = time.time()
-        for v in self.config.vehicles:
-            if v.height_source != "vehicle":
-                continue
-            base = v.takeoff_height_m if v.takeoff_height_m is not None else heights[v.node]
-            sigmas[v.node] = v.height_sigma_m
-            lpn = self.vehicle_links[v.node].latest(v.system_id, "LOCAL_POSITION_NED")
+        for node, takeoff, height_sigma, latest, system_id in self._live_vehicles:
+            base = takeoff if takeoff is not None else heights[node]
+            sigmas[node] = height_sigma
+            lpn = latest(system_id, "LOCAL_POSITION_NED")
             if lpn is None:
-                heights[v.node] = base
+                heights[node] = base
+                if not isfinite(base):
+                    unknown.add(node)
                 continue
             z, vz = float(lpn.z), float(lpn.vz)
             age = now - float(getattr(lpn, "_timestamp", now))
-            if not (age <= LIVE_HEIGHT_TIMEOUT_S and math.isfinite(z)):
-                heights[v.node] = math.nan
+            if not (age <= LIVE_HEIGHT_TIMEOUT_S and isfinite(z)):
+                heights[node] = math.nan
+                unknown.add(node)
                 continue
-            if not math.isfinite(vz):
+            if not isfinite(vz):
                 vz = 0.0
-            heights[v.node] = base - z - vz * min(max(age, 0.0), LIVE_HEIGHT_CARRY_S)
-            rates[v.node] = -vz if age < LIVE_HEIGHT_CARRY_S else 0.0
-            live.add(v.node)
-        return heights, sigmas, live, rates
+            h = heights[node] = base - z - vz * min(max(age, 0.0), LIVE_HEIGHT_CARRY_S)
+            rates[node] = -vz if age < LIVE_HEIGHT_CARRY_S else 0.0
+            live.add(node)
+            if not isfinite(h):
+                unknown.add(node)
+        return heights, sigmas, (unknown, live), rates
 
     @cached_property
     def _edge_counts(self) -> dict[Pair, int]:
@@ -256,39 +298,57 @@ class Bridge:
         factor on its network sigma for the device pairs that really ranged it in this frame
         (a PANS tag ranges at most four anchors, so a pair the network could range from both
         ends may have been ranged from one: sqrt(network count / frame count))."""
+        return self._frame_ages(frame), self._frame_scale(frame)
+
+    def _frame_ages(self, frame: Frame) -> dict[Pair, float]:
+        """``_frame_edges``' ages."""
         lag = time.monotonic() - frame.t
         lag = lag if 0.0 <= lag <= self.config.staleness_s + self.config.period_s else 0.0
-        sums: dict[Pair, list[float]] = {}
-        for key, age in frame.ages.items():
-            edge = self.assembler.edge(key)
-            if edge is not None:
-                acc = sums.setdefault(edge, [0.0, 0])
-                acc[0] += age
-                acc[1] += 1
+        return {e: lag + age for e, age in self.assembler.node_ages(frame).items()}
+
+    def _frame_scale(self, frame: Frame) -> dict[Pair, float]:
+        """``_frame_edges``' sigma factors (only of the pairs ranged fewer times than the network can)."""
         counts = self._edge_counts
-        ages = {e: lag + total / n for e, (total, n) in sums.items()}
-        scale = {e: math.sqrt(counts[e] / n) for e, (_, n) in sums.items() if counts.get(e, n) > n}
-        return ages, scale
+        return {e: math.sqrt(counts[e] / n) for e, n in self.assembler.node_counts(frame).items()
+                if counts.get(e, n) > n}
 
     def horizontal(self, edges: dict[Pair, float], frame: Frame | None = None) -> HorizontalRanges:
         """A frame's slant ranges reduced to horizontal with the nodes' heights now, or with
         ``frame`` at each range's own time (a climbing vehicle's height moved since) and with
         each edge's sigma for the device pairs that ranged it; the ranges of a vehicle whose
-        height is unknown (stale telemetry) are left out."""
-        heights, sigmas, live, rates = self._heights_now()
+        height is unknown (stale telemetry) are left out. The ranges' ages are worked out only
+        when a node climbs (``horizontal_ranges`` uses them only then)."""
+        heights, sigmas, (unknown, live), rates = self._heights_unknown()
+        stats = self.stats
+        counted = stats.live_heights
         for node in live:
-            self.stats.live_heights[node] = self.stats.live_heights.get(node, 0) + 1
-        unknown = {k for k, h in enumerate(heights) if not math.isfinite(h)}
-        for node in unknown:
-            self.stats.stale_heights[node] = self.stats.stale_heights.get(node, 0) + 1
+            counted[node] = counted.get(node, 0) + 1
+        if self._fixed_unknown:
+            unknown |= self._fixed_unknown
         if unknown:
+            unknown = set(sorted(unknown))  # the order the per-node comprehension made (stats order)
+            counted = stats.stale_heights
+            for node in unknown:
+                counted[node] = counted.get(node, 0) + 1
             edges = {e: d for e, d in edges.items() if e[0] not in unknown and e[1] not in unknown}
             heights = [0.0 if k in unknown else h for k, h in enumerate(heights)]
-        ages, scale = self._frame_edges(frame) if frame is not None else (None, {})
-        edge_sigma = {e: self.pair_sigma.get(e, self.config.sigma_m) * scale.get(e, 1.0) for e in edges}
+        ages, scale = None, None
+        if frame is not None:
+            scale = self._frame_scale(frame)
+            if any(rates):
+                ages = self._frame_ages(frame)
+        pair_sigma = self.pair_sigma
+        if not scale and edges.keys() <= pair_sigma.keys():
+            edge_sigma: Mapping[Pair, float] = pair_sigma  # the same values, looked up per edge
+        else:
+            scale = scale or {}
+            sigma_m = self.config.sigma_m
+            edge_sigma = {e: pair_sigma.get(e, sigma_m) * scale.get(e, 1.0) for e in edges}
         flat = horizontal_ranges(edges, heights, sigmas, edge_sigma, rates, ages)
-        for e in flat.inconsistent:
-            self.stats.inconsistent[e] = self.stats.inconsistent.get(e, 0) + 1
+        if flat.inconsistent:
+            counted = stats.inconsistent
+            for e in flat.inconsistent:
+                counted[e] = counted.get(e, 0) + 1
         self._unknown_heights = unknown
         return flat
 
@@ -296,59 +356,86 @@ class Bridge:
         return self.localizer.solve(flat.ranges, sigma=flat.sigmas)
 
     def handle_frame(self, frame: Frame) -> Solution:
-        self.stats.frames += 1
+        stats = self.stats
+        stats.frames += 1
         edges = self.assembler.node_ranges(frame, self.correct)
         solution = self._solve(self.horizontal(edges, frame))
-        if self.stats.flags is not None:
-            self.stats.flags.add(solution.flags, solution.positions)
+        if stats.flags is not None:
+            if self._all_good(solution):
+                stats.flags.frames += 1  # FlagCounts.add of a frame with every node good
+            else:
+                stats.flags.add(solution.flags, solution.positions)
             for node in self._unknown_heights:
-                self.stats.flags.count(node, "HEIGHT_STALE")
+                stats.flags.count(node, "HEIGHT_STALE")
         if solution.success:
-            self.stats.solved += 1
+            stats.solved += 1
             self._solved_times.append(frame.t)
-            del self._solved_times[:-50]
+            if len(self._solved_times) > 50:
+                del self._solved_times[:-50]
         else:
-            self.stats.dropped += 1
+            stats.dropped += 1
         self.last_frame, self.last_solution = frame, solution
         if self.tracker is None or self.track_frame(frame, solution):
             self.publish(solution)
         self.publish_ground(frame, solution)
         if self.positions is not None and self.tracker is None:  # the tracker's are in track_frame, publish_tracked
-            self.positions.write(frame.t, solution)
+            self.positions.write(frame.t, solution, rows=self._rows_for(solution))
         for listener in self.listeners:
             listener(frame, solution)
         return solution
 
+    def _rows_for(self, solution: Solution) -> tuple[list, list, list]:
+        """``solution``'s positions, covariances and flags as lists (``tolist()``), once a frame
+        for the flag counts, the poses and the positions file."""
+        if self._rows_of is not solution:
+            self._rows = (solution.positions.tolist(), solution.covariances.tolist(), solution.flags.tolist())
+            self._rows_of = solution
+        return self._rows
+
+    def _all_good(self, solution: Solution) -> bool:
+        """Every node located (finite x and y) and unflagged."""
+        positions, _, flags = self._rows_for(solution)
+        if any(flags):
+            return False
+        isfinite = math.isfinite
+        for x, y in positions:
+            if not (isfinite(x) and isfinite(y)):
+                return False
+        return True
+
     def publish(self, solution: Solution) -> None:
         """Each vehicle's pose (``good`` nodes only, with a fresh ATTITUDE); the frame's rows are
-        read from numpy once for all vehicles, and the poses carry one time stamp."""
+        read from numpy once for all vehicles (``_rows_for``), each pose is packed from its rows in
+        one step (``frame_pose_payload``), and the poses carry one time stamp."""
         cfg = self.config
         reset = self.localizer.resets
-        positions, covariances = solution.positions.tolist(), solution.covariances.tolist()
-        flags = solution.flags.tolist()
+        positions, covariances, flags = self._rows_for(solution)
+        success = solution.success
         isfinite = math.isfinite
         time_usec = int(time.time() * 1e6)
-        for v in cfg.vehicles:
-            link = self.vehicle_links[v.node]
-            if not (solution.success and flags[v.node] == 0 and isfinite(positions[v.node][0])
-                    and isfinite(positions[v.node][1])):  # Solution.good_mask
-                self._withhold(v.node, "unlocated or flagged")
+        now = time.monotonic()
+        vehicle_z = cfg.z_source == "vehicle"
+        sent = self.stats.sent
+        for node, link, state, system_id, message, payload in self._senders:
+            xy = positions[node]
+            if not (success and flags[node] == 0 and isfinite(xy[0]) and isfinite(xy[1])):  # Solution.good_mask
+                self._withhold(node, "unlocated or flagged")
                 continue
-            attitude = self.vehicle_states[v.node].attitude_rpy(ATTITUDE_MAX_AGE_S)
-            if attitude is None:  # never a made-up attitude: the EKF would take its yaw
-                self._withhold(v.node, "no ATTITUDE")
+            attitude = state.attitude  # VehicleState.attitude_rpy(ATTITUDE_MAX_AGE_S), on the frame's clock
+            arrived = state.arrived.get("ATTITUDE")
+            if attitude is None or arrived is None or now - arrived > ATTITUDE_MAX_AGE_S:
+                self._withhold(node, "no ATTITUDE")  # never a made-up attitude: the EKF would take its yaw
                 continue
             z_up = cfg.z_m
-            if cfg.z_source == "vehicle":
-                lpn = link.latest(v.system_id, "LOCAL_POSITION_NED")
+            if vehicle_z:
+                lpn = link.latest(system_id, "LOCAL_POSITION_NED")
                 if lpn is None:
-                    self._withhold(v.node, "no LOCAL_POSITION_NED")
+                    self._withhold(node, "no LOCAL_POSITION_NED")
                     continue
                 z_up = -float(lpn.z)
-            pose = pose_of_row(positions[v.node], covariances[v.node], cfg.heading_rad, z_up, cfg.z_variance_m2,
-                               attitude, reset)
-            if link.send_payload(*pose_payload(pose, v.profile, v.message, time_usec)):
-                self.stats.sent[v.node] = self.stats.sent.get(v.node, 0) + 1
+            rpy = (float(attitude.roll), float(attitude.pitch), float(attitude.yaw))
+            if link.send_payload(message, payload(xy, covariances[node], z_up, rpy, reset, time_usec)):
+                sent[node] = sent.get(node, 0) + 1
 
     def _withhold(self, node: int, why: str) -> None:
         self.stats.withheld[node] = self.stats.withheld.get(node, 0) + 1
@@ -449,6 +536,8 @@ class Bridge:
         if not self.gcs_links:
             return
         now = time.monotonic()
+        if now < self._gcs_due:
+            return
         health = None
         for i, (link, station) in enumerate(zip(self.gcs_links, self.config.ground_stations, strict=True)):
             if now < self._gcs_next[i]:
@@ -457,6 +546,7 @@ class Bridge:
             health = health or self.health()
             for message, payload in ground_station_payloads(solution, frame.t, health):
                 link.send_payload(message, payload)
+        self._gcs_due = min(self._gcs_next)
 
     def run(self, should_stop: Callable[[], bool], duration_s: float | None = None,
             timeout_s: float = 0.05) -> BridgeStats:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 
-from uwb2mav.ble.dwm1001 import decode_location_data
+from uwb2mav.ble.dwm1001 import decode_location_data, decode_ranges
 from uwb2mav.errors import CodecError, TruncatedNotification
 from uwb2mav.network import Network
 from uwb2mav.ranges import Notification, Range
@@ -40,14 +40,25 @@ class NotificationDecoder:
         self.unknown_tags: dict[str, int] = {}
 
     def decode(self, note: Notification) -> list[Range]:
-        tag_uwb = self._tag_uwb.get(note.tag_ble)
+        """The ranges of one notification (a distances-mode value in one step, ``decode_ranges``;
+        every other value through ``decode_location_data``)."""
+        t, _, tag_ble, payload = note
+        tag_uwb = self._tag_uwb.get(tag_ble)
         if tag_uwb is None:
-            self.unknown_tags[note.tag_ble] = self.unknown_tags.get(note.tag_ble, 0) + 1
+            self.unknown_tags[tag_ble] = self.unknown_tags.get(tag_ble, 0) + 1
             return []
-        stats = self.stats[note.tag_ble]
-        gap = stats.arrival(note.t_mono)
+        stats = self.stats[tag_ble]
+        gap = stats.arrival(t)
         if gap is not None:
-            log.info("tag %s: %.2f s gap in notifications", note.tag_ble, gap)
+            log.info("tag %s: %.2f s gap in notifications", tag_ble, gap)
+        ranges = decode_ranges(payload, t, tag_uwb)
+        if ranges is not None:
+            self._empty_run[tag_ble] = 0
+            return ranges
+        return self._decode_other(note, stats, tag_uwb)
+
+    def _decode_other(self, note: Notification, stats: TagStats, tag_uwb: int) -> list[Range]:
+        """``decode`` of a value ``decode_ranges`` leaves: errors, empty and position values."""
         try:
             data = decode_location_data(note.payload)
         except TruncatedNotification as exc:

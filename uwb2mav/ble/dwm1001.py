@@ -21,6 +21,7 @@ from enum import IntEnum
 from typing import NamedTuple
 
 from uwb2mav.errors import CodecError, TruncatedNotification
+from uwb2mav.ranges import Range
 
 NETWORK_NODE_SERVICE_UUID = "680c21d9-c946-4c1f-9c11-baa1c21329e7"
 OPERATION_MODE_UUID = "3f0afd88-7770-46b0-b5e7-9fc099598964"
@@ -175,6 +176,39 @@ def _block_decoder(count: int) -> Callable[[bytes | bytearray | memoryview, int,
 
 
 _BLOCK_DECODERS = [_block_decoder(n) for n in range(1, MAX_DISTANCES + 1)]
+
+
+def _ranges_decoder(count: int) -> Callable[[bytes | bytearray | memoryview, float, int], list[Range] | None]:
+    """A decoder of a whole distances-mode value (type 1) of ``count`` entries straight into
+    ``Range`` rows, unrolled as ``_block_decoder``'s; None for any other value."""
+    names = [(f"a{k}", f"d{k}", f"q{k}") for k in range(count)]
+    unpacked = ", ".join(n for row in names for n in row)
+    rows = ", ".join(f"new(Range, (t, tag, {a}, {d} / 1000.0, {q}))" for a, d, q in names)
+    src = (
+        f"def decode(payload, t, tag):\n"
+        f"    if payload[0] != 1 or payload[1] != {count}:\n"
+        f"        return None\n"
+        f"    {unpacked}, = unpack(payload, 2)\n"
+        f"    if {' or '.join(f'{d} < 0' for _, d, _ in names)}:\n"
+        f"        return None\n"
+        f"    return [{rows}]\n"
+    )
+    scope = {"unpack": _DISTANCE_BLOCKS[count].unpack_from, "new": _new, "Range": Range}
+    exec(src, scope)  # noqa: S102 - generated from the fixed template above
+    return scope["decode"]  # type: ignore[no-any-return]
+
+
+_RANGES_BY_SIZE = {2 + _DISTANCE_SIZE * n: _ranges_decoder(n) for n in range(1, MAX_DISTANCES + 1)}
+
+
+def decode_ranges(payload: bytes | bytearray | memoryview, t: float, tag: int) -> list[Range] | None:
+    """The ranges of a well-formed distances-mode value (type 1, 1 to ``MAX_DISTANCES`` entries,
+    no negative distance) as ``Range(t, tag, anchor, metres, quality)`` rows, in the value's
+    order: the rows ``decode_location_data``'s columns give, in one step. None for every other
+    value (empty, with a position, truncated, trailing bytes, a negative distance): those go
+    through ``decode_location_data``, which says what is wrong."""
+    decode = _RANGES_BY_SIZE.get(len(payload))
+    return None if decode is None else decode(payload, t, tag)
 
 
 def _generic_block(payload: bytes | bytearray | memoryview, offset: int, count: int,

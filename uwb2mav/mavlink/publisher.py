@@ -34,6 +34,7 @@ import functools
 import math
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -187,6 +188,57 @@ _NO_TWIST = struct.pack("<6f", *[float("nan")] * 6)
 _NO_TWIST_COV = _COV21.pack(float("nan"), *[0.0] * 20)
 """Velocity covariance of a pose without velocity: NaN first (unknown), zeros."""
 assert _ODOMETRY_HEAD.size + len(_NO_TWIST) + 2 * _COV21.size + _ODOMETRY_TAIL.size == ODOMETRY.size
+
+
+_POSE_COV21 = "2f16xf16xf12xf8xf4xf"
+"""The pose covariance of a frame pose (``pose_of_row``) as struct codes: its only entries that
+are not always zero are 0, 1 and 6 (x and y), 11 (z) and 15, 18 and 20 (attitude); a float32
+zero is four zero bytes, so the others are pad bytes."""
+_ODOMETRY_FRAME_POSE = struct.Struct(f"<Qfff4f6f{_POSE_COV21}f80xBBBBb")
+"""ODOMETRY of a pose without velocity: time, position, quaternion, the NaN twist, the pose
+covariance, the velocity covariance (NaN, then zeros), frame ids, reset counter, estimator, quality."""
+_VPE_FRAME_POSE = struct.Struct(f"<Qffffff{_POSE_COV21}B")
+assert _ODOMETRY_FRAME_POSE.size == ODOMETRY.size and _VPE_FRAME_POSE.size == VISION_POSITION_ESTIMATE.size
+
+FramePosePayload = Callable[[list[float], list[list[float]], float, tuple[float, float, float], int, int], bytes]
+"""``(xy, cov_xy, z_up, attitude, reset_counter, time_usec) -> payload`` (``frame_pose_payload``)."""
+
+
+def frame_pose_payload(profile: str, message: str, heading_rad: float, z_variance: float,
+                       ) -> tuple[Message, FramePosePayload]:
+    """The message a vehicle of ``profile`` gets for a frame pose, and a packer of its payload
+    straight from a node's rows of ``Solution.positions`` and ``Solution.covariances`` (as lists):
+    ``pose_payload(pose_of_row(xy, cov_xy, heading_rad, z_up, z_variance, attitude, reset_counter),
+    profile, message, time_usec)``, the same bytes, in one struct call and without the Pose."""
+    a, b, c, d = _rotation(heading_rad)
+    att = ATTITUDE_VARIANCE
+    nan = math.nan
+    if profile == "ardupilot" and message == "vision_position_estimate":
+        vpe = _VPE_FRAME_POSE.pack
+
+        def vpe_payload(xy: list[float], cov_xy: list[list[float]], z_up: float,
+                        attitude: tuple[float, float, float], reset_counter: int, time_usec: int) -> bytes:
+            x, y = xy
+            (sxx, sxy), (syx, syy) = cov_xy
+            ax, ay = a * sxx + b * syx, a * sxy + b * syy
+            return vpe(time_usec, a * x + b * y, c * x + d * y, -float(z_up), *attitude, ax * a + ay * b,
+                       ax * c + ay * d, (c * sxx + d * syx) * c + (c * sxy + d * syy) * d, z_variance, att, att, att,
+                       reset_counter % 256)
+        return VISION_POSITION_ESTIMATE, vpe_payload
+    odometry = _ODOMETRY_FRAME_POSE.pack
+    local, body = mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_BODY_FRD
+    vision = mavlink.MAV_ESTIMATOR_TYPE_VISION
+
+    def odometry_payload(xy: list[float], cov_xy: list[list[float]], z_up: float,
+                         attitude: tuple[float, float, float], reset_counter: int, time_usec: int) -> bytes:
+        x, y = xy
+        (sxx, sxy), (syx, syy) = cov_xy
+        ax, ay = a * sxx + b * syx, a * sxy + b * syy
+        return odometry(time_usec, a * x + b * y, c * x + d * y, -float(z_up), *euler_to_quaternion(*attitude),
+                        nan, nan, nan, nan, nan, nan, ax * a + ay * b, ax * c + ay * d,
+                        (c * sxx + d * syx) * c + (c * sxy + d * syy) * d, z_variance, att, att, att, nan,
+                        local, body, reset_counter % 256, vision, 100)
+    return ODOMETRY, odometry_payload
 
 
 def vision_position_estimate(mav: Any, pose: Pose, time_usec: int) -> Any:

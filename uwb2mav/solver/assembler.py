@@ -43,6 +43,8 @@ class FrameAssembler:
         self._next_t: float | None = None
         self._index = 0
         self._pairs: dict[DevicePair, Pair | None] = {}
+        self._counted: tuple[Frame, dict[Pair, int]] | None = None
+        """The last frame given to ``node_ranges`` and its device pairs per node pair."""
         self.unknown_pairs = 0
         self.late_ranges = 0
 
@@ -51,6 +53,12 @@ class FrameAssembler:
         if pair not in self._pairs:
             self._pairs[pair] = self.network.edge(*pair)
         return self._pairs[pair]
+
+    @property
+    def next_t(self) -> float | None:
+        """When the next frame closes (range clock, seconds; None before the first range):
+        ``advance`` to an earlier time closes none."""
+        return self._next_t
 
     def push(self, r: Range) -> list[Frame]:
         """Add one range; return the frames that closed before it."""
@@ -120,24 +128,53 @@ class FrameAssembler:
         """Per node pair of ``frame``, how many device pairs ranged it (1 or 2 for compound
         nodes: a PANS tag ranges at most four anchors, so a pair the network could range from
         both ends may have been ranged from one). The frame's averaged distance has standard
-        deviation sigma / sqrt(count) for one range's sigma."""
+        deviation sigma / sqrt(count) for one range's sigma. The counts of the frame last given
+        to ``node_ranges`` are the ones it made on its way (the same dict: read it, do not change it)."""
+        if self._counted is not None and self._counted[0] is frame:
+            return self._counted[1]
         counts: dict[Pair, int] = {}
+        pairs = self._pairs
         for key in frame.ranges:
-            edge = self.edge(key)
+            edge = pairs[key] if key in pairs else self.edge(key)
             if edge is not None:
                 counts[edge] = counts.get(edge, 0) + 1
         return counts
 
-    def node_ranges(self, frame: Frame, correct: Callable[[int, int, float], float] | None = None) -> dict[Pair, float]:
-        """Node-pair distances of a frame, each device pair corrected by ``correct``
-        (tag, anchor, metres) -> metres; several device pairs on one node pair are averaged."""
-        sums: dict[Pair, list[float]] = {}
-        for (tag, anchor), d in frame.ranges.items():
-            edge = self.edge((tag, anchor))
+    def node_ages(self, frame: Frame) -> dict[Pair, float]:
+        """Per node pair of ``frame``, the mean age (seconds at the frame's time) of the device
+        pairs that ranged it (``Frame.ages``, in its order)."""
+        sums: dict[Pair, float] = {}
+        counts: dict[Pair, int] = {}
+        pairs = self._pairs
+        for key, age in frame.ages.items():
+            edge = pairs[key] if key in pairs else self.edge(key)
             if edge is None:
                 continue
-            value = correct(tag, anchor, d) if correct is not None else d
-            acc = sums.setdefault(edge, [0.0, 0])
-            acc[0] += value
-            acc[1] += 1
-        return {edge: total / n for edge, (total, n) in sums.items()}
+            if edge in sums:
+                sums[edge] += age
+                counts[edge] += 1
+            else:
+                sums[edge] = 0.0 + age
+                counts[edge] = 1
+        return {edge: total / counts[edge] for edge, total in sums.items()}
+
+    def node_ranges(self, frame: Frame, correct: Callable[[int, int, float], float] | None = None) -> dict[Pair, float]:
+        """Node-pair distances of a frame, each device pair corrected by ``correct``
+        (tag, anchor, metres) -> metres; several device pairs on one node pair are averaged
+        (summed in the frame's order, then divided by their count)."""
+        sums: dict[Pair, float] = {}
+        counts: dict[Pair, int] = {}
+        pairs = self._pairs
+        for key, d in frame.ranges.items():
+            edge = pairs[key] if key in pairs else self.edge(key)
+            if edge is None:
+                continue
+            value = correct(key[0], key[1], d) if correct is not None else d
+            if edge in sums:
+                sums[edge] += value
+                counts[edge] += 1
+            else:
+                sums[edge] = 0.0 + value
+                counts[edge] = 1
+        self._counted = (frame, counts)
+        return {edge: total / counts[edge] for edge, total in sums.items()}

@@ -79,22 +79,29 @@ def horizontal_ranges(ranges: Mapping[Pair, float], heights: Sequence[float], he
         raise LocalizationError(f"climb_rates: one per node ({n}), got {len(climb_rates)}")
     rates = list(climb_rates) if climb_rates is not None and ages and any(climb_rates) else None
     age_of = ages or {}
+    per_edge = isinstance(sigma, Mapping)
+    sqrt = math.sqrt
     out: dict[Pair, float] = {}
     sigmas: dict[Pair, float] = {}
     bad: list[Pair] = []
-    for (i, j), slant in ranges.items():
+    for e, slant in ranges.items():
+        i, j = e
         if not (0 <= i < n and 0 <= j < n):
             raise LocalizationError(f"ranges: pair ({i}, {j}) names a node outside 0..{n - 1}")
-        s_e = sigma[(i, j)] if isinstance(sigma, Mapping) else sigma
+        s_e = sigma[e] if per_edge else sigma  # type: ignore[index]
+        s_i, s_j = height_sigmas[i], height_sigmas[j]
         dz = heights[i] - heights[j]
         if rates is not None:
-            dz -= (rates[i] - rates[j]) * age_of.get((i, j), 0.0)
-        if dz == 0.0 and height_sigmas[i] == 0.0 and height_sigmas[j] == 0.0:
-            out[(i, j)], sigmas[(i, j)] = slant, s_e
+            dz -= (rates[i] - rates[j]) * age_of.get(e, 0.0)
+        if dz == 0.0 and s_i == 0.0 and s_j == 0.0:
+            out[e], sigmas[e] = slant, s_e
             continue
         if not slant >= abs(dz):  # also refuses NaN
-            bad.append((i, j))
+            bad.append(e)
             continue
-        out[(i, j)] = math.sqrt(slant * slant - dz * dz)
-        sigmas[(i, j)] = horizontal_sigma(slant, dz, s_e, height_sigmas[i] ** 2 + height_sigmas[j] ** 2)
+        h2 = slant * slant - dz * dz  # horizontal_sigma's, written out: the same operations
+        out[e] = sqrt(h2)
+        v = slant * slant * s_e * s_e + dz * dz * (s_i ** 2 + s_j ** 2)
+        root = sqrt(v)
+        sigmas[e] = sqrt(v / (root if root > h2 else h2))
     return HorizontalRanges(out, sigmas, tuple(sorted(bad)))
