@@ -8,10 +8,12 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from uwb2mav.errors import LocalizationError
 from uwb2mav.solver.flags import NodeFlag
-from uwb2mav.solver.heights import horizontal_ranges, horizontal_sigma
+from uwb2mav.solver.heights import HorizontalReducer, horizontal_ranges, horizontal_sigma
 
 from .conftest import EXAMPLES
 
@@ -440,3 +442,59 @@ def test_offline_path_reduces_with_the_network_heights(tmp_path) -> None:  # noq
         else:  # slant ranges taken as horizontal: the integrity test withholds what would be wrong
             assert good[:, 3:].mean() < 0.05, good.mean(axis=0)
             assert not (good & (err > 6 * np.r_[0.0, bound][None, :] + 0.05)).any()
+
+
+def _reference(ranges: dict, heights: list, height_sigmas: list, sigma: object, rates: list | None,
+               ages: dict | None) -> tuple[dict, dict, tuple]:
+    """The module docstring's reduction, edge by edge through ``horizontal_sigma``."""
+    out, sigmas, bad = {}, {}, []
+    climbing = rates is not None and ages and any(rates)
+    for (i, j), s in ranges.items():
+        s_e = sigma[(i, j)] if isinstance(sigma, dict) else sigma
+        dz = heights[i] - heights[j]
+        if climbing:
+            dz -= (rates[i] - rates[j]) * ages.get((i, j), 0.0)
+        if dz == 0.0 and height_sigmas[i] == 0.0 and height_sigmas[j] == 0.0:
+            out[(i, j)], sigmas[(i, j)] = s, s_e
+        elif not s >= abs(dz):
+            bad.append((i, j))
+        else:
+            out[(i, j)] = math.sqrt(s * s - dz * dz)
+            sigmas[(i, j)] = horizontal_sigma(s, dz, s_e, height_sigmas[i] ** 2 + height_sigmas[j] ** 2)
+    return out, sigmas, tuple(sorted(bad))
+
+
+def _same_floats(a: dict, b: dict) -> bool:
+    return list(a) == list(b) and all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in
+                                      zip(a.values(), b.values(), strict=True))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_the_reducer_and_horizontal_ranges_give_the_reference_floats_frame_after_frame(data: st.DataObject) -> None:
+    """HorizontalReducer keeps the height terms between frames: over a sequence of frames whose
+    heights, sigmas, climb rates and edge sets repeat or change, it and horizontal_ranges give
+    exactly the floats of the docstring's reduction (bit for bit, inconsistent edges included)."""
+    n = data.draw(st.integers(2, 5))
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    value = st.one_of(st.floats(0.01, 12.0), st.sampled_from([0.5, 1.5, math.nan, math.inf]))  # 0 divides by 0
+    heights_of = st.lists(st.sampled_from([0.0, -0.0, 0.5, 1.5, 4.0]), min_size=n, max_size=n)
+    sigmas_of = st.lists(st.sampled_from([0.0, 0.05, 0.1]), min_size=n, max_size=n)
+    reducer = HorizontalReducer()
+    heights, height_sigmas = data.draw(heights_of), data.draw(sigmas_of)
+    edges = data.draw(st.lists(st.sampled_from(pairs), min_size=1, unique=True))
+    for _ in range(data.draw(st.integers(1, 6))):
+        if data.draw(st.booleans()):
+            heights, height_sigmas = data.draw(heights_of), data.draw(sigmas_of)
+        if data.draw(st.booleans()):
+            edges = data.draw(st.lists(st.sampled_from(pairs), min_size=1, unique=True))
+        ranges = {e: data.draw(value) for e in edges}
+        sigma = data.draw(st.one_of(st.just(0.03), st.fixed_dictionaries({e: st.sampled_from([0.02, 0.03])
+                                                                          for e in edges})))
+        rates = data.draw(st.one_of(st.none(), st.lists(st.sampled_from([0.0, -0.0, 1.0]), min_size=n, max_size=n)))
+        ages = data.draw(st.one_of(st.none(), st.fixed_dictionaries({e: st.floats(0.0, 0.3) for e in edges})))
+        want = _reference(ranges, heights, height_sigmas, sigma, rates, ages)
+        for got in (reducer(ranges, heights, height_sigmas, sigma, rates, ages),
+                    horizontal_ranges(ranges, heights, height_sigmas, sigma, rates, ages)):
+            assert _same_floats(got.ranges, want[0]) and _same_floats(got.sigmas, want[1])
+            assert got.inconsistent == want[2]

@@ -12,6 +12,7 @@ network file's, or a vehicle's live LOCAL_POSITION_NED; see ``bridge_config``) b
 
 from __future__ import annotations
 
+import functools
 import gc
 import logging
 import math
@@ -21,7 +22,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 from uwb2mav.bridge_config import BridgeConfig
 from uwb2mav.io.offline import FlagCounts
@@ -38,7 +39,7 @@ from uwb2mav.mavlink.telemetry import (
 from uwb2mav.network import Pair
 from uwb2mav.ranges import Range
 from uwb2mav.solver.assembler import Frame, FrameAssembler
-from uwb2mav.solver.heights import HorizontalRanges, horizontal_ranges
+from uwb2mav.solver.heights import HorizontalRanges, HorizontalReducer
 from uwb2mav.solver.localization import Localizer, Solution
 from uwb2mav.solver.threads import single_thread
 from uwb2mav.solver.tracking import Tracker, TrackEstimate
@@ -108,22 +109,17 @@ class PositionsWriter:
 
     def write(self, t: float, solution: Solution, tracked: bool | None = None,
               rows: tuple[list, list, list] | None = None) -> None:
-        """The frame's rows, in one write (one ``%`` over the frame, with the time formatted
-        once and the node numbers in the format: as the per-value f-string formats). ``rows``:
-        the solution's positions, covariances and flags as lists (``tolist()``), when the
-        caller has them already."""
+        """The frame's rows, in one write: one ``%`` over the frame, with the time formatted once
+        and the node numbers in the format (as the per-value formats), its operands picked by a
+        function made once per node count (``_row_values``). ``rows``: the solution's positions,
+        covariances and flags as lists (``tolist()``), when the caller has them already."""
         tail = os.linesep if tracked is None else f",{int(tracked)}{os.linesep}"
         positions, covariances, flags = rows if rows is not None else (
             solution.positions.tolist(), solution.covariances.tolist(), solution.flags.tolist())
         fmt = self._formats.get((len(flags), tail))
         if fmt is None:
             fmt = self._formats[(len(flags), tail)] = "".join(_ROW_OF % k + tail for k in range(len(flags)))
-        values: list[object] = []
-        add = values.extend
-        stamp = f"{t:.6f}"
-        for (x, y), ((cxx, cxy), (_, cyy)), f in zip(positions, covariances, flags, strict=True):
-            add((stamp, x, y, cxx, cxy, cyy, int(f)))
-        self._write_all((fmt % tuple(values)).encode())
+        self._write_all((fmt % _row_values(len(flags))(f"{t:.6f}", positions, covariances, flags)).encode())
 
     def _write_all(self, data: bytes) -> None:
         done = self._fh.write(data) or 0
@@ -132,6 +128,17 @@ class PositionsWriter:
 
     def close(self) -> None:
         self._fh.close()
+
+
+@functools.cache
+def _row_values(n: int) -> Callable[[str, list, list, list], tuple]:
+    """For ``n`` nodes, the operands of ``PositionsWriter``'s frame format in one tuple display:
+    per node the time, x, y, cov_xx, cov_xy, cov_yy and the flags as an int."""
+    items = ", ".join(f"stamp, p[{k}][0], p[{k}][1], c[{k}][0][0], c[{k}][0][1], c[{k}][1][1], int(f[{k}])"
+                      for k in range(n))
+    scope: dict[str, Any] = {}
+    exec(f"def values(stamp, p, c, f):\n    return ({items},)\n", scope)  # noqa: S102 - from the fixed template
+    return scope["values"]  # type: ignore[no-any-return]
 
 
 class Bridge:
@@ -204,6 +211,10 @@ class Bridge:
                          for v in config.vehicles]
         """Per vehicle: node, link, state, system id, pose message and its payload packer."""
         self._rows_of: Solution | None = None
+        self._scale_of: dict[Pair, int] | None = None
+        self._reduce = HorizontalReducer()
+        """``horizontal_ranges``, with the height terms kept while the heights stay."""
+        self._scale: dict[Pair, float] = {}
         self._rows: tuple[list, list, list] = ([], [], [])
 
     def start(self) -> Bridge:
@@ -224,7 +235,9 @@ class Bridge:
     # --- the loop ----------------------------------------------------------------------
     def feed(self, ranges: list[Range]) -> list[tuple[Frame, Solution]]:
         """Push ranges through the pipeline; return the frames solved on the way."""
-        done = [(frame, self.handle_frame(frame)) for frame in self.assembler.push_all(ranges)]
+        done = []
+        for frame in self.assembler.push_all(ranges):
+            done.append((frame, self.handle_frame(frame)))
         if self.tracker is not None and ranges:
             self.publish_tracked(ranges[0].t)
             self.tracker.push(ranges)
@@ -246,17 +259,13 @@ class Bridge:
         carried forward to now with that message's vz for up to ``LIVE_HEIGHT_CARRY_S`` (its
         take-off height until the first one arrives; NaN when the latest is older than
         ``LIVE_HEIGHT_TIMEOUT_S``)."""
-        heights, sigmas, live, _ = self._heights_now()
+        heights, sigmas, (_, live), _ = self._heights_unknown()
         return heights, sigmas, live
 
-    def _heights_now(self) -> tuple[list[float], list[float], set[int], list[float]]:
-        """``node_heights`` and each node's climb rate (m/s, up; 0 unless live)."""
-        heights, sigmas, unknown, rates = self._heights_unknown()
-        return heights, sigmas, unknown[1], rates
-
     def _heights_unknown(self) -> tuple[list[float], list[float], tuple[set[int], set[int]], list[float]]:
-        """``_heights_now`` with the nodes whose height is unknown (not finite), as
-        (unknown, live) in the heights' tuple."""
+        """``node_heights`` with each node's climb rate (m/s, up; 0 unless live), and the nodes
+        whose height is unknown (not finite) beside the live ones: (heights, sigmas, (unknown,
+        live), rates)."""
         heights, sigmas = self._network_heights.copy(), self._network_sigmas.copy()
         rates = [0.0] * len(heights)
         live: set[int] = set()
@@ -291,26 +300,25 @@ class Bridge:
     def _edge_counts(self) -> dict[Pair, int]:
         return self.network.edge_counts()
 
-    def _frame_edges(self, frame: Frame) -> tuple[dict[Pair, float], dict[Pair, float]]:
-        """Per node pair of ``frame``: how long before now its range was measured (seconds: the
-        mean age of its device pairs at the frame's time, plus the time since the frame's time
-        when the range clock is this machine's monotonic clock, as for live sources), and the
-        factor on its network sigma for the device pairs that really ranged it in this frame
-        (a PANS tag ranges at most four anchors, so a pair the network could range from both
-        ends may have been ranged from one: sqrt(network count / frame count))."""
-        return self._frame_ages(frame), self._frame_scale(frame)
-
     def _frame_ages(self, frame: Frame) -> dict[Pair, float]:
-        """``_frame_edges``' ages."""
+        """Per node pair of ``frame``, how long before now its range was measured (seconds: the
+        mean age of its device pairs at the frame's time, plus the time since the frame's time
+        when the range clock is this machine's monotonic clock, as for live sources)."""
         lag = time.monotonic() - frame.t
         lag = lag if 0.0 <= lag <= self.config.staleness_s + self.config.period_s else 0.0
         return {e: lag + age for e, age in self.assembler.node_ages(frame).items()}
 
     def _frame_scale(self, frame: Frame) -> dict[Pair, float]:
-        """``_frame_edges``' sigma factors (only of the pairs ranged fewer times than the network can)."""
-        counts = self._edge_counts
-        return {e: math.sqrt(counts[e] / n) for e, n in self.assembler.node_counts(frame).items()
-                if counts.get(e, n) > n}
+        """Per node pair of ``frame`` ranged by fewer device pairs than the network can range it
+        with, the factor on its network sigma: sqrt(network count / frame count) (a PANS tag
+        ranges at most four anchors, so a pair the network could range from both ends may have
+        been ranged from one); worked out once per set of device pairs."""
+        ranged = self.assembler._counts_of(frame)
+        if ranged is not self._scale_of:
+            counts = self._edge_counts
+            self._scale = {e: math.sqrt(counts[e] / n) for e, n in ranged.items() if counts.get(e, n) > n}
+            self._scale_of = ranged
+        return self._scale
 
     def horizontal(self, edges: dict[Pair, float], frame: Frame | None = None) -> HorizontalRanges:
         """A frame's slant ranges reduced to horizontal with the nodes' heights now, or with
@@ -332,7 +340,7 @@ class Bridge:
                 counted[node] = counted.get(node, 0) + 1
             edges = {e: d for e, d in edges.items() if e[0] not in unknown and e[1] not in unknown}
             heights = [0.0 if k in unknown else h for k, h in enumerate(heights)]
-        ages, scale = None, None
+        ages, scale = None, {}
         if frame is not None:
             scale = self._frame_scale(frame)
             if any(rates):
@@ -341,10 +349,9 @@ class Bridge:
         if not scale and edges.keys() <= pair_sigma.keys():
             edge_sigma: Mapping[Pair, float] = pair_sigma  # the same values, looked up per edge
         else:
-            scale = scale or {}
             sigma_m = self.config.sigma_m
             edge_sigma = {e: pair_sigma.get(e, sigma_m) * scale.get(e, 1.0) for e in edges}
-        flat = horizontal_ranges(edges, heights, sigmas, edge_sigma, rates, ages)
+        flat = self._reduce(edges, heights, sigmas, edge_sigma, rates, ages)
         if flat.inconsistent:
             counted = stats.inconsistent
             for e in flat.inconsistent:
@@ -377,7 +384,8 @@ class Bridge:
         self.last_frame, self.last_solution = frame, solution
         if self.tracker is None or self.track_frame(frame, solution):
             self.publish(solution)
-        self.publish_ground(frame, solution)
+        if self.gcs_links and time.monotonic() >= self._gcs_due:
+            self.publish_ground(frame, solution)
         if self.positions is not None and self.tracker is None:  # the tracker's are in track_frame, publish_tracked
             self.positions.write(frame.t, solution, rows=self._rows_for(solution))
         for listener in self.listeners:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 
-from uwb2mav.ble.dwm1001 import decode_location_data, decode_ranges
+from uwb2mav.ble.dwm1001 import RANGES_BY_SIZE, decode_location_data
 from uwb2mav.errors import CodecError, TruncatedNotification
 from uwb2mav.network import Network
 from uwb2mav.ranges import Notification, Range
@@ -51,10 +51,12 @@ class NotificationDecoder:
         gap = stats.arrival(t)
         if gap is not None:
             log.info("tag %s: %.2f s gap in notifications", tag_ble, gap)
-        ranges = decode_ranges(payload, t, tag_uwb)
-        if ranges is not None:
-            self._empty_run[tag_ble] = 0
-            return ranges
+        fast = RANGES_BY_SIZE.get(len(payload))  # decode_ranges
+        if fast is not None:
+            ranges = fast(payload, t, tag_uwb)
+            if ranges is not None:
+                self._empty_run[tag_ble] = 0
+                return ranges
         return self._decode_other(note, stats, tag_uwb)
 
     def _decode_other(self, note: Notification, stats: TagStats, tag_uwb: int) -> list[Range]:

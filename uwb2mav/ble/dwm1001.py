@@ -198,7 +198,10 @@ def _ranges_decoder(count: int) -> Callable[[bytes | bytearray | memoryview, flo
     return scope["decode"]  # type: ignore[no-any-return]
 
 
-_RANGES_BY_SIZE = {2 + _DISTANCE_SIZE * n: _ranges_decoder(n) for n in range(1, MAX_DISTANCES + 1)}
+RANGES_BY_SIZE: dict[int, Callable[[bytes | bytearray | memoryview, float, int], list[Range] | None]] = {
+    2 + _DISTANCE_SIZE * n: _ranges_decoder(n) for n in range(1, MAX_DISTANCES + 1)}
+"""``decode_ranges`` by value size: the decoder of the distances-mode value of that size (each
+returns None for any other value of the size)."""
 
 
 def decode_ranges(payload: bytes | bytearray | memoryview, t: float, tag: int) -> list[Range] | None:
@@ -207,7 +210,7 @@ def decode_ranges(payload: bytes | bytearray | memoryview, t: float, tag: int) -
     order: the rows ``decode_location_data``'s columns give, in one step. None for every other
     value (empty, with a position, truncated, trailing bytes, a negative distance): those go
     through ``decode_location_data``, which says what is wrong."""
-    decode = _RANGES_BY_SIZE.get(len(payload))
+    decode = RANGES_BY_SIZE.get(len(payload))
     return None if decode is None else decode(payload, t, tag)
 
 

@@ -30,10 +30,12 @@ _CRC16 = struct.Struct("<H")
 class Message:
     """What ``pack_frame`` needs of a pymavlink message class: id, name, CRC_EXTRA, payload format."""
 
-    __slots__ = ("id", "name", "extra", "format", "size")
+    __slots__ = ("id", "id_low", "id_high", "name", "extra", "format", "size")
 
     def __init__(self, cls: Any) -> None:
         self.id: int = cls.id
+        self.id_low, self.id_high = cls.id & 0xFFFF, cls.id >> 16
+        """The message id's low 16 bits and its high byte, as the header carries them."""
         self.name: str = cls.msgname
         self.extra = bytes((cls.crc_extra,))
         self.format: struct.Struct = cls.unpacker
@@ -52,9 +54,8 @@ NAMED_VALUE_FLOAT = Message(mavlink.MAVLink_named_value_float_message)
 def pack_frame(message: Message, payload: bytes, seq: int, system: int, component: int) -> bytes:
     """The unsigned MAVLink 2 frame of ``payload`` (``message.format`` packed) as pymavlink's
     ``_pack`` makes it (``CRC`` must not be None)."""
-    body = payload.rstrip(b"\x00") or payload[:1]
-    msg_id = message.id
-    frame = _HEADER.pack(253, len(body), 0, 0, seq, system, component, msg_id & 0xFFFF, msg_id >> 16) + body
+    body = payload if payload and payload[-1] else payload.rstrip(b"\x00") or payload[:1]
+    frame = _HEADER.pack(253, len(body), 0, 0, seq, system, component, message.id_low, message.id_high) + body
     return frame + _CRC16.pack(CRC(message.extra, CRC(frame[1:], 0xFFFF)))  # type: ignore[misc]
 
 

@@ -228,7 +228,8 @@ class MavLink:
         """Send one message given as its packed payload (``frames``): the frame pymavlink's
         ``send`` would write, built by ``frames.pack_frame`` (by pymavlink on a signed link),
         with the link's sequence counted on as pymavlink counts it; a dead peer is counted, never
-        raised."""
+        raised. On a plain ``udpout`` link the frame goes to the socket's ``sendto`` as
+        ``mavudp.write`` would send it (which also drops a socket error), without the call."""
         with self._lock:
             mav = self.conn.mav
             try:
@@ -236,7 +237,15 @@ class MavLink:
                     buf = pymavlink_frame(mav, message, payload)
                 else:
                     buf = pack_frame(message, payload, mav.seq, mav.srcSystem, mav.srcComponent)
-                mav.file.write(buf)
+                out = mav.file
+                if out.__class__ is mavutil.mavudp and not out.udp_server and not out.broadcast \
+                        and out.destination_addr[0] == out.resolved_destination_addr:
+                    try:
+                        out.port.sendto(buf, out.destination_addr)
+                    except OSError:
+                        pass
+                else:
+                    out.write(buf)
             except OSError as exc:
                 self.stats.send_errors += 1
                 log.debug("%s: send failed: %s", self.name, exc)

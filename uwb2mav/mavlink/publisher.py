@@ -229,12 +229,20 @@ def frame_pose_payload(profile: str, message: str, heading_rad: float, z_varianc
     local, body = mavlink.MAV_FRAME_LOCAL_FRD, mavlink.MAV_FRAME_BODY_FRD
     vision = mavlink.MAV_ESTIMATOR_TYPE_VISION
 
+    cos, sin = math.cos, math.sin
+
     def odometry_payload(xy: list[float], cov_xy: list[list[float]], z_up: float,
                          attitude: tuple[float, float, float], reset_counter: int, time_usec: int) -> bytes:
         x, y = xy
         (sxx, sxy), (syx, syy) = cov_xy
         ax, ay = a * sxx + b * syx, a * sxy + b * syy
-        return odometry(time_usec, a * x + b * y, c * x + d * y, -float(z_up), *euler_to_quaternion(*attitude),
+        roll, pitch, yaw = attitude  # euler_to_quaternion, written out
+        cr, sr = cos(roll / 2), sin(roll / 2)
+        cp, sp = cos(pitch / 2), sin(pitch / 2)
+        cy, sy = cos(yaw / 2), sin(yaw / 2)
+        return odometry(time_usec, a * x + b * y, c * x + d * y, -float(z_up),
+                        cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                        cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
                         nan, nan, nan, nan, nan, nan, ax * a + ay * b, ax * c + ay * d,
                         (c * sxx + d * syx) * c + (c * sxy + d * syy) * d, z_variance, att, att, att, nan,
                         local, body, reset_counter % 256, vision, 100)

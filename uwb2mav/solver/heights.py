@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from uwb2mav.errors import LocalizationError
 from uwb2mav.network import Pair
 
-__all__ = ["HorizontalRanges", "horizontal_ranges", "horizontal_sigma"]
+__all__ = ["HorizontalRanges", "HorizontalReducer", "horizontal_ranges", "horizontal_sigma"]
 
 
 @dataclass(frozen=True)
@@ -105,3 +105,64 @@ def horizontal_ranges(ranges: Mapping[Pair, float], heights: Sequence[float], he
         root = sqrt(v)
         sigmas[e] = sqrt(v / (root if root > h2 else h2))
     return HorizontalRanges(out, sigmas, tuple(sorted(bad)))
+
+
+class HorizontalReducer:
+    """``horizontal_ranges`` for a stream of frames: while the heights and their sigmas stay
+    the same, no node climbs (no ``climb_rates``, or all zero) and the frame has the same edges
+    in the same order as the last, each edge's height terms (dz^2, dz^2 (s_i^2 + s_j^2), |dz|,
+    and whether it keeps its slant and sigma) are the last frame's, and only the terms of the
+    slant are worked out: the same operations on the same values, so the same floats."""
+
+    def __init__(self) -> None:
+        self._heights: tuple[float, ...] | None = None
+        self._sigmas: tuple[float, ...] = ()
+        self._keys: tuple[Pair, ...] = ()
+        self._terms: list[tuple[float, float, float, bool]] = []
+
+    def __call__(self, ranges: Mapping[Pair, float], heights: Sequence[float], height_sigmas: Sequence[float],
+                 sigma: float | Mapping[Pair, float], climb_rates: Sequence[float] | None = None,
+                 ages: Mapping[Pair, float] | None = None) -> HorizontalRanges:
+        if climb_rates is not None and (len(climb_rates) != len(heights) or ages and any(climb_rates)):
+            self._heights = None
+            return horizontal_ranges(ranges, heights, height_sigmas, sigma, climb_rates, ages)
+        keys, h, hs = tuple(ranges), tuple(heights), tuple(height_sigmas)
+        if keys != self._keys or h != self._heights or hs != self._sigmas:
+            self._terms = _height_terms(keys, h, hs)
+            self._keys, self._heights, self._sigmas = keys, h, hs
+        per_edge = isinstance(sigma, Mapping)
+        sqrt = math.sqrt
+        out: dict[Pair, float] = {}
+        sigmas: dict[Pair, float] = {}
+        bad: list[Pair] = []
+        for (e, slant), (dzdz, dz_var, dz_abs, same) in zip(ranges.items(), self._terms, strict=True):
+            s_e = sigma[e] if per_edge else sigma  # type: ignore[index]
+            if same:
+                out[e], sigmas[e] = slant, s_e
+                continue
+            if not slant >= dz_abs:  # also refuses NaN
+                bad.append(e)
+                continue
+            h2 = slant * slant - dzdz
+            out[e] = sqrt(h2)
+            v = slant * slant * s_e * s_e + dz_var
+            root = sqrt(v)
+            sigmas[e] = sqrt(v / (root if root > h2 else h2))
+        return HorizontalRanges(out, sigmas, tuple(sorted(bad)))
+
+
+def _height_terms(keys: tuple[Pair, ...], heights: tuple[float, ...],
+                  height_sigmas: tuple[float, ...]) -> list[tuple[float, float, float, bool]]:
+    """Per edge of ``keys``: dz^2, dz^2 (s_i^2 + s_j^2), |dz|, and True when dz and both sigmas
+    are zero (the slant and its sigma stay), as ``horizontal_ranges`` works them out."""
+    n = len(heights)
+    if len(height_sigmas) != n:
+        raise LocalizationError(f"height_sigmas: one per node ({n}), got {len(height_sigmas)}")
+    terms = []
+    for i, j in keys:
+        if not (0 <= i < n and 0 <= j < n):
+            raise LocalizationError(f"ranges: pair ({i}, {j}) names a node outside 0..{n - 1}")
+        s_i, s_j = height_sigmas[i], height_sigmas[j]
+        dz = heights[i] - heights[j]
+        terms.append((dz * dz, dz * dz * (s_i ** 2 + s_j ** 2), abs(dz), dz == 0.0 and s_i == 0.0 and s_j == 0.0))
+    return terms
