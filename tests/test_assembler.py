@@ -1,6 +1,8 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from uwb2mav.ranges import Range
 from uwb2mav.solver.assembler import FrameAssembler
@@ -58,3 +60,48 @@ def test_node_counts_say_which_pairs_were_ranged_from_one_end() -> None:
     frames += assembler.push(Range(0.45, tags[0], anchors[1], 3.0, 100))
     counts = assembler.node_counts(next(f for f in frames if abs(f.t - 0.3) < 1e-9))
     assert counts == {(0, 1): 2, (0, 2): 1}
+
+
+def _one_by_one(values: dict, network: object) -> tuple[dict, dict]:
+    """Per node pair the device pairs' values summed one by one from 0.0 in the dict's order, over
+    their count; and the counts."""
+    sums: dict = {}
+    for (tag, anchor), v in values.items():
+        edge = network.edge(tag, anchor)  # type: ignore[attr-defined]
+        if edge is not None:
+            acc = sums.setdefault(edge, [0.0, 0])
+            acc[0] += v
+            acc[1] += 1
+    return {e: total / n for e, (total, n) in sums.items()}, {e: n for e, (_, n) in sums.items()}
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.data())
+def test_the_folds_of_a_frame_are_the_sums_one_by_one_frame_after_frame(data: st.DataObject) -> None:
+    """node_ranges (with and without a correction), node_counts and node_ages, whose plans are made
+    once per set of device pairs, against summing each frame's device pairs one by one: the same
+    floats and dict order over frames whose device pairs come and go (unknown and co-located pairs
+    among them, ages in another order than the ranges)."""
+    from sitl.networks import compound_network
+    from uwb2mav.solver.assembler import Frame
+
+    net = compound_network(data.draw(st.integers(2, 5)))
+    tags = [next(d.uwb_address for d in n.devices if d.role == "tag") for n in net.nodes] + [0x9999]
+    anchors = [next(d.uwb_address for d in n.devices if d.role == "anchor") for n in net.nodes]
+    keys = [(t, a) for t in tags for a in anchors]
+    assembler = FrameAssembler(net)
+    value = st.floats(0.0, 50.0)
+    for index in range(data.draw(st.integers(1, 8))):
+        chosen = data.draw(st.lists(st.sampled_from(keys), unique=True))
+        ranges = {k: data.draw(value) for k in chosen}
+        order = data.draw(st.permutations(chosen)) if data.draw(st.booleans()) else chosen
+        ages = {k: data.draw(st.floats(0.0, 0.15)) for k in order}
+        frame = Frame(0.1 * index, index, ranges, ages)
+        want, counts = _one_by_one(ranges, net)
+        got = assembler.node_ranges(frame)
+        assert list(got.items()) == list(want.items())
+        assert assembler.node_counts(frame) == counts
+        assert list(assembler.node_ages(frame).items()) == list(_one_by_one(ages, net)[0].items())
+        corrected = assembler.node_ranges(frame, lambda tag, anchor, d: d * 1.001 - tag % 7 * 1e-3 + anchor % 3)
+        want = _one_by_one({(t, a): d * 1.001 - t % 7 * 1e-3 + a % 3 for (t, a), d in ranges.items()}, net)[0]
+        assert list(corrected.items()) == list(want.items())
