@@ -367,13 +367,6 @@ class Bridge:
         stats.frames += 1
         edges = self.assembler.node_ranges(frame, self.correct)
         solution = self._solve(self.horizontal(edges, frame))
-        if stats.flags is not None:
-            if self._all_good(solution):
-                stats.flags.frames += 1  # FlagCounts.add of a frame with every node good
-            else:
-                stats.flags.add(solution.flags, solution.positions)
-            for node in self._unknown_heights:
-                stats.flags.count(node, "HEIGHT_STALE")
         if solution.success:
             stats.solved += 1
             self._solved_times.append(frame.t)
@@ -384,6 +377,13 @@ class Bridge:
         self.last_frame, self.last_solution = frame, solution
         if self.tracker is None or self.track_frame(frame, solution):
             self.publish(solution)
+        if stats.flags is not None:  # after the poses went out (a node's withholding is counted once either way)
+            if self._all_good(solution):
+                stats.flags.frames += 1  # FlagCounts.add of a frame with every node good
+            else:
+                stats.flags.add(solution.flags, solution.positions)
+            for node in self._unknown_heights:
+                stats.flags.count(node, "HEIGHT_STALE")
         if self.gcs_links and time.monotonic() >= self._gcs_due:
             self.publish_ground(frame, solution)
         if self.positions is not None and self.tracker is None:  # the tracker's are in track_frame, publish_tracked
