@@ -11,7 +11,8 @@ alternating which goes first from frame to frame. Each side's thread CPU time (`
 the decode and the feed, less the time inside ``Bridge._solve`` (the solver, the same code on
 both sides unless the revision's solver differs). Per frame the figure adds up every
 notification since the previous frame closed (what the loop spends per frame, the CPU share);
-the closing notification's alone is the latency's part. Printed: p50 / p99 / mean, old and new,
+the closing notification's alone, and its part up to the end of ``publish`` (the poses out:
+what the latency counts), outside the solve. Printed: p50 / p99 / mean, old and new,
 and the new/old ratio of the means and the medians; then, in a second instrumented pass, the
 same split by stage (exclusive thread CPU per stage: decode, assemble, horizontal, publish,
 ground station, positions CSV, the rest).
@@ -114,8 +115,17 @@ class Side:
             self.flats.append(flat)
             return flat
 
+        self.published = 0.0
+        """Thread CPU time at the end of the last ``publish`` (the poses out)."""
+        publish = self.bridge.publish
+
+        def timed_publish(solution: Any) -> None:
+            publish(solution)
+            self.published = time.thread_time()
+
         self.bridge._solve = timed_solve
         self.bridge.horizontal = kept_horizontal
+        self.bridge.publish = timed_publish
         self.solutions: list[Any] = []
         self.bridge.listeners.append(lambda frame, sol: self.solutions.append(sol))
         self._parsers = {k: mavlink.MAVLink(None, srcSystem=k + 1, srcComponent=1) for k in vehicles}
@@ -243,6 +253,7 @@ def run(old: ModuleType, new: ModuleType, scenario: str, seconds: float, pause_s
                 _instrument(side, st)
         per_frame: list[list[float]] = [[], []]
         closing: list[list[float]] = [[], []]
+        to_poses: list[list[float]] = [[], []]
         stage_rows: list[list[dict[str, float]]] = [[], []]
         pending = [0.0, 0.0]
         frames = 0
@@ -273,6 +284,7 @@ def run(old: ModuleType, new: ModuleType, scenario: str, seconds: float, pause_s
                         if index > 40:  # past start-up (cold solves, first frames)
                             per_frame[s].append(pending[s])
                             closing[s].append(spent)
+                            to_poses[s].append(side.published - t0 - side.solve_cpu)
                             if instrumented:
                                 row = dict(stages[s].now)
                                 row["other"] = row.get("other", 0.0)
@@ -298,8 +310,8 @@ def run(old: ModuleType, new: ModuleType, scenario: str, seconds: float, pause_s
             side.close()
         assert sides[0].csv.read_bytes() == sides[1].csv.read_bytes()
         sent = sum(stats[1]["sent"].values())
-    return {"frames": frames, "sent": sent, "per_frame": per_frame, "closing": closing, "stages": stage_rows,
-            "stats": stats[1]}
+    return {"frames": frames, "sent": sent, "per_frame": per_frame, "closing": closing, "to_poses": to_poses,
+            "stages": stage_rows, "stats": stats[1]}
 
 
 def _line(name: str, old: list[float], new: list[float]) -> str:
@@ -316,6 +328,7 @@ def report(scenario: str, out: dict[str, Any], instrumented: bool) -> None:
               f"datagrams (vehicles and ground station), positions CSV and stats on both sides")
         print(_line("per frame, outside solve", *out["per_frame"]))
         print(_line("closing notification", *out["closing"]))
+        print(_line("  of it to the poses out", *out["to_poses"]))
         s = out["stats"]
         print(f"  live heights {s['live']}, stale heights {s['stale']}, inconsistent {s['inconsistent']}, "
               f"withheld {s['why']}")
