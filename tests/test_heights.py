@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from uwb2mav.errors import LocalizationError
 from uwb2mav.solver.flags import NodeFlag
 from uwb2mav.solver.heights import HorizontalReducer, horizontal_ranges, horizontal_sigma
+from uwb2mav.solver.localization import solve
 
 from .conftest import EXAMPLES
 
@@ -68,6 +69,20 @@ def test_a_range_shorter_than_the_height_difference_is_an_inconsistent_edge() ->
     assert out.inconsistent == ((0, 1), (1, 2))
     assert set(out.ranges) == {(0, 2), (1, 3)}
     assert all(math.isfinite(v) for v in [*out.ranges.values(), *out.sigmas.values()])
+
+
+def test_a_value_that_is_not_a_range_reaches_the_solver_and_is_refused_there() -> None:
+    # 0 mm between nodes with uncertain heights once divided 0 by 0 here, before the solver's door
+    heights, height_sigmas = [0.0, 0.0, 2.0, 0.0], [0.1, 0.1, 0.1, 0.1]
+    ranges = {(0, 1): 0.0, (0, 2): -1.0, (0, 3): math.inf, (1, 2): 3.5, (1, 3): 3.0, (2, 3): 4.0}
+    for out in (horizontal_ranges(ranges, heights, height_sigmas, 0.03),
+                HorizontalReducer()(ranges, heights, height_sigmas, 0.03)):
+        assert out.inconsistent == ()
+        assert [out.ranges[e] for e in ((0, 1), (0, 2), (0, 3))] == [0.0, -1.0, math.inf]
+        assert all(out.sigmas[e] == 0.03 for e in ((0, 1), (0, 2), (0, 3)))
+        sol = solve(out.ranges, 4, sigma=out.sigma_array())
+        assert set(sol.refused) == {(0, 1), (0, 2), (0, 3)}
+    assert horizontal_sigma(0.0, 0.0, 0.03, 0.02) == 0.03
 
 
 def test_a_climbing_node_is_reduced_with_its_height_at_each_range_time() -> None:
@@ -454,8 +469,8 @@ def _reference(ranges: dict, heights: list, height_sigmas: list, sigma: object, 
         dz = heights[i] - heights[j]
         if climbing:
             dz -= (rates[i] - rates[j]) * ages.get((i, j), 0.0)
-        if dz == 0.0 and height_sigmas[i] == 0.0 and height_sigmas[j] == 0.0:
-            out[(i, j)], sigmas[(i, j)] = s, s_e
+        if (dz == 0.0 and height_sigmas[i] == 0.0 and height_sigmas[j] == 0.0) or s <= 0.0 or s == math.inf:
+            out[(i, j)], sigmas[(i, j)] = s, s_e  # not a range: left for the solver to refuse
         elif not s >= abs(dz):
             bad.append((i, j))
         else:
@@ -477,7 +492,7 @@ def test_the_reducer_and_horizontal_ranges_give_the_reference_floats_frame_after
     exactly the floats of the docstring's reduction (bit for bit, inconsistent edges included)."""
     n = data.draw(st.integers(2, 5))
     pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
-    value = st.one_of(st.floats(0.01, 12.0), st.sampled_from([0.5, 1.5, math.nan, math.inf]))  # 0 divides by 0
+    value = st.one_of(st.floats(0.01, 12.0), st.sampled_from([0.5, 1.5, 0.0, -1.0, math.nan, math.inf]))
     heights_of = st.lists(st.sampled_from([0.0, -0.0, 0.5, 1.5, 4.0]), min_size=n, max_size=n)
     sigmas_of = st.lists(st.sampled_from([0.0, 0.05, 0.1]), min_size=n, max_size=n)
     reducer = HorizontalReducer()

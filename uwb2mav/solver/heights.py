@@ -21,6 +21,10 @@ range is reduced with the heights at its own time, z_k - rate_k * age.
 
 A slant range shorter than |dz| has no horizontal distance: it is an inconsistent edge (the
 range or a height is wrong), dropped from the frame and reported, never turned into a NaN.
+A range that is not positive (0 mm from a decoder, a negative one from a bad calibration)
+or infinite is passed on as it is, with its sigma, so that the solver refuses it at its door
+and counts it per pair (``Solution.refused``) as it does without heights; a NaN has no
+ordering and is an inconsistent edge.
 """
 
 from __future__ import annotations
@@ -54,10 +58,12 @@ class HorizontalRanges:
 def horizontal_sigma(slant_m: float, dz_m: float, sigma_m: float, height_var_m2: float) -> float:
     """Standard deviation (metres) of sqrt(slant^2 - dz^2) for a range of standard deviation
     ``sigma_m`` and a height difference of variance ``height_var_m2`` (s_i^2 + s_j^2), to first
-    order; see the module docstring for the floor near h = 0. Requires slant >= |dz|."""
+    order; see the module docstring for the floor near h = 0. Requires slant >= |dz|; a
+    zero range between nodes at one height keeps ``sigma_m``."""
     h2 = slant_m * slant_m - dz_m * dz_m
     v = slant_m * slant_m * sigma_m * sigma_m + dz_m * dz_m * height_var_m2
-    return math.sqrt(v / max(h2, math.sqrt(v)))
+    floor = max(h2, math.sqrt(v))
+    return math.sqrt(v / floor) if floor > 0.0 else sigma_m
 
 
 def horizontal_ranges(ranges: Mapping[Pair, float], heights: Sequence[float], height_sigmas: Sequence[float],
@@ -93,8 +99,8 @@ def horizontal_ranges(ranges: Mapping[Pair, float], heights: Sequence[float], he
         dz = heights[i] - heights[j]
         if rates is not None:
             dz -= (rates[i] - rates[j]) * age_of.get(e, 0.0)
-        if dz == 0.0 and s_i == 0.0 and s_j == 0.0:
-            out[e], sigmas[e] = slant, s_e
+        if (dz == 0.0 and s_i == 0.0 and s_j == 0.0) or slant <= 0.0 or slant == math.inf:
+            out[e], sigmas[e] = slant, s_e  # the same plane, or not a range (the solver refuses it)
             continue
         if not slant >= abs(dz):  # also refuses NaN
             bad.append(e)
@@ -137,7 +143,7 @@ class HorizontalReducer:
         bad: list[Pair] = []
         for (e, slant), (dzdz, dz_var, dz_abs, same) in zip(ranges.items(), self._terms, strict=True):
             s_e = sigma[e] if per_edge else sigma  # type: ignore[index]
-            if same:
+            if same or slant <= 0.0 or slant == math.inf:
                 out[e], sigmas[e] = slant, s_e
                 continue
             if not slant >= dz_abs:  # also refuses NaN
