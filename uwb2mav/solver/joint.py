@@ -776,6 +776,122 @@ RANK_MARGIN = 1.001
 """``_small_inverse`` takes a matrix as of full rank where ``integrity.unobservable``'s test would
 with this margin (its own factorisation rounds differently; nearer the limit it decides)."""
 
+_GRADIENT_LIMIT = (GTOL / 2) ** 2
+"""The squared gradient norm ``unrolled.predict`` stops at, as ``predict`` passes it."""
+
+_TEST_MARGIN = 1e-9
+"""``warm_fit`` takes its own sum of squares where it is farther than this (relative) from the
+test's limit; nearer, ``integrity.passes``'s (numpy sums in another order)."""
+
+
+@dataclass(frozen=True, eq=False)
+class WarmPlan:
+    """What ``warm_fit`` needs of a layout, as Python values (``warm_plan``)."""
+
+    layout: Layout
+    k: int
+    """Parameters."""
+    free: tuple[int, ...]
+    """The coordinate (node * 2 + axis) of each parameter, in order (``Layout.pack``)."""
+    coords: tuple[tuple[int, float, int, float], ...]
+    """Per node: x's parameter (-1: a constant) and the constant, then y's (``Layout.unpack``)."""
+    side: tuple[int, int, int] | None
+    """``apply_side``'s line and ``positive_y`` (-1 where it takes no part); None: no side rule."""
+    side_nodes: tuple[int, ...]
+    """``flags.side_nodes``."""
+    dof: int
+    """Edges minus parameters: the integrity test's redundancy."""
+    parts: list = field(default_factory=lambda: [None, None])
+    """[``ambiguous_nodes``'s array, its ``tolist()``], the last seen."""
+
+
+def warm_plan(layout: Layout) -> WarmPlan | None:
+    """The layout's WarmPlan; None where ``warm_fit`` does not apply: a node not located, or
+    no unrolled kernels for it (``unrolled.UNROLL_PARAMS``)."""
+    k = layout.n_params
+    if layout.missing or layout.edge_blocks is None or not 0 < k <= unrolled.UNROLL_PARAMS:
+        return None
+    free = tuple(np.flatnonzero(layout.free).tolist())
+    colmap, const = layout.colmap.tolist(), layout.const.tolist()
+    if [colmap[c] for c in free] != list(range(k)):
+        return None
+    coords = tuple((colmap[2 * n] if colmap[2 * n] < k else -1, const[2 * n],
+                    colmap[2 * n + 1] if colmap[2 * n + 1] < k else -1, const[2 * n + 1])
+                   for n in range(layout.n_nodes))
+    g = layout.gauge
+    line = g.side_line
+    side = None
+    if line is not None:
+        py = g.positive_y
+        side = (line[0], line[1], py if 0 <= py < g.n_nodes and layout.located[py] else -1)
+    return WarmPlan(layout, k, free, coords, side, tuple(np.flatnonzero(_side_nodes(layout)[0]).tolist()),
+                    len(layout.edges) - k)
+
+
+def warm_fit(plan: WarmPlan, start: tuple[float, ...], measured: list[float], scale: tuple[float, ...] | None,
+             sigma: float, tracked: list[bool]) -> tuple | None:
+    """``solve_checked`` of a warm frame that keeps its edge set (``fresh`` off, the linear loss)
+    on the layout's unrolled kernels, in floats: the predictor from ``start`` (the warm start's
+    parameters), the covariance, the side rule's check and the integrity test.
+
+    ``measured`` and ``scale`` (sigma / sigma_e; None: one sigma) per edge in ``Layout.edges``
+    order; ``sigma`` the reference sigma, metres; ``tracked`` (N) the nodes a prior holds.
+    Returns (the kernels' values (``unrolled.Kernels.run``), positions as N [x, y] lists,
+    ``Kernels.blocks``'s answer, the test's verdict (True, or None without redundancy),
+    ``ambiguous_nodes`` as N bools), the same numbers ``solve_checked`` gives the frame; None,
+    with nothing changed, where that frame would take another way (the predictor stops
+    short, J^T J is not clearly of full rank, the side rule moves a node, the test fails, a
+    layout not yet on its kernels or judged by ``ambiguous_nodes``): ``solve_checked`` then."""
+    layout = plan.layout
+    kern = unrolled.ready(layout, scale is not None)
+    if kern is None:
+        return None
+    hit = _unique_cache.get(id(layout))
+    if hit is None or hit[0] is not layout:
+        return None
+    last = kern.last[0]
+    prev = last[2] if last is not None and last[0] == start and last[1] == scale else None
+    status, values, _ = kern.run(start, measured, scale, _GRADIENT_LIMIT, STEP_DONE, 20, prev)
+    if status == 2:
+        return None
+    k = plan.k
+    kk = k + k * k
+    inverse = kern.blocks(values[k:kk], sigma * sigma)
+    if inverse is None or not inverse[0] > integrity.RANK_TOL * RANK_MARGIN:
+        return None
+    rows = [[values[cx] if cx >= 0 else vx, values[cy] if cy >= 0 else vy] for cx, vx, cy, vy in plan.coords]
+    if plan.side is not None:
+        a, b, py = plan.side
+        ax, ay = rows[a]
+        bx, by = rows[b]
+        dx, dy = bx - ax, by - ay
+        if dx * dx + dy * dy > 0:
+            if py >= 0:
+                px, pyy = rows[py]
+                if dx * (pyy - ay) - dy * (px - ax) < 0:
+                    return None
+            for node in plan.side_nodes:
+                if not tracked[node]:
+                    return None
+    verdict = None
+    if plan.dof > 0:
+        limit = integrity.chi2_limit(plan.dof)
+        total = 0.0
+        for r in values[kk:kk + len(measured)]:
+            z = r / sigma
+            total += z * z
+        if abs(total - limit) <= _TEST_MARGIN * limit:
+            total = integrity.statistic(np.array(values[kk:kk + len(measured)]), sigma, None)[0]
+        if not total <= limit:
+            return None
+        verdict = True
+    parts = plan.parts
+    if parts[0] is not hit[1]:
+        parts[0], parts[1] = hit[1], hit[1].tolist()
+    if status == 0:
+        kern.last[0] = (values[:k], scale, values)
+    return values, rows, inverse, verdict, parts[1]
+
 
 
 _last_problem: list = [None]

@@ -39,7 +39,18 @@ from uwb2mav.solver.flags import (
     undecided_side,
 )
 from uwb2mav.solver.integrity import unobservable
-from uwb2mav.solver.joint import GTOL, ROBUST_SCALE, Checked, Problem, flags_of, solve_checked
+from uwb2mav.solver.joint import (
+    GTOL,
+    ROBUST_SCALE,
+    Checked,
+    Problem,
+    WarmPlan,
+    _problem_for,
+    flags_of,
+    solve_checked,
+    warm_fit,
+    warm_plan,
+)
 from uwb2mav.solver.problem import (
     MAX_RANGE_M,
     Gauge,
@@ -52,7 +63,7 @@ from uwb2mav.solver.problem import (
     normal_equations,
     normalise_ranges,
 )
-from uwb2mav.solver.smallframe import SMALL_NODES, solution_flags
+from uwb2mav.solver.smallframe import SMALL_NODES, _Arrays, _bits, finish_flags, plan, quiet_tests, solution_flags
 from uwb2mav.solver.threads import single_thread
 
 __all__ = ["LOSSES", "ROBUST_SCALE", "GTOL", "MAX_RANGE_M", "NodeFlag", "Solution", "solve", "crlb", "Localizer"]
@@ -62,6 +73,9 @@ log = logging.getLogger(__name__)
 LOSSES = ("linear", "soft_l1", "huber", "cauchy", "arctan")
 
 _AMBIGUOUS = int(NodeFlag.MIRROR | NodeFlag.INCONSISTENT)
+_MIRROR = int(NodeFlag.MIRROR)
+_CONVERGED = "`gtol` termination condition is satisfied."
+_FLOAT = np.dtype(np.float64)
 
 _SEED_GUESS = (0.5, 1.0)
 """Cold start of the seed method, as fractions of d(origin, x_axis): a point above the axis."""
@@ -470,6 +484,18 @@ class Localizer:
         """Nodes the last fresh solve found other equally good places for; MIRROR while the
         edge set stays."""
         self._any_ambiguous = False
+        self._undefining_list = self._undefining.tolist()
+        self._warm_keys: tuple[Pair, ...] | None = None
+        """The last frame's clean pairs in their order, while ``_edges`` is their set (``_warm_edges``)."""
+        self._warm_edges: frozenset[Pair] | None = None
+        self._warm_plan: tuple[WarmPlan, object] | None = None
+        """(``joint.WarmPlan``, ``smallframe.Plan``) of the last warm frame's layout."""
+        self._warm_never: tuple[Pair, ...] | None = None
+        """Pairs whose layout never takes the warm path (too large, a node not located)."""
+        self._warm_order: tuple[object, object, list[int]] = (None, None, [])
+        """(``_warm_keys``, the layout's edges, where each edge is among the pairs)."""
+        self._tracked: tuple[list[bool] | None, list[bool]] = (None, [])
+        """(``confirmed`` as a list, the nodes a prior holds: confirmed and not defining the frame)."""
         self.resets = 0
         self.refused: Counter[Pair] = Counter()
         self.excluded: Counter[Pair] = Counter()
@@ -477,6 +503,12 @@ class Localizer:
     def solve(self, ranges: Mapping[Pair, float], sigma: SigmaSpec | None = None) -> Solution:
         """Solve one frame {(i, j): metres}; ``sigma`` (as for ``solve``) overrides the
         Localizer's for this frame (edges ranged from one end or both, say)."""
+        if self._edges is not None and self._edges is self._warm_edges and self.previous is not None \
+                and self.mode == "joint" and self.loss == "linear" and self.max_range_m > 0:
+            with single_thread():
+                sol = self._warm_solve(ranges, sigma)
+            if sol is not None:
+                return sol
         origin, x_axis, positive_y = self.keys
         if self.previous is None:
             self.resets += 1
@@ -496,6 +528,8 @@ class Localizer:
                 edges = frozenset(clean)
                 fresh = self.previous is None or edges != self._edges
                 self._edges = edges
+                self._warm_keys = tuple(clean)
+                self._warm_edges = edges if self._warm_keys != self._warm_never else None
                 prior = None
                 if self.previous is not None:  # usable_prior of the confirmed rows
                     prior = np.where((self.confirmed & self._undefining)[:, None], self.previous, np.nan)
@@ -525,4 +559,130 @@ class Localizer:
         else:
             self.previous = None
             self._edges = None
+        return sol
+
+    def _warm_inputs(self, ranges: Mapping[Pair, float], keys: tuple[Pair, ...],
+                     sigma: SigmaSpec) -> tuple[list[float], list[float] | None, float] | None:
+        """``normalise_ranges`` and ``edge_sigmas`` of a frame whose pairs are ``keys`` in that
+        order (the last frame's clean pairs): (ranges, per-edge sigmas or None, reference sigma)
+        in ``keys`` order, the same numbers; None where a pair differs, a range would be refused
+        or a sigma is not a plain positive one (the general path then says what is wrong)."""
+        high = self.max_range_m
+        values = []
+        try:
+            if type(sigma) is dict:
+                sigmas = []
+                total = 0.0
+                for (key, d), want in zip(ranges.items(), keys, strict=True):
+                    value = float(d)
+                    if key != want or not 0.0 < value <= high:
+                        return None
+                    values.append(value)
+                    s = sigma.get(key, _ABSENT)
+                    if s is _ABSENT:
+                        s = sigma.get((key[1], key[0]))
+                    if s is None:
+                        return None
+                    s = float(s)  # type: ignore[arg-type]
+                    if not (s > 0 and math.isfinite(s)):
+                        return None
+                    total += s * s
+                    sigmas.append(s)
+                if len(sigmas) < 8:  # as _few_sigmas
+                    return values, sigmas, math.sqrt(total / len(sigmas))
+                return values, sigmas, float(np.sqrt(np.mean(np.square(sigmas))))
+            if isinstance(sigma, (int, float, np.floating, np.integer)):
+                ref = float(sigma)
+                if not (ref > 0 and math.isfinite(ref)):
+                    return None
+                for (key, d), want in zip(ranges.items(), keys, strict=True):
+                    value = float(d)
+                    if key != want or not 0.0 < value <= high:
+                        return None
+                    values.append(value)
+                return values, None, ref
+        except (TypeError, ValueError):
+            return None
+        return None
+
+    def _warm_solve(self, ranges: Mapping[Pair, float], sigma: SigmaSpec | None) -> Solution | None:
+        """``solve``'s Solution and state of a warm frame with the last frame's pairs in the same
+        order, every range accepted, on a small layout's unrolled kernels (``joint.warm_fit``):
+        the same numbers, with the flags from Python floats (``smallframe``) and the arrays made
+        once, at the end; None, with nothing changed, where the frame takes the general path."""
+        keys = self._warm_keys
+        prev = self.previous
+        if keys is None or len(ranges) != len(keys) or type(prev) is not np.ndarray or prev.dtype is not _FLOAT \
+                or prev.shape != (self.n_nodes, 2):
+            return None
+        got = self._warm_inputs(ranges, keys, self.sigma if sigma is None else sigma)
+        if got is None:
+            return None
+        ranged, sigmas, ref = got
+        layout, _, edges = _problem_for(keys, self.gauge)
+        plans = self._warm_plan
+        if plans is None or plans[0].layout is not layout:
+            made = None if layout is None or layout.n_nodes > SMALL_NODES else warm_plan(layout)
+            if made is None:
+                self._warm_never = keys
+                return None
+            plans = self._warm_plan = (made, plan(layout, self.gauge.positive_y))
+        wp, fp = plans
+        order = self._warm_order
+        if order[0] is not keys or order[1] is not edges:
+            if sorted(keys) != list(edges):
+                return None
+            where = {key: i for i, key in enumerate(keys)}
+            order = self._warm_order = (keys, edges, [where[e] for e in edges])
+        perm = order[2]
+        rows0 = prev.tolist()
+        flat = [c for row in rows0 for c in row]
+        if not math.isfinite(sum(flat)):
+            return None
+        measured = [ranged[i] for i in perm]
+        scale = None if sigmas is None else tuple([ref / sigmas[i] for i in perm])
+        confirmed = self.confirmed.tolist()
+        if confirmed != self._tracked[0]:
+            self._tracked = (confirmed, [c and u for c, u in zip(confirmed, self._undefining_list, strict=True)])
+        tracked = self._tracked[1]
+        got = warm_fit(wp, tuple([flat[c] for c in wp.free]), measured, scale, ref, tracked)
+        if got is None:
+            return None
+        values, rows, inverse, verdict, parts = got
+        k = wp.k
+        kk = k + k * k
+        e = len(edges)
+        scaled = values[kk:kk + e]
+        lengths = values[kk + 3 * e:kk + 4 * e]
+        c = inverse[1]
+        cov = [[[c[i], c[i + 1]], [c[i + 2], c[i + 3]]] for i in range(0, len(c), 4)]
+        positions = np.array(rows)
+        covariances = np.array(c).reshape(-1, 2, 2)
+
+        def arrays() -> _Arrays:
+            s = None if scale is None else np.array(scale)
+            return _Arrays(positions, np.array(lengths), np.array(measured), None if s is None else s**2,
+                           covariances, positions, s)
+
+        def prior() -> list[complex | None]:
+            return [complex(*row) if t else None for row, t in zip(rows0, tracked, strict=True)]
+
+        flags = _bits(layout, fp, rows, lengths, measured, None if scale is None else [v * v for v in scale], ref,
+                      prior, cov, arrays, quiet_tests(fp, scale is not None))  # type: ignore[arg-type]
+        for node, on in enumerate(parts):
+            if on and not tracked[node]:
+                flags[node] |= _MIRROR
+        if self._any_ambiguous:
+            for node, on in enumerate(self._ambiguous.tolist()):
+                if on:
+                    flags[node] |= _MIRROR
+        out = finish_flags(layout, fp, flags, rows, cov, ref, arrays)  # type: ignore[arg-type]
+        residuals = np.array(scaled if scale is None else [r / s for r, s in zip(scaled, scale, strict=True)])
+        sol = object.__new__(Solution)
+        sol.__dict__.update(positions=positions, covariances=covariances, flags=out,
+                            residual_rms=math.sqrt(float(residuals.dot(residuals)) / e) if e else float("nan"),
+                            edges=edges, residuals=residuals, success=True, status=_CONVERGED, nfev=1, mode="joint",
+                            refused=(), excluded=(), integrity=verdict)
+        self.previous = positions.copy()
+        self.confirmed = (out & _AMBIGUOUS) == 0
         return sol

@@ -133,16 +133,34 @@ class _Arrays:
     measured: np.ndarray
     weights: np.ndarray | None
     covariances: np.ndarray | None
+    located: np.ndarray | None = None
+    """(N, 2) the positions with NaN rows for nodes not located (``positions`` has zeros there)."""
+    scale: np.ndarray | None = None
+    """(E,) sigma / sigma_e, None: one sigma."""
 
 
 def _bits(layout: Layout, p: Plan, pos: list, fit: list[float], meas: list[float], w: list[float] | None,
-          sigma: float, initial: np.ndarray | None, cov: list | None,
-          arrays_of: Callable[[], _Arrays]) -> list[int]:
+          sigma: float, initial: np.ndarray | list | Callable[[], list] | None, cov: list | None,
+          arrays_of: Callable[[], _Arrays], quiet: Callable | None = None) -> list[int]:
     """``geometry_bits`` from the frame's ``tolist()``s (``cov`` None: no curvature test);
-    ``arrays_of`` gives the arrays where the array path takes over."""
+    ``initial`` (N, 2), its ``_complex_rows`` or a function that gives them; ``arrays_of`` gives the arrays where the
+    array path takes over; ``quiet``: the plan's ``quiet_tests`` (for ``w`` None or not)."""
     out = [0] * p.n
     if not p.runs:
         return out
+    band = MIRROR_CHI2 * sigma**2
+    if quiet is not None:
+        out, sizes, candidates, z = quiet(pos, fit, meas, w, band)
+    else:
+        out, sizes, candidates, z = _per_node(p, pos, fit, meas, w, band, out)
+    return _rest(layout, p, out, sizes, candidates, z, fit, w, sigma, initial, cov, arrays_of)
+
+
+def _per_node(p: Plan, pos: list, fit: list[float], meas: list[float], w: list[float] | None, band: float,
+              out: list[int]) -> tuple[list[int], list[float], list[tuple], list[complex]]:
+    """The DEGENERATE shape test and the MIRROR cost rise of every node of the plan: (bits,
+    each node's |sum w^2|, MIRROR candidates (node, centre, scatter, reflection), the nodes
+    as x + iy)."""
     z = [complex(x, y) for x, y in pos]
     squares = [c * c for c in z]
     usq = []  # (u_e)^2 of every edge: the same from either end
@@ -152,7 +170,6 @@ def _bits(layout: Layout, p: Plan, pos: list, fit: list[float], meas: list[float
         here.append(r * r)
         u = (z[i] - z[j]) / (1e-9 if d < 1e-9 else d)
         usq.append(u * u)
-    band = MIRROR_CHI2 * sigma**2
     sizes = [0.0] * p.n
     candidates = []
     for k, incidences, deg, may_degenerate, may_mirror, threshold in p.runs:
@@ -182,6 +199,72 @@ def _bits(layout: Layout, p: Plan, pos: list, fit: list[float], meas: list[float
                     rise += (there * there - here[e]) * w[e]
             if rise < band:
                 candidates.append((k, centre, scatter, mirrored))
+    return out, sizes, candidates, z
+
+
+_quiet: dict[tuple[int, bool], tuple[Plan, Callable]] = {}
+
+
+def quiet_tests(p: Plan, weighted: bool) -> Callable:
+    """``_per_node`` of the plan as straight-line code, compiled: the same operations in the
+    same order (so the same floats), without the loops; ``weighted``: for a ``w`` list (else
+    None). Compiled once per plan, on its first use (warm frames: ``localization.Localizer``)."""
+    hit = _quiet.get((id(p), weighted))
+    if hit is not None and hit[0] is p:
+        return hit[1]
+    namespace: dict = {}
+    exec(compile(_quiet_source(p, weighted), f"<quiet tests {id(p)}>", "exec"), namespace)
+    if len(_quiet) > 256:
+        _quiet.clear()
+    _quiet[(id(p), weighted)] = (p, namespace["quiet"])
+    return namespace["quiet"]  # type: ignore[no-any-return]
+
+
+def _quiet_source(p: Plan, weighted: bool) -> str:
+    n, e_all = p.n, range(len(p.edges))
+    pad = "    "
+    lines = ["def quiet(pos, fit, meas, w, band):"]
+    lines.append(f"{pad}{', '.join(f'(x{k}, y{k})' for k in range(n))}, = pos")
+    lines.append(f"{pad}{', '.join(f'f{e}' for e in e_all)}, = fit")
+    lines.append(f"{pad}{', '.join(f'm{e}' for e in e_all)}, = meas")
+    if weighted:
+        lines.append(f"{pad}{', '.join(f'w{e}' for e in e_all)}, = w")
+    lines += [f"{pad}z{k} = complex(x{k}, y{k})" for k in range(n)]
+    squared = sorted({o for _, incidences, _, _, may_mirror, _ in p.runs if may_mirror for o, _ in incidences})
+    lines += [f"{pad}q{k} = z{k} * z{k}" for k in squared]
+    spreads = {e for _, incidences, _, may_degenerate, _, _ in p.runs if may_degenerate for _, e in incidences}
+    residuals = {e for _, incidences, _, _, may_mirror, _ in p.runs if may_mirror for _, e in incidences}
+    for e, (i, j) in enumerate(p.edges):
+        if e in residuals:
+            lines += [f"{pad}r = f{e} - m{e}", f"{pad}h{e} = r * r"]
+        if e in spreads:
+            lines += [f"{pad}u = (z{i} - z{j}) / (1e-9 if f{e} < 1e-9 else f{e})", f"{pad}v{e} = u * u"]
+    lines += [f"{pad}o{k} = 0" for k in range(n)]
+    lines += [f"{pad}s{k} = 0.0" for k in range(n)]
+    lines.append(f"{pad}cand = []")
+    for k, incidences, deg, may_degenerate, may_mirror, threshold in p.runs:
+        if may_degenerate:
+            lines.append(f"{pad}s{k} = abs(0j{''.join(f' + v{e}' for _, e in incidences)})")
+            lines += [f"{pad}if s{k} > {threshold!r}:", f"{pad}    o{k} = {_DEGENERATE}"]
+        if may_mirror:
+            lines.append(f"{pad}c = (0j{''.join(f' + z{o}' for o, _ in incidences)}) / {deg}")
+            lines.append(f"{pad}sc = (0j{''.join(f' + q{o}' for o, _ in incidences)}) - {deg} * (c * c)")
+            lines += [f"{pad}ln = abs(sc)", f"{pad}mr = c + (sc / ln if ln != 0 else 1.0) * (z{k} - c).conjugate()"]
+            lines.append(f"{pad}rise = 0.0")
+            for o, e in incidences:
+                lines.append(f"{pad}t = abs(mr - z{o}) - m{e}")
+                lines.append(f"{pad}rise += (t * t - h{e}) * w{e}" if weighted else f"{pad}rise += t * t - h{e}")
+            lines += [f"{pad}if rise < band:", f"{pad}    cand.append(({k}, c, sc, mr))"]
+    lines.append(f"{pad}return [{', '.join(f'o{k}' for k in range(n))}], [{', '.join(f's{k}' for k in range(n))}], "
+                 f"cand, [{', '.join(f'z{k}' for k in range(n))}]")
+    return "\n".join(lines) + "\n"
+
+
+def _rest(layout: Layout, p: Plan, out: list[int], sizes: list[float], candidates: list[tuple], z: list[complex],
+          fit: list[float], w: list[float] | None, sigma: float, initial: np.ndarray | list | Callable[[], list] | None,
+          cov: list | None, arrays_of: Callable[[], _Arrays]) -> list[int]:
+    """``_bits`` after ``_per_node``: the curvature test, and the rules that clear a MIRROR
+    candidate (congruent, the prior's side, the convention, the steady nodes)."""
     if cov is not None and p.redundant and not _surely_linear(cov, fit, w, p, sizes):
         arrays = arrays_of()
         kappa = nonlinearity(arrays.positions[None], arrays.covariances[None], layout, arrays.fitted[None],
@@ -192,7 +275,10 @@ def _bits(layout: Layout, p: Plan, pos: list, fit: list[float], meas: list[float
     if candidates and not p.surveyed:
         candidates = [c for c in candidates if not _congruent(z, p.located, c, sigma)]
     if candidates:
-        prior = None if initial is None else _complex_rows(initial)
+        if initial is None or type(initial) is list:
+            prior = initial
+        else:
+            prior = initial() if callable(initial) else _complex_rows(initial)
         if prior is not None:
             # stays on the side it was tracked on
             candidates = [c for c in candidates
@@ -250,23 +336,28 @@ def _congruent(z: list[complex], located: tuple[int, ...], candidate: tuple, sig
     return not off or max(off) < sigma
 
 
-def side_undecided(layout: Layout, positions: np.ndarray, pos: list, covariances: np.ndarray,
-                   cov: list) -> list[int] | None:
-    """Nodes ``flags.undecided_side`` flags in this frame (None: none); ``pos`` and ``cov``
-    the ``tolist()`` of ``positions`` (N, 2) and ``covariances`` (N, 2, 2)."""
-    p = plan(layout, layout.gauge.positive_y)
+def _side_close(p: Plan, pos: list, cov: list) -> bool:
+    """``undecided_side``'s first test in floats: ``positive_y`` within sqrt(MIRROR_CHI2) of its
+    sigma of the side line (False where the plan has no side test)."""
     if p.side is None:
-        return None
+        return False
     a, b, py = p.side
     (ax, ay), (bx, by), (px, py_) = pos[a], pos[b], pos[py]
     dx, dy = bx - ax, by - ay
     ll = dx * dx + dy * dy
     c = cov[py]
     if not ll > 0:
-        return None
+        return False
     h2 = (dx * (py_ - ay) - dy * (px - ax)) ** 2 / ll
     var = (dy * dy * c[0][0] - 2 * dx * dy * c[0][1] + dx * dx * c[1][1]) / ll
-    if not h2 < MIRROR_CHI2 * var:
+    return bool(h2 < MIRROR_CHI2 * var)
+
+
+def side_undecided(layout: Layout, positions: np.ndarray, pos: list, covariances: np.ndarray,
+                   cov: list) -> list[int] | None:
+    """Nodes ``flags.undecided_side`` flags in this frame (None: none); ``pos`` and ``cov``
+    the ``tolist()`` of ``positions`` (N, 2) and ``covariances`` (N, 2, 2)."""
+    if not _side_close(plan(layout, layout.gauge.positive_y), pos, cov):
         return None
     hit = np.flatnonzero(undecided_side(positions[None], covariances[None], layout)[0]).tolist()
     return hit or None
@@ -286,9 +377,13 @@ def solution_flags(fit, sigma: float, positive_y: int, inconsistent: np.ndarray,
     cov = fit.covariances.tolist()
     scale = fit.scale
     w = None if scale is None else [s * s for s in scale.tolist()]
-    flags = _bits(layout, plan(layout, positive_y), rows, fit.lengths.tolist(), fit.measured.tolist(), w, sigma,
-                  prior, cov, lambda: _Arrays(pos, fit.lengths, fit.measured, None if scale is None else scale**2,
-                                              fit.covariances))
+
+    def arrays() -> _Arrays:
+        return _Arrays(pos, fit.lengths, fit.measured, None if scale is None else scale**2, fit.covariances,
+                       positions, scale)
+
+    p = plan(layout, positive_y)
+    flags = _bits(layout, p, rows, fit.lengths.tolist(), fit.measured.tolist(), w, sigma, prior, cov, arrays)
     for mask, bit in ((fit.mirror, _MIRROR), (fit.dropped, _UNDERDETERMINED), (inconsistent, _INCONSISTENT)):
         marked = mask.tolist()
         if True in marked:
@@ -298,18 +393,27 @@ def solution_flags(fit, sigma: float, positive_y: int, inconsistent: np.ndarray,
     if fit.status <= 0:
         for k in np.flatnonzero(located).tolist():
             flags[k] |= _NOT_CONVERGED
-    if layout.n_params:
-        side = side_undecided(layout, positions, rows, fit.covariances, cov)
-        if side is not None:
-            for k in side:
-                flags[k] |= _MIRROR
+    return finish_flags(layout, p, flags, rows, cov, sigma, arrays)
+
+
+def finish_flags(layout: Layout, p: Plan, flags: list[int], rows: list, cov: list, sigma: float,
+                 arrays_of: Callable[[], _Arrays]) -> np.ndarray:
+    """``solution_flags`` after the geometry, mirror, dropped, inconsistent and convergence
+    bits (``flags``, N ints, changed in place): the side test and the spread rules; ``rows``
+    and ``cov`` the positions (zero rows for nodes not located) and covariances as lists."""
+    if layout.n_params and _side_close(p, rows, cov):
+        arrays = arrays_of()
+        for k in np.flatnonzero(undecided_side(arrays.located[None], arrays.covariances[None], layout)[0]).tolist():
+            flags[k] |= _MIRROR
     out = np.array(flags)
     for f in flags:
         if f & _SPREAD:
-            sigma_e = sigma if scale is None else sigma / scale
-            steady = steady_nodes(layout, positions, fit.measured, sigma_e)
+            arrays = arrays_of()
+            sigma_e = sigma if arrays.scale is None else sigma / arrays.scale
+            steady = steady_nodes(layout, arrays.located, arrays.measured, sigma_e)
             defining = layout.gauge.defining
             if defining and any(flags[k] & _GAUGE_HIT for k in defining):
-                out = spread_gauge_mirror(out, defining, located & layout.free.reshape(-1, 2).any(axis=1), steady)
+                out = spread_gauge_mirror(out, defining, layout.located & layout.free.reshape(-1, 2).any(axis=1),
+                                          steady)
             return spread_mirror(out, layout, steady)
     return out

@@ -63,6 +63,8 @@ class Kernels:
 
     run: Callable[..., tuple]
     inverse: Callable[..., tuple | None]
+    blocks: Callable[..., tuple | None]
+    """``inverse`` without N^-1: (smallest pivot, the blocks), the same floats."""
     last: list = field(default_factory=lambda: [None])
     """[(x, s, values)] of the last run that converged by the gradient test: a next start at
     exactly that ``x`` (the previous frame's solution) with the same ``s`` passes ``values``
@@ -88,13 +90,25 @@ def kernels(layout: Layout, scaled: bool) -> Kernels | None:
     return _compiled(layout, scaled)
 
 
+def ready(layout: Layout, scaled: bool) -> Kernels | None:
+    """What ``kernels`` would give now, without counting a use: the compiled kernels where
+    the layout's next ``kernels`` call returns them, else None (``joint.warm_fit`` leaves such
+    a frame to ``joint.fit``, which counts it)."""
+    if layout.edge_blocks is None or not 0 < layout.n_params <= UNROLL_PARAMS:
+        return None
+    hit = _uses.get(id(layout))
+    count = hit[1] + 1 if hit is not None and hit[0] is layout else 1
+    return _compiled(layout, scaled) if count > UNROLL_AFTER else None
+
+
 @lru_cache(maxsize=128)
 def _compiled(layout: Layout, scaled: bool) -> Kernels:
     namespace: dict = {"sqrt": math.sqrt, "inf": math.inf, "nan": math.nan}
     k = layout.n_params
-    source = _run_source(layout, scaled) + _inverse_source(k, layout.block_index.reshape(-1).tolist())
+    blocks = layout.block_index.reshape(-1).tolist()
+    source = _run_source(layout, scaled) + _inverse_source(k, blocks) + _inverse_source(k, blocks, True)
     exec(compile(source, f"<unrolled {id(layout)}>", "exec"), namespace)
-    return Kernels(namespace["run"], namespace["inverse"])
+    return Kernels(namespace["run"], namespace["inverse"], namespace["blocks"])
 
 
 def _run_source(layout: Layout, scaled: bool) -> str:
@@ -205,11 +219,12 @@ def _cholesky_lines(k: int) -> list[str]:
     return lines
 
 
-def _inverse_source(k: int, blocks: list[int]) -> str:
+def _inverse_source(k: int, blocks: list[int], only_blocks: bool = False) -> str:
     """N = L L^T; W = L^-1 (lower); N^-1 = W^T W; the unit-diagonal factor's pivots L_jj^2 / N_jj;
     ``blocks`` the entries (upper triangle, flat) of each node's 2 x 2 block, K * K a zero and
-    K * K + 1 a NaN."""
-    lines = ["def inverse(n, s2):", *_cholesky_lines(k)]
+    K * K + 1 a NaN. ``only_blocks``: ``Kernels.blocks``, without the rest of N^-1."""
+    lines = [f"def {'blocks' if only_blocks else 'inverse'}(n, s2):", *_cholesky_lines(k)]
+    wanted = {i for i in blocks if i < k * k}
     lines.append(f"    low = min({', '.join(f'c{j}_{j} * c{j}_{j} / a{j}_{j}' for j in range(k))})" if k > 1
                  else "    low = c0_0 * c0_0 / a0_0")
     for i in range(k):
@@ -218,10 +233,11 @@ def _inverse_source(k: int, blocks: list[int]) -> str:
             lines.append(f"    w{i}_{j} = -({' + '.join(f'c{i}_{m} * w{m}_{j}' for m in range(j, i))}) * w{i}_{i}")
     for p in range(k):
         for q in range(p, k):
-            lines.append(f"    v{p}_{q} = {' + '.join(f'w{m}_{p} * w{m}_{q}' for m in range(q, k))}")
+            if not only_blocks or p * k + q in wanted:
+                lines.append(f"    v{p}_{q} = {' + '.join(f'w{m}_{p} * w{m}_{q}' for m in range(q, k))}")
     flat = ", ".join(f"v{min(p, q)}_{max(p, q)}" for p in range(k) for q in range(k))
     picked = ", ".join("0.0" if i == k * k else "nan" if i == k * k + 1 else f"v{i // k}_{i % k} * s2" for i in blocks)
-    lines.append(f"    return low, ({flat},), ({picked},)")
+    lines.append(f"    return low, ({picked},)" if only_blocks else f"    return low, ({flat},), ({picked},)")
     lines.append("")
     return "\n".join(lines)
 
