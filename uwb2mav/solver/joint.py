@@ -804,6 +804,10 @@ class WarmPlan:
     parts: list = field(default_factory=lambda: [None, None])
     """[``ambiguous_nodes``'s array, its ``tolist()``], the last seen."""
 
+    def pack(self, flat: list[float]) -> tuple[float, ...]:
+        """``Layout.pack`` of the positions' ``reshape(-1).tolist()``, as a tuple."""
+        return tuple([flat[c] for c in self.free])
+
 
 def warm_plan(layout: Layout) -> WarmPlan | None:
     """The layout's WarmPlan; None where ``warm_fit`` does not apply: a node not located, or

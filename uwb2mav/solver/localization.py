@@ -44,7 +44,6 @@ from uwb2mav.solver.joint import (
     ROBUST_SCALE,
     Checked,
     Problem,
-    WarmPlan,
     _problem_for,
     flags_of,
     solve_checked,
@@ -63,7 +62,7 @@ from uwb2mav.solver.problem import (
     normal_equations,
     normalise_ranges,
 )
-from uwb2mav.solver.smallframe import SMALL_NODES, _Arrays, _bits, finish_flags, plan, quiet_tests, solution_flags
+from uwb2mav.solver.smallframe import SMALL_NODES, _Arrays, _bits, finish_flags_list, plan, quiet_tests, solution_flags
 from uwb2mav.solver.threads import single_thread
 
 __all__ = ["LOSSES", "ROBUST_SCALE", "GTOL", "MAX_RANGE_M", "NodeFlag", "Solution", "solve", "crlb", "Localizer"]
@@ -488,12 +487,13 @@ class Localizer:
         self._warm_keys: tuple[Pair, ...] | None = None
         """The last frame's clean pairs in their order, while ``_edges`` is their set (``_warm_edges``)."""
         self._warm_edges: frozenset[Pair] | None = None
-        self._warm_plan: tuple[WarmPlan, object] | None = None
-        """(``joint.WarmPlan``, ``smallframe.Plan``) of the last warm frame's layout."""
+        self._warm_plan: tuple | None = None
+        """(``joint.WarmPlan``, ``smallframe.Plan``, its ``quiet_tests`` unweighted and weighted) of
+        the last warm frame's layout."""
         self._warm_never: tuple[Pair, ...] | None = None
         """Pairs whose layout never takes the warm path (too large, a node not located)."""
-        self._warm_order: tuple[object, object, list[int]] = (None, None, [])
-        """(``_warm_keys``, the layout's edges, where each edge is among the pairs)."""
+        self._warm_order: tuple[object, object, list[int] | None] = (None, None, None)
+        """(``_warm_keys``, the layout's edges, where each edge is among the pairs; None: in order)."""
         self._tracked: tuple[list[bool] | None, list[bool]] = (None, [])
         """(``confirmed`` as a list, the nodes a prior holds: confirmed and not defining the frame)."""
         self.resets = 0
@@ -626,26 +626,31 @@ class Localizer:
             if made is None:
                 self._warm_never = keys
                 return None
-            plans = self._warm_plan = (made, plan(layout, self.gauge.positive_y))
-        wp, fp = plans
+            fp = plan(layout, self.gauge.positive_y)
+            plans = self._warm_plan = (made, fp, quiet_tests(fp, False), quiet_tests(fp, True))
+        wp, fp = plans[0], plans[1]
         order = self._warm_order
         if order[0] is not keys or order[1] is not edges:
             if sorted(keys) != list(edges):
                 return None
             where = {key: i for i, key in enumerate(keys)}
-            order = self._warm_order = (keys, edges, [where[e] for e in edges])
+            perm = [where[e] for e in edges]
+            order = self._warm_order = (keys, edges, None if perm == list(range(len(perm))) else perm)
         perm = order[2]
-        rows0 = prev.tolist()
-        flat = [c for row in rows0 for c in row]
+        flat = prev.reshape(-1).tolist()
         if not math.isfinite(sum(flat)):
             return None
-        measured = [ranged[i] for i in perm]
-        scale = None if sigmas is None else tuple([ref / sigmas[i] for i in perm])
+        if perm is None:  # the pairs came sorted
+            measured = ranged
+            scale = None if sigmas is None else tuple([ref / s for s in sigmas])
+        else:
+            measured = [ranged[i] for i in perm]
+            scale = None if sigmas is None else tuple([ref / sigmas[i] for i in perm])
         confirmed = self.confirmed.tolist()
         if confirmed != self._tracked[0]:
             self._tracked = (confirmed, [c and u for c, u in zip(confirmed, self._undefining_list, strict=True)])
         tracked = self._tracked[1]
-        got = warm_fit(wp, tuple([flat[c] for c in wp.free]), measured, scale, ref, tracked)
+        got = warm_fit(wp, wp.pack(flat), measured, scale, ref, tracked)
         if got is None:
             return None
         values, rows, inverse, verdict, parts = got
@@ -656,8 +661,13 @@ class Localizer:
         lengths = values[kk + 3 * e:kk + 4 * e]
         c = inverse[1]
         cov = [[[c[i], c[i + 1]], [c[i + 2], c[i + 3]]] for i in range(0, len(c), 4)]
-        positions = np.array(rows)
-        covariances = np.array(c).reshape(-1, 2, 2)
+        n2 = 2 * self.n_nodes
+        # positions, covariances and residuals: disjoint views of one array
+        whole = np.array([*(v for row in rows for v in row), *c,
+                          *(scaled if scale is None else [r / s for r, s in zip(scaled, scale, strict=True)])])
+        positions = whole[:n2].reshape(-1, 2)
+        covariances = whole[n2:3 * n2].reshape(-1, 2, 2)
+        residuals = whole[3 * n2:]
 
         def arrays() -> _Arrays:
             s = None if scale is None else np.array(scale)
@@ -665,10 +675,10 @@ class Localizer:
                            covariances, positions, s)
 
         def prior() -> list[complex | None]:
-            return [complex(*row) if t else None for row, t in zip(rows0, tracked, strict=True)]
+            return [complex(flat[2 * k], flat[2 * k + 1]) if t else None for k, t in enumerate(tracked)]
 
         flags = _bits(layout, fp, rows, lengths, measured, None if scale is None else [v * v for v in scale], ref,
-                      prior, cov, arrays, quiet_tests(fp, scale is not None))  # type: ignore[arg-type]
+                      prior, cov, arrays, plans[2 if scale is None else 3])  # type: ignore[arg-type]
         for node, on in enumerate(parts):
             if on and not tracked[node]:
                 flags[node] |= _MIRROR
@@ -676,13 +686,13 @@ class Localizer:
             for node, on in enumerate(self._ambiguous.tolist()):
                 if on:
                     flags[node] |= _MIRROR
-        out = finish_flags(layout, fp, flags, rows, cov, ref, arrays)  # type: ignore[arg-type]
-        residuals = np.array(scaled if scale is None else [r / s for r, s in zip(scaled, scale, strict=True)])
+        out, final = finish_flags_list(layout, fp, flags, rows, cov, ref, arrays)  # type: ignore[arg-type]
         sol = object.__new__(Solution)
         sol.__dict__.update(positions=positions, covariances=covariances, flags=out,
                             residual_rms=math.sqrt(float(residuals.dot(residuals)) / e) if e else float("nan"),
                             edges=edges, residuals=residuals, success=True, status=_CONVERGED, nfev=1, mode="joint",
                             refused=(), excluded=(), integrity=verdict)
         self.previous = positions.copy()
-        self.confirmed = (out & _AMBIGUOUS) == 0
+        if final is None or [not f & _AMBIGUOUS for f in final] != confirmed:
+            self.confirmed = (out & _AMBIGUOUS) == 0  # else the same as before
         return sol

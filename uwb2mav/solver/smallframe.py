@@ -150,10 +150,11 @@ def _bits(layout: Layout, p: Plan, pos: list, fit: list[float], meas: list[float
         return out
     band = MIRROR_CHI2 * sigma**2
     if quiet is not None:
-        out, sizes, candidates, z = quiet(pos, fit, meas, w, band)
+        out, sizes, candidates, z, linear = quiet(pos, fit, meas, w, band, cov)
     else:
         out, sizes, candidates, z = _per_node(p, pos, fit, meas, w, band, out)
-    return _rest(layout, p, out, sizes, candidates, z, fit, w, sigma, initial, cov, arrays_of)
+        linear = None
+    return _rest(layout, p, out, sizes, candidates, z, fit, w, sigma, initial, cov, arrays_of, linear)
 
 
 def _per_node(p: Plan, pos: list, fit: list[float], meas: list[float], w: list[float] | None, band: float,
@@ -207,8 +208,9 @@ _quiet: dict[tuple[int, bool], tuple[Plan, Callable]] = {}
 
 def quiet_tests(p: Plan, weighted: bool) -> Callable:
     """``_per_node`` of the plan as straight-line code, compiled: the same operations in the
-    same order (so the same floats), without the loops; ``weighted``: for a ``w`` list (else
-    None). Compiled once per plan, on its first use (warm frames: ``localization.Localizer``)."""
+    same order (so the same floats), without the loops, and ``_surely_linear`` (True where
+    ``cov`` is None); ``weighted``: for a ``w`` list (else None). Compiled once per plan, on
+    its first use (warm frames: ``localization.Localizer``)."""
     hit = _quiet.get((id(p), weighted))
     if hit is not None and hit[0] is p:
         return hit[1]
@@ -223,7 +225,7 @@ def quiet_tests(p: Plan, weighted: bool) -> Callable:
 def _quiet_source(p: Plan, weighted: bool) -> str:
     n, e_all = p.n, range(len(p.edges))
     pad = "    "
-    lines = ["def quiet(pos, fit, meas, w, band):"]
+    lines = ["def quiet(pos, fit, meas, w, band, cov):"]
     lines.append(f"{pad}{', '.join(f'(x{k}, y{k})' for k in range(n))}, = pos")
     lines.append(f"{pad}{', '.join(f'f{e}' for e in e_all)}, = fit")
     lines.append(f"{pad}{', '.join(f'm{e}' for e in e_all)}, = meas")
@@ -255,17 +257,30 @@ def _quiet_source(p: Plan, weighted: bool) -> str:
                 lines.append(f"{pad}t = abs(mr - z{o}) - m{e}")
                 lines.append(f"{pad}rise += (t * t - h{e}) * w{e}" if weighted else f"{pad}rise += t * t - h{e}")
             lines += [f"{pad}if rise < band:", f"{pad}    cand.append(({k}, c, sc, mr))"]
+    lines.append(f"{pad}lin = True")
+    if p.redundant:
+        lines += [f"{pad}if cov is not None:", f"{pad}    dm = min(fit)",
+                  f"{pad}    ratio = max(w) / min(w)" if weighted else f"{pad}    ratio = 1.0"]
+        for k, deg in p.redundant:
+            lines += [f"{pad}    e{k} = dm * dm * (({deg} - s{k}) / 2)", f"{pad}    if not e{k} > 0:",
+                      f"{pad}        lin = False"]
+        lines.append(f"{pad}    if lin:")
+        for k, deg in p.redundant:
+            lines += [f"{pad}        c = cov[{k}]",
+                      f"{pad}        if not (c[0][0] + c[1][1]) * (ratio * {deg}) < {_LIMIT2!r} * e{k}:",
+                      f"{pad}            lin = False"]
     lines.append(f"{pad}return [{', '.join(f'o{k}' for k in range(n))}], [{', '.join(f's{k}' for k in range(n))}], "
-                 f"cand, [{', '.join(f'z{k}' for k in range(n))}]")
+                 f"cand, [{', '.join(f'z{k}' for k in range(n))}], lin")
     return "\n".join(lines) + "\n"
 
 
 def _rest(layout: Layout, p: Plan, out: list[int], sizes: list[float], candidates: list[tuple], z: list[complex],
           fit: list[float], w: list[float] | None, sigma: float, initial: np.ndarray | list | Callable[[], list] | None,
-          cov: list | None, arrays_of: Callable[[], _Arrays]) -> list[int]:
+          cov: list | None, arrays_of: Callable[[], _Arrays], linear: bool | None = None) -> list[int]:
     """``_bits`` after ``_per_node``: the curvature test, and the rules that clear a MIRROR
-    candidate (congruent, the prior's side, the convention, the steady nodes)."""
-    if cov is not None and p.redundant and not _surely_linear(cov, fit, w, p, sizes):
+    candidate (congruent, the prior's side, the convention, the steady nodes); ``linear``:
+    ``_surely_linear``'s answer where it is known."""
+    if cov is not None and p.redundant and not (_surely_linear(cov, fit, w, p, sizes) if linear is None else linear):
         arrays = arrays_of()
         kappa = nonlinearity(arrays.positions[None], arrays.covariances[None], layout, arrays.fitted[None],
                              arrays.weights)[0].tolist()
@@ -401,6 +416,12 @@ def finish_flags(layout: Layout, p: Plan, flags: list[int], rows: list, cov: lis
     """``solution_flags`` after the geometry, mirror, dropped, inconsistent and convergence
     bits (``flags``, N ints, changed in place): the side test and the spread rules; ``rows``
     and ``cov`` the positions (zero rows for nodes not located) and covariances as lists."""
+    return finish_flags_list(layout, p, flags, rows, cov, sigma, arrays_of)[0]
+
+
+def finish_flags_list(layout: Layout, p: Plan, flags: list[int], rows: list, cov: list, sigma: float,
+                      arrays_of: Callable[[], _Arrays]) -> tuple[np.ndarray, list[int] | None]:
+    """``finish_flags``, and ``flags`` where they are its answer (None where a spread rule ran)."""
     if layout.n_params and _side_close(p, rows, cov):
         arrays = arrays_of()
         for k in np.flatnonzero(undecided_side(arrays.located[None], arrays.covariances[None], layout)[0]).tolist():
@@ -415,5 +436,5 @@ def finish_flags(layout: Layout, p: Plan, flags: list[int], rows: list, cov: lis
             if defining and any(flags[k] & _GAUGE_HIT for k in defining):
                 out = spread_gauge_mirror(out, defining, layout.located & layout.free.reshape(-1, 2).any(axis=1),
                                           steady)
-            return spread_mirror(out, layout, steady)
-    return out
+            return spread_mirror(out, layout, steady), None
+    return out, flags
