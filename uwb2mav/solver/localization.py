@@ -663,7 +663,7 @@ class Localizer:
         cov = [[[c[i], c[i + 1]], [c[i + 2], c[i + 3]]] for i in range(0, len(c), 4)]
         n2 = 2 * self.n_nodes
         # positions, covariances and residuals: disjoint views of one array
-        whole = np.array([*(v for row in rows for v in row), *c,
+        whole = np.array([*[v for row in rows for v in row], *c,
                           *(scaled if scale is None else [r / s for r, s in zip(scaled, scale, strict=True)])])
         positions = whole[:n2].reshape(-1, 2)
         covariances = whole[n2:3 * n2].reshape(-1, 2, 2)
