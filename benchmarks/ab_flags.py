@@ -64,13 +64,16 @@ def load_base(rev: str) -> Any:
 
 
 class StageClock:
-    """Time spent in a package's fit, test and exclusion, to take out of a solve's."""
+    """Time spent in a package's fit, test and exclusion, to take out of a solve's (and in the
+    Localizer's warm-path fit and test, ``localization.warm_fit``, where the package has one)."""
 
-    def __init__(self, joint: Any) -> None:
+    def __init__(self, joint: Any, localization: Any = None) -> None:
         self.inner = 0.0
         self.depth = 0
         for name in ("fit", "_test", "_exclude"):
             setattr(joint, name, self._wrap(getattr(joint, name)))
+        if localization is not None and hasattr(localization, "warm_fit"):
+            localization.warm_fit = self._wrap(localization.warm_fit)
 
     def _wrap(self, fn: Callable) -> Callable:
         def timed(*args: Any, **kwargs: Any) -> Any:
@@ -214,7 +217,8 @@ def main() -> int:
     for pkg in (old, new):
         for module in ("localization", "joint", "batch", "threads"):
             importlib.import_module(f"{pkg.__name__}.solver.{module}")
-    clocks = (StageClock(old.solver.joint), StageClock(new.solver.joint))
+    clocks = (StageClock(old.solver.joint, old.solver.localization),
+              StageClock(new.solver.joint, new.solver.localization))
     print(f"solution/flags stage (solve minus fit, test, exclusion), p50 us per frame: {rev} against the tree")
     print(f"  {'scenario':34s} {'frames':>6s} {'old':>7s} {'new':>7s} {'new/old':>8s}   {'solve old':>9s} {'new':>7s}")
     with old.solver.threads.single_thread(), new.solver.threads.single_thread():

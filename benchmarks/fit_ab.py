@@ -10,12 +10,14 @@ alternating which goes first. Per scenario it asserts the same results (flags an
 equal, positions within ``POSITION_TOL``, covariances within ``COVARIANCE_TOL`` relative to
 the node's largest entry) and prints the largest differences, and the thread CPU time per
 frame of ``joint.fit`` (the bridge's "fit" stage: every fit call of the frame) and of the
-whole ``Localizer.solve``, old and new, medians over the frames, and their ratio.
+whole ``Localizer.solve``, old and new, medians over the frames, and their ratio (the fit of a
+warm frame on the Localizer's warm path is ``localization.warm_fit``, counted as its fit).
 
 Scenarios: the bridge's four compound nodes on the 3 m square (every edge ranged from both
 ends, one sigma, ``same_side`` off), the same square with per-edge sigmas (``same_side``
-on), eight nodes on a circle with every edge, and six nodes with edges dropping in and out
-(fresh solves on every changed edge set).
+on), the bridge's own frame (per-edge sigmas, ``same_side`` off), eight nodes on a circle
+with every edge, and six nodes with edges dropping in and out (fresh solves on every changed
+edge set).
 """
 
 from __future__ import annotations
@@ -58,29 +60,38 @@ def export(rev: str, into: Path) -> ModuleType:
 
 
 class Timed:
-    """Wraps a module's ``fit`` so that each call's thread CPU time adds up in ``spent``."""
+    """Wraps a module's ``fit`` so that each call's thread CPU time adds up in ``spent``; and
+    the Localizer's warm-path fit (``localization.warm_fit``) where the package has one (the
+    warm frames' fit stage)."""
 
-    def __init__(self, module: ModuleType) -> None:
-        self.module = module
-        self.original: Callable[..., Any] = module.fit
+    def __init__(self, module: ModuleType, localization: ModuleType | None = None) -> None:
+        self.patched: list[tuple[ModuleType, str, Callable[..., Any]]] = []
         self.spent = 0.0
         self.depth = 0
+        self._wrap(module, "fit")
+        if localization is not None and hasattr(localization, "warm_fit"):
+            self._wrap(localization, "warm_fit")
 
-        def fit(*args: Any, **kwargs: Any) -> Any:
+    def _wrap(self, module: ModuleType, name: str) -> None:
+        original: Callable[..., Any] = getattr(module, name)
+        self.patched.append((module, name, original))
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
             if self.depth:
-                return self.original(*args, **kwargs)
+                return original(*args, **kwargs)
             self.depth += 1
             t0 = time.thread_time()
             try:
-                return self.original(*args, **kwargs)
+                return original(*args, **kwargs)
             finally:
                 self.spent += time.thread_time() - t0
                 self.depth -= 1
 
-        module.fit = fit
+        setattr(module, name, timed)
 
     def restore(self) -> None:
-        self.module.fit = self.original
+        for module, name, original in self.patched:
+            setattr(module, name, original)
 
 
 def scenarios(frames: int) -> dict[str, tuple[dict[str, Any], list[dict], Any]]:
@@ -98,6 +109,9 @@ def scenarios(frames: int) -> dict[str, tuple[dict[str, Any], list[dict], Any]]:
                             [noisy(square, pairs4, sigma) for _ in range(frames)], None)
     out["square, per-edge sigma"] = ({"n_nodes": 4}, [noisy(square, pairs4, sigma) for _ in range(frames)],
                                      {p: sigma for p in pairs4})
+    out["bridge frame (per-edge sigma, same_side off)"] = (
+        {"n_nodes": 4, "sigma": sigma, "same_side": False}, [noisy(square, pairs4, sigma) for _ in range(frames)],
+        {p: sigma * (1.0 + 0.05 * (p[0] % 2)) for p in pairs4})
     circle = layout("circle", 8)
     pairs8 = [(i, j) for i in range(8) for j in range(i + 1, 8)]
     out["8-node mesh"] = ({"n_nodes": 8, "sigma": 0.03}, [noisy(circle, pairs8, 0.03) for _ in range(frames // 2)],
@@ -177,7 +191,7 @@ def run(old: ModuleType, frames: int) -> None:
         kwargs = dict(kwargs)
         n = kwargs.pop("n_nodes")
         locs = [old_loc.Localizer(n, **kwargs), new_loc.Localizer(n, **kwargs)]
-        timers = [Timed(old_joint), Timed(new_joint)]
+        timers = [Timed(old_joint, old_loc), Timed(new_joint, new_loc)]
         fit_t: list[list[float]] = [[], []]
         solve_t: list[list[float]] = [[], []]
         worst = [0.0, 0.0, 0]

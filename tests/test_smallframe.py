@@ -107,3 +107,41 @@ def test_geometry_bits_match_geometry_flags() -> None:
         for bit in hits:
             hits[bit] += int((want & bit).any())
     assert all(count > 3 for count in hits.values()), hits
+
+
+def test_compiled_per_node_tests_give_the_loops_floats() -> None:
+    """``quiet_tests`` against ``_per_node`` and ``_surely_linear`` on random frames of 3 to 8
+    nodes: the same bits, sizes, candidates and curvature bound, float for float."""
+    rng = np.random.default_rng(11)
+    compared = candidates = 0
+    for _ in range(120):
+        n = int(rng.integers(3, 9))
+        truth = rng.uniform(0.0, 6.0, (n, 2))
+        if rng.random() < 0.5:
+            truth[rng.integers(2, n), 1] = rng.normal(0.0, 0.05)
+        edges = tuple((i, j) for i in range(n) for j in range(i + 1, n) if rng.random() < 0.7)
+        frame = {e: float(np.hypot(*(truth[e[0]] - truth[e[1]])) + rng.normal(0, 0.03)) for e in edges}
+        sol = localization.solve(frame, n, sigma=0.03)
+        if not sol.success or not len(sol.edges):
+            continue
+        located = tuple(int(k) for k in np.flatnonzero(np.isfinite(sol.positions).all(1)))
+        layout = layout_for(n, sol.edges, make_gauge(n, 0, 1, 2, None), located)
+        p = smallframe.plan(layout, 2)
+        if not p.runs:
+            continue
+        pos = np.nan_to_num(sol.positions).tolist()
+        fit = np.hypot(*(np.array(pos)[layout.ei] - np.array(pos)[layout.ej]).T).tolist()
+        meas = [frame[e] for e in sol.edges]
+        cov = (np.nan_to_num(sol.covariances) * float(rng.choice([1.0, 300.0]))).tolist()
+        for weighted in (False, True):
+            w = rng.uniform(0.5, 2.0, len(meas)).tolist() if weighted else None
+            band = float(rng.choice([3.0, 3e3])) * 0.03**2  # wide: candidates too
+            out, sizes, cand, z, linear = smallframe.quiet_tests(p, weighted)(pos, fit, meas, w, band, cov)
+            want = smallframe._per_node(p, pos, fit, meas, w, band, [0] * n)
+            assert (out, sizes, cand, z) == want
+            if p.redundant:
+                assert linear == smallframe._surely_linear(cov, fit, w, p, sizes)
+            assert smallframe.quiet_tests(p, weighted)(pos, fit, meas, w, band, None)[4] is True
+            compared += 1
+            candidates += len(cand)
+    assert compared > 100 and candidates > 20

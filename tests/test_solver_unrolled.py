@@ -114,3 +114,32 @@ def test_a_start_at_the_last_solution_reuses_its_geometry_exactly(name: str) -> 
     without = kern.run(*args, None)
     assert with_prev == without
     assert with_prev[0] == 0
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_blocks_are_the_inverses_blocks_to_the_bit(name: str) -> None:
+    layout, measured, scale, x0 = _case(name)
+    fast = Objective(layout, measured, scale)
+    fast.kernels = kern = unrolled._compiled(layout, scale is not None)
+    joint.predict(fast, x0, "linear", 1.0)
+    normal = fast.kernel_normal[1]  # type: ignore[index]
+    low, _, full = kern.inverse(normal, 0.05**2)  # type: ignore[misc]
+    assert kern.blocks(normal, 0.05**2) == (low, full)
+    singular = tuple(0.0 for _ in normal)
+    assert kern.blocks(singular, 1.0) is None and kern.inverse(singular, 1.0) is None
+
+
+def test_ready_gives_the_kernels_only_where_kernels_would_and_counts_nothing() -> None:
+    gauge = make_gauge(4, 0, 1, 2, {0: (1.25, -7.5)})  # a layout no other test has used
+    layout, _, _ = problem_for(((0, 1), (0, 2), (1, 2), (0, 3), (1, 3), (2, 3)), gauge)
+    assert layout is not None
+    answers = []
+    for _ in range(unrolled.UNROLL_AFTER + 2):
+        before = unrolled.ready(layout, False)
+        for _ in range(3):
+            assert unrolled.ready(layout, False) is before  # no use counted
+        answers.append((before, unrolled.kernels(layout, False)))
+    for ready, counted in answers:
+        assert ready is None or ready is counted
+    assert answers[-1][0] is not None and answers[-1][0] is answers[-1][1]
+    assert [a[1] is None for a in answers] == [True] * unrolled.UNROLL_AFTER + [False, False]
