@@ -145,6 +145,7 @@ def integrity_share() -> None:
     for _ in range(ROUNDS):  # interleaved, as the per-frame comparison
         full = min(full, joint_time(frames, 4, truth, rounds=1))
         with mock.patch.object(integrity, "passes", lambda *a: None), \
+                mock.patch.object(integrity, "passes_floats", lambda *a: None), \
                 mock.patch.object(integrity, "unobservable", lambda *a: None), \
                 mock.patch.object(joint, "not_unique", lambda layout: np.zeros(layout.n_nodes, dtype=bool)):
             bare = min(bare, joint_time(frames, 4, truth, rounds=1))

@@ -10,6 +10,7 @@ import pytest
 
 from sitl.layouts import layout
 from uwb2mav.errors import LocalizationError
+from uwb2mav.solver import integrity
 from uwb2mav.solver.batch import solve_batch
 from uwb2mav.solver.localization import Localizer, NodeFlag, crlb, solve
 from uwb2mav.solver.threads import controller, single_thread
@@ -358,3 +359,21 @@ def test_the_curvature_screen_never_passes_a_node_beyond_the_limit() -> None:
             passed += 1
             assert kappa[nodes].max() < CURVATURE_LIMIT, (trial, kappa[nodes].max())
     assert passed > 30
+
+
+def test_float_test_gives_the_array_tests_verdict() -> None:
+    """``integrity.passes_floats`` (the warm path's test) against ``passes``, also with the sum
+    scaled onto the limit, where the two sums' rounding could differ."""
+    rng = np.random.default_rng(4)
+    on_limit = 0
+    for dof in (1, 2, 5, 9):
+        limit = integrity.chi2_limit(dof)
+        for _ in range(300):
+            scaled = rng.normal(0.0, 0.03, dof + 5)
+            if rng.random() < 0.4:
+                scaled = scaled * np.sqrt(limit / float((scaled / 0.03) @ (scaled / 0.03)))
+                on_limit += 1
+            want = integrity.passes(scaled, 0.03, None, 5)
+            assert integrity.passes_floats(scaled.tolist(), 0.03, dof) is want
+    assert on_limit > 100
+    assert integrity.passes_floats([0.01, 0.02], 0.03, 0) is None

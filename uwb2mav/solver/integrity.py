@@ -26,6 +26,7 @@ with redundancy 0 (a node's only two ranges, say) hides any error on it from eve
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import lru_cache
 
 import numpy as np
@@ -75,6 +76,26 @@ def passes(scaled: np.ndarray, sigma: float, weights: np.ndarray | None, n_param
     if dof <= 0:
         return None
     return total <= chi2_limit(dof)
+
+
+FLOAT_MARGIN = 1e-9
+"""``passes_floats`` sums in floats where the sum is farther than this (relative) from the limit;
+nearer, as ``passes`` does (numpy's dot sums in another order)."""
+
+
+def passes_floats(scaled: Sequence[float], sigma: float, dof: int) -> bool | None:
+    """``passes`` of the linear loss from a list of residuals times sigma / sigma_e, with
+    ``dof`` edges minus parameters: the same verdict."""
+    if dof <= 0:
+        return None
+    limit = chi2_limit(dof)
+    total = 0.0
+    for r in scaled:
+        z = r / sigma
+        total += z * z
+    if abs(total - limit) <= FLOAT_MARGIN * limit:
+        total = statistic(np.array(scaled), sigma, None)[0]
+    return total <= limit
 
 
 def redundancy_numbers(layout: Layout, u: np.ndarray, param_inv: np.ndarray,

@@ -779,9 +779,6 @@ with this margin (its own factorisation rounds differently; nearer the limit it 
 _GRADIENT_LIMIT = (GTOL / 2) ** 2
 """The squared gradient norm ``unrolled.predict`` stops at, as ``predict`` passes it."""
 
-_TEST_MARGIN = 1e-9
-"""``warm_fit`` takes its own sum of squares where it is farther than this (relative) from the
-test's limit; nearer, ``integrity.passes``'s (numpy sums in another order)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -877,18 +874,9 @@ def warm_fit(plan: WarmPlan, start: tuple[float, ...], measured: list[float], sc
             for node in plan.side_nodes:
                 if not tracked[node]:
                     return None
-    verdict = None
-    if plan.dof > 0:
-        limit = integrity.chi2_limit(plan.dof)
-        total = 0.0
-        for r in values[kk:kk + len(measured)]:
-            z = r / sigma
-            total += z * z
-        if abs(total - limit) <= _TEST_MARGIN * limit:
-            total = integrity.statistic(np.array(values[kk:kk + len(measured)]), sigma, None)[0]
-        if not total <= limit:
-            return None
-        verdict = True
+    verdict = integrity.passes_floats(values[kk:kk + len(measured)], sigma, plan.dof)
+    if verdict is False:
+        return None
     parts = plan.parts
     if parts[0] is not hit[1]:
         parts[0], parts[1] = hit[1], hit[1].tolist()
