@@ -505,8 +505,7 @@ class Localizer:
         Localizer's for this frame (edges ranged from one end or both, say)."""
         if self._edges is not None and self._edges is self._warm_edges and self.previous is not None \
                 and self.mode == "joint" and self.loss == "linear" and self.max_range_m > 0:
-            with single_thread():
-                sol = self._warm_solve(ranges, sigma)
+            sol = self._warm_solve(ranges, sigma)
             if sol is not None:
                 return sol
         origin, x_axis, positive_y = self.keys
@@ -669,7 +668,12 @@ class Localizer:
         covariances = whole[n2:3 * n2].reshape(-1, 2, 2)
         residuals = whole[3 * n2:]
 
+        limit: list = []  # the BLAS limit, from the first array test on (the rest is floats and tiny arrays)
+
         def arrays() -> _Arrays:
+            if not limit:
+                limit.append(single_thread())
+                limit[0].__enter__()
             s = None if scale is None else np.array(scale)
             return _Arrays(positions, np.array(lengths), np.array(measured), None if s is None else s**2,
                            covariances, positions, s)
@@ -677,16 +681,20 @@ class Localizer:
         def prior() -> list[complex | None]:
             return [complex(flat[2 * k], flat[2 * k + 1]) if t else None for k, t in enumerate(tracked)]
 
-        flags = _bits(layout, fp, rows, lengths, measured, None if scale is None else [v * v for v in scale], ref,
-                      prior, cov, arrays, plans[2 if scale is None else 3])  # type: ignore[arg-type]
-        for node, on in enumerate(parts):
-            if on and not tracked[node]:
-                flags[node] |= _MIRROR
-        if self._any_ambiguous:
-            for node, on in enumerate(self._ambiguous.tolist()):
-                if on:
+        try:
+            flags = _bits(layout, fp, rows, lengths, measured, None if scale is None else [v * v for v in scale], ref,
+                          prior, cov, arrays, plans[2 if scale is None else 3])  # type: ignore[arg-type]
+            for node, on in enumerate(parts):
+                if on and not tracked[node]:
                     flags[node] |= _MIRROR
-        out, final = finish_flags_list(layout, fp, flags, rows, cov, ref, arrays)  # type: ignore[arg-type]
+            if self._any_ambiguous:
+                for node, on in enumerate(self._ambiguous.tolist()):
+                    if on:
+                        flags[node] |= _MIRROR
+            out, final = finish_flags_list(layout, fp, flags, rows, cov, ref, arrays)  # type: ignore[arg-type]
+        finally:
+            if limit:
+                limit[0].__exit__(None, None, None)
         sol = object.__new__(Solution)
         sol.__dict__.update(positions=positions, covariances=covariances, flags=out,
                             residual_rms=math.sqrt(float(residuals.dot(residuals)) / e) if e else float("nan"),
