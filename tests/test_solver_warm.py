@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from uwb2mav.solver import unrolled
 from uwb2mav.solver.flags import NodeFlag
 from uwb2mav.solver.localization import Localizer, Solution
 
@@ -70,8 +71,11 @@ CASES = [
 
 
 @pytest.mark.parametrize(("name", "truth", "keys", "per_edge", "kinds"), CASES, ids=[c[0] for c in CASES])
-def test_warm_path_gives_the_general_paths_solutions(name: str, truth: np.ndarray, keys: dict, per_edge: Any,
-                                                      kinds: dict) -> None:
+def test_warm_path_gives_the_general_paths_solutions(monkeypatch: pytest.MonkeyPatch, name: str, truth: np.ndarray,
+                                                      keys: dict, per_edge: Any, kinds: dict) -> None:
+    # kernels from a layout's first use: the two Localizers share the use counts, and a layout
+    # whose count crosses UNROLL_AFTER between their solves would be solved on numpy by one
+    monkeypatch.setattr(unrolled, "UNROLL_AFTER", 0)
     n = len(truth)
     sigma = keys["sigma"]
     frames = _frames(truth, 120, 3, sigma, **kinds)
@@ -102,8 +106,9 @@ def test_warm_path_gives_the_general_paths_solutions(name: str, truth: np.ndarra
         assert seen & int(NodeFlag.MIRROR)
 
 
-def test_warm_path_follows_an_assigned_warm_start() -> None:
+def test_warm_path_follows_an_assigned_warm_start(monkeypatch: pytest.MonkeyPatch) -> None:
     """A warm start set from outside (``previous``) is the one the next frame starts from."""
+    monkeypatch.setattr(unrolled, "UNROLL_AFTER", 0)
     frames = _frames(SQUARE, 30, 5, SIGMA)
     warm, general = Localizer(4, sigma=SIGMA, same_side=False), Localizer(4, sigma=SIGMA, same_side=False)
     general._warm_solve = lambda *args: None  # type: ignore[method-assign]
