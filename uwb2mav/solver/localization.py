@@ -490,6 +490,8 @@ class Localizer:
         self._warm_plan: tuple | None = None
         """(``joint.WarmPlan``, ``smallframe.Plan``, its ``quiet_tests`` unweighted and weighted) of
         the last warm frame's layout."""
+        self._warm_capable = n_nodes <= SMALL_NODES
+        """Whether frames may take the warm path at all (``_warm_solve``)."""
         self._warm_never: tuple[Pair, ...] | None = None
         """Pairs whose layout never takes the warm path (too large, a node not located)."""
         self._warm_order: tuple[object, object, list[int] | None] = (None, None, None)
@@ -527,8 +529,9 @@ class Localizer:
                 edges = frozenset(clean)
                 fresh = self.previous is None or edges != self._edges
                 self._edges = edges
-                self._warm_keys = tuple(clean)
-                self._warm_edges = edges if self._warm_keys != self._warm_never else None
+                if self._warm_capable:
+                    self._warm_keys = tuple(clean)
+                    self._warm_edges = edges if self._warm_keys != self._warm_never else None
                 prior = None
                 if self.previous is not None:  # usable_prior of the confirmed rows
                     prior = np.where((self.confirmed & self._undefining)[:, None], self.previous, np.nan)
