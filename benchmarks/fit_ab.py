@@ -10,8 +10,9 @@ alternating which goes first. Per scenario it asserts the same results (flags an
 equal, positions within ``POSITION_TOL``, covariances within ``COVARIANCE_TOL`` relative to
 the node's largest entry) and prints the largest differences, and the thread CPU time per
 frame of ``joint.fit`` (the bridge's "fit" stage: every fit call of the frame) and of the
-whole ``Localizer.solve``, old and new, medians over the frames, and their ratio (the fit of a
-warm frame on the Localizer's warm path is ``localization.warm_fit``, counted as its fit).
+whole ``Localizer.solve``, old and new, medians (and the solve's p99) over the frames, and their
+ratio (the fit of a warm frame on the Localizer's warm path is ``localization.warm_fit``,
+counted as its fit).
 
 Scenarios: the bridge's four compound nodes on the 3 m square (every edge ranged from both
 ends, one sigma, ``same_side`` off), the same square with per-edge sigmas (``same_side``
@@ -216,6 +217,7 @@ def run(old: ModuleType, frames: int) -> None:
               f"  fit   p50 old {np.median(fo):6.1f} us, new {np.median(fn):6.1f} us; "
               f"mean old {fo.mean():6.1f}, new {fn.mean():6.1f}; paired ratio p50 {np.median(fo / fn):4.2f}\n"
               f"  solve p50 old {np.median(so):6.1f} us, new {np.median(sn):6.1f} us; "
+              f"p99 old {np.percentile(so, 99):6.1f}, new {np.percentile(sn, 99):6.1f}; "
               f"paired ratio p50 {np.median(so / sn):4.2f}")
 
 
