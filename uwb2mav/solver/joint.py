@@ -13,6 +13,10 @@ line of two nodes, reflected across it), again from a flip that fits better; a l
 every start where the warm start loses. Where a fresh start wins, nodes that another start
 or flip within that band puts elsewhere are MIRROR (a tracked node not, where the fit is
 the nearer of the two to its prior).
+
+``warm_fit`` is ``solve_checked`` of the commonest frame, in Python floats: warm, the same
+edge set, a small layout on its unrolled kernels (``unrolled``); it hands any other frame
+back (the Localizer's warm path).
 """
 
 from __future__ import annotations

@@ -455,6 +455,17 @@ class Localizer:
 
     ``refused`` and ``excluded`` count, per pair, the ranges refused at the door and the
     edges the integrity monitor excluded.
+
+    The warm path (``_warm_solve``): a frame of a small network (``SMALL_NODES``) with the
+    last frame's pairs, in the same order and all accepted, the linear loss and a layout on
+    its unrolled kernels, is solved without the general path's arrays: ``joint.warm_fit``
+    (the predictor from the warm start, the covariance blocks, the side rule's check, the
+    test) and the small-frame flags (``smallframe``, the per-node tests compiled per layout)
+    on Python floats, one array made for the Solution at the end. Every number is the one the
+    general path computes (the same operations in the same order); a frame that would leave
+    that path anywhere (a range refused, the predictor stopping short, J^T J near rank
+    deficiency, the side rule moving a node, a failed test) is handed, untouched, to the
+    general path. ``tests/test_solver_warm.py`` and ``benchmarks.fit_ab`` compare the two.
     """
 
     def __init__(self, n_nodes: int, origin: int = 0, x_axis: int = 1, positive_y: int = 2,

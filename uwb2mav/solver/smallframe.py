@@ -20,7 +20,9 @@ are the array path's, in Python complex arithmetic (an edge's u^2 once for both 
 is the same from either); they agree with numpy's to the last bit or two (numpy's SIMD loops
 fuse multiply-adds and sum in another order), so a decision could differ only where a
 statistic sits on its threshold to about 1e-16 relative. ``benchmarks.ab_flags`` and
-``tests/test_smallframe.py`` compare the two paths.
+``tests/test_smallframe.py`` compare the two paths. The per-node tests (``_per_node``) also
+come compiled per plan as straight-line code (``quiet_tests``: the same floats, for the
+Localizer's warm frames).
 """
 
 from __future__ import annotations

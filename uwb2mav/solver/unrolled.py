@@ -10,7 +10,9 @@ compilation). ``predict`` runs ``joint.predict``'s algorithm on it, step for ste
 steps, halvings and stopping rules, with the sums taken in another order, so that the
 iterates agree to rounding. ``covariance`` inverts the converged J^T J the same way and
 gives the nodes' covariance blocks, where the matrix is clearly of full rank (``joint.fit``
-then skips ``integrity.unobservable``, which would find nothing).
+then skips ``integrity.unobservable``, which would find nothing); ``Kernels.blocks`` gives the
+blocks alone (the Localizer's warm path, ``joint.warm_fit``, which asks ``ready`` for the
+kernels without counting a use).
 
 The code is generated from the layout's index arrays only (which coordinate of which node
 each parameter is, the gauge's constants), never from data.
