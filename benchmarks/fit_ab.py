@@ -232,7 +232,9 @@ def random_networks(old: ModuleType, count: int) -> None:
 
     new_loc = importlib.import_module("uwb2mav.solver.localization")
     old_loc = importlib.import_module(f"{old.__name__}.solver.localization")
+    old_unrolled = importlib.import_module(f"{old.__name__}.solver.unrolled")
     saved, unrolled.UNROLL_AFTER = unrolled.UNROLL_AFTER, 0
+    old_saved, old_unrolled.UNROLL_AFTER = old_unrolled.UNROLL_AFTER, 0  # both: else rounding apart
     worst = [0.0, 0.0, 0]
     solved = 0
     try:
@@ -252,6 +254,7 @@ def random_networks(old: ModuleType, count: int) -> None:
                         solved += 1
     finally:
         unrolled.UNROLL_AFTER = saved
+        old_unrolled.UNROLL_AFTER = old_saved
     print(f"random networks: {count} examples, {solved} solutions; {_same(worst)}")
 
 
