@@ -39,8 +39,9 @@ reads).
    voluntary ones alone a wait for the GIL, a lock or I/O.
 2. Stage breakdown (a second, instrumented replay, exclusive wall time per stage, p50 and
    p99 and share of the mean): decode, assemble, horizontal reduction, fit, integrity (test,
-   re-solves, exclusion), solution/flags, publish (4 poses), ground station, positions CSV,
-   the rest; and the garbage collector's pauses during the plain replay.
+   re-solves, exclusion; a warm frame on the small-layout path, ``joint.warm_fit``, counts its
+   test under fit), solution/flags, publish (4 poses), ground station, positions CSV, the rest;
+   and the garbage collector's pauses during the plain replay.
    Once more with field errors (entries missing from notifications, gross outliers): a frame
    whose integrity test fails is solved again from fresh starts, and that tail is the solver's.
 3. CPU share at 4 tags x 10 Hz in real time: the bridge loop thread's CPU time over wall
@@ -301,6 +302,7 @@ def _instrument(bridge: Bridge, decoder: NotificationDecoder, stages: Stages) ->
     patch(bridge.positions, "write", "positions CSV")
     patch(bridge.localizer, "solve", "solution/flags")
     patch(joint, "fit", stages.fit_name)
+    patch(localization, "warm_fit", "fit")  # the warm path: the fit with its covariance and test, in floats
     patch(joint, "_test", "integrity")
     patch(joint, "_exclude", "integrity")
     patch(localization, "solve_checked", "solution/flags")
