@@ -64,27 +64,91 @@ _TIMEVAL = struct.Struct("@ll")
 _Header = mavlink.MAVLink_header
 _CRC = getattr(mavlink, "mcrf4xx", None)
 """fastcrc's CRC-16/MCRF4XX (MAVLink's X.25 CRC) as pymavlink uses it; None: pymavlink decodes."""
-_SHORT: dict[int, tuple[Any, bytes, Any, int, tuple[int, ...], tuple[str, ...], dict[str, Any]] | None] = {}
+_LIGHT: dict[int, tuple[type, bytes, Callable[[Any], tuple], int] | None] = {}
 _UNSEEN = object()
+_new = object.__new__
 _HEARTBEAT = HEARTBEAT.format.pack(0, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0,
                                    mavlink.MAV_STATE_ACTIVE, 3)
 """The bridge's HEARTBEAT payload (custom_mode 0, type, autopilot, base_mode 0, state, version 3)."""
 
 
-def _short_entry(msg_id: int) -> tuple[Any, bytes, Any, int, tuple[int, ...], tuple[str, ...], dict[str, Any]] | None:
-    """(class, CRC extra byte, payload unpacker, payload size, field order (None: as on the wire), field names, the
-    attributes its ``__init__`` sets besides the fields) of a message the short path decodes;
-    None for one with arrays or strings, or unknown (pymavlink's decode)."""
-    if msg_id not in _SHORT:
+class _Lazy:
+    """An attribute computed from the instance on its first read, then an ordinary instance
+    attribute (a non-data descriptor: assigning it works as on any pymavlink message)."""
+
+    __slots__ = ("fn", "name")
+
+    def __init__(self, fn: Callable[[Any], Any]) -> None:
+        self.fn = fn
+        self.name = fn.__name__
+
+    def __get__(self, obj: Any, owner: Any = None) -> Any:
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.fn(obj)
+        return value
+
+
+def _header_of(msg: Any) -> Any:
+    f = msg._frame
+    if f[0] == _V2:
+        return _Header(f[7] | f[8] << 8 | f[9] << 16, f[2], f[3], f[1], f[4], f[5], f[6])
+    return _Header(f[5], 0, 0, f[1], f[2], f[3], f[4])
+
+
+def _msgbuf_of(msg: Any) -> bytearray:
+    return bytearray(msg._frame)
+
+
+def _payload_of(msg: Any) -> bytearray:
+    return bytearray(msg._frame)[6:-2]
+
+
+_header_of.__name__, _msgbuf_of.__name__, _payload_of.__name__ = "_header", "_msgbuf", "_payload"
+
+
+def _field(index: int, name: str) -> property:
+    """A field of a light message: item ``index`` of its unpacked payload (``_v``)."""
+    def get(msg: Any) -> Any:
+        return msg._v[index]
+
+    def put(msg: Any, value: Any) -> None:
+        v = msg._v
+        msg._v = (*v[:index], value, *v[index + 1:])
+    return property(get, put, doc=f"{name} (as pymavlink's decode sets it)")
+
+
+def _light_class(cls: type) -> type:
+    """A subclass of pymavlink's message class ``cls`` whose instances the link builds from a
+    received frame without ``__init__``: the fields read from the unpacked payload (``_v``), the
+    attributes pymavlink's ``__init__`` and ``decode`` set that are the same for every message of
+    the type as class attributes, the header, ``_msgbuf`` and ``_payload`` made from the frame on
+    first use (``_frame``). Everything pymavlink's decode would give (fields, ``get_*``,
+    ``to_dict``, ``==``, the header's attributes) reads the same; ``_sys``/``_comp`` are the
+    sender's system and component ids."""
+    order = list(cls.orders)
+    ns: dict[str, Any] = {
+        "__slots__": ("_v", "_frame", "_crc", "_timestamp", "_sys", "_comp"), "__module__": __name__,
+        "_fieldnames": cls.fieldnames, "_type": cls.msgname, "_signed": False, "_link_id": None,
+        "_instances": None, "_instance_field": cls.instance_field, "_instance_offset": cls.instance_offset,
+        "_header": _Lazy(_header_of), "_msgbuf": _Lazy(_msgbuf_of), "_payload": _Lazy(_payload_of)}
+    for i, name in enumerate(cls.fieldnames):
+        ns[name] = _field(order[i], name)
+    return type(cls.__name__, (cls,), ns)
+
+
+def _light_entry(msg_id: int) -> tuple[type, bytes, Callable[[Any], tuple], int] | None:
+    """(light class, CRC extra byte, payload unpacker, payload size) of a message decoded here;
+    None for one with arrays or strings, unknown, or without fastcrc (pymavlink's decode)."""
+    if msg_id not in _LIGHT:
         cls = mavlink.mavlink_map.get(msg_id)
-        plain = cls is not None and all(n == 1 for n in cls.lengths) and "char" not in cls.fieldtypes
-        orders = tuple(cls.orders) if plain else ()
-        _SHORT[msg_id] = (cls, bytes((cls.crc_extra,)), cls.unpacker, cls.unpacker.size,
-                          None if orders == tuple(range(len(orders))) else orders, tuple(cls.fieldnames),
-                          {"_fieldnames": cls.fieldnames, "_type": cls.msgname, "_signed": False, "_link_id": None,
-                           "_instances": None, "_instance_field": cls.instance_field,
-                           "_instance_offset": cls.instance_offset}) if plain else None
-    return _SHORT[msg_id]
+        plain = (cls is not None and _CRC is not None and all(n == 1 for n in cls.lengths)
+                 and "char" not in cls.fieldtypes
+                 and not any(callable(getattr(mavlink.MAVLink_message, n, None)) or n.startswith("_")
+                             for n in cls.fieldnames))
+        _LIGHT[msg_id] = (_light_class(cls), bytes((cls.crc_extra,)), cls.unpacker.unpack,
+                          cls.unpacker.size) if plain else None
+    return _LIGHT[msg_id]
 
 
 def message_ids(names: Any) -> frozenset[int]:
@@ -332,56 +396,62 @@ class MavLink:
         return reads
 
     def _poll_udp(self, max_reads: int) -> int:
-        """``poll`` of a UDP link: each datagram with its kernel receive time, keeping pymavlink's
-        record of its peers as ``mavudp.recv`` does (a udpin link answers whoever spoke last). A
-        datagram that is one whole frame (what autopilots send) is handled without the frame
-        cutter's buffer; anything else goes through ``_frames``."""
-        conn, recvmsg, stats = self.conn, self._udp.recvmsg, self.stats
+        """``poll`` of a UDP link: ``_read_datagram`` until nothing waits or ``max_reads``."""
         reads = 0
-        while reads < max_reads:
-            try:
-                data, anc, _, addr = recvmsg(RECV_BYTES, 64)
-            except (BlockingIOError, ConnectionRefusedError):
-                break
-            except OSError as exc:
-                if exc.errno not in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
-                    log.debug("%s: receive failed: %s", self.name, exc)
-                    time.sleep(0.05)
-                break
-            if not data:
-                break
+        while reads < max_reads and self._read_datagram():
             reads += 1
-            if conn.udp_server:
-                conn.clients.add(addr)
-                conn.clients_last_alive[addr] = time.time()
-            elif conn.broadcast:
-                conn.last_address = addr
-            n = len(data)
-            total, msg_id = -1, -1
-            if n >= 12 and not self._rxbuf:
-                magic = data[0]
-                if magic == _V2:
-                    total = 12 + data[1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if data[2] & 1 else 0)
-                    msg_id = data[7] | data[8] << 8 | data[9] << 16
-                elif magic == _V1:
-                    total = 8 + data[1]
-                    msg_id = data[5]
-            if total == n and self.accept is not None and msg_id not in self.accept:  # the common skip: no clock
-                stats.skipped += 1
-                stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
-                continue
-            arrived = None
-            for level, kind, value in anc:
-                if kind == _SO_TIMESTAMP and level == socket.SOL_SOCKET and len(value) >= _TIMEVAL.size:
-                    sec, usec = _TIMEVAL.unpack_from(value)
-                    arrived = sec + usec * 1e-6
-            if arrived is None:
-                arrived = time.time()
-            if total == n:
-                self._decoded(data, arrived, msg_id)
-            else:
-                self._frames(data, arrived)
         return reads
+
+    def _read_datagram(self) -> bool:
+        """Read one datagram of a UDP link (without waiting) with its kernel receive time, keeping
+        pymavlink's record of its peers as ``mavudp.recv`` does (a udpin link answers whoever spoke
+        last), and handle its frames; whether one was read. A datagram that is one whole frame
+        (what autopilots send) is handled without the frame cutter's buffer; anything else goes
+        through ``_frames``."""
+        try:
+            data, anc, _, addr = self._udp.recvmsg(RECV_BYTES, 64)
+        except (BlockingIOError, ConnectionRefusedError):
+            return False
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                log.debug("%s: receive failed: %s", self.name, exc)
+                time.sleep(0.05)
+            return False
+        if not data:
+            return False
+        conn = self.conn
+        if conn.udp_server:
+            conn.clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
+        elif conn.broadcast:
+            conn.last_address = addr
+        n = len(data)
+        total = msg_id = -1
+        if n >= 12 and not self._rxbuf:
+            magic = data[0]
+            if magic == _V2:
+                total = 12 + data[1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if data[2] & 1 else 0)
+                msg_id = data[7] | data[8] << 8 | data[9] << 16
+            elif magic == _V1:
+                total = 8 + data[1]
+                msg_id = data[5]
+        if total == n and self.accept is not None and msg_id not in self.accept:  # the common skip: no clock
+            stats = self.stats
+            stats.skipped += 1
+            stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
+            return True
+        arrived = None
+        for level, kind, value in anc:
+            if kind == _SO_TIMESTAMP and level == socket.SOL_SOCKET and len(value) >= _TIMEVAL.size:
+                sec, usec = _TIMEVAL.unpack_from(value)
+                arrived = sec + usec * 1e-6
+        if arrived is None:
+            arrived = time.time()
+        if total == n:
+            self._decoded(data, arrived, msg_id)
+        else:
+            self._frames(data, arrived)
+        return True
 
     def _frames(self, data: bytes | bytearray | str, arrived: float) -> None:
         buf = self._rxbuf
@@ -416,12 +486,34 @@ class MavLink:
         del buf[:i]
 
     def _decoded(self, frame: bytes | bytearray, arrived: float, msg_id: int) -> None:
-        short = _SHORT.get(msg_id, _UNSEEN)
-        if short is _UNSEEN:
-            short = _short_entry(msg_id)
-        if short is not None and _CRC is not None and not (frame[0] == _V2 and frame[2] & 1) \
-                and self.conn.mav.signing.secret_key is None:
-            msg = self._decode_short(frame, short)
+        """Decode one whole frame and hand it on (``_dispatch``): an unsigned frame of a message
+        without arrays or strings on a link without a signing key as a light message (``_light_class``:
+        the X.25 CRC with the message's CRC extra checked as pymavlink's ``decode`` checks it, a
+        payload trimmed of its trailing zeros padded back), anything else by pymavlink's ``decode``;
+        a frame failing its checks is counted as rejected."""
+        entry = _LIGHT.get(msg_id, _UNSEEN)
+        if entry is _UNSEEN:
+            entry = _light_entry(msg_id)
+        v2 = frame[0] == _V2
+        if entry is not None and not (v2 and frame[2] & 1) and self.conn.mav.signing.secret_key is None:
+            light, extra, unpack, size = entry
+            crc = frame[-2] | frame[-1] << 8
+            if _CRC(extra, _CRC(frame[1:-2], 0xFFFF)) != crc:
+                self.stats.rejected += 1
+                log.debug("%s: bad frame: CRC of message %d", self.name, msg_id)
+                return
+            msg = _new(light)
+            if v2:
+                payload = frame[10:-2]
+                msg._sys, msg._comp = frame[5], frame[6]
+            else:
+                payload = frame[6:-2]
+                msg._sys, msg._comp = frame[3], frame[4]
+            if len(payload) != size:  # MAVLink 2 trims trailing zeros; extensions may be missing
+                payload = (bytes(payload) + bytes(size))[:size]
+            msg._v = unpack(payload)
+            msg._frame = frame
+            msg._crc = crc
         else:
             try:
                 msg = self.conn.mav.decode(bytearray(frame))
@@ -429,40 +521,12 @@ class MavLink:
                 self.stats.rejected += 1
                 log.debug("%s: bad frame: %s", self.name, exc)
                 return
-        if msg is None:
-            return
+            if msg is None:
+                return
+            header = msg._header
+            msg._sys, msg._comp = header.srcSystem, header.srcComponent
         msg._timestamp = arrived
         self._dispatch(msg)
-
-    def _decode_short(self, frame: bytes | bytearray, entry: tuple) -> Any:
-        """An unsigned frame of a message without arrays, decoded as pymavlink would (the object
-        its ``decode`` makes, built without running ``__init__``); None, and counted as rejected,
-        when its CRC is wrong."""
-        cls, extra, unpacker, size, orders, names, attrs = entry
-        crc = frame[-2] | frame[-1] << 8
-        if _CRC(extra, _CRC(frame[1:-2], 0xFFFF)) != crc:
-            self.stats.rejected += 1
-            return None
-        header = _Header.__new__(_Header)
-        if frame[0] == _V2:
-            header.__dict__.update(msgId=frame[7] | frame[8] << 8 | frame[9] << 16, incompat_flags=frame[2],
-                                   compat_flags=frame[3], mlen=frame[1], seq=frame[4], srcSystem=frame[5],
-                                   srcComponent=frame[6])
-            payload = frame[10:-2]
-        else:
-            header.__dict__.update(msgId=frame[5], incompat_flags=0, compat_flags=0, mlen=frame[1], seq=frame[2],
-                                   srcSystem=frame[3], srcComponent=frame[4])
-            payload = frame[6:-2]
-        if len(payload) != size:  # MAVLink 2 trims trailing zeros; extensions may be missing
-            payload = (bytes(payload) + bytes(size))[:size]
-        values = unpacker.unpack(payload)
-        msg = cls.__new__(cls)
-        fields = msg.__dict__
-        fields.update(attrs)
-        fields.update(zip(names, values if orders is None else [values[k] for k in orders], strict=True))
-        buf = frame if isinstance(frame, bytearray) else bytearray(frame)
-        fields.update(_msgbuf=buf, _payload=buf[6:-2], _crc=crc, _header=header)
-        return msg
 
     def _dispatch(self, msg: Any) -> None:
         kind = msg._type  # get_type(), get_srcSystem() without the calls: this runs per message
@@ -470,7 +534,7 @@ class MavLink:
         if kind == "BAD_DATA":
             stats.rejected += 1
             return
-        sysid = msg._header.srcSystem
+        sysid = msg._sys
         if self.allow_sysids is not None and sysid not in self.allow_sysids:
             stats.rejected += 1
             return
@@ -558,6 +622,8 @@ class LinkHub:
     datagram as it comes: the vehicles are heard as soon as with a thread a link."""
     STANDBY_S = 0.25
     """The hub's thread reads again itself when nobody called ``read_due`` for this long (seconds)."""
+    ROUNDS = 64
+    """At most this many datagrams are read from one link per drain (``MavLink.poll``'s ``max_reads``)."""
 
     def __init__(self, links: list[MavLink], heartbeat_hz: float = 1.0, batch_s: float = 0.05) -> None:
         self.links = list(links)
@@ -577,6 +643,7 @@ class LinkHub:
         self._last_read = -math.inf
         self._last_offer = -math.inf
         self._fds: tuple[int | None, ...] | None = None
+        self._fixed = False
         self._by_fd: dict[int, MavLink] = {}
         self._wait_on: Callable[[float], list[int]] = _select_waiter([])
         self._hub_wait_on: Callable[[float], list[int]] = _select_waiter([])
@@ -594,27 +661,54 @@ class LinkHub:
     def _descriptors(self) -> None:
         """The wait sets (one for drains, one for the hub's own waits: a ``poll`` object serves
         one thread at a time), taken anew when a link's descriptor changed (first, or a
-        reconnect). Under the read lock."""
+        reconnect). A UDP socket keeps its descriptor for the link's life: with only UDP links the
+        sets are kept until a wait fails. Under the read lock."""
+        if self._fds is not None and self._fixed:
+            return
         current = tuple(link.conn.fd for link in self.links)
         if current != self._fds:
             self._fds = current
             self._by_fd = {link.conn.fd: link for link in self.links if link.conn.fd is not None}
+            self._fixed = all(link._udp is not None for link in self.links)
             fds = list(self._by_fd)
             waiter = _poll_waiter if hasattr(select, "poll") else _select_waiter
             self._wait_on, self._hub_wait_on = waiter(fds), waiter(fds)
 
     def _drain(self) -> None:
-        """Read every link that has something waiting (without waiting). Under the read lock."""
+        """Read every link that has something waiting (without waiting). Under the read lock.
+
+        In rounds: one wait over every descriptor, then one datagram from each ready UDP link (a
+        stream link reads all it has, in the first round only), until nothing is ready (or
+        ``ROUNDS`` rounds): one ``poll`` a round instead of a read that fails with EAGAIN per
+        ready link. A link whose read gets nothing is left out for the rest of the drain."""
         self._descriptors()
-        try:
-            ready = self._wait_on(0.0)
-        except (OSError, ValueError) as exc:  # a descriptor closed under us (a TCP reconnect)
-            log.debug("mav-hub: wait failed: %s", exc)
-            ready = list(self._by_fd)
-            self._fds = None
         by_fd = self._by_fd
-        for fd in ready:
-            by_fd[fd].poll()
+        idle: set[int] | None = None
+        for rounds in range(self.ROUNDS):
+            try:
+                ready = self._wait_on(0.0)
+            except (OSError, ValueError) as exc:  # a descriptor closed under us (a TCP reconnect)
+                log.debug("mav-hub: wait failed: %s", exc)
+                self._fds = None
+                if not rounds:
+                    for link in by_fd.values():
+                        link.poll()
+                break
+            if not ready:
+                break
+            read = False
+            for fd in ready:
+                link = by_fd[fd]
+                if link._udp is None:
+                    if not rounds:
+                        link.poll()
+                elif (idle is None or fd not in idle) and link._read_datagram():
+                    read = True
+                else:
+                    idle = idle or set()
+                    idle.add(fd)
+            if not read:
+                break
         self._last_read = time.monotonic()
 
     def read_due(self) -> bool:

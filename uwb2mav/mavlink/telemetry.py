@@ -84,12 +84,16 @@ class VehicleState:
         return math.inf if t is None else (time.monotonic() if now is None else now) - t
 
     def _on_message(self, msg: Any) -> None:
-        header = msg._header  # get_srcSystem(), get_srcComponent(), get_type() without the calls: per message
-        if header.srcSystem != self.system_id or header.srcComponent not in (1, 0):
+        try:  # get_srcSystem(), get_srcComponent(), get_type() without the calls: per message
+            sysid, compid = msg._sys, msg._comp  # what MavLink sets on every message it hands on
+        except AttributeError:
+            header = msg._header
+            sysid, compid = header.srcSystem, header.srcComponent
+        if sysid != self.system_id or compid not in (1, 0):
             return
         kind = msg._type
         now = time.monotonic()
-        stamp = msg.__dict__.get("_timestamp")
+        stamp = getattr(msg, "_timestamp", None)
         if stamp is not None:  # arrived before it was read (a reader's batch): age it from its arrival
             now -= min(max(time.time() - stamp, 0.0), 1.0)
         with self._lock:
