@@ -61,6 +61,7 @@ _V1, _V2 = mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2
 _SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29 if sys.platform.startswith("linux") else None)
 """Linux's SO_TIMESTAMP(_OLD), 29 on every architecture: a struct timeval of two C longs."""
 _TIMEVAL = struct.Struct("@ll")
+_SOL_SOCKET = socket.SOL_SOCKET
 _Header = mavlink.MAVLink_header
 _CRC = getattr(mavlink, "mcrf4xx", None)
 """fastcrc's CRC-16/MCRF4XX (MAVLink's X.25 CRC) as pymavlink uses it; None: pymavlink decodes."""
@@ -228,6 +229,10 @@ class MavLink:
         self.stats = LinkStats()
         self.accept: frozenset[int] | None = None if accept is None else message_ids(accept)
         self._rxbuf = bytearray()
+        self._clock = (time.monotonic(), time.time())
+        """(time.monotonic(), time.time()) taken together when the current read began (``poll``, a
+        hub's drain): the clocks of ``last_rx`` and of ``VehicleState``'s arrival times, read
+        once per read instead of once per message."""
         self._lock = threading.Lock()
         self._handlers: list[MessageHandler] = []
         self._latest: dict[tuple[int, str], Any] = {}
@@ -249,6 +254,8 @@ class MavLink:
                 self._udp = self.conn.port
             except OSError:
                 pass
+        self._peers = self._udp is not None and (self.conn.udp_server or self.conn.broadcast)
+        """A udpin link keeps who spoke (its clients), a broadcast one the last sender, as pymavlink does."""
         self._reader = threading.Thread(target=self._read_loop, name=f"mav-{self.name}", daemon=True)
         self._heartbeat: threading.Thread | None = None
 
@@ -379,6 +386,7 @@ class MavLink:
     def poll(self, max_reads: int = 64) -> int:
         """Read what the transport has now (up to ``max_reads`` reads, without waiting for data)
         and handle every complete frame in it; the reads made. One thread reads a link."""
+        self._clock = (time.monotonic(), time.time())
         if self._udp is not None:
             return self._poll_udp(max_reads)
         reads = 0
@@ -419,12 +427,13 @@ class MavLink:
             return False
         if not data:
             return False
-        conn = self.conn
-        if conn.udp_server:
-            conn.clients.add(addr)
-            conn.clients_last_alive[addr] = time.time()
-        elif conn.broadcast:
-            conn.last_address = addr
+        if self._peers:
+            conn = self.conn
+            if conn.udp_server:
+                conn.clients.add(addr)
+                conn.clients_last_alive[addr] = time.time()
+            else:
+                conn.last_address = addr
         n = len(data)
         total = msg_id = -1
         if n >= 12 and not self._rxbuf:
@@ -440,12 +449,10 @@ class MavLink:
             stats.skipped += 1
             stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
             return True
-        arrived = None
-        for level, kind, value in anc:
-            if kind == _SO_TIMESTAMP and level == socket.SOL_SOCKET and len(value) >= _TIMEVAL.size:
-                sec, usec = _TIMEVAL.unpack_from(value)
-                arrived = sec + usec * 1e-6
-        if arrived is None:
+        if anc and anc[0][1] == _SO_TIMESTAMP and anc[0][0] == _SOL_SOCKET and len(anc[0][2]) >= _TIMEVAL.size:
+            sec, usec = _TIMEVAL.unpack_from(anc[0][2])
+            arrived = sec + usec * 1e-6
+        else:
             arrived = time.time()
         if total == n:
             self._decoded(data, arrived, msg_id)
@@ -539,7 +546,7 @@ class MavLink:
             stats.rejected += 1
             return
         stats.received += 1
-        stats.last_rx = time.monotonic()
+        stats.last_rx = self._clock[0]
         by_type = stats.by_type
         by_type[kind] = by_type.get(kind, 0) + 1
         self._latest[(sysid, kind)] = msg
@@ -581,6 +588,23 @@ def _poll_waiter(fds: list[int]) -> Callable[[float], list[int]]:
             raise OSError(errno.EBADF, "a descriptor was closed")
         return [fd for fd, _ in ready]
     return wait
+
+
+def _ready_now(fds: list[int]) -> Callable[[int], list[tuple[int, int]]]:
+    """What the hub's drains ask: the (descriptor, events) ready now among ``fds``, called with
+    a timeout of 0 ms (a ``select.poll`` object's ``poll``; ``select.select`` where there is none)."""
+    if hasattr(select, "poll"):
+        poller = select.poll()
+        for fd in fds:
+            poller.register(fd, select.POLLIN)
+        return poller.poll
+
+    def ready(timeout_ms: int) -> list[tuple[int, int]]:
+        return [(fd, 1) for fd in select.select(fds, [], [], timeout_ms / 1000.0)[0]]
+    return ready
+
+
+_NVAL = getattr(select, "POLLNVAL", 0x20)
 
 
 def _select_waiter(fds: list[int]) -> Callable[[float], list[int]]:
@@ -645,7 +669,7 @@ class LinkHub:
         self._fds: tuple[int | None, ...] | None = None
         self._fixed = False
         self._by_fd: dict[int, MavLink] = {}
-        self._wait_on: Callable[[float], list[int]] = _select_waiter([])
+        self._ready: Callable[[int], list[tuple[int, int]]] = _ready_now([])
         self._hub_wait_on: Callable[[float], list[int]] = _select_waiter([])
 
     @property
@@ -672,34 +696,36 @@ class LinkHub:
             self._fixed = all(link._udp is not None for link in self.links)
             fds = list(self._by_fd)
             waiter = _poll_waiter if hasattr(select, "poll") else _select_waiter
-            self._wait_on, self._hub_wait_on = waiter(fds), waiter(fds)
+            self._ready, self._hub_wait_on = _ready_now(fds), waiter(fds)
 
-    def _drain(self) -> None:
+    def _drain(self, now: float | None = None) -> None:
         """Read every link that has something waiting (without waiting). Under the read lock.
 
         In rounds: one wait over every descriptor, then one datagram from each ready UDP link (a
         stream link reads all it has, in the first round only), until nothing is ready (or
         ``ROUNDS`` rounds): one ``poll`` a round instead of a read that fails with EAGAIN per
-        ready link. A link whose read gets nothing is left out for the rest of the drain."""
+        ready link. A link whose read gets nothing is left out for the rest of the drain. ``now``:
+        time.monotonic() just taken (the clocks are read once per drain, ``MavLink._clock``)."""
         self._descriptors()
-        by_fd = self._by_fd
+        by_fd, ready_now = self._by_fd, self._ready
+        clock = (time.monotonic() if now is None else now, time.time())
         idle: set[int] | None = None
         for rounds in range(self.ROUNDS):
             try:
-                ready = self._wait_on(0.0)
+                ready = ready_now(0)
             except (OSError, ValueError) as exc:  # a descriptor closed under us (a TCP reconnect)
                 log.debug("mav-hub: wait failed: %s", exc)
                 self._fds = None
-                if not rounds:
-                    for link in by_fd.values():
-                        link.poll()
-                break
+                ready = [] if rounds else [(fd, _NVAL) for fd in by_fd]
             if not ready:
                 break
             read = False
-            for fd in ready:
+            for fd, events in ready:
                 link = by_fd[fd]
-                if link._udp is None:
+                link._clock = clock
+                if events & _NVAL or link._udp is None:  # closed: the link's own read reconnects it
+                    if events & _NVAL:
+                        self._fds = None
                     if not rounds:
                         link.poll()
                 elif (idle is None or fd not in idle) and link._read_datagram():
@@ -709,7 +735,7 @@ class LinkHub:
                     idle.add(fd)
             if not read:
                 break
-        self._last_read = time.monotonic()
+        self._last_read = clock[0]
 
     def read_due(self) -> bool:
         """Drain what waits on the links now (from a thread that is awake anyway; never waits
@@ -720,7 +746,7 @@ class LinkHub:
             return False
         try:
             self.lent += 1
-            self._drain()
+            self._drain(now)
         finally:
             self._read_lock.release()
         return True

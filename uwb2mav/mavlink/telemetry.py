@@ -56,7 +56,11 @@ def streams_for(profile: str) -> dict[str, float]:
 
 class VehicleState:
     """The latest of what system ``system_id`` sent on ``link`` (times: time.monotonic() of each
-    message's arrival, from its ``_timestamp``, so a message read late is not taken for fresh)."""
+    message's arrival, from its ``_timestamp``, so a message read late is not taken for fresh).
+
+    Updated without a lock: only the thread reading ``link`` updates it (one thread reads a link,
+    ``MavLink``), and each attribute is replaced whole (a new message object, a new number), so
+    a reader on another thread sees an old or a new value, never a part of one."""
 
     def __init__(self, link: MavLink, system_id: int, name: str = "") -> None:
         self.link = link
@@ -75,7 +79,6 @@ class VehicleState:
         self.reboots = 0
         self._boot_ms: float | None = None
         self.statustexts: deque[tuple[float, str]] = deque(maxlen=50)
-        self._lock = threading.Lock()
         link.on_message(self._on_message)
 
     def age(self, kind: str, now: float | None = None) -> float:
@@ -92,41 +95,40 @@ class VehicleState:
         if sysid != self.system_id or compid not in (1, 0):
             return
         kind = msg._type
-        now = time.monotonic()
+        now, wall = self.link._clock  # taken when this read began
         stamp = getattr(msg, "_timestamp", None)
         if stamp is not None:  # arrived before it was read (a reader's batch): age it from its arrival
-            now -= min(max(time.time() - stamp, 0.0), 1.0)
-        with self._lock:
-            self.arrived[kind] = now
-            if kind == "ATTITUDE" or kind == "LOCAL_POSITION_NED":
-                if kind == "ATTITUDE":
-                    self.attitude = msg
-                else:
-                    self.lpn = msg
-                boot = float(msg.time_boot_ms)
-                if self._boot_ms is not None and boot < self._boot_ms - 1000.0:
-                    self.reboots += 1
-                    log.warning("vehicle %s: rebooted (boot time %.1f s after %.1f s)", self.name, boot / 1e3,
-                                self._boot_ms / 1e3)
-                self._boot_ms = boot
-            elif kind == "HEARTBEAT":
-                if msg.type in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
-                    return
-                self.custom_mode = int(msg.custom_mode)
-                self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                self.autopilot = int(msg.autopilot)
-            elif kind == "EKF_STATUS_REPORT":
-                self.ekf_flags = int(msg.flags)
-            elif kind == "EXTENDED_SYS_STATE":
-                self.landed_state = int(msg.landed_state)
-            elif kind == "SYS_STATUS":
-                self.sensors_present = int(msg.onboard_control_sensors_present)
-                self.sensors_health = int(msg.onboard_control_sensors_health)
-            elif kind == "STATUSTEXT":
-                text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
-                text = text.rstrip("\x00")
-                self.statustexts.append((now, text))
-                log.warning("vehicle %s (system %d): %s", self.name, self.system_id, text)
+            now -= min(max(wall - stamp, 0.0), 1.0)
+        self.arrived[kind] = now
+        if kind == "ATTITUDE" or kind == "LOCAL_POSITION_NED":
+            if kind == "ATTITUDE":
+                self.attitude = msg
+            else:
+                self.lpn = msg
+            boot = float(msg.time_boot_ms)
+            if self._boot_ms is not None and boot < self._boot_ms - 1000.0:
+                self.reboots += 1
+                log.warning("vehicle %s: rebooted (boot time %.1f s after %.1f s)", self.name, boot / 1e3,
+                            self._boot_ms / 1e3)
+            self._boot_ms = boot
+        elif kind == "HEARTBEAT":
+            if msg.type in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
+                return
+            self.custom_mode = int(msg.custom_mode)
+            self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.autopilot = int(msg.autopilot)
+        elif kind == "EKF_STATUS_REPORT":
+            self.ekf_flags = int(msg.flags)
+        elif kind == "EXTENDED_SYS_STATE":
+            self.landed_state = int(msg.landed_state)
+        elif kind == "SYS_STATUS":
+            self.sensors_present = int(msg.onboard_control_sensors_present)
+            self.sensors_health = int(msg.onboard_control_sensors_health)
+        elif kind == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            text = text.rstrip("\x00")
+            self.statustexts.append((now, text))
+            log.warning("vehicle %s (system %d): %s", self.name, self.system_id, text)
 
     def last_text(self, since: float = -math.inf) -> str:
         """The newest STATUSTEXT since ``since`` ("" when none)."""
