@@ -65,7 +65,7 @@ _SOL_SOCKET = socket.SOL_SOCKET
 _Header = mavlink.MAVLink_header
 _CRC = getattr(mavlink, "mcrf4xx", None)
 """fastcrc's CRC-16/MCRF4XX (MAVLink's X.25 CRC) as pymavlink uses it; None: pymavlink decodes."""
-_LIGHT: dict[int, tuple[type, bytes, Callable[[Any], tuple], int] | None] = {}
+_LIGHT: dict[int, tuple[type, bytes, Callable[[Any], tuple], int, bytes] | None] = {}
 _UNSEEN = object()
 _new = object.__new__
 _HEARTBEAT = HEARTBEAT.format.pack(0, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0,
@@ -138,8 +138,8 @@ def _light_class(cls: type) -> type:
     return type(cls.__name__, (cls,), ns)
 
 
-def _light_entry(msg_id: int) -> tuple[type, bytes, Callable[[Any], tuple], int] | None:
-    """(light class, CRC extra byte, payload unpacker, payload size) of a message decoded here;
+def _light_entry(msg_id: int) -> tuple[type, bytes, Callable[[Any], tuple], int, bytes] | None:
+    """(light class, CRC extra byte, payload unpacker, payload size, as many zero bytes) of a message decoded here;
     None for one with arrays or strings, unknown, or without fastcrc (pymavlink's decode)."""
     if msg_id not in _LIGHT:
         cls = mavlink.mavlink_map.get(msg_id)
@@ -147,8 +147,8 @@ def _light_entry(msg_id: int) -> tuple[type, bytes, Callable[[Any], tuple], int]
                  and "char" not in cls.fieldtypes
                  and not any(callable(getattr(mavlink.MAVLink_message, n, None)) or n.startswith("_")
                              for n in cls.fieldnames))
-        _LIGHT[msg_id] = (_light_class(cls), bytes((cls.crc_extra,)), cls.unpacker.unpack,
-                          cls.unpacker.size) if plain else None
+        _LIGHT[msg_id] = (_light_class(cls), bytes((cls.crc_extra,)), cls.unpacker.unpack, cls.unpacker.size,
+                          bytes(cls.unpacker.size)) if plain else None
     return _LIGHT[msg_id]
 
 
@@ -246,6 +246,7 @@ class MavLink:
             raise TransportError(f"MAVLink link {url}: cannot open ({exc})") from None
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+        self._signing = self.conn.mav.signing
         self._udp = None
         """The UDP socket read with its kernel receive times (None: read through pymavlink)."""
         if isinstance(self.conn, mavutil.mavudp) and _SO_TIMESTAMP is not None and hasattr(self.conn.port, "recvmsg"):
@@ -493,55 +494,56 @@ class MavLink:
         del buf[:i]
 
     def _decoded(self, frame: bytes | bytearray, arrived: float, msg_id: int) -> None:
-        """Decode one whole frame and hand it on (``_dispatch``): an unsigned frame of a message
-        without arrays or strings on a link without a signing key as a light message (``_light_class``:
-        the X.25 CRC with the message's CRC extra checked as pymavlink's ``decode`` checks it, a
-        payload trimmed of its trailing zeros padded back), anything else by pymavlink's ``decode``;
-        a frame failing its checks is counted as rejected."""
+        """Decode one whole frame and hand it on: an unsigned frame of a message without arrays or
+        strings on a link without a signing key as a light message (``_light_class``: the X.25 CRC
+        with the message's CRC extra checked as pymavlink's ``decode`` checks it, a payload trimmed
+        of its trailing zeros padded back), anything else by pymavlink's ``decode``; a frame failing
+        its checks, or from a system id not allowed, is counted as rejected. Then the stats,
+        ``latest``, a COMMAND_ACK's waiters and the handlers (this runs per message)."""
         entry = _LIGHT.get(msg_id, _UNSEEN)
         if entry is _UNSEEN:
             entry = _light_entry(msg_id)
+        stats = self.stats
         v2 = frame[0] == _V2
-        if entry is not None and not (v2 and frame[2] & 1) and self.conn.mav.signing.secret_key is None:
-            light, extra, unpack, size = entry
+        if entry is not None and not (v2 and frame[2] & 1) and self._signing.secret_key is None:
+            light, extra, unpack, size, zeros = entry
             crc = frame[-2] | frame[-1] << 8
             if _CRC(extra, _CRC(frame[1:-2], 0xFFFF)) != crc:
-                self.stats.rejected += 1
+                stats.rejected += 1
                 log.debug("%s: bad frame: CRC of message %d", self.name, msg_id)
                 return
             msg = _new(light)
             if v2:
                 payload = frame[10:-2]
-                msg._sys, msg._comp = frame[5], frame[6]
+                msg._sys = sysid = frame[5]
+                msg._comp = frame[6]
             else:
                 payload = frame[6:-2]
-                msg._sys, msg._comp = frame[3], frame[4]
+                msg._sys = sysid = frame[3]
+                msg._comp = frame[4]
             if len(payload) != size:  # MAVLink 2 trims trailing zeros; extensions may be missing
-                payload = (bytes(payload) + bytes(size))[:size]
+                payload = payload[:size] if len(payload) > size else payload + zeros[len(payload):]
             msg._v = unpack(payload)
             msg._frame = frame
             msg._crc = crc
+            kind = light._type
         else:
             try:
                 msg = self.conn.mav.decode(bytearray(frame))
             except mavlink.MAVError as exc:  # CRC, length, signature
-                self.stats.rejected += 1
+                stats.rejected += 1
                 log.debug("%s: bad frame: %s", self.name, exc)
                 return
             if msg is None:
                 return
+            kind = msg._type
+            if kind == "BAD_DATA":
+                stats.rejected += 1
+                return
             header = msg._header
-            msg._sys, msg._comp = header.srcSystem, header.srcComponent
+            msg._sys = sysid = header.srcSystem
+            msg._comp = header.srcComponent
         msg._timestamp = arrived
-        self._dispatch(msg)
-
-    def _dispatch(self, msg: Any) -> None:
-        kind = msg._type  # get_type(), get_srcSystem() without the calls: this runs per message
-        stats = self.stats
-        if kind == "BAD_DATA":
-            stats.rejected += 1
-            return
-        sysid = msg._sys
         if self.allow_sysids is not None and sysid not in self.allow_sysids:
             stats.rejected += 1
             return
@@ -706,7 +708,8 @@ class LinkHub:
         ``ROUNDS`` rounds): one ``poll`` a round instead of a read that fails with EAGAIN per
         ready link. A link whose read gets nothing is left out for the rest of the drain. ``now``:
         time.monotonic() just taken (the clocks are read once per drain, ``MavLink._clock``)."""
-        self._descriptors()
+        if self._fds is None or not self._fixed:
+            self._descriptors()
         by_fd, ready_now = self._by_fd, self._ready
         clock = (time.monotonic() if now is None else now, time.time())
         idle: set[int] | None = None
