@@ -14,7 +14,7 @@ the bridge's ``StreamKeeper`` asked (``NEEDED_STREAMS``) plus a skipped message;
 onboard streams (``sitl.vehicle.PX4_ONBOARD_STREAMS``) with the needed ones at their requested
 rates, the rest skipped undecoded.
 
-Printed: the thread CPU time of a drain (``read_due``), p50 / p99 / mean, and per message (a
+Printed: the thread CPU time of a timed drain (``read_due``), p50 / p99 / mean, and per message (a
 drain's CPU over the datagrams it read; rounds with none left out), old, new, and the ratio
 new/old. It asserts that both sides saw the same messages (type, header, every field) with
 arrival times within 50 ms of each other, the same ``skipped_ids`` and the same final vehicle
@@ -95,18 +95,24 @@ class Side:
         self.hub = mav.LinkHub(self.links, heartbeat_hz=0.0)
         self.cpu: list[float] = []
 
-    def drain(self) -> None:
+    def drain(self, timed: bool) -> None:
         t0 = time.thread_time()
         self.hub.read_due()
-        self.cpu.append(time.thread_time() - t0)
+        if timed:
+            self.cpu.append(time.thread_time() - t0)
+
+    def unrecord(self) -> None:
+        """Leave only the ``VehicleState`` handlers (the bridge's own) for the timed rounds."""
+        for link, seen in zip(self.links, self.seen, strict=True):
+            link._handlers.remove(seen.append)
 
     def close(self) -> None:
         for link in self.links:
             link.close()
 
 
-def _compare(old: Side, new: Side) -> int:
-    """Both sides saw the same messages and ended in the same vehicle states; the count compared."""
+def _compare_messages(old: Side, new: Side) -> int:
+    """Both sides handed their handlers the same messages; the count compared."""
     count = 0
     for k, (a, b) in enumerate(zip(old.seen, new.seen, strict=True)):
         assert len(a) == len(b), f"vehicle {k + 1}: {len(a)} messages old, {len(b)} new"
@@ -118,6 +124,11 @@ def _compare(old: Side, new: Side) -> int:
             assert bytes(x.get_msgbuf()) == bytes(y.get_msgbuf()) and bytes(x.get_payload()) == bytes(y.get_payload())
             assert abs(x._timestamp - y._timestamp) < 0.05
             count += 1
+    return count
+
+
+def _compare_states(old: Side, new: Side) -> None:
+    """Both sides' links counted the same and their vehicle states ended the same."""
     for a, b in zip(old.links, new.links, strict=True):
         assert a.stats.skipped_ids == b.stats.skipped_ids and a.stats.by_type == b.stats.by_type
         assert (a.stats.received, a.stats.rejected, a.stats.skipped) == (b.stats.received, b.stats.rejected,
@@ -129,7 +140,6 @@ def _compare(old: Side, new: Side) -> int:
         assert a.lpn.to_dict() == b.lpn.to_dict() and a.attitude.to_dict() == b.attitude.to_dict()
         assert a.arrived.keys() == b.arrived.keys()
         assert all(abs(a.arrived[n] - b.arrived[n]) < 0.05 for n in a.arrived)
-    return count
 
 
 def _pct(values: np.ndarray) -> str:
@@ -157,7 +167,13 @@ def main(rev: str = "9422b4c", rounds: int = 1500, kind: str = "ardupilot") -> N
         phase = {(k, n): rng.random() / r for k in range(4) for n, r in streams.items()}
         counts: list[int] = []
         dt = 1.0 / DRAINS_HZ
-        for r in range(rounds):
+        checked = min(300, rounds // 4)
+        compared = 0
+        for r in range(checked + rounds):
+            if r == checked:  # the first rounds check every message, untimed; then only the bridge's handlers
+                compared = _compare_messages(old, new)
+                old.unrecord()
+                new.unrecord()
             t0, t1 = r * dt, (r + 1) * dt
             sent = 0
             for k, vehicle in enumerate(vehicles):
@@ -169,15 +185,16 @@ def main(rev: str = "9422b4c", rounds: int = 1500, kind: str = "ardupilot") -> N
                         vehicle.sendto(frame, old.addrs[k])
                         vehicle.sendto(frame, new.addrs[k])
                         sent += 1
-            counts.append(sent)
+            if r >= checked:
+                counts.append(sent)
             time.sleep(PAUSE_S)
             for side in (old, new) if r % 2 else (new, old):
-                side.drain()
-        compared = _compare(old, new)
+                side.drain(r >= checked)
+        _compare_states(old, new)
         n = np.array(counts, dtype=float)
-        print(f"[links A/B, {kind} streams, 4 vehicles, {rounds} drains, {n.sum() / rounds * DRAINS_HZ:.0f} "
-              f"messages/s at {DRAINS_HZ:.0f} drains/s; {compared} decoded messages compared equal; "
-              f"old = {rev}]")
+        print(f"[links A/B, {kind} streams, 4 vehicles, {rounds} timed drains, {n.sum() / rounds * DRAINS_HZ:.0f} "
+              f"datagrams/s at {DRAINS_HZ:.0f} drains/s; {compared} decoded messages of {checked} untimed drains "
+              f"compared equal, then the final states; old = {rev}; pause {PAUSE_S * 1e3:.0f} ms]")
         stats = {}
         for name, side in (("old", old), ("new", new)):
             cpu = np.array(side.cpu) * 1e6

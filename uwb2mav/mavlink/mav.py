@@ -745,7 +745,7 @@ class LinkHub:
         for data nor for the hub's thread), and tell the hub's thread to stand by; whether it read."""
         now = time.monotonic()
         self._last_offer = now
-        if not self._read_lock.acquire(blocking=False):
+        if not self._read_lock.acquire(False):  # positional: no keyword parsing on this per-frame call
             return False
         try:
             self.lent += 1

@@ -97,8 +97,8 @@ class VehicleState:
         kind = msg._type
         now, wall = self.link._clock  # taken when this read began
         stamp = getattr(msg, "_timestamp", None)
-        if stamp is not None:  # arrived before it was read (a reader's batch): age it from its arrival
-            now -= min(max(wall - stamp, 0.0), 1.0)
+        if stamp is not None and stamp < wall:  # arrived before it was read (a batch): age it from its arrival
+            now -= wall - stamp if wall - stamp < 1.0 else 1.0
         self.arrived[kind] = now
         if kind == "ATTITUDE" or kind == "LOCAL_POSITION_NED":
             if kind == "ATTITUDE":
