@@ -88,11 +88,15 @@ def test_a_corrupted_frame_is_rejected_and_the_next_one_still_read(link: MavLink
     assert link.stats.rejected == 1 and link.latest(7, "ATTITUDE") is None
 
 
-def test_a_datagram_read_late_keeps_its_arrival_time_and_its_age() -> None:
+@pytest.mark.parametrize("via", ["poll", "read_due"])
+def test_a_datagram_read_late_keeps_its_arrival_time_and_its_age(via: str) -> None:
+    """Read by the link itself (``poll``) or by a hub's drain (``read_due``)."""
     port = free_udp_ports(1)[0]
     vehicle = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=3, source_component=1)
     link = MavLink(f"udpout:127.0.0.1:{port}", 245, accept=VEHICLE_MESSAGES)
     state = VehicleState(link, 3)
+    hub = LinkHub([link], heartbeat_hz=0.0)
+    read = link.poll if via == "poll" else hub.read_due
     try:
         link.send_heartbeat()
         assert wait_until(lambda: vehicle.recv_msg() is not None)
@@ -100,14 +104,14 @@ def test_a_datagram_read_late_keeps_its_arrival_time_and_its_age() -> None:
         def stamped() -> bool:  # Linux turns receive time stamps on for the system in a deferred work item
             vehicle.mav.send(vehicle.mav.heartbeat_encode(2, 3, 0, 0, 4))
             time.sleep(0.05)
-            link.poll()
+            read()
             beat = link.latest(3, "HEARTBEAT")
             return beat is not None and time.time() - beat._timestamp > 0.04
         assert wait_until(stamped)
         sent = time.time()
         vehicle.mav.send(vehicle.mav.attitude_encode(10, 0.0, 0.0, 1.0, 0, 0, 0))
         time.sleep(0.3)  # nobody reads meanwhile: the datagram waits in the socket
-        assert link.poll() == 1
+        assert read() and link.stats.by_type["ATTITUDE"] == 1
         msg = link.latest(3, "ATTITUDE")
         assert msg is not None and abs(msg._timestamp - sent) < 0.1  # the kernel's receive time, not the read's
         assert state.age("ATTITUDE") >= 0.25  # judged from its arrival: not fresh because it was read late
@@ -230,3 +234,82 @@ def test_quiet_streams_from_the_config_file(tmp_path) -> None:  # noqa: ANN001
         load_bridge_config(path)
     path.write_text(text.replace("quiet_streams = true\n", ""))
     assert [v.quiet_streams for v in load_bridge_config(path).vehicles] == [False, False]  # off unless asked
+
+
+_PLAIN = sorted(i for i, cls in mavlink.mavlink_map.items()
+                if all(n == 1 for n in cls.lengths) and "char" not in cls.fieldtypes)
+_RANGES = {"int8_t": (-2**7, 2**7 - 1), "uint8_t": (0, 2**8 - 1), "int16_t": (-2**15, 2**15 - 1),
+           "uint16_t": (0, 2**16 - 1), "int32_t": (-2**31, 2**31 - 1), "uint32_t": (0, 2**32 - 1),
+           "int64_t": (-2**63, 2**63 - 1), "uint64_t": (0, 2**64 - 1)}
+
+
+def _value(kind: str) -> st.SearchStrategy:
+    if kind in ("float", "double"):
+        return st.floats(width=32 if kind == "float" else 64) | st.sampled_from([0.0, -0.0])
+    lo, hi = _RANGES[kind]
+    return st.integers(lo, hi) | st.just(0)
+
+
+@st.composite
+def _plain_frames(draw):  # noqa: ANN001, ANN202
+    """A frame of any message without arrays or strings, random fields (zeros often: MAVLink 2 trims
+    trailing zero bytes), header and protocol version, packed by pymavlink."""
+    cls = mavlink.mavlink_map[draw(st.sampled_from(_PLAIN))]
+    values = {name: draw(_value(kind)) for name, kind in zip(cls.fieldnames, cls.fieldtypes, strict=True)}
+    mav = mavlink.MAVLink(None, srcSystem=draw(st.integers(0, 255)), srcComponent=draw(st.integers(0, 255)))
+    mav.seq = draw(st.integers(0, 255))
+    v1 = cls.id < 256 and draw(st.booleans())
+    return bytes(cls(**values).pack(mav, force_mavlink1=v1))
+
+
+def _same(a, b) -> bool:  # noqa: ANN001
+    return type(a) is type(b) and (a == b or (a != a and b != b)) and repr(a) == repr(b)
+
+
+@settings(max_examples=150, deadline=None)
+@given(frame=_plain_frames())
+def test_a_light_message_reads_as_pymavlinks_decode_of_the_same_frame(frame: bytes) -> None:
+    link = MavLink("udpout:127.0.0.1:9", 245, name="t")
+    try:
+        got = []
+        link._handlers[:] = [got.append]
+        link._frames(frame, 42.0)
+        (mine,) = got
+        theirs = mavlink.MAVLink(None).decode(bytearray(frame))
+        assert isinstance(mine, type(theirs)) and type(mine) is not type(theirs)  # the light class
+        assert mine.get_type() == theirs.get_type() and mine.get_fieldnames() == theirs.get_fieldnames()
+        for name in theirs.get_fieldnames():
+            assert _same(getattr(mine, name), getattr(theirs, name)), name
+        assert repr(mine.to_dict()) == repr(theirs.to_dict()) and str(mine) == str(theirs)
+        assert vars(mine.get_header()) == vars(theirs.get_header())
+        for getter in ("get_crc", "get_seq", "get_srcSystem", "get_srcComponent", "get_msgId", "get_signed",
+                       "get_link_id", "get_msgbuf", "get_payload"):
+            assert getattr(mine, getter)() == getattr(theirs, getter)(), getter
+        assert type(mine.get_msgbuf()) is bytearray and mine.get_msgbuf() == bytearray(frame)
+        for attr in ("_instances", "_instance_field", "_instance_offset", "_signed", "_link_id"):
+            assert getattr(mine, attr) == getattr(theirs, attr), attr
+        if not any(v != v for v in theirs.to_dict().values() if isinstance(v, float)):
+            assert mine == theirs and theirs == mine
+        assert mine._timestamp == 42.0 and link.latest(theirs.get_srcSystem(), theirs.get_type()) is mine
+        assert (mine._sys, mine._comp) == (theirs.get_srcSystem(), theirs.get_srcComponent())
+        assert link.stats.received == 1 and link.stats.rejected == 0
+        bad = bytearray(frame)
+        bad[-1] ^= 0x01  # the CRC's high byte: the light path checks it as pymavlink does
+        link._frames(bytes(bad), 43.0)
+        assert link.stats.rejected == 1 and len(got) == 1
+    finally:
+        link.close()
+
+
+def test_a_light_message_takes_assignments_as_a_pymavlink_message_does(link: MavLink) -> None:
+    sender = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    got = []
+    link._handlers[:] = [got.append]
+    link._frames(bytes(sender.attitude_encode(5, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(sender)), 1.0)
+    (msg,) = got
+    msg.yaw = 2.5
+    msg.note = "kept"
+    header = mavlink.MAVLink_header(30, srcSystem=9)
+    msg._header = header
+    assert (msg.yaw, msg.roll, msg.note) == (2.5, pytest.approx(0.1), "kept")
+    assert msg.to_dict()["yaw"] == 2.5 and msg.get_header() is header and msg.get_srcSystem() == 9

@@ -256,7 +256,8 @@ class MavLink:
             except OSError:
                 pass
         self._peers = self._udp is not None and (self.conn.udp_server or self.conn.broadcast)
-        """A udpin link keeps who spoke (its clients), a broadcast one the last sender, as pymavlink does."""
+        """A udpin link keeps who spoke (its clients), a broadcast one the last sender (until it sends), as
+        pymavlink does; any other UDP link keeps no peer."""
         self._reader = threading.Thread(target=self._read_loop, name=f"mav-{self.name}", daemon=True)
         self._heartbeat: threading.Thread | None = None
 
@@ -433,7 +434,7 @@ class MavLink:
             if conn.udp_server:
                 conn.clients.add(addr)
                 conn.clients_last_alive[addr] = time.time()
-            else:
+            elif conn.broadcast:  # until pymavlink's first write settles on the peer
                 conn.last_address = addr
         n = len(data)
         total = msg_id = -1
