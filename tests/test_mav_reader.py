@@ -5,6 +5,7 @@ ArduPilot and PX4 do."""
 from __future__ import annotations
 
 import math
+import pickle
 import time
 
 import pytest
@@ -292,6 +293,9 @@ def test_a_light_message_reads_as_pymavlinks_decode_of_the_same_frame(frame: byt
             assert mine == theirs and theirs == mine
         assert mine._timestamp == 42.0 and link.latest(theirs.get_srcSystem(), theirs.get_type()) is mine
         assert (mine._sys, mine._comp) == (theirs.get_srcSystem(), theirs.get_srcComponent())
+        again = pickle.loads(pickle.dumps(mine))
+        assert type(again) is type(theirs) and repr(again.to_dict()) == repr(theirs.to_dict())
+        assert again._timestamp == 42.0
         assert link.stats.received == 1 and link.stats.rejected == 0
         bad = bytearray(frame)
         bad[-1] ^= 0x01  # the CRC's high byte: the light path checks it as pymavlink does

@@ -11,13 +11,15 @@ id: 10 + length + 2 bytes, + 13 when incompat flag 0x01 says signed). Only the m
 ``accept`` are handed to pymavlink's ``decode`` (CRC, signature, unpacking); the rest an
 autopilot streams by default (PX4's onboard mode alone sends some 400 messages a second) are
 counted by id and dropped unread. ``LinkHub`` reads several links from one thread, waiting
-on all their descriptors at once (``select``), and sends their heartbeats.
+on all their descriptors at once (``poll``), and sends their heartbeats.
 
-Unsigned frames of a message without arrays (ATTITUDE, LOCAL_POSITION_NED, HEARTBEAT ...) are
-decoded here on a short path that does what pymavlink's ``decode`` does for them (the X.25 CRC
-with the message's CRC extra, a payload trimmed of its trailing zeros padded back, the same
-message object and header) with less interpreted code; a link with a signing key, and every
-other message, goes through pymavlink's ``decode``.
+Unsigned frames of a message without arrays or strings (ATTITUDE, LOCAL_POSITION_NED, HEARTBEAT
+...) are decoded here into light messages (``_light_class``): the checks pymavlink's ``decode``
+makes for them (the X.25 CRC with the message's CRC extra; a payload trimmed of its trailing zeros
+padded back), and an object of a subclass of pymavlink's class for the message that reads as the
+one ``decode`` builds (fields, ``get_*``, ``to_dict``, ``==``, the header, ``_msgbuf``) but keeps
+only the frame and its unpacked payload, the rest made on first use. A link with a signing key,
+and every other message, goes through pymavlink's ``decode``.
 
 A message's ``_timestamp`` (time.time(), seconds) is when it arrived: on UDP the kernel's
 receive time of its datagram (SO_TIMESTAMP), so neither a reader that waits for a batch nor
@@ -58,6 +60,7 @@ MessageHandler = Callable[[Any], None]
 RECV_BYTES = 65535
 """Bytes asked of the transport per read (one UDP datagram, or what a stream has buffered)."""
 _V1, _V2 = mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2
+_SIGNATURE = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 _SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29 if sys.platform.startswith("linux") else None)
 """Linux's SO_TIMESTAMP(_OLD), 29 on every architecture: a struct timeval of two C longs."""
 _TIMEVAL = struct.Struct("@ll")
@@ -108,6 +111,18 @@ def _payload_of(msg: Any) -> bytearray:
 _header_of.__name__, _msgbuf_of.__name__, _payload_of.__name__ = "_header", "_msgbuf", "_payload"
 
 
+def _reduce(msg: Any) -> tuple:
+    """Pickling and copying: as pymavlink's own decode of the frame, with its arrival time."""
+    return _redecoded, (bytes(msg._frame), getattr(msg, "_timestamp", None))
+
+
+def _redecoded(frame: bytes, stamp: float | None) -> Any:
+    msg = mavlink.MAVLink(None).decode(bytearray(frame))
+    if stamp is not None:
+        msg._timestamp = stamp
+    return msg
+
+
 def _field(index: int, name: str) -> property:
     """A field of a light message: item ``index`` of its unpacked payload (``_v``)."""
     def get(msg: Any) -> Any:
@@ -126,13 +141,14 @@ def _light_class(cls: type) -> type:
     the type as class attributes, the header, ``_msgbuf`` and ``_payload`` made from the frame on
     first use (``_frame``). Everything pymavlink's decode would give (fields, ``get_*``,
     ``to_dict``, ``==``, the header's attributes) reads the same; ``_sys``/``_comp`` are the
-    sender's system and component ids."""
+    sender's system and component ids. Pickled or copied, it becomes pymavlink's own message."""
     order = list(cls.orders)
     ns: dict[str, Any] = {
         "__slots__": ("_v", "_frame", "_crc", "_timestamp", "_sys", "_comp"), "__module__": __name__,
         "_fieldnames": cls.fieldnames, "_type": cls.msgname, "_signed": False, "_link_id": None,
         "_instances": None, "_instance_field": cls.instance_field, "_instance_offset": cls.instance_offset,
-        "_header": _Lazy(_header_of), "_msgbuf": _Lazy(_msgbuf_of), "_payload": _Lazy(_payload_of)}
+        "_header": _Lazy(_header_of), "_msgbuf": _Lazy(_msgbuf_of), "_payload": _Lazy(_payload_of),
+        "__reduce__": _reduce}
     for i, name in enumerate(cls.fieldnames):
         ns[name] = _field(order[i], name)
     return type(cls.__name__, (cls,), ns)
@@ -441,7 +457,7 @@ class MavLink:
         if n >= 12 and not self._rxbuf:
             magic = data[0]
             if magic == _V2:
-                total = 12 + data[1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if data[2] & 1 else 0)
+                total = 12 + data[1] + (_SIGNATURE if data[2] & 1 else 0)
                 msg_id = data[7] | data[8] << 8 | data[9] << 16
             elif magic == _V1:
                 total = 8 + data[1]
@@ -472,7 +488,7 @@ class MavLink:
             if magic == _V2:
                 if n - i < 10:
                     break
-                total = 12 + buf[i + 1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if buf[i + 2] & 1 else 0)
+                total = 12 + buf[i + 1] + (_SIGNATURE if buf[i + 2] & 1 else 0)
                 msg_id = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
             elif magic == _V1:
                 if n - i < 6:
@@ -618,8 +634,8 @@ def _select_waiter(fds: list[int]) -> Callable[[float], list[int]]:
 
 
 class LinkHub:
-    """Reads several links from one thread (``select`` over their descriptors, each drained
-    when readable) and sends their heartbeats at ``heartbeat_hz``: one thread instead of two
+    """Reads several links from one thread (``poll`` over their descriptors, each drained
+    when readable: ``_drain``) and sends their heartbeats at ``heartbeat_hz``: one thread instead of two
     a link. It wakes at most once per ``batch_s`` (seconds) and then takes everything that
     arrived meanwhile, so its cost follows that rate and not the vehicles' message rate: on a
     busy machine a wake-up costs several hundred microseconds of CPU (cold caches; a bare
