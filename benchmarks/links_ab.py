@@ -14,11 +14,13 @@ the bridge's ``StreamKeeper`` asked (``NEEDED_STREAMS``) plus a skipped message;
 onboard streams (``sitl.vehicle.PX4_ONBOARD_STREAMS``) with the needed ones at their requested
 rates, the rest skipped undecoded.
 
-Printed: the thread CPU time of a timed drain (``read_due``), p50 / p99 / mean, and per message (a
-drain's CPU over the datagrams it read; rounds with none left out), old, new, and the ratio
-new/old. It asserts that both sides saw the same messages (type, header, every field) with
-arrival times within 50 ms of each other, the same ``skipped_ids`` and the same final vehicle
-states.
+Printed: the thread CPU time of a timed drain (``read_due``), p50 / p99 / mean, and per
+message (a drain's CPU over the datagrams it read; rounds with none left out), old, new, and
+the ratio new/old. The first rounds (up to 300, untimed) also hand every message to a recording
+handler and assert that both sides saw the same messages (type, header, every field, frame
+bytes) with arrival times within 50 ms of each other; the timed rounds run with the bridge's own
+handlers only (``VehicleState``); at the end both sides' link counts (``skipped_ids`` ...) and
+vehicle states must be the same.
 """
 
 from __future__ import annotations

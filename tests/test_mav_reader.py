@@ -317,3 +317,23 @@ def test_a_light_message_takes_assignments_as_a_pymavlink_message_does(link: Mav
     msg._header = header
     assert (msg.yaw, msg.roll, msg.note) == (2.5, pytest.approx(0.1), "kept")
     assert msg.to_dict()["yaw"] == 2.5 and msg.get_header() is header and msg.get_srcSystem() == 9
+
+
+def test_a_signed_link_leaves_every_frame_to_pymavlink_and_rejects_unsigned_ones() -> None:
+    key = bytes(range(32))
+    link = MavLink("udpout:127.0.0.1:9", 245, name="signed", signing_key=key)
+    try:
+        signer = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+        signer.signing.secret_key, signer.signing.sign_outgoing, signer.signing.link_id = key, True, 1
+        signer.signing.timestamp = link.conn.mav.signing.timestamp + 1  # pymavlink refuses older ones
+        plain = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+        got = []
+        link._handlers[:] = [got.append]
+        link._frames(bytes(plain.attitude_encode(1, 0.1, 0.2, 0.3, 0, 0, 0).pack(plain)), 1.0)
+        assert got == [] and link.stats.rejected == 1  # unsigned: refused, not taken on the light path
+        link._frames(bytes(signer.attitude_encode(2, 0.1, 0.2, 0.3, 0, 0, 0).pack(signer)), 2.0)
+        (msg,) = got
+        assert type(msg) is mavlink.MAVLink_attitude_message and msg.get_signed() and msg.time_boot_ms == 2
+        assert link.latest(7, "ATTITUDE") is msg and msg._timestamp == 2.0
+    finally:
+        link.close()
