@@ -64,6 +64,7 @@ _SIGNATURE = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 _SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29 if sys.platform.startswith("linux") else None)
 """Linux's SO_TIMESTAMP(_OLD), 29 on every architecture: a struct timeval of two C longs."""
 _TIMEVAL = struct.Struct("@ll")
+_TIMEVAL_SIZE = _TIMEVAL.size
 _SOL_SOCKET = socket.SOL_SOCKET
 _Header = mavlink.MAVLink_header
 _CRC = getattr(mavlink, "mcrf4xx", None)
@@ -467,9 +468,13 @@ class MavLink:
             stats.skipped += 1
             stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
             return True
-        if anc and anc[0][1] == _SO_TIMESTAMP and anc[0][0] == _SOL_SOCKET and len(anc[0][2]) >= _TIMEVAL.size:
-            sec, usec = _TIMEVAL.unpack_from(anc[0][2])
-            arrived = sec + usec * 1e-6
+        if anc:  # SO_TIMESTAMP, the only one asked for
+            level, kind, value = anc[0]
+            if kind == _SO_TIMESTAMP and level == _SOL_SOCKET and len(value) >= _TIMEVAL_SIZE:
+                sec, usec = _TIMEVAL.unpack_from(value)
+                arrived = sec + usec * 1e-6
+            else:
+                arrived = time.time()
         else:
             arrived = time.time()
         if total == n:

@@ -88,15 +88,14 @@ class VehicleState:
 
     def _on_message(self, msg: Any) -> None:
         try:  # get_srcSystem(), get_srcComponent(), get_type() without the calls: per message
-            sysid, compid = msg._sys, msg._comp  # what MavLink sets on every message it hands on
+            sysid, compid, stamp = msg._sys, msg._comp, msg._timestamp  # what MavLink sets on what it hands on
         except AttributeError:
             header = msg._header
-            sysid, compid = header.srcSystem, header.srcComponent
+            sysid, compid, stamp = header.srcSystem, header.srcComponent, getattr(msg, "_timestamp", None)
         if sysid != self.system_id or compid not in (1, 0):
             return
         kind = msg._type
         now, wall = self.link._clock  # taken when this read began
-        stamp = getattr(msg, "_timestamp", None)
         if stamp is not None and stamp < wall:  # arrived before it was read (a batch): age it from its arrival
             now -= wall - stamp if wall - stamp < 1.0 else 1.0
         self.arrived[kind] = now
