@@ -520,8 +520,7 @@ class MavLink:
         strings on a link without a signing key as a light message (``_light_class``: the X.25 CRC
         with the message's CRC extra checked as pymavlink's ``decode`` checks it, a payload trimmed
         of its trailing zeros padded back), anything else by pymavlink's ``decode``; a frame failing
-        its checks, or from a system id not allowed, is counted as rejected. Then the stats,
-        ``latest``, a COMMAND_ACK's waiters and the handlers (this runs per message)."""
+        its checks is counted as rejected; then ``_dispatch`` (this runs per message)."""
         entry = _LIGHT.get(msg_id, _UNSEEN)
         if entry is _UNSEEN:
             entry = _light_entry(msg_id)
@@ -548,24 +547,32 @@ class MavLink:
             msg._v = unpack(payload)
             msg._frame = frame
             msg._crc = crc
-            kind = light._type
-        else:
-            try:
-                msg = self.conn.mav.decode(bytearray(frame))
-            except mavlink.MAVError as exc:  # CRC, length, signature
-                stats.rejected += 1
-                log.debug("%s: bad frame: %s", self.name, exc)
-                return
-            if msg is None:
-                return
-            kind = msg._type
+            msg._timestamp = arrived
+            self._dispatch(msg, sysid, light._type)
+            return
+        try:
+            msg = self.conn.mav.decode(bytearray(frame))
+        except mavlink.MAVError as exc:  # CRC, length, signature
+            stats.rejected += 1
+            log.debug("%s: bad frame: %s", self.name, exc)
+            return
+        if msg is not None:
+            msg._timestamp = arrived
+            self._dispatch(msg)
+
+    def _dispatch(self, msg: Any, sysid: int | None = None, kind: str | None = None) -> None:
+        """Hand on a decoded message (from system ``sysid``, of type ``kind``: None, from the message,
+        which then gets the ``_sys``/``_comp`` of a light message): the allow-list, the stats,
+        ``latest``, a COMMAND_ACK's waiters, the handlers."""
+        stats = self.stats
+        if kind is None:
+            kind = msg._type  # get_type(), get_srcSystem() without the calls: this runs per message
             if kind == "BAD_DATA":
                 stats.rejected += 1
                 return
             header = msg._header
             msg._sys = sysid = header.srcSystem
             msg._comp = header.srcComponent
-        msg._timestamp = arrived
         if self.allow_sysids is not None and sysid not in self.allow_sysids:
             stats.rejected += 1
             return
