@@ -1,6 +1,9 @@
 """Interleaved A/B of the bridge's inbound MAVLink path: this tree's ``LinkHub`` + ``MavLink`` +
 ``VehicleState`` against those of another git revision, in one process, on the same datagrams.
 
+``python -m benchmarks.links_ab bridge [REV] [RUNS]`` instead measures inside the real bridge
+(``in_bridge``): not in one process, so only for confirmation.
+
 ``python -m benchmarks.links_ab [REV] [ROUNDS] [STREAMS]`` (REV default ``9422b4c``, ROUNDS
 default 1500, STREAMS ``ardupilot`` (default) or ``px4``): the revision's ``uwb2mav`` package
 is exported as ``fit_ab.export`` does. Four "vehicles" (plain UDP sockets on 127.0.0.1, system
@@ -26,9 +29,13 @@ vehicle states must be the same.
 from __future__ import annotations
 
 import importlib
+import io
+import os
 import random
 import socket
+import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -216,7 +223,58 @@ def main(rev: str = "9422b4c", rounds: int = 1500, kind: str = "ardupilot") -> N
             v.close()
 
 
+_IN_BRIDGE = """
+import sys, time
+import numpy as np
+from uwb2mav.mavlink import mav
+from benchmarks import bench_bridge
+if __name__ == "__main__":
+    cpu = []
+    original = mav.LinkHub.read_due
+    def read_due(self):
+        t0 = time.thread_time()
+        try:
+            return original(self)
+        finally:
+            cpu.append(time.thread_time() - t0)
+    mav.LinkHub.read_due = read_due
+    flavour, streams = sys.argv[1:3]
+    bench_bridge.cpu_share("read_due timed", flavour, streams, "after")
+    c = np.array(cpu[50:]) * 1e6
+    print(f"{len(c)} {np.percentile(c, 50):.1f} {np.percentile(c, 99):.1f} {c.mean():.1f}")
+"""
+
+
+def in_bridge(rev: str = "9422b4c", runs: int = 2) -> None:
+    """The thread CPU time of each ``LinkHub.read_due`` call inside ``bench_bridge``'s real-time CPU
+    run (4 tags x 10 Hz, mock vehicles in a child process; the first 50 calls left out), for the
+    whole tree of git revision ``rev`` (``git archive``) and for this tree, each in a process of
+    its own, alternating, ``runs`` times each, for ArduPilot Copter and PX4 onboard streams:
+    p50 / p99 / mean (us) and the ratios of the medians over the runs."""
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory() as tmp, tempfile.TemporaryDirectory() as here:
+        blob = subprocess.run(["git", "-C", str(root), "archive", rev], check=True, capture_output=True).stdout
+        with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
+            tar.extractall(tmp, filter="data")
+        script = Path(here) / "in_bridge.py"  # not in either tree: its folder comes first on sys.path
+        script.write_text(_IN_BRIDGE)
+        for flavour, streams in (("ardupilot", "ArduPilot Copter"), ("px4", "PX4 onboard")):
+            got: dict[str, list[list[float]]] = {"old": [], "new": []}
+            for r in range(2 * runs):
+                name, tree = (("old", tmp), ("new", str(root)))[r % 2]
+                out = subprocess.run([sys.executable, str(script), flavour, streams], cwd=tree, capture_output=True,
+                                     text=True, env={**os.environ, "PYTHONPATH": tree}, timeout=300)
+                got[name].append([float(v) for v in out.stdout.split("\n")[-2].split()])
+            line = {n: np.median(np.array(v), axis=0) for n, v in got.items()}
+            print(f"[read_due in the bridge, {streams}, {runs} runs each: calls, p50, p99, mean (us)] "
+                  f"old {rev} {line['old'][1:].round(1).tolist()}  new {line['new'][1:].round(1).tolist()}  "
+                  f"new/old p50 {line['new'][1] / line['old'][1]:.2f}, mean {line['new'][3] / line['old'][3]:.2f}")
+
+
 if __name__ == "__main__":
     args = sys.argv[1:]
+    if args and args[0] == "bridge":
+        in_bridge(args[1] if len(args) > 1 else "9422b4c", int(args[2]) if len(args) > 2 else 2)
+        sys.exit()
     main(args[0] if args else "9422b4c", int(args[1]) if len(args) > 1 else 1500,
          args[2] if len(args) > 2 else "ardupilot")
