@@ -253,7 +253,8 @@ def in_bridge(rev: str = "9422b4c", runs: int = 2) -> None:
     p50 / p99 / mean (us) and the ratios of the medians over the runs."""
     root = Path(__file__).resolve().parents[1]
     with tempfile.TemporaryDirectory() as tmp, tempfile.TemporaryDirectory() as here:
-        blob = subprocess.run(["git", "-C", str(root), "archive", rev], check=True, capture_output=True).stdout
+        blob = subprocess.run(["git", "-C", str(root), "archive", rev, "uwb2mav", "sitl", "benchmarks"], check=True,
+                              capture_output=True).stdout
         with tarfile.open(fileobj=io.BytesIO(blob)) as tar:
             tar.extractall(tmp, filter="data")
         script = Path(here) / "in_bridge.py"  # not in either tree: its folder comes first on sys.path
