@@ -565,8 +565,9 @@ class MavLink:
         which then gets the ``_sys``/``_comp`` of a light message): the allow-list, the stats,
         ``latest``, a COMMAND_ACK's waiters, the handlers."""
         stats = self.stats
-        if kind is None:
-            kind = msg._type  # get_type(), get_srcSystem() without the calls: this runs per message
+        if kind is None:  # decoded by pymavlink, maybe by a reader of its own: the clocks taken now
+            self._clock = (time.monotonic(), time.time())
+            kind = msg._type
             if kind == "BAD_DATA":
                 stats.rejected += 1
                 return
