@@ -11,13 +11,15 @@ id: 10 + length + 2 bytes, + 13 when incompat flag 0x01 says signed). Only the m
 ``accept`` are handed to pymavlink's ``decode`` (CRC, signature, unpacking); the rest an
 autopilot streams by default (PX4's onboard mode alone sends some 400 messages a second) are
 counted by id and dropped unread. ``LinkHub`` reads several links from one thread, waiting
-on all their descriptors at once (``select``), and sends their heartbeats.
+on all their descriptors at once (``poll``), and sends their heartbeats.
 
-Unsigned frames of a message without arrays (ATTITUDE, LOCAL_POSITION_NED, HEARTBEAT ...) are
-decoded here on a short path that does what pymavlink's ``decode`` does for them (the X.25 CRC
-with the message's CRC extra, a payload trimmed of its trailing zeros padded back, the same
-message object and header) with less interpreted code; a link with a signing key, and every
-other message, goes through pymavlink's ``decode``.
+Unsigned frames of a message without arrays or strings (ATTITUDE, LOCAL_POSITION_NED, HEARTBEAT
+...) are decoded here into light messages (``_light_class``): the checks pymavlink's ``decode``
+makes for them (the X.25 CRC with the message's CRC extra; a payload trimmed of its trailing zeros
+padded back), and an object of a subclass of pymavlink's class for the message that reads as the
+one ``decode`` builds (fields, ``get_*``, ``to_dict``, ``==``, the header, ``_msgbuf``) but keeps
+only the frame and its unpacked payload, the rest made on first use. A link with a signing key,
+and every other message, goes through pymavlink's ``decode``.
 
 A message's ``_timestamp`` (time.time(), seconds) is when it arrived: on UDP the kernel's
 receive time of its datagram (SO_TIMESTAMP), so neither a reader that waits for a batch nor
@@ -58,33 +60,113 @@ MessageHandler = Callable[[Any], None]
 RECV_BYTES = 65535
 """Bytes asked of the transport per read (one UDP datagram, or what a stream has buffered)."""
 _V1, _V2 = mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2
+_SIGNATURE = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 _SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29 if sys.platform.startswith("linux") else None)
 """Linux's SO_TIMESTAMP(_OLD), 29 on every architecture: a struct timeval of two C longs."""
 _TIMEVAL = struct.Struct("@ll")
+_TIMEVAL_SIZE = _TIMEVAL.size
+_SOL_SOCKET = socket.SOL_SOCKET
 _Header = mavlink.MAVLink_header
 _CRC = getattr(mavlink, "mcrf4xx", None)
 """fastcrc's CRC-16/MCRF4XX (MAVLink's X.25 CRC) as pymavlink uses it; None: pymavlink decodes."""
-_SHORT: dict[int, tuple[Any, bytes, Any, int, tuple[int, ...], tuple[str, ...], dict[str, Any]] | None] = {}
+_LIGHT: dict[int, tuple[type, bytes, Callable[[Any], tuple], int, bytes] | None] = {}
 _UNSEEN = object()
+_new = object.__new__
 _HEARTBEAT = HEARTBEAT.format.pack(0, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0,
                                    mavlink.MAV_STATE_ACTIVE, 3)
 """The bridge's HEARTBEAT payload (custom_mode 0, type, autopilot, base_mode 0, state, version 3)."""
 
 
-def _short_entry(msg_id: int) -> tuple[Any, bytes, Any, int, tuple[int, ...], tuple[str, ...], dict[str, Any]] | None:
-    """(class, CRC extra byte, payload unpacker, payload size, field order (None: as on the wire), field names, the
-    attributes its ``__init__`` sets besides the fields) of a message the short path decodes;
-    None for one with arrays or strings, or unknown (pymavlink's decode)."""
-    if msg_id not in _SHORT:
+class _Lazy:
+    """An attribute computed from the instance on its first read, then an ordinary instance
+    attribute (a non-data descriptor: assigning it works as on any pymavlink message)."""
+
+    __slots__ = ("fn", "name")
+
+    def __init__(self, fn: Callable[[Any], Any]) -> None:
+        self.fn = fn
+        self.name = fn.__name__
+
+    def __get__(self, obj: Any, owner: Any = None) -> Any:
+        if obj is None:
+            return self
+        value = obj.__dict__[self.name] = self.fn(obj)
+        return value
+
+
+def _header_of(msg: Any) -> Any:
+    f = msg._frame
+    if f[0] == _V2:
+        return _Header(f[7] | f[8] << 8 | f[9] << 16, f[2], f[3], f[1], f[4], f[5], f[6])
+    return _Header(f[5], 0, 0, f[1], f[2], f[3], f[4])
+
+
+def _msgbuf_of(msg: Any) -> bytearray:
+    return bytearray(msg._frame)
+
+
+def _payload_of(msg: Any) -> bytearray:
+    return bytearray(msg._frame)[6:-2]
+
+
+_header_of.__name__, _msgbuf_of.__name__, _payload_of.__name__ = "_header", "_msgbuf", "_payload"
+
+
+def _reduce(msg: Any) -> tuple:
+    """Pickling and copying: as pymavlink's own decode of the frame, with its arrival time."""
+    return _redecoded, (bytes(msg._frame), getattr(msg, "_timestamp", None))
+
+
+def _redecoded(frame: bytes, stamp: float | None) -> Any:
+    msg = mavlink.MAVLink(None).decode(bytearray(frame))
+    if stamp is not None:
+        msg._timestamp = stamp
+    return msg
+
+
+def _field(index: int, name: str) -> property:
+    """A field of a light message: item ``index`` of its unpacked payload (``_v``)."""
+    def get(msg: Any) -> Any:
+        return msg._v[index]
+
+    def put(msg: Any, value: Any) -> None:
+        v = msg._v
+        msg._v = (*v[:index], value, *v[index + 1:])
+    return property(get, put, doc=f"{name} (as pymavlink's decode sets it)")
+
+
+def _light_class(cls: type) -> type:
+    """A subclass of pymavlink's message class ``cls`` whose instances the link builds from a
+    received frame without ``__init__``: the fields read from the unpacked payload (``_v``), the
+    attributes pymavlink's ``__init__`` and ``decode`` set that are the same for every message of
+    the type as class attributes, the header, ``_msgbuf`` and ``_payload`` made from the frame on
+    first use (``_frame``). Everything pymavlink's decode would give (fields, ``get_*``,
+    ``to_dict``, ``==``, the header's attributes) reads the same; ``_sys``/``_comp`` are the
+    sender's system and component ids. Pickled or copied, it becomes pymavlink's own message."""
+    order = list(cls.orders)
+    ns: dict[str, Any] = {
+        "__slots__": ("_v", "_frame", "_crc", "_timestamp", "_sys", "_comp"), "__module__": __name__,
+        "_fieldnames": cls.fieldnames, "_type": cls.msgname, "_signed": False, "_link_id": None,
+        "_instances": None, "_instance_field": cls.instance_field, "_instance_offset": cls.instance_offset,
+        "_header": _Lazy(_header_of), "_msgbuf": _Lazy(_msgbuf_of), "_payload": _Lazy(_payload_of),
+        "__reduce__": _reduce}
+    for i, name in enumerate(cls.fieldnames):
+        ns[name] = _field(order[i], name)
+    return type(cls.__name__, (cls,), ns)
+
+
+def _light_entry(msg_id: int) -> tuple[type, bytes, Callable[[Any], tuple], int, bytes] | None:
+    """(light class, CRC extra byte, payload unpacker, payload size, as many zero bytes) of a message decoded here;
+    None for one with arrays or strings, unknown, or without fastcrc (pymavlink's decode)."""
+    if msg_id not in _LIGHT:
         cls = mavlink.mavlink_map.get(msg_id)
-        plain = cls is not None and all(n == 1 for n in cls.lengths) and "char" not in cls.fieldtypes
-        orders = tuple(cls.orders) if plain else ()
-        _SHORT[msg_id] = (cls, bytes((cls.crc_extra,)), cls.unpacker, cls.unpacker.size,
-                          None if orders == tuple(range(len(orders))) else orders, tuple(cls.fieldnames),
-                          {"_fieldnames": cls.fieldnames, "_type": cls.msgname, "_signed": False, "_link_id": None,
-                           "_instances": None, "_instance_field": cls.instance_field,
-                           "_instance_offset": cls.instance_offset}) if plain else None
-    return _SHORT[msg_id]
+        plain = (cls is not None and _CRC is not None and all(n == 1 for n in cls.lengths)
+                 and "char" not in cls.fieldtypes
+                 and not any(callable(getattr(mavlink.MAVLink_message, n, None)) or n.startswith("_")
+                             for n in cls.fieldnames))
+        _LIGHT[msg_id] = (_light_class(cls), bytes((cls.crc_extra,)), cls.unpacker.unpack, cls.unpacker.size,
+                          bytes(cls.unpacker.size)) if plain else None
+    return _LIGHT[msg_id]
 
 
 def message_ids(names: Any) -> frozenset[int]:
@@ -164,6 +246,10 @@ class MavLink:
         self.stats = LinkStats()
         self.accept: frozenset[int] | None = None if accept is None else message_ids(accept)
         self._rxbuf = bytearray()
+        self._clock = (time.monotonic(), time.time())
+        """(time.monotonic(), time.time()) taken together when the current read began (``poll``, a
+        hub's drain): the clocks of ``last_rx`` and of ``VehicleState``'s arrival times, read
+        once per read instead of once per message."""
         self._lock = threading.Lock()
         self._handlers: list[MessageHandler] = []
         self._latest: dict[tuple[int, str], Any] = {}
@@ -177,6 +263,7 @@ class MavLink:
             raise TransportError(f"MAVLink link {url}: cannot open ({exc})") from None
         if signing_key is not None:
             self.conn.setup_signing(signing_key, sign_outgoing=True, allow_unsigned_callback=None)
+        self._signing = self.conn.mav.signing
         self._udp = None
         """The UDP socket read with its kernel receive times (None: read through pymavlink)."""
         if isinstance(self.conn, mavutil.mavudp) and _SO_TIMESTAMP is not None and hasattr(self.conn.port, "recvmsg"):
@@ -185,6 +272,9 @@ class MavLink:
                 self._udp = self.conn.port
             except OSError:
                 pass
+        self._peers = self._udp is not None and (self.conn.udp_server or self.conn.broadcast)
+        """A udpin link keeps who spoke (its clients), a broadcast one the last sender (until it sends), as
+        pymavlink does; any other UDP link keeps no peer."""
         self._reader = threading.Thread(target=self._read_loop, name=f"mav-{self.name}", daemon=True)
         self._heartbeat: threading.Thread | None = None
 
@@ -324,6 +414,7 @@ class MavLink:
     def poll(self, max_reads: int = 64) -> int:
         """Read what the transport has now (up to ``max_reads`` reads, without waiting for data)
         and handle every complete frame in it; the reads made. One thread reads a link."""
+        self._clock = (time.monotonic(), time.time())
         if self._udp is not None:
             return self._poll_udp(max_reads)
         reads = 0
@@ -341,56 +432,65 @@ class MavLink:
         return reads
 
     def _poll_udp(self, max_reads: int) -> int:
-        """``poll`` of a UDP link: each datagram with its kernel receive time, keeping pymavlink's
-        record of its peers as ``mavudp.recv`` does (a udpin link answers whoever spoke last). A
-        datagram that is one whole frame (what autopilots send) is handled without the frame
-        cutter's buffer; anything else goes through ``_frames``."""
-        conn, recvmsg, stats = self.conn, self._udp.recvmsg, self.stats
+        """``poll`` of a UDP link: ``_read_datagram`` until nothing waits or ``max_reads``."""
         reads = 0
-        while reads < max_reads:
-            try:
-                data, anc, _, addr = recvmsg(RECV_BYTES, 64)
-            except (BlockingIOError, ConnectionRefusedError):
-                break
-            except OSError as exc:
-                if exc.errno not in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
-                    log.debug("%s: receive failed: %s", self.name, exc)
-                    time.sleep(0.05)
-                break
-            if not data:
-                break
+        while reads < max_reads and self._read_datagram():
             reads += 1
+        return reads
+
+    def _read_datagram(self) -> bool:
+        """Read one datagram of a UDP link (without waiting) with its kernel receive time, keeping
+        pymavlink's record of its peers as ``mavudp.recv`` does (a udpin link answers whoever spoke
+        last), and handle its frames; whether one was read. A datagram that is one whole frame
+        (what autopilots send) is handled without the frame cutter's buffer; anything else goes
+        through ``_frames``."""
+        try:
+            data, anc, _, addr = self._udp.recvmsg(RECV_BYTES, 64)
+        except (BlockingIOError, ConnectionRefusedError):
+            return False
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                log.debug("%s: receive failed: %s", self.name, exc)
+                time.sleep(0.05)
+            return False
+        if not data:
+            return False
+        if self._peers:
+            conn = self.conn
             if conn.udp_server:
                 conn.clients.add(addr)
                 conn.clients_last_alive[addr] = time.time()
-            elif conn.broadcast:
+            elif conn.broadcast:  # until pymavlink's first write settles on the peer
                 conn.last_address = addr
-            n = len(data)
-            total, msg_id = -1, -1
-            if n >= 12 and not self._rxbuf:
-                magic = data[0]
-                if magic == _V2:
-                    total = 12 + data[1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if data[2] & 1 else 0)
-                    msg_id = data[7] | data[8] << 8 | data[9] << 16
-                elif magic == _V1:
-                    total = 8 + data[1]
-                    msg_id = data[5]
-            if total == n and self.accept is not None and msg_id not in self.accept:  # the common skip: no clock
-                stats.skipped += 1
-                stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
-                continue
-            arrived = None
-            for level, kind, value in anc:
-                if kind == _SO_TIMESTAMP and level == socket.SOL_SOCKET and len(value) >= _TIMEVAL.size:
-                    sec, usec = _TIMEVAL.unpack_from(value)
-                    arrived = sec + usec * 1e-6
-            if arrived is None:
-                arrived = time.time()
-            if total == n:
-                self._decoded(data, arrived, msg_id)
+        n = len(data)
+        total = msg_id = -1
+        if n >= 12 and not self._rxbuf:
+            magic = data[0]
+            if magic == _V2:
+                total = 12 + data[1] + (_SIGNATURE if data[2] & 1 else 0)
+                msg_id = data[7] | data[8] << 8 | data[9] << 16
+            elif magic == _V1:
+                total = 8 + data[1]
+                msg_id = data[5]
+        if total == n and self.accept is not None and msg_id not in self.accept:  # the common skip: no clock
+            stats = self.stats
+            stats.skipped += 1
+            stats.skipped_ids[msg_id] = stats.skipped_ids.get(msg_id, 0) + 1
+            return True
+        if anc:  # SO_TIMESTAMP, the only one asked for
+            level, kind, value = anc[0]
+            if kind == _SO_TIMESTAMP and level == _SOL_SOCKET and len(value) >= _TIMEVAL_SIZE:
+                sec, usec = _TIMEVAL.unpack_from(value)
+                arrived = sec + usec * 1e-6
             else:
-                self._frames(data, arrived)
-        return reads
+                arrived = time.time()
+        else:
+            arrived = time.time()
+        if total == n:
+            self._decoded(data, arrived, msg_id)
+        else:
+            self._frames(data, arrived)
+        return True
 
     def _frames(self, data: bytes | bytearray | str, arrived: float) -> None:
         buf = self._rxbuf
@@ -402,7 +502,7 @@ class MavLink:
             if magic == _V2:
                 if n - i < 10:
                     break
-                total = 12 + buf[i + 1] + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if buf[i + 2] & 1 else 0)
+                total = 12 + buf[i + 1] + (_SIGNATURE if buf[i + 2] & 1 else 0)
                 msg_id = buf[i + 7] | buf[i + 8] << 8 | buf[i + 9] << 16
             elif magic == _V1:
                 if n - i < 6:
@@ -425,66 +525,69 @@ class MavLink:
         del buf[:i]
 
     def _decoded(self, frame: bytes | bytearray, arrived: float, msg_id: int) -> None:
-        short = _SHORT.get(msg_id, _UNSEEN)
-        if short is _UNSEEN:
-            short = _short_entry(msg_id)
-        if short is not None and _CRC is not None and not (frame[0] == _V2 and frame[2] & 1) \
-                and self.conn.mav.signing.secret_key is None:
-            msg = self._decode_short(frame, short)
-        else:
-            try:
-                msg = self.conn.mav.decode(bytearray(frame))
-            except mavlink.MAVError as exc:  # CRC, length, signature
-                self.stats.rejected += 1
-                log.debug("%s: bad frame: %s", self.name, exc)
-                return
-        if msg is None:
-            return
-        msg._timestamp = arrived
-        self._dispatch(msg)
-
-    def _decode_short(self, frame: bytes | bytearray, entry: tuple) -> Any:
-        """An unsigned frame of a message without arrays, decoded as pymavlink would (the object
-        its ``decode`` makes, built without running ``__init__``); None, and counted as rejected,
-        when its CRC is wrong."""
-        cls, extra, unpacker, size, orders, names, attrs = entry
-        crc = frame[-2] | frame[-1] << 8
-        if _CRC(extra, _CRC(frame[1:-2], 0xFFFF)) != crc:
-            self.stats.rejected += 1
-            return None
-        header = _Header.__new__(_Header)
-        if frame[0] == _V2:
-            header.__dict__.update(msgId=frame[7] | frame[8] << 8 | frame[9] << 16, incompat_flags=frame[2],
-                                   compat_flags=frame[3], mlen=frame[1], seq=frame[4], srcSystem=frame[5],
-                                   srcComponent=frame[6])
-            payload = frame[10:-2]
-        else:
-            header.__dict__.update(msgId=frame[5], incompat_flags=0, compat_flags=0, mlen=frame[1], seq=frame[2],
-                                   srcSystem=frame[3], srcComponent=frame[4])
-            payload = frame[6:-2]
-        if len(payload) != size:  # MAVLink 2 trims trailing zeros; extensions may be missing
-            payload = (bytes(payload) + bytes(size))[:size]
-        values = unpacker.unpack(payload)
-        msg = cls.__new__(cls)
-        fields = msg.__dict__
-        fields.update(attrs)
-        fields.update(zip(names, values if orders is None else [values[k] for k in orders], strict=True))
-        buf = frame if isinstance(frame, bytearray) else bytearray(frame)
-        fields.update(_msgbuf=buf, _payload=buf[6:-2], _crc=crc, _header=header)
-        return msg
-
-    def _dispatch(self, msg: Any) -> None:
-        kind = msg._type  # get_type(), get_srcSystem() without the calls: this runs per message
+        """Decode one whole frame and hand it on: an unsigned frame of a message without arrays or
+        strings on a link without a signing key as a light message (``_light_class``: the X.25 CRC
+        with the message's CRC extra checked as pymavlink's ``decode`` checks it, a payload trimmed
+        of its trailing zeros padded back), anything else by pymavlink's ``decode``; a frame failing
+        its checks is counted as rejected; then ``_dispatch`` (this runs per message)."""
+        entry = _LIGHT.get(msg_id, _UNSEEN)
+        if entry is _UNSEEN:
+            entry = _light_entry(msg_id)
         stats = self.stats
-        if kind == "BAD_DATA":
-            stats.rejected += 1
+        v2 = frame[0] == _V2
+        if entry is not None and not (v2 and frame[2] & 1) and self._signing.secret_key is None:
+            light, extra, unpack, size, zeros = entry
+            crc = frame[-2] | frame[-1] << 8
+            if _CRC(extra, _CRC(frame[1:-2], 0xFFFF)) != crc:
+                stats.rejected += 1
+                log.debug("%s: bad frame: CRC of message %d", self.name, msg_id)
+                return
+            msg = _new(light)
+            if v2:
+                payload = frame[10:-2]
+                msg._sys = sysid = frame[5]
+                msg._comp = frame[6]
+            else:
+                payload = frame[6:-2]
+                msg._sys = sysid = frame[3]
+                msg._comp = frame[4]
+            if len(payload) != size:  # MAVLink 2 trims trailing zeros; extensions may be missing
+                payload = payload[:size] if len(payload) > size else payload + zeros[len(payload):]
+            msg._v = unpack(payload)
+            msg._frame = frame
+            msg._crc = crc
+            msg._timestamp = arrived
+            self._dispatch(msg, sysid, light._type)
             return
-        sysid = msg._header.srcSystem
+        try:
+            msg = self.conn.mav.decode(bytearray(frame))
+        except mavlink.MAVError as exc:  # CRC, length, signature
+            stats.rejected += 1
+            log.debug("%s: bad frame: %s", self.name, exc)
+            return
+        if msg is not None:
+            msg._timestamp = arrived
+            self._dispatch(msg)
+
+    def _dispatch(self, msg: Any, sysid: int | None = None, kind: str | None = None) -> None:
+        """Hand on a decoded message (from system ``sysid``, of type ``kind``: None, from the message,
+        which then gets the ``_sys``/``_comp`` of a light message): the allow-list, the stats,
+        ``latest``, a COMMAND_ACK's waiters, the handlers."""
+        stats = self.stats
+        if kind is None:  # decoded by pymavlink, maybe by a reader of its own: the clocks taken now
+            self._clock = (time.monotonic(), time.time())
+            kind = msg._type
+            if kind == "BAD_DATA":
+                stats.rejected += 1
+                return
+            header = msg._header
+            msg._sys = sysid = header.srcSystem
+            msg._comp = header.srcComponent
         if self.allow_sysids is not None and sysid not in self.allow_sysids:
             stats.rejected += 1
             return
         stats.received += 1
-        stats.last_rx = time.monotonic()
+        stats.last_rx = self._clock[0]
         by_type = stats.by_type
         by_type[kind] = by_type.get(kind, 0) + 1
         self._latest[(sysid, kind)] = msg
@@ -528,6 +631,23 @@ def _poll_waiter(fds: list[int]) -> Callable[[float], list[int]]:
     return wait
 
 
+def _ready_now(fds: list[int]) -> Callable[[int], list[tuple[int, int]]]:
+    """What the hub's drains ask: the (descriptor, events) ready now among ``fds``, called with
+    a timeout of 0 ms (a ``select.poll`` object's ``poll``; ``select.select`` where there is none)."""
+    if hasattr(select, "poll"):
+        poller = select.poll()
+        for fd in fds:
+            poller.register(fd, select.POLLIN)
+        return poller.poll
+
+    def ready(timeout_ms: int) -> list[tuple[int, int]]:
+        return [(fd, 1) for fd in select.select(fds, [], [], timeout_ms / 1000.0)[0]]
+    return ready
+
+
+_NVAL = getattr(select, "POLLNVAL", 0x20)
+
+
 def _select_waiter(fds: list[int]) -> Callable[[float], list[int]]:
     """``_poll_waiter`` on ``select.select`` (platforms without ``poll``)."""
     def wait(timeout_s: float) -> list[int]:
@@ -536,8 +656,8 @@ def _select_waiter(fds: list[int]) -> Callable[[float], list[int]]:
 
 
 class LinkHub:
-    """Reads several links from one thread (``select`` over their descriptors, each drained
-    when readable) and sends their heartbeats at ``heartbeat_hz``: one thread instead of two
+    """Reads several links from one thread (``poll`` over their descriptors, each drained
+    when readable: ``_drain``) and sends their heartbeats at ``heartbeat_hz``: one thread instead of two
     a link. It wakes at most once per ``batch_s`` (seconds) and then takes everything that
     arrived meanwhile, so its cost follows that rate and not the vehicles' message rate: on a
     busy machine a wake-up costs several hundred microseconds of CPU (cold caches; a bare
@@ -567,6 +687,8 @@ class LinkHub:
     datagram as it comes: the vehicles are heard as soon as with a thread a link."""
     STANDBY_S = 0.25
     """The hub's thread reads again itself when nobody called ``read_due`` for this long (seconds)."""
+    ROUNDS = 64
+    """At most this many datagrams are read from one link per drain (``MavLink.poll``'s ``max_reads``)."""
 
     def __init__(self, links: list[MavLink], heartbeat_hz: float = 1.0, batch_s: float = 0.05) -> None:
         self.links = list(links)
@@ -586,8 +708,9 @@ class LinkHub:
         self._last_read = -math.inf
         self._last_offer = -math.inf
         self._fds: tuple[int | None, ...] | None = None
+        self._fixed = False
         self._by_fd: dict[int, MavLink] = {}
-        self._wait_on: Callable[[float], list[int]] = _select_waiter([])
+        self._ready: Callable[[int], list[tuple[int, int]]] = _ready_now([])
         self._hub_wait_on: Callable[[float], list[int]] = _select_waiter([])
 
     @property
@@ -603,39 +726,69 @@ class LinkHub:
     def _descriptors(self) -> None:
         """The wait sets (one for drains, one for the hub's own waits: a ``poll`` object serves
         one thread at a time), taken anew when a link's descriptor changed (first, or a
-        reconnect). Under the read lock."""
+        reconnect). A UDP socket keeps its descriptor for the link's life: with only UDP links the
+        sets are kept until a wait fails. Under the read lock."""
+        if self._fds is not None and self._fixed:
+            return
         current = tuple(link.conn.fd for link in self.links)
         if current != self._fds:
             self._fds = current
             self._by_fd = {link.conn.fd: link for link in self.links if link.conn.fd is not None}
+            self._fixed = all(link._udp is not None for link in self.links)
             fds = list(self._by_fd)
             waiter = _poll_waiter if hasattr(select, "poll") else _select_waiter
-            self._wait_on, self._hub_wait_on = waiter(fds), waiter(fds)
+            self._ready, self._hub_wait_on = _ready_now(fds), waiter(fds)
 
-    def _drain(self) -> None:
-        """Read every link that has something waiting (without waiting). Under the read lock."""
-        self._descriptors()
-        try:
-            ready = self._wait_on(0.0)
-        except (OSError, ValueError) as exc:  # a descriptor closed under us (a TCP reconnect)
-            log.debug("mav-hub: wait failed: %s", exc)
-            ready = list(self._by_fd)
-            self._fds = None
-        by_fd = self._by_fd
-        for fd in ready:
-            by_fd[fd].poll()
-        self._last_read = time.monotonic()
+    def _drain(self, now: float | None = None) -> None:
+        """Read every link that has something waiting (without waiting). Under the read lock.
+
+        In rounds: one wait over every descriptor, then one datagram from each ready UDP link (a
+        stream link reads all it has, in the first round only), until nothing is ready (or
+        ``ROUNDS`` rounds): one ``poll`` a round instead of a read that fails with EAGAIN per
+        ready link. A link whose read gets nothing is left out for the rest of the drain. ``now``:
+        time.monotonic() just taken (the clocks are read once per drain, ``MavLink._clock``)."""
+        if self._fds is None or not self._fixed:
+            self._descriptors()
+        by_fd, ready_now = self._by_fd, self._ready
+        clock = (time.monotonic() if now is None else now, time.time())
+        idle: set[int] | None = None
+        for rounds in range(self.ROUNDS):
+            try:
+                ready = ready_now(0)
+            except (OSError, ValueError) as exc:  # a descriptor closed under us (a TCP reconnect)
+                log.debug("mav-hub: wait failed: %s", exc)
+                self._fds = None
+                ready = [] if rounds else [(fd, _NVAL) for fd in by_fd]
+            if not ready:
+                break
+            read = False
+            for fd, events in ready:
+                link = by_fd[fd]
+                link._clock = clock
+                if events & _NVAL or link._udp is None:  # closed: the link's own read reconnects it
+                    if events & _NVAL:
+                        self._fds = None
+                    if not rounds:
+                        link.poll()
+                elif (idle is None or fd not in idle) and link._read_datagram():
+                    read = True
+                else:
+                    idle = idle or set()
+                    idle.add(fd)
+            if not read:
+                break
+        self._last_read = clock[0]
 
     def read_due(self) -> bool:
         """Drain what waits on the links now (from a thread that is awake anyway; never waits
         for data nor for the hub's thread), and tell the hub's thread to stand by; whether it read."""
         now = time.monotonic()
         self._last_offer = now
-        if not self._read_lock.acquire(blocking=False):
+        if not self._read_lock.acquire(False):  # positional: no keyword parsing on this per-frame call
             return False
         try:
             self.lent += 1
-            self._drain()
+            self._drain(now)
         finally:
             self._read_lock.release()
         return True
