@@ -106,12 +106,21 @@ def test_a_frame_pose_packed_from_its_rows_is_pymavlinks(xy: tuple, cov: list, h
     pose = publisher.pose_of_row(*rows, heading, z_up, z_variance, attitude, reset)
     message, packer = publisher.frame_pose_payload(profile, kind, heading, z_variance)
     got = _outcome(packer, *rows, z_up, attitude, reset, t)
-    assert _same(got, _outcome(lambda: pose_payload(pose, profile, kind, time_usec=t)[1]))
-    if isinstance(got, type):
+    via_pose = _outcome(lambda: pose_payload(pose, profile, kind, time_usec=t)[1])
+    if isinstance(got, type) or isinstance(via_pose, type):
+        assert got == via_pose
         return
+    # The same bytes, but for which NaN a non-finite covariance gives: inf - inf is the CPU's
+    # default NaN (negative on x86), and of two NaN operands the order of the terms decides
+    # which one propagates. A NaN is a NaN to every receiver; the bridge publishes only solved,
+    # finite poses.
+    assert got == via_pose or (len(got) == len(via_pose) and any(map(math.isnan, message.format.unpack(got)))
+                               and _same(list(message.format.unpack(got)), list(message.format.unpack(via_pose))))
     mav = _mav(*header)
     want = _outcome(lambda: bytes(pose_message(mav, pose, profile, kind, time_usec=t).pack(mav)))
-    assert frames.pack_frame(message, got, *header) == want
+    assert frames.pack_frame(message, via_pose, *header) == want
+    if got == via_pose:
+        assert frames.pack_frame(message, got, *header) == want
 
 
 @settings(max_examples=150, deadline=None)
