@@ -17,8 +17,11 @@ counted as its fit).
 Scenarios: the bridge's four compound nodes on the 3 m square (every edge ranged from both
 ends, one sigma, ``same_side`` off), the same square with per-edge sigmas (``same_side``
 on), the bridge's own frame (per-edge sigmas, ``same_side`` off), eight nodes on a circle
-with every edge, and six nodes with edges dropping in and out (fresh solves on every changed
-edge set).
+with every edge, six nodes with edges dropping in and out (fresh solves on every changed
+edge set), and two outlier scenarios: the bridge's frame and six nodes with every edge, one
+edge of every tenth frame 1 m long (the frame fails the integrity test: the thorough fresh
+re-solve, flips and, with six nodes, the exclusion of the edge), whose per-frame figures are
+also printed over the outlier frames alone ("outlier frames").
 """
 
 from __future__ import annotations
@@ -95,8 +98,21 @@ class Timed:
             setattr(module, name, original)
 
 
+OUTLIER_EVERY = 10
+"""One frame in this many carries the outlier scenarios' +1 m range."""
+
+
+def _with_outliers(seq: list[dict]) -> list[dict]:
+    """``seq`` with one edge of every ``OUTLIER_EVERY``-th frame 1 m long, the edge taken in turn."""
+    for k in range(OUTLIER_EVERY // 2, len(seq), OUTLIER_EVERY):
+        keys = list(seq[k])
+        seq[k][keys[(k // OUTLIER_EVERY) % len(keys)]] += 1.0
+    return seq
+
+
 def scenarios(frames: int) -> dict[str, tuple[dict[str, Any], list[dict], Any]]:
-    """name -> (Localizer keyword arguments and n_nodes, frames, per-frame sigma)."""
+    """name -> (Localizer keyword arguments and n_nodes, frames, per-frame sigma); names that
+    contain "outlier" carry ``_with_outliers``' faults."""
     rng = np.random.default_rng(7)
     out: dict[str, tuple[dict[str, Any], list[dict], Any]] = {}
     square = layout("square", 4)
@@ -128,6 +144,12 @@ def scenarios(frames: int) -> dict[str, tuple[dict[str, Any], list[dict], Any]]:
                     frame.pop(pairs6[p])
         dropping.append(frame)
     out["6 nodes, edges dropping"] = ({"n_nodes": 6, "sigma": 0.03}, dropping, None)
+    out["bridge frame, +1 m outlier"] = (
+        {"n_nodes": 4, "sigma": sigma, "same_side": False},
+        _with_outliers([noisy(square, pairs4, sigma) for _ in range(frames)]),
+        {p: sigma * (1.0 + 0.05 * (p[0] % 2)) for p in pairs4})
+    out["6-node mesh, +1 m outlier"] = ({"n_nodes": 6, "sigma": 0.03},
+                                        _with_outliers([noisy(six, pairs6, 0.03) for _ in range(frames // 2)]), None)
     return out
 
 
@@ -219,6 +241,12 @@ def run(old: ModuleType, frames: int) -> None:
               f"  solve p50 old {np.median(so):6.1f} us, new {np.median(sn):6.1f} us; "
               f"p99 old {np.percentile(so, 99):6.1f}, new {np.percentile(sn, 99):6.1f}; "
               f"paired ratio p50 {np.median(so / sn):4.2f}")
+        if "outlier" in name:
+            hit = np.arange(OUTLIER_EVERY // 2, len(seq), OUTLIER_EVERY)
+            bo, bn = (np.array(t)[hit] * 1e6 for t in solve_t)
+            print(f"  outlier frames ({len(hit)}): solve p50 old {np.median(bo):6.1f} us, new {np.median(bn):6.1f} us; "
+                  f"p99 old {np.percentile(bo, 99):6.1f}, new {np.percentile(bn, 99):6.1f}; "
+                  f"paired ratio p50 {np.median(bo / bn):4.2f}")
 
 
 def random_networks(old: ModuleType, count: int) -> None:

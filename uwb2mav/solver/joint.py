@@ -33,9 +33,13 @@ from uwb2mav.network import Pair
 from uwb2mav.solver import flips, integrity, unrolled
 from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags, side_nodes
 from uwb2mav.solver.geometry import (
+    _index_in,
+    _most_triangles,
     align,
+    circle_intersections,
     classical_mds,
     mds_map,
+    neighbour_map,
     reflect_across,
     surveyed_start,
     to_gauge,
@@ -278,12 +282,123 @@ def fresh_start(problem: Problem, usable: np.ndarray, wanted: int = 1) -> list[n
             pts[nodes] = to_gauge(rel, index[g.origin], index[g.x_axis], index.get(g.positive_y, len(nodes)))
     starts = [pts] if pts is not None else []
     if pts is None or wanted > 1:
-        starts += trilaterate(ranges, n, g.origin, g.x_axis, g.positive_y, usable, wanted - len(starts))
+        tri = _trilaterate_small if n <= SMALL_TRILATERATION else trilaterate
+        starts += tri(ranges, n, g.origin, g.x_axis, g.positive_y, usable, wanted - len(starts))
     if pts is None and wanted > 1:
         starts[1:1] = _mds_map_relative(problem, usable)
     if g.fixed:
         starts = [s + np.array(g.fixed[0][1:]) for s in starts]
     return starts[:wanted]
+
+
+SMALL_TRILATERATION = 8
+"""Most nodes whose trilateration (``geometry.trilaterate``) runs on ``_trilaterate_small``."""
+
+
+def _grow_small(pos: list[tuple[float, float] | None], neighbours: dict[int, dict[int, float]],
+                usable: np.ndarray) -> list[tuple[float, float] | None]:
+    """``geometry.grow`` in Python floats, with the same choices and the same roundings (numpy's
+    hypot, squares as products, misfits summed in the neighbours' order); ``pos``: N (x, y)
+    or None (not yet located)."""
+    pos = list(pos)
+    n = len(pos)
+    order = [list(neighbours[k]) for k in range(n)]
+    located = [p is not None for p in pos]
+    closed = -2 * n - 2
+    score = [sum(located[m] for m in order[k]) if usable[k] and not located[k] else closed for k in range(n)]
+    hypot = np.hypot
+    while n:
+        top = max(score)
+        k = score.index(top)
+        if top < 2:
+            break
+        nb = order[k]
+        ranges_k = neighbours[k]
+        known = [m for m in nb if located[m]]
+        pts = [pos[m] for m in known]
+        best, ai, bi = -1.0, 0, 1
+        for i in range(len(known)):
+            xi, yi = pts[i]  # type: ignore[misc]
+            for j in range(i + 1, len(known)):
+                xj, yj = pts[j]  # type: ignore[misc]
+                spread = float(hypot(xi - xj, yi - yj))
+                if spread > best:
+                    best, ai, bi = spread, i, j
+        a, b = known[ai], known[bi]
+        c1, c2 = circle_intersections(pos[a], ranges_k[a], pos[b], ranges_k[b])  # type: ignore[arg-type]
+        s1, s2 = (float(c1[0]), float(c1[1])), (float(c2[0]), float(c2[1]))
+        if len(known) > 2:
+            misfit = []
+            for sx, sy in (s1, s2):
+                total = 0.0
+                for i, m in enumerate(known):
+                    if i == ai or i == bi:
+                        term = 0.0
+                    else:
+                        px, py = pts[i]  # type: ignore[misc]
+                        r = float(hypot(sx - px, sy - py)) - ranges_k[m]
+                        term = r * r
+                    total = term if i == 0 else total + term
+                misfit.append(total)
+            pos[k] = s1 if misfit[0] <= misfit[1] else s2
+        else:
+            pos[k] = s1 if s1[1] >= s2[1] else s2
+        located[k] = True
+        score[k] = closed
+        for m in nb:
+            score[m] += 1
+    return pos
+
+
+def _same_start(a: list[float], b: list[float]) -> bool:
+    """``np.allclose(a, b, atol=1e-6, equal_nan=True)`` of two flattened starts, in floats."""
+    for x, y in zip(a, b, strict=True):
+        if x == y or (x != x and y != y):
+            continue
+        if not (math.isfinite(x) and math.isfinite(y) and abs(x - y) <= 1e-6 + 1e-5 * abs(y)):
+            return False
+    return True
+
+
+def _trilaterate_small(ranges: dict[Pair, float], n_nodes: int, origin: int, x_axis: int, positive_y: int,
+                       usable: np.ndarray, seeds_wanted: int = 1) -> list[np.ndarray]:
+    """``geometry.trilaterate`` of a small frame, bit for bit, its growth on ``_grow_small``."""
+    neighbours = neighbour_map(ranges, usable)
+    best = np.full((n_nodes, 2), np.nan)
+    others: list[np.ndarray] = []
+    seeds: list[Pair] = []
+    if x_axis in neighbours[origin]:
+        seeds.append((origin, x_axis))
+    seeds += [e for e in _most_triangles(neighbours, n_nodes, max(3, 2 * seeds_wanted)) if e not in seeds]
+    use = [bool(u) for u in usable]
+    best_count, best_flat, flat = 0, best.ravel().tolist(), []
+    for a, b in seeds:
+        start: list[tuple[float, float] | None] = [None] * n_nodes
+        start[a] = (0.0, 0.0)
+        start[b] = (float(neighbours[a][b]), 0.0)
+        grown = _grow_small(start, neighbours, use)  # type: ignore[arg-type]
+        pos = np.array([p if p is not None else (math.nan, math.nan) for p in grown])
+        placed = np.isfinite(pos[:, 0])
+        if not (placed[origin] and placed[x_axis]) or np.hypot(*(pos[x_axis] - pos[origin])) < 1e-9:
+            continue
+        out = np.full((n_nodes, 2), np.nan)
+        out[placed] = to_gauge(pos[placed], _index_in(placed, origin), _index_in(placed, x_axis),
+                               _index_in(placed, positive_y))
+        count = int(np.count_nonzero(placed))
+        if count > best_count:
+            if best_count:
+                others.append(best)
+                flat.append(best_flat)
+            best, best_count, best_flat = out, count, out.ravel().tolist()
+        elif count == best_count:
+            mine = out.ravel().tolist()
+            if not any(_same_start(mine, o) for o in [best_flat, *flat]):
+                others.append(out)
+                flat.append(mine)
+        if placed[usable].all() and len(others) + 1 >= seeds_wanted:
+            break
+    full = np.isfinite(best[:, 0]).sum()
+    return [best] + [o for o in others if np.isfinite(o[:, 0]).sum() == full][: seeds_wanted - 1]
 
 
 def _mds_map_relative(problem: Problem, usable: np.ndarray) -> list[np.ndarray]:
