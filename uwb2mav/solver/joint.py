@@ -33,7 +33,6 @@ from uwb2mav.network import Pair
 from uwb2mav.solver import flips, integrity, unrolled
 from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags, side_nodes
 from uwb2mav.solver.geometry import (
-    _index_in,
     _most_triangles,
     align,
     circle_intersections,
@@ -382,9 +381,10 @@ def _trilaterate_small(ranges: dict[Pair, float], n_nodes: int, origin: int, x_a
         if not (placed[origin] and placed[x_axis]) or np.hypot(*(pos[x_axis] - pos[origin])) < 1e-9:
             continue
         out = np.full((n_nodes, 2), np.nan)
-        out[placed] = to_gauge(pos[placed], _index_in(placed, origin), _index_in(placed, x_axis),
-                               _index_in(placed, positive_y))
-        count = int(np.count_nonzero(placed))
+        marks = placed.tolist()
+        out[placed] = to_gauge(pos[placed], *(sum(marks[:k]) if marks[k] else n_nodes
+                                              for k in (origin, x_axis, positive_y)))
+        count = sum(marks)
         if count > best_count:
             if best_count:
                 others.append(best)
