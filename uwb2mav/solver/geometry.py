@@ -128,11 +128,7 @@ def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis:
     neighbours = neighbour_map(ranges, usable)
     best = np.full((n_nodes, 2), np.nan)
     others: list[np.ndarray] = []
-    seeds: list[Pair] = []
-    if x_axis in neighbours[origin]:
-        seeds.append((origin, x_axis))
-    # other seeds: edges in the most triangles first
-    seeds += [e for e in _most_triangles(neighbours, n_nodes, max(3, 2 * seeds_wanted)) if e not in seeds]
+    seeds = _seed_edges(neighbours, n_nodes, origin, x_axis, seeds_wanted)
     for a, b in seeds:
         pos = np.full((n_nodes, 2), np.nan)
         pos[a] = 0.0
@@ -162,6 +158,14 @@ def trilaterate(ranges: Mapping[Pair, float], n_nodes: int, origin: int, x_axis:
 def _pairs(m: int) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (i < j) of m items in row-major order."""
     return np.triu_indices(m, 1)
+
+
+def _seed_edges(neighbours: dict[int, dict[int, float]], n_nodes: int, origin: int, x_axis: int,
+                seeds_wanted: int) -> list[Pair]:
+    """The edges ``trilaterate`` grows from, in order: the gauge edge when it was ranged, then
+    the edges in the most triangles."""
+    seeds: list[Pair] = [(origin, x_axis)] if x_axis in neighbours[origin] else []
+    return seeds + [e for e in _most_triangles(neighbours, n_nodes, max(3, 2 * seeds_wanted)) if e not in seeds]
 
 
 def _most_triangles(neighbours: dict[int, dict[int, float]], n_nodes: int, count: int) -> list[Pair]:

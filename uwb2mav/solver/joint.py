@@ -33,7 +33,7 @@ from uwb2mav.network import Pair
 from uwb2mav.solver import flips, integrity, unrolled
 from uwb2mav.solver.flags import MIRROR_CHI2, NodeFlag, geometry_flags, side_nodes
 from uwb2mav.solver.geometry import (
-    _most_triangles,
+    _seed_edges,
     align,
     circle_intersections,
     classical_mds,
@@ -365,10 +365,7 @@ def _trilaterate_small(ranges: dict[Pair, float], n_nodes: int, origin: int, x_a
     neighbours = neighbour_map(ranges, usable)
     best = np.full((n_nodes, 2), np.nan)
     others: list[np.ndarray] = []
-    seeds: list[Pair] = []
-    if x_axis in neighbours[origin]:
-        seeds.append((origin, x_axis))
-    seeds += [e for e in _most_triangles(neighbours, n_nodes, max(3, 2 * seeds_wanted)) if e not in seeds]
+    seeds = _seed_edges(neighbours, n_nodes, origin, x_axis, seeds_wanted)
     use = [bool(u) for u in usable]
     best_count, best_flat, flat = 0, best.ravel().tolist(), []
     for a, b in seeds:
