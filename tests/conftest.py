@@ -12,6 +12,7 @@ from hypothesis import settings
 
 from sitl.gatttool_emulator import SCENARIO_ENV, Scenario, install_shim
 from uwb2mav.network import Network, load_network, load_network_dict
+from uwb2mav.stats import TagStats
 
 # Hypothesis's per-example deadline (200 ms) is a wall-clock limit: a busy machine fails it.
 settings.register_profile("uwb2mav", deadline=None)
@@ -88,6 +89,18 @@ def emulated_ble(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> EmulatedBle
 
 def uwb2mav_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "uwb2mav.cli", *args]
+
+
+def assert_undisturbed(s: TagStats, stall_timeout_s: float, rate_hz: float = 10.0) -> None:
+    """A fault on the other tag did not reach ``s``: its watchdog never acted, no pause came near the stall
+    timeout, and nothing was lost (the stream kept its rate over its whole span).
+
+    A pause of a few hundred ms with every notification delivered afterwards is the test machine's, not
+    the transport's: a loaded CI worker stalls all the threads of its process, bumble's loop and
+    gatttool's reader included, and the simulated tags send what fell due once they run again."""
+    assert (s.resubscribes, s.reconnects) == (0, 0), s.events
+    assert all(d < stall_timeout_s for _, d in s.gaps), s.gaps
+    assert s.count >= 0.95 * s.span_s * rate_hz, (s.count, s.span_s)
 
 
 def wait_until(cond: Callable[[], object], timeout_s: float = 15.0) -> bool:

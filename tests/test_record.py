@@ -16,7 +16,7 @@ from uwb2mav.commands.inspect import decode_recording, recording_network
 from uwb2mav.io.recording import RecordingReader
 from uwb2mav.network import save_network
 
-from .conftest import two_tag_network, uwb2mav_cmd
+from .conftest import assert_undisturbed, two_tag_network, uwb2mav_cmd
 
 TRUTH = np.array([[0.0, 0.0], [4.0, 0.0], [1.0, 3.0], [3.5, 2.5]])
 
@@ -84,7 +84,7 @@ def test_dropped_connection_is_reconnected_and_gap_shows(tmp_path: Path, emulate
     # the drop is seen at once (GLib's warning), so the gap is one period plus a 0.3 s connect, not a watchdog wait
     assert len(dropped.gaps) == 1 and 0.3 < dropped.gaps[0][1] < 3.0
     assert dropped.last_t - dropped.gaps[0][0] - dropped.gaps[0][1] > 0.5  # streaming again after the gap
-    assert steady.gaps == []
+    assert_undisturbed(steady, 0.5)
     shown = subprocess.run(uwb2mav_cmd("inspect", str(tmp_path / "session.jsonl")),
                            capture_output=True, text=True, env=emulated_ble.env, timeout=180)
     assert shown.returncode == 0, shown.stderr

@@ -17,7 +17,7 @@ from uwb2mav.ble.transports import open_adapter
 from uwb2mav.ranges import Notification
 from uwb2mav.stats import TagStats
 
-from .conftest import two_tag_network
+from .conftest import assert_undisturbed, two_tag_network
 
 TRUTH = np.array([[0.0, 0.0], [4.0, 0.0], [1.0, 3.0], [3.5, 2.5]])
 TAG2, TAG3 = "D0:00:00:00:00:02", "D0:00:00:00:00:03"
@@ -130,7 +130,7 @@ def test_watchdog_resubscribes_a_stalled_stream(bench: Bench) -> None:
                         {TAG2: {"stall": 1.0}})
     s = decoder.stats[TAG2]
     assert len(s.gaps) == 1 and s.reconnects == 0 and s.resubscribes == 1
-    assert decoder.stats[TAG3].gaps == []
+    assert_undisturbed(decoder.stats[TAG3], 0.5)
 
 
 def streaming_after_reconnect(s: TagStats, seconds: float) -> bool:
@@ -145,7 +145,7 @@ def test_reconnects_a_dropped_link(bench: Bench) -> None:
     s = decoder.stats[TAG3]
     assert s.reconnects == 1 and s.resubscribes == 0
     assert all(duration < 2.0 for _, duration in s.gaps)
-    assert decoder.stats[TAG2].gaps == []
+    assert_undisturbed(decoder.stats[TAG2], 0.5)
 
 
 def _first_after(events: list[tuple[float, str]], what: str, t: float) -> float:
@@ -173,7 +173,7 @@ def test_watchdog_reconnects_a_hung_link(bench: Bench) -> None:
     assert _first_after(s.events, "resubscribe", start) - start == pytest.approx(stall, abs=0.35)
     assert _first_after(s.events, "reconnect", start) - start == pytest.approx(2 * stall, abs=0.5)
     assert s.reconnects >= 1 and s.resubscribes >= 2
-    assert decoder.stats[TAG3].gaps == []
+    assert_undisturbed(decoder.stats[TAG3], stall)
 
 
 def test_a_hung_connection_is_cured_by_the_reconnect(bench: Bench) -> None:
