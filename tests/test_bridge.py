@@ -27,7 +27,7 @@ from uwb2mav.mavlink.publisher import decode_ground_station
 from uwb2mav.solver.geometry import to_gauge
 from uwb2mav.solver.localization import crlb
 
-from .conftest import EXAMPLES, uwb2mav_cmd
+from .conftest import EXAMPLES, uwb2mav_cmd, wait_until
 
 TRUTH = layout("quadrilateral", 4)
 
@@ -247,6 +247,10 @@ def test_stale_source_stops_sends_within_two_frames(paper_network) -> None:
     cfg = _config(paper_network, ports)
     sim = SimulatedNetwork(paper_network, static_positions(TRUTH), ErrorModel(), seed=4)
     bridge = Bridge(cfg, _sim_source(paper_network, 0.1)).start()
+    # the ranges below are fed far faster than real time: start once every vehicle's ATTITUDE is in,
+    # which a loaded machine may take longer to bring than the whole feed
+    assert wait_until(lambda: all(bridge.vehicle_links[k].latest(10 + k, "ATTITUDE") is not None
+                                  for k in range(4)), 60.0)
     sent_at: dict[int, list[float]] = {k: [] for k in range(4)}
     from uwb2mav.ble.decoding import NotificationDecoder
 

@@ -273,10 +273,18 @@ def test_bridge_asks_for_streams_and_sends_no_pose_without_attitude() -> None:
     for v in world.fleet.vehicles:
         v.yaw = 0.5  # 29 degrees: a pose with a zero attitude would show
     with world.fleet:
-        source = DecodedSource(world.simulated_notifications(seed=2, duration_s=4.0), net)
+        source = DecodedSource(world.simulated_notifications(seed=2, duration_s=120.0), net)
         bridge = Bridge(world.bridge_config(), source).start()
+        next_look = [0.0]
+
+        def every_vehicle_has_poses() -> bool:  # asked twice a second: each look asks the fleet's process
+            if time.monotonic() < next_look[0]:
+                return False
+            next_look[0] = time.monotonic() + 0.5
+            return all(v.counters.received.get("ODOMETRY", 0) > 10 for v in world.fleet.vehicles)
+
         try:
-            bridge.run(lambda: False)
+            bridge.run(every_vehicle_has_poses, duration_s=60.0)
         finally:
             bridge.close()
     assert bridge.stats.withheld_why.get("no ATTITUDE", 0) >= 1
