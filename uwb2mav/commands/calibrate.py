@@ -30,9 +30,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                        "fit per-pair range calibration (d_c = (d_m - q) / m) from surveyed placements",
                        "uwb2mav calibrate --network net.toml --reference ref.toml cal-1m.jsonl cal-2m.jsonl "
                        "--out cal.toml --plot curves.png")
-    p.add_argument("recordings", nargs="+", help="recordings, one per placement (matched to REF by file name)")
-    p.add_argument("--network", required=True)
-    p.add_argument("--reference", required=True, help="true node-pair distances of each placement (TOML)")
+    p.add_argument("recordings", nargs="+",
+                   help="recordings, one per placement (matched to the --reference file's placements by file name)")
+    p.add_argument("--network", required=True, help="network file (TOML)")
+    p.add_argument("--reference", required=True,
+                   help="true node-pair distances and/or positions of each placement (TOML, format uwb2mav-reference)")
     p.add_argument("--out", required=True, help="calibration file to write (an existing one needs --force)")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--model", choices=("pair", "node"), default="pair",

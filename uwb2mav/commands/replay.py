@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 from uwb2mav.bridge_config import load_bridge_config
 from uwb2mav.cli import check_output, example_parser, speed
+from uwb2mav.errors import UsageError
 from uwb2mav.io.sources import bad_records_line, open_source
 from uwb2mav.signals import StopFlag
 
@@ -21,11 +22,14 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = example_parser(sub, "replay", "run the bridge from a recording, at real time or as fast as possible",
                        "uwb2mav replay examples/demo-session.jsonl --config examples/bridge-demo.toml "
                        "--speed max --vehicles sitl")
-    p.add_argument("recording")
-    p.add_argument("--config", required=True)
+    p.add_argument("recording", help="recording (.jsonl, .jsonl.gz) written by record or run --record; a CSV "
+                                     "range log is replayed by run --source csv://FILE")
+    p.add_argument("--config", required=True, help="bridge config (TOML): network, calibration, localization, "
+                                                   "vehicles; its source is ignored")
     p.add_argument("--speed", default="1", type=speed,
                    help="1 = real time, N = N times faster (finite, > 0), max = no waiting")
-    p.add_argument("--positions-out", help="write every solved frame as CSV")
+    p.add_argument("--positions-out", help="write every solved frame as CSV (t,node,x,y,cov_xx,cov_xy,cov_yy,flags; "
+                                           "overwritten if it exists)")
     p.add_argument("--vehicles", choices=("config", "sitl"), default="config",
                    help="sitl: start mock vehicles for the config's [[vehicles]] and send to them instead")
     return p
@@ -44,6 +48,10 @@ def _wait_for_attitude(bridge: Bridge, should_stop: Callable[[], bool], timeout_
 
 
 def check_args(args: argparse.Namespace) -> None:
+    name = args.recording.lower()
+    if name.endswith((".csv", ".csv.gz")):
+        raise UsageError(f"{args.recording}: replay reads recordings (.jsonl) only; replay a range log with "
+                         f"uwb2mav run --config {args.config} --source 'csv://{args.recording}?speed=max'")
     if args.positions_out:
         check_output(args.positions_out, True, "--positions-out")
 

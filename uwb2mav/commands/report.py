@@ -22,7 +22,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                        "uwb2mav report square.jsonl rectangle.jsonl --network net.toml --calibration cal.toml "
                        "--truth truth.toml --out report/")
     p.add_argument("runs", nargs="+", help="recordings (.jsonl) or positions files (.csv) from run/replay")
-    p.add_argument("--network", required=True)
+    p.add_argument("--network", required=True, help="network file (TOML) of the runs")
     p.add_argument("--calibration", help="calibration file: recordings are solved with and without it")
     p.add_argument("--truth", required=True, help="true node positions per run (TOML)")
     p.add_argument("--out", required=True, help="output directory")

@@ -51,7 +51,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="baud rate of serial links that name none (/dev/ttyAMA0 -> /dev/ttyAMA0,BAUD)")
     p.add_argument("--record", help="also record raw notifications to this .jsonl (an existing one needs --force)")
     p.add_argument("--force", action="store_true", help="overwrite --record and --positions-out if they exist")
-    p.add_argument("--positions-out", help="write every solved frame: t,node,x,y,cov_xx,cov_xy,cov_yy,flags")
+    p.add_argument("--positions-out", help="write every solved frame: t,node,x,y,cov_xx,cov_xy,cov_yy,flags "
+                                           "(an existing one needs --force)")
     p.add_argument("--duration", type=seconds, help="stop after this many seconds (default: until Ctrl-C/SIGTERM)")
     p.add_argument("--mission", help="fly this mission (TOML: formations with hold times and limits)")
     p.add_argument("--check", action="store_true",
@@ -70,7 +71,7 @@ def check_args(args: argparse.Namespace) -> None:
     if args.record:
         check_output(args.record, args.force, "--record")
     if args.positions_out:
-        check_output(args.positions_out, True, "--positions-out")
+        check_output(args.positions_out, args.force, "--positions-out")
 
 
 if TYPE_CHECKING:

@@ -8,7 +8,7 @@ from uwb2mav.ble import dwm1001 as dwm
 from uwb2mav.ble.transports import Adapter, Transport, available_backends, open_adapter
 from uwb2mav.ble.transports.base import ConnectFailed
 from uwb2mav.cli import example_parser, seconds
-from uwb2mav.errors import CodecError, TransportError
+from uwb2mav.errors import CodecError, RuntimeFailure, TransportError
 from uwb2mav.network import Network, load_network
 
 
@@ -68,15 +68,18 @@ def backend_options(args: argparse.Namespace) -> dict[str, object]:
 
 
 def scan_devices(adapter: Adapter, network: Network | None, timeout_s: float) -> int:
-    """Describe the devices of ``network`` (or the DWM1001s advertising nearby); return the exit status."""
+    """Describe the devices of ``network`` (or the DWM1001s advertising nearby); return 0.
+
+    Raises RuntimeFailure (exit 4) when no device is found, or none of them could be read.
+    """
     if network is not None:
         targets = [(d.ble_address, f"node {d.node} {d.role} {d.label}", d.address_type)
                    for d in network.devices if d.ble_address]
     else:
         targets = [(a, n or "", None) for a, n in adapter.scan(timeout_s) if n and n.startswith("DW")]
         if not targets:
-            print("no DWM1001 device (name starting with DW) found")
-            return 1
+            raise RuntimeFailure(f"no DWM1001 device (a BLE name starting with DW) advertised within {timeout_s:g} s; "
+                                 "are the boards powered with BLE on and in range? (--timeout to wait longer)")
     failures = 0
     for address, label, address_type in targets:
         transport = adapter.transport(address)
@@ -92,7 +95,11 @@ def scan_devices(adapter: Adapter, network: Network | None, timeout_s: float) ->
         print(f"{address}  {label}")
         for k, v in info.items():
             print(f"    {k:<20} {v}")
-    return 1 if failures == len(targets) else 0
+    if targets and failures == len(targets):
+        which = "the device" if len(targets) == 1 else f"none of the {len(targets)} devices"
+        raise RuntimeFailure(f"{which} could not be read (the errors above); powered, in range, and not held by "
+                             "another central such as the phone app?")
+    return 0
 
 
 def connect_either(transport: Transport, timeout_s: float, address_type: str | None) -> None:
