@@ -1,0 +1,82 @@
+"""What a new user meets at the command line: every option explains itself, an overwrite needs
+--force wherever the help says so, a range log given to replay says how to replay it, and a scan
+that reaches no device exits with the runtime-failure code, not the internal-error one."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uwb2mav import cli
+from uwb2mav.errors import RuntimeFailure
+from uwb2mav.network import load_network_dict
+
+from .cli_util import EXAMPLES, error_line, good_rows, range_log, write_bridge
+from .cli_util import cli as run_cli
+from .conftest import tag_network, tag_positions
+
+LEFT_TO_THE_DEMO = {("demo", "--flavour"), ("demo", "--seed")}
+"""Options of demo.py, a module kept by the flight work, still without help text."""
+
+
+def _subparsers() -> dict[str, argparse.ArgumentParser]:
+    return cli.build_parser()._subparsers._group_actions[0].choices  # type: ignore[union-attr]
+
+
+def test_every_option_and_argument_has_help() -> None:
+    missing = []
+    for name, parser in _subparsers().items():
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction) or action.help == argparse.SUPPRESS:
+                continue
+            label = action.option_strings[-1] if action.option_strings else action.dest
+            if not action.help and (name, label) not in LEFT_TO_THE_DEMO:
+                missing.append(f"{name} {label}")
+    assert not missing, f"options without help: {missing}"
+
+
+def test_run_positions_out_is_kept_without_force(tmp_path: Path) -> None:
+    cfg = write_bridge(tmp_path, f"csv://{range_log(tmp_path / 'r.csv', good_rows(5))}?speed=max", vehicles=(0,))
+    pos = tmp_path / "p.csv"
+    pos.write_text("the positions of an earlier flight\n")
+    refused = run_cli("run", "--config", str(cfg), "--positions-out", str(pos))
+    assert refused.returncode == 2 and "--positions-out" in error_line(refused) and "--force" in error_line(refused)
+    assert pos.read_text() == "the positions of an earlier flight\n"
+    forced = run_cli("run", "--config", str(cfg), "--positions-out", str(pos), "--force", "-q")
+    assert forced.returncode == 0, forced.stderr
+    assert pos.read_text().startswith("t,node,x,y,cov_xx,cov_xy,cov_yy,flags\n")
+
+
+@pytest.mark.parametrize("name", ["ranges.csv", "ranges.csv.gz"])
+def test_replay_of_a_range_log_says_how_to_replay_it(tmp_path: Path, name: str) -> None:
+    log = tmp_path / name
+    log.write_text("t,tag,anchor,distance_m,quality\n")
+    proc = run_cli("replay", str(log), "--config", str(EXAMPLES / "bridge-demo.toml"))
+    line = error_line(proc)
+    assert proc.returncode == 2
+    assert "recordings (.jsonl)" in line and f"--source 'csv://{log}?speed=max'" in line and "uwb2mav run" in line
+
+
+def test_scan_that_reads_no_device_is_a_runtime_failure(capsys: pytest.CaptureFixture[str]) -> None:
+    """The network names a tag that is not there; bumble's real stack times the connect out."""
+    from sitl.bumble_source import BumbleWorld
+    from sitl.dwm_network import static_positions
+    from uwb2mav.commands.scan import scan_devices
+
+    present = tag_network(1)
+    data = present.to_dict()
+    data["nodes"][2]["devices"][0]["ble_address"] = "D0:00:00:00:02:00"  # not advertised by the world
+    absent = load_network_dict(data, "absent.toml")
+    world = BumbleWorld(present, static_positions(np.asarray(tag_positions(1))))
+    try:
+        assert scan_devices(world.adapter, present, 1.0) == 0
+        with pytest.raises(RuntimeFailure, match="the device could not be read"):
+            scan_devices(world.adapter, absent, 1.0)
+    finally:
+        world.close()
+    out = capsys.readouterr().out
+    assert "D0:00:00:00:02:00  node 2 tag 0x0b00: " in out and "tag, UWB active" in out
+    assert cli.exit_code(RuntimeFailure("x")) == cli.EXIT_RUNTIME == 4
