@@ -166,14 +166,20 @@ def test_readme_toml_snippets_load_in_a_bridge_config(tmp_path: Path) -> None:
 
 def _command_lines() -> list[str]:
     """Every ``uwb2mav ...`` command of the README's code blocks and of the examples' comments."""
-    text = "\n".join(re.findall(r"```\n(.*?)```", README, re.S))
+    inside, block_lines = False, []
+    for line in README.splitlines():
+        if line.strip().startswith("```"):
+            inside = not inside
+        elif inside:
+            block_lines.append(line)
+    text = "\n".join(block_lines)
     for path in EXAMPLES.iterdir():
         if path.suffix in (".toml", ".py", ".service", ".conf"):
             text += "\n" + path.read_text().replace("\\\\\n", " ").replace("\\\n", " ")
     lines = []
     for line in text.splitlines():
         line = line.lstrip("# ").split("  #")[0]
-        for part in re.split(r"&&|&(?!&)", line):
+        for part in re.split(r"\s&&?\s", line):
             part = part.strip()
             if part.startswith(("uwb2mav ", "ExecStart=/opt/uwb2mav/bin/uwb2mav ")):
                 args = part.split("uwb2mav ", 1)[1]
