@@ -80,3 +80,17 @@ def test_scan_that_reads_no_device_is_a_runtime_failure(capsys: pytest.CaptureFi
     out = capsys.readouterr().out
     assert "D0:00:00:00:02:00  node 2 tag 0x0b00: " in out and "tag, UWB active" in out
     assert cli.exit_code(RuntimeFailure("x")) == cli.EXIT_RUNTIME == 4
+
+
+def test_output_into_a_closed_pipe_is_not_an_error() -> None:
+    """``uwb2mav inspect s.jsonl | head -1``: the reader leaves early; no traceback, no error line."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "uwb2mav.cli", "inspect", str(EXAMPLES / "demo-session.jsonl")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # before the command writes anything
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 0, err
+    assert "Traceback" not in err and "error" not in err.lower(), err

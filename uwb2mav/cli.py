@@ -279,10 +279,18 @@ def main(argv: list[str] | None = None) -> int:
         baddata.configure(strict=args.strict, max_line_bytes=args.max_line_bytes)
         if args._check is not None:
             args._check(args)
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+        return code
     except (Uwb2MavError, FormationError) as exc:
         print(f"{prefix} {exc}", file=sys.stderr)
         return exit_code(exc)
+    except BrokenPipeError:
+        # the reader of our output went away (``uwb2mav inspect s.jsonl | head``): not an error
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
     except OSError as exc:
         line, code = os_error_line(exc)
         print(f"{prefix} {line}", file=sys.stderr)
