@@ -8,8 +8,9 @@ Exit codes (documented in the README):
 2     usage: a bad option or option value, a missing config, an output that exists
 3     bad input file: a config, network, mission, calibration, recording or log that
       cannot be read or does not follow its format (one line names file, line/key, value)
-4     runtime failure: a run that started but failed (no vehicle answered, a mission
-      failed, a device or link could not be opened)
+4     runtime failure: a run that started but failed (a mission failed or was aborted, a
+      device or link could not be opened, a scan read no device); a bridge whose vehicles
+      send no HEARTBEAT keeps running and warns (exit 0 at its end)
 130   interrupted by Ctrl-C before a clean stop
 ====  =====================================================================
 
