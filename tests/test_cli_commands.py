@@ -94,3 +94,24 @@ def test_output_into_a_closed_pipe_is_not_an_error() -> None:
     err = proc.stderr.read()
     assert proc.wait(timeout=120) == 0, err
     assert "Traceback" not in err and "error" not in err.lower(), err
+
+
+def test_report_of_a_node_never_published_shows_nan_without_a_warning(tmp_path: Path) -> None:
+    """Node 3 flagged on every frame (as the uncalibrated real RTLS data with the default sigma): its
+    RMSE is NaN in the table and its frames are counted as withheld; numpy's empty-mean warning is
+    not passed on to the user."""
+    truth = {0: (0.0, 0.0), 1: (3.0, 0.0), 2: (0.0, 3.0), 3: (3.0, 3.0)}
+    rows = ["t,node,x,y,cov_xx,cov_xy,cov_yy,flags"]
+    for f in range(10):
+        for node, (x, y) in truth.items():
+            flags = 16 if node == 3 else 0  # INCONSISTENT
+            rows.append(f"{0.1 * f:.1f},{node},{x + 0.01:.3f},{y:.3f},1e-4,0,1e-4,{flags}")
+    (tmp_path / "square.csv").write_text("\n".join(rows) + "\n")
+    proc = run_cli("report", str(tmp_path / "square.csv"), "--network", str(EXAMPLES / "paper-square.toml"),
+                   "--truth", str(EXAMPLES / "paper-truth.toml"), "--out", str(tmp_path / "rep"))
+    assert proc.returncode == 0, proc.stderr
+    assert "Warning" not in proc.stderr, proc.stderr
+    row = next(ln for ln in proc.stdout.splitlines() if ln.startswith("| Square |"))
+    cells = [c.strip() for c in row.split("|")]
+    assert cells[5].startswith("nan") and cells[2].startswith("0.010")  # node 0: the 1 cm put in
+    assert "10 / 10 (INCONSISTENT 10)" in proc.stdout

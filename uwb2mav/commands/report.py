@@ -5,15 +5,16 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+import warnings
 from datetime import UTC, datetime
 from pathlib import Path
 
 from uwb2mav import __version__
 from uwb2mav.cli import example_parser, positive_float
 from uwb2mav.errors import ConfigError, UsageError
-from uwb2mav.network import load_network
+from uwb2mav.network import Network, load_network
 from uwb2mav.plots import PlotUnavailable
-from uwb2mav.report import draw_figures, evaluate, load_truth, markdown_table, write_html, write_tables
+from uwb2mav.report import TruthRun, draw_figures, evaluate, load_truth, markdown_table, write_html, write_tables
 from uwb2mav.solver.calibration import Calibration, load_calibration
 
 
@@ -70,6 +71,13 @@ def run(args: argparse.Namespace) -> int:
     check_truth_covers(args.runs, truth, args.truth)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings():  # a node that no frame published scores NaN, which the tables show
+        warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
+        return _write(args, out, network, truth, calibration)
+
+
+def _write(args: argparse.Namespace, out: Path, network: Network, truth: dict[str, TruthRun],
+           calibration: Calibration | None) -> int:
     results = evaluate([Path(r) for r in args.runs], network, truth, calibration, args.sigma)
     write_tables(results, out)
     print(markdown_table(results))
