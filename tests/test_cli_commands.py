@@ -115,3 +115,17 @@ def test_report_of_a_node_never_published_shows_nan_without_a_warning(tmp_path: 
     cells = [c.strip() for c in row.split("|")]
     assert cells[5].startswith("nan") and cells[2].startswith("0.010")  # node 0: the 1 cm put in
     assert "10 / 10 (INCONSISTENT 10)" in proc.stdout
+
+
+def test_replay_with_another_network_names_the_tags_it_dropped() -> None:
+    """The paper-square recording replayed with the RTLS config: none of its tags is in that network."""
+    proc = run_cli("replay", str(EXAMPLES / "demo-session.jsonl"), "--config", str(EXAMPLES / "bridge-rtls.toml"),
+                   "--speed", "max", "-q")
+    assert proc.returncode == 0, proc.stderr
+    assert "0 frames" in proc.stdout
+    for tag, count in (("C4:0B:3A:1D:00:01", 200), ("C4:0B:3A:1D:00:02", 199), ("C4:0B:3A:1D:00:03", 199)):
+        assert f"{tag}: {count} notifications from a tag not in {EXAMPLES / 'rtls-4-anchors.toml'}" in proc.stdout
+    assert "another network file" in proc.stdout
+    same = run_cli("replay", str(EXAMPLES / "demo-session.jsonl"), "--config", str(EXAMPLES / "bridge-demo.toml"),
+                   "--speed", "max", "-q")
+    assert same.returncode == 0 and "not in" not in same.stdout and "199 frames" in same.stdout

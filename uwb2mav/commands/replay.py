@@ -47,6 +47,18 @@ def _wait_for_attitude(bridge: Bridge, should_stop: Callable[[], bool], timeout_
         time.sleep(0.02)
 
 
+def unknown_tag_lines(source: object, network_path: str) -> list[str]:
+    """One line per BLE address that sent notifications the network file does not know: their
+    ranges were dropped, which usually means a recording made with another network file."""
+    decoder = getattr(source, "decoder", None)
+    unknown = getattr(decoder, "unknown_tags", None) or {}
+    lines = [f"  {addr}: {n} notifications from a tag not in {network_path}; their ranges were dropped"
+             for addr, n in sorted(unknown.items())]
+    if lines:
+        lines.append("  (was this recorded with another network file? `uwb2mav inspect` shows the one in its header)")
+    return lines
+
+
 def check_args(args: argparse.Namespace) -> None:
     name = args.recording.lower()
     if name.endswith((".csv", ".csv.gz")):
@@ -86,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
     bad = bad_records_line(source)
     if bad:
         print(bad)
+    for line in unknown_tag_lines(source, config.network.source):
+        print(line)
     for v in config.vehicles:
         line = f"  vehicle node {v.node} (system {v.system_id}): {stats.sent.get(v.node, 0)} poses sent, " \
                f"{stats.withheld.get(v.node, 0)} withheld"

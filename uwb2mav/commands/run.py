@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 from uwb2mav.bridge_config import VehicleLink, config_search_path, find_config, load_bridge_config
 from uwb2mav.cli import check_output, example_parser, int_in, seconds
+from uwb2mav.commands.replay import unknown_tag_lines
 from uwb2mav.errors import ConfigError, MissionPlanError, OptionError, UsageError
 from uwb2mav.io.recording import RecordingWriter
 from uwb2mav.io.sources import bad_records_line, open_source
@@ -176,6 +177,8 @@ def run(args: argparse.Namespace) -> int:
     bad = bad_records_line(source)
     if bad:
         print(bad)
+    for line in unknown_tag_lines(source, config.network.source):
+        print(line)
     for v in watch.silent():
         print(f"vehicle node {v.node} (system {v.system_id}) on {v.link}: no HEARTBEAT received")
     return 0
