@@ -110,6 +110,7 @@ def test_monitor_plot_without_display_says_so(tmp_path: Path) -> None:
     assert "--plot: no display" in proc.stderr and "showing the table only" in proc.stderr
     assert f"listening on udpin:127.0.0.1:{port}" in proc.stdout
     assert "bridge: no HEARTBEAT yet" in proc.stdout
+    assert f"--gcs udpout:HOST:{port}" in proc.stdout and "only one program receives on a UDP port" in proc.stdout
 
 
 def test_flag_names_and_health_by_node() -> None:

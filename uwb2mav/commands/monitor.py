@@ -120,6 +120,10 @@ class MonitorView:
     def _render(self, listen: str, now: float) -> str:
         if self.heartbeat_rx is None:
             bridge = f"bridge: no HEARTBEAT yet on {listen}"
+            if listen.startswith("udpin:"):
+                port = listen.rsplit(":", 1)[-1]
+                bridge += (f" (the bridge sends here with --gcs udpout:HOST:{port} or a [[ground_stations]] link; "
+                           "only one program receives on a UDP port)")
         else:
             age = now - self.heartbeat_rx
             state = "STALE (bridge stopped or link lost)" if age > STALE_S else "ok"
