@@ -232,3 +232,25 @@ def test_rtls_simulation_example_records_what_the_rtls_config_locates(tmp_path: 
         assert np.hypot(mean[0] - x, mean[1] - y) < 0.03, (k, mean, (x, y))  # 3 cm noise, 40+ frames
     anchors = config.network.fixed_positions()
     assert np.allclose(sol.positions[:, :4], [anchors[k] for k in range(4)], atol=1e-9)
+
+
+def test_readme_rmse_table_is_what_its_commands_print(tmp_path: Path) -> None:
+    """The README's evaluation commands, run as written (examples/ made absolute), print its table."""
+    section = README[README.index("## Evaluation reports"):README.index("## Simulation")]
+    block = section[section.index("```\n") + 4:]
+    block = block[:block.index("```")]
+    commands = [line for line in block.splitlines() if line.startswith("uwb2mav ")]
+    assert [c.split()[1] for c in commands] == ["record", "record", "record", "report"]
+    printed = ""
+    for command in commands:
+        argv = shlex.split(command.replace("examples/", f"{EXAMPLES}/"))[1:]
+        proc = subprocess.run([sys.executable, "-m", "uwb2mav.cli", *argv, "-q"], capture_output=True, text=True,
+                              timeout=300, cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr
+        printed = proc.stdout
+    rows = [line for line in section.splitlines()
+            if line.startswith("| ") and ("(calibrated)" in line or "(uncalibrated)" in line)]
+    assert len(rows) == 8
+    for row in rows:
+        assert row in printed, row
+    assert (REPO / "docs" / "rmse.md").read_text() == (tmp_path / "report" / "rmse.md").read_text()
