@@ -210,28 +210,46 @@ def test_readme_links_and_paths_exist() -> None:
         assert (REPO / path.rstrip(".")).exists(), f"README.md names {path}, which does not exist"
 
 
-# --- the RTLS example, end to end without hardware -------------------------------------------------------
-def test_rtls_simulation_example_records_what_the_rtls_config_locates(tmp_path: Path) -> None:
+# --- the surveyed-anchor examples, end to end without hardware -----------------------------------------
+@pytest.mark.parametrize(("config", "extra", "tags"), [
+    ("bridge-rtls.toml", [], [4, 5, 6]),
+    ("bridge-two-copters.toml", ["--network", str(EXAMPLES / "two-copters.toml"), "--tags", "2,3;4,3.5"], [2, 3]),
+])
+def test_rtls_simulation_example_records_what_its_config_locates(tmp_path: Path, config: str, extra: list[str],
+                                                                 tags: list[int]) -> None:
     from uwb2mav.io.offline import solve_recording
 
     out = tmp_path / "rtls.jsonl"
-    proc = subprocess.run([sys.executable, str(EXAMPLES / "rtls_simulation.py"), str(out), "--duration", "5"],
+    proc = subprocess.run([sys.executable, str(EXAMPLES / "rtls_simulation.py"), str(out), "--duration", "5", *extra],
                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     truth = {int(m[0]): (float(m[1]), float(m[2]))
-             for m in re.findall(r"node (\d+) \(\w+\): true position ([-\d.]+), ([-\d.]+) m", proc.stdout)}
-    assert sorted(truth) == [4, 5, 6]
-    config = load_bridge_config(EXAMPLES / "bridge-rtls.toml")
-    track = solve_recording(out, config.network, sigma=config.sigma_m)
-    sol = track.solution
-    good = sol.flags[:, 4:] == 0
+             for m in re.findall(r"node (\d+) \([\w-]+\): true position ([-\d.]+), ([-\d.]+) m", proc.stdout)}
+    assert sorted(truth) == tags
+    bridge = load_bridge_config(EXAMPLES / config)
+    assert sorted(v.node for v in bridge.vehicles) == tags
+    sol = solve_recording(out, bridge.network, sigma=0.03).solution
+    good = sol.flags[:, tags[0]:] == 0
     assert good.mean() > 0.95 and len(sol.positions) >= 40
     for k, (x, y) in truth.items():
-        rows = good[:, k - 4]
-        mean = sol.positions[rows, k].mean(axis=0)
+        mean = sol.positions[good[:, k - tags[0]], k].mean(axis=0)
         assert np.hypot(mean[0] - x, mean[1] - y) < 0.03, (k, mean, (x, y))  # 3 cm noise, 40+ frames
-    anchors = config.network.fixed_positions()
-    assert np.allclose(sol.positions[:, :4], [anchors[k] for k in range(4)], atol=1e-9)
+    anchors = bridge.network.fixed_positions()
+    assert np.allclose(sol.positions[:, :tags[0]], [anchors[k] for k in range(tags[0])], atol=1e-9)
+
+
+def test_two_copter_mission_checks_from_the_simulated_start() -> None:
+    """The mission example passes the check the flight runs before its first command, from the
+    positions the simulation example puts the copters at; its slots stay 3 m or more off the
+    anchors' line, as its comment says."""
+    from uwb2mav.mission import check_mission
+
+    bridge = load_bridge_config(EXAMPLES / "bridge-two-copters.toml")
+    mission = load_mission(EXAMPLES / "two-copters-mission.toml")
+    steps = check_mission(mission, [2, 3], bridge.network.gauge, np.array([[2.0, 3.0], [4.0, 3.5]]))
+    assert len(steps) == 2
+    for step in steps:
+        assert step.goals[:, 1].min() >= 3.0 and np.allclose(step.goals[:, 2], mission.altitude_m)
 
 
 def test_readme_rmse_table_is_what_its_commands_print(tmp_path: Path) -> None:
