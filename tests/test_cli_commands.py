@@ -129,3 +129,11 @@ def test_replay_with_another_network_names_the_tags_it_dropped() -> None:
     same = run_cli("replay", str(EXAMPLES / "demo-session.jsonl"), "--config", str(EXAMPLES / "bridge-demo.toml"),
                    "--speed", "max", "-q")
     assert same.returncode == 0 and "not in" not in same.stdout and "199 frames" in same.stdout
+
+
+def test_record_set_mode_on_a_source_that_cannot_take_it_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "s.jsonl"
+    proc = run_cli("record", "--network", str(EXAMPLES / "paper-square.toml"), "--out", str(out), "--source",
+                   "sim://square?speed=max&duration=1", "--set-mode", "distances")
+    assert proc.returncode == 2 and "--set-mode" in error_line(proc) and "not a ble:// source" in error_line(proc)
+    assert not out.exists()

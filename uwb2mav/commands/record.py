@@ -10,6 +10,7 @@ from pathlib import Path
 from uwb2mav.ble.acquisition import WatchdogPolicy
 from uwb2mav.ble.dwm1001 import LocationDataMode
 from uwb2mav.cli import check_output, example_parser, seconds
+from uwb2mav.errors import UsageError
 from uwb2mav.io.recording import RecordingWriter
 from uwb2mav.io.sources import open_source
 from uwb2mav.network import load_network
@@ -36,6 +37,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def check_args(args: argparse.Namespace) -> None:
+    if args.set_mode and not args.source.startswith("ble:"):
+        raise UsageError(f"--set-mode writes the mode to the tags over BLE; --source {args.source} is not a ble:// "
+                         "source (simulated and recorded sources do not take it)")
     check_output(args.out, args.force, "--out")
 
 
