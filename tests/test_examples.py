@@ -167,7 +167,8 @@ def test_readme_toml_snippets_load_in_a_bridge_config(tmp_path: Path) -> None:
 def _command_lines() -> list[str]:
     """Every ``uwb2mav ...`` command of the README's code blocks and of the examples' comments."""
     inside, block_lines = False, []
-    for line in README.splitlines():
+    docs = "\n".join(path.read_text() for path in sorted((REPO / "docs").glob("*.md")))
+    for line in (README + "\n" + docs).splitlines():
         if line.strip().startswith("```"):
             inside = not inside
         elif inside:
@@ -199,12 +200,24 @@ def test_readme_and_example_command_lines_parse() -> None:
             pytest.fail(f"uwb2mav {line}: the command line does not parse")
 
 
+def _anchors(markdown: str) -> set[str]:
+    """GitHub's anchors of the headings: lower case, punctuation dropped, spaces to hyphens."""
+    return {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-")
+            for h in re.findall(r"^#+ (.+)$", markdown, re.M)}
+
+
 def test_readme_links_and_paths_exist() -> None:
-    for doc, text in (("README.md", README), ("docs/config-reference.md", REFERENCE)):
-        base = REPO if doc == "README.md" else REPO / "docs"
-        for target in re.findall(r"\]\(([^)#]+)\)", text):
-            if "://" not in target:
-                assert (base / target).exists(), f"{doc}: broken link {target}"
+    docs = [("README.md", REPO / "README.md")] + [(f"docs/{p.name}", p) for p in sorted((REPO / "docs").glob("*.md"))]
+    for doc, path in docs:
+        text = path.read_text()
+        for target in re.findall(r"\]\(([^)\s]+)\)", text) + re.findall(r"^\[[^]]+\]: (\S+)$", text, re.M):
+            if "://" in target:
+                continue
+            file, _, anchor = target.partition("#")
+            linked = (path.parent / file) if file else path
+            assert linked.exists(), f"{doc}: broken link {target}"
+            if anchor:
+                assert anchor in _anchors(linked.read_text()), f"{doc}: no heading for #{anchor} in {file}"
     for path in set(re.findall(r"`((?:examples|docs|tests|uwb2mav|sitl|formations|benchmarks|tools)/[\w./-]+)`",
                                README)):
         assert (REPO / path.rstrip(".")).exists(), f"README.md names {path}, which does not exist"
