@@ -8,8 +8,9 @@ Exit codes (documented in the README):
 2     usage: a bad option or option value, a missing config, an output that exists
 3     bad input file: a config, network, mission, calibration, recording or log that
       cannot be read or does not follow its format (one line names file, line/key, value)
-4     runtime failure: a run that started but failed (no vehicle answered, a mission
-      failed, a device or link could not be opened)
+4     runtime failure: a run that started but failed (a mission failed or was aborted, a
+      device or link could not be opened, a scan read no device); a bridge whose vehicles
+      send no HEARTBEAT keeps running and warns (exit 0 at its end)
 130   interrupted by Ctrl-C before a clean stop
 ====  =====================================================================
 
@@ -279,10 +280,18 @@ def main(argv: list[str] | None = None) -> int:
         baddata.configure(strict=args.strict, max_line_bytes=args.max_line_bytes)
         if args._check is not None:
             args._check(args)
-        return int(args._run(args) or 0)
+        code = int(args._run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+        return code
     except (Uwb2MavError, FormationError) as exc:
         print(f"{prefix} {exc}", file=sys.stderr)
         return exit_code(exc)
+    except BrokenPipeError:
+        # the reader of our output went away (``uwb2mav inspect s.jsonl | head``): not an error
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
     except OSError as exc:
         line, code = os_error_line(exc)
         print(f"{prefix} {line}", file=sys.stderr)
