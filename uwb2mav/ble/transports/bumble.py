@@ -15,6 +15,7 @@ kernel's Bluetooth driver and readable by the user: a udev rule such as
 from __future__ import annotations
 
 import asyncio
+import functools
 import threading
 import time
 from collections.abc import Coroutine
@@ -47,7 +48,6 @@ class BumbleAdapter(Adapter):
         return asyncio.Lock()
 
     async def _open(self, transport: str | None, link: Any, address: str) -> Any:
-        from bumble.controller import Controller
         from bumble.device import Device
         from bumble.hci import Address
         from bumble.host import Host
@@ -55,7 +55,7 @@ class BumbleAdapter(Adapter):
         from bumble.transport.common import AsyncPipeSink
 
         if link is not None:
-            controller = Controller("uwb2mav", link=link, public_address=address)
+            controller = _link_controller_class()("uwb2mav", link=link, public_address=address)
             device = Device(address=Address(address), host=Host(controller, AsyncPipeSink(controller)))
         else:
             try:
@@ -137,6 +137,35 @@ class BumbleAdapter(Adapter):
             self._thread.join(timeout=3.0)
 
 
+@functools.cache
+def _link_controller_class() -> type:
+    """bumble's in-process ``Controller`` with LE Create Connection Cancel as the Core spec has
+    it (Vol 4, Part E, 7.8.13), which bumble's own leaves out (it answers success and keeps
+    the connection pending, so every later connect is refused with Command Disallowed): the
+    pending connection ends, Command Complete says success, and an LE Connection Complete
+    event follows with status Unknown Connection Identifier (0x02), which ends the host's
+    connect. With no connection pending, the command is disallowed (0x0C). A real controller
+    behind ``usb:0`` does this itself; the class is used only on a ``LocalLink``."""
+    from bumble import hci
+    from bumble.controller import Controller
+
+    class LinkController(Controller):
+        def on_hci_le_create_connection_cancel_command(self, _command: Any) -> Any:
+            pending = self.pending_le_connection
+            if pending is None:
+                return hci.HCI_StatusReturnParameters(hci.HCI_ErrorCode.COMMAND_DISALLOWED_ERROR)
+            self.pending_le_connection = None
+            event = hci.HCI_LE_Connection_Complete_Event(
+                status=hci.HCI_ErrorCode.UNKNOWN_CONNECTION_IDENTIFIER_ERROR, connection_handle=0,
+                role=hci.Role.CENTRAL, peer_address_type=pending.peer_address.address_type,
+                peer_address=pending.peer_address, connection_interval=0, peripheral_latency=0,
+                supervision_timeout=0, central_clock_accuracy=0)
+            asyncio.get_running_loop().call_soon(self.send_hci_packet, event)  # after the Command Complete
+            return hci.HCI_StatusReturnParameters(hci.HCI_ErrorCode.SUCCESS)
+
+    return LinkController
+
+
 class BumbleTransport(Transport):
     def __init__(self, address: str, adapter: BumbleAdapter) -> None:
         super().__init__(address)
@@ -164,8 +193,14 @@ class BumbleTransport(Transport):
             from bumble.hci import Address
 
             kind = Address.RANDOM_DEVICE_ADDRESS if address_type == "random" else Address.PUBLIC_DEVICE_ADDRESS
+            from bumble.core import TimeoutError as BumbleTimeout
+
             async with self.adapter._aconnect:
-                connection = await self.adapter.device.connect(Address(self.address, kind), timeout=timeout_s)
+                try:
+                    connection = await self.adapter.device.connect(Address(self.address, kind), timeout=timeout_s)
+                except BumbleTimeout:  # the controller was told to cancel the create-connection
+                    raise TransportError(f"{self.address}: connect failed: no answer within {timeout_s:g} s (out of "
+                                         "range, powered off, or connected to another central)") from None
             connection.on("disconnection", self._forget)
             peer = Peer(connection)
             await peer.discover_services()
