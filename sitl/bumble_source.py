@@ -47,15 +47,20 @@ class BumbleWorld:
         self.adapter.run(start_all())
 
     def later(self, delay_s: float, action: Callable[[DwmPeripheral], object], address: str) -> None:
-        """Apply a fault to one peripheral after ``delay_s`` seconds (on the bumble loop)."""
+        """Apply a fault to one peripheral ``delay_s`` seconds after its first notification to a
+        central (on the bumble loop), as the emulated gatttool counts its faults from the
+        subscription: a fault timed from now would miss a connection that a busy machine makes late."""
         peripheral = self.peripherals[address]
 
-        def fire() -> None:
+        async def fire() -> None:
+            while not peripheral.notified:
+                await asyncio.sleep(0.01)
+            await asyncio.sleep(delay_s)
             result = action(peripheral)
             if asyncio.iscoroutine(result):
-                asyncio.ensure_future(result)
+                await result
 
-        self.adapter.loop.call_soon_threadsafe(self.adapter.loop.call_later, delay_s, fire)
+        asyncio.run_coroutine_threadsafe(fire(), self.adapter.loop)
 
     def close(self) -> None:
         """Stop the peripherals and the adapter (an Acquisition may have closed it already)."""
