@@ -18,9 +18,6 @@ from .cli_util import EXAMPLES, error_line, good_rows, range_log, write_bridge
 from .cli_util import cli as run_cli
 from .conftest import tag_network, tag_positions
 
-LEFT_TO_THE_DEMO = {("demo", "--flavour"), ("demo", "--seed")}
-"""Options of demo.py, a module kept by the flight work, still without help text."""
-
 
 def _subparsers() -> dict[str, argparse.ArgumentParser]:
     return cli.build_parser()._subparsers._group_actions[0].choices  # type: ignore[union-attr]
@@ -33,7 +30,7 @@ def test_every_option_and_argument_has_help() -> None:
             if isinstance(action, argparse._HelpAction) or action.help == argparse.SUPPRESS:
                 continue
             label = action.option_strings[-1] if action.option_strings else action.dest
-            if not action.help and (name, label) not in LEFT_TO_THE_DEMO:
+            if not action.help:
                 missing.append(f"{name} {label}")
     assert not missing, f"options without help: {missing}"
 
@@ -137,3 +134,20 @@ def test_record_set_mode_on_a_source_that_cannot_take_it_is_refused(tmp_path: Pa
                    "sim://square?speed=max&duration=1", "--set-mode", "distances")
     assert proc.returncode == 2 and "--set-mode" in error_line(proc) and "not a ble:// source" in error_line(proc)
     assert not out.exists()
+
+
+@pytest.mark.parametrize(("vehicles", "expected"), [("2", "--vehicles 2: at least 3"),
+                                                    ("5", "--vehicles 5: the built-in mission flies four")])
+def test_demo_refuses_what_it_cannot_fly_in_the_usual_error_form(vehicles: str, expected: str) -> None:
+    proc = run_cli("demo", "--vehicles", vehicles, "--quiet")
+    assert proc.returncode == 2
+    assert error_line(proc).startswith(f"uwb2mav demo: error: {expected}")
+
+
+def test_mission_error_names_only_what_it_knows() -> None:
+    from uwb2mav.errors import MissionError
+
+    assert str(MissionError("no answer", None, "ready")) == "step 'ready': no answer"
+    assert str(MissionError("no answer", 2, "ready")) == "vehicle 2, step 'ready': no answer"
+    assert str(MissionError("no answer", 2)) == "vehicle 2: no answer"
+    assert str(MissionError("no answer")) == "no answer"

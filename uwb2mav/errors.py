@@ -70,7 +70,7 @@ class MissionError(RuntimeFailure):
     def __init__(self, message: str, node: int | None = None, step: str = "") -> None:
         self.node = node
         self.step = step
-        where = (f"vehicle {node}" if node is not None else "") + (f", step {step!r}" if step else "")
+        where = ", ".join(([f"vehicle {node}"] if node is not None else []) + ([f"step {step!r}"] if step else []))
         super().__init__(f"{where}: {message}" if where else message)
 
 

@@ -29,11 +29,12 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = example_parser(sub, "demo", "fly mock vehicles on the bridge and a simulated UWB network: square, "
                        "rectangle, square", "uwb2mav demo --vehicles 4")
     p.add_argument("--vehicles", type=int, default=4, help="number of vehicles (4: the paper's layout)")
-    p.add_argument("--flavour", choices=("ardupilot", "px4"), default="ardupilot")
+    p.add_argument("--flavour", choices=("ardupilot", "px4"), default="ardupilot",
+                   help="the mock autopilots' rules and messages")
     p.add_argument("--duration", type=seconds, default=45.0, help="at most this many seconds (real time)")
     p.add_argument("--hover", action="store_true", help="no mission: the vehicles stay where they are")
     p.add_argument("--mission", help="mission file (default: square, rectangle, square; 4 vehicles)")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int, default=1, help="seed of the simulated ranges' noise")
     p.add_argument("--check", action="store_true", help="only check the mission against the vehicles; send nothing")
     p.add_argument("--ekf-start", type=float, default=3.0,
                    help="seconds the mock autopilots' EKF needs external navigation before it has a position")
@@ -83,17 +84,15 @@ def run(args: argparse.Namespace) -> int:
     from sitl.networks import compound_network
 
     if args.vehicles < 3:
-        print("demo: at least 3 vehicles", file=sys.stderr)
-        return 2
+        raise UsageError(f"--vehicles {args.vehicles}: at least 3 are needed to fix the relative frame")
+    if not args.hover and args.vehicles != 4 and args.mission is None:
+        raise UsageError(f"--vehicles {args.vehicles}: the built-in mission flies four; pass --hover or --mission")
     network = load_network(default_network_path()) if args.vehicles == 4 else compound_network(args.vehicles)
     xy = layout("square" if args.vehicles == 4 else "circle", args.vehicles, 3.0)
     world = build_world(network, xy, args.flavour, ekf_start_s=args.ekf_start)
     g = network.gauge
     truth = to_gauge(xy, g.origin, g.x_axis, g.positive_y)
     errors: list[np.ndarray] = []
-    if not args.hover and args.vehicles != 4 and args.mission is None:
-        print("demo: the built-in mission flies four vehicles; pass --hover or --mission", file=sys.stderr)
-        return 2
     with world.fleet:
         config = world.bridge_config(profile=args.flavour, ground_stations=demo_ground_stations(args.gcs),
                                      estimator=args.estimator)
