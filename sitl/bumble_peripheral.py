@@ -67,6 +67,8 @@ class DwmPeripheral:
         self._hang_ends_on_disconnect = False
         self.notified = 0
         self._task: asyncio.Task | None = None
+        self._advertising: asyncio.Task | None = None
+        self._stopping = False
         self.t0 = 0.0
         self.device.on("connection", self._on_connection)
 
@@ -79,7 +81,8 @@ class DwmPeripheral:
     def _readvertise(self, *_args: Any) -> None:
         if self._hang_ends_on_disconnect:
             self.hung_until = 0.0
-        self._advertising = asyncio.get_running_loop().create_task(self.device.start_advertising())
+        if not self._stopping:
+            self._advertising = asyncio.get_running_loop().create_task(self.device.start_advertising())
 
     async def start(self) -> None:
         await self.device.power_on()
@@ -126,8 +129,16 @@ class DwmPeripheral:
         self.device.gatt_server.max_mtu = dwm.DEFAULT_ATT_MTU
 
     async def stop(self) -> None:
+        """Stop notifying and disconnect, without advertising again: a command still in flight at
+        the adapter's shutdown would have its answer arrive for a cancelled request."""
+        self._stopping = True
         if self._task is not None:
             self._task.cancel()
+        if self._advertising is not None and not self._advertising.done():
+            try:
+                await asyncio.wait_for(self._advertising, 1.0)
+            except Exception:  # the controller may be gone
+                pass
         for connection in list(self.device.connections.values()):
             try:
                 await asyncio.wait_for(connection.disconnect(), 1.0)
