@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 import time
 from typing import Any
 
@@ -13,7 +14,10 @@ log = logging.getLogger(__name__)
 
 
 def translate(exc: Exception, address: str, action: str) -> TransportError:
-    return TransportError(f"{address}: {action} failed: {exc.__class__.__name__}: {exc}")
+    """A TransportError naming the device, the action and pygatt's error, its long floats cut
+    to centiseconds ("Timed out connecting to X after 4.999997346996679 seconds" -> "5.00")."""
+    said = re.sub(r"\d+\.\d{3,}", lambda m: f"{float(m.group()):.2f}", str(exc))
+    return TransportError(f"{address}: {action} failed: {exc.__class__.__name__}: {said}")
 
 
 def address_type_enum(address_type: str) -> Any:
