@@ -11,7 +11,10 @@ import pytest
 from hypothesis import settings
 
 from sitl.gatttool_emulator import SCENARIO_ENV, Scenario, install_shim
+from uwb2mav.bridge import ATTITUDE_MAX_AGE_S, Bridge
 from uwb2mav.network import Network, load_network, load_network_dict
+from uwb2mav.solver.assembler import Frame
+from uwb2mav.solver.localization import Solution
 from uwb2mav.stats import TagStats
 
 # Hypothesis's per-example deadline (200 ms) is a wall-clock limit: a busy machine fails it.
@@ -103,11 +106,50 @@ def assert_undisturbed(s: TagStats, stall_timeout_s: float, rate_hz: float = 10.
     assert s.count >= 0.95 * s.span_s * rate_hz, (s.count, s.span_s)
 
 
-def wait_until(cond: Callable[[], object], timeout_s: float = 15.0) -> bool:
-    """Poll ``cond`` every 10 ms until it is true (True) or ``timeout_s`` has passed (False)."""
+def wait_until(cond: Callable[[], object], timeout_s: float = 15.0, poll_s: float = 0.01) -> bool:
+    """Poll ``cond`` every ``poll_s`` (10 ms) until it is true (True) or ``timeout_s`` has passed (False).
+
+    ``poll_s`` longer for a ``cond`` that asks another process (a ``ProcessFleet``'s vehicle)."""
     deadline = time.monotonic() + timeout_s
     while not cond():
         if time.monotonic() > deadline:
             return False
-        time.sleep(0.01)
+        time.sleep(poll_s)
     return True
+
+
+class SentPoses:
+    """A bridge listener: per vehicle node, the frame solutions a pose went out for, and for each
+    good frame withheld, how old that vehicle's ATTITUDE was when the frame was handled (seconds).
+
+    A listener runs right after the frame's poses went out, so a pose counted in
+    ``bridge.stats.sent`` since the previous frame is this frame's. On a loaded machine a pause
+    of the test's process (its mock vehicles' threads and the bridge's link reader with it) of
+    more than ``ATTITUDE_MAX_AGE_S`` leaves a vehicle's ATTITUDE stale, and the bridge rightly
+    withholds the frames it catches up on; ``assert_withheld_only_for_stale_attitude`` tells that
+    from a bridge that withholds a pose it had everything for."""
+
+    def __init__(self, bridge: Bridge) -> None:
+        self.bridge = bridge
+        self.sent: dict[int, list[Solution]] = {k: [] for k in bridge.vehicle_states}
+        self.withheld_ages: dict[int, list[float]] = {k: [] for k in bridge.vehicle_states}
+        self._counts = dict(bridge.stats.sent)
+        bridge.listeners.append(self)
+
+    def __call__(self, _frame: Frame, solution: Solution) -> None:
+        now = time.monotonic()  # after the bridge's look at the ages: each age here is at least that one
+        for k, state in self.bridge.vehicle_states.items():
+            n = self.bridge.stats.sent.get(k, 0)
+            if n > self._counts.get(k, 0):
+                self.sent[k].append(solution)
+            elif solution.good(k):
+                self.withheld_ages[k].append(state.age("ATTITUDE", now))
+            self._counts[k] = n
+
+    def assert_withheld_only_for_stale_attitude(self) -> None:
+        """Every good frame without a pose had its vehicle's ATTITUDE older than ATTITUDE_MAX_AGE_S:
+        a pose withheld with a fresh ATTITUDE, or for any other reason, fails."""
+        for k, ages in self.withheld_ages.items():
+            assert all(a > ATTITUDE_MAX_AGE_S for a in ages), (k, ages)
+        assert set(self.bridge.stats.withheld_why) <= {"no ATTITUDE", "unlocated or flagged"}, \
+            self.bridge.stats.withheld_why

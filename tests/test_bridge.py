@@ -27,7 +27,7 @@ from uwb2mav.mavlink.publisher import decode_ground_station
 from uwb2mav.solver.geometry import to_gauge
 from uwb2mav.solver.localization import crlb
 
-from .conftest import EXAMPLES, uwb2mav_cmd, wait_until
+from .conftest import EXAMPLES, SentPoses, uwb2mav_cmd, wait_until
 
 TRUTH = layout("quadrilateral", 4)
 
@@ -86,27 +86,37 @@ def _sim_source(network, seconds: float, seed: int = 3, speed: float | None = 1.
     return DecodedSource(SimulatedNotifications(sim, speed=speed, duration_s=seconds), network)
 
 
+def _attitude_in(bridge: Bridge, system_ids: dict[int, int]) -> bool:
+    """Every vehicle link (node: system id) has its vehicle's ATTITUDE, without which no pose goes out."""
+    return all(bridge.vehicle_links[k].latest(s, "ATTITUDE") is not None for k, s in system_ids.items())
+
+
 def test_each_vehicle_gets_only_its_own_pose(paper_network) -> None:
     ports = free_udp_ports(4)
     endpoints = [Endpoint(p, 10 + k) for k, p in enumerate(ports)]
     solutions = []
-    bridge = Bridge(_config(paper_network, ports, heading_deg=30.0), _sim_source(paper_network, 3.0)).start()
+    bridge = Bridge(_config(paper_network, ports, heading_deg=30.0), _sim_source(paper_network, 120.0)).start()
     bridge.listeners.append(lambda frame, sol: solutions.append(sol))
+    poses = SentPoses(bridge)
     try:
-        bridge.run(lambda: False)
-        time.sleep(0.3)
+        assert wait_until(lambda: _attitude_in(bridge, {k: 10 + k for k in range(4)}), 60.0)
+        bridge.run(lambda: min(bridge.stats.sent.get(k, 0) for k in range(4)) >= 28, duration_s=60.0)
+        assert wait_until(lambda: all(len(e.of("ODOMETRY")) >= bridge.stats.sent[k] for k, e in enumerate(endpoints)),
+                          30.0)
     finally:
         bridge.close()
         for e in endpoints:
             e.close()
-    assert len(solutions) >= 28
+    # one pose per good frame, each on its own vehicle's link; a frame is withheld only while its
+    # vehicle's ATTITUDE is stale (never on an idle machine: the endpoints answer at 20 Hz)
+    poses.assert_withheld_only_for_stale_attitude()
     for k, e in enumerate(endpoints):
         odo = e.of("ODOMETRY")
         assert e.of("VISION_POSITION_ESTIMATE") == []
         good = [s for s in solutions if s.good(k)]
-        assert len(odo) == len(good) == bridge.stats.sent[k]
-        assert len(odo) >= 0.9 * len(solutions)  # one per frame, about 10 Hz
-        for msg, sol in zip(odo, good, strict=True):
+        assert len(odo) == len(poses.sent[k]) == bridge.stats.sent[k] >= 28
+        assert len(poses.sent[k]) + len(poses.withheld_ages[k]) == len(good) >= 0.9 * len(solutions)
+        for msg, sol in zip(odo, poses.sent[k], strict=True):
             n, east = _ned_30(sol.positions[k])
             assert abs(msg.x - n) < 1e-3 and abs(msg.y - east) < 1e-3 and msg.z == 0.0
             assert msg.frame_id == mavlink.MAV_FRAME_LOCAL_FRD and msg.child_frame_id == mavlink.MAV_FRAME_BODY_FRD
@@ -124,7 +134,7 @@ def test_heartbeat_and_mavlink2_framing_on_the_wire(paper_network) -> None:
     raw.settimeout(3.0)
     cfg = BridgeConfig(paper_network, None, "sim://", (VehicleLink(1, f"udpout:127.0.0.1:{port}", 11, "px4",
                                                                    "odometry"),), system_id=77)
-    bridge = Bridge(cfg, _sim_source(paper_network, 1.5)).start()
+    bridge = Bridge(cfg, _sim_source(paper_network, 60.0)).start()
     packets: list[bytes] = []
 
     def answer() -> None:  # with the ATTITUDE without which no pose goes out
@@ -140,7 +150,8 @@ def test_heartbeat_and_mavlink2_framing_on_the_wire(paper_network) -> None:
     responder = threading.Thread(target=answer, daemon=True)
     responder.start()
     try:
-        bridge.run(lambda: False)
+        assert wait_until(lambda: _attitude_in(bridge, {1: 11}), 60.0)
+        bridge.run(lambda: bridge.stats.sent.get(1, 0) >= 3, duration_s=60.0)
         responder.join(5.0)
     finally:
         bridge.close()
@@ -169,7 +180,7 @@ def test_signing(paper_network, tmp_path: Path) -> None:
     cfg = BridgeConfig(paper_network, None, "sim://", (
         VehicleLink(0, f"udpout:127.0.0.1:{ports[0]}", 10, "ardupilot", "odometry"),
         VehicleLink(1, f"udpout:127.0.0.1:{ports[1]}", 11, "ardupilot", "odometry")), signing_key=key)
-    bridge = Bridge(cfg, _sim_source(paper_network, 2.0)).start()
+    bridge = Bridge(cfg, _sim_source(paper_network, 120.0)).start()
     try:
         def chatter() -> None:
             for _ in range(15):
@@ -179,9 +190,13 @@ def test_signing(paper_network, tmp_path: Path) -> None:
 
         t = threading.Thread(target=chatter)
         t.start()
-        bridge.run(lambda: False)
+        assert wait_until(lambda: _attitude_in(bridge, {0: 10}), 60.0)
+        # until the right key has had its poses, the chatter is over and the wrong key has
+        # rejected two of the bridge's messages
+        bridge.run(lambda: bridge.stats.sent.get(0, 0) > 10 and not t.is_alive()
+                   and wrong_ep.conn.mav.signing.badsig_count >= 2, duration_s=60.0)
         t.join()
-        time.sleep(0.3)
+        assert wait_until(lambda: len(right_ep.of("ODOMETRY")) >= bridge.stats.sent[0], 30.0)
     finally:
         bridge.close()
         right_ep.close()
@@ -202,10 +217,12 @@ def test_allow_list(paper_network) -> None:
                        allow_sysids=frozenset({10}))
     bridge = Bridge(cfg, _sim_source(paper_network, 1.0)).start()
     try:
+        assert wait_until(lambda: ep.messages, 60.0)  # a udpin endpoint sends nothing before it heard the bridge
         for _ in range(5):
             ep.send(ep.conn.mav.heartbeat_encode(2, 3, 0, 0, 4))
             time.sleep(0.05)
         bridge.run(lambda: False)
+        assert wait_until(lambda: bridge.vehicle_links[0].stats.rejected >= 3, 30.0)
     finally:
         bridge.close()
         ep.close()
@@ -217,28 +234,34 @@ def test_endpoint_disappears_and_returns(paper_network) -> None:
     cfg = BridgeConfig(paper_network, None, "sim://", (VehicleLink(2, f"udpout:127.0.0.1:{port}", 12, "ardupilot",
                                                                    "odometry"),))
     ep = Endpoint(port, 12)
-    bridge = Bridge(cfg, _sim_source(paper_network, 4.0)).start()
+    bridge = Bridge(cfg, _sim_source(paper_network, 120.0)).start()
     done = threading.Event()
+    gone: list[float] = []
+    """When the endpoint closed and when it was back (monotonic: the range clock's)."""
+    frame_times: list[float] = []
+    bridge.listeners.append(lambda frame, _sol: frame_times.append(frame.t))
 
     def juggle() -> None:
         nonlocal ep
         time.sleep(1.0)
+        gone.append(time.monotonic())
         ep.close()  # gone: sends now hit a closed port
         time.sleep(1.0)
         ep = Endpoint(port, 12)
+        gone.append(time.monotonic())
         done.set()
 
     t = threading.Thread(target=juggle)
     t.start()
-    try:
-        bridge.run(lambda: False)
+    try:  # until the endpoint, back, has had ten poses
+        bridge.run(lambda: done.is_set() and len(ep.of("ODOMETRY")) >= 10, duration_s=60.0)
     finally:
         t.join()
         bridge.close()
         ep.close()
     assert done.is_set()
     assert len(ep.of("ODOMETRY")) >= 10  # resumed after the endpoint came back
-    assert bridge.stats.frames >= 38
+    assert sum(gone[0] <= ft < gone[1] for ft in frame_times) >= 9  # and solved on while it was gone
 
 
 def test_stale_source_stops_sends_within_two_frames(paper_network) -> None:
@@ -323,13 +346,16 @@ def test_monitor_decodes_the_ground_station_link(paper_network) -> None:
     cfg2 = BridgeConfig(paper_network, None, "sim://", (), (GroundStation(f"udpout:127.0.0.1:{proc_port}", 5.0),))
     mon = subprocess.Popen(uwb2mav_cmd("monitor", "--link", f"udpin:127.0.0.1:{proc_port}", "--duration", "3"),
                            stdout=subprocess.PIPE, text=True)
-    time.sleep(0.8)
-    bridge2 = Bridge(cfg2, _sim_source(paper_network, 1.5)).start()
-    try:
-        bridge2.run(lambda: False)
+    try:  # streaming from the moment the monitor listens (it says so) until its 3 s are over
+        assert "listening on" in mon.stdout.readline()
+        bridge2 = Bridge(cfg2, _sim_source(paper_network, 120.0)).start()
+        try:
+            bridge2.run(lambda: mon.poll() is not None, duration_s=60.0)
+        finally:
+            bridge2.close()
+        printed, _ = mon.communicate(timeout=60)
     finally:
-        bridge2.close()
-    printed, _ = mon.communicate(timeout=20)
+        mon.kill()
     assert "node" in printed and "uwb_rms" in printed
     assert any(line.split()[:1] == ["3"] for line in printed.splitlines())
 
@@ -338,8 +364,16 @@ def test_closed_loop_hover_fused_positions_within_three_crlb(paper_network) -> N
     world = build_world(paper_network, TRUTH, process=True)
     errors = []
     with world.fleet:
-        bridge = Bridge(world.bridge_config(), DecodedSource(world.simulated_notifications(seed=2, duration_s=6.0),
+        bridge = Bridge(world.bridge_config(), DecodedSource(world.simulated_notifications(seed=2, duration_s=120.0),
                                                               paper_network)).start()
+        assert wait_until(lambda: _attitude_in(bridge, {k: world.vehicle(k).system_id for k in range(4)}), 60.0)
+        next_look = [0.0]
+
+        def every_vehicle_fused() -> bool:  # asked twice a second: each look asks the fleet's process
+            if time.monotonic() < next_look[0]:
+                return False
+            next_look[0] = time.monotonic() + 0.5
+            return all(world.vehicle(k).counters.odometry_fused > 40 for k in range(4))
 
         def sample(frame, _sol) -> None:  # noqa: ANN001
             if frame.index > 10:
@@ -348,7 +382,7 @@ def test_closed_loop_hover_fused_positions_within_three_crlb(paper_network) -> N
 
         bridge.listeners.append(sample)
         try:
-            bridge.run(lambda: False)
+            bridge.run(every_vehicle_fused, duration_s=60.0)
         finally:
             bridge.close()
     rms = np.sqrt(np.mean(np.square(errors), axis=0))

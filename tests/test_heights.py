@@ -16,7 +16,7 @@ from uwb2mav.solver.flags import NodeFlag
 from uwb2mav.solver.heights import HorizontalReducer, horizontal_ranges, horizontal_sigma
 from uwb2mav.solver.localization import solve
 
-from .conftest import EXAMPLES
+from .conftest import EXAMPLES, wait_until
 
 
 def _slants(xyz: np.ndarray) -> dict[tuple[int, int], float]:
@@ -121,24 +121,40 @@ def test_bridge_reduces_with_the_height_at_each_range_time_and_the_pairs_that_ra
     empty = tmp_path / "none.csv"
     empty.write_text("t,tag,anchor,distance_m,quality\n")
     bridge = Bridge(config, open_source(f"csv://{empty}", net)).start()
+    latest = bridge.vehicle_links[2].latest
     try:
-        deadline = time.monotonic() + 10.0
-        while time.monotonic() < deadline and 2 not in bridge.node_heights()[2]:
-            fc.recv_match(blocking=True, timeout=0.1)
+        deadline = time.monotonic() + 60.0
+        while 2 not in bridge.node_heights()[2]:
+            assert time.monotonic() < deadline, "no live height"
+            fc.recv_match(blocking=True, timeout=0.1)  # learns the bridge's address from its heartbeat
             fc.mav.local_position_ned_send(0, 1.0, 2.0, -3.0, 0.0, 0.0, -1.0)
-        lpn = bridge.vehicle_links[2].latest(3, "LOCAL_POSITION_NED")
         tag, anchor = {d.node: d.uwb_address for d in net.tags}, {d.node: d.uwb_address for d in net.anchors}
-        up = 3.0 + (time.time() - lpn._timestamp) - 0.5  # where it was 0.5 s ago
-        slant = {(0, 1): 5.0, (0, 2): math.hypot(4.0, up)}
-        frame = Frame(time.monotonic(), 0, {(tag[0], anchor[1]): 5.0, (tag[1], anchor[0]): 5.0,
-                                            (tag[2], anchor[0]): slant[(0, 2)]},
-                      {(tag[0], anchor[1]): 0.0, (tag[1], anchor[0]): 0.0, (tag[2], anchor[0]): 0.5})
-        flat = bridge.horizontal(slant, frame)
+        while True:
+            # the expected height is worked out on the test's clock, the bridge's on its own a moment
+            # later: at 1 m/s every millisecond between is a millimetre, and the carry stops at
+            # LIVE_HEIGHT_CARRY_S. Judged only when the LOCAL_POSITION_NED is fresh and the whole
+            # look took under 3 ms (within 2 mm of horizontal distance); a loaded machine's pause
+            # in between makes a new look, never a wider tolerance
+            assert time.monotonic() < deadline, "no look without a pause"
+            sent = time.time()
+            fc.mav.local_position_ned_send(0, 1.0, 2.0, -3.0, 0.0, 0.0, -1.0)
+            assert wait_until(lambda sent=sent: latest(3, "LOCAL_POSITION_NED")._timestamp >= sent - 0.001, 30.0)
+            lpn = latest(3, "LOCAL_POSITION_NED")
+            m0, w0 = time.monotonic(), time.time()
+            up = 3.0 + (w0 - lpn._timestamp) - 0.5  # where it was 0.5 s ago
+            slant = {(0, 1): 5.0, (0, 2): math.hypot(4.0, up)}
+            frame = Frame(m0, 0, {(tag[0], anchor[1]): 5.0, (tag[1], anchor[0]): 5.0,
+                                  (tag[2], anchor[0]): slant[(0, 2)]},
+                          {(tag[0], anchor[1]): 0.0, (tag[1], anchor[0]): 0.0, (tag[2], anchor[0]): 0.5})
+            flat = bridge.horizontal(slant, frame)
+            now = bridge.horizontal(slant)  # without the frame: the height now
+            if time.monotonic() - m0 < 0.003 and w0 - lpn._timestamp < 0.1:
+                break
         assert flat.ranges[(0, 2)] == pytest.approx(4.0, abs=0.005)
         assert flat.sigmas[(0, 1)] == pytest.approx(0.03 / math.sqrt(2))
         assert flat.sigmas[(0, 2)] == pytest.approx(horizontal_sigma(slant[(0, 2)], up, 0.03, 0.05**2 + 0.02**2),
                                                     rel=1e-3)
-        assert bridge.horizontal(slant).ranges[(0, 2)] < 3.8  # without the frame: the height now, 0.5 m higher
+        assert now.ranges[(0, 2)] < 3.8  # 0.5 m higher
     finally:
         bridge.close()
         fc.close()

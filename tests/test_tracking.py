@@ -33,6 +33,7 @@ from uwb2mav.solver import tracking
 from uwb2mav.solver.localization import Localizer
 from uwb2mav.solver.tracking import Tracker, TrackerConfig
 
+from .conftest import wait_until
 from .test_bridge import Endpoint
 
 NODES = slice(1, None)
@@ -330,11 +331,11 @@ def test_bridge_publishes_velocity_from_the_tracker(net) -> None:
     config = BridgeConfig(net, None, "sim://", vehicles, estimator="tracker", publish_hz=25.0)
     source = DecodedSource(SimulatedNotifications(sim, speed=None, duration_s=4.0), net)
     bridge = Bridge(config, source).start()
-    try:
+    try:  # the ranges go in far faster than real time: once the ATTITUDE without which no pose goes out is in
+        assert wait_until(lambda: all(bridge.vehicle_links[v.node].latest(v.system_id, "ATTITUDE") is not None
+                                      for v in vehicles), 60.0)
         bridge.run(lambda: False)
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and len(endpoints[1].of("ODOMETRY")) < bridge.stats.sent.get(3, 0):
-            time.sleep(0.05)
+        assert wait_until(lambda: len(endpoints[1].of("ODOMETRY")) >= bridge.stats.sent.get(3, 0), 30.0)
     finally:
         bridge.close()
         for e in endpoints:
@@ -368,11 +369,10 @@ def test_positions_file_records_what_the_tracker_published(net, tmp_path) -> Non
     source = DecodedSource(notifications, net)
     path = tmp_path / "p.csv"
     bridge = Bridge(config, source, positions_out=path).start()
-    try:
+    try:  # the ranges go in far faster than real time: once the ATTITUDE without which no pose goes out is in
+        assert wait_until(lambda: bridge.vehicle_links[3].latest(21, "ATTITUDE") is not None, 60.0)
         bridge.run(lambda: False)
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and len(endpoint.of("ODOMETRY")) < bridge.stats.sent.get(3, 0):
-            time.sleep(0.05)
+        assert wait_until(lambda: len(endpoint.of("ODOMETRY")) >= bridge.stats.sent.get(3, 0), 30.0)
     finally:
         bridge.close()
         endpoint.close()
@@ -425,6 +425,9 @@ def test_flight_judges_staleness_by_the_published_tracker_estimates() -> None:
         flight = FormationFlight(bridge, mission)
         published: list = []
         bridge.estimate_listeners.append(published.append)
+        # the ranges go in far faster than real time: once the ATTITUDE without which no pose goes out is in
+        assert wait_until(lambda: bridge.vehicle_links[3].latest(world.vehicle(3).system_id, "ATTITUDE") is not None,
+                          60.0)
 
         def feed(t_from: float, t_to: float, keep=lambda i, j: True, paced: bool = False) -> None:  # noqa: ANN001
             start = time.monotonic()
@@ -452,9 +455,11 @@ def test_flight_judges_staleness_by_the_published_tracker_estimates() -> None:
             assert published[-1].good(3) and flight.pose_age(3) < stale
             err = np.linalg.norm(published[-1].positions[3] - SQUARE[3])
             assert err < 0.05
+            assert bridge.stats.sent.get(3, 0) > 0
+            # each look asks the fleet's process: twice a second
+            assert wait_until(lambda: world.vehicle(3).counters.received.get("ODOMETRY", 0) > 0, 30.0, poll_s=0.5)
         finally:
             bridge.close()
-    assert world.vehicle(3).counters.received.get("ODOMETRY", 0) > 0
 
 def test_flight_plans_from_the_published_tracker_estimate() -> None:
     """estimator = "tracker": the flight plans (``current_positions``) from what the vehicles

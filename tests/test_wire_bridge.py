@@ -26,6 +26,8 @@ from uwb2mav.bridge_config import BridgeConfig, VehicleLink
 from uwb2mav.io.sources import DecodedSource
 from uwb2mav.solver.flags import NodeFlag
 
+from .conftest import SentPoses
+
 LAYOUT = np.array([[0.0, 0.0], [3.0, 0.0], [0.9, 2.7], [3.75, 3.45]])
 NED_30 = {0: (0.0, 0.0), 1: (2.598076, 1.5), 2: (2.129423, -1.888269), 3: (4.972595, -1.112788)}
 """LAYOUT at heading 30 degrees, worked out by hand."""
@@ -90,6 +92,8 @@ class Rig:
         sim = SimulatedNetwork(network, static_positions(xyz), errors, seed=seed)
         self.source = DecodedSource(SimulatedNotifications(sim, speed=1.0, duration_s=seconds), network)
         self.bridge = Bridge(self.config, self.source).start()
+        self.sent = SentPoses(self.bridge)
+        """The frames each vehicle got its pose for (every good frame but those with a stale ATTITUDE)."""
         self.solutions: list = []
         self.fused_errors: dict[int, list[float]] = {k: [] for k in self.vehicles}
         """Each vehicle's |estimate - truth| (m) at every frame after the tenth, while poses stream."""
@@ -102,16 +106,21 @@ class Rig:
                 self.fused_errors[k].append(float(np.hypot(*(v.estimate[:2] - v.true_pos[:2]))))
 
     def wait_for_attitude(self) -> None:
-        deadline = time.monotonic() + 15.0
+        deadline = time.monotonic() + 60.0
         while not all(self.bridge.vehicle_links[k].latest(v.system_id, "ATTITUDE") is not None
                       for k, v in self.vehicles.items()):
             assert time.monotonic() < deadline, "no ATTITUDE from the vehicles"
             time.sleep(0.05)
 
-    def run(self) -> None:
+    def run(self, min_poses: int | None = None) -> None:
+        """Until the source ends, or (``min_poses``) until every vehicle was sent that many poses."""
         self.wait_for_attitude()
-        self.bridge.run(lambda: False)
-        deadline = time.monotonic() + 10.0
+        if min_poses is None:
+            self.bridge.run(lambda: False)
+        else:
+            sent = self.bridge.stats.sent
+            self.bridge.run(lambda: all(sent.get(k, 0) >= min_poses for k in self.vehicles), duration_s=60.0)
+        deadline = time.monotonic() + 30.0
         while any(len(v.poses) < self.bridge.stats.sent.get(k, 0) for k, v in self.vehicles.items()):
             assert time.monotonic() < deadline, "poses sent but never received"
             time.sleep(0.05)
@@ -124,16 +133,18 @@ class Rig:
 @pytest.mark.parametrize("flavour,message", [("ardupilot", "odometry"), ("ardupilot", "vision_position_estimate"),
                                              ("px4", "odometry")])
 def test_heading_height_attitude_and_covariance_on_the_wire(paper_network, flavour: str, message: str) -> None:
-    rig = Rig(paper_network, 30.0, flavour=flavour, message=message, z_m=1.5)
+    rig = Rig(paper_network, 30.0, flavour=flavour, message=message, z_m=1.5, seconds=120.0)
     try:
-        rig.run()
+        rig.run(min_poses=20)
     finally:
         rig.close()
     rot = rotation(30.0)
+    rig.sent.assert_withheld_only_for_stale_attitude()  # on an idle machine none is withheld
     for k, v in rig.vehicles.items():
         good = [s for s in rig.solutions if s.good(k)]
-        assert len(v.poses) == len(good) >= 20
-        for msg, sol in zip(v.poses, good, strict=True):
+        assert len(v.poses) == len(rig.sent.sent[k]) >= 20
+        assert len(rig.sent.sent[k]) + len(rig.sent.withheld_ages[k]) == len(good)
+        for msg, sol in zip(v.poses, rig.sent.sent[k], strict=True):
             assert msg.get_type() == ("VISION_POSITION_ESTIMATE" if message != "odometry" else "ODOMETRY")
             assert abs(msg.x - NED_30[k][0]) < 0.01 and abs(msg.y - NED_30[k][1]) < 0.01, (k, msg.x, msg.y)
             assert msg.z == pytest.approx(-1.5)
@@ -154,9 +165,9 @@ def test_heading_height_attitude_and_covariance_on_the_wire(paper_network, flavo
 def test_node_1_covariance_lies_along_the_frame_x_axis(paper_network) -> None:
     """Node 1 is pinned to y = 0, so its covariance is a line along the frame's x axis: at 30
     degrees, along (cos 30, sin 30) north-east. Swapping north and east turns it by 90 degrees."""
-    rig = Rig(paper_network, 30.0, nodes=(1,), seconds=1.5)
+    rig = Rig(paper_network, 30.0, nodes=(1,), seconds=120.0)
     try:
-        rig.run()
+        rig.run(min_poses=8)
     finally:
         rig.close()
     msgs = rig.vehicles[1].poses
@@ -238,9 +249,9 @@ def test_mixed_heights_ground_nodes_at_0_vehicles_at_z_m(paper_network) -> None:
     slant ranges to the ground nodes are reduced with those heights, so they are placed at
     their horizontal positions (taken as horizontal, node 2 was 0.39 m out)."""
     xyz = np.c_[LAYOUT, [0.0, 0.0, 1.5, 1.5]]
-    rig = Rig(paper_network, 30.0, nodes=(2, 3), z_m=1.5, layout_xyz=xyz, seconds=1.5)
+    rig = Rig(paper_network, 30.0, nodes=(2, 3), z_m=1.5, layout_xyz=xyz, seconds=120.0)
     try:
-        rig.run()
+        rig.run(min_poses=5)
     finally:
         rig.close()
     for k, v in rig.vehicles.items():
