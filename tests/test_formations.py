@@ -124,9 +124,9 @@ def test_sixteen_vehicles() -> None:
     check_plan(p, Limits(), 0.8)
     assert p.min_separation_m == pytest.approx(a.min_separation_m) and p.min_separation_m >= 0.8
     assert p.min_separation_m == pytest.approx(sampled_min_separation(p, 0.01), abs=0.01)
-    t0 = time.perf_counter()
+    t0 = time.thread_time()  # this thread's CPU time: what a loaded machine's other work does not stretch
     assign(start, goal, 0.8)
-    assert time.perf_counter() - t0 < 1.0  # sanity, not a benchmark
+    assert time.thread_time() - t0 < 1.0  # sanity, not a benchmark: a search that blows up still fails
 
 
 def test_moving_formation_rigid_and_within_limits() -> None:

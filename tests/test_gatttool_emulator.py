@@ -6,6 +6,7 @@ import re
 import shutil
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pexpect
@@ -14,7 +15,7 @@ import pytest
 from uwb2mav.ble import dwm1001 as dwm
 from uwb2mav.ble.transports import open_adapter
 
-from .conftest import ROOT, two_tag_network
+from .conftest import ROOT, two_tag_network, wait_until
 
 SCRIPT = ["sec-level low", "help", "bogus", "characteristics", "char-read-hnd 0x0011", "mtu 247", "disconnect"]
 
@@ -122,12 +123,21 @@ def test_address_type_default_public_and_the_peer_refuses_it(emulated_ble) -> No
     child.expect(pexpect.EOF)
 
 
+def _flock_held(path: Path) -> bool:
+    """Some process holds a flock on ``path``: /proc/locks, which looks without taking it."""
+    if not path.exists():
+        return False
+    held = re.compile(rf"FLOCK\s+\S+\s+\S+\s+\d+\s+[0-9a-f]+:[0-9a-f]+:{path.stat().st_ino}\s")
+    return any(held.search(line) for line in Path("/proc/locks").read_text().splitlines() if "->" not in line)
+
+
 def test_a_second_le_connect_on_the_adapter_is_busy(emulated_ble) -> None:  # noqa: ANN001
     emulated_ble.scenario(two_tag_network(), [[0, 0], [4, 0], [1, 3], [3, 2]], connect_delay_s=3.0)
     first, second = _emulator(emulated_ble), _emulator(emulated_ble)
     first.sendline("connect D0:00:00:00:00:02 random")
     first.expect(rb"Attempting to connect")
-    time.sleep(0.2)
+    # the first takes the adapter's slot just after saying so: a loaded machine may hold it up in between
+    assert wait_until(lambda: _flock_held(emulated_ble.tmp / "hci0.le-connect.lock"), 30.0)
     t0 = time.monotonic()
     second.sendline("connect D0:00:00:00:00:03 random")
     second.expect(rb"\x1b\[0;91mError: \x1b\[0mconnect: Device or resource busy \(16\)\r\n")

@@ -109,12 +109,14 @@ def test_a_datagram_read_late_keeps_its_arrival_time_and_its_age(via: str) -> No
             beat = link.latest(3, "HEARTBEAT")
             return beat is not None and time.time() - beat._timestamp > 0.04
         assert wait_until(stamped)
-        sent = time.time()
+        before = time.time()
         vehicle.mav.send(vehicle.mav.attitude_encode(10, 0.0, 0.0, 1.0, 0, 0, 0))
+        after = time.time()  # loopback: the kernel stamps the datagram inside the send
         time.sleep(0.3)  # nobody reads meanwhile: the datagram waits in the socket
         assert read() and link.stats.by_type["ATTITUDE"] == 1
         msg = link.latest(3, "ATTITUDE")
-        assert msg is not None and abs(msg._timestamp - sent) < 0.1  # the kernel's receive time, not the read's
+        # the kernel's receive time, not the read's (at least 0.3 s after the send)
+        assert msg is not None and before - 0.01 < msg._timestamp < after + 0.01
         assert state.age("ATTITUDE") >= 0.25  # judged from its arrival: not fresh because it was read late
         assert state.attitude_rpy(0.25) is None
     finally:

@@ -12,6 +12,8 @@ from uwb2mav.io.recording import RecordingReader, RecordingWriter
 from uwb2mav.io.sources import CsvRangeSource, open_source, write_range_log
 from uwb2mav.ranges import Notification, Range
 
+from .conftest import runqueue_wait_s
+
 
 def _notes(n: int) -> list[Notification]:
     return [Notification(100.0 + i / 10, 1.7e9 + i / 10, "C4:0B:3A:1D:00:01",
@@ -174,10 +176,12 @@ def test_paced_replay_returns_within_the_timeout(tmp_path: Path, paper_network) 
             w.write(note)
     notes = RecordedNotifications(path, speed=1e-6)
     assert notes.recv(0.05) == _notes(1)[0]  # the first sets the clock
-    start = time.monotonic()
+    start, waited = time.monotonic(), runqueue_wait_s()
     assert notes.recv(0.05) is False  # due in 1e5 s: not yet, but back within the timeout
     assert notes.recv(None) is False  # no timeout: still back after at most MAX_WAIT_S
-    assert time.monotonic() - start < 0.05 + 0.25 + 0.2
+    # less the time this thread waited for a CPU (a loaded machine's); a sleep past either bound
+    # (the timeout's 0.05 s, MAX_WAIT_S 0.25 s) by more than 0.2 s still fails
+    assert time.monotonic() - start - (runqueue_wait_s() - waited) < 0.05 + 0.25 + 0.2
 
 
 def test_tags_may_interleave_slightly_out_of_order_but_never_go_back(tmp_path: Path, paper_network) -> None:
