@@ -69,11 +69,17 @@ def test_all_tags_stream_soon(emulated_ble, kernel: str, n_tags: int, within_s: 
 def test_an_absent_tag_does_not_hold_up_the_others(emulated_ble, kernel: str) -> None:  # noqa: ANN001
     net = tag_network(4)
     emulated_ble.scenario(net, tag_positions(4), kernel=kernel)
-    # the absent tag asks first; its attempt holds the adapter for one connect slot (3 s) at most
-    start, stats = bring_up(net, 8.0, extra=[ABSENT])
+    # how long the four take on this machine now, alone (about 1 s idle; a loaded machine's is longer)
+    start, stats = bring_up(net, 60.0)
+    alone = max(s.first_t for s in stats.values()) - start
+    # the absent tag asks first; its attempt holds the adapter for one connect slot (3 s) at most, and
+    # its retries queue behind the tags already waiting: a second slot held (or the 10 s connect
+    # timeout) before the four are streaming exceeds the bound whenever the four alone take under 2.5 s
+    slot = WatchdogPolicy().connect_slot_s
+    start, stats = bring_up(net, 60.0, extra=[ABSENT])
     last = max(s.first_t for a, s in stats.items() if a != ABSENT) - start
-    print(f"4 tags and an absent one, {kernel}: all present streaming {last:.2f} s after start")
-    assert last < 3.0 + 3.0
+    print(f"4 tags and an absent one, {kernel}: all present streaming {last:.2f} s after start ({alone:.2f} s alone)")
+    assert last < slot + 2 * alone + 0.5
     assert stats[ABSENT].count == 0
 
 

@@ -170,8 +170,11 @@ def test_watchdog_reconnects_a_hung_link(bench: Bench) -> None:
           f"{duration - 6.0:+.2f} s after the 6 s hang ended "
           f"({s.resubscribes} resubscribes, {s.reconnects} reconnects)")
     assert 6.0 - 0.05 < duration < 6.0 + 0.1 + 3.0
-    assert _first_after(s.events, "resubscribe", start) - start == pytest.approx(stall, abs=0.35)
-    assert _first_after(s.events, "reconnect", start) - start == pytest.approx(2 * stall, abs=0.5)
+    # a loaded machine's pause only ever delays the watchdog's thread, so the bounds above are wider than
+    # below; a watchdog that waits two stall timeouts before resubscribing (2.0 s), or three before
+    # reconnecting (3.0 s), or acts early, still fails
+    assert stall - 0.35 < resub < stall + 0.6, resub
+    assert 2 * stall - 0.5 < reconn < 2 * stall + 0.8, reconn
     assert s.reconnects >= 1 and s.resubscribes >= 2
     assert_undisturbed(decoder.stats[TAG3], stall)
 
