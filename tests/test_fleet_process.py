@@ -32,7 +32,9 @@ def test_vehicles_step_in_another_process_and_answer_requests() -> None:
     with fleet:
         assert v1.arm_refusals == 2 and v1.yaw == pytest.approx(0.3)
         assert fleet._process.pid != os.getpid()
-        start_t, start_wall = v1.t, time.monotonic()
+        # each (vehicle time, wall time of that step) pair is the child's own, read from shared memory:
+        # a loaded machine's delay in this process between asking and looking at the clock is not in it
+        start_t, start_wall, _, _ = v1.kinematics()
         _wait(lambda: v1.t - start_t >= 0.5)
         fleet_t, stepped, _, _ = v1.kinematics()
         assert fleet_t - start_t == pytest.approx(stepped - start_wall, abs=0.2)  # its clock keeps the wall's
