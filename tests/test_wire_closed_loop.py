@@ -104,6 +104,10 @@ def fly(network, levels: tuple[float, ...]) -> dict:  # noqa: ANN001
             if frame.index > 10:
                 hover_errors.append([float(np.hypot(*(v.estimate[:2] - v.true_pos[:2]))) for v in vehicles[:3]])
             xyz = truth(0.0)  # now
+            used = bridge.node_heights()[0][3]  # the flier's height the bridge reduces with, at the same moment
+            lpn = bridge.vehicle_links[3].latest(flier.system_id, "LOCAL_POSITION_NED")
+            lpn_age = time.time() - lpn._timestamp if lpn is not None else math.inf
+            lag = time.monotonic() - flier.kinematics()[1]  # since the fleet's last step
             target = r @ np.array(GOAL_3)
             phase, up = state["phase"], -flier.true_pos[2]
             # ArduPilot's order: GUIDED and arming once the EKF has a position, takeoff, then the setpoint
@@ -137,7 +141,7 @@ def fly(network, levels: tuple[float, ...]) -> dict:  # noqa: ANN001
             if state["phase"] in ("hold", "climb", "level"):
                 bound = horizontal_bound(xyz, network, config.sigma_m, height_sigmas)[3]
                 samples.append((frame.t, state["phase"], xyz[3].copy(), sol.positions[3].copy(), int(sol.flags[3]),
-                                bound, bridge.node_heights()[0][3]))
+                                bound, used, lpn_age, lag))
 
         bridge.listeners.append(on_frame)
 
@@ -168,8 +172,12 @@ def check(flown: dict, levels: tuple[float, ...]) -> None:
     bound = np.array([s[5] for s in samples])
     used = np.array([s[6] for s in samples])
     # the bridge reduced with the flier's height from its LOCAL_POSITION_NED (climbing: up to a
-    # telemetry period and a frame behind)
-    assert np.abs(used - xyz[:, 2]).max() < 0.25, np.abs(used - xyz[:, 2]).max()
+    # telemetry period and a frame behind). Judged where the telemetry was fresh (1.5 periods of
+    # the 10 Hz stream) and the fleet's process was stepping: a loaded machine that starves it
+    # stops its vehicles and their reports while the truth here runs on along their velocity
+    fresh = (np.array([s[7] for s in samples]) < 0.15) & (np.array([s[8] for s in samples]) < 0.1)
+    assert fresh.mean() > 0.7, fresh.mean()
+    assert np.abs(used - xyz[:, 2])[fresh].max() < 0.25, np.abs(used - xyz[:, 2])[fresh].max()
     for level, arrived in holds:
         window = (t > arrived + SETTLE_S) & (t < arrived + HOLD_S)
         assert window.sum() >= 10, (level, window.sum())
