@@ -31,9 +31,6 @@ class Bench:
     def adapter(self, faults: dict[str, dict], mode: LocationDataMode):  # noqa: ANN201
         raise NotImplementedError
 
-    def poll(self, stats: dict[str, TagStats]) -> None:
-        """Called about every 50 ms while the tags stream."""
-
     def close(self) -> None: ...
 
 
@@ -65,30 +62,20 @@ class BumbleBench(Bench):
         from sitl.bumble_source import BumbleWorld
 
         self.world = BumbleWorld(two_tag_network(), static_positions(TRUTH), seed=3, mode=mode)
-        self.pending: list[tuple[str, float, Callable]] = []
-        """(tag, seconds after it started streaming, fault): as the emulated gatttool times its faults
-        from the notifications' enabling. Timed from the adapter's start instead, a loaded machine's
-        slow connect saw a drop fire before the link was up, and no drop at all."""
+        # faults are timed from each tag's first notification (BumbleWorld.later), as the emulated
+        # gatttool times its own from the notifications' enabling: timed from the world's start, a
+        # loaded machine's slow connect saw a drop fire before the link was up, and no drop at all
         for addr, f in faults.items():
             if f.get("refuse_mtu"):
                 self.world.peripherals[addr].refuse_mtu()
             if f.get("drop") is not None:
-                self.pending.append((addr, f["drop"], lambda p: p.disconnect()))
+                self.world.later(f["drop"], lambda p: p.disconnect(), addr)
             if f.get("stall") is not None:
-                self.pending.append((addr, f["stall"], lambda p: p.stall()))
+                self.world.later(f["stall"], lambda p: p.stall(), addr)
             if f.get("hang") is not None:
                 after, duration, survives = f["hang"]
-                self.pending.append((addr, after, lambda p, d=duration, s=survives: p.hang(d, s)))
+                self.world.later(after, lambda p, d=duration, s=survives: p.hang(d, s), addr)
         return self.world.adapter
-
-    def poll(self, stats: dict[str, TagStats]) -> None:
-        now = time.monotonic()
-        for item in list(self.pending):
-            addr, after, action = item
-            s = stats.get(addr)
-            if s is not None and s.first_t is not None and now - s.first_t >= after:
-                self.pending.remove(item)
-                self.world.later(0.0, action, addr)
 
     def close(self) -> None:
         if self.world is not None:
@@ -120,7 +107,6 @@ def stream(bench: Bench, done: Callable[[dict[str, TagStats]], bool], faults: di
         end = time.monotonic() + deadline_s
         while not done(decoder.stats):
             assert time.monotonic() < end, f"not done within {deadline_s} s: {decoder.stats}"
-            bench.poll(decoder.stats)
             time.sleep(0.05)
     finally:
         acq.stop()
