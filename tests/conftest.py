@@ -106,14 +106,16 @@ def assert_undisturbed(s: TagStats, stall_timeout_s: float, rate_hz: float = 10.
     assert s.count >= 0.95 * s.span_s * rate_hz, (s.count, s.span_s)
 
 
-def runqueue_wait_s() -> float:
-    """Seconds the calling thread has spent runnable but waiting for a CPU (Linux
-    ``/proc/thread-self/schedstat``, its second field); 0.0 where the kernel does not say.
+def runqueue_wait_s(pid: int | None = None) -> float:
+    """Seconds the calling thread (or process ``pid``'s main thread) has spent runnable but
+    waiting for a CPU (Linux ``/proc/thread-self/schedstat``, its second field); 0.0 where the
+    kernel does not say.
 
     A loaded machine's pause shows here, a sleep that overran its timeout does not: wall time
     less this is what a wall-clock bound on one thread's waits can judge."""
     try:
-        return int(Path("/proc/thread-self/schedstat").read_text().split()[1]) / 1e9
+        path = Path("/proc/thread-self/schedstat" if pid is None else f"/proc/{pid}/schedstat")
+        return int(path.read_text().split()[1]) / 1e9
     except (OSError, IndexError, ValueError):
         return 0.0
 

@@ -17,6 +17,7 @@ from uwb2mav.commands.monitor import MonitorView, flag_names
 from uwb2mav.network import load_network
 
 from .cli_util import EXAMPLES, cli, write_bridge, write_network
+from .conftest import runqueue_wait_s
 
 ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
@@ -87,11 +88,14 @@ def test_monitor_shows_stale_within_two_seconds_after_the_bridge_stops(tmp_path:
         assert "e-" not in screen.split("uwb_rms")[-1][:30]
         bridge.terminate()
         bridge.communicate(timeout=30)
-        stopped = time.monotonic()
+        stopped, waited = time.monotonic(), runqueue_wait_s(monitor.pid)
         stale = reader.first(r"\n\s+3 .* stale", after=stopped, timeout_s=10)
         assert stale is not None, reader.text()[-1500:]
-        print(f"monitor: stale {stale - stopped:.2f} s after the bridge exited")
-        assert stale - stopped < 2.0, stale - stopped
+        waited = runqueue_wait_s(monitor.pid) - waited
+        print(f"monitor: stale {stale - stopped:.2f} s after the bridge exited ({waited:.2f} s waiting for a CPU)")
+        # STALE_S (1.5 s) after the last message plus one 0.25 s refresh; a monitor that judged the age
+        # by its own refreshes or by a heartbeat period too long would take 2.5 s or more
+        assert stale - stopped - waited < 2.0, (stale - stopped, waited)
         assert reader.first("STALE", after=stopped, timeout_s=10) is not None
     finally:
         if bridge is not None and bridge.poll() is None:
