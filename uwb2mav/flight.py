@@ -11,7 +11,11 @@ finishes a step before any starts the next, so nobody takes off alone):
    horizontal position; PX4 gets setpoints for over a second; the flight mode (GUIDED /
    OFFBOARD) accepted in COMMAND_ACK and seen in HEARTBEAT; armed, seen in HEARTBEAT;
    climb (ArduPilot NAV_TAKEOFF, PX4 setpoints) seen in LOCAL_POSITION_NED;
-4. the formations, streamed on a deadline clock (``uwb2mav.flight_setpoints``);
+4. the formations, streamed on a deadline clock (``uwb2mav.flight_setpoints``); each move
+   confirmed: once its plan has run out, every vehicle within ``arrival_tolerance_m`` of its
+   slot (horizontally by the bridge's published position, vertically by its altitude) for
+   ``arrival_settle_s`` on fresh data, and only then the hold's clock starts (a vehicle not
+   there in ``arrival_timeout_s``: ``on_arrival_timeout``, land all or go on with a warning);
 5. the ending: LAND / AUTO_LAND, landed in EXTENDED_SYS_STATE, disarmed in HEARTBEAT.
 
 Every command waits for its ACK (re-sent without one; a refusal is logged with the vehicle
@@ -64,8 +68,8 @@ from uwb2mav.mission import (
     step_goals,
 )
 
-__all__ = ["SHAPES", "FlightLog", "FormationFlight", "FormationStep", "Mission", "Timeouts", "formation_slots",
-           "load_mission"]
+__all__ = ["SHAPES", "Arrival", "FlightLog", "FormationFlight", "FormationStep", "Mission", "Timeouts",
+           "formation_slots", "load_mission"]
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +85,31 @@ class Stopped(Exception):
     """The flight thread was told to stop at once (second signal)."""
 
 
+@dataclass(frozen=True)
+class Arrival:
+    """One move's confirmation: ``what`` (the formation), seconds from the end of its plan to
+    the confirmation (``wait_s``, settle time included), and at that moment the worst vehicle
+    and its errors (metres: horizontal by the published position, vertical by altitude)."""
+
+    what: str
+    wait_s: float
+    node: int
+    horizontal_m: float
+    vertical_m: float
+    arrived: bool
+    """False: ``arrival_timeout_s`` ran out (``node`` is the worst vehicle still out)."""
+
+    def describe(self) -> str:
+        def off(metres: float, how: str) -> str:
+            return f"no fresh {how} position" if math.isnan(metres) else f"{metres:.2f} m off {how}"
+
+        worst = (f"vehicle {self.node} worst, {off(self.horizontal_m, 'horizontal')}, "
+                 f"{off(self.vertical_m, 'vertical')}")
+        if self.arrived:
+            return f"arrived at {self.what} {self.wait_s:.1f} s after its plan ended ({worst})"
+        return f"not arrived at {self.what} {self.wait_s:.1f} s after its plan ended: {worst}"
+
+
 @dataclass
 class FlightLog:
     """What the runner did, for tests and summaries (times in seconds, monotonic)."""
@@ -92,12 +121,14 @@ class FlightLog:
     confirmed: dict[int, dict[str, float]] = field(default_factory=dict)
     """node -> step name -> when the vehicle confirmed it (mode, armed, airborne, landed, disarmed)."""
     vehicle_events: dict[int, list[str]] = field(default_factory=dict)
+    arrivals: list[tuple[float, Arrival]] = field(default_factory=list)
+    """(when, the confirmation) for every move's arrival, in order."""
 
-    def add(self, what: str, node: int | None = None) -> None:
+    def add(self, what: str, node: int | None = None, level: int = logging.INFO) -> None:
         self.events.append((time.monotonic(), what))
         if node is not None:
             self.vehicle_events.setdefault(node, []).append(what)
-        log.info("flight: %s", what)
+        log.log(level, "flight: %s", what)
 
 
 class FormationFlight:
@@ -610,18 +641,22 @@ class FormationFlight:
             return
         goals = step_goals(step, self.current_positions(), self.nodes, self.gauge, self.mission)
         self._move(goals, step.shape, step.yaw_rad)
-        self.log.add(f"holding {step.shape} for {step.hold_s:.1f} s")
         self._hold_for(step.hold_s, goals, step.yaw_rad, step.shape)
 
     def _hold_for(self, seconds: float, goals: np.ndarray | None = None, yaw: float | None = None,
                   what: str = "the formation") -> None:
+        """Hold ``goals`` (already arrived at) for ``seconds`` of holding: a pause, and the move
+        back and its arrival after it, do not count. Without goals: hold whatever is streamed."""
         if goals is not None:
+            self.log.add(f"holding {what} for {seconds:.1f} s")
             self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
         end = time.monotonic() + seconds
         while time.monotonic() < end:
+            paused_at = time.monotonic()
             if self._checkpoint() and goals is not None:
                 self._move(goals, f"the held {what}", yaw)
                 self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
+                end += time.monotonic() - paused_at
             self._sleep(0.05)
 
     def fly_moving(self, step: FormationStep) -> None:
@@ -629,6 +664,8 @@ class FormationFlight:
 
         The relative frame is fixed by the origin and x-axis nodes, so they must be static
         (anchors on the ground, not vehicles): a formation cannot carry its own frame along.
+        The move to its start and its final position are confirmed (arrival); the motion along
+        the waypoints keeps its own timing.
         """
         moving = moving_formation(step, self.nodes, self.gauge, self.mission)
         first = assign(self.current_positions(), moving.at(0.0), self.mission.separation_floor_m)
@@ -648,15 +685,20 @@ class FormationFlight:
         self.streamer.set_all({n: source(k, t0) for k, n in enumerate(self.nodes)})
         while (t := time.monotonic() - t0) <= moving.duration_s:
             if self._checkpoint():
-                self._move(moving.at(t)[order], "the moving formation", step.yaw_rad)
+                self._move(moving.at(t)[order], "the moving formation", step.yaw_rad, confirm=False)
                 t0 = time.monotonic() - t
                 self.streamer.set_all({n: source(k, t0) for k, n in enumerate(self.nodes)})
             self._sleep(0.05)
         final = moving.at(moving.duration_s)[order]
+        self.streamer.set_all({n: constant(final[k], step.yaw_rad) for k, n in enumerate(self.nodes)})
+        if not self._arrive(final, "the moving formation's end", time.monotonic()):
+            self._move(final, "the moving formation's end", step.yaw_rad)
         self._hold_for(step.hold_s, final, step.yaw_rad, "moving formation")
 
-    def _move(self, goals: np.ndarray, what: str, yaw: float | None = None) -> None:
-        """Fly every vehicle to ``goals`` (N, 3), turning to ``yaw`` (relative frame) unless None."""
+    def _move(self, goals: np.ndarray, what: str, yaw: float | None = None, confirm: bool = True) -> None:
+        """Fly every vehicle to ``goals`` (N, 3), turning to ``yaw`` (relative frame) unless None;
+        ``confirm``: return only once they have arrived (``_arrive``). A pause on the way or
+        while waiting re-plans from where the vehicles are then."""
         while True:
             start = self.current_positions()
             headings = {} if yaw is None else {"start_heading": self.current_yaws(),
@@ -675,8 +717,69 @@ class FormationFlight:
                     paused = True
                     break
                 self._sleep(0.02)
-            if not paused:
+            if not paused and (not confirm or self._arrive(goals, what, t0 + p.duration_s)):
                 return
+
+    # --- arrival -----------------------------------------------------------------------------
+    def arrival_errors(self, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per vehicle (N,), metres: the horizontal distance from its published position to its
+        goal's x, y and the absolute difference of its LOCAL_POSITION_NED altitude and the goal's
+        z; NaN where the data is not fresh (pose or LOCAL_POSITION_NED older than stale_s, the
+        node flagged in what the bridge publishes now)."""
+        xy = self.published_xy()
+        horizontal = np.full(len(self.nodes), np.nan)
+        vertical = np.full(len(self.nodes), np.nan)
+        for k, node in enumerate(self.nodes):
+            s = self.states[node]
+            if self.pose_age(node) > self.mission.stale_s or not np.isfinite(xy[node]).all():
+                continue
+            horizontal[k] = float(np.hypot(*(xy[node] - goals[k, :2])))
+            if s.lpn is not None and s.age("LOCAL_POSITION_NED") <= self.mission.stale_s:
+                vertical[k] = abs(-float(s.lpn.z) - float(goals[k, 2]))
+        return horizontal, vertical
+
+    def _arrive(self, goals: np.ndarray, what: str, plan_end: float) -> bool:
+        """Wait until every vehicle has been within ``arrival_tolerance_m`` of ``goals`` for
+        ``arrival_settle_s``: True then, or after the timeout with ``on_arrival_timeout =
+        "continue"`` (a warning naming the worst vehicle); a MissionError (all land) after the
+        timeout with "land"; False when the flight had to pause meanwhile (the caller moves again)."""
+        m = self.mission
+        inside_since: dict[int, float] = {}
+        deadline = max(plan_end, time.monotonic()) + m.arrival_timeout_s
+        was = self.state
+        self.state = f"{was}: arriving" if not was.endswith(": arriving") else was
+        try:
+            while True:
+                if self._checkpoint():
+                    return False
+                now = time.monotonic()
+                horizontal, vertical = self.arrival_errors(goals)
+                err = np.fmax(horizontal, vertical)
+                for k, node in enumerate(self.nodes):
+                    if np.isfinite(horizontal[k]) and np.isfinite(vertical[k]) and err[k] <= m.arrival_tolerance_m:
+                        inside_since.setdefault(node, now)
+                    else:
+                        inside_since.pop(node, None)
+                settled = len(inside_since) == len(self.nodes) and \
+                    now - max(inside_since.values()) >= m.arrival_settle_s
+                if settled or now > deadline:
+                    worst = int(np.argmax(np.where(np.isfinite(err), err, np.inf)))
+                    arrival = Arrival(what, now - plan_end, self.nodes[worst], float(horizontal[worst]),
+                                      float(vertical[worst]), settled)
+                    self.log.arrivals.append((now, arrival))
+                    break
+                self._sleep(0.02)
+        finally:
+            self.state = was
+        if arrival.arrived:
+            self.log.add(arrival.describe())
+            return True
+        text = (f"{arrival.describe()}; more than arrival_tolerance_m = {m.arrival_tolerance_m} m after "
+                f"arrival_timeout_s = {m.arrival_timeout_s:g} s")
+        if m.on_arrival_timeout == "land":
+            raise MissionError(f"{text}; on_arrival_timeout = 'land'", arrival.node, self.state)
+        self.log.add(f"{text}; on_arrival_timeout = 'continue': going on", arrival.node, logging.WARNING)
+        return True
 
     # --- the ending --------------------------------------------------------------------------
     def land_all(self, why: str) -> None:
@@ -716,7 +819,8 @@ class FormationFlight:
 
     # --- the report --------------------------------------------------------------------------
     def report(self) -> list[str]:
-        """One line per vehicle: its final state and what happened to it."""
+        """One line per vehicle: its final state and what happened to it; then one per move's
+        arrival (how long after its plan, the worst vehicle and its error)."""
         lines = []
         for node in self.nodes:
             s = self.states[node]
@@ -726,5 +830,6 @@ class FormationFlight:
             lines.append(f"vehicle {node} (system {s.system_id}, {ap.name}): {'armed' if s.armed else 'disarmed'}, "
                          f"{ap.mode_name(s.custom_mode)}, {self.streamer.sent_total.get(node, 0)} setpoints; "
                          f"confirmed: {done or 'nothing'}" + (f"; last: {said}" if said else ""))
+        lines += [f"arrival: {a.describe()}" for _, a in self.log.arrivals]
         return lines
 

@@ -73,6 +73,17 @@ class Mission:
     """A vehicle that left the flight mode, disarmed or rebooted: "land" all at once, or
     "resume" after its start sequence (others hold meanwhile, at most ``recover_timeout_s``)."""
     recover_timeout_s: float = 20.0
+    arrival_tolerance_m: float = 0.25
+    """A move has arrived when every vehicle is this close to its goal (m): horizontally by
+    the bridge's published position, vertically by its LOCAL_POSITION_NED altitude. Below
+    half the separation floor; a file without it gets 0.25 m or 0.4 x the floor, the smaller."""
+    arrival_settle_s: float = 0.5
+    """...and has stayed that close, on fresh data, for this long (s); then the hold starts."""
+    arrival_timeout_s: float = 15.0
+    """Longest wait for the arrival after a move's plan has run out (s)."""
+    on_arrival_timeout: str = "land"
+    """A vehicle not arrived within ``arrival_timeout_s``: "land" every vehicle (the mission
+    fails, naming it), or "continue" with a logged warning naming it and its error."""
     max_offset_m: float = 1.0
     """Largest accepted difference between a vehicle's LOCAL_POSITION_NED and its pose."""
     ceiling_m: float | None = None
@@ -105,6 +116,10 @@ def load_mission(path: str | Path) -> Mission:
         separation_floor_m = 0.8
         end = "land"            # or "hold" (end_hold_s seconds at the last formation, then land)
         on_vehicle_loss = "land"  # or "resume" (after that vehicle's start sequence)
+        arrival_tolerance_m = 0.25  # a move has arrived: every vehicle this close to its slot,
+        arrival_settle_s = 0.5      # for this long; then the formation's hold_s starts
+        arrival_timeout_s = 15.0    # after the move's plan ran out; then on_arrival_timeout:
+        on_arrival_timeout = "land" # land every vehicle (the mission fails), or "continue"
         [limits]
         max_speed_ms = 1.0
         [timeouts]              # seconds: ready_s, position_s, mode_s, arm_s, takeoff_s, land_s
@@ -115,7 +130,21 @@ def load_mission(path: str | Path) -> Mission:
         centre = [1.5, 1.5]
         heading_deg = 0.0
         yaw_deg = 90.0        # optional: every vehicle faces +y; without it yaw is left alone
-        hold_s = 5.0
+        hold_s = 5.0          # seconds in the formation, counted from its arrival
+
+    Every move (each formation, a moving formation's start and its end) is flown as a
+    planned trajectory and then confirmed: the hold's clock starts only once every vehicle
+    is within ``arrival_tolerance_m`` of its slot, horizontally by the bridge's published
+    position (what the vehicles are told, not the setpoint) and vertically by its altitude,
+    and has stayed there ``arrival_settle_s`` on fresh data (pose and LOCAL_POSITION_NED
+    newer than ``stale_s``). Time spent paused for a lost vehicle does not count as holding.
+    A vehicle still out after ``arrival_timeout_s`` has not followed its plan (too weak for
+    the wind, a failing motor, an estimate that disagrees with the bridge); every separation
+    the mission was checked for assumes the vehicles follow their plans, so by default
+    (``on_arrival_timeout = "land"``) the mission fails there and every vehicle lands where it
+    is, the error naming the vehicle and how far out it is. ``"continue"`` logs that as a
+    warning and flies on (the next move is planned from where the vehicles really are): for
+    shows where a ragged formation is acceptable.
     """
     path = Path(path)
     root = Table(load_toml(path), str(path))
@@ -153,15 +182,24 @@ def load_mission(path: str | Path) -> Mission:
                                    None if yaw_deg is None else math.radians(yaw_deg)))
         ft.reject_unknown()
     altitude = root.float("altitude_m", 2.0, lo=0.3, hi=100.0)
-    mission = Mission(tuple(steps), altitude, root.float("separation_floor_m", 0.8, lo=0.1),
+    floor = root.float("separation_floor_m", 0.8, lo=0.1)
+    mission = Mission(tuple(steps), altitude, floor,
                       root.float("stream_hz", 20.0, lo=10.0, hi=50.0), root.float("geofence_radius_m", 30.0, lo=1.0),
                       limits, end=root.str("end", "land", choices=("land", "hold")),
                       end_hold_s=root.float("end_hold_s", 0.0, lo=0.0, hi=3600.0),
                       on_vehicle_loss=root.str("on_vehicle_loss", "land", choices=("land", "resume")),
                       recover_timeout_s=root.float("recover_timeout_s", 20.0, lo=1.0, hi=600.0),
+                      arrival_tolerance_m=root.float("arrival_tolerance_m", min(0.25, 0.4 * floor), lo=0.05,
+                                                      hi=2.0),
+                      arrival_settle_s=root.float("arrival_settle_s", 0.5, lo=0.0, hi=30.0),
+                      arrival_timeout_s=root.float("arrival_timeout_s", 15.0, lo=1.0, hi=600.0),
+                      on_arrival_timeout=root.str("on_arrival_timeout", "land", choices=("land", "continue")),
                       max_offset_m=root.float("max_offset_m", 1.0, lo=0.05),
                       ceiling_m=root.float("ceiling_m", None, lo=altitude), timeouts=timeouts)
     root.reject_unknown()
+    if mission.arrival_tolerance_m >= mission.separation_floor_m / 2:
+        raise root.error("arrival_tolerance_m", f"a number below half of separation_floor_m "
+                         f"({mission.separation_floor_m / 2:g} m), got {mission.arrival_tolerance_m}")
     if not steps:
         raise root.error("formations", "at least one [[formations]] entry")
     return mission
