@@ -92,8 +92,21 @@ def test_demo_px4_five_vehicles_hover_on_their_circle(monkeypatch: pytest.Monkey
 
 
 def test_demo_mission_reaches_every_formation_in_order(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """Each formation is held at some frame after the previous one, and the last is still held
+    when LAND is commanded (the frames of the second before it: the flight's arrival and hold,
+    not where the mocks' landing takes the vehicles)."""
+    import uwb2mav.flight as flight_module
+
     out = tmp_path / "positions.csv"
     _capture_positions(monkeypatch, out)
+    flights: list[flight_module.FormationFlight] = []
+
+    class Recorded(flight_module.FormationFlight):
+        def __init__(self, *args, **kwargs) -> None:  # noqa: ANN002, ANN003
+            super().__init__(*args, **kwargs)
+            flights.append(self)
+
+    monkeypatch.setattr(flight_module, "FormationFlight", Recorded)
     assert main(["demo", "--quiet"]) == 0
     mission = tomllib.loads(Path(demo.default_mission_path()).read_text())
     formations = [_shape(f) for f in mission["formations"]]
@@ -106,6 +119,10 @@ def test_demo_mission_reaches_every_formation_in_order(monkeypatch: pytest.Monke
         later = np.flatnonzero(errors[at + 1:, k] < TOLERANCE_M)
         assert later.size, f"formation {k} ({mission['formations'][k]['shape']}) never reached after frame {at}"
         at = at + 1 + int(later[0])
-    final = errors[-1, -1]
-    assert final < TOLERANCE_M, f"the mission ended {final:.2f} m off its last formation"
+    (flight,) = flights
+    land = next(when for when, what in flight.log.events if what.startswith("landing "))
+    before = int(np.searchsorted(times, land))  # frame times and flight events: both time.monotonic()
+    held = errors[max(0, before - 10):before, -1]
+    assert held.size and held.max() < TOLERANCE_M, f"the last formation was {held.max():.2f} m off at LAND"
+    assert [a.what for _, a in flight.log.arrivals] == [f["shape"] for f in mission["formations"]]
     assert times[-1] - times[0] > 10.0

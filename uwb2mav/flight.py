@@ -645,19 +645,29 @@ class FormationFlight:
 
     def _hold_for(self, seconds: float, goals: np.ndarray | None = None, yaw: float | None = None,
                   what: str = "the formation") -> None:
-        """Hold ``goals`` (already arrived at) for ``seconds`` of holding: a pause, and the move
-        back and its arrival after it, do not count. Without goals: hold whatever is streamed."""
+        """Hold ``goals`` (already arrived at) for ``seconds``; without goals, hold whatever is
+        streamed. A pause holds every vehicle where it is (in the formation, so the clock runs
+        on); after it they go back to their slots and arrive again before the hold goes on."""
         if goals is not None:
             self.log.add(f"holding {what} for {seconds:.1f} s")
             self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            paused_at = time.monotonic()
             if self._checkpoint() and goals is not None:
-                self._move(goals, f"the held {what}", yaw)
-                self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
-                end += time.monotonic() - paused_at
+                self._back_to(goals, f"the held {what}", yaw)
             self._sleep(0.05)
+
+    def _back_to(self, goals: np.ndarray, what: str, yaw: float | None) -> None:
+        """After a pause: every vehicle still within the arrival tolerance of its slot and hovering
+        gets its slot again at once and is confirmed there; otherwise the move is flown again."""
+        horizontal, vertical = self.arrival_errors(goals)
+        near = np.fmax(horizontal, vertical) <= self.mission.arrival_tolerance_m  # NaN: not near
+        if near.all() and not self.current_velocities().any():
+            self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
+            if self._arrive(goals, what, time.monotonic()):
+                return
+        self._move(goals, what, yaw)
+        self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
 
     def fly_moving(self, step: FormationStep) -> None:
         """A square of ``side_m`` whose centre follows ``waypoints`` at ``speed_ms``.
@@ -692,7 +702,7 @@ class FormationFlight:
         final = moving.at(moving.duration_s)[order]
         self.streamer.set_all({n: constant(final[k], step.yaw_rad) for k, n in enumerate(self.nodes)})
         if not self._arrive(final, "the moving formation's end", time.monotonic()):
-            self._move(final, "the moving formation's end", step.yaw_rad)
+            self._back_to(final, "the moving formation's end", step.yaw_rad)
         self._hold_for(step.hold_s, final, step.yaw_rad, "moving formation")
 
     def _move(self, goals: np.ndarray, what: str, yaw: float | None = None, confirm: bool = True) -> None:

@@ -137,7 +137,9 @@ def load_mission(path: str | Path) -> Mission:
     is within ``arrival_tolerance_m`` of its slot, horizontally by the bridge's published
     position (what the vehicles are told, not the setpoint) and vertically by its altitude,
     and has stayed there ``arrival_settle_s`` on fresh data (pose and LOCAL_POSITION_NED
-    newer than ``stale_s``). Time spent paused for a lost vehicle does not count as holding.
+    newer than ``stale_s``). A pause during a hold (a vehicle lost) holds every vehicle where
+    it is and the hold's clock runs on; after it every vehicle goes back to its slot (at once
+    when it is still within the tolerance, else by a new move) and is confirmed there again.
     A vehicle still out after ``arrival_timeout_s`` has not followed its plan (too weak for
     the wind, a failing motor, an estimate that disagrees with the bridge); every separation
     the mission was checked for assumes the vehicles follow their plans, so by default
