@@ -42,7 +42,10 @@ Commands, modes and the estimator's start (the rules the flight sequencing must 
   In GUIDED a landed vehicle ignores position setpoints until a takeoff (mode_guided.cpp
   runs ``make_safe_ground_handling`` while ``is_disarmed_or_landed``).
 - ArduPilot LAND (custom mode 9) descends at LAND_SPEED 0.5 m/s and disarms on touchdown;
-  10 s armed on the ground without a takeoff auto-disarms (DISARM_DELAY).
+  entered in the air with a position target (GUIDED), it lands at that target, as
+  ``ModeLand::init`` keeps an active horizontal position controller (ArduCopter/mode_land.cpp);
+  otherwise at the estimate of that moment. 10 s armed on the ground without a takeoff
+  auto-disarms (DISARM_DELAY).
 - PX4 DO_SET_MODE (commander/Commander.cpp ``handle_command`` VEHICLE_CMD_DO_SET_MODE):
   param2 main mode, param3 sub mode; a refused transition is acked
   VEHICLE_CMD_RESULT_TEMPORARILY_REJECTED (the STATUSTEXT PX4 adds, from
@@ -468,7 +471,11 @@ class MockVehicle:
                 self.text(mavlink.MAV_SEVERITY_WARNING, f"Mode change to {name} failed: requires position")
                 return mavlink.MAV_RESULT_FAILED
             if custom_mode == COPTER_MODES["LAND"]:
-                self.land_hold = self.estimate[:2].copy()
+                # ModeLand::init (ArduCopter/mode_land.cpp) initialises the horizontal controller only
+                # when it is not already active: from GUIDED in the air it keeps the position target
+                # and lands there, not at the estimate of that instant (one pose's noise)
+                flying_to = self.target_pos is not None and self.armed and not self.landed
+                self.land_hold = (self.target_pos[:2] if flying_to else self.estimate[:2]).copy()
             elif custom_mode == COPTER_MODES["GUIDED"] and self.target_pos is None:
                 self._hold()
         else:

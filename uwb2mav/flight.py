@@ -78,6 +78,10 @@ MASK_POS_VEL_ACC_YAW = 2048
 HOVER_SPEED_MS = 0.1
 """Telemetry speeds below this are hover jitter: the move starts from rest (Phase synchronisation)."""
 CLIMB_TOLERANCE_M = 0.2
+OFFSET_GAIN = 0.1
+"""Weight of each new pose in the smoothed offset (``_offset``): about 1 s at 10 poses a second."""
+OFFSET_JUMP_M = 0.5
+"""A raw offset this far from the smoothed one is a frame jump (an EKF reset), taken at once."""
 LANDED = mavlink.MAV_LANDED_STATE_ON_GROUND
 
 
@@ -151,6 +155,8 @@ class FormationFlight:
         self._thread = threading.Thread(target=self._run, name="flight", daemon=True)
         self._last_good: dict[int, float] = {}
         self._last_pose_ned: dict[int, np.ndarray] = {}
+        self._offsets: dict[int, np.ndarray] = {}
+        """node -> the smoothed LOCAL_POSITION_NED-minus-pose offset (north, east; ``_offset``)."""
         self._published_estimate: tuple[Any, float] | None = None
         """estimator = "tracker": the latest estimate the bridge published and when it arrived
         (monotonic seconds); None while the bridge publishes frames (the fall-back)."""
@@ -179,6 +185,7 @@ class FormationFlight:
                 self._last_good[node] = now
                 n, e, _ = relative_to_ned(solution.positions[node], 0.0, self.config.heading_rad)
                 self._last_pose_ned[node] = np.array([n, e])
+                self._smooth_offset(node)
 
     def _on_estimate(self, est: Any) -> None:
         """A tracker estimate published (estimator = "tracker"): a good node's pose is as old as
@@ -191,6 +198,7 @@ class FormationFlight:
                 self._last_good[node] = now - float(est.range_ages[node])
                 n, e, _ = relative_to_ned(est.positions[node], 0.0, self.config.heading_rad)
                 self._last_pose_ned[node] = np.array([n, e])
+                self._smooth_offset(node)
 
     def _vehicle(self, node: int) -> Any:
         return next(v for v in self.config.vehicles if v.node == node)
@@ -269,12 +277,34 @@ class FormationFlight:
         return vel
 
     # --- outputs -----------------------------------------------------------------------------
-    def _offset(self, node: int) -> np.ndarray:
-        """Vehicle LOCAL_POSITION_NED minus the bridge's last pose for it (north, east)."""
+    def _raw_offset(self, node: int) -> np.ndarray | None:
+        """Vehicle LOCAL_POSITION_NED minus the bridge's last pose for it (north, east), now."""
         lpn, pose = self._lpn(node), self._last_pose_ned.get(node)
         if lpn is None or pose is None:
-            return np.zeros(2)
+            return None
         return np.array([lpn.x, lpn.y]) - pose
+
+    def _smooth_offset(self, node: int) -> None:
+        """A new pose: move the smoothed offset ``OFFSET_GAIN`` of the way to the raw one (taken
+        whole at first and after a jump of ``OFFSET_JUMP_M``)."""
+        raw = self._raw_offset(node)
+        if raw is None:
+            return
+        old = self._offsets.get(node)
+        jump = old is None or float(np.linalg.norm(raw - old)) > OFFSET_JUMP_M
+        self._offsets[node] = raw if jump else old + OFFSET_GAIN * (raw - old)
+
+    def _offset(self, node: int) -> np.ndarray:
+        """How far the vehicle's LOCAL_POSITION_NED frame lies from the bridge's (north, east),
+        smoothed over about a second of poses. The raw difference of one LOCAL_POSITION_NED and
+        one pose holds the noise of two different frames (the vehicle's estimate is the pose it
+        fused last) and, moving, the speed times their difference in age: added raw to every
+        setpoint it shakes the vehicles, and the spot a LAND keeps, by a frame's noise."""
+        off = self._offsets.get(node)
+        if off is None:
+            raw = self._raw_offset(node)
+            return np.zeros(2) if raw is None else raw
+        return off.copy()
 
     def _check_setpoint(self, node: int, sp: Setpoint) -> str | None:
         m = self.mission
@@ -285,7 +315,8 @@ class FormationFlight:
             return f"vehicle {node}: setpoint {r:.1f} m out, outside the {m.geofence_radius_m} m geofence"
         if sp.pos[2] > m.ceiling:
             return f"vehicle {node}: setpoint at {sp.pos[2]:.1f} m, above the {m.ceiling:.1f} m ceiling"
-        off = float(np.linalg.norm(self._offset(node)))
+        raw = self._raw_offset(node)
+        off = 0.0 if raw is None else float(np.linalg.norm(raw))
         if off > m.max_offset_m:
             return (f"vehicle {node}: its LOCAL_POSITION_NED is {off:.2f} m from its pose, more than "
                     f"max_offset_m = {m.max_offset_m}")
