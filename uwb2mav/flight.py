@@ -768,11 +768,14 @@ class FormationFlight:
         z; NaN where the data is not fresh (pose or LOCAL_POSITION_NED older than stale_s, the
         node flagged in what the bridge publishes now)."""
         xy = self.published_xy()
+        sol = self.bridge.last_solution
+        frames = self.bridge.tracker is None or self._published_estimate is None
         horizontal = np.full(len(self.nodes), np.nan)
         vertical = np.full(len(self.nodes), np.nan)
         for k, node in enumerate(self.nodes):
             s = self.states[node]
-            if self.pose_age(node) > self.mission.stale_s or not np.isfinite(xy[node]).all():
+            if self.pose_age(node) > self.mission.stale_s or not np.isfinite(xy[node]).all() or (
+                    frames and sol is not None and not sol.good(node)):
                 continue
             horizontal[k] = float(np.hypot(*(xy[node] - goals[k, :2])))
             if s.lpn is not None and s.age("LOCAL_POSITION_NED") <= self.mission.stale_s:
