@@ -11,7 +11,11 @@ finishes a step before any starts the next, so nobody takes off alone):
    horizontal position; PX4 gets setpoints for over a second; the flight mode (GUIDED /
    OFFBOARD) accepted in COMMAND_ACK and seen in HEARTBEAT; armed, seen in HEARTBEAT;
    climb (ArduPilot NAV_TAKEOFF, PX4 setpoints) seen in LOCAL_POSITION_NED;
-4. the formations, streamed on a deadline clock (``uwb2mav.flight_setpoints``);
+4. the formations, streamed on a deadline clock (``uwb2mav.flight_setpoints``); each move
+   confirmed: once its plan has run out, every vehicle within ``arrival_tolerance_m`` of its
+   slot (horizontally by the bridge's published position, vertically by its altitude) for
+   ``arrival_settle_s`` on fresh data, and only then the hold's clock starts (a vehicle not
+   there in ``arrival_timeout_s``: ``on_arrival_timeout``, land all or go on with a warning);
 5. the ending: LAND / AUTO_LAND, landed in EXTENDED_SYS_STATE, disarmed in HEARTBEAT.
 
 Every command waits for its ACK (re-sent without one; a refusal is logged with the vehicle
@@ -64,8 +68,8 @@ from uwb2mav.mission import (
     step_goals,
 )
 
-__all__ = ["SHAPES", "FlightLog", "FormationFlight", "FormationStep", "Mission", "Timeouts", "formation_slots",
-           "load_mission"]
+__all__ = ["SHAPES", "Arrival", "FlightLog", "FormationFlight", "FormationStep", "Mission", "Timeouts",
+           "formation_slots", "load_mission"]
 
 log = logging.getLogger(__name__)
 
@@ -74,11 +78,40 @@ MASK_POS_VEL_ACC_YAW = 2048
 HOVER_SPEED_MS = 0.1
 """Telemetry speeds below this are hover jitter: the move starts from rest (Phase synchronisation)."""
 CLIMB_TOLERANCE_M = 0.2
+OFFSET_GAIN = 0.1
+"""Weight of each new pose in the smoothed offset (``_offset``): about 1 s at 10 poses a second."""
+OFFSET_JUMP_M = 0.5
+"""A raw offset this far from the smoothed one is a frame jump (an EKF reset), taken at once."""
 LANDED = mavlink.MAV_LANDED_STATE_ON_GROUND
 
 
 class Stopped(Exception):
     """The flight thread was told to stop at once (second signal)."""
+
+
+@dataclass(frozen=True)
+class Arrival:
+    """One move's confirmation: ``what`` (the formation), seconds from the end of its plan to
+    the confirmation (``wait_s``, settle time included), and at that moment the worst vehicle
+    and its errors (metres: horizontal by the published position, vertical by altitude)."""
+
+    what: str
+    wait_s: float
+    node: int
+    horizontal_m: float
+    vertical_m: float
+    arrived: bool
+    """False: ``arrival_timeout_s`` ran out (``node`` is the worst vehicle still out)."""
+
+    def describe(self) -> str:
+        def off(metres: float, how: str) -> str:
+            return f"no fresh {how} position" if math.isnan(metres) else f"{metres:.2f} m off {how}"
+
+        worst = (f"vehicle {self.node} worst, {off(self.horizontal_m, 'horizontal')}, "
+                 f"{off(self.vertical_m, 'vertical')}")
+        if self.arrived:
+            return f"arrived at {self.what} {self.wait_s:.1f} s after its plan ended ({worst})"
+        return f"not arrived at {self.what} {self.wait_s:.1f} s after its plan ended: {worst}"
 
 
 @dataclass
@@ -92,12 +125,14 @@ class FlightLog:
     confirmed: dict[int, dict[str, float]] = field(default_factory=dict)
     """node -> step name -> when the vehicle confirmed it (mode, armed, airborne, landed, disarmed)."""
     vehicle_events: dict[int, list[str]] = field(default_factory=dict)
+    arrivals: list[tuple[float, Arrival]] = field(default_factory=list)
+    """(when, the confirmation) for every move's arrival, in order."""
 
-    def add(self, what: str, node: int | None = None) -> None:
+    def add(self, what: str, node: int | None = None, level: int = logging.INFO) -> None:
         self.events.append((time.monotonic(), what))
         if node is not None:
             self.vehicle_events.setdefault(node, []).append(what)
-        log.info("flight: %s", what)
+        log.log(level, "flight: %s", what)
 
 
 class FormationFlight:
@@ -120,6 +155,8 @@ class FormationFlight:
         self._thread = threading.Thread(target=self._run, name="flight", daemon=True)
         self._last_good: dict[int, float] = {}
         self._last_pose_ned: dict[int, np.ndarray] = {}
+        self._offsets: dict[int, np.ndarray] = {}
+        """node -> the smoothed LOCAL_POSITION_NED-minus-pose offset (north, east; ``_offset``)."""
         self._published_estimate: tuple[Any, float] | None = None
         """estimator = "tracker": the latest estimate the bridge published and when it arrived
         (monotonic seconds); None while the bridge publishes frames (the fall-back)."""
@@ -148,6 +185,7 @@ class FormationFlight:
                 self._last_good[node] = now
                 n, e, _ = relative_to_ned(solution.positions[node], 0.0, self.config.heading_rad)
                 self._last_pose_ned[node] = np.array([n, e])
+                self._smooth_offset(node)
 
     def _on_estimate(self, est: Any) -> None:
         """A tracker estimate published (estimator = "tracker"): a good node's pose is as old as
@@ -160,6 +198,7 @@ class FormationFlight:
                 self._last_good[node] = now - float(est.range_ages[node])
                 n, e, _ = relative_to_ned(est.positions[node], 0.0, self.config.heading_rad)
                 self._last_pose_ned[node] = np.array([n, e])
+                self._smooth_offset(node)
 
     def _vehicle(self, node: int) -> Any:
         return next(v for v in self.config.vehicles if v.node == node)
@@ -238,12 +277,34 @@ class FormationFlight:
         return vel
 
     # --- outputs -----------------------------------------------------------------------------
-    def _offset(self, node: int) -> np.ndarray:
-        """Vehicle LOCAL_POSITION_NED minus the bridge's last pose for it (north, east)."""
+    def _raw_offset(self, node: int) -> np.ndarray | None:
+        """Vehicle LOCAL_POSITION_NED minus the bridge's last pose for it (north, east), now."""
         lpn, pose = self._lpn(node), self._last_pose_ned.get(node)
         if lpn is None or pose is None:
-            return np.zeros(2)
+            return None
         return np.array([lpn.x, lpn.y]) - pose
+
+    def _smooth_offset(self, node: int) -> None:
+        """A new pose: move the smoothed offset ``OFFSET_GAIN`` of the way to the raw one (taken
+        whole at first and after a jump of ``OFFSET_JUMP_M``)."""
+        raw = self._raw_offset(node)
+        if raw is None:
+            return
+        old = self._offsets.get(node)
+        jump = old is None or float(np.linalg.norm(raw - old)) > OFFSET_JUMP_M
+        self._offsets[node] = raw if jump else old + OFFSET_GAIN * (raw - old)
+
+    def _offset(self, node: int) -> np.ndarray:
+        """How far the vehicle's LOCAL_POSITION_NED frame lies from the bridge's (north, east),
+        smoothed over about a second of poses. The raw difference of one LOCAL_POSITION_NED and
+        one pose holds the noise of two different frames (the vehicle's estimate is the pose it
+        fused last) and, moving, the speed times their difference in age: added raw to every
+        setpoint it shakes the vehicles, and the spot a LAND keeps, by a frame's noise."""
+        off = self._offsets.get(node)
+        if off is None:
+            raw = self._raw_offset(node)
+            return np.zeros(2) if raw is None else raw
+        return off.copy()
 
     def _check_setpoint(self, node: int, sp: Setpoint) -> str | None:
         m = self.mission
@@ -254,7 +315,8 @@ class FormationFlight:
             return f"vehicle {node}: setpoint {r:.1f} m out, outside the {m.geofence_radius_m} m geofence"
         if sp.pos[2] > m.ceiling:
             return f"vehicle {node}: setpoint at {sp.pos[2]:.1f} m, above the {m.ceiling:.1f} m ceiling"
-        off = float(np.linalg.norm(self._offset(node)))
+        raw = self._raw_offset(node)
+        off = 0.0 if raw is None else float(np.linalg.norm(raw))
         if off > m.max_offset_m:
             return (f"vehicle {node}: its LOCAL_POSITION_NED is {off:.2f} m from its pose, more than "
                     f"max_offset_m = {m.max_offset_m}")
@@ -610,25 +672,41 @@ class FormationFlight:
             return
         goals = step_goals(step, self.current_positions(), self.nodes, self.gauge, self.mission)
         self._move(goals, step.shape, step.yaw_rad)
-        self.log.add(f"holding {step.shape} for {step.hold_s:.1f} s")
         self._hold_for(step.hold_s, goals, step.yaw_rad, step.shape)
 
     def _hold_for(self, seconds: float, goals: np.ndarray | None = None, yaw: float | None = None,
                   what: str = "the formation") -> None:
+        """Hold ``goals`` (already arrived at) for ``seconds``; without goals, hold whatever is
+        streamed. A pause holds every vehicle where it is (in the formation, so the clock runs
+        on); after it they go back to their slots and arrive again before the hold goes on."""
         if goals is not None:
+            self.log.add(f"holding {what} for {seconds:.1f} s")
             self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             if self._checkpoint() and goals is not None:
-                self._move(goals, f"the held {what}", yaw)
-                self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
+                self._back_to(goals, f"the held {what}", yaw)
             self._sleep(0.05)
+
+    def _back_to(self, goals: np.ndarray, what: str, yaw: float | None) -> None:
+        """After a pause: every vehicle still within the arrival tolerance of its slot and hovering
+        gets its slot again at once and is confirmed there; otherwise the move is flown again."""
+        horizontal, vertical = self.arrival_errors(goals)
+        near = np.fmax(horizontal, vertical) <= self.mission.arrival_tolerance_m  # NaN: not near
+        if near.all() and not self.current_velocities().any():
+            self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
+            if self._arrive(goals, what, time.monotonic()):
+                return
+        self._move(goals, what, yaw)
+        self.streamer.set_all({n: constant(goals[k], yaw) for k, n in enumerate(self.nodes)})
 
     def fly_moving(self, step: FormationStep) -> None:
         """A square of ``side_m`` whose centre follows ``waypoints`` at ``speed_ms``.
 
         The relative frame is fixed by the origin and x-axis nodes, so they must be static
         (anchors on the ground, not vehicles): a formation cannot carry its own frame along.
+        The move to its start and its final position are confirmed (arrival); the motion along
+        the waypoints keeps its own timing.
         """
         moving = moving_formation(step, self.nodes, self.gauge, self.mission)
         first = assign(self.current_positions(), moving.at(0.0), self.mission.separation_floor_m)
@@ -648,15 +726,20 @@ class FormationFlight:
         self.streamer.set_all({n: source(k, t0) for k, n in enumerate(self.nodes)})
         while (t := time.monotonic() - t0) <= moving.duration_s:
             if self._checkpoint():
-                self._move(moving.at(t)[order], "the moving formation", step.yaw_rad)
+                self._move(moving.at(t)[order], "the moving formation", step.yaw_rad, confirm=False)
                 t0 = time.monotonic() - t
                 self.streamer.set_all({n: source(k, t0) for k, n in enumerate(self.nodes)})
             self._sleep(0.05)
         final = moving.at(moving.duration_s)[order]
+        self.streamer.set_all({n: constant(final[k], step.yaw_rad) for k, n in enumerate(self.nodes)})
+        if not self._arrive(final, "the moving formation's end", time.monotonic()):
+            self._back_to(final, "the moving formation's end", step.yaw_rad)
         self._hold_for(step.hold_s, final, step.yaw_rad, "moving formation")
 
-    def _move(self, goals: np.ndarray, what: str, yaw: float | None = None) -> None:
-        """Fly every vehicle to ``goals`` (N, 3), turning to ``yaw`` (relative frame) unless None."""
+    def _move(self, goals: np.ndarray, what: str, yaw: float | None = None, confirm: bool = True) -> None:
+        """Fly every vehicle to ``goals`` (N, 3), turning to ``yaw`` (relative frame) unless None;
+        ``confirm``: return only once they have arrived (``_arrive``). A pause on the way or
+        while waiting re-plans from where the vehicles are then."""
         while True:
             start = self.current_positions()
             headings = {} if yaw is None else {"start_heading": self.current_yaws(),
@@ -675,8 +758,72 @@ class FormationFlight:
                     paused = True
                     break
                 self._sleep(0.02)
-            if not paused:
+            if not paused and (not confirm or self._arrive(goals, what, t0 + p.duration_s)):
                 return
+
+    # --- arrival -----------------------------------------------------------------------------
+    def arrival_errors(self, goals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per vehicle (N,), metres: the horizontal distance from its published position to its
+        goal's x, y and the absolute difference of its LOCAL_POSITION_NED altitude and the goal's
+        z; NaN where the data is not fresh (pose or LOCAL_POSITION_NED older than stale_s, the
+        node flagged in what the bridge publishes now)."""
+        xy = self.published_xy()
+        sol = self.bridge.last_solution
+        frames = self.bridge.tracker is None or self._published_estimate is None
+        horizontal = np.full(len(self.nodes), np.nan)
+        vertical = np.full(len(self.nodes), np.nan)
+        for k, node in enumerate(self.nodes):
+            s = self.states[node]
+            if self.pose_age(node) > self.mission.stale_s or not np.isfinite(xy[node]).all() or (
+                    frames and sol is not None and not sol.good(node)):
+                continue
+            horizontal[k] = float(np.hypot(*(xy[node] - goals[k, :2])))
+            if s.lpn is not None and s.age("LOCAL_POSITION_NED") <= self.mission.stale_s:
+                vertical[k] = abs(-float(s.lpn.z) - float(goals[k, 2]))
+        return horizontal, vertical
+
+    def _arrive(self, goals: np.ndarray, what: str, plan_end: float) -> bool:
+        """Wait until every vehicle has been within ``arrival_tolerance_m`` of ``goals`` for
+        ``arrival_settle_s``: True then, or after the timeout with ``on_arrival_timeout =
+        "continue"`` (a warning naming the worst vehicle); a MissionError (all land) after the
+        timeout with "land"; False when the flight had to pause meanwhile (the caller moves again)."""
+        m = self.mission
+        inside_since: dict[int, float] = {}
+        deadline = max(plan_end, time.monotonic()) + m.arrival_timeout_s
+        was = self.state
+        self.state = f"{was}: arriving" if not was.endswith(": arriving") else was
+        try:
+            while True:
+                if self._checkpoint():
+                    return False
+                now = time.monotonic()
+                horizontal, vertical = self.arrival_errors(goals)
+                err = np.fmax(horizontal, vertical)
+                for k, node in enumerate(self.nodes):
+                    if np.isfinite(horizontal[k]) and np.isfinite(vertical[k]) and err[k] <= m.arrival_tolerance_m:
+                        inside_since.setdefault(node, now)
+                    else:
+                        inside_since.pop(node, None)
+                settled = len(inside_since) == len(self.nodes) and \
+                    now - max(inside_since.values()) >= m.arrival_settle_s
+                if settled or now > deadline:
+                    worst = int(np.argmax(np.where(np.isfinite(err), err, np.inf)))
+                    arrival = Arrival(what, now - plan_end, self.nodes[worst], float(horizontal[worst]),
+                                      float(vertical[worst]), settled)
+                    self.log.arrivals.append((now, arrival))
+                    break
+                self._sleep(0.02)
+        finally:
+            self.state = was
+        if arrival.arrived:
+            self.log.add(arrival.describe())
+            return True
+        text = (f"{arrival.describe()}; more than arrival_tolerance_m = {m.arrival_tolerance_m} m after "
+                f"arrival_timeout_s = {m.arrival_timeout_s:g} s")
+        if m.on_arrival_timeout == "land":
+            raise MissionError(f"{text}; on_arrival_timeout = 'land'", arrival.node, self.state)
+        self.log.add(f"{text}; on_arrival_timeout = 'continue': going on", arrival.node, logging.WARNING)
+        return True
 
     # --- the ending --------------------------------------------------------------------------
     def land_all(self, why: str) -> None:
@@ -716,7 +863,8 @@ class FormationFlight:
 
     # --- the report --------------------------------------------------------------------------
     def report(self) -> list[str]:
-        """One line per vehicle: its final state and what happened to it."""
+        """One line per vehicle: its final state and what happened to it; then one per move's
+        arrival (how long after its plan, the worst vehicle and its error)."""
         lines = []
         for node in self.nodes:
             s = self.states[node]
@@ -726,5 +874,6 @@ class FormationFlight:
             lines.append(f"vehicle {node} (system {s.system_id}, {ap.name}): {'armed' if s.armed else 'disarmed'}, "
                          f"{ap.mode_name(s.custom_mode)}, {self.streamer.sent_total.get(node, 0)} setpoints; "
                          f"confirmed: {done or 'nothing'}" + (f"; last: {said}" if said else ""))
+        lines += [f"arrival: {a.describe()}" for _, a in self.log.arrivals]
         return lines
 
