@@ -220,7 +220,12 @@ def test_a_second_signal_exits_at_once() -> None:
     try:
         assert airborne.wait(60), "".join(err_lines[-20:])
         proc.send_signal(signal.SIGTERM)
-        time.sleep(0.3)
+        # the second signal only once the first was handled: two that arrive before Python runs its
+        # handler are one call of it
+        deadline = time.monotonic() + 60
+        while not any("landing every vehicle (again to exit at once)" in line for line in err_lines):
+            assert time.monotonic() < deadline and proc.poll() is None, "".join(err_lines[-20:])
+            time.sleep(0.02)
         proc.send_signal(signal.SIGTERM)
         proc.wait(timeout=30)
         out = proc.stdout.read() if proc.stdout else ""
