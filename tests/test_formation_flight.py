@@ -191,3 +191,37 @@ def test_mission_yaw_is_read_in_degrees_and_checked(tmp_path) -> None:  # noqa: 
     bad.write_text(text.replace("yaw_deg = 90.0", 'yaw_deg = "north"'))
     with pytest.raises(ConfigError, match=r"bad\.toml.*yaw_deg.*a finite number"):
         load_mission(bad)
+
+
+def test_plans_start_from_the_last_published_position_not_a_flagged_one() -> None:
+    """A frame that flags a node (here its mirror image, INCONSISTENT) is not what that vehicle was
+    told: the flight's positions keep the node's last published one, and its pose ages."""
+    from uwb2mav.network import load_network
+    from uwb2mav.solver.flags import NodeFlag
+    from uwb2mav.solver.localization import Solution
+
+    net = load_network(EXAMPLES / "paper-square.toml")
+    world = build_world(net, layout("square", 4))
+    source = DecodedSource(world.simulated_notifications(seed=1, duration_s=1.0), net)
+    bridge = Bridge(world.bridge_config(), source)
+    try:
+        flight = FormationFlight(bridge, load_mission(EXAMPLES / "demo-mission.toml"))
+        truth = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0], [3.0, 3.0]])
+
+        def solution(positions: np.ndarray, flags: list[int]) -> Solution:
+            return Solution(positions, np.tile(np.eye(2) * 1e-3, (4, 1, 1)), np.array(flags), 0.02, (), np.zeros(0))
+
+        for listener in bridge.listeners:
+            listener(None, solution(truth, [0, 0, 0, 0]))
+        assert np.allclose(flight.published_xy(), truth)
+        time.sleep(0.05)
+        mirrored = truth * [1.0, -1.0]
+        for listener in bridge.listeners:
+            listener(None, solution(mirrored, [0, 0, int(NodeFlag.INCONSISTENT), 0]))
+        xy = flight.current_positions()[:, :2]
+        expected = truth.copy()
+        expected[[0, 1, 3]] = mirrored[[0, 1, 3]]
+        np.testing.assert_allclose(xy[[flight.nodes.index(k) for k in range(4)]], expected)
+        assert flight.pose_age(2) >= 0.05 > flight.pose_age(3)
+    finally:
+        bridge.close()

@@ -155,6 +155,8 @@ class FormationFlight:
         self._thread = threading.Thread(target=self._run, name="flight", daemon=True)
         self._last_good: dict[int, float] = {}
         self._last_pose_ned: dict[int, np.ndarray] = {}
+        self._last_good_xy: dict[int, np.ndarray] = {}
+        """node -> its latest published frame position (relative frame, m): a flagged frame's is not one."""
         self._offsets: dict[int, np.ndarray] = {}
         """node -> the smoothed LOCAL_POSITION_NED-minus-pose offset (north, east; ``_offset``)."""
         self._published_estimate: tuple[Any, float] | None = None
@@ -180,8 +182,12 @@ class FormationFlight:
             return
         self._published_estimate = None
         now = time.monotonic()
+        if not solution.success:
+            return
+        for node in np.flatnonzero(solution.good_mask):
+            self._last_good_xy[int(node)] = solution.positions[node].copy()
         for node in self.nodes:
-            if solution.success and solution.good(node):
+            if solution.good(node):
                 self._last_good[node] = now
                 n, e, _ = relative_to_ned(solution.positions[node], 0.0, self.config.heading_rad)
                 self._last_pose_ned[node] = np.array([n, e])
@@ -231,10 +237,13 @@ class FormationFlight:
         with estimator = "tracker" and the tracker converged, its latest published estimate
         predicted to now with its velocity (by the time since it arrived, at most stale_s),
         the latest frame solution for a node the estimate flags; otherwise (frame mode, the
-        tracker's fall-back) the latest frame solution. NaN where there is none."""
-        sol = self.bridge.last_solution
+        tracker's fall-back) each node's latest frame solution that was published (not flagged:
+        a flagged node's position is not what the vehicle was told, and may be its mirror image),
+        however old (``pose_age`` says). NaN where there is none."""
         n = self.config.network.n_nodes
-        frame = sol.positions if sol is not None else np.full((n, 2), np.nan)
+        frame = np.full((n, 2), np.nan)
+        for node, xy in self._last_good_xy.items():
+            frame[node] = xy
         published = self._published_estimate
         if self.bridge.tracker is None or published is None:
             return frame
