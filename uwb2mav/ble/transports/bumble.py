@@ -193,14 +193,23 @@ class BumbleTransport(Transport):
             from bumble.hci import Address
 
             kind = Address.RANDOM_DEVICE_ADDRESS if address_type == "random" else Address.PUBLIC_DEVICE_ADDRESS
+            from bumble.core import PhysicalTransport
             from bumble.core import TimeoutError as BumbleTimeout
+            from bumble.hci import HCI_Error, HCI_ErrorCode
 
+            peer_address = Address(self.address, kind)
             async with self.adapter._aconnect:
                 try:
-                    connection = await self.adapter.device.connect(Address(self.address, kind), timeout=timeout_s)
+                    connection = await self.adapter.device.connect(peer_address, timeout=timeout_s)
                 except BumbleTimeout:  # the controller was told to cancel the create-connection
                     raise TransportError(f"{self.address}: connect failed: no answer within {timeout_s:g} s (out of "
                                          "range, powered off, or connected to another central)") from None
+                except HCI_Error as exc:
+                    # the connection completed just as the timeout sent its cancel, which the controller
+                    # then disallows (Core spec Vol 4, Part E, 7.8.13): the connection is there to use
+                    connection = self.adapter.device.find_connection_by_bd_addr(peer_address, PhysicalTransport.LE)
+                    if exc.error_code != HCI_ErrorCode.COMMAND_DISALLOWED_ERROR or connection is None:
+                        raise
             connection.on("disconnection", self._forget)
             peer = Peer(connection)
             await peer.discover_services()
