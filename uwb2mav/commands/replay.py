@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 from uwb2mav.bridge_config import load_bridge_config
 from uwb2mav.cli import check_output, example_parser, speed
 from uwb2mav.errors import UsageError
-from uwb2mav.io.sources import bad_records_line, open_source
+from uwb2mav.io.sources import bad_records_line, open_source, unknown_tag_lines
 from uwb2mav.signals import StopFlag
 
 if TYPE_CHECKING:
@@ -45,18 +45,6 @@ def _wait_for_attitude(bridge: Bridge, should_stop: Callable[[], bool], timeout_
         if all(s.attitude_rpy(ATTITUDE_MAX_AGE_S) is not None for s in states):
             return
         time.sleep(0.02)
-
-
-def unknown_tag_lines(source: object, network_path: str) -> list[str]:
-    """One line per BLE address that sent notifications the network file does not know: their
-    ranges were dropped, which usually means a recording made with another network file."""
-    decoder = getattr(source, "decoder", None)
-    unknown = getattr(decoder, "unknown_tags", None) or {}
-    lines = [f"  {addr}: {n} notifications from a tag not in {network_path}; their ranges were dropped"
-             for addr, n in sorted(unknown.items())]
-    if lines:
-        lines.append("  (was this recorded with another network file? `uwb2mav inspect` shows the one in its header)")
-    return lines
 
 
 def check_args(args: argparse.Namespace) -> None:

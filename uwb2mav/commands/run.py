@@ -21,10 +21,9 @@ from typing import TYPE_CHECKING, Any
 
 from uwb2mav.bridge_config import VehicleLink, config_search_path, find_config, load_bridge_config
 from uwb2mav.cli import check_output, example_parser, int_in, seconds
-from uwb2mav.commands.replay import unknown_tag_lines
 from uwb2mav.errors import ConfigError, MissionPlanError, OptionError, UsageError
 from uwb2mav.io.recording import RecordingWriter
-from uwb2mav.io.sources import bad_records_line, open_source
+from uwb2mav.io.sources import bad_records_line, open_source, unknown_tag_lines
 from uwb2mav.signals import StopFlag
 
 log = logging.getLogger(__name__)

@@ -379,6 +379,19 @@ def bad_records_line(source: RangeSource) -> str | None:
     return f"{bad.source}: {bad.total} bad records skipped: {bad.summary()}"
 
 
+def unknown_tag_lines(source: RangeSource, network_path: str) -> list[str]:
+    """One line per BLE address that sent notifications the network file does not know (a
+    decoding source's ``unknown_tags``): their ranges were dropped, which usually means a
+    recording made with another network file. Empty for sources that decode nothing."""
+    decoder = source.decoder if isinstance(source, DecodedSource) else None
+    unknown = decoder.unknown_tags if decoder is not None else {}
+    lines = [f"  {addr}: {n} notifications from a tag not in {network_path}; their ranges were dropped"
+             for addr, n in sorted(unknown.items())]
+    if lines:
+        lines.append("  (was this recorded with another network file? `uwb2mav inspect` shows the one in its header)")
+    return lines
+
+
 def write_range_log(path: str | Path, ranges: Iterator[Range] | list[Range]) -> int:
     """Write ranges as a CSV range log; return how many were written."""
     n = 0
